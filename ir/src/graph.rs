@@ -1,0 +1,406 @@
+//! The graph: ops as petgraph nodes, values in an arena, edges for every producer →
+//! consumer use.
+//!
+//! Values are not nodes: a value is produced by a graph input, a constant, or one output
+//! slot of a node, and consumed by any number of node input slots. The petgraph edges
+//! mirror the node-to-node uses so graph algorithms (cycle checks, orderings) come from
+//! petgraph; every mutation goes through [`Graph`]'s methods, which keep both in step.
+
+use crate::op::Op;
+use crate::quant::QuantParams;
+use crate::tensor::Tensor;
+use crate::types::TensorType;
+use petgraph::Direction;
+use petgraph::stable_graph::{NodeIndex, StableDiGraph};
+use petgraph::visit::EdgeRef;
+use std::collections::{BTreeSet, HashMap};
+use std::sync::Arc;
+
+/// Handle of a node (an op instance).
+pub type NodeId = NodeIndex<u32>;
+
+/// Handle of a value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct ValueId(pub u32);
+
+/// Where a value comes from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ValueDef {
+    /// The `k`-th graph input.
+    Input,
+    /// A constant (weights, biases, folded shapes).
+    Const(Arc<Tensor>),
+    /// Output `slot` of `node`.
+    Node {
+        /// The producing node.
+        node: NodeId,
+        /// Its output slot.
+        slot: usize,
+    },
+    /// No longer produced (its producer was removed); never reachable in a verified graph.
+    Dead,
+}
+
+/// A value: a typed edge of the dataflow graph.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Value {
+    /// Unique name (ONNX tensor name where the value came from ONNX).
+    pub name: String,
+    /// Static type.
+    pub ty: TensorType,
+    /// Optional quantisation annotation.
+    pub quant: Option<QuantParams>,
+    /// Producer.
+    pub def: ValueDef,
+}
+
+impl Value {
+    /// The constant data, if the value is a constant.
+    pub fn constant(&self) -> Option<&Arc<Tensor>> {
+        match &self.def {
+            ValueDef::Const(t) => Some(t),
+            _ => None,
+        }
+    }
+}
+
+/// One op instance.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Node {
+    /// Unique node name.
+    pub name: String,
+    /// The operation.
+    pub op: Op,
+    /// Input values, by slot.
+    pub inputs: Vec<ValueId>,
+    /// Output values, by slot.
+    pub outputs: Vec<ValueId>,
+}
+
+/// A dataflow graph with static shapes.
+#[derive(Clone, Debug, Default)]
+pub struct Graph {
+    /// Model name.
+    pub name: String,
+    /// ONNX default-domain opset the model was imported from (0 if built by hand).
+    pub opset: i64,
+    dag: StableDiGraph<Node, ValueId, u32>,
+    values: Vec<Value>,
+    inputs: Vec<ValueId>,
+    outputs: Vec<ValueId>,
+}
+
+impl Graph {
+    /// An empty graph.
+    pub fn new(name: impl Into<String>) -> Graph {
+        Graph {
+            name: name.into(),
+            ..Graph::default()
+        }
+    }
+
+    fn push_value(&mut self, name: String, ty: TensorType, def: ValueDef) -> ValueId {
+        let id = ValueId(self.values.len() as u32);
+        self.values.push(Value {
+            name,
+            ty,
+            quant: None,
+            def,
+        });
+        id
+    }
+
+    /// Adds a graph input.
+    pub fn add_input(&mut self, name: impl Into<String>, ty: TensorType) -> ValueId {
+        let id = self.push_value(name.into(), ty, ValueDef::Input);
+        self.inputs.push(id);
+        id
+    }
+
+    /// Adds a constant value.
+    pub fn add_const(&mut self, name: impl Into<String>, t: Tensor) -> ValueId {
+        let ty = t.ty();
+        self.push_value(name.into(), ty, ValueDef::Const(Arc::new(t)))
+    }
+
+    /// Adds a node whose outputs get the given names; output types are inferred.
+    /// Returns the node and its output values.
+    pub fn add_node(
+        &mut self,
+        name: impl Into<String>,
+        op: Op,
+        inputs: Vec<ValueId>,
+        output_names: Vec<String>,
+    ) -> Result<(NodeId, Vec<ValueId>), String> {
+        let name = name.into();
+        let tys: Vec<&TensorType> = inputs.iter().map(|&v| &self.value(v).ty).collect();
+        let out_tys = op.infer(&tys).map_err(|e| format!("node {name:?} ({}): {e}", op.kind()))?;
+        if out_tys.len() != output_names.len() {
+            return Err(format!(
+                "node {name:?} ({}) produces {} outputs, {} names given",
+                op.kind(),
+                out_tys.len(),
+                output_names.len()
+            ));
+        }
+        let node = self.dag.add_node(Node {
+            name,
+            op,
+            inputs: inputs.clone(),
+            outputs: vec![],
+        });
+        let outs: Vec<ValueId> = out_tys
+            .into_iter()
+            .zip(output_names)
+            .enumerate()
+            .map(|(slot, (ty, n))| self.push_value(n, ty, ValueDef::Node { node, slot }))
+            .collect();
+        self.dag[node].outputs = outs.clone();
+        for v in inputs {
+            if let ValueDef::Node { node: p, .. } = self.values[v.0 as usize].def {
+                self.dag.add_edge(p, node, v);
+            }
+        }
+        Ok((node, outs))
+    }
+
+    /// Marks a value as a graph output.
+    pub fn add_output(&mut self, v: ValueId) {
+        self.outputs.push(v);
+    }
+
+    /// Graph inputs, in order.
+    pub fn inputs(&self) -> &[ValueId] {
+        &self.inputs
+    }
+
+    /// Graph outputs, in order.
+    pub fn outputs(&self) -> &[ValueId] {
+        &self.outputs
+    }
+
+    /// A value by handle.
+    pub fn value(&self, v: ValueId) -> &Value {
+        &self.values[v.0 as usize]
+    }
+
+    /// A value by handle, mutable (for annotations; use the graph's methods to rewire).
+    pub fn value_mut(&mut self, v: ValueId) -> &mut Value {
+        &mut self.values[v.0 as usize]
+    }
+
+    /// Every value ever created, live or not, with its handle.
+    pub fn values(&self) -> impl Iterator<Item = (ValueId, &Value)> {
+        self.values
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (ValueId(i as u32), v))
+    }
+
+    /// A node by handle.
+    pub fn node(&self, n: NodeId) -> &Node {
+        &self.dag[n]
+    }
+
+    /// A node's op, mutable. The caller must keep the output types valid (the verifier checks).
+    pub fn op_mut(&mut self, n: NodeId) -> &mut Op {
+        &mut self.dag[n].op
+    }
+
+    /// Whether a node handle is live.
+    pub fn contains_node(&self, n: NodeId) -> bool {
+        self.dag.contains_node(n)
+    }
+
+    /// Number of live nodes.
+    pub fn node_count(&self) -> usize {
+        self.dag.node_count()
+    }
+
+    /// The underlying petgraph graph (read-only).
+    pub fn dag(&self) -> &StableDiGraph<Node, ValueId, u32> {
+        &self.dag
+    }
+
+    /// The constant data of a value, if it is a constant.
+    pub fn const_of(&self, v: ValueId) -> Option<&Arc<Tensor>> {
+        self.value(v).constant()
+    }
+
+    /// The node producing a value, if any.
+    pub fn producer(&self, v: ValueId) -> Option<NodeId> {
+        match self.value(v).def {
+            ValueDef::Node { node, .. } => Some(node),
+            _ => None,
+        }
+    }
+
+    /// Every (node, input slot) that reads `v`, in node order.
+    pub fn uses(&self, v: ValueId) -> Vec<(NodeId, usize)> {
+        let mut out = Vec::new();
+        for n in self.dag.node_indices() {
+            for (slot, &i) in self.dag[n].inputs.iter().enumerate() {
+                if i == v {
+                    out.push((n, slot));
+                }
+            }
+        }
+        out
+    }
+
+    /// Number of uses of `v` by nodes plus graph outputs.
+    pub fn use_count(&self, v: ValueId) -> usize {
+        self.uses(v).len() + self.outputs.iter().filter(|&&o| o == v).count()
+    }
+
+    /// Replaces input `slot` of `node` by `v`, keeping edges in step.
+    pub fn set_input(&mut self, node: NodeId, slot: usize, v: ValueId) {
+        self.dag[node].inputs[slot] = v;
+        self.rebuild_in_edges(node);
+    }
+
+    /// Replaces all inputs of `node`.
+    pub fn set_inputs(&mut self, node: NodeId, inputs: Vec<ValueId>) {
+        self.dag[node].inputs = inputs;
+        self.rebuild_in_edges(node);
+    }
+
+    fn rebuild_in_edges(&mut self, node: NodeId) {
+        let old: Vec<_> = self
+            .dag
+            .edges_directed(node, Direction::Incoming)
+            .map(|e| e.id())
+            .collect();
+        for e in old {
+            self.dag.remove_edge(e);
+        }
+        let ins = self.dag[node].inputs.clone();
+        for v in ins {
+            if let ValueDef::Node { node: p, .. } = self.values[v.0 as usize].def {
+                self.dag.add_edge(p, node, v);
+            }
+        }
+    }
+
+    /// Makes every reader of `old` (nodes and graph outputs) read `new` instead.
+    /// When `old` is a graph output and `new` is not, `new` takes `old`'s name so the
+    /// graph's interface keeps its names.
+    pub fn replace_uses(&mut self, old: ValueId, new: ValueId) {
+        if old == new {
+            return;
+        }
+        for (n, slot) in self.uses(old) {
+            self.dag[n].inputs[slot] = new;
+            self.rebuild_in_edges(n);
+        }
+        let mut renamed = false;
+        for o in self.outputs.iter_mut() {
+            if *o == old {
+                *o = new;
+                renamed = true;
+            }
+        }
+        if renamed && !self.inputs.contains(&new) {
+            let name = std::mem::take(&mut self.values[old.0 as usize].name);
+            self.values[old.0 as usize].name = format!("{name}.replaced");
+            self.values[new.0 as usize].name = name;
+        }
+    }
+
+    /// Removes a node. Its outputs become dead; they must have no remaining uses.
+    pub fn remove_node(&mut self, n: NodeId) -> Result<(), String> {
+        let outs = self.dag[n].outputs.clone();
+        for &o in &outs {
+            if self.use_count(o) > 0 {
+                return Err(format!(
+                    "cannot remove node {:?}: output {:?} is still used",
+                    self.dag[n].name, self.values[o.0 as usize].name
+                ));
+            }
+        }
+        self.dag.remove_node(n);
+        for o in outs {
+            self.values[o.0 as usize].def = ValueDef::Dead;
+        }
+        Ok(())
+    }
+
+    /// Removes nodes whose outputs reach no graph output. Returns how many were removed.
+    pub fn remove_dead_nodes(&mut self) -> usize {
+        let mut removed = 0;
+        loop {
+            let dead: Vec<NodeId> = self
+                .dag
+                .node_indices()
+                .filter(|&n| self.dag[n].outputs.iter().all(|&o| self.use_count(o) == 0))
+                .collect();
+            if dead.is_empty() {
+                return removed;
+            }
+            for n in dead {
+                // Cannot fail: all outputs are unused.
+                let _ = self.remove_node(n);
+                removed += 1;
+            }
+        }
+    }
+
+    /// Nodes in a deterministic topological order: among ready nodes the one whose name
+    /// sorts first goes next. Returns `Err` with a node on a cycle if there is one.
+    pub fn topo_order(&self) -> Result<Vec<NodeId>, NodeId> {
+        let mut indeg: HashMap<NodeId, usize> = HashMap::new();
+        for n in self.dag.node_indices() {
+            indeg.insert(n, self.dag.edges_directed(n, Direction::Incoming).count());
+        }
+        let mut ready: BTreeSet<(&str, NodeId)> = indeg
+            .iter()
+            .filter(|(_, d)| **d == 0)
+            .map(|(&n, _)| (self.dag[n].name.as_str(), n))
+            .collect();
+        let mut order = Vec::with_capacity(indeg.len());
+        while let Some(first) = ready.pop_first() {
+            let n = first.1;
+            order.push(n);
+            for e in self.dag.edges_directed(n, Direction::Outgoing) {
+                let d = indeg.get_mut(&e.target()).expect("edge target is a node");
+                *d -= 1;
+                if *d == 0 {
+                    ready.insert((self.dag[e.target()].name.as_str(), e.target()));
+                }
+            }
+        }
+        if order.len() == indeg.len() {
+            Ok(order)
+        } else {
+            let stuck = indeg
+                .keys()
+                .copied()
+                .filter(|n| !order.contains(n))
+                .min_by(|a, b| self.dag[*a].name.cmp(&self.dag[*b].name))
+                .expect("some node is left");
+            Err(stuck)
+        }
+    }
+
+    /// A fresh value or node name built from `base` that no live value uses.
+    pub fn fresh_name(&self, base: &str) -> String {
+        let taken = |n: &str| self.values.iter().any(|v| v.name == n);
+        if !taken(base) {
+            return base.to_string();
+        }
+        (1..)
+            .map(|i| format!("{base}.{i}"))
+            .find(|n| !taken(n))
+            .expect("an unused name exists")
+    }
+
+    /// Values that are reachable: graph inputs, outputs and every node input and output.
+    pub fn live_values(&self) -> BTreeSet<ValueId> {
+        let mut s: BTreeSet<ValueId> = self.inputs.iter().chain(&self.outputs).copied().collect();
+        for n in self.dag.node_indices() {
+            s.extend(self.dag[n].inputs.iter().copied());
+            s.extend(self.dag[n].outputs.iter().copied());
+        }
+        s
+    }
+}
