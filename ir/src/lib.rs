@@ -18,6 +18,7 @@
 
 pub mod cost;
 pub mod graph;
+pub mod index;
 pub mod op;
 pub mod print;
 pub mod quant;

@@ -1,1 +1,241 @@
-//! placeholder
+//! # trellis-interp — the reference interpreter
+//!
+//! Executes a [`trellis_ir::Graph`] in FP32, node by node in the graph's deterministic
+//! topological order. It is the FP32 reference every backend is compared against and the
+//! engine of calibration: [`run_observed`] hands every intermediate value to a callback.
+//!
+//! Kernels live one family per module: [`conv`] (im2col over `matrixmultiply`'s SGEMM,
+//! direct depthwise, col2im transposed convolution), [`linalg`] (Gemm, MatMul),
+//! [`pool`], [`elementwise`], [`reduce`] (reductions, softmax, normalisation) and
+//! [`movement`] (reshape, transpose, concat, slice, pad, gather, resize …).
+//! Work is spread with rayon across the current thread pool; a caller picks the thread
+//! count by running inside its own pool. Results do not depend on the thread count: every
+//! output element is computed by the same sequence of operations whatever the split.
+//!
+//! Intermediate values are freed after their last use, so memory follows the widest
+//! point of the graph, not its length.
+
+pub mod conv;
+pub mod elementwise;
+pub mod linalg;
+pub mod movement;
+pub mod pool;
+pub mod reduce;
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use trellis_ir::{Graph, NodeId, Op, Tensor, TensorType, ValueDef, ValueId};
+
+/// Why a run failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InterpError {
+    /// Wrong number of inputs supplied.
+    #[error("the graph has {expected} inputs but {got} were given")]
+    InputCount {
+        /// Inputs the graph declares.
+        expected: usize,
+        /// Inputs supplied.
+        got: usize,
+    },
+    /// An input does not have the declared type.
+    #[error("input {name:?} must be {expected} but is {got}")]
+    InputType {
+        /// Input name.
+        name: String,
+        /// Declared type.
+        expected: TensorType,
+        /// Supplied type.
+        got: TensorType,
+    },
+    /// A node could not be executed.
+    #[error("node {node:?} ({op}): {message}")]
+    Node {
+        /// Node name.
+        node: String,
+        /// Op kind.
+        op: String,
+        /// What went wrong.
+        message: String,
+    },
+    /// The graph is cyclic or references a removed value.
+    #[error("the graph cannot be scheduled: {0}")]
+    Malformed(String),
+}
+
+/// Result of one kernel: output tensors or a message.
+pub type KernelResult = Result<Vec<Tensor>, String>;
+
+/// Runs the graph on `inputs` (in graph-input order) and returns the graph outputs.
+pub fn run(g: &Graph, inputs: &[Tensor]) -> Result<Vec<Tensor>, InterpError> {
+    run_observed(g, inputs, &mut |_, _| {})
+}
+
+/// Runs the graph, calling `observe(value, tensor)` for every graph input and every node
+/// output as soon as it is computed (constants are not reported).
+pub fn run_observed(
+    g: &Graph,
+    inputs: &[Tensor],
+    observe: &mut dyn FnMut(ValueId, &Tensor),
+) -> Result<Vec<Tensor>, InterpError> {
+    if inputs.len() != g.inputs().len() {
+        return Err(InterpError::InputCount {
+            expected: g.inputs().len(),
+            got: inputs.len(),
+        });
+    }
+    let order = g.topo_order().map_err(|n| {
+        InterpError::Malformed(format!("node {:?} lies on a cycle", g.node(n).name))
+    })?;
+    // Remaining reads per value, so each intermediate is dropped after its last reader.
+    let mut remaining: HashMap<ValueId, usize> = HashMap::new();
+    for &n in &order {
+        for &i in &g.node(n).inputs {
+            *remaining.entry(i).or_default() += 1;
+        }
+    }
+    for &o in g.outputs() {
+        *remaining.entry(o).or_default() += 1;
+    }
+    let mut env: HashMap<ValueId, Arc<Tensor>> = HashMap::new();
+    for (&v, t) in g.inputs().iter().zip(inputs) {
+        let val = g.value(v);
+        if t.ty() != val.ty {
+            return Err(InterpError::InputType {
+                name: val.name.clone(),
+                expected: val.ty.clone(),
+                got: t.ty(),
+            });
+        }
+        observe(v, t);
+        env.insert(v, Arc::new(t.clone()));
+    }
+    for &n in &order {
+        run_node(g, n, &mut env, &mut remaining, observe)?;
+    }
+    g.outputs()
+        .iter()
+        .map(|o| {
+            fetch(g, &env, *o)
+                .map(|t| (*t).clone())
+                .map_err(InterpError::Malformed)
+        })
+        .collect()
+}
+
+fn fetch(g: &Graph, env: &HashMap<ValueId, Arc<Tensor>>, v: ValueId) -> Result<Arc<Tensor>, String> {
+    match &g.value(v).def {
+        ValueDef::Const(t) => Ok(t.clone()),
+        _ => env
+            .get(&v)
+            .cloned()
+            .ok_or_else(|| format!("value {:?} is read before it is computed", g.value(v).name)),
+    }
+}
+
+fn run_node(
+    g: &Graph,
+    n: NodeId,
+    env: &mut HashMap<ValueId, Arc<Tensor>>,
+    remaining: &mut HashMap<ValueId, usize>,
+    observe: &mut dyn FnMut(ValueId, &Tensor),
+) -> Result<(), InterpError> {
+    let node = g.node(n);
+    let err = |message: String| InterpError::Node {
+        node: node.name.clone(),
+        op: node.op.kind().to_string(),
+        message,
+    };
+    let args: Vec<Arc<Tensor>> = node
+        .inputs
+        .iter()
+        .map(|&i| fetch(g, env, i))
+        .collect::<Result<_, _>>()
+        .map_err(err)?;
+    let refs: Vec<&Tensor> = args.iter().map(|a| a.as_ref()).collect();
+    let out_types: Vec<&TensorType> = node.outputs.iter().map(|&o| &g.value(o).ty).collect();
+    let outs = eval(&node.op, &refs, &out_types).map_err(err)?;
+    drop(args);
+    for (&v, t) in node.outputs.iter().zip(outs) {
+        if t.ty() != g.value(v).ty {
+            return Err(err(format!(
+                "kernel produced {} for output {:?} typed {}",
+                t.ty(),
+                g.value(v).name,
+                g.value(v).ty
+            )));
+        }
+        observe(v, &t);
+        env.insert(v, Arc::new(t));
+    }
+    for &i in &node.inputs {
+        if let Some(r) = remaining.get_mut(&i) {
+            *r -= 1;
+            if *r == 0 {
+                env.remove(&i);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Executes one op on concrete inputs. `out` gives the output types shape inference
+/// assigned (kernels use them for sizes).
+pub fn eval(op: &Op, x: &[&Tensor], out: &[&TensorType]) -> KernelResult {
+    match op {
+        Op::Conv(c) => conv::conv(c, x, out[0]),
+        Op::ConvTranspose(c) => conv::conv_transpose(c, x, out[0]),
+        Op::BatchNorm { epsilon } => reduce::batch_norm(*epsilon, x),
+        Op::Unary(u) => elementwise::unary(*u, x[0]),
+        Op::Clip { .. }
+        | Op::LeakyRelu { .. }
+        | Op::HardSigmoid { .. }
+        | Op::Elu { .. }
+        | Op::Selu { .. } => elementwise::activation(op, x[0]),
+        Op::PRelu => elementwise::prelu(x[0], x[1]),
+        Op::Binary(b) => elementwise::binary(*b, x[0], x[1], out[0]),
+        Op::Where => elementwise::where_(x[0], x[1], x[2], out[0]),
+        Op::MaxPool(p) => pool::max_pool(p, x[0], out[0]),
+        Op::AveragePool {
+            pool,
+            count_include_pad,
+        } => pool::avg_pool(pool, *count_include_pad, x[0], out[0]),
+        Op::GlobalAveragePool => pool::global(false, x[0]),
+        Op::GlobalMaxPool => pool::global(true, x[0]),
+        Op::Gemm(gm) => linalg::gemm(gm, x, out[0]),
+        Op::MatMul => linalg::matmul(x[0], x[1], out[0]),
+        Op::Reshape { shape } => Ok(vec![x[0].reshaped(shape.clone()).ok_or("bad reshape")?]),
+        Op::Identity => Ok(vec![x[0].clone()]),
+        Op::Cast { to } => Ok(vec![x[0].cast(*to)]),
+        Op::Transpose { perm } => Ok(vec![movement::transpose(x[0], perm)]),
+        Op::Concat { axis } => movement::concat(x, *axis, out[0]),
+        Op::Split { axis, sizes } => Ok(movement::split(x[0], *axis, sizes)),
+        Op::Slice { axes } => Ok(vec![movement::slice(x[0], axes, out[0])]),
+        Op::Pad { pads, mode, value } => movement::pad(x[0], pads, *mode, *value, out[0]),
+        Op::Resize(r) => movement::resize(r, x[0]),
+        Op::Gather {
+            axis,
+            indices,
+            indices_shape,
+        } => Ok(vec![movement::gather(x[0], *axis, indices, indices_shape)]),
+        Op::Expand { .. } => Ok(vec![movement::broadcast_to(x[0], &out[0].shape)]),
+        Op::Tile { repeats } => Ok(vec![movement::tile(x[0], repeats)]),
+        Op::Softmax { axis } => reduce::softmax(x[0], *axis, false),
+        Op::LogSoftmax { axis } => reduce::softmax(x[0], *axis, true),
+        Op::Reduce { op, axes, .. } => reduce::reduce(*op, x[0], axes, out[0]),
+        Op::ArgMax { axis, .. } => reduce::argmax(x[0], *axis, out[0]),
+    }
+}
+
+/// The f32 data of a kernel argument, or an error naming the dtype.
+pub(crate) fn f32s(t: &Tensor) -> Result<&[f32], String> {
+    t.as_f32()
+        .ok_or_else(|| format!("the interpreter computes in f32, got a {} tensor", t.dtype))
+}
+
+/// A raw pointer that rayon tasks may share to write disjoint parts of one buffer.
+#[derive(Clone, Copy)]
+pub(crate) struct SharedMut(pub *mut f32);
+// SAFETY: only used to write disjoint regions, each by exactly one task.
+unsafe impl Send for SharedMut {}
+// SAFETY: as above.
+unsafe impl Sync for SharedMut {}

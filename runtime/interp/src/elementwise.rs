@@ -1,0 +1,247 @@
+//! Element-wise kernels: unary functions, parametric activations, broadcast binary ops,
+//! `PRelu` and `Where`.
+
+use crate::movement::broadcast_index;
+use crate::{KernelResult, f32s};
+use rayon::prelude::*;
+use trellis_ir::{BinaryOp, DType, Op, Tensor, TensorData, TensorType, UnaryOp};
+
+/// Elements per rayon task for element-wise loops.
+const GRAIN: usize = 1 << 14;
+
+fn map_f32(x: &Tensor, f: impl Fn(f32) -> f32 + Sync + Send) -> KernelResult {
+    let xd = f32s(x)?;
+    let mut y = vec![0f32; xd.len()];
+    y.par_chunks_mut(GRAIN)
+        .zip(xd.par_chunks(GRAIN))
+        .for_each(|(o, i)| o.iter_mut().zip(i).for_each(|(o, &v)| *o = f(v)));
+    Ok(vec![Tensor::from_f32(x.shape.clone(), y)])
+}
+
+/// Error function, Abramowitz & Stegun 7.1.26 evaluated in f64 (absolute error below
+/// 1.5e-7 over the real line).
+fn erf(x: f32) -> f32 {
+    let x = x as f64;
+    let t = 1.0 / (1.0 + 0.3275911 * x.abs());
+    let poly = t
+        * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    let mut y = 1.0 - poly * (-x * x).exp();
+    if x < 0.0 {
+        y = -y;
+    }
+    y as f32
+}
+
+/// Applies a unary function.
+pub fn unary(u: UnaryOp, x: &Tensor) -> KernelResult {
+    if u == UnaryOp::Not {
+        return match &x.data {
+            TensorData::Bool(v) => Ok(vec![Tensor {
+                dtype: DType::Bool,
+                shape: x.shape.clone(),
+                data: TensorData::Bool(v.iter().map(|b| !b).collect()),
+            }]),
+            _ => Err("Not expects bool".into()),
+        };
+    }
+    if let TensorData::I64(v) = &x.data {
+        let g: fn(i64) -> i64 = match u {
+            UnaryOp::Neg => |a| -a,
+            UnaryOp::Abs => i64::abs,
+            UnaryOp::Relu => |a| a.max(0),
+            UnaryOp::Sign => i64::signum,
+            _ => return Err(format!("{u:?} is not defined on i64")),
+        };
+        return Ok(vec![Tensor::from_i64(x.shape.clone(), v.iter().map(|&a| g(a)).collect())]);
+    }
+    let f: fn(f32) -> f32 = match u {
+        UnaryOp::Relu => |v| v.max(0.0),
+        UnaryOp::Sigmoid => |v| 1.0 / (1.0 + (-v).exp()),
+        UnaryOp::Tanh => f32::tanh,
+        UnaryOp::HardSwish => |v| v * (v + 3.0).clamp(0.0, 6.0) / 6.0,
+        UnaryOp::Exp => f32::exp,
+        UnaryOp::Log => f32::ln,
+        UnaryOp::Sqrt => f32::sqrt,
+        UnaryOp::Neg => |v| -v,
+        UnaryOp::Abs => f32::abs,
+        UnaryOp::Reciprocal => |v| 1.0 / v,
+        UnaryOp::Floor => f32::floor,
+        UnaryOp::Ceil => f32::ceil,
+        UnaryOp::Round => f32::round_ties_even,
+        UnaryOp::Sign => |v| {
+            if v > 0.0 {
+                1.0
+            } else if v < 0.0 {
+                -1.0
+            } else {
+                0.0
+            }
+        },
+        UnaryOp::Softplus => |v| if v > 20.0 { v } else { v.exp().ln_1p() },
+        UnaryOp::Softsign => |v| v / (1.0 + v.abs()),
+        UnaryOp::Sin => f32::sin,
+        UnaryOp::Cos => f32::cos,
+        UnaryOp::Erf => erf,
+        UnaryOp::Not => unreachable!("handled above"),
+    };
+    map_f32(x, f)
+}
+
+/// Parametric activations: Clip, LeakyRelu, HardSigmoid, Elu, Selu.
+pub fn activation(op: &Op, x: &Tensor) -> KernelResult {
+    match *op {
+        Op::Clip { min, max } => map_f32(x, move |v| v.max(min).min(max)),
+        Op::LeakyRelu { alpha } => map_f32(x, move |v| if v >= 0.0 { v } else { alpha * v }),
+        Op::HardSigmoid { alpha, beta } => map_f32(x, move |v| (alpha * v + beta).clamp(0.0, 1.0)),
+        Op::Elu { alpha } => map_f32(x, move |v| if v >= 0.0 { v } else { alpha * (v.exp() - 1.0) }),
+        Op::Selu { alpha, gamma } => map_f32(x, move |v| {
+            gamma * if v > 0.0 { v } else { alpha * (v.exp() - 1.0) }
+        }),
+        _ => Err(format!("{} is not an activation", op.kind())),
+    }
+}
+
+/// Broadcast binary op over f32 operands; comparisons give bool.
+pub fn binary(b: BinaryOp, x: &Tensor, y: &Tensor, out: &TensorType) -> KernelResult {
+    if matches!(x.dtype, DType::I64 | DType::I32) {
+        return binary_int(b, x, y, out);
+    }
+    let (xd, yd) = (f32s(x)?, f32s(y)?);
+    let f: fn(f32, f32) -> f32 = match b {
+        BinaryOp::Add => |a, b| a + b,
+        BinaryOp::Sub => |a, b| a - b,
+        BinaryOp::Mul => |a, b| a * b,
+        BinaryOp::Div => |a, b| a / b,
+        BinaryOp::Max => f32::max,
+        BinaryOp::Min => f32::min,
+        BinaryOp::Pow => f32::powf,
+        BinaryOp::Equal => |a, b| (a == b) as u8 as f32,
+        BinaryOp::Less => |a, b| (a < b) as u8 as f32,
+        BinaryOp::Greater => |a, b| (a > b) as u8 as f32,
+    };
+    let y_out = broadcast_apply(xd, &x.shape, yd, &y.shape, &out.shape, f);
+    if b.is_comparison() {
+        Ok(vec![Tensor {
+            dtype: DType::Bool,
+            shape: out.shape.clone(),
+            data: TensorData::Bool(y_out.iter().map(|&v| v != 0.0).collect()),
+        }])
+    } else {
+        Ok(vec![Tensor::from_f32(out.shape.clone(), y_out)])
+    }
+}
+
+/// `f(a, b)` over the broadcast of `a` and `b` to `shape`. Fast paths for equal shapes and
+/// scalars; otherwise rows of the innermost axis with each operand's stride 0 or 1.
+pub fn broadcast_apply(
+    a: &[f32],
+    ashape: &[usize],
+    b: &[f32],
+    bshape: &[usize],
+    shape: &[usize],
+    f: fn(f32, f32) -> f32,
+) -> Vec<f32> {
+    let n: usize = shape.iter().product();
+    let mut out = vec![0f32; n];
+    if ashape == shape && bshape == shape {
+        out.par_chunks_mut(GRAIN)
+            .zip(a.par_chunks(GRAIN).zip(b.par_chunks(GRAIN)))
+            .for_each(|(o, (x, y))| {
+                for i in 0..o.len() {
+                    o[i] = f(x[i], y[i]);
+                }
+            });
+        return out;
+    }
+    if b.len() == 1 && ashape == shape {
+        let s = b[0];
+        out.par_chunks_mut(GRAIN).zip(a.par_chunks(GRAIN)).for_each(|(o, x)| {
+            for i in 0..o.len() {
+                o[i] = f(x[i], s);
+            }
+        });
+        return out;
+    }
+    let inner = *shape.last().unwrap_or(&1);
+    if inner == 0 || n == 0 {
+        return out;
+    }
+    let ia = broadcast_index(ashape, shape);
+    let ib = broadcast_index(bshape, shape);
+    out.par_chunks_mut(inner).enumerate().for_each(|(r, o)| {
+        let base = r * inner;
+        for i in 0..inner {
+            o[i] = f(a[ia[base + i]], b[ib[base + i]]);
+        }
+    });
+    out
+}
+
+/// `PRelu`: negative inputs scaled by the broadcast slope.
+pub fn prelu(x: &Tensor, slope: &Tensor) -> KernelResult {
+    let y = broadcast_apply(f32s(x)?, &x.shape, f32s(slope)?, &slope.shape, &x.shape, |v, s| {
+        if v >= 0.0 { v } else { s * v }
+    });
+    Ok(vec![Tensor::from_f32(x.shape.clone(), y)])
+}
+
+/// `Where(cond, a, b)` for any element type of the branches.
+pub fn where_(c: &Tensor, a: &Tensor, b: &Tensor, out: &TensorType) -> KernelResult {
+    let TensorData::Bool(cd) = &c.data else {
+        return Err("condition must be bool".into());
+    };
+    let ic = broadcast_index(&c.shape, &out.shape);
+    let ia = broadcast_index(&a.shape, &out.shape);
+    let ib = broadcast_index(&b.shape, &out.shape);
+    let pa = a.data.gather(&ia);
+    let pb = b.data.gather(&ib);
+    // Pick per element: gather from the concatenation [pa, pb].
+    let n = ic.len();
+    let pick: Vec<usize> = (0..n).map(|i| if cd[ic[i]] { i } else { n + i }).collect();
+    let both = TensorData::concat(&[&pa, &pb]).ok_or("branch types differ")?;
+    Ok(vec![Tensor {
+        dtype: a.dtype,
+        shape: out.shape.clone(),
+        data: both.gather(&pick),
+    }])
+}
+
+/// Integer binary ops (shape arithmetic): i64 math, division truncating toward zero.
+fn binary_int(b: BinaryOp, x: &Tensor, y: &Tensor, out: &TensorType) -> KernelResult {
+    let (xa, ya) = (x.to_i64_vec(), y.to_i64_vec());
+    let ia = broadcast_index(&x.shape, &out.shape);
+    let ib = broadcast_index(&y.shape, &out.shape);
+    let mut v = Vec::with_capacity(ia.len());
+    for (&i, &j) in ia.iter().zip(&ib) {
+        let (p, q) = (xa[i], ya[j]);
+        v.push(match b {
+            BinaryOp::Add => p.wrapping_add(q),
+            BinaryOp::Sub => p.wrapping_sub(q),
+            BinaryOp::Mul => p.wrapping_mul(q),
+            BinaryOp::Div => {
+                if q == 0 {
+                    return Err("integer division by zero".into());
+                }
+                p.wrapping_div(q)
+            }
+            BinaryOp::Max => p.max(q),
+            BinaryOp::Min => p.min(q),
+            BinaryOp::Pow => p.wrapping_pow(q.clamp(0, u32::MAX as i64) as u32),
+            BinaryOp::Equal => (p == q) as i64,
+            BinaryOp::Less => (p < q) as i64,
+            BinaryOp::Greater => (p > q) as i64,
+        });
+    }
+    let data = if b.is_comparison() {
+        TensorData::Bool(v.iter().map(|&t| t != 0).collect())
+    } else if x.dtype == DType::I32 {
+        TensorData::I32(v.iter().map(|&t| t as i32).collect())
+    } else {
+        TensorData::I64(v)
+    };
+    Ok(vec![Tensor {
+        dtype: out.dtype,
+        shape: out.shape.clone(),
+        data,
+    }])
+}
