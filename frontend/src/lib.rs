@@ -1,1 +1,424 @@
-//! placeholder
+//! # trellis-frontend — ONNX import
+//!
+//! Reads an ONNX model (opsets 6–21 of the default domain; the models Trellis targets use
+//! 9–21) into a verified [`trellis_ir::Graph`] with static shapes.
+//!
+//! * Protobuf types come from `tract_onnx::pb`; this is the only crate that sees tract.
+//! * Dynamic dimensions are resolved from `--input-shape NAME=1x3x320x320`; a dynamic batch
+//!   defaults to 1; any other unresolved dimension is an error naming the input and dim.
+//! * Constant sub-graphs — the `Shape → Gather → Concat → Reshape` chains exporters write —
+//!   are evaluated at import with the reference interpreter, so every IR attribute is
+//!   static. Constant inputs that ONNX passes as tensors (Clip bounds, Reshape targets,
+//!   Resize sizes, Slice bounds, Pad amounts) become typed attributes.
+//! * External data is read only from regular files inside the model's own directory.
+
+mod ops;
+pub mod proto;
+
+use prost::Message;
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tract_onnx::pb;
+use trellis_ir::{Graph, Tensor, TensorType, ValueId, VerifyError};
+
+pub use ops::SUPPORTED_OPS;
+
+/// Lowest and highest default-domain opset accepted.
+pub const OPSET_RANGE: (i64, i64) = (6, 21);
+
+/// Why a model could not be imported. Every variant names what is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum FrontendError {
+    /// The file could not be read.
+    #[error("cannot read {path}: {reason}")]
+    Io {
+        /// Path.
+        path: String,
+        /// OS error.
+        reason: String,
+    },
+    /// The bytes are not an ONNX protobuf.
+    #[error("the file is not a valid ONNX model: {0}")]
+    Decode(String),
+    /// The model has no graph.
+    #[error("the model has no graph")]
+    NoGraph,
+    /// The default-domain opset is outside the supported range.
+    #[error("the model imports default-domain opset {0}; Trellis reads opsets {lo} to {hi}", lo = OPSET_RANGE.0, hi = OPSET_RANGE.1)]
+    Opset(i64),
+    /// An op Trellis does not implement.
+    #[error("node {node:?} uses op {op_type:?} (domain {domain:?}, opset {opset}), which Trellis does not support. Supported ops of the default domain: {supported}")]
+    UnsupportedOp {
+        /// Node name.
+        node: String,
+        /// ONNX op type.
+        op_type: String,
+        /// Domain ("" is the default domain).
+        domain: String,
+        /// Opset of that domain in the model.
+        opset: i64,
+        /// Comma-separated list of supported ops.
+        supported: String,
+    },
+    /// A node's attributes or inputs are not usable.
+    #[error("node {node:?} ({op_type}): {reason}")]
+    BadNode {
+        /// Node name.
+        node: String,
+        /// ONNX op type.
+        op_type: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A tensor (initialiser or attribute) cannot be decoded.
+    #[error("tensor {tensor:?}: {reason}")]
+    BadTensor {
+        /// Tensor name.
+        tensor: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// External data refused or unreadable.
+    #[error("tensor {tensor:?} has external data at {location:?} that cannot be used: {reason}")]
+    ExternalData {
+        /// Tensor name.
+        tensor: String,
+        /// The location the model gives.
+        location: String,
+        /// Why it was refused.
+        reason: String,
+    },
+    /// An input dimension is unknown and no `--input-shape` resolves it.
+    #[error("input {input:?} has an unresolved dimension {dim} ({name}); give its shape with --input-shape {input}=…")]
+    DynamicDim {
+        /// Input name.
+        input: String,
+        /// Dimension index.
+        dim: usize,
+        /// The symbolic name, or "unknown".
+        name: String,
+    },
+    /// An `--input-shape` override does not fit the model.
+    #[error("--input-shape {input}: {reason}")]
+    InputShape {
+        /// Input name.
+        input: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A value is used but never produced.
+    #[error("node {node:?} reads {value:?}, which no node, input or initialiser produces")]
+    MissingValue {
+        /// Node name.
+        node: String,
+        /// Value name.
+        value: String,
+    },
+    /// The imported graph failed verification (an importer bug or an inconsistent model).
+    #[error(transparent)]
+    Verify(#[from] VerifyError),
+}
+
+/// Options of an import.
+#[derive(Clone, Debug, Default)]
+pub struct ImportOptions {
+    /// Static shapes for graph inputs, by name; they override the model's shapes.
+    pub input_shapes: BTreeMap<String, Vec<usize>>,
+}
+
+/// Reads and imports an ONNX file. External data is looked up next to it.
+pub fn load_file(path: &Path, opts: &ImportOptions) -> Result<Graph, FrontendError> {
+    OnnxModel::open(path)?.import(opts)
+}
+
+/// A decoded ONNX file, before import: enough to ask for its inputs and metadata.
+pub struct OnnxModel {
+    proto: pb::ModelProto,
+    base: Option<PathBuf>,
+}
+
+impl OnnxModel {
+    /// Reads and decodes a file; external data will be looked up in its directory.
+    pub fn open(path: &Path) -> Result<OnnxModel, FrontendError> {
+        let bytes = std::fs::read(path).map_err(|e| FrontendError::Io {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        let base = path.parent().map(|p| if p.as_os_str().is_empty() { PathBuf::from(".") } else { p.to_path_buf() });
+        Ok(OnnxModel {
+            proto: pb::ModelProto::decode(bytes.as_slice()).map_err(|e| FrontendError::Decode(e.to_string()))?,
+            base,
+        })
+    }
+
+    /// Names of the graph inputs that are not initialisers, in order.
+    pub fn input_names(&self) -> Vec<String> {
+        let Some(g) = &self.proto.graph else { return vec![] };
+        let inits: HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
+        g.input.iter().filter(|i| !inits.contains(i.name.as_str())).map(|i| i.name.clone()).collect()
+    }
+
+    /// The default-domain opset.
+    pub fn opset(&self) -> i64 {
+        default_opset(&self.proto)
+    }
+
+    /// `producer_name producer_version`.
+    pub fn producer(&self) -> String {
+        format!("{} {}", self.proto.producer_name, self.proto.producer_version).trim().to_string()
+    }
+
+    /// Imports the model.
+    pub fn import(&self, opts: &ImportOptions) -> Result<Graph, FrontendError> {
+        import_model(&self.proto, self.base.as_deref(), opts)
+    }
+}
+
+/// Imports ONNX bytes; `base_dir` is where external data may live (none if `None`).
+pub fn load_bytes(bytes: &[u8], base_dir: Option<&Path>, opts: &ImportOptions) -> Result<Graph, FrontendError> {
+    let model = pb::ModelProto::decode(bytes).map_err(|e| FrontendError::Decode(e.to_string()))?;
+    import_model(&model, base_dir, opts)
+}
+
+/// The default-domain opset a model imports.
+pub fn default_opset(model: &pb::ModelProto) -> i64 {
+    model
+        .opset_import
+        .iter()
+        .find(|o| o.domain.is_empty() || o.domain == "ai.onnx")
+        .map_or(1, |o| o.version)
+}
+
+/// Imports a decoded model.
+pub fn import_model(model: &pb::ModelProto, base_dir: Option<&Path>, opts: &ImportOptions) -> Result<Graph, FrontendError> {
+    let graph = model.graph.as_ref().ok_or(FrontendError::NoGraph)?;
+    let opset = default_opset(model);
+    if !(OPSET_RANGE.0..=OPSET_RANGE.1).contains(&opset) {
+        return Err(FrontendError::Opset(opset));
+    }
+    let name = if graph.name.is_empty() { "model".to_string() } else { graph.name.clone() };
+    let mut imp = Importer {
+        g: Graph::new(name),
+        vals: HashMap::new(),
+        materialised: HashMap::new(),
+        node_names: HashSet::new(),
+        opset,
+        opsets: model.opset_import.iter().map(|o| (o.domain.clone(), o.version)).collect(),
+    };
+    imp.g.opset = opset;
+    for t in &graph.initializer {
+        let tensor = proto::tensor_from_proto(t, base_dir)?;
+        imp.vals.insert(t.name.clone(), Val::Const(Arc::new(tensor)));
+    }
+    for known in opts.input_shapes.keys() {
+        let exists = graph.input.iter().any(|i| &i.name == known && !imp.vals.contains_key(&i.name));
+        if !exists {
+            let names: Vec<&str> = graph
+                .input
+                .iter()
+                .filter(|i| !imp.vals.contains_key(&i.name))
+                .map(|i| i.name.as_str())
+                .collect();
+            return Err(FrontendError::InputShape {
+                input: known.clone(),
+                reason: format!("the model has no such input (inputs: {})", names.join(", ")),
+            });
+        }
+    }
+    for vi in &graph.input {
+        if imp.vals.contains_key(&vi.name) {
+            continue; // IR < 4 lists initialisers among inputs.
+        }
+        let ty = input_type(vi, opts)?;
+        let v = imp.g.add_input(vi.name.clone(), ty);
+        imp.vals.insert(vi.name.clone(), Val::Dyn(v));
+    }
+    for (k, node) in graph.node.iter().enumerate() {
+        imp.import_node(k, node)?;
+    }
+    for o in &graph.output {
+        let val = imp.vals.get(&o.name).cloned().ok_or_else(|| FrontendError::MissingValue {
+            node: "graph output".into(),
+            value: o.name.clone(),
+        })?;
+        let v = imp.materialise(&o.name, &val);
+        imp.g.add_output(v);
+    }
+    imp.g.remove_dead_nodes();
+    trellis_ir::verify(&imp.g)?;
+    Ok(imp.g)
+}
+
+fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorType, FrontendError> {
+    use pb::tensor_shape_proto::dimension::Value as D;
+    let bad = |reason: String| FrontendError::InputShape {
+        input: vi.name.clone(),
+        reason,
+    };
+    let Some(pb::type_proto::Value::TensorType(tt)) = vi.r#type.as_ref().and_then(|t| t.value.as_ref()) else {
+        return Err(bad("the input is not a tensor".into()));
+    };
+    let dtype = proto::dtype_of(tt.elem_type).ok_or_else(|| bad(format!("element type {} is not supported", proto::dtype_name(tt.elem_type))))?;
+    if let Some(shape) = opts.input_shapes.get(&vi.name) {
+        if let Some(s) = &tt.shape
+            && s.dim.len() != shape.len()
+        {
+            return Err(bad(format!("the model gives rank {} but {shape:?} has rank {}", s.dim.len(), shape.len())));
+        }
+        if let Some(s) = &tt.shape {
+            for (i, (d, &want)) in s.dim.iter().zip(shape).enumerate() {
+                if let Some(D::DimValue(v)) = d.value
+                    && v > 0
+                    && v as usize != want
+                {
+                    return Err(bad(format!("dimension {i} is fixed at {v} in the model, not {want}")));
+                }
+            }
+        }
+        return Ok(TensorType::new(dtype, shape.clone()));
+    }
+    let Some(s) = &tt.shape else {
+        return Err(FrontendError::DynamicDim {
+            input: vi.name.clone(),
+            dim: 0,
+            name: "the whole shape is unknown".into(),
+        });
+    };
+    let mut shape = Vec::with_capacity(s.dim.len());
+    for (i, d) in s.dim.iter().enumerate() {
+        match &d.value {
+            Some(D::DimValue(v)) if *v > 0 => shape.push(*v as usize),
+            other => {
+                if i == 0 && s.dim.len() > 1 {
+                    shape.push(1); // a dynamic batch defaults to 1
+                } else {
+                    let name = match other {
+                        Some(D::DimParam(p)) if !p.is_empty() => p.clone(),
+                        _ => "unknown".into(),
+                    };
+                    return Err(FrontendError::DynamicDim {
+                        input: vi.name.clone(),
+                        dim: i,
+                        name,
+                    });
+                }
+            }
+        }
+    }
+    Ok(TensorType::new(dtype, shape))
+}
+
+/// An ONNX value during import: known data, or a value of the graph.
+#[derive(Clone, Debug)]
+pub(crate) enum Val {
+    Const(Arc<Tensor>),
+    Dyn(ValueId),
+}
+
+pub(crate) struct Importer {
+    pub(crate) g: Graph,
+    vals: HashMap<String, Val>,
+    materialised: HashMap<String, ValueId>,
+    node_names: HashSet<String>,
+    pub(crate) opset: i64,
+    opsets: BTreeMap<String, i64>,
+}
+
+impl Importer {
+    /// The graph value for `val`, adding a constant under `name` the first time.
+    pub(crate) fn materialise(&mut self, name: &str, val: &Val) -> ValueId {
+        match val {
+            Val::Dyn(v) => *v,
+            Val::Const(t) => {
+                if let Some(&v) = self.materialised.get(name) {
+                    return v;
+                }
+                let n = self.g.fresh_name(name);
+                let v = self.g.add_const(n, (**t).clone());
+                self.materialised.insert(name.to_string(), v);
+                v
+            }
+        }
+    }
+
+    pub(crate) fn ty(&self, val: &Val) -> TensorType {
+        match val {
+            Val::Dyn(v) => self.g.value(*v).ty.clone(),
+            Val::Const(t) => t.ty(),
+        }
+    }
+
+    fn unique_node_name(&mut self, base: String) -> String {
+        let mut name = base.clone();
+        let mut k = 1;
+        while !self.node_names.insert(name.clone()) {
+            name = format!("{base}.{k}");
+            k += 1;
+        }
+        name
+    }
+
+    fn import_node(&mut self, index: usize, node: &pb::NodeProto) -> Result<(), FrontendError> {
+        let base = if node.name.is_empty() { format!("{}_{index}", node.op_type) } else { node.name.clone() };
+        let name = self.unique_node_name(base);
+        if !(node.domain.is_empty() || node.domain == "ai.onnx") {
+            return Err(FrontendError::UnsupportedOp {
+                node: name,
+                op_type: node.op_type.clone(),
+                domain: node.domain.clone(),
+                opset: self.opsets.get(&node.domain).copied().unwrap_or(0),
+                supported: SUPPORTED_OPS.join(", "),
+            });
+        }
+        let mut inputs = Vec::with_capacity(node.input.len());
+        for i in &node.input {
+            if i.is_empty() {
+                inputs.push(None);
+                continue;
+            }
+            let v = self.vals.get(i).cloned().ok_or_else(|| FrontendError::MissingValue {
+                node: name.clone(),
+                value: i.clone(),
+            })?;
+            inputs.push(Some((i.clone(), v)));
+        }
+        let mut cx = ops::NodeCx {
+            imp: self,
+            node,
+            name: name.clone(),
+            inputs,
+        };
+        let outs = ops::translate(&mut cx).map_err(|e| match e {
+            ops::OpError::Unsupported => FrontendError::UnsupportedOp {
+                node: name.clone(),
+                op_type: node.op_type.clone(),
+                domain: node.domain.clone(),
+                opset: self.opset,
+                supported: SUPPORTED_OPS.join(", "),
+            },
+            ops::OpError::Bad(reason) => FrontendError::BadNode {
+                node: name.clone(),
+                op_type: node.op_type.clone(),
+                reason,
+            },
+            ops::OpError::Frontend(f) => f,
+        })?;
+        for (k, o) in node.output.iter().enumerate() {
+            if o.is_empty() {
+                continue;
+            }
+            match outs.get(k) {
+                Some(v) => {
+                    self.vals.insert(o.clone(), v.clone());
+                }
+                None => {
+                    // Optional outputs Trellis does not compute (Dropout mask, MaxPool
+                    // indices, BatchNorm training statistics) must stay unused.
+                    self.vals.remove(o);
+                }
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,1028 @@
+//! ONNX op importers: one arm per ONNX op type, grouped by family, each translating
+//! ONNX attributes (and constant inputs that act as attributes) into a typed IR op.
+//!
+//! Nodes whose inputs are all constants are evaluated on the spot with the reference
+//! interpreter, which is how shape arithmetic folds away.
+
+use crate::proto::{Attrs, dtype_name, dtype_of, tensor_from_proto};
+use crate::{FrontendError, Importer, Val};
+use std::sync::Arc;
+use tract_onnx::pb;
+use trellis_ir::{
+    BinaryOp, Conv, ConvTranspose, CoordTransform, DType, Gemm, NearestMode, Op, PadMode, Pool,
+    ReduceOp, Resize, ResizeMode, Shape, SliceAxis, Tensor, TensorType, UnaryOp, numel,
+};
+
+/// Default-domain op types the frontend imports.
+pub const SUPPORTED_OPS: &[&str] = &[
+    "Abs", "Add", "ArgMax", "AveragePool", "BatchNormalization", "Cast", "Ceil", "Clip",
+    "Concat", "Constant", "ConstantOfShape", "Conv", "ConvTranspose", "Cos", "Div", "Dropout",
+    "Elu", "Equal", "Erf", "Exp", "Expand", "Flatten", "Floor", "Gather", "Gemm",
+    "GlobalAveragePool", "GlobalMaxPool", "Greater", "HardSigmoid", "HardSwish", "Identity",
+    "LeakyRelu", "Less", "Log", "LogSoftmax", "MatMul", "Max", "MaxPool", "Mean", "Min", "Mul",
+    "Neg", "Not", "Pad", "Pow", "PRelu", "Range", "Reciprocal", "ReduceMax", "ReduceMean",
+    "ReduceMin", "ReduceProd", "ReduceSum", "Relu", "Reshape", "Resize", "Round", "Selu",
+    "Shape", "Sigmoid", "Sign", "Sin", "Size", "Slice", "Softmax", "Softplus", "Softsign",
+    "Split", "Sqrt", "Squeeze", "Sub", "Sum", "Tanh", "Tile", "Transpose", "Unsqueeze",
+    "Upsample", "Where",
+];
+
+pub(crate) enum OpError {
+    Unsupported,
+    Bad(String),
+    Frontend(FrontendError),
+}
+
+impl From<String> for OpError {
+    fn from(s: String) -> Self {
+        OpError::Bad(s)
+    }
+}
+
+impl From<FrontendError> for OpError {
+    fn from(e: FrontendError) -> Self {
+        OpError::Frontend(e)
+    }
+}
+
+type R<T> = Result<T, OpError>;
+
+fn bad<T>(msg: impl Into<String>) -> R<T> {
+    Err(OpError::Bad(msg.into()))
+}
+
+/// One ONNX node being translated.
+pub(crate) struct NodeCx<'a> {
+    pub(crate) imp: &'a mut Importer,
+    pub(crate) node: &'a pb::NodeProto,
+    pub(crate) name: String,
+    pub(crate) inputs: Vec<Option<(String, Val)>>,
+}
+
+/// An operand: a name (used if a constant must be added to the graph) and its value.
+type Arg = (String, Val);
+
+impl NodeCx<'_> {
+    fn attrs(&self) -> Attrs<'_> {
+        Attrs::new(self.node)
+    }
+
+    fn arg(&self, i: usize) -> R<Arg> {
+        match self.inputs.get(i) {
+            Some(Some(a)) => Ok(a.clone()),
+            _ => bad(format!("input {i} is required")),
+        }
+    }
+
+    fn has(&self, i: usize) -> bool {
+        matches!(self.inputs.get(i), Some(Some(_)))
+    }
+
+    fn ty(&self, a: &Arg) -> TensorType {
+        self.imp.ty(&a.1)
+    }
+
+    fn in_ty(&self, i: usize) -> R<TensorType> {
+        Ok(self.ty(&self.arg(i)?))
+    }
+
+    /// Input `i`, which must be a constant (ONNX lets it be computed, Trellis needs it known).
+    fn const_in(&self, i: usize) -> R<Arc<Tensor>> {
+        let (name, v) = self.arg(i)?;
+        match v {
+            Val::Const(t) => Ok(t),
+            Val::Dyn(_) => bad(format!(
+                "input {i} ({name:?}) must be a constant (or fold to one once shapes are static)"
+            )),
+        }
+    }
+
+    fn opt_const(&self, i: usize) -> R<Option<Arc<Tensor>>> {
+        if self.has(i) { self.const_in(i).map(Some) } else { Ok(None) }
+    }
+
+    fn const_arg(&self, tag: &str, t: Tensor) -> Arg {
+        (format!("{}/{tag}", self.name), Val::Const(Arc::new(t)))
+    }
+
+    fn add(&mut self, node_name: String, op: Op, ins: Vec<Arg>, out_names: Vec<String>) -> R<Vec<Val>> {
+        let tys: Vec<TensorType> = ins.iter().map(|a| self.ty(a)).collect();
+        let refs: Vec<&TensorType> = tys.iter().collect();
+        let out_tys = op.infer(&refs).map_err(|e| OpError::Bad(format!("{}: {e}", op.kind())))?;
+        if ins.iter().all(|a| matches!(a.1, Val::Const(_))) {
+            let ts: Vec<&Tensor> = ins
+                .iter()
+                .map(|a| match &a.1 {
+                    Val::Const(t) => t.as_ref(),
+                    Val::Dyn(_) => unreachable!("all constant"),
+                })
+                .collect();
+            let orefs: Vec<&TensorType> = out_tys.iter().collect();
+            let outs = trellis_interp::eval(&op, &ts, &orefs)
+                .map_err(|e| OpError::Bad(format!("folding constant {}: {e}", op.kind())))?;
+            return Ok(outs.into_iter().map(|t| Val::Const(Arc::new(t))).collect());
+        }
+        if op == Op::Identity {
+            return Ok(vec![ins[0].1.clone()]);
+        }
+        let ids = ins.iter().map(|(n, v)| self.imp.materialise(n, v)).collect();
+        let names = out_names.iter().map(|n| self.imp.g.fresh_name(n)).collect();
+        let (_, outs) = self.imp.g.add_node(node_name, op, ids, names).map_err(OpError::Bad)?;
+        Ok(outs.into_iter().map(Val::Dyn).collect())
+    }
+
+    /// Emits the node's final op, whose outputs carry the ONNX output names.
+    fn emit(&mut self, op: Op, ins: Vec<Arg>) -> R<Vec<Val>> {
+        let n = op.num_outputs();
+        let names = (0..n)
+            .map(|k| match self.node.output.get(k) {
+                Some(s) if !s.is_empty() => s.clone(),
+                _ => format!("{}/out{k}", self.name),
+            })
+            .collect();
+        let name = self.name.clone();
+        self.add(name, op, ins, names)
+    }
+
+    /// Emits a helper op inside this node's translation; returns its single output.
+    fn aux(&mut self, op: Op, ins: Vec<Arg>, tag: &str) -> R<Arg> {
+        let name = format!("{}/{tag}", self.name);
+        let v = self.add(name.clone(), op, ins, vec![name.clone()])?;
+        Ok((name, v.into_iter().next().expect("one output")))
+    }
+
+    fn reshape(&mut self, a: Arg, shape: Shape, tag: &str) -> R<Arg> {
+        if self.ty(&a).shape == shape {
+            return Ok(a);
+        }
+        self.aux(Op::Reshape { shape }, vec![a], tag)
+    }
+}
+
+fn norm_axis(axis: i64, rank: usize) -> R<usize> {
+    let a = if axis < 0 { axis + rank as i64 } else { axis };
+    if a < 0 || a >= rank as i64 {
+        return bad(format!("axis {axis} is out of range for rank {rank}"));
+    }
+    Ok(a as usize)
+}
+
+fn to_usizes(v: &[i64], what: &str) -> R<Vec<usize>> {
+    v.iter()
+        .map(|&x| if x < 0 { bad(format!("{what} {x} is negative")) } else { Ok(x as usize) })
+        .collect()
+}
+
+/// Translates the current node; returns its outputs in ONNX order.
+pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    let op_type = cx.node.op_type.clone();
+    let opset = cx.imp.opset;
+    let a = cx.attrs();
+    let unary = |u| Some(Op::Unary(u));
+    let simple: Option<Op> = match op_type.as_str() {
+        "Relu" => unary(UnaryOp::Relu),
+        "Sigmoid" => unary(UnaryOp::Sigmoid),
+        "Tanh" => unary(UnaryOp::Tanh),
+        "HardSwish" => unary(UnaryOp::HardSwish),
+        "Exp" => unary(UnaryOp::Exp),
+        "Log" => unary(UnaryOp::Log),
+        "Sqrt" => unary(UnaryOp::Sqrt),
+        "Neg" => unary(UnaryOp::Neg),
+        "Abs" => unary(UnaryOp::Abs),
+        "Reciprocal" => unary(UnaryOp::Reciprocal),
+        "Floor" => unary(UnaryOp::Floor),
+        "Ceil" => unary(UnaryOp::Ceil),
+        "Round" => unary(UnaryOp::Round),
+        "Sign" => unary(UnaryOp::Sign),
+        "Softplus" => unary(UnaryOp::Softplus),
+        "Softsign" => unary(UnaryOp::Softsign),
+        "Sin" => unary(UnaryOp::Sin),
+        "Cos" => unary(UnaryOp::Cos),
+        "Erf" => unary(UnaryOp::Erf),
+        "Not" => unary(UnaryOp::Not),
+        "LeakyRelu" => Some(Op::LeakyRelu { alpha: a.float_or("alpha", 0.01) }),
+        "HardSigmoid" => Some(Op::HardSigmoid {
+            alpha: a.float_or("alpha", 0.2),
+            beta: a.float_or("beta", 0.5),
+        }),
+        "Elu" => Some(Op::Elu { alpha: a.float_or("alpha", 1.0) }),
+        "Selu" => Some(Op::Selu {
+            alpha: a.float_or("alpha", 1.673_263_2),
+            gamma: a.float_or("gamma", 1.050_701),
+        }),
+        "Identity" => Some(Op::Identity),
+        "GlobalAveragePool" => Some(Op::GlobalAveragePool),
+        "GlobalMaxPool" => Some(Op::GlobalMaxPool),
+        "MatMul" => Some(Op::MatMul),
+        "PRelu" => Some(Op::PRelu),
+        "Where" => Some(Op::Where),
+        _ => None,
+    };
+    if let Some(op) = simple {
+        let n = op.arity().0;
+        let ins = (0..n).map(|i| cx.arg(i)).collect::<R<Vec<_>>>()?;
+        if op == Op::PRelu {
+            return prelu(cx, ins);
+        }
+        return cx.emit(op, ins);
+    }
+    match op_type.as_str() {
+        "Add" | "Sub" | "Mul" | "Div" | "Pow" | "Equal" | "Less" | "Greater" => {
+            let b = match op_type.as_str() {
+                "Add" => BinaryOp::Add,
+                "Sub" => BinaryOp::Sub,
+                "Mul" => BinaryOp::Mul,
+                "Div" => BinaryOp::Div,
+                "Pow" => BinaryOp::Pow,
+                "Equal" => BinaryOp::Equal,
+                "Less" => BinaryOp::Less,
+                _ => BinaryOp::Greater,
+            };
+            let x = cx.arg(0)?;
+            let mut y = cx.arg(1)?;
+            if opset < 7 && a.int_or("broadcast", 0) == 1 {
+                y = legacy_broadcast(cx, &x, y)?;
+            }
+            if b == BinaryOp::Pow {
+                let (tx, ty) = (cx.ty(&x), cx.ty(&y));
+                if tx.dtype != ty.dtype {
+                    y = cx.aux(Op::Cast { to: tx.dtype }, vec![y], "cast_exponent")?;
+                }
+            }
+            cx.emit(Op::Binary(b), vec![x, y])
+        }
+        "Sum" | "Max" | "Min" | "Mean" => {
+            let b = match op_type.as_str() {
+                "Max" => BinaryOp::Max,
+                "Min" => BinaryOp::Min,
+                _ => BinaryOp::Add,
+            };
+            let n = cx.inputs.len();
+            if n == 0 {
+                return bad("needs at least one input");
+            }
+            let mut acc = cx.arg(0)?;
+            if n == 1 && op_type != "Mean" {
+                return cx.emit(Op::Identity, vec![acc]);
+            }
+            for i in 1..n {
+                let next = cx.arg(i)?;
+                let last = i == n - 1 && op_type != "Mean";
+                if last {
+                    return cx.emit(Op::Binary(b), vec![acc, next]);
+                }
+                acc = cx.aux(Op::Binary(b), vec![acc, next], &format!("acc{i}"))?;
+            }
+            let div = cx.const_arg("count", Tensor::scalar_f32(n as f32));
+            cx.emit(Op::Binary(BinaryOp::Div), vec![acc, div])
+        }
+        "Clip" => {
+            let (mut lo, mut hi) = (f32::NEG_INFINITY, f32::INFINITY);
+            if opset < 11 {
+                lo = a.float_or("min", lo);
+                hi = a.float_or("max", hi);
+            } else {
+                if let Some(t) = cx.opt_const(1)? {
+                    lo = scalar_f32(&t, "min")?;
+                }
+                if let Some(t) = cx.opt_const(2)? {
+                    hi = scalar_f32(&t, "max")?;
+                }
+            }
+            let x = cx.arg(0)?;
+            cx.emit(Op::Clip { min: lo, max: hi }, vec![x])
+        }
+        "Conv" => conv(cx),
+        "ConvTranspose" => conv_transpose(cx),
+        "BatchNormalization" => {
+            if a.int_or("training_mode", 0) != 0 {
+                return bad("training_mode=1 is not supported; export the model in eval mode");
+            }
+            if opset < 7 && a.int_or("spatial", 1) != 1 {
+                return bad("spatial=0 is not supported");
+            }
+            let ins = (0..5).map(|i| cx.arg(i)).collect::<R<Vec<_>>>()?;
+            cx.emit(Op::BatchNorm { epsilon: a.float_or("epsilon", 1e-5) }, ins)
+        }
+        "MaxPool" | "AveragePool" => pool(cx),
+        "Gemm" => {
+            let g = Gemm {
+                alpha: a.float_or("alpha", 1.0),
+                beta: a.float_or("beta", 1.0),
+                trans_a: a.int_or("transA", 0) != 0,
+                trans_b: a.int_or("transB", 0) != 0,
+            };
+            let mut ins = vec![cx.arg(0)?, cx.arg(1)?];
+            if cx.has(2) {
+                ins.push(cx.arg(2)?);
+            }
+            cx.emit(Op::Gemm(g), ins)
+        }
+        "Flatten" => {
+            let x = cx.arg(0)?;
+            let t = cx.ty(&x);
+            let axis = a.int_or("axis", 1);
+            let axis = if axis == t.rank() as i64 { t.rank() } else { norm_axis(axis, t.rank().max(1))? };
+            let outer: usize = t.shape[..axis].iter().product();
+            cx.emit(Op::Reshape { shape: vec![outer, numel(&t.shape[axis..])] }, vec![x])
+        }
+        "Reshape" => {
+            let x = cx.arg(0)?;
+            let t = cx.ty(&x);
+            let spec = if opset < 5 {
+                a.ints("shape").ok_or(OpError::Bad("missing shape".into()))?
+            } else {
+                cx.const_in(1)?.to_i64_vec()
+            };
+            let shape = reshape_target(&t.shape, &spec, a.int_or("allowzero", 0) != 0)?;
+            cx.emit(Op::Reshape { shape }, vec![x])
+        }
+        "Squeeze" | "Unsqueeze" => {
+            let x = cx.arg(0)?;
+            let t = cx.ty(&x);
+            let axes = if opset < 13 { a.ints("axes") } else { cx.opt_const(1)?.map(|t| t.to_i64_vec()) };
+            let shape = if op_type == "Squeeze" {
+                let axes = match axes {
+                    Some(ax) => ax.iter().map(|&v| norm_axis(v, t.rank())).collect::<R<Vec<_>>>()?,
+                    None => (0..t.rank()).filter(|&i| t.shape[i] == 1).collect(),
+                };
+                if let Some(&ax) = axes.iter().find(|&&ax| t.shape[ax] != 1) {
+                    return bad(format!("cannot squeeze axis {ax} of length {}", t.shape[ax]));
+                }
+                (0..t.rank()).filter(|i| !axes.contains(i)).map(|i| t.shape[i]).collect()
+            } else {
+                let axes = axes.ok_or(OpError::Bad("axes are required".into()))?;
+                let r = t.rank() + axes.len();
+                let mut ax = axes.iter().map(|&v| norm_axis(v, r)).collect::<R<Vec<_>>>()?;
+                ax.sort_unstable();
+                ax.dedup();
+                if ax.len() != axes.len() {
+                    return bad("repeated axes");
+                }
+                let mut it = t.shape.iter();
+                (0..r).map(|i| if ax.contains(&i) { 1 } else { *it.next().unwrap_or(&1) }).collect()
+            };
+            cx.emit(Op::Reshape { shape }, vec![x])
+        }
+        "Transpose" => {
+            let x = cx.arg(0)?;
+            let r = cx.ty(&x).rank();
+            let perm = match a.ints("perm") {
+                Some(p) => to_usizes(&p, "perm entry")?,
+                None => (0..r).rev().collect(),
+            };
+            cx.emit(Op::Transpose { perm }, vec![x])
+        }
+        "Concat" => {
+            let ins = (0..cx.inputs.len()).filter(|&i| cx.has(i)).map(|i| cx.arg(i)).collect::<R<Vec<_>>>()?;
+            // Empty (zero-element) operands are dropped, as ONNX Runtime does.
+            let ins: Vec<Arg> = ins.into_iter().filter(|a| cx.ty(a).numel() > 0 || cx.ty(a).rank() > 1).collect();
+            if ins.is_empty() {
+                return bad("no non-empty inputs");
+            }
+            let r = cx.ty(&ins[0]).rank();
+            let axis = norm_axis(a.int("axis").ok_or(OpError::Bad("axis is required".into()))?, r)?;
+            cx.emit(Op::Concat { axis }, ins)
+        }
+        "Split" => {
+            let x = cx.arg(0)?;
+            let t = cx.ty(&x);
+            let axis = norm_axis(a.int_or("axis", 0), t.rank())?;
+            let n_out = cx.node.output.len();
+            let sizes = if opset < 13 {
+                a.ints("split")
+            } else {
+                cx.opt_const(1)?.map(|s| s.to_i64_vec())
+            };
+            let len = t.shape[axis];
+            let sizes = match sizes {
+                Some(s) => to_usizes(&s, "split size")?,
+                None => {
+                    let n = if opset >= 18 { a.int("num_outputs").map_or(n_out, |v| v as usize) } else { n_out };
+                    if n == 0 {
+                        return bad("no outputs");
+                    }
+                    let chunk = len.div_ceil(n);
+                    (0..n).map(|i| chunk.min(len.saturating_sub(i * chunk))).collect()
+                }
+            };
+            cx.emit(Op::Split { axis, sizes }, vec![x])
+        }
+        "Slice" => slice(cx),
+        "Pad" => pad(cx),
+        "Resize" | "Upsample" => resize(cx),
+        "Softmax" | "LogSoftmax" => {
+            let x = cx.arg(0)?;
+            let t = cx.ty(&x);
+            let log = op_type == "LogSoftmax";
+            let mk = |axis| if log { Op::LogSoftmax { axis } } else { Op::Softmax { axis } };
+            if opset >= 13 {
+                let axis = norm_axis(a.int_or("axis", -1), t.rank())?;
+                return cx.emit(mk(axis), vec![x]);
+            }
+            // Before opset 13 the input is coerced to 2-D at `axis`.
+            let axis = norm_axis(a.int_or("axis", 1), t.rank())?;
+            if axis == t.rank() - 1 {
+                return cx.emit(mk(axis), vec![x]);
+            }
+            let outer: usize = t.shape[..axis].iter().product();
+            let flat = cx.reshape(x, vec![outer, numel(&t.shape[axis..])], "flatten")?;
+            let s = cx.aux(mk(1), vec![flat], "softmax")?;
+            cx.emit(Op::Reshape { shape: t.shape.clone() }, vec![s])
+        }
+        "ReduceMean" | "ReduceSum" | "ReduceMax" | "ReduceMin" | "ReduceProd" => {
+            let op = match op_type.as_str() {
+                "ReduceMean" => ReduceOp::Mean,
+                "ReduceSum" => ReduceOp::Sum,
+                "ReduceMax" => ReduceOp::Max,
+                "ReduceMin" => ReduceOp::Min,
+                _ => ReduceOp::Prod,
+            };
+            let x = cx.arg(0)?;
+            let t = cx.ty(&x);
+            let axes_input = opset >= 18 || (op == ReduceOp::Sum && opset >= 13);
+            let axes = if axes_input { cx.opt_const(1)?.map(|t| t.to_i64_vec()) } else { a.ints("axes") };
+            let mut axes = match axes {
+                Some(ax) if !ax.is_empty() => ax.iter().map(|&v| norm_axis(v, t.rank())).collect::<R<Vec<_>>>()?,
+                _ => {
+                    if a.int_or("noop_with_empty_axes", 0) != 0 {
+                        return cx.emit(Op::Identity, vec![x]);
+                    }
+                    (0..t.rank()).collect()
+                }
+            };
+            axes.sort_unstable();
+            axes.dedup();
+            cx.emit(Op::Reduce { op, axes, keep_dims: a.int_or("keepdims", 1) != 0 }, vec![x])
+        }
+        "ArgMax" => {
+            if a.int_or("select_last_index", 0) != 0 {
+                return bad("select_last_index=1 is not supported");
+            }
+            let x = cx.arg(0)?;
+            let r = cx.ty(&x).rank();
+            let axis = norm_axis(a.int_or("axis", 0), r)?;
+            cx.emit(Op::ArgMax { axis, keep_dims: a.int_or("keepdims", 1) != 0 }, vec![x])
+        }
+        "Dropout" => {
+            if cx.node.output.len() > 1 && !cx.node.output[1].is_empty() {
+                // The mask is all true in inference.
+                let x = cx.arg(0)?;
+                let t = cx.ty(&x);
+                let mask = Tensor::new(DType::Bool, t.shape.clone(), trellis_ir::TensorData::Bool(vec![true; t.numel()]))
+                    .map_err(|e| OpError::Bad(e.to_string()))?;
+                let y = cx.emit(Op::Identity, vec![x])?;
+                return Ok(vec![y[0].clone(), Val::Const(Arc::new(mask))]);
+            }
+            let x = cx.arg(0)?;
+            cx.emit(Op::Identity, vec![x])
+        }
+        "Constant" => Ok(vec![Val::Const(Arc::new(constant(cx)?))]),
+        "Shape" => {
+            let t = cx.in_ty(0)?;
+            let r = t.rank() as i64;
+            let clamp = |v: i64| (if v < 0 { v + r } else { v }).clamp(0, r) as usize;
+            let start = clamp(a.int_or("start", 0));
+            let end = clamp(a.int_or("end", r));
+            let dims: Vec<i64> = t.shape[start..end.max(start)].iter().map(|&d| d as i64).collect();
+            Ok(vec![Val::Const(Arc::new(Tensor::from_i64(vec![dims.len()], dims)))])
+        }
+        "Size" => {
+            let t = cx.in_ty(0)?;
+            Ok(vec![Val::Const(Arc::new(Tensor::from_i64(vec![], vec![t.numel() as i64])))])
+        }
+        "ConstantOfShape" => {
+            let shape = to_usizes(&cx.const_in(0)?.to_i64_vec(), "dimension")?;
+            let value = match a.tensor("value") {
+                Some(t) => tensor_from_proto(t, None)?,
+                None => Tensor::scalar_f32(0.0),
+            };
+            if value.numel() != 1 {
+                return bad("value must hold one element");
+            }
+            guard_size(&shape)?;
+            let idx = vec![0usize; numel(&shape)];
+            Ok(vec![Val::Const(Arc::new(Tensor { dtype: value.dtype, shape, data: value.data.gather(&idx) }))])
+        }
+        "Range" => {
+            let (s, l, d) = (cx.const_in(0)?, cx.const_in(1)?, cx.const_in(2)?);
+            let (s0, l0, d0) = (s.to_f64_vec()[0], l.to_f64_vec()[0], d.to_f64_vec()[0]);
+            if d0 == 0.0 {
+                return bad("delta is zero");
+            }
+            let n = ((l0 - s0) / d0).ceil().max(0.0) as usize;
+            guard_size(&[n])?;
+            let v: Vec<f64> = (0..n).map(|i| s0 + i as f64 * d0).collect();
+            let data = trellis_ir::TensorData::from_f64(s.dtype, &v);
+            Ok(vec![Val::Const(Arc::new(Tensor::new(s.dtype, vec![n], data).map_err(|e| OpError::Bad(e.to_string()))?))])
+        }
+        "Gather" => {
+            let x = cx.arg(0)?;
+            let t = cx.ty(&x);
+            let axis = norm_axis(a.int_or("axis", 0), t.rank())?;
+            let idx = cx.const_in(1)?;
+            let len = t.shape[axis] as i64;
+            let indices = idx
+                .to_i64_vec()
+                .iter()
+                .map(|&i| {
+                    let j = if i < 0 { i + len } else { i };
+                    if j < 0 || j >= len { bad(format!("index {i} is out of range for axis {axis} of length {len}")) } else { Ok(j as usize) }
+                })
+                .collect::<R<Vec<_>>>()?;
+            cx.emit(Op::Gather { axis, indices, indices_shape: idx.shape.clone() }, vec![x])
+        }
+        "Cast" => {
+            let to = a.int("to").ok_or(OpError::Bad("attribute 'to' is required".into()))? as i32;
+            let dt = dtype_of(to).ok_or_else(|| OpError::Bad(format!("cast to {} is not supported", dtype_name(to))))?;
+            let x = cx.arg(0)?;
+            if cx.ty(&x).dtype == dt {
+                return cx.emit(Op::Identity, vec![x]);
+            }
+            cx.emit(Op::Cast { to: dt }, vec![x])
+        }
+        "Expand" => {
+            let x = cx.arg(0)?;
+            let shape = to_usizes(&cx.const_in(1)?.to_i64_vec(), "dimension")?;
+            guard_size(&shape)?;
+            cx.emit(Op::Expand { shape }, vec![x])
+        }
+        "Tile" => {
+            let x = cx.arg(0)?;
+            let repeats = to_usizes(&cx.const_in(1)?.to_i64_vec(), "repeat")?;
+            cx.emit(Op::Tile { repeats }, vec![x])
+        }
+        _ => Err(OpError::Unsupported),
+    }
+}
+
+fn guard_size(shape: &[usize]) -> R<()> {
+    let n = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
+    match n {
+        Some(n) if n <= 1 << 28 => Ok(()),
+        _ => bad(format!("shape {shape:?} is absurdly large")),
+    }
+}
+
+fn scalar_f32(t: &Tensor, what: &str) -> R<f32> {
+    if t.numel() != 1 {
+        return bad(format!("{what} must be a scalar, got shape {:?}", t.shape));
+    }
+    Ok(t.to_f64_vec()[0] as f32)
+}
+
+/// Opset < 7 `broadcast=1`: `B` aligns with `A` starting at `axis`.
+fn legacy_broadcast(cx: &mut NodeCx<'_>, x: &Arg, y: Arg) -> R<Arg> {
+    let (tx, ty) = (cx.ty(x), cx.ty(&y));
+    let axis = match cx.attrs().int("axis") {
+        Some(ax) => norm_axis(ax, tx.rank())?,
+        None => tx.rank() - ty.rank(),
+    };
+    if axis + ty.rank() > tx.rank() {
+        return bad("legacy broadcast does not fit");
+    }
+    let mut shape = ty.shape.clone();
+    shape.extend(std::iter::repeat_n(1, tx.rank() - axis - ty.rank()));
+    cx.reshape(y, shape, "broadcast")
+}
+
+fn prelu(cx: &mut NodeCx<'_>, ins: Vec<Arg>) -> R<Vec<Val>> {
+    let mut ins = ins;
+    let (tx, ts) = (cx.ty(&ins[0]), cx.ty(&ins[1]));
+    // A per-channel slope given as [C] on an NCHW input means [C,1,1].
+    if ts.rank() == 1 && tx.rank() >= 3 && ts.shape[0] == tx.shape[1] && ts.shape[0] != *tx.shape.last().unwrap() {
+        let mut s = vec![ts.shape[0]];
+        s.extend(std::iter::repeat_n(1, tx.rank() - 2));
+        let slope = ins.pop().expect("two inputs");
+        let slope = cx.reshape(slope, s, "slope")?;
+        ins.push(slope);
+    }
+    cx.emit(Op::PRelu, ins)
+}
+
+fn constant(cx: &NodeCx<'_>) -> R<Tensor> {
+    let a = cx.attrs();
+    if let Some(t) = a.tensor("value") {
+        return Ok(tensor_from_proto(t, None)?);
+    }
+    if let Some(f) = a.float("value_float") {
+        return Ok(Tensor::scalar_f32(f));
+    }
+    if let Some(v) = a.floats("value_floats") {
+        return Ok(Tensor::from_f32(vec![v.len()], v));
+    }
+    if let Some(i) = a.int("value_int") {
+        return Ok(Tensor::from_i64(vec![], vec![i]));
+    }
+    if let Some(v) = a.ints("value_ints") {
+        return Ok(Tensor::from_i64(vec![v.len()], v));
+    }
+    bad("only value, value_float(s) and value_int(s) constants are supported")
+}
+
+fn reshape_target(input: &[usize], spec: &[i64], allow_zero: bool) -> R<Shape> {
+    let mut out = Vec::with_capacity(spec.len());
+    let mut infer = None;
+    for (i, &d) in spec.iter().enumerate() {
+        match d {
+            -1 => {
+                if infer.replace(i).is_some() {
+                    return bad("more than one -1 in the target shape");
+                }
+                out.push(1);
+            }
+            0 if !allow_zero => out.push(*input.get(i).ok_or(OpError::Bad(format!("0 at position {i} has no input dim to copy")))?),
+            d if d < 0 => return bad(format!("dimension {d} is invalid")),
+            d => out.push(d as usize),
+        }
+    }
+    let total = numel(input);
+    if let Some(i) = infer {
+        let known: usize = out.iter().product();
+        if known == 0 || total % known != 0 {
+            return bad(format!("cannot reshape {input:?} to {spec:?}"));
+        }
+        out[i] = total / known;
+    }
+    if numel(&out) != total {
+        return bad(format!("cannot reshape {input:?} to {spec:?}"));
+    }
+    Ok(out)
+}
+
+/// Explicit 2-D padding `[top, left, bottom, right]` from ONNX `pads`/`auto_pad`.
+fn spatial_pads(
+    a: &Attrs<'_>,
+    input: [usize; 2],
+    kernel: [usize; 2],
+    strides: [usize; 2],
+    dil: [usize; 2],
+) -> R<[usize; 4]> {
+    let auto = a.string("auto_pad").unwrap_or_else(|| "NOTSET".into());
+    match auto.as_str() {
+        "NOTSET" | "" => {
+            let p = a.ints("pads").unwrap_or(vec![0; 4]);
+            if p.len() != 4 {
+                return bad(format!("pads {p:?} must have 4 entries"));
+            }
+            let p = to_usizes(&p, "pad")?;
+            Ok([p[0], p[1], p[2], p[3]])
+        }
+        "VALID" => Ok([0; 4]),
+        "SAME_UPPER" | "SAME_LOWER" => {
+            let mut out = [0usize; 4];
+            for i in 0..2 {
+                let o = input[i].div_ceil(strides[i]);
+                let eff = (kernel[i] - 1) * dil[i] + 1;
+                let total = ((o - 1) * strides[i] + eff).saturating_sub(input[i]);
+                let (b, e) = if auto == "SAME_UPPER" { (total / 2, total - total / 2) } else { (total - total / 2, total / 2) };
+                out[i] = b;
+                out[i + 2] = e;
+            }
+            Ok(out)
+        }
+        other => bad(format!("auto_pad {other:?} is not valid")),
+    }
+}
+
+fn pair(a: &Attrs<'_>, name: &str, default: usize) -> R<[usize; 2]> {
+    match a.ints(name) {
+        None => Ok([default; 2]),
+        Some(v) if v.len() == 2 => {
+            let v = to_usizes(&v, name)?;
+            if v.contains(&0) && name != "output_padding" {
+                return bad(format!("{name} {v:?} contains 0"));
+            }
+            Ok([v[0], v[1]])
+        }
+        Some(v) => bad(format!("{name} {v:?} must have 2 entries for a 2-D op")),
+    }
+}
+
+/// Lifts a 1-D op (rank-3 input) to 2-D by inserting H = 1; returns the adjusted attributes
+/// reader input as a fake 2-D node and whether lifting happened.
+fn lift_attr_1d(v: Option<Vec<i64>>, fill: i64, pads: bool) -> Option<Vec<i64>> {
+    v.map(|v| if pads && v.len() == 2 { vec![0, v[0], 0, v[1]] } else if v.len() == 1 { vec![fill, v[0]] } else { v })
+}
+
+fn conv(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    let x = cx.arg(0)?;
+    let w = cx.arg(1)?;
+    let (tx, tw) = (cx.ty(&x), cx.ty(&w));
+    let one_d = tx.rank() == 3;
+    if !(tx.rank() == 4 || one_d) || tw.rank() != tx.rank() {
+        return bad(format!("only 1-D and 2-D convolutions are supported, got input {tx} and weight {tw}"));
+    }
+    let node = lifted_node(cx.node, one_d);
+    let a = Attrs::new(&node);
+    let (x, w) = if one_d {
+        let xs = vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]];
+        let ws = vec![tw.shape[0], tw.shape[1], 1, tw.shape[2]];
+        (cx.reshape(x, xs, "lift_x")?, cx.reshape(w, ws, "lift_w")?)
+    } else {
+        (x, w)
+    };
+    let (tx, tw) = (cx.ty(&x), cx.ty(&w));
+    let kernel = match a.ints("kernel_shape") {
+        Some(k) => pair(&a, "kernel_shape", 1).map(|_| [k[0] as usize, k[1] as usize])?,
+        None => [tw.shape[2], tw.shape[3]],
+    };
+    let strides = pair(&a, "strides", 1)?;
+    let dilations = pair(&a, "dilations", 1)?;
+    let pads = spatial_pads(&a, [tx.shape[2], tx.shape[3]], kernel, strides, dilations)?;
+    let group = a.int_or("group", 1);
+    if group < 1 {
+        return bad(format!("group {group} is invalid"));
+    }
+    let op = Op::Conv(Conv { kernel, strides, pads, dilations, group: group as usize });
+    let mut ins = vec![x, w];
+    if cx.has(2) {
+        ins.push(cx.arg(2)?);
+    }
+    finish_lifted(cx, op, ins, one_d)
+}
+
+/// A copy of `node` whose 1-D spatial attributes are widened to 2-D.
+fn lifted_node(node: &pb::NodeProto, one_d: bool) -> pb::NodeProto {
+    let mut n = node.clone();
+    if one_d {
+        for at in &mut n.attribute {
+            let fill = match at.name.as_str() {
+                "kernel_shape" | "strides" | "dilations" => 1,
+                "output_padding" | "output_shape" => 0,
+                "pads" => {
+                    at.ints = lift_attr_1d(Some(at.ints.clone()), 0, true).unwrap_or_default();
+                    continue;
+                }
+                _ => continue,
+            };
+            at.ints = lift_attr_1d(Some(at.ints.clone()), fill, false).unwrap_or_default();
+        }
+    }
+    n
+}
+
+fn finish_lifted(cx: &mut NodeCx<'_>, op: Op, ins: Vec<Arg>, one_d: bool) -> R<Vec<Val>> {
+    if !one_d {
+        return cx.emit(op, ins);
+    }
+    let y = cx.aux(op, ins, "2d")?;
+    let t = cx.ty(&y);
+    cx.emit(Op::Reshape { shape: vec![t.shape[0], t.shape[1], t.shape[3]] }, vec![y])
+}
+
+fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    let x = cx.arg(0)?;
+    let w = cx.arg(1)?;
+    let (tx, tw) = (cx.ty(&x), cx.ty(&w));
+    let one_d = tx.rank() == 3;
+    if !(tx.rank() == 4 || one_d) || tw.rank() != tx.rank() {
+        return bad(format!("only 1-D and 2-D transposed convolutions are supported, got {tx}"));
+    }
+    let node = lifted_node(cx.node, one_d);
+    let a = Attrs::new(&node);
+    let (x, w) = if one_d {
+        let xs = vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]];
+        let ws = vec![tw.shape[0], tw.shape[1], 1, tw.shape[2]];
+        (cx.reshape(x, xs, "lift_x")?, cx.reshape(w, ws, "lift_w")?)
+    } else {
+        (x, w)
+    };
+    let (tx, tw) = (cx.ty(&x), cx.ty(&w));
+    let kernel = [tw.shape[2], tw.shape[3]];
+    let strides = pair(&a, "strides", 1)?;
+    let dilations = pair(&a, "dilations", 1)?;
+    let output_padding = pair(&a, "output_padding", 0)?;
+    let group = a.int_or("group", 1).max(1) as usize;
+    let auto = a.string("auto_pad").unwrap_or_else(|| "NOTSET".into());
+    let pads = if let Some(os) = a.ints("output_shape") {
+        let os = &os[os.len().saturating_sub(2)..];
+        let mut p = [0usize; 4];
+        for i in 0..2 {
+            let full = strides[i] * (tx.shape[2 + i] - 1) + output_padding[i] + (kernel[i] - 1) * dilations[i] + 1;
+            let total = full as i64 - os[i];
+            if total < 0 {
+                return bad(format!("output_shape {os:?} is larger than the full output"));
+            }
+            let total = total as usize;
+            let (b, e) = if auto == "SAME_UPPER" { (total / 2, total - total / 2) } else { (total - total / 2, total / 2) };
+            p[i] = b;
+            p[i + 2] = e;
+        }
+        p
+    } else if auto == "SAME_UPPER" || auto == "SAME_LOWER" {
+        let mut p = [0usize; 4];
+        for i in 0..2 {
+            let full = strides[i] * (tx.shape[2 + i] - 1) + output_padding[i] + (kernel[i] - 1) * dilations[i] + 1;
+            let total = full.saturating_sub(tx.shape[2 + i] * strides[i]);
+            let (b, e) = if auto == "SAME_UPPER" { (total / 2, total - total / 2) } else { (total - total / 2, total / 2) };
+            p[i] = b;
+            p[i + 2] = e;
+        }
+        p
+    } else {
+        spatial_pads(&a, [tx.shape[2], tx.shape[3]], kernel, strides, dilations)?
+    };
+    let op = Op::ConvTranspose(ConvTranspose { kernel, strides, pads, dilations, output_padding, group });
+    let mut ins = vec![x, w];
+    if cx.has(2) {
+        ins.push(cx.arg(2)?);
+    }
+    finish_lifted(cx, op, ins, one_d)
+}
+
+fn pool(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    if cx.node.output.len() > 1 && !cx.node.output[1].is_empty() {
+        return bad("the Indices output of MaxPool is not supported");
+    }
+    let x = cx.arg(0)?;
+    let tx = cx.ty(&x);
+    let one_d = tx.rank() == 3;
+    if !(tx.rank() == 4 || one_d) {
+        return bad(format!("only 1-D and 2-D pooling is supported, got {tx}"));
+    }
+    let node = lifted_node(cx.node, one_d);
+    let a = Attrs::new(&node);
+    if a.int_or("storage_order", 0) != 0 {
+        return bad("storage_order=1 is not supported");
+    }
+    let x = if one_d { cx.reshape(x, vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]], "lift_x")? } else { x };
+    let tx = cx.ty(&x);
+    let kernel = pair(&a, "kernel_shape", 0)?;
+    if !a.has("kernel_shape") {
+        return bad("kernel_shape is required");
+    }
+    let strides = pair(&a, "strides", 1)?;
+    let dilations = pair(&a, "dilations", 1)?;
+    let pads = spatial_pads(&a, [tx.shape[2], tx.shape[3]], kernel, strides, dilations)?;
+    let p = Pool { kernel, strides, pads, dilations, ceil_mode: a.int_or("ceil_mode", 0) != 0 };
+    let op = if cx.node.op_type == "MaxPool" {
+        Op::MaxPool(p)
+    } else {
+        Op::AveragePool { pool: p, count_include_pad: a.int_or("count_include_pad", 0) != 0 }
+    };
+    finish_lifted(cx, op, vec![x], one_d)
+}
+
+fn slice(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    let x = cx.arg(0)?;
+    let t = cx.ty(&x);
+    let a = cx.attrs();
+    let (starts, ends, axes, steps) = if cx.imp.opset < 10 {
+        (
+            a.ints("starts").ok_or(OpError::Bad("starts are required".into()))?,
+            a.ints("ends").ok_or(OpError::Bad("ends are required".into()))?,
+            a.ints("axes"),
+            None,
+        )
+    } else {
+        (
+            cx.const_in(1)?.to_i64_vec(),
+            cx.const_in(2)?.to_i64_vec(),
+            cx.opt_const(3)?.map(|t| t.to_i64_vec()),
+            cx.opt_const(4)?.map(|t| t.to_i64_vec()),
+        )
+    };
+    let n = starts.len();
+    if ends.len() != n {
+        return bad("starts and ends differ in length");
+    }
+    let axes = axes.unwrap_or_else(|| (0..n as i64).collect());
+    let steps = steps.unwrap_or_else(|| vec![1; n]);
+    if axes.len() != n || steps.len() != n {
+        return bad("axes and steps must match starts in length");
+    }
+    let mut out = Vec::new();
+    for k in 0..n {
+        let axis = norm_axis(axes[k], t.rank())?;
+        let dim = t.shape[axis] as i64;
+        let step = steps[k];
+        if step == 0 {
+            return bad("step 0 is invalid");
+        }
+        let fix = |v: i64| if v < 0 { v.saturating_add(dim) } else { v };
+        let (s, e) = (fix(starts[k]), fix(ends[k]));
+        let (s, e) = if step > 0 { (s.clamp(0, dim), e.clamp(0, dim)) } else { (s.clamp(0, dim - 1), e.clamp(-1, dim - 1)) };
+        out.push(SliceAxis { axis, start: s, end: e, step });
+    }
+    cx.emit(Op::Slice { axes: out }, vec![x])
+}
+
+fn pad(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    let x = cx.arg(0)?;
+    let t = cx.ty(&x);
+    let a = cx.attrs();
+    let r = t.rank();
+    let mode = match a.string("mode").as_deref().unwrap_or("constant") {
+        "constant" => PadMode::Constant,
+        "reflect" => PadMode::Reflect,
+        "edge" => PadMode::Edge,
+        m => return bad(format!("pad mode {m:?} is not supported")),
+    };
+    let (pads, value) = if cx.imp.opset < 11 {
+        (a.ints("pads").or(a.ints("paddings")).ok_or(OpError::Bad("pads are required".into()))?, a.float_or("value", 0.0))
+    } else {
+        let p = cx.const_in(1)?.to_i64_vec();
+        let v = match cx.opt_const(2)? {
+            Some(t) if t.numel() > 0 => t.to_f64_vec()[0] as f32,
+            _ => 0.0,
+        };
+        let p = match cx.opt_const(3)? {
+            Some(axes) => {
+                let axes = axes.to_i64_vec().iter().map(|&ax| norm_axis(ax, r)).collect::<R<Vec<_>>>()?;
+                if p.len() != 2 * axes.len() {
+                    return bad("pads must have two entries per axis");
+                }
+                let mut full = vec![0; 2 * r];
+                for (k, &ax) in axes.iter().enumerate() {
+                    full[ax] = p[k];
+                    full[ax + r] = p[k + axes.len()];
+                }
+                full
+            }
+            None => p,
+        };
+        (p, v)
+    };
+    if pads.len() != 2 * r {
+        return bad(format!("pads {pads:?} must have {} entries", 2 * r));
+    }
+    cx.emit(Op::Pad { pads, mode, value }, vec![x])
+}
+
+fn resize(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    let x = cx.arg(0)?;
+    let t = cx.ty(&x);
+    let a = cx.attrs();
+    let opset = cx.imp.opset;
+    let upsample = cx.node.op_type == "Upsample";
+    let mode = match a.string("mode").as_deref().unwrap_or("nearest") {
+        "nearest" => ResizeMode::Nearest,
+        "linear" | "bilinear" => ResizeMode::Linear,
+        m => return bad(format!("mode {m:?} is not supported (nearest and linear are)")),
+    };
+    if a.int_or("antialias", 0) != 0 {
+        return bad("antialias=1 is not supported");
+    }
+    if a.has("axes") || a.string("keep_aspect_ratio_policy").is_some_and(|p| p != "stretch") {
+        return bad("the axes and keep_aspect_ratio_policy attributes are not supported");
+    }
+    let legacy = upsample || opset < 11;
+    let coord = if legacy {
+        CoordTransform::Asymmetric
+    } else {
+        match a.string("coordinate_transformation_mode").as_deref().unwrap_or("half_pixel") {
+            "half_pixel" => CoordTransform::HalfPixel,
+            "pytorch_half_pixel" => CoordTransform::PytorchHalfPixel,
+            "align_corners" => CoordTransform::AlignCorners,
+            "asymmetric" => CoordTransform::Asymmetric,
+            "tf_half_pixel_for_nn" => CoordTransform::TfHalfPixelForNn,
+            "half_pixel_symmetric" => CoordTransform::HalfPixelSymmetric,
+            m => return bad(format!("coordinate_transformation_mode {m:?} is not supported")),
+        }
+    };
+    let nearest = if legacy {
+        NearestMode::Floor
+    } else {
+        match a.string("nearest_mode").as_deref().unwrap_or("round_prefer_floor") {
+            "round_prefer_floor" => NearestMode::RoundPreferFloor,
+            "round_prefer_ceil" => NearestMode::RoundPreferCeil,
+            "floor" => NearestMode::Floor,
+            "ceil" => NearestMode::Ceil,
+            m => return bad(format!("nearest_mode {m:?} is not valid")),
+        }
+    };
+    let (scales, sizes) = if upsample && opset < 9 {
+        (a.floats("scales"), None)
+    } else if upsample || opset == 10 {
+        (Some(cx.const_in(1)?.to_f64_vec().iter().map(|&v| v as f32).collect()), None)
+    } else {
+        let s = cx.opt_const(2)?.filter(|t| t.numel() > 0).map(|t| t.to_f64_vec().iter().map(|&v| v as f32).collect::<Vec<_>>());
+        let z = cx.opt_const(3)?.filter(|t| t.numel() > 0).map(|t| t.to_i64_vec());
+        (s, z)
+    };
+    let r = t.rank();
+    let (out_shape, scales) = match (sizes, scales) {
+        (Some(z), _) => {
+            if z.len() != r {
+                return bad(format!("sizes {z:?} must have {r} entries"));
+            }
+            let out = to_usizes(&z, "size")?;
+            let sc = (0..r).map(|i| out[i] as f32 / t.shape[i] as f32).collect();
+            (out, sc)
+        }
+        (None, Some(s)) => {
+            if s.len() != r || s.iter().any(|&v| !(v.is_finite() && v > 0.0)) {
+                return bad(format!("scales {s:?} must be {r} positive numbers"));
+            }
+            let out: Vec<usize> = (0..r).map(|i| (t.shape[i] as f64 * s[i] as f64).floor() as usize).collect();
+            (out, s)
+        }
+        (None, None) => return bad("either scales or sizes must be given"),
+    };
+    guard_size(&out_shape)?;
+    if out_shape.contains(&0) {
+        return bad(format!("the output shape {out_shape:?} is empty"));
+    }
+    cx.emit(Op::Resize(Resize { mode, coord, nearest, scales, out_shape }), vec![x])
+}

@@ -1,0 +1,295 @@
+//! Reading ONNX protobuf values: tensors (inline and external data), value types and
+//! typed attribute access.
+
+use crate::FrontendError;
+use std::path::{Component, Path};
+use tract_onnx::pb;
+use trellis_ir::{DType, Tensor, TensorData};
+
+/// ONNX `TensorProto.DataType` codes Trellis reads.
+pub mod dt {
+    /// float32
+    pub const FLOAT: i32 = 1;
+    /// uint8
+    pub const UINT8: i32 = 2;
+    /// int8
+    pub const INT8: i32 = 3;
+    /// uint16
+    pub const UINT16: i32 = 4;
+    /// int16
+    pub const INT16: i32 = 5;
+    /// int32
+    pub const INT32: i32 = 6;
+    /// int64
+    pub const INT64: i32 = 7;
+    /// bool
+    pub const BOOL: i32 = 9;
+    /// float16
+    pub const FLOAT16: i32 = 10;
+    /// float64
+    pub const DOUBLE: i32 = 11;
+    /// uint32
+    pub const UINT32: i32 = 12;
+    /// uint64
+    pub const UINT64: i32 = 13;
+}
+
+/// The IR element type for an ONNX data-type code. Doubles become f32 (Trellis computes in
+/// f32); wider unsigned types become i64.
+pub fn dtype_of(code: i32) -> Option<DType> {
+    Some(match code {
+        dt::FLOAT | dt::DOUBLE => DType::F32,
+        dt::FLOAT16 => DType::F16,
+        dt::UINT8 => DType::U8,
+        dt::INT8 => DType::I8,
+        dt::INT16 | dt::UINT16 | dt::INT32 => DType::I32,
+        dt::INT64 | dt::UINT32 | dt::UINT64 => DType::I64,
+        dt::BOOL => DType::Bool,
+        _ => return None,
+    })
+}
+
+/// Human name of an ONNX data-type code, for messages.
+pub fn dtype_name(code: i32) -> String {
+    match code {
+        0 => "UNDEFINED".into(),
+        8 => "STRING".into(),
+        14 => "COMPLEX64".into(),
+        15 => "COMPLEX128".into(),
+        16 => "BFLOAT16".into(),
+        c => format!("data type {c}"),
+    }
+}
+
+/// Resolves an external-data location safely inside `base`: relative, no `..`, no root,
+/// and after following symlinks still inside `base`.
+pub fn safe_external_path(base: &Path, location: &str, tensor: &str) -> Result<std::path::PathBuf, FrontendError> {
+    let bad = |reason: &str| FrontendError::ExternalData {
+        tensor: tensor.to_string(),
+        location: location.to_string(),
+        reason: reason.to_string(),
+    };
+    let rel = Path::new(location);
+    if location.is_empty() {
+        return Err(bad("the location is empty"));
+    }
+    if rel.is_absolute() || rel.has_root() {
+        return Err(bad("absolute paths are not allowed; external data must lie in the model's directory"));
+    }
+    for c in rel.components() {
+        match c {
+            Component::Normal(_) | Component::CurDir => {}
+            _ => return Err(bad("'..' and drive or root components are not allowed")),
+        }
+    }
+    let base_c = base
+        .canonicalize()
+        .map_err(|e| bad(&format!("the model directory cannot be resolved: {e}")))?;
+    let full = base_c.join(rel);
+    let full_c = full
+        .canonicalize()
+        .map_err(|e| bad(&format!("cannot open {}: {e}", full.display())))?;
+    if !full_c.starts_with(&base_c) {
+        return Err(bad("it resolves (through a symlink) outside the model's directory"));
+    }
+    if !full_c.is_file() {
+        return Err(bad("it is not a regular file"));
+    }
+    Ok(full_c)
+}
+
+fn external_bytes(t: &pb::TensorProto, base: Option<&Path>) -> Result<Vec<u8>, FrontendError> {
+    let mut location = None;
+    let mut offset = 0u64;
+    let mut length = None;
+    let bad = |loc: &str, reason: String| FrontendError::ExternalData {
+        tensor: t.name.clone(),
+        location: loc.to_string(),
+        reason,
+    };
+    for kv in &t.external_data {
+        match kv.key.as_str() {
+            "location" => location = Some(kv.value.clone()),
+            "offset" => {
+                offset = kv
+                    .value
+                    .parse()
+                    .map_err(|_| bad("", format!("offset {:?} is not a number", kv.value)))?
+            }
+            "length" => {
+                length = Some(
+                    kv.value
+                        .parse::<u64>()
+                        .map_err(|_| bad("", format!("length {:?} is not a number", kv.value)))?,
+                )
+            }
+            _ => {}
+        }
+    }
+    let location = location.ok_or_else(|| bad("", "no location is given".into()))?;
+    let Some(base) = base else {
+        return Err(bad(&location, "the model was not read from a file, so there is no directory to look in".into()));
+    };
+    let path = safe_external_path(base, &location, &t.name)?;
+    let data = std::fs::read(&path).map_err(|e| bad(&location, e.to_string()))?;
+    let start = offset as usize;
+    let end = match length {
+        Some(l) => start.checked_add(l as usize),
+        None => Some(data.len()),
+    };
+    match end {
+        Some(end) if start <= end && end <= data.len() => Ok(data[start..end].to_vec()),
+        _ => Err(bad(&location, format!("offset {offset} and length {length:?} run past the file's {} bytes", data.len()))),
+    }
+}
+
+/// Decodes a `TensorProto` into an IR tensor.
+pub fn tensor_from_proto(t: &pb::TensorProto, base: Option<&Path>) -> Result<Tensor, FrontendError> {
+    let bad = |reason: String| FrontendError::BadTensor {
+        tensor: t.name.clone(),
+        reason,
+    };
+    let mut shape = Vec::with_capacity(t.dims.len());
+    let mut count: usize = 1;
+    for &d in &t.dims {
+        if d < 0 {
+            return Err(bad(format!("dimension {d} is negative")));
+        }
+        count = count
+            .checked_mul(d as usize)
+            .filter(|&c| c <= 1 << 31)
+            .ok_or_else(|| bad(format!("shape {:?} is absurdly large", t.dims)))?;
+        shape.push(d as usize);
+    }
+    let code = t.data_type;
+    let dtype = dtype_of(code).ok_or_else(|| bad(format!("{} is not supported", dtype_name(code))))?;
+    let external = t.data_location == Some(1);
+    let raw: Option<Vec<u8>> = if external {
+        Some(external_bytes(t, base)?)
+    } else if !t.raw_data.is_empty() || count == 0 {
+        Some(t.raw_data.clone())
+    } else {
+        None
+    };
+    let width = match code {
+        dt::FLOAT | dt::INT32 | dt::UINT32 => 4,
+        dt::DOUBLE | dt::INT64 | dt::UINT64 => 8,
+        dt::FLOAT16 | dt::INT16 | dt::UINT16 => 2,
+        _ => 1,
+    };
+    let data = if let Some(raw) = raw {
+        if raw.len() != count * width {
+            return Err(bad(format!(
+                "raw data has {} bytes but shape {:?} of {} needs {}",
+                raw.len(),
+                t.dims,
+                dtype_name_or(code),
+                count * width
+            )));
+        }
+        let ch = |n: usize| raw.chunks_exact(n);
+        match code {
+            dt::FLOAT => TensorData::F32(ch(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()),
+            dt::DOUBLE => TensorData::F32(ch(8).map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32).collect()),
+            dt::FLOAT16 => TensorData::F16(ch(2).map(|b| half::f16::from_le_bytes(b.try_into().unwrap())).collect()),
+            dt::UINT8 => TensorData::U8(raw.clone()),
+            dt::INT8 => TensorData::I8(raw.iter().map(|&b| b as i8).collect()),
+            dt::INT16 => TensorData::I32(ch(2).map(|b| i16::from_le_bytes(b.try_into().unwrap()) as i32).collect()),
+            dt::UINT16 => TensorData::I32(ch(2).map(|b| u16::from_le_bytes(b.try_into().unwrap()) as i32).collect()),
+            dt::INT32 => TensorData::I32(ch(4).map(|b| i32::from_le_bytes(b.try_into().unwrap())).collect()),
+            dt::UINT32 => TensorData::I64(ch(4).map(|b| u32::from_le_bytes(b.try_into().unwrap()) as i64).collect()),
+            dt::INT64 => TensorData::I64(ch(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()),
+            dt::UINT64 => TensorData::I64(ch(8).map(|b| u64::from_le_bytes(b.try_into().unwrap()) as i64).collect()),
+            dt::BOOL => TensorData::Bool(raw.iter().map(|&b| b != 0).collect()),
+            _ => unreachable!("dtype_of accepted it"),
+        }
+    } else {
+        let n_typed = match code {
+            dt::FLOAT => t.float_data.len(),
+            dt::DOUBLE => t.double_data.len(),
+            dt::INT64 => t.int64_data.len(),
+            dt::UINT32 | dt::UINT64 => t.uint64_data.len(),
+            _ => t.int32_data.len(),
+        };
+        if n_typed != count {
+            return Err(bad(format!("holds {n_typed} values but shape {:?} needs {count}", t.dims)));
+        }
+        match code {
+            dt::FLOAT => TensorData::F32(t.float_data.clone()),
+            dt::DOUBLE => TensorData::F32(t.double_data.iter().map(|&x| x as f32).collect()),
+            dt::INT64 => TensorData::I64(t.int64_data.clone()),
+            dt::UINT32 | dt::UINT64 => TensorData::I64(t.uint64_data.iter().map(|&x| x as i64).collect()),
+            dt::FLOAT16 => TensorData::F16(t.int32_data.iter().map(|&x| half::f16::from_bits(x as u16)).collect()),
+            dt::UINT8 => TensorData::U8(t.int32_data.iter().map(|&x| x as u8).collect()),
+            dt::INT8 => TensorData::I8(t.int32_data.iter().map(|&x| x as i8).collect()),
+            dt::BOOL => TensorData::Bool(t.int32_data.iter().map(|&x| x != 0).collect()),
+            _ => TensorData::I32(t.int32_data.clone()),
+        }
+    };
+    Tensor::new(dtype, shape, data).map_err(|e| bad(e.to_string()))
+}
+
+fn dtype_name_or(code: i32) -> String {
+    dtype_of(code).map_or_else(|| dtype_name(code), |d| d.to_string())
+}
+
+/// Typed access to a node's attributes.
+pub struct Attrs<'a> {
+    node: &'a pb::NodeProto,
+}
+
+impl<'a> Attrs<'a> {
+    /// Attributes of `node`.
+    pub fn new(node: &'a pb::NodeProto) -> Self {
+        Attrs { node }
+    }
+
+    fn get(&self, name: &str) -> Option<&'a pb::AttributeProto> {
+        self.node.attribute.iter().find(|a| a.name == name)
+    }
+
+    /// Whether the attribute is present.
+    pub fn has(&self, name: &str) -> bool {
+        self.get(name).is_some()
+    }
+
+    /// An integer attribute.
+    pub fn int(&self, name: &str) -> Option<i64> {
+        self.get(name).map(|a| a.i)
+    }
+
+    /// An integer attribute or a default.
+    pub fn int_or(&self, name: &str, default: i64) -> i64 {
+        self.int(name).unwrap_or(default)
+    }
+
+    /// A float attribute.
+    pub fn float(&self, name: &str) -> Option<f32> {
+        self.get(name).map(|a| a.f)
+    }
+
+    /// A float attribute or a default.
+    pub fn float_or(&self, name: &str, default: f32) -> f32 {
+        self.float(name).unwrap_or(default)
+    }
+
+    /// An integer-list attribute.
+    pub fn ints(&self, name: &str) -> Option<Vec<i64>> {
+        self.get(name).map(|a| a.ints.clone())
+    }
+
+    /// A float-list attribute.
+    pub fn floats(&self, name: &str) -> Option<Vec<f32>> {
+        self.get(name).map(|a| a.floats.clone())
+    }
+
+    /// A string attribute (lossy UTF-8).
+    pub fn string(&self, name: &str) -> Option<String> {
+        self.get(name).map(|a| String::from_utf8_lossy(&a.s).into_owned())
+    }
+
+    /// A tensor attribute.
+    pub fn tensor(&self, name: &str) -> Option<&'a pb::TensorProto> {
+        self.get(name).and_then(|a| a.t.as_ref())
+    }
+}

@@ -1,0 +1,89 @@
+//! `fold-batchnorm`: folds an inference `BatchNorm` into the `Conv` (or `ConvTranspose`)
+//! that feeds it, when that convolution has constant weights and no other reader:
+//! `w' = w · k`, `b' = (b − mean) · k + beta` with `k = gamma / sqrt(var + eps)`.
+//! A BatchNorm with no convolution before it stays. Numerics: the folded form rounds
+//! differently in the last bits of FP32 (well within 1e-5 relative).
+
+use crate::{Pass, PassError};
+use trellis_ir::{Graph, Op, Tensor};
+
+/// Folds BatchNorm into convolutions.
+pub struct FoldBatchNorm;
+
+impl Pass for FoldBatchNorm {
+    fn name(&self) -> &'static str {
+        "fold-batchnorm"
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        let mut changed = false;
+        for n in g.topo_order().unwrap_or_default() {
+            if !g.contains_node(n) {
+                continue;
+            }
+            let bn = g.node(n).clone();
+            let Op::BatchNorm { epsilon } = bn.op else { continue };
+            let x = bn.inputs[0];
+            let Some(conv) = g.producer(x) else { continue };
+            let cnode = g.node(conv).clone();
+            let transposed = match cnode.op {
+                Op::Conv(_) => false,
+                Op::ConvTranspose(_) => true,
+                _ => continue,
+            };
+            if g.use_count(x) != 1 || g.outputs().contains(&x) {
+                continue;
+            }
+            let params: Option<Vec<Vec<f32>>> = bn.inputs[1..]
+                .iter()
+                .map(|&i| g.const_of(i).and_then(|t| t.as_f32().map(|v| v.to_vec())))
+                .collect();
+            let Some(params) = params else { continue };
+            let Some(w) = g.const_of(cnode.inputs[1]).and_then(|t| t.as_f32().map(|_| t.clone())) else {
+                continue;
+            };
+            let (gamma, beta, mean, var) = (&params[0], &params[1], &params[2], &params[3]);
+            let m = gamma.len();
+            let k: Vec<f32> = (0..m).map(|c| gamma[c] / (var[c] + epsilon).sqrt()).collect();
+            let bias: Vec<f32> = match cnode.inputs.get(2) {
+                Some(&b) => match g.const_of(b).and_then(|t| t.as_f32().map(|v| v.to_vec())) {
+                    Some(v) => v,
+                    None => continue,
+                },
+                None => vec![0.0; m],
+            };
+            let wd = w.as_f32().expect("checked f32");
+            let mut nw = wd.to_vec();
+            if transposed {
+                // [C, M/g, kh, kw]: output channel = g_index * (M/g) + row of axis 1.
+                let (c_in, mg) = (w.shape[0], w.shape[1]);
+                let inner = w.shape[2] * w.shape[3];
+                let groups = m / mg;
+                let cg = c_in / groups;
+                for ci in 0..c_in {
+                    for j in 0..mg {
+                        let oc = (ci / cg) * mg + j;
+                        for v in &mut nw[(ci * mg + j) * inner..][..inner] {
+                            *v *= k[oc];
+                        }
+                    }
+                }
+            } else {
+                let per = wd.len() / m;
+                for (oc, chunk) in nw.chunks_mut(per).enumerate() {
+                    chunk.iter_mut().for_each(|v| *v *= k[oc]);
+                }
+            }
+            let nb: Vec<f32> = (0..m).map(|c| (bias[c] - mean[c]) * k[c] + beta[c]).collect();
+            let wname = g.fresh_name(&format!("{}.weight.bnfolded", cnode.name));
+            let bname = g.fresh_name(&format!("{}.bias.bnfolded", cnode.name));
+            let wv = g.add_const(wname, Tensor::from_f32(w.shape.clone(), nw));
+            let bv = g.add_const(bname, Tensor::from_f32(vec![m], nb));
+            g.set_inputs(conv, vec![cnode.inputs[0], wv, bv]);
+            g.replace_uses(bn.outputs[0], x);
+            let _ = g.remove_node(n);
+            changed = true;
+        }
+        Ok(changed)
+    }
+}

@@ -1,0 +1,43 @@
+//! `fold-constants`: evaluates every node whose inputs are all constants with the reference
+//! interpreter and replaces its outputs by constants. Numerics: exactly the interpreter's
+//! FP32 result, which is what the node would have computed at run time.
+
+use crate::{Pass, PassError};
+use trellis_ir::{Graph, TensorType};
+
+/// Folds constant sub-graphs.
+pub struct FoldConstants;
+
+impl Pass for FoldConstants {
+    fn name(&self) -> &'static str {
+        "fold-constants"
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        let mut changed = false;
+        let order = g.topo_order().unwrap_or_default();
+        for n in order {
+            let node = g.node(n).clone();
+            if node.inputs.is_empty() || !node.inputs.iter().all(|&i| g.const_of(i).is_some()) {
+                continue;
+            }
+            let ins: Vec<_> = node.inputs.iter().map(|&i| g.const_of(i).expect("constant").clone()).collect();
+            let refs: Vec<_> = ins.iter().map(|t| t.as_ref()).collect();
+            let tys: Vec<TensorType> = node.outputs.iter().map(|&o| g.value(o).ty.clone()).collect();
+            let trefs: Vec<_> = tys.iter().collect();
+            let outs = trellis_interp::eval(&node.op, &refs, &trefs).map_err(|message| PassError::Node {
+                pass: "fold-constants",
+                node: node.name.clone(),
+                message,
+            })?;
+            for (&o, t) in node.outputs.iter().zip(outs) {
+                let name = g.fresh_name(&format!("{}.folded", g.value(o).name));
+                let c = g.add_const(name, t);
+                g.replace_uses(o, c);
+            }
+            changed = true;
+        }
+        g.remove_dead_nodes();
+        Ok(changed)
+    }
+}
