@@ -61,6 +61,17 @@ pub enum FrontendError {
         /// Comma-separated list of supported ops.
         supported: String,
     },
+    /// A supported op used in a form Trellis does not implement (3-D convolution, dynamic
+    /// gather indices, …).
+    #[error("node {node:?} ({op_type}): {feature} is not supported")]
+    UnsupportedFeature {
+        /// Node name.
+        node: String,
+        /// ONNX op type.
+        op_type: String,
+        /// The unsupported form.
+        feature: String,
+    },
     /// A node's attributes or inputs are not usable.
     #[error("node {node:?} ({op_type}): {reason}")]
     BadNode {
@@ -396,6 +407,11 @@ impl Importer {
                 domain: node.domain.clone(),
                 opset: self.opset,
                 supported: SUPPORTED_OPS.join(", "),
+            },
+            ops::OpError::Feature(feature) => FrontendError::UnsupportedFeature {
+                node: name.clone(),
+                op_type: node.op_type.clone(),
+                feature,
             },
             ops::OpError::Bad(reason) => FrontendError::BadNode {
                 node: name.clone(),

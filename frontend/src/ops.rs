@@ -29,6 +29,7 @@ pub const SUPPORTED_OPS: &[&str] = &[
 
 pub(crate) enum OpError {
     Unsupported,
+    Feature(String),
     Bad(String),
     Frontend(FrontendError),
 }
@@ -49,6 +50,10 @@ type R<T> = Result<T, OpError>;
 
 fn bad<T>(msg: impl Into<String>) -> R<T> {
     Err(OpError::Bad(msg.into()))
+}
+
+fn unsupported<T>(feature: impl Into<String>) -> R<T> {
+    Err(OpError::Feature(feature.into()))
 }
 
 /// One ONNX node being translated.
@@ -91,8 +96,8 @@ impl NodeCx<'_> {
         let (name, v) = self.arg(i)?;
         match v {
             Val::Const(t) => Ok(t),
-            Val::Dyn(_) => bad(format!(
-                "input {i} ({name:?}) must be a constant (or fold to one once shapes are static)"
+            Val::Dyn(_) => unsupported(format!(
+                "input {i} ({name:?}) computed at run time (Trellis needs it constant once shapes are static)"
             )),
         }
     }
@@ -296,10 +301,10 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         "ConvTranspose" => conv_transpose(cx),
         "BatchNormalization" => {
             if a.int_or("training_mode", 0) != 0 {
-                return bad("training_mode=1 is not supported; export the model in eval mode");
+                return unsupported("training_mode=1; export the model in eval mode");
             }
             if opset < 7 && a.int_or("spatial", 1) != 1 {
-                return bad("spatial=0 is not supported");
+                return unsupported("spatial=0");
             }
             let ins = (0..5).map(|i| cx.arg(i)).collect::<R<Vec<_>>>()?;
             cx.emit(Op::BatchNorm { epsilon: a.float_or("epsilon", 1e-5) }, ins)
@@ -457,7 +462,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         }
         "ArgMax" => {
             if a.int_or("select_last_index", 0) != 0 {
-                return bad("select_last_index=1 is not supported");
+                return unsupported("select_last_index=1");
             }
             let x = cx.arg(0)?;
             let r = cx.ty(&x).rank();
@@ -534,7 +539,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         }
         "Cast" => {
             let to = a.int("to").ok_or(OpError::Bad("attribute 'to' is required".into()))? as i32;
-            let dt = dtype_of(to).ok_or_else(|| OpError::Bad(format!("cast to {} is not supported", dtype_name(to))))?;
+            let dt = dtype_of(to).ok_or_else(|| OpError::Feature(format!("cast to {}", dtype_name(to))))?;
             let x = cx.arg(0)?;
             if cx.ty(&x).dtype == dt {
                 return cx.emit(Op::Identity, vec![x]);
@@ -617,7 +622,7 @@ fn constant(cx: &NodeCx<'_>) -> R<Tensor> {
     if let Some(v) = a.ints("value_ints") {
         return Ok(Tensor::from_i64(vec![v.len()], v));
     }
-    bad("only value, value_float(s) and value_int(s) constants are supported")
+    unsupported("a constant other than value, value_float(s) and value_int(s)")
 }
 
 fn reshape_target(input: &[usize], spec: &[i64], allow_zero: bool) -> R<Shape> {
@@ -711,7 +716,7 @@ fn conv(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let (tx, tw) = (cx.ty(&x), cx.ty(&w));
     let one_d = tx.rank() == 3;
     if !(tx.rank() == 4 || one_d) || tw.rank() != tx.rank() {
-        return bad(format!("only 1-D and 2-D convolutions are supported, got input {tx} and weight {tw}"));
+        return unsupported(format!("a convolution of input {tx} and weight {tw} (only 1-D and 2-D are)"));
     }
     let node = lifted_node(cx.node, one_d);
     let a = Attrs::new(&node);
@@ -777,7 +782,7 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let (tx, tw) = (cx.ty(&x), cx.ty(&w));
     let one_d = tx.rank() == 3;
     if !(tx.rank() == 4 || one_d) || tw.rank() != tx.rank() {
-        return bad(format!("only 1-D and 2-D transposed convolutions are supported, got {tx}"));
+        return unsupported(format!("a transposed convolution of input {tx} (only 1-D and 2-D are)"));
     }
     let node = lifted_node(cx.node, one_d);
     let a = Attrs::new(&node);
@@ -833,18 +838,18 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
 
 fn pool(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     if cx.node.output.len() > 1 && !cx.node.output[1].is_empty() {
-        return bad("the Indices output of MaxPool is not supported");
+        return unsupported("the Indices output of MaxPool");
     }
     let x = cx.arg(0)?;
     let tx = cx.ty(&x);
     let one_d = tx.rank() == 3;
     if !(tx.rank() == 4 || one_d) {
-        return bad(format!("only 1-D and 2-D pooling is supported, got {tx}"));
+        return unsupported(format!("pooling over input {tx} (only 1-D and 2-D are)"));
     }
     let node = lifted_node(cx.node, one_d);
     let a = Attrs::new(&node);
     if a.int_or("storage_order", 0) != 0 {
-        return bad("storage_order=1 is not supported");
+        return unsupported("storage_order=1");
     }
     let x = if one_d { cx.reshape(x, vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]], "lift_x")? } else { x };
     let tx = cx.ty(&x);
@@ -917,7 +922,7 @@ fn pad(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         "constant" => PadMode::Constant,
         "reflect" => PadMode::Reflect,
         "edge" => PadMode::Edge,
-        m => return bad(format!("pad mode {m:?} is not supported")),
+        m => return unsupported(format!("pad mode {m:?}")),
     };
     let (pads, value) = if cx.imp.opset < 11 {
         (a.ints("pads").or(a.ints("paddings")).ok_or(OpError::Bad("pads are required".into()))?, a.float_or("value", 0.0))
@@ -959,13 +964,13 @@ fn resize(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let mode = match a.string("mode").as_deref().unwrap_or("nearest") {
         "nearest" => ResizeMode::Nearest,
         "linear" | "bilinear" => ResizeMode::Linear,
-        m => return bad(format!("mode {m:?} is not supported (nearest and linear are)")),
+        m => return unsupported(format!("mode {m:?} (nearest and linear are supported)")),
     };
     if a.int_or("antialias", 0) != 0 {
-        return bad("antialias=1 is not supported");
+        return unsupported("antialias=1");
     }
     if a.has("axes") || a.string("keep_aspect_ratio_policy").is_some_and(|p| p != "stretch") {
-        return bad("the axes and keep_aspect_ratio_policy attributes are not supported");
+        return unsupported("the axes and keep_aspect_ratio_policy attributes");
     }
     let legacy = upsample || opset < 11;
     let coord = if legacy {
@@ -978,7 +983,7 @@ fn resize(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             "asymmetric" => CoordTransform::Asymmetric,
             "tf_half_pixel_for_nn" => CoordTransform::TfHalfPixelForNn,
             "half_pixel_symmetric" => CoordTransform::HalfPixelSymmetric,
-            m => return bad(format!("coordinate_transformation_mode {m:?} is not supported")),
+            m => return unsupported(format!("coordinate_transformation_mode {m:?}")),
         }
     };
     let nearest = if legacy {
