@@ -145,9 +145,9 @@ fn open_model(m: &ModelArgs) -> Result<OnnxModel, Failure> {
     OnnxModel::open(&m.model).map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot load {}", m.model.display()))))
 }
 
-fn import(model: &OnnxModel, path: &Path, shapes: BTreeMap<String, Vec<usize>>) -> Result<Graph, Failure> {
+fn import(model: &OnnxModel, path: &Path, opts: ImportOptions) -> Result<Graph, Failure> {
     model
-        .import(&ImportOptions { input_shapes: shapes })
+        .import(&opts)
         .map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot import {}", path.display()))))
 }
 
@@ -165,7 +165,8 @@ fn canonicalize(g: &mut Graph, dump_after: &[String]) -> Result<(), Failure> {
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
     let model = open_model(&a.m)?;
-    let mut g = import(&model, &a.m.model, parse_shapes(&a.m.input_shape)?)?;
+    let opts = ImportOptions { input_shapes: parse_shapes(&a.m.input_shape)?, ..Default::default() };
+    let mut g = import(&model, &a.m.model, opts)?;
     if !a.raw {
         canonicalize(&mut g, &a.dump_after)?;
     }
@@ -351,11 +352,9 @@ fn run(a: RunArgs) -> Result<(), Failure> {
             return Err(bad(anyhow::anyhow!("input {name:?} is given twice")));
         }
     }
-    let mut shapes = parse_shapes(&a.m.input_shape)?;
-    for (name, t) in &bound {
-        shapes.entry(name.clone()).or_insert_with(|| t.shape.clone());
-    }
-    let mut g = import(&model, &a.m.model, shapes)?;
+    let hints = bound.iter().map(|(n, t)| (n.clone(), t.shape.clone())).collect();
+    let opts = ImportOptions { input_shapes: parse_shapes(&a.m.input_shape)?, shape_hints: hints };
+    let mut g = import(&model, &a.m.model, opts)?;
     canonicalize(&mut g, &[])?;
     let mut inputs = Vec::new();
     for &i in g.inputs() {

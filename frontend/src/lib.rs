@@ -136,6 +136,9 @@ pub enum FrontendError {
 pub struct ImportOptions {
     /// Static shapes for graph inputs, by name; they override the model's shapes.
     pub input_shapes: BTreeMap<String, Vec<usize>>,
+    /// Shapes used only to fill dimensions the model leaves dynamic (e.g. from the `.npy`
+    /// files given to `trellis run`); dims the model fixes keep the model's value.
+    pub shape_hints: BTreeMap<String, Vec<usize>>,
 }
 
 /// Reads and imports an ONNX file. External data is looked up next to it.
@@ -287,7 +290,7 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
                 }
             }
         }
-        return Ok(TensorType::new(dtype, shape.clone()));
+        return checked(TensorType::new(dtype, shape.clone()), &vi.name);
     }
     let Some(s) = &tt.shape else {
         return Err(FrontendError::DynamicDim {
@@ -297,9 +300,11 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
         });
     };
     let mut shape = Vec::with_capacity(s.dim.len());
+    let hint = opts.shape_hints.get(&vi.name).filter(|h| h.len() == s.dim.len());
     for (i, d) in s.dim.iter().enumerate() {
         match &d.value {
             Some(D::DimValue(v)) if *v > 0 => shape.push(*v as usize),
+            _ if hint.is_some_and(|h| h[i] > 0) => shape.push(hint.expect("checked")[i]),
             other => {
                 if i == 0 && s.dim.len() > 1 {
                     shape.push(1); // a dynamic batch defaults to 1
@@ -317,7 +322,18 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
             }
         }
     }
-    Ok(TensorType::new(dtype, shape))
+    checked(TensorType::new(dtype, shape), &vi.name)
+}
+
+fn checked(t: TensorType, input: &str) -> Result<TensorType, FrontendError> {
+    let n = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    if n.is_none_or(|n| n > trellis_ir::graph::MAX_ELEMENTS) {
+        return Err(FrontendError::InputShape {
+            input: input.to_string(),
+            reason: format!("shape {:?} is absurdly large", t.shape),
+        });
+    }
+    Ok(t)
 }
 
 /// An ONNX value during import: known data, or a value of the graph.

@@ -16,6 +16,9 @@ use petgraph::visit::EdgeRef;
 use std::collections::{BTreeSet, HashMap};
 use std::sync::Arc;
 
+/// Largest element count of any value (2^31): beyond it a shape is taken to be corrupt.
+pub const MAX_ELEMENTS: usize = 1 << 31;
+
 /// Handle of a node (an op instance).
 pub type NodeId = NodeIndex<u32>;
 
@@ -135,6 +138,16 @@ impl Graph {
         let name = name.into();
         let tys: Vec<&TensorType> = inputs.iter().map(|&v| &self.value(v).ty).collect();
         let out_tys = op.infer(&tys).map_err(|e| format!("node {name:?} ({}): {e}", op.kind()))?;
+        for t in &out_tys {
+            let n = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+            if n.is_none_or(|n| n > MAX_ELEMENTS) {
+                return Err(format!(
+                    "node {name:?} ({}): output shape {:?} is absurdly large",
+                    op.kind(),
+                    t.shape
+                ));
+            }
+        }
         if out_tys.len() != output_names.len() {
             return Err(format!(
                 "node {name:?} ({}) produces {} outputs, {} names given",

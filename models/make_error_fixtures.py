@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""Small hand-built ONNX files for the CLI's error-path tests (needs only onnx + numpy).
+
+Writes into models/fixtures/errors/:
+  tiny.onnx              Conv -> Relu, a valid model (input 'x' 1x3x8x8)
+  unsupported_op.onnx    uses LRN
+  custom_domain.onnx     uses an op from domain com.example
+  dynamic_dim.onnx       input with a symbolic height
+  external_ok.onnx/.bin  weights in external data inside the directory (valid)
+  external_abs.onnx      external data at an absolute path
+  external_dotdot.onnx   external data at ../outside.bin
+  external_link.onnx     external data through link.bin (the test makes it a symlink)
+"""
+import os
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+OUT = os.path.join(os.path.dirname(__file__), "fixtures", "errors")
+
+
+def model(nodes, inputs, outputs, inits=(), opset=13):
+    g = helper.make_graph(nodes, "g", inputs, outputs, initializer=list(inits))
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", opset)], producer_name="make_error_fixtures")
+    m.ir_version = 8
+    return m
+
+
+def conv_relu(shape=(1, 3, 8, 8)):
+    w = numpy_helper.from_array(np.linspace(-1, 1, 4 * 3 * 9, dtype=np.float32).reshape(4, 3, 3, 3), "w")
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, list(shape))
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    nodes = [helper.make_node("Conv", ["x", "w"], ["c"], name="conv0", pads=[1, 1, 1, 1]),
+             helper.make_node("Relu", ["c"], ["y"], name="relu0")]
+    return nodes, x, y, w
+
+
+def external(name, location):
+    nodes, x, y, w = conv_relu()
+    w.ClearField("float_data")
+    w.ClearField("raw_data")
+    w.data_location = TensorProto.EXTERNAL
+    for k, v in (("location", location), ("offset", "0"), ("length", str(4 * 108))):
+        e = w.external_data.add()
+        e.key, e.value = k, v
+    onnx.save(model(nodes, [x], [y], [w]), os.path.join(OUT, name))
+
+
+def main():
+    os.makedirs(OUT, exist_ok=True)
+    nodes, x, y, w = conv_relu()
+    onnx.save(model(nodes, [x], [y], [w]), os.path.join(OUT, "tiny.onnx"))
+    np.save(os.path.join(OUT, "tiny.input.npy"), np.linspace(-2, 2, 192, dtype=np.float32).reshape(1, 3, 8, 8))
+    np.save(os.path.join(OUT, "wrong_shape.npy"), np.zeros((1, 3, 9, 9), np.float32))
+
+    lrn = [helper.make_node("LRN", ["x"], ["y"], name="lrn0", size=3)]
+    onnx.save(model(lrn, [x], [y]), os.path.join(OUT, "unsupported_op.onnx"))
+    custom = [helper.make_node("Frobnicate", ["x"], ["y"], name="frob0", domain="com.example")]
+    m = model(custom, [x], [y])
+    m.opset_import.append(helper.make_opsetid("com.example", 1))
+    onnx.save(m, os.path.join(OUT, "custom_domain.onnx"))
+
+    nodes, _, y, w = conv_relu()
+    xd = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, "height", 8])
+    onnx.save(model(nodes, [xd], [y], [w]), os.path.join(OUT, "dynamic_dim.onnx"))
+
+    np.linspace(-1, 1, 108, dtype=np.float32).tofile(os.path.join(OUT, "external_ok.bin"))
+    external("external_ok.onnx", "external_ok.bin")
+    external("external_abs.onnx", "/etc/passwd")
+    external("external_dotdot.onnx", "../outside.bin")
+    external("external_link.onnx", "link.bin")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,248 @@
+//! Command-line tests of the `trellis` binary: `inspect` snapshots, `run` against
+//! onnxruntime's outputs, and every error path (exit status 2, one clear message, no
+//! panic, no partial output), including a corpus of truncated and bit-flipped models.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn fixture(name: &str) -> PathBuf {
+    root().join("models/fixtures").join(name)
+}
+
+fn trellis(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_trellis"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("the binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Exit 2, a message containing `needle`, no panic text.
+fn assert_bad_input(o: &Output, needle: &str) {
+    let e = stderr(o);
+    assert_eq!(o.status.code(), Some(2), "expected exit 2, stderr: {e}");
+    assert!(e.starts_with("error: "), "{e}");
+    assert!(e.contains(needle), "expected {needle:?} in: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+}
+
+const FIXTURES: [&str; 4] = ["mobilenet_v2_050", "mobilenet_v3_small", "tiny_resnet", "retinanet_core"];
+
+#[test]
+fn inspect_snapshots() {
+    for name in FIXTURES {
+        let rel = format!("models/fixtures/{name}.onnx");
+        let o = trellis(&["inspect", &rel]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let text = String::from_utf8(o.stdout).unwrap();
+        insta::assert_snapshot!(format!("inspect_{name}"), text);
+    }
+}
+
+#[test]
+fn inspect_json_and_dot() {
+    let o = trellis(&["inspect", "models/fixtures/retinanet_core.onnx", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["inputs"][0]["shape"], serde_json::json!([1, 3, 320, 320]));
+    assert_eq!(v["outputs"].as_array().unwrap().len(), 2);
+    // BatchNorm is folded by canonicalisation: none remains.
+    assert!(v["ops"].get("BatchNorm").is_none(), "{}", v["ops"]);
+    let nodes = v["nodes"].as_array().unwrap();
+    let macs: u64 = nodes.iter().map(|n| n["macs"].as_u64().unwrap()).sum();
+    assert_eq!(macs, v["total"]["macs"].as_u64().unwrap());
+    let o = trellis(&["inspect", "models/fixtures/tiny_resnet.onnx", "--dot"]);
+    let dot = String::from_utf8(o.stdout).unwrap();
+    assert!(dot.starts_with("digraph trellis {") && dot.trim_end().ends_with('}'), "{dot}");
+    let raw = trellis(&["inspect", "models/fixtures/retinanet_core.onnx", "--raw", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&raw.stdout).unwrap();
+    assert!(v["ops"]["BatchNorm"].as_u64().unwrap() > 0, "--raw shows BatchNorm before folding");
+}
+
+#[test]
+fn dump_after_prints_ir_and_rejects_unknown_pass() {
+    let o = trellis(&["inspect", "models/fixtures/errors/tiny.onnx", "--dump-after", "fold-batchnorm"]);
+    let out = String::from_utf8(o.stdout).unwrap();
+    assert!(out.contains("// IR after fold-batchnorm") && out.contains("= Conv {kernel=3x3"), "{out}");
+    let o = trellis(&["inspect", "models/fixtures/errors/tiny.onnx", "--dump-after", "no-such-pass"]);
+    assert_bad_input(&o, "no such pass");
+}
+
+fn read_npy(p: &Path) -> Vec<f32> {
+    let t = trellis::npy::read(&std::fs::read(p).unwrap()).unwrap();
+    t.as_f32().unwrap().to_vec()
+}
+
+#[test]
+fn run_matches_onnxruntime_on_retinanet_core() {
+    let out = tmp("run_retinanet");
+    let o = trellis(&[
+        "run",
+        "models/fixtures/retinanet_core.onnx",
+        "--input",
+        "models/fixtures/retinanet_core.input.npy",
+        "--out",
+        out.to_str().unwrap(),
+        "--threads",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for k in 0..2 {
+        let got = read_npy(&out.join(format!("{k}.npy")));
+        let want = read_npy(&fixture(&format!("retinanet_core.output_{k}.npy")));
+        assert_eq!(got.len(), want.len());
+        let mag = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let diff = got.iter().zip(&want).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(diff <= 1e-4 * mag, "output {k}: max diff {diff} vs magnitude {mag}");
+    }
+    let names: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names.len(), 2, "only the outputs are written: {names:?}");
+}
+
+#[test]
+fn named_input_and_input_shape_override() {
+    let out = tmp("run_named");
+    let o = trellis(&[
+        "run",
+        "models/fixtures/errors/dynamic_dim.onnx",
+        "--input",
+        "x=models/fixtures/errors/tiny.input.npy",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "the .npy shape resolves the dynamic dim: {}", stderr(&o));
+    let o = trellis(&["inspect", "models/fixtures/errors/dynamic_dim.onnx", "--input-shape", "x=1x3x16x8", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["outputs"][0]["shape"], serde_json::json!([1, 4, 16, 8]));
+}
+
+#[test]
+fn error_paths_exit_2_with_a_clear_message() {
+    let e = "models/fixtures/errors";
+    assert_bad_input(&trellis(&["inspect", "no/such/model.onnx"]), "cannot read no/such/model.onnx");
+    assert_bad_input(&trellis(&["inspect", "Cargo.toml"]), "not a valid ONNX model");
+    let o = trellis(&["inspect", &format!("{e}/unsupported_op.onnx")]);
+    assert_bad_input(&o, "node \"lrn0\" uses op \"LRN\" (domain \"\", opset 13), which Trellis does not support");
+    assert!(stderr(&o).contains("Supported ops of the default domain: Abs, Add"), "lists what is supported");
+    assert_bad_input(&trellis(&["inspect", &format!("{e}/custom_domain.onnx")]), "domain \"com.example\", opset 1");
+    assert_bad_input(&trellis(&["inspect", &format!("{e}/dynamic_dim.onnx")]), "input \"x\" has an unresolved dimension 2 (height)");
+    assert_bad_input(&trellis(&["inspect", &format!("{e}/dynamic_dim.onnx"), "--input-shape", "x=1x3xhx8"]), "positive integers");
+    assert_bad_input(&trellis(&["inspect", &format!("{e}/dynamic_dim.onnx"), "--input-shape", "nope=1x3x8x8"]), "the model has no such input (inputs: x)");
+    assert_bad_input(&trellis(&["inspect", &format!("{e}/tiny.onnx"), "--input-shape", "x=1x3x8"]), "rank 4");
+    assert_bad_input(&trellis(&["inspect", &format!("{e}/external_abs.onnx")]), "absolute paths are not allowed");
+    assert_bad_input(&trellis(&["inspect", &format!("{e}/external_dotdot.onnx")]), "'..'");
+    assert!(trellis(&["inspect", &format!("{e}/external_ok.onnx")]).status.success());
+}
+
+#[test]
+fn external_data_symlink_leaving_the_directory_is_refused() {
+    let dir = tmp("symlink");
+    let model_dir = dir.join("model");
+    std::fs::create_dir_all(&model_dir).unwrap();
+    std::fs::copy(fixture("errors/external_link.onnx"), model_dir.join("m.onnx")).unwrap();
+    std::fs::copy(fixture("errors/external_ok.bin"), dir.join("outside.bin")).unwrap();
+    std::os::unix::fs::symlink(dir.join("outside.bin"), model_dir.join("link.bin")).unwrap();
+    let o = trellis(&["inspect", model_dir.join("m.onnx").to_str().unwrap()]);
+    assert_bad_input(&o, "outside the model's directory");
+    // A symlink that stays inside is fine.
+    std::fs::remove_file(model_dir.join("link.bin")).unwrap();
+    std::fs::copy(fixture("errors/external_ok.bin"), model_dir.join("real.bin")).unwrap();
+    std::os::unix::fs::symlink(model_dir.join("real.bin"), model_dir.join("link.bin")).unwrap();
+    assert!(trellis(&["inspect", model_dir.join("m.onnx").to_str().unwrap()]).status.success());
+}
+
+#[test]
+fn run_errors_leave_no_output() {
+    let e = "models/fixtures/errors";
+    let out = tmp("run_errors");
+    let o_arg = out.join("o");
+    let o = o_arg.to_str().unwrap();
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (vec![format!("{e}/tiny.onnx"), "--input".into(), format!("{e}/wrong_shape.npy")], "input \"x\" must be f32[1,3,8,8] but the .npy holds f32[1,3,9,9]"),
+        (vec![format!("{e}/tiny.onnx"), "--input".into(), "y=whatever.npy".into()], "the model has no input \"y\" (inputs: x)"),
+        (vec![format!("{e}/tiny.onnx"), "--input".into(), "missing.npy".into()], "cannot read missing.npy"),
+        (vec![format!("{e}/tiny.onnx"), "--input".into(), format!("{e}/tiny.onnx")], "not a valid .npy file"),
+        (vec![format!("{e}/unsupported_op.onnx"), "--input".into(), format!("{e}/tiny.input.npy")], "LRN"),
+    ];
+    for (args, needle) in cases {
+        let mut all: Vec<&str> = vec!["run"];
+        all.extend(args.iter().map(|s| s.as_str()));
+        all.extend(["--out", o]);
+        assert_bad_input(&trellis(&all), needle);
+        assert!(!o_arg.exists() || std::fs::read_dir(&o_arg).unwrap().next().is_none(), "no partial output for {args:?}");
+    }
+}
+
+/// A deterministic generator for the fuzz corpus.
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 >> 33
+    }
+}
+
+#[test]
+fn truncated_and_bit_flipped_models_never_crash() {
+    let dir = tmp("fuzz");
+    let mut rng = Lcg(0x7e11_15);
+    let mut cases = 0;
+    for (name, truncations, flips) in [("errors/tiny.onnx", 60, 120), ("tiny_resnet.onnx", 15, 40)] {
+        let bytes = std::fs::read(fixture(name)).unwrap();
+        let mut corpus: Vec<Vec<u8>> = Vec::new();
+        for k in 0..truncations {
+            corpus.push(bytes[..bytes.len() * k / truncations].to_vec());
+        }
+        for _ in 0..flips {
+            let mut b = bytes.clone();
+            // Flip bits in the first 4 KiB (structure: headers, shapes, attributes) or anywhere.
+            let span = if rng.next() % 2 == 0 { b.len().min(4096) } else { b.len() };
+            let pos = (rng.next() as usize) % span;
+            b[pos] ^= 1 << (rng.next() % 8);
+            corpus.push(b);
+        }
+        for (i, b) in corpus.iter().enumerate() {
+            let p = dir.join(format!("case{cases}_{i}.onnx"));
+            std::fs::write(&p, b).unwrap();
+            let ps = p.to_str().unwrap();
+            let o = trellis(&["inspect", ps]);
+            let code = o.status.code();
+            assert!(code == Some(0) || code == Some(2), "{name} case {i}: exit {code:?}: {}", stderr(&o));
+            assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+            if name == "errors/tiny.onnx" && code == Some(0) {
+                let out = dir.join(format!("out{i}"));
+                let o = trellis(&["run", ps, "--input", "models/fixtures/errors/tiny.input.npy", "--out", out.to_str().unwrap()]);
+                let code = o.status.code();
+                assert!(code == Some(0) || code == Some(2), "{name} run case {i}: exit {code:?}: {}", stderr(&o));
+            }
+        }
+        cases += 1;
+    }
+}
+
+#[test]
+fn help_explains_commands() {
+    let o = trellis(&["--help"]);
+    let h = String::from_utf8(o.stdout).unwrap();
+    for c in ["inspect", "run", "ops", "Exit status"] {
+        assert!(h.contains(c), "{h}");
+    }
+    let o = trellis(&["run", "--help"]);
+    let h = String::from_utf8(o.stdout).unwrap();
+    assert!(h.contains("--input-shape") && h.contains("--threads"), "{h}");
+}
