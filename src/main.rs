@@ -94,11 +94,17 @@ struct Failure {
 }
 
 fn bad(err: impl Into<anyhow::Error>) -> Failure {
-    Failure { code: 2, err: err.into() }
+    Failure {
+        code: 2,
+        err: err.into(),
+    }
 }
 
 fn internal(err: impl Into<anyhow::Error>) -> Failure {
-    Failure { code: 1, err: err.into() }
+    Failure {
+        code: 1,
+        err: err.into(),
+    }
 }
 
 fn main() -> ExitCode {
@@ -118,7 +124,9 @@ fn main() -> ExitCode {
             ExitCode::from(f.code)
         }
         Err(_) => {
-            eprintln!("error: internal failure (a bug in Trellis); please report it with the model that caused it");
+            eprintln!(
+                "error: internal failure (a bug in Trellis); please report it with the model that caused it"
+            );
             ExitCode::from(1)
         }
     }
@@ -127,28 +135,39 @@ fn main() -> ExitCode {
 fn parse_shapes(specs: &[String]) -> Result<BTreeMap<String, Vec<usize>>, Failure> {
     let mut out = BTreeMap::new();
     for s in specs {
-        let (name, dims) = s
-            .split_once('=')
-            .ok_or_else(|| bad(anyhow::anyhow!("--input-shape {s:?}: expected NAME=DxDx…, e.g. images=1x3x320x320")))?;
-        let dims: Result<Vec<usize>, _> = dims.split(['x', 'X', ',']).map(|d| d.trim().parse::<usize>()).collect();
+        let (name, dims) = s.split_once('=').ok_or_else(|| {
+            bad(anyhow::anyhow!(
+                "--input-shape {s:?}: expected NAME=DxDx…, e.g. images=1x3x320x320"
+            ))
+        })?;
+        let dims: Result<Vec<usize>, _> = dims
+            .split(['x', 'X', ','])
+            .map(|d| d.trim().parse::<usize>())
+            .collect();
         match dims {
             Ok(d) if !d.is_empty() && !d.contains(&0) => {
                 out.insert(name.to_string(), d);
             }
-            _ => return Err(bad(anyhow::anyhow!("--input-shape {s:?}: dimensions must be positive integers separated by 'x'"))),
+            _ => {
+                return Err(bad(anyhow::anyhow!(
+                    "--input-shape {s:?}: dimensions must be positive integers separated by 'x'"
+                )));
+            }
         }
     }
     Ok(out)
 }
 
 fn open_model(m: &ModelArgs) -> Result<OnnxModel, Failure> {
-    OnnxModel::open(&m.model).map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot load {}", m.model.display()))))
+    OnnxModel::open(&m.model).map_err(|e| {
+        bad(anyhow::Error::new(e).context(format!("cannot load {}", m.model.display())))
+    })
 }
 
 fn import(model: &OnnxModel, path: &Path, opts: ImportOptions) -> Result<Graph, Failure> {
-    model
-        .import(&opts)
-        .map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot import {}", path.display()))))
+    model.import(&opts).map_err(|e| {
+        bad(anyhow::Error::new(e).context(format!("cannot import {}", path.display())))
+    })
 }
 
 fn canonicalize(g: &mut Graph, dump_after: &[String]) -> Result<(), Failure> {
@@ -165,7 +184,10 @@ fn canonicalize(g: &mut Graph, dump_after: &[String]) -> Result<(), Failure> {
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
     let model = open_model(&a.m)?;
-    let opts = ImportOptions { input_shapes: parse_shapes(&a.m.input_shape)?, ..Default::default() };
+    let opts = ImportOptions {
+        input_shapes: parse_shapes(&a.m.input_shape)?,
+        ..Default::default()
+    };
     let mut g = import(&model, &a.m.model, opts)?;
     if !a.raw {
         canonicalize(&mut g, &a.dump_after)?;
@@ -176,7 +198,10 @@ fn inspect(a: InspectArgs) -> Result<(), Failure> {
     }
     let summary = summarize(&g, &model, &a.m.model);
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&summary).map_err(internal)?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&summary).map_err(internal)?
+        );
     } else {
         print!("{}", render_summary(&summary));
     }
@@ -187,7 +212,10 @@ fn inspect(a: InspectArgs) -> Result<(), Failure> {
 }
 
 fn shape_str(s: &[usize]) -> String {
-    s.iter().map(|d| d.to_string()).collect::<Vec<_>>().join("x")
+    s.iter()
+        .map(|d| d.to_string())
+        .collect::<Vec<_>>()
+        .join("x")
 }
 
 fn summarize(g: &Graph, model: &OnnxModel, path: &Path) -> serde_json::Value {
@@ -215,12 +243,18 @@ fn summarize(g: &Graph, model: &OnnxModel, path: &Path) -> serde_json::Value {
     let total = trellis_ir::graph_cost(g);
     let mut warnings = Vec::new();
     if model.opset() < 9 {
-        warnings.push(format!("opset {} predates 9; Trellis reads it on a best-effort basis", model.opset()));
+        warnings.push(format!(
+            "opset {} predates 9; Trellis reads it on a best-effort basis",
+            model.opset()
+        ));
     }
     for &n in &order {
         let node = g.node(n);
         if matches!(node.op, Op::BatchNorm { .. }) {
-            warnings.push(format!("node {:?}: BatchNorm without a preceding convolution stays unfolded", node.name));
+            warnings.push(format!(
+                "node {:?}: BatchNorm without a preceding convolution stays unfolded",
+                node.name
+            ));
         }
     }
     json!({
@@ -255,23 +289,44 @@ fn render_summary(s: &serde_json::Value) -> String {
     let mut o = String::new();
     let u = |v: &serde_json::Value| v.as_u64().unwrap_or(0);
     let _ = writeln!(o, "model    {}", s["model"].as_str().unwrap_or(""));
-    let _ = writeln!(o, "graph    {}  (opset {}, producer {:?})", s["graph"].as_str().unwrap_or(""), s["opset"], s["producer"].as_str().unwrap_or(""));
+    let _ = writeln!(
+        o,
+        "graph    {}  (opset {}, producer {:?})",
+        s["graph"].as_str().unwrap_or(""),
+        s["opset"],
+        s["producer"].as_str().unwrap_or("")
+    );
     for (label, key) in [("input ", "inputs"), ("output", "outputs")] {
         for v in s[key].as_array().into_iter().flatten() {
             let shape: Vec<usize> = serde_json::from_value(v["shape"].clone()).unwrap_or_default();
-            let _ = writeln!(o, "{label}   {} {}[{}]", v["name"].as_str().unwrap_or(""), v["dtype"].as_str().unwrap_or(""), shape_str(&shape));
+            let _ = writeln!(
+                o,
+                "{label}   {} {}[{}]",
+                v["name"].as_str().unwrap_or(""),
+                v["dtype"].as_str().unwrap_or(""),
+                shape_str(&shape)
+            );
         }
     }
     let t = &s["total"];
     let _ = writeln!(o, "nodes    {}", u(&t["nodes"]));
-    let _ = writeln!(o, "params   {} ({} as f32)", u(&t["params"]), human(u(&t["params"]) * 4) + "B");
+    let _ = writeln!(
+        o,
+        "params   {} ({} as f32)",
+        u(&t["params"]),
+        human(u(&t["params"]) * 4) + "B"
+    );
     let _ = writeln!(o, "MACs     {} ({})", u(&t["macs"]), human(u(&t["macs"])));
     let _ = writeln!(o, "FLOPs    {} ({})", u(&t["flops"]), human(u(&t["flops"])));
     let _ = writeln!(o, "\nops by kind");
     for (k, v) in s["ops"].as_object().into_iter().flatten() {
         let _ = writeln!(o, "  {k:<20} {}", v);
     }
-    let _ = writeln!(o, "\n  {:<40} {:<18} {:<18} {:>10} {:>14}", "node", "op", "output shape", "params", "MACs");
+    let _ = writeln!(
+        o,
+        "\n  {:<40} {:<18} {:<18} {:>10} {:>14}",
+        "node", "op", "output shape", "params", "MACs"
+    );
     for n in s["nodes"].as_array().into_iter().flatten() {
         let shape: Vec<usize> = serde_json::from_value(n["shape"].clone()).unwrap_or_default();
         let _ = writeln!(
@@ -296,16 +351,30 @@ fn render_summary(s: &serde_json::Value) -> String {
 
 fn dot(g: &Graph) -> String {
     use std::fmt::Write;
-    let mut o = String::from("digraph trellis {\n  rankdir=TB;\n  node [shape=box, fontname=\"monospace\"];\n");
+    let mut o = String::from(
+        "digraph trellis {\n  rankdir=TB;\n  node [shape=box, fontname=\"monospace\"];\n",
+    );
     let order = g.topo_order().unwrap_or_default();
     let esc = |s: &str| s.replace('\\', "\\\\").replace('"', "\\\"");
     for &i in g.inputs() {
         let v = g.value(i);
-        let _ = writeln!(o, "  \"v:{}\" [label=\"{}\\n{}\", shape=ellipse];", esc(&v.name), esc(&v.name), v.ty);
+        let _ = writeln!(
+            o,
+            "  \"v:{}\" [label=\"{}\\n{}\", shape=ellipse];",
+            esc(&v.name),
+            esc(&v.name),
+            v.ty
+        );
     }
     for &n in &order {
         let node = g.node(n);
-        let _ = writeln!(o, "  \"n:{}\" [label=\"{}\\n{}\"];", esc(&node.name), esc(&node.name), node.op.kind());
+        let _ = writeln!(
+            o,
+            "  \"n:{}\" [label=\"{}\\n{}\"];",
+            esc(&node.name),
+            esc(&node.name),
+            node.op.kind()
+        );
     }
     for &n in &order {
         let node = g.node(n);
@@ -316,14 +385,29 @@ fn dot(g: &Graph) -> String {
                 None if g.inputs().contains(&i) => format!("v:{}", esc(&v.name)),
                 None => continue, // constants are not drawn
             };
-            let _ = writeln!(o, "  \"{src}\" -> \"n:{}\" [label=\"{}\"];", esc(&node.name), v.ty);
+            let _ = writeln!(
+                o,
+                "  \"{src}\" -> \"n:{}\" [label=\"{}\"];",
+                esc(&node.name),
+                v.ty
+            );
         }
     }
     for &out in g.outputs() {
         let v = g.value(out);
-        let _ = writeln!(o, "  \"out:{}\" [label=\"{}\", shape=ellipse];", esc(&v.name), esc(&v.name));
+        let _ = writeln!(
+            o,
+            "  \"out:{}\" [label=\"{}\", shape=ellipse];",
+            esc(&v.name),
+            esc(&v.name)
+        );
         if let Some(p) = g.producer(out) {
-            let _ = writeln!(o, "  \"n:{}\" -> \"out:{}\";", esc(&g.node(p).name), esc(&v.name));
+            let _ = writeln!(
+                o,
+                "  \"n:{}\" -> \"out:{}\";",
+                esc(&g.node(p).name),
+                esc(&v.name)
+            );
         }
     }
     o.push_str("}\n");
@@ -339,48 +423,88 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         let (name, file) = match spec.split_once('=') {
             Some((n, f)) => (n.to_string(), f.to_string()),
             None => {
-                let first = names.first().ok_or_else(|| bad(anyhow::anyhow!("the model has no inputs to bind {spec:?} to")))?;
+                let first = names.first().ok_or_else(|| {
+                    bad(anyhow::anyhow!(
+                        "the model has no inputs to bind {spec:?} to"
+                    ))
+                })?;
                 (first.clone(), spec.clone())
             }
         };
         if !names.contains(&name) {
-            return Err(bad(anyhow::anyhow!("--input {spec}: the model has no input {name:?} (inputs: {})", names.join(", "))));
+            return Err(bad(anyhow::anyhow!(
+                "--input {spec}: the model has no input {name:?} (inputs: {})",
+                names.join(", ")
+            )));
         }
-        let bytes = std::fs::read(&file).map_err(|e| bad(anyhow::anyhow!("--input {spec}: cannot read {file}: {e}")))?;
-        let t = npy::read(&bytes).map_err(|e| bad(anyhow::anyhow!("--input {spec}: {file}: {e}")))?;
+        let bytes = std::fs::read(&file)
+            .map_err(|e| bad(anyhow::anyhow!("--input {spec}: cannot read {file}: {e}")))?;
+        let t =
+            npy::read(&bytes).map_err(|e| bad(anyhow::anyhow!("--input {spec}: {file}: {e}")))?;
         if bound.insert(name.clone(), t).is_some() {
             return Err(bad(anyhow::anyhow!("input {name:?} is given twice")));
         }
     }
-    let hints = bound.iter().map(|(n, t)| (n.clone(), t.shape.clone())).collect();
-    let opts = ImportOptions { input_shapes: parse_shapes(&a.m.input_shape)?, shape_hints: hints };
+    let hints = bound
+        .iter()
+        .map(|(n, t)| (n.clone(), t.shape.clone()))
+        .collect();
+    let opts = ImportOptions {
+        input_shapes: parse_shapes(&a.m.input_shape)?,
+        shape_hints: hints,
+    };
     let mut g = import(&model, &a.m.model, opts)?;
     canonicalize(&mut g, &[])?;
     let mut inputs = Vec::new();
     for &i in g.inputs() {
         let val = g.value(i);
         let t = bound.remove(&val.name).ok_or_else(|| {
-            bad(anyhow::anyhow!("input {:?} ({}) is not given; pass --input {}=FILE.npy", val.name, val.ty, val.name))
+            bad(anyhow::anyhow!(
+                "input {:?} ({}) is not given; pass --input {}=FILE.npy",
+                val.name,
+                val.ty,
+                val.name
+            ))
         })?;
-        let t = if t.dtype != val.ty.dtype && t.dtype.is_float() && val.ty.dtype.is_float() { t.cast(val.ty.dtype) } else { t };
+        let t = if t.dtype != val.ty.dtype && t.dtype.is_float() && val.ty.dtype.is_float() {
+            t.cast(val.ty.dtype)
+        } else {
+            t
+        };
         if t.ty() != val.ty {
-            return Err(bad(anyhow::anyhow!("input {:?} must be {} but the .npy holds {}", val.name, val.ty, t.ty())));
+            return Err(bad(anyhow::anyhow!(
+                "input {:?} must be {} but the .npy holds {}",
+                val.name,
+                val.ty,
+                t.ty()
+            )));
         }
         inputs.push(t);
     }
     let threads = a.threads.unwrap_or(0);
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(internal)?;
-    let outs = pool.install(|| trellis_interp::run(&g, &inputs)).map_err(|e| internal(anyhow::Error::new(e).context("the interpreter failed")))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(internal)?;
+    let outs = pool
+        .install(|| trellis_interp::run(&g, &inputs))
+        .map_err(|e| internal(anyhow::Error::new(e).context("the interpreter failed")))?;
     let files: Vec<(String, Vec<u8>)> = outs
         .iter()
         .enumerate()
         .map(|(k, t)| {
-            let t = if t.dtype.is_float() { t.cast(trellis_ir::DType::F32) } else { t.clone() };
+            let t = if t.dtype.is_float() {
+                t.cast(trellis_ir::DType::F32)
+            } else {
+                t.clone()
+            };
             npy::write(&t).map(|b| (format!("{k}.npy"), b))
         })
         .collect::<Result<_, _>>()
         .map_err(|e| internal(anyhow::anyhow!(e)))?;
-    output::write_all(&a.out, &files).with_context(|| format!("cannot write outputs to {}", a.out.display())).map_err(internal)?;
+    output::write_all(&a.out, &files)
+        .with_context(|| format!("cannot write outputs to {}", a.out.display()))
+        .map_err(internal)?;
     for (k, &o) in g.outputs().iter().enumerate() {
         let v = g.value(o);
         println!("{}/{k}.npy  {}  {}", a.out.display(), v.name, v.ty);
@@ -390,7 +514,10 @@ fn run(a: RunArgs) -> Result<(), Failure> {
 
 fn list_ops(json: bool) {
     if json {
-        println!("{}", serde_json::to_string_pretty(&trellis_frontend::SUPPORTED_OPS).unwrap_or_default());
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&trellis_frontend::SUPPORTED_OPS).unwrap_or_default()
+        );
     } else {
         for op in trellis_frontend::SUPPORTED_OPS {
             println!("{op}");

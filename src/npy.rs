@@ -7,7 +7,9 @@ pub fn read(bytes: &[u8]) -> Result<Tensor, String> {
     let mut r = bytes;
     let f = npyz::NpyFile::new(&mut r).map_err(|e| format!("not a valid .npy file: {e}"))?;
     if f.order() == npyz::Order::Fortran {
-        return Err("Fortran-ordered arrays are not supported; save with np.ascontiguousarray".into());
+        return Err(
+            "Fortran-ordered arrays are not supported; save with np.ascontiguousarray".into(),
+        );
     }
     let shape: Vec<usize> = f.shape().iter().map(|&d| d as usize).collect();
     let n: usize = shape.iter().product();
@@ -15,7 +17,13 @@ pub fn read(bytes: &[u8]) -> Result<Tensor, String> {
     let io = |e: std::io::Error| format!("cannot read the array data: {e}");
     let data = match ty.as_str() {
         "'<f4'" => TensorData::F32(f.into_vec::<f32>().map_err(io)?),
-        "'<f8'" => TensorData::F32(f.into_vec::<f64>().map_err(io)?.into_iter().map(|x| x as f32).collect()),
+        "'<f8'" => TensorData::F32(
+            f.into_vec::<f64>()
+                .map_err(io)?
+                .into_iter()
+                .map(|x| x as f32)
+                .collect(),
+        ),
         "'<f2'" => TensorData::F16(
             f.into_vec::<u16>()
                 .map_err(io)?
@@ -31,7 +39,10 @@ pub fn read(bytes: &[u8]) -> Result<Tensor, String> {
         other => return Err(format!("element type {other} is not supported")),
     };
     if data.len() != n {
-        return Err(format!("the header promises {n} elements but {} are present", data.len()));
+        return Err(format!(
+            "the header promises {n} elements but {} are present",
+            data.len()
+        ));
     }
     let dtype = match &data {
         TensorData::F32(_) => DType::F32,

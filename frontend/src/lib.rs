@@ -48,7 +48,9 @@ pub enum FrontendError {
     #[error("the model imports default-domain opset {0}; Trellis reads opsets {lo} to {hi}", lo = OPSET_RANGE.0, hi = OPSET_RANGE.1)]
     Opset(i64),
     /// An op Trellis does not implement.
-    #[error("node {node:?} uses op {op_type:?} (domain {domain:?}, opset {opset}), which Trellis does not support. Supported ops of the default domain: {supported}")]
+    #[error(
+        "node {node:?} uses op {op_type:?} (domain {domain:?}, opset {opset}), which Trellis does not support. Supported ops of the default domain: {supported}"
+    )]
     UnsupportedOp {
         /// Node name.
         node: String,
@@ -101,7 +103,9 @@ pub enum FrontendError {
         reason: String,
     },
     /// An input dimension is unknown and no `--input-shape` resolves it.
-    #[error("input {input:?} has an unresolved dimension {dim} ({name}); give its shape with --input-shape {input}=…")]
+    #[error(
+        "input {input:?} has an unresolved dimension {dim} ({name}); give its shape with --input-shape {input}=…"
+    )]
     DynamicDim {
         /// Input name.
         input: String,
@@ -159,18 +163,31 @@ impl OnnxModel {
             path: path.display().to_string(),
             reason: e.to_string(),
         })?;
-        let base = path.parent().map(|p| if p.as_os_str().is_empty() { PathBuf::from(".") } else { p.to_path_buf() });
+        let base = path.parent().map(|p| {
+            if p.as_os_str().is_empty() {
+                PathBuf::from(".")
+            } else {
+                p.to_path_buf()
+            }
+        });
         Ok(OnnxModel {
-            proto: pb::ModelProto::decode(bytes.as_slice()).map_err(|e| FrontendError::Decode(e.to_string()))?,
+            proto: pb::ModelProto::decode(bytes.as_slice())
+                .map_err(|e| FrontendError::Decode(e.to_string()))?,
             base,
         })
     }
 
     /// Names of the graph inputs that are not initialisers, in order.
     pub fn input_names(&self) -> Vec<String> {
-        let Some(g) = &self.proto.graph else { return vec![] };
+        let Some(g) = &self.proto.graph else {
+            return vec![];
+        };
         let inits: HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
-        g.input.iter().filter(|i| !inits.contains(i.name.as_str())).map(|i| i.name.clone()).collect()
+        g.input
+            .iter()
+            .filter(|i| !inits.contains(i.name.as_str()))
+            .map(|i| i.name.clone())
+            .collect()
     }
 
     /// The default-domain opset.
@@ -180,7 +197,12 @@ impl OnnxModel {
 
     /// `producer_name producer_version`.
     pub fn producer(&self) -> String {
-        format!("{} {}", self.proto.producer_name, self.proto.producer_version).trim().to_string()
+        format!(
+            "{} {}",
+            self.proto.producer_name, self.proto.producer_version
+        )
+        .trim()
+        .to_string()
     }
 
     /// Imports the model.
@@ -190,7 +212,11 @@ impl OnnxModel {
 }
 
 /// Imports ONNX bytes; `base_dir` is where external data may live (none if `None`).
-pub fn load_bytes(bytes: &[u8], base_dir: Option<&Path>, opts: &ImportOptions) -> Result<Graph, FrontendError> {
+pub fn load_bytes(
+    bytes: &[u8],
+    base_dir: Option<&Path>,
+    opts: &ImportOptions,
+) -> Result<Graph, FrontendError> {
     let model = pb::ModelProto::decode(bytes).map_err(|e| FrontendError::Decode(e.to_string()))?;
     import_model(&model, base_dir, opts)
 }
@@ -205,28 +231,44 @@ pub fn default_opset(model: &pb::ModelProto) -> i64 {
 }
 
 /// Imports a decoded model.
-pub fn import_model(model: &pb::ModelProto, base_dir: Option<&Path>, opts: &ImportOptions) -> Result<Graph, FrontendError> {
+pub fn import_model(
+    model: &pb::ModelProto,
+    base_dir: Option<&Path>,
+    opts: &ImportOptions,
+) -> Result<Graph, FrontendError> {
     let graph = model.graph.as_ref().ok_or(FrontendError::NoGraph)?;
     let opset = default_opset(model);
     if !(OPSET_RANGE.0..=OPSET_RANGE.1).contains(&opset) {
         return Err(FrontendError::Opset(opset));
     }
-    let name = if graph.name.is_empty() { "model".to_string() } else { graph.name.clone() };
+    let name = if graph.name.is_empty() {
+        "model".to_string()
+    } else {
+        graph.name.clone()
+    };
     let mut imp = Importer {
         g: Graph::new(name),
         vals: HashMap::new(),
         materialised: HashMap::new(),
         node_names: HashSet::new(),
         opset,
-        opsets: model.opset_import.iter().map(|o| (o.domain.clone(), o.version)).collect(),
+        opsets: model
+            .opset_import
+            .iter()
+            .map(|o| (o.domain.clone(), o.version))
+            .collect(),
     };
     imp.g.opset = opset;
     for t in &graph.initializer {
         let tensor = proto::tensor_from_proto(t, base_dir)?;
-        imp.vals.insert(t.name.clone(), Val::Const(Arc::new(tensor)));
+        imp.vals
+            .insert(t.name.clone(), Val::Const(Arc::new(tensor)));
     }
     for known in opts.input_shapes.keys() {
-        let exists = graph.input.iter().any(|i| &i.name == known && !imp.vals.contains_key(&i.name));
+        let exists = graph
+            .input
+            .iter()
+            .any(|i| &i.name == known && !imp.vals.contains_key(&i.name));
         if !exists {
             let names: Vec<&str> = graph
                 .input
@@ -252,10 +294,14 @@ pub fn import_model(model: &pb::ModelProto, base_dir: Option<&Path>, opts: &Impo
         imp.import_node(k, node)?;
     }
     for o in &graph.output {
-        let val = imp.vals.get(&o.name).cloned().ok_or_else(|| FrontendError::MissingValue {
-            node: "graph output".into(),
-            value: o.name.clone(),
-        })?;
+        let val = imp
+            .vals
+            .get(&o.name)
+            .cloned()
+            .ok_or_else(|| FrontendError::MissingValue {
+                node: "graph output".into(),
+                value: o.name.clone(),
+            })?;
         let v = imp.materialise(&o.name, &val);
         imp.g.add_output(v);
     }
@@ -270,15 +316,26 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
         input: vi.name.clone(),
         reason,
     };
-    let Some(pb::type_proto::Value::TensorType(tt)) = vi.r#type.as_ref().and_then(|t| t.value.as_ref()) else {
+    let Some(pb::type_proto::Value::TensorType(tt)) =
+        vi.r#type.as_ref().and_then(|t| t.value.as_ref())
+    else {
         return Err(bad("the input is not a tensor".into()));
     };
-    let dtype = proto::dtype_of(tt.elem_type).ok_or_else(|| bad(format!("element type {} is not supported", proto::dtype_name(tt.elem_type))))?;
+    let dtype = proto::dtype_of(tt.elem_type).ok_or_else(|| {
+        bad(format!(
+            "element type {} is not supported",
+            proto::dtype_name(tt.elem_type)
+        ))
+    })?;
     if let Some(shape) = opts.input_shapes.get(&vi.name) {
         if let Some(s) = &tt.shape
             && s.dim.len() != shape.len()
         {
-            return Err(bad(format!("the model gives rank {} but {shape:?} has rank {}", s.dim.len(), shape.len())));
+            return Err(bad(format!(
+                "the model gives rank {} but {shape:?} has rank {}",
+                s.dim.len(),
+                shape.len()
+            )));
         }
         if let Some(s) = &tt.shape {
             for (i, (d, &want)) in s.dim.iter().zip(shape).enumerate() {
@@ -286,7 +343,9 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
                     && v > 0
                     && v as usize != want
                 {
-                    return Err(bad(format!("dimension {i} is fixed at {v} in the model, not {want}")));
+                    return Err(bad(format!(
+                        "dimension {i} is fixed at {v} in the model, not {want}"
+                    )));
                 }
             }
         }
@@ -300,7 +359,10 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
         });
     };
     let mut shape = Vec::with_capacity(s.dim.len());
-    let hint = opts.shape_hints.get(&vi.name).filter(|h| h.len() == s.dim.len());
+    let hint = opts
+        .shape_hints
+        .get(&vi.name)
+        .filter(|h| h.len() == s.dim.len());
     for (i, d) in s.dim.iter().enumerate() {
         match &d.value {
             Some(D::DimValue(v)) if *v > 0 => shape.push(*v as usize),
@@ -387,7 +449,11 @@ impl Importer {
     }
 
     fn import_node(&mut self, index: usize, node: &pb::NodeProto) -> Result<(), FrontendError> {
-        let base = if node.name.is_empty() { format!("{}_{index}", node.op_type) } else { node.name.clone() };
+        let base = if node.name.is_empty() {
+            format!("{}_{index}", node.op_type)
+        } else {
+            node.name.clone()
+        };
         let name = self.unique_node_name(base);
         if !(node.domain.is_empty() || node.domain == "ai.onnx") {
             return Err(FrontendError::UnsupportedOp {
@@ -404,10 +470,14 @@ impl Importer {
                 inputs.push(None);
                 continue;
             }
-            let v = self.vals.get(i).cloned().ok_or_else(|| FrontendError::MissingValue {
-                node: name.clone(),
-                value: i.clone(),
-            })?;
+            let v = self
+                .vals
+                .get(i)
+                .cloned()
+                .ok_or_else(|| FrontendError::MissingValue {
+                    node: name.clone(),
+                    value: i.clone(),
+                })?;
             inputs.push(Some((i.clone(), v)));
         }
         let mut cx = ops::NodeCx {

@@ -15,16 +15,84 @@ use trellis_ir::{
 
 /// Default-domain op types the frontend imports.
 pub const SUPPORTED_OPS: &[&str] = &[
-    "Abs", "Add", "ArgMax", "AveragePool", "BatchNormalization", "Cast", "Ceil", "Clip",
-    "Concat", "Constant", "ConstantOfShape", "Conv", "ConvTranspose", "Cos", "Div", "Dropout",
-    "Elu", "Equal", "Erf", "Exp", "Expand", "Flatten", "Floor", "Gather", "Gemm",
-    "GlobalAveragePool", "GlobalMaxPool", "Greater", "HardSigmoid", "HardSwish", "Identity",
-    "LeakyRelu", "Less", "Log", "LogSoftmax", "MatMul", "Max", "MaxPool", "Mean", "Min", "Mul",
-    "Neg", "Not", "Pad", "Pow", "PRelu", "Range", "Reciprocal", "ReduceMax", "ReduceMean",
-    "ReduceMin", "ReduceProd", "ReduceSum", "Relu", "Reshape", "Resize", "Round", "Selu",
-    "Shape", "Sigmoid", "Sign", "Sin", "Size", "Slice", "Softmax", "Softplus", "Softsign",
-    "Split", "Sqrt", "Squeeze", "Sub", "Sum", "Tanh", "Tile", "Transpose", "Unsqueeze",
-    "Upsample", "Where",
+    "Abs",
+    "Add",
+    "ArgMax",
+    "AveragePool",
+    "BatchNormalization",
+    "Cast",
+    "Ceil",
+    "Clip",
+    "Concat",
+    "Constant",
+    "ConstantOfShape",
+    "Conv",
+    "ConvTranspose",
+    "Cos",
+    "Div",
+    "Dropout",
+    "Elu",
+    "Equal",
+    "Erf",
+    "Exp",
+    "Expand",
+    "Flatten",
+    "Floor",
+    "Gather",
+    "Gemm",
+    "GlobalAveragePool",
+    "GlobalMaxPool",
+    "Greater",
+    "HardSigmoid",
+    "HardSwish",
+    "Identity",
+    "LeakyRelu",
+    "Less",
+    "Log",
+    "LogSoftmax",
+    "MatMul",
+    "Max",
+    "MaxPool",
+    "Mean",
+    "Min",
+    "Mul",
+    "Neg",
+    "Not",
+    "Pad",
+    "Pow",
+    "PRelu",
+    "Range",
+    "Reciprocal",
+    "ReduceMax",
+    "ReduceMean",
+    "ReduceMin",
+    "ReduceProd",
+    "ReduceSum",
+    "Relu",
+    "Reshape",
+    "Resize",
+    "Round",
+    "Selu",
+    "Shape",
+    "Sigmoid",
+    "Sign",
+    "Sin",
+    "Size",
+    "Slice",
+    "Softmax",
+    "Softplus",
+    "Softsign",
+    "Split",
+    "Sqrt",
+    "Squeeze",
+    "Sub",
+    "Sum",
+    "Tanh",
+    "Tile",
+    "Transpose",
+    "Unsqueeze",
+    "Upsample",
+    "Where",
 ];
 
 pub(crate) enum OpError {
@@ -103,17 +171,29 @@ impl NodeCx<'_> {
     }
 
     fn opt_const(&self, i: usize) -> R<Option<Arc<Tensor>>> {
-        if self.has(i) { self.const_in(i).map(Some) } else { Ok(None) }
+        if self.has(i) {
+            self.const_in(i).map(Some)
+        } else {
+            Ok(None)
+        }
     }
 
     fn const_arg(&self, tag: &str, t: Tensor) -> Arg {
         (format!("{}/{tag}", self.name), Val::Const(Arc::new(t)))
     }
 
-    fn add(&mut self, node_name: String, op: Op, ins: Vec<Arg>, out_names: Vec<String>) -> R<Vec<Val>> {
+    fn add(
+        &mut self,
+        node_name: String,
+        op: Op,
+        ins: Vec<Arg>,
+        out_names: Vec<String>,
+    ) -> R<Vec<Val>> {
         let tys: Vec<TensorType> = ins.iter().map(|a| self.ty(a)).collect();
         let refs: Vec<&TensorType> = tys.iter().collect();
-        let out_tys = op.infer(&refs).map_err(|e| OpError::Bad(format!("{}: {e}", op.kind())))?;
+        let out_tys = op
+            .infer(&refs)
+            .map_err(|e| OpError::Bad(format!("{}: {e}", op.kind())))?;
         if ins.iter().all(|a| matches!(a.1, Val::Const(_))) {
             let ts: Vec<&Tensor> = ins
                 .iter()
@@ -130,9 +210,16 @@ impl NodeCx<'_> {
         if op == Op::Identity {
             return Ok(vec![ins[0].1.clone()]);
         }
-        let ids = ins.iter().map(|(n, v)| self.imp.materialise(n, v)).collect();
+        let ids = ins
+            .iter()
+            .map(|(n, v)| self.imp.materialise(n, v))
+            .collect();
         let names = out_names.iter().map(|n| self.imp.g.fresh_name(n)).collect();
-        let (_, outs) = self.imp.g.add_node(node_name, op, ids, names).map_err(OpError::Bad)?;
+        let (_, outs) = self
+            .imp
+            .g
+            .add_node(node_name, op, ids, names)
+            .map_err(OpError::Bad)?;
         Ok(outs.into_iter().map(Val::Dyn).collect())
     }
 
@@ -174,7 +261,13 @@ fn norm_axis(axis: i64, rank: usize) -> R<usize> {
 
 fn to_usizes(v: &[i64], what: &str) -> R<Vec<usize>> {
     v.iter()
-        .map(|&x| if x < 0 { bad(format!("{what} {x} is negative")) } else { Ok(x as usize) })
+        .map(|&x| {
+            if x < 0 {
+                bad(format!("{what} {x} is negative"))
+            } else {
+                Ok(x as usize)
+            }
+        })
         .collect()
 }
 
@@ -205,12 +298,16 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         "Cos" => unary(UnaryOp::Cos),
         "Erf" => unary(UnaryOp::Erf),
         "Not" => unary(UnaryOp::Not),
-        "LeakyRelu" => Some(Op::LeakyRelu { alpha: a.float_or("alpha", 0.01) }),
+        "LeakyRelu" => Some(Op::LeakyRelu {
+            alpha: a.float_or("alpha", 0.01),
+        }),
         "HardSigmoid" => Some(Op::HardSigmoid {
             alpha: a.float_or("alpha", 0.2),
             beta: a.float_or("beta", 0.5),
         }),
-        "Elu" => Some(Op::Elu { alpha: a.float_or("alpha", 1.0) }),
+        "Elu" => Some(Op::Elu {
+            alpha: a.float_or("alpha", 1.0),
+        }),
         "Selu" => Some(Op::Selu {
             alpha: a.float_or("alpha", 1.673_263_2),
             gamma: a.float_or("gamma", 1.050_701),
@@ -307,7 +404,12 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 return unsupported("spatial=0");
             }
             let ins = (0..5).map(|i| cx.arg(i)).collect::<R<Vec<_>>>()?;
-            cx.emit(Op::BatchNorm { epsilon: a.float_or("epsilon", 1e-5) }, ins)
+            cx.emit(
+                Op::BatchNorm {
+                    epsilon: a.float_or("epsilon", 1e-5),
+                },
+                ins,
+            )
         }
         "MaxPool" | "AveragePool" => pool(cx),
         "Gemm" => {
@@ -327,15 +429,25 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
             let axis = a.int_or("axis", 1);
-            let axis = if axis == t.rank() as i64 { t.rank() } else { norm_axis(axis, t.rank().max(1))? };
+            let axis = if axis == t.rank() as i64 {
+                t.rank()
+            } else {
+                norm_axis(axis, t.rank().max(1))?
+            };
             let outer: usize = t.shape[..axis].iter().product();
-            cx.emit(Op::Reshape { shape: vec![outer, numel(&t.shape[axis..])] }, vec![x])
+            cx.emit(
+                Op::Reshape {
+                    shape: vec![outer, numel(&t.shape[axis..])],
+                },
+                vec![x],
+            )
         }
         "Reshape" => {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
             let spec = if opset < 5 {
-                a.ints("shape").ok_or(OpError::Bad("missing shape".into()))?
+                a.ints("shape")
+                    .ok_or(OpError::Bad("missing shape".into()))?
             } else {
                 cx.const_in(1)?.to_i64_vec()
             };
@@ -345,27 +457,51 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         "Squeeze" | "Unsqueeze" => {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
-            let axes = if opset < 13 { a.ints("axes") } else { cx.opt_const(1)?.map(|t| t.to_i64_vec()) };
+            let axes = if opset < 13 {
+                a.ints("axes")
+            } else {
+                cx.opt_const(1)?.map(|t| t.to_i64_vec())
+            };
             let shape = if op_type == "Squeeze" {
                 let axes = match axes {
-                    Some(ax) => ax.iter().map(|&v| norm_axis(v, t.rank())).collect::<R<Vec<_>>>()?,
+                    Some(ax) => ax
+                        .iter()
+                        .map(|&v| norm_axis(v, t.rank()))
+                        .collect::<R<Vec<_>>>()?,
                     None => (0..t.rank()).filter(|&i| t.shape[i] == 1).collect(),
                 };
                 if let Some(&ax) = axes.iter().find(|&&ax| t.shape[ax] != 1) {
-                    return bad(format!("cannot squeeze axis {ax} of length {}", t.shape[ax]));
+                    return bad(format!(
+                        "cannot squeeze axis {ax} of length {}",
+                        t.shape[ax]
+                    ));
                 }
-                (0..t.rank()).filter(|i| !axes.contains(i)).map(|i| t.shape[i]).collect()
+                (0..t.rank())
+                    .filter(|i| !axes.contains(i))
+                    .map(|i| t.shape[i])
+                    .collect()
             } else {
                 let axes = axes.ok_or(OpError::Bad("axes are required".into()))?;
                 let r = t.rank() + axes.len();
-                let mut ax = axes.iter().map(|&v| norm_axis(v, r)).collect::<R<Vec<_>>>()?;
+                let mut ax = axes
+                    .iter()
+                    .map(|&v| norm_axis(v, r))
+                    .collect::<R<Vec<_>>>()?;
                 ax.sort_unstable();
                 ax.dedup();
                 if ax.len() != axes.len() {
                     return bad("repeated axes");
                 }
                 let mut it = t.shape.iter();
-                (0..r).map(|i| if ax.contains(&i) { 1 } else { *it.next().unwrap_or(&1) }).collect()
+                (0..r)
+                    .map(|i| {
+                        if ax.contains(&i) {
+                            1
+                        } else {
+                            *it.next().unwrap_or(&1)
+                        }
+                    })
+                    .collect()
             };
             cx.emit(Op::Reshape { shape }, vec![x])
         }
@@ -379,14 +515,24 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             cx.emit(Op::Transpose { perm }, vec![x])
         }
         "Concat" => {
-            let ins = (0..cx.inputs.len()).filter(|&i| cx.has(i)).map(|i| cx.arg(i)).collect::<R<Vec<_>>>()?;
+            let ins = (0..cx.inputs.len())
+                .filter(|&i| cx.has(i))
+                .map(|i| cx.arg(i))
+                .collect::<R<Vec<_>>>()?;
             // Empty (zero-element) operands are dropped, as ONNX Runtime does.
-            let ins: Vec<Arg> = ins.into_iter().filter(|a| cx.ty(a).numel() > 0 || cx.ty(a).rank() > 1).collect();
+            let ins: Vec<Arg> = ins
+                .into_iter()
+                .filter(|a| cx.ty(a).numel() > 0 || cx.ty(a).rank() > 1)
+                .collect();
             if ins.is_empty() {
                 return bad("no non-empty inputs");
             }
             let r = cx.ty(&ins[0]).rank();
-            let axis = norm_axis(a.int("axis").ok_or(OpError::Bad("axis is required".into()))?, r)?;
+            let axis = norm_axis(
+                a.int("axis")
+                    .ok_or(OpError::Bad("axis is required".into()))?,
+                r,
+            )?;
             cx.emit(Op::Concat { axis }, ins)
         }
         "Split" => {
@@ -403,12 +549,18 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             let sizes = match sizes {
                 Some(s) => to_usizes(&s, "split size")?,
                 None => {
-                    let n = if opset >= 18 { a.int("num_outputs").map_or(n_out, |v| v as usize) } else { n_out };
+                    let n = if opset >= 18 {
+                        a.int("num_outputs").map_or(n_out, |v| v as usize)
+                    } else {
+                        n_out
+                    };
                     if n == 0 {
                         return bad("no outputs");
                     }
                     let chunk = len.div_ceil(n);
-                    (0..n).map(|i| chunk.min(len.saturating_sub(i * chunk))).collect()
+                    (0..n)
+                        .map(|i| chunk.min(len.saturating_sub(i * chunk)))
+                        .collect()
                 }
             };
             cx.emit(Op::Split { axis, sizes }, vec![x])
@@ -420,7 +572,13 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
             let log = op_type == "LogSoftmax";
-            let mk = |axis| if log { Op::LogSoftmax { axis } } else { Op::Softmax { axis } };
+            let mk = |axis| {
+                if log {
+                    Op::LogSoftmax { axis }
+                } else {
+                    Op::Softmax { axis }
+                }
+            };
             if opset >= 13 {
                 let axis = norm_axis(a.int_or("axis", -1), t.rank())?;
                 return cx.emit(mk(axis), vec![x]);
@@ -433,7 +591,12 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             let outer: usize = t.shape[..axis].iter().product();
             let flat = cx.reshape(x, vec![outer, numel(&t.shape[axis..])], "flatten")?;
             let s = cx.aux(mk(1), vec![flat], "softmax")?;
-            cx.emit(Op::Reshape { shape: t.shape.clone() }, vec![s])
+            cx.emit(
+                Op::Reshape {
+                    shape: t.shape.clone(),
+                },
+                vec![s],
+            )
         }
         "ReduceMean" | "ReduceSum" | "ReduceMax" | "ReduceMin" | "ReduceProd" => {
             let op = match op_type.as_str() {
@@ -446,9 +609,16 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
             let axes_input = opset >= 18 || (op == ReduceOp::Sum && opset >= 13);
-            let axes = if axes_input { cx.opt_const(1)?.map(|t| t.to_i64_vec()) } else { a.ints("axes") };
+            let axes = if axes_input {
+                cx.opt_const(1)?.map(|t| t.to_i64_vec())
+            } else {
+                a.ints("axes")
+            };
             let mut axes = match axes {
-                Some(ax) if !ax.is_empty() => ax.iter().map(|&v| norm_axis(v, t.rank())).collect::<R<Vec<_>>>()?,
+                Some(ax) if !ax.is_empty() => ax
+                    .iter()
+                    .map(|&v| norm_axis(v, t.rank()))
+                    .collect::<R<Vec<_>>>()?,
                 _ => {
                     if a.int_or("noop_with_empty_axes", 0) != 0 {
                         return cx.emit(Op::Identity, vec![x]);
@@ -458,7 +628,14 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             };
             axes.sort_unstable();
             axes.dedup();
-            cx.emit(Op::Reduce { op, axes, keep_dims: a.int_or("keepdims", 1) != 0 }, vec![x])
+            cx.emit(
+                Op::Reduce {
+                    op,
+                    axes,
+                    keep_dims: a.int_or("keepdims", 1) != 0,
+                },
+                vec![x],
+            )
         }
         "ArgMax" => {
             if a.int_or("select_last_index", 0) != 0 {
@@ -467,15 +644,25 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             let x = cx.arg(0)?;
             let r = cx.ty(&x).rank();
             let axis = norm_axis(a.int_or("axis", 0), r)?;
-            cx.emit(Op::ArgMax { axis, keep_dims: a.int_or("keepdims", 1) != 0 }, vec![x])
+            cx.emit(
+                Op::ArgMax {
+                    axis,
+                    keep_dims: a.int_or("keepdims", 1) != 0,
+                },
+                vec![x],
+            )
         }
         "Dropout" => {
             if cx.node.output.len() > 1 && !cx.node.output[1].is_empty() {
                 // The mask is all true in inference.
                 let x = cx.arg(0)?;
                 let t = cx.ty(&x);
-                let mask = Tensor::new(DType::Bool, t.shape.clone(), trellis_ir::TensorData::Bool(vec![true; t.numel()]))
-                    .map_err(|e| OpError::Bad(e.to_string()))?;
+                let mask = Tensor::new(
+                    DType::Bool,
+                    t.shape.clone(),
+                    trellis_ir::TensorData::Bool(vec![true; t.numel()]),
+                )
+                .map_err(|e| OpError::Bad(e.to_string()))?;
                 let y = cx.emit(Op::Identity, vec![x])?;
                 return Ok(vec![y[0].clone(), Val::Const(Arc::new(mask))]);
             }
@@ -489,12 +676,21 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             let clamp = |v: i64| (if v < 0 { v + r } else { v }).clamp(0, r) as usize;
             let start = clamp(a.int_or("start", 0));
             let end = clamp(a.int_or("end", r));
-            let dims: Vec<i64> = t.shape[start..end.max(start)].iter().map(|&d| d as i64).collect();
-            Ok(vec![Val::Const(Arc::new(Tensor::from_i64(vec![dims.len()], dims)))])
+            let dims: Vec<i64> = t.shape[start..end.max(start)]
+                .iter()
+                .map(|&d| d as i64)
+                .collect();
+            Ok(vec![Val::Const(Arc::new(Tensor::from_i64(
+                vec![dims.len()],
+                dims,
+            )))])
         }
         "Size" => {
             let t = cx.in_ty(0)?;
-            Ok(vec![Val::Const(Arc::new(Tensor::from_i64(vec![], vec![t.numel() as i64])))])
+            Ok(vec![Val::Const(Arc::new(Tensor::from_i64(
+                vec![],
+                vec![t.numel() as i64],
+            )))])
         }
         "ConstantOfShape" => {
             let shape = to_usizes(&cx.const_in(0)?.to_i64_vec(), "dimension")?;
@@ -507,7 +703,11 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             }
             guard_size(&shape)?;
             let idx = vec![0usize; numel(&shape)];
-            Ok(vec![Val::Const(Arc::new(Tensor { dtype: value.dtype, shape, data: value.data.gather(&idx) }))])
+            Ok(vec![Val::Const(Arc::new(Tensor {
+                dtype: value.dtype,
+                shape,
+                data: value.data.gather(&idx),
+            }))])
         }
         "Range" => {
             let (s, l, d) = (cx.const_in(0)?, cx.const_in(1)?, cx.const_in(2)?);
@@ -519,7 +719,9 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             guard_size(&[n])?;
             let v: Vec<f64> = (0..n).map(|i| s0 + i as f64 * d0).collect();
             let data = trellis_ir::TensorData::from_f64(s.dtype, &v);
-            Ok(vec![Val::Const(Arc::new(Tensor::new(s.dtype, vec![n], data).map_err(|e| OpError::Bad(e.to_string()))?))])
+            Ok(vec![Val::Const(Arc::new(
+                Tensor::new(s.dtype, vec![n], data).map_err(|e| OpError::Bad(e.to_string()))?,
+            ))])
         }
         "Gather" => {
             let x = cx.arg(0)?;
@@ -532,14 +734,31 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 .iter()
                 .map(|&i| {
                     let j = if i < 0 { i + len } else { i };
-                    if j < 0 || j >= len { bad(format!("index {i} is out of range for axis {axis} of length {len}")) } else { Ok(j as usize) }
+                    if j < 0 || j >= len {
+                        bad(format!(
+                            "index {i} is out of range for axis {axis} of length {len}"
+                        ))
+                    } else {
+                        Ok(j as usize)
+                    }
                 })
                 .collect::<R<Vec<_>>>()?;
-            cx.emit(Op::Gather { axis, indices, indices_shape: idx.shape.clone() }, vec![x])
+            cx.emit(
+                Op::Gather {
+                    axis,
+                    indices,
+                    indices_shape: idx.shape.clone(),
+                },
+                vec![x],
+            )
         }
         "Cast" => {
-            let to = a.int("to").ok_or(OpError::Bad("attribute 'to' is required".into()))? as i32;
-            let dt = dtype_of(to).ok_or_else(|| OpError::Feature(format!("cast to {}", dtype_name(to))))?;
+            let to = a
+                .int("to")
+                .ok_or(OpError::Bad("attribute 'to' is required".into()))?
+                as i32;
+            let dt = dtype_of(to)
+                .ok_or_else(|| OpError::Feature(format!("cast to {}", dtype_name(to))))?;
             let x = cx.arg(0)?;
             if cx.ty(&x).dtype == dt {
                 return cx.emit(Op::Identity, vec![x]);
@@ -595,7 +814,11 @@ fn prelu(cx: &mut NodeCx<'_>, ins: Vec<Arg>) -> R<Vec<Val>> {
     let mut ins = ins;
     let (tx, ts) = (cx.ty(&ins[0]), cx.ty(&ins[1]));
     // A per-channel slope given as [C] on an NCHW input means [C,1,1].
-    if ts.rank() == 1 && tx.rank() >= 3 && ts.shape[0] == tx.shape[1] && ts.shape[0] != *tx.shape.last().unwrap() {
+    if ts.rank() == 1
+        && tx.rank() >= 3
+        && ts.shape[0] == tx.shape[1]
+        && ts.shape[0] != *tx.shape.last().unwrap()
+    {
         let mut s = vec![ts.shape[0]];
         s.extend(std::iter::repeat_n(1, tx.rank() - 2));
         let slope = ins.pop().expect("two inputs");
@@ -636,7 +859,9 @@ fn reshape_target(input: &[usize], spec: &[i64], allow_zero: bool) -> R<Shape> {
                 }
                 out.push(1);
             }
-            0 if !allow_zero => out.push(*input.get(i).ok_or(OpError::Bad(format!("0 at position {i} has no input dim to copy")))?),
+            0 if !allow_zero => out.push(*input.get(i).ok_or(OpError::Bad(format!(
+                "0 at position {i} has no input dim to copy"
+            )))?),
             d if d < 0 => return bad(format!("dimension {d} is invalid")),
             d => out.push(d as usize),
         }
@@ -644,7 +869,7 @@ fn reshape_target(input: &[usize], spec: &[i64], allow_zero: bool) -> R<Shape> {
     let total = numel(input);
     if let Some(i) = infer {
         let known: usize = out.iter().product();
-        if known == 0 || total % known != 0 {
+        if known == 0 || !total.is_multiple_of(known) {
             return bad(format!("cannot reshape {input:?} to {spec:?}"));
         }
         out[i] = total / known;
@@ -680,7 +905,11 @@ fn spatial_pads(
                 let o = input[i].div_ceil(strides[i]);
                 let eff = (kernel[i] - 1) * dil[i] + 1;
                 let total = ((o - 1) * strides[i] + eff).saturating_sub(input[i]);
-                let (b, e) = if auto == "SAME_UPPER" { (total / 2, total - total / 2) } else { (total - total / 2, total / 2) };
+                let (b, e) = if auto == "SAME_UPPER" {
+                    (total / 2, total - total / 2)
+                } else {
+                    (total - total / 2, total / 2)
+                };
                 out[i] = b;
                 out[i + 2] = e;
             }
@@ -707,7 +936,15 @@ fn pair(a: &Attrs<'_>, name: &str, default: usize) -> R<[usize; 2]> {
 /// Lifts a 1-D op (rank-3 input) to 2-D by inserting H = 1; returns the adjusted attributes
 /// reader input as a fake 2-D node and whether lifting happened.
 fn lift_attr_1d(v: Option<Vec<i64>>, fill: i64, pads: bool) -> Option<Vec<i64>> {
-    v.map(|v| if pads && v.len() == 2 { vec![0, v[0], 0, v[1]] } else if v.len() == 1 { vec![fill, v[0]] } else { v })
+    v.map(|v| {
+        if pads && v.len() == 2 {
+            vec![0, v[0], 0, v[1]]
+        } else if v.len() == 1 {
+            vec![fill, v[0]]
+        } else {
+            v
+        }
+    })
 }
 
 fn conv(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
@@ -716,7 +953,9 @@ fn conv(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let (tx, tw) = (cx.ty(&x), cx.ty(&w));
     let one_d = tx.rank() == 3;
     if !(tx.rank() == 4 || one_d) || tw.rank() != tx.rank() {
-        return unsupported(format!("a convolution of input {tx} and weight {tw} (only 1-D and 2-D are)"));
+        return unsupported(format!(
+            "a convolution of input {tx} and weight {tw} (only 1-D and 2-D are)"
+        ));
     }
     let node = lifted_node(cx.node, one_d);
     let a = Attrs::new(&node);
@@ -739,7 +978,13 @@ fn conv(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     if group < 1 {
         return bad(format!("group {group} is invalid"));
     }
-    let op = Op::Conv(Conv { kernel, strides, pads, dilations, group: group as usize });
+    let op = Op::Conv(Conv {
+        kernel,
+        strides,
+        pads,
+        dilations,
+        group: group as usize,
+    });
     let mut ins = vec![x, w];
     if cx.has(2) {
         ins.push(cx.arg(2)?);
@@ -773,7 +1018,12 @@ fn finish_lifted(cx: &mut NodeCx<'_>, op: Op, ins: Vec<Arg>, one_d: bool) -> R<V
     }
     let y = cx.aux(op, ins, "2d")?;
     let t = cx.ty(&y);
-    cx.emit(Op::Reshape { shape: vec![t.shape[0], t.shape[1], t.shape[3]] }, vec![y])
+    cx.emit(
+        Op::Reshape {
+            shape: vec![t.shape[0], t.shape[1], t.shape[3]],
+        },
+        vec![y],
+    )
 }
 
 fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
@@ -782,7 +1032,9 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let (tx, tw) = (cx.ty(&x), cx.ty(&w));
     let one_d = tx.rank() == 3;
     if !(tx.rank() == 4 || one_d) || tw.rank() != tx.rank() {
-        return unsupported(format!("a transposed convolution of input {tx} (only 1-D and 2-D are)"));
+        return unsupported(format!(
+            "a transposed convolution of input {tx} (only 1-D and 2-D are)"
+        ));
     }
     let node = lifted_node(cx.node, one_d);
     let a = Attrs::new(&node);
@@ -804,13 +1056,22 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         let os = &os[os.len().saturating_sub(2)..];
         let mut p = [0usize; 4];
         for i in 0..2 {
-            let full = strides[i] * (tx.shape[2 + i] - 1) + output_padding[i] + (kernel[i] - 1) * dilations[i] + 1;
+            let full = strides[i] * (tx.shape[2 + i] - 1)
+                + output_padding[i]
+                + (kernel[i] - 1) * dilations[i]
+                + 1;
             let total = full as i64 - os[i];
             if total < 0 {
-                return bad(format!("output_shape {os:?} is larger than the full output"));
+                return bad(format!(
+                    "output_shape {os:?} is larger than the full output"
+                ));
             }
             let total = total as usize;
-            let (b, e) = if auto == "SAME_UPPER" { (total / 2, total - total / 2) } else { (total - total / 2, total / 2) };
+            let (b, e) = if auto == "SAME_UPPER" {
+                (total / 2, total - total / 2)
+            } else {
+                (total - total / 2, total / 2)
+            };
             p[i] = b;
             p[i + 2] = e;
         }
@@ -818,9 +1079,16 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     } else if auto == "SAME_UPPER" || auto == "SAME_LOWER" {
         let mut p = [0usize; 4];
         for i in 0..2 {
-            let full = strides[i] * (tx.shape[2 + i] - 1) + output_padding[i] + (kernel[i] - 1) * dilations[i] + 1;
+            let full = strides[i] * (tx.shape[2 + i] - 1)
+                + output_padding[i]
+                + (kernel[i] - 1) * dilations[i]
+                + 1;
             let total = full.saturating_sub(tx.shape[2 + i] * strides[i]);
-            let (b, e) = if auto == "SAME_UPPER" { (total / 2, total - total / 2) } else { (total - total / 2, total / 2) };
+            let (b, e) = if auto == "SAME_UPPER" {
+                (total / 2, total - total / 2)
+            } else {
+                (total - total / 2, total / 2)
+            };
             p[i] = b;
             p[i + 2] = e;
         }
@@ -828,7 +1096,14 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     } else {
         spatial_pads(&a, [tx.shape[2], tx.shape[3]], kernel, strides, dilations)?
     };
-    let op = Op::ConvTranspose(ConvTranspose { kernel, strides, pads, dilations, output_padding, group });
+    let op = Op::ConvTranspose(ConvTranspose {
+        kernel,
+        strides,
+        pads,
+        dilations,
+        output_padding,
+        group,
+    });
     let mut ins = vec![x, w];
     if cx.has(2) {
         ins.push(cx.arg(2)?);
@@ -851,7 +1126,11 @@ fn pool(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     if a.int_or("storage_order", 0) != 0 {
         return unsupported("storage_order=1");
     }
-    let x = if one_d { cx.reshape(x, vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]], "lift_x")? } else { x };
+    let x = if one_d {
+        cx.reshape(x, vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]], "lift_x")?
+    } else {
+        x
+    };
     let tx = cx.ty(&x);
     let kernel = pair(&a, "kernel_shape", 0)?;
     if !a.has("kernel_shape") {
@@ -860,11 +1139,20 @@ fn pool(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let strides = pair(&a, "strides", 1)?;
     let dilations = pair(&a, "dilations", 1)?;
     let pads = spatial_pads(&a, [tx.shape[2], tx.shape[3]], kernel, strides, dilations)?;
-    let p = Pool { kernel, strides, pads, dilations, ceil_mode: a.int_or("ceil_mode", 0) != 0 };
+    let p = Pool {
+        kernel,
+        strides,
+        pads,
+        dilations,
+        ceil_mode: a.int_or("ceil_mode", 0) != 0,
+    };
     let op = if cx.node.op_type == "MaxPool" {
         Op::MaxPool(p)
     } else {
-        Op::AveragePool { pool: p, count_include_pad: a.int_or("count_include_pad", 0) != 0 }
+        Op::AveragePool {
+            pool: p,
+            count_include_pad: a.int_or("count_include_pad", 0) != 0,
+        }
     };
     finish_lifted(cx, op, vec![x], one_d)
 }
@@ -875,8 +1163,10 @@ fn slice(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let a = cx.attrs();
     let (starts, ends, axes, steps) = if cx.imp.opset < 10 {
         (
-            a.ints("starts").ok_or(OpError::Bad("starts are required".into()))?,
-            a.ints("ends").ok_or(OpError::Bad("ends are required".into()))?,
+            a.ints("starts")
+                .ok_or(OpError::Bad("starts are required".into()))?,
+            a.ints("ends")
+                .ok_or(OpError::Bad("ends are required".into()))?,
             a.ints("axes"),
             None,
         )
@@ -907,8 +1197,17 @@ fn slice(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         }
         let fix = |v: i64| if v < 0 { v.saturating_add(dim) } else { v };
         let (s, e) = (fix(starts[k]), fix(ends[k]));
-        let (s, e) = if step > 0 { (s.clamp(0, dim), e.clamp(0, dim)) } else { (s.clamp(0, dim - 1), e.clamp(-1, dim - 1)) };
-        out.push(SliceAxis { axis, start: s, end: e, step });
+        let (s, e) = if step > 0 {
+            (s.clamp(0, dim), e.clamp(0, dim))
+        } else {
+            (s.clamp(0, dim - 1), e.clamp(-1, dim - 1))
+        };
+        out.push(SliceAxis {
+            axis,
+            start: s,
+            end: e,
+            step,
+        });
     }
     cx.emit(Op::Slice { axes: out }, vec![x])
 }
@@ -925,7 +1224,12 @@ fn pad(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         m => return unsupported(format!("pad mode {m:?}")),
     };
     let (pads, value) = if cx.imp.opset < 11 {
-        (a.ints("pads").or(a.ints("paddings")).ok_or(OpError::Bad("pads are required".into()))?, a.float_or("value", 0.0))
+        (
+            a.ints("pads")
+                .or(a.ints("paddings"))
+                .ok_or(OpError::Bad("pads are required".into()))?,
+            a.float_or("value", 0.0),
+        )
     } else {
         let p = cx.const_in(1)?.to_i64_vec();
         let v = match cx.opt_const(2)? {
@@ -934,7 +1238,11 @@ fn pad(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
         };
         let p = match cx.opt_const(3)? {
             Some(axes) => {
-                let axes = axes.to_i64_vec().iter().map(|&ax| norm_axis(ax, r)).collect::<R<Vec<_>>>()?;
+                let axes = axes
+                    .to_i64_vec()
+                    .iter()
+                    .map(|&ax| norm_axis(ax, r))
+                    .collect::<R<Vec<_>>>()?;
                 if p.len() != 2 * axes.len() {
                     return bad("pads must have two entries per axis");
                 }
@@ -969,14 +1277,21 @@ fn resize(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     if a.int_or("antialias", 0) != 0 {
         return unsupported("antialias=1");
     }
-    if a.has("axes") || a.string("keep_aspect_ratio_policy").is_some_and(|p| p != "stretch") {
+    if a.has("axes")
+        || a.string("keep_aspect_ratio_policy")
+            .is_some_and(|p| p != "stretch")
+    {
         return unsupported("the axes and keep_aspect_ratio_policy attributes");
     }
     let legacy = upsample || opset < 11;
     let coord = if legacy {
         CoordTransform::Asymmetric
     } else {
-        match a.string("coordinate_transformation_mode").as_deref().unwrap_or("half_pixel") {
+        match a
+            .string("coordinate_transformation_mode")
+            .as_deref()
+            .unwrap_or("half_pixel")
+        {
             "half_pixel" => CoordTransform::HalfPixel,
             "pytorch_half_pixel" => CoordTransform::PytorchHalfPixel,
             "align_corners" => CoordTransform::AlignCorners,
@@ -989,7 +1304,11 @@ fn resize(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let nearest = if legacy {
         NearestMode::Floor
     } else {
-        match a.string("nearest_mode").as_deref().unwrap_or("round_prefer_floor") {
+        match a
+            .string("nearest_mode")
+            .as_deref()
+            .unwrap_or("round_prefer_floor")
+        {
             "round_prefer_floor" => NearestMode::RoundPreferFloor,
             "round_prefer_ceil" => NearestMode::RoundPreferCeil,
             "floor" => NearestMode::Floor,
@@ -1000,10 +1319,25 @@ fn resize(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let (scales, sizes) = if upsample && opset < 9 {
         (a.floats("scales"), None)
     } else if upsample || opset == 10 {
-        (Some(cx.const_in(1)?.to_f64_vec().iter().map(|&v| v as f32).collect()), None)
+        (
+            Some(
+                cx.const_in(1)?
+                    .to_f64_vec()
+                    .iter()
+                    .map(|&v| v as f32)
+                    .collect(),
+            ),
+            None,
+        )
     } else {
-        let s = cx.opt_const(2)?.filter(|t| t.numel() > 0).map(|t| t.to_f64_vec().iter().map(|&v| v as f32).collect::<Vec<_>>());
-        let z = cx.opt_const(3)?.filter(|t| t.numel() > 0).map(|t| t.to_i64_vec());
+        let s = cx
+            .opt_const(2)?
+            .filter(|t| t.numel() > 0)
+            .map(|t| t.to_f64_vec().iter().map(|&v| v as f32).collect::<Vec<_>>());
+        let z = cx
+            .opt_const(3)?
+            .filter(|t| t.numel() > 0)
+            .map(|t| t.to_i64_vec());
         (s, z)
     };
     let r = t.rank();
@@ -1020,7 +1354,9 @@ fn resize(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             if s.len() != r || s.iter().any(|&v| !(v.is_finite() && v > 0.0)) {
                 return bad(format!("scales {s:?} must be {r} positive numbers"));
             }
-            let out: Vec<usize> = (0..r).map(|i| (t.shape[i] as f64 * s[i] as f64).floor() as usize).collect();
+            let out: Vec<usize> = (0..r)
+                .map(|i| (t.shape[i] as f64 * s[i] as f64).floor() as usize)
+                .collect();
             (out, s)
         }
         (None, None) => return bad("either scales or sizes must be given"),
@@ -1029,5 +1365,14 @@ fn resize(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     if out_shape.contains(&0) {
         return bad(format!("the output shape {out_shape:?} is empty"));
     }
-    cx.emit(Op::Resize(Resize { mode, coord, nearest, scales, out_shape }), vec![x])
+    cx.emit(
+        Op::Resize(Resize {
+            mode,
+            coord,
+            nearest,
+            scales,
+            out_shape,
+        }),
+        vec![x],
+    )
 }

@@ -63,7 +63,11 @@ pub fn dtype_name(code: i32) -> String {
 
 /// Resolves an external-data location safely inside `base`: relative, no `..`, no root,
 /// and after following symlinks still inside `base`.
-pub fn safe_external_path(base: &Path, location: &str, tensor: &str) -> Result<std::path::PathBuf, FrontendError> {
+pub fn safe_external_path(
+    base: &Path,
+    location: &str,
+    tensor: &str,
+) -> Result<std::path::PathBuf, FrontendError> {
     let bad = |reason: &str| FrontendError::ExternalData {
         tensor: tensor.to_string(),
         location: location.to_string(),
@@ -74,7 +78,9 @@ pub fn safe_external_path(base: &Path, location: &str, tensor: &str) -> Result<s
         return Err(bad("the location is empty"));
     }
     if rel.is_absolute() || rel.has_root() {
-        return Err(bad("absolute paths are not allowed; external data must lie in the model's directory"));
+        return Err(bad(
+            "absolute paths are not allowed; external data must lie in the model's directory",
+        ));
     }
     for c in rel.components() {
         match c {
@@ -90,7 +96,9 @@ pub fn safe_external_path(base: &Path, location: &str, tensor: &str) -> Result<s
         .canonicalize()
         .map_err(|e| bad(&format!("cannot open {}: {e}", full.display())))?;
     if !full_c.starts_with(&base_c) {
-        return Err(bad("it resolves (through a symlink) outside the model's directory"));
+        return Err(bad(
+            "it resolves (through a symlink) outside the model's directory",
+        ));
     }
     if !full_c.is_file() {
         return Err(bad("it is not a regular file"));
@@ -128,7 +136,10 @@ fn external_bytes(t: &pb::TensorProto, base: Option<&Path>) -> Result<Vec<u8>, F
     }
     let location = location.ok_or_else(|| bad("", "no location is given".into()))?;
     let Some(base) = base else {
-        return Err(bad(&location, "the model was not read from a file, so there is no directory to look in".into()));
+        return Err(bad(
+            &location,
+            "the model was not read from a file, so there is no directory to look in".into(),
+        ));
     };
     let path = safe_external_path(base, &location, &t.name)?;
     let data = std::fs::read(&path).map_err(|e| bad(&location, e.to_string()))?;
@@ -139,12 +150,21 @@ fn external_bytes(t: &pb::TensorProto, base: Option<&Path>) -> Result<Vec<u8>, F
     };
     match end {
         Some(end) if start <= end && end <= data.len() => Ok(data[start..end].to_vec()),
-        _ => Err(bad(&location, format!("offset {offset} and length {length:?} run past the file's {} bytes", data.len()))),
+        _ => Err(bad(
+            &location,
+            format!(
+                "offset {offset} and length {length:?} run past the file's {} bytes",
+                data.len()
+            ),
+        )),
     }
 }
 
 /// Decodes a `TensorProto` into an IR tensor.
-pub fn tensor_from_proto(t: &pb::TensorProto, base: Option<&Path>) -> Result<Tensor, FrontendError> {
+pub fn tensor_from_proto(
+    t: &pb::TensorProto,
+    base: Option<&Path>,
+) -> Result<Tensor, FrontendError> {
     let bad = |reason: String| FrontendError::BadTensor {
         tensor: t.name.clone(),
         reason,
@@ -162,7 +182,8 @@ pub fn tensor_from_proto(t: &pb::TensorProto, base: Option<&Path>) -> Result<Ten
         shape.push(d as usize);
     }
     let code = t.data_type;
-    let dtype = dtype_of(code).ok_or_else(|| bad(format!("{} is not supported", dtype_name(code))))?;
+    let dtype =
+        dtype_of(code).ok_or_else(|| bad(format!("{} is not supported", dtype_name(code))))?;
     let external = t.data_location == Some(1);
     let raw: Option<Vec<u8>> = if external {
         Some(external_bytes(t, base)?)
@@ -189,17 +210,53 @@ pub fn tensor_from_proto(t: &pb::TensorProto, base: Option<&Path>) -> Result<Ten
         }
         let ch = |n: usize| raw.chunks_exact(n);
         match code {
-            dt::FLOAT => TensorData::F32(ch(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()),
-            dt::DOUBLE => TensorData::F32(ch(8).map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32).collect()),
-            dt::FLOAT16 => TensorData::F16(ch(2).map(|b| half::f16::from_le_bytes(b.try_into().unwrap())).collect()),
+            dt::FLOAT => TensorData::F32(
+                ch(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                    .collect(),
+            ),
+            dt::DOUBLE => TensorData::F32(
+                ch(8)
+                    .map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32)
+                    .collect(),
+            ),
+            dt::FLOAT16 => TensorData::F16(
+                ch(2)
+                    .map(|b| half::f16::from_le_bytes(b.try_into().unwrap()))
+                    .collect(),
+            ),
             dt::UINT8 => TensorData::U8(raw.clone()),
             dt::INT8 => TensorData::I8(raw.iter().map(|&b| b as i8).collect()),
-            dt::INT16 => TensorData::I32(ch(2).map(|b| i16::from_le_bytes(b.try_into().unwrap()) as i32).collect()),
-            dt::UINT16 => TensorData::I32(ch(2).map(|b| u16::from_le_bytes(b.try_into().unwrap()) as i32).collect()),
-            dt::INT32 => TensorData::I32(ch(4).map(|b| i32::from_le_bytes(b.try_into().unwrap())).collect()),
-            dt::UINT32 => TensorData::I64(ch(4).map(|b| u32::from_le_bytes(b.try_into().unwrap()) as i64).collect()),
-            dt::INT64 => TensorData::I64(ch(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()),
-            dt::UINT64 => TensorData::I64(ch(8).map(|b| u64::from_le_bytes(b.try_into().unwrap()) as i64).collect()),
+            dt::INT16 => TensorData::I32(
+                ch(2)
+                    .map(|b| i16::from_le_bytes(b.try_into().unwrap()) as i32)
+                    .collect(),
+            ),
+            dt::UINT16 => TensorData::I32(
+                ch(2)
+                    .map(|b| u16::from_le_bytes(b.try_into().unwrap()) as i32)
+                    .collect(),
+            ),
+            dt::INT32 => TensorData::I32(
+                ch(4)
+                    .map(|b| i32::from_le_bytes(b.try_into().unwrap()))
+                    .collect(),
+            ),
+            dt::UINT32 => TensorData::I64(
+                ch(4)
+                    .map(|b| u32::from_le_bytes(b.try_into().unwrap()) as i64)
+                    .collect(),
+            ),
+            dt::INT64 => TensorData::I64(
+                ch(8)
+                    .map(|b| i64::from_le_bytes(b.try_into().unwrap()))
+                    .collect(),
+            ),
+            dt::UINT64 => TensorData::I64(
+                ch(8)
+                    .map(|b| u64::from_le_bytes(b.try_into().unwrap()) as i64)
+                    .collect(),
+            ),
             dt::BOOL => TensorData::Bool(raw.iter().map(|&b| b != 0).collect()),
             _ => unreachable!("dtype_of accepted it"),
         }
@@ -212,14 +269,24 @@ pub fn tensor_from_proto(t: &pb::TensorProto, base: Option<&Path>) -> Result<Ten
             _ => t.int32_data.len(),
         };
         if n_typed != count {
-            return Err(bad(format!("holds {n_typed} values but shape {:?} needs {count}", t.dims)));
+            return Err(bad(format!(
+                "holds {n_typed} values but shape {:?} needs {count}",
+                t.dims
+            )));
         }
         match code {
             dt::FLOAT => TensorData::F32(t.float_data.clone()),
             dt::DOUBLE => TensorData::F32(t.double_data.iter().map(|&x| x as f32).collect()),
             dt::INT64 => TensorData::I64(t.int64_data.clone()),
-            dt::UINT32 | dt::UINT64 => TensorData::I64(t.uint64_data.iter().map(|&x| x as i64).collect()),
-            dt::FLOAT16 => TensorData::F16(t.int32_data.iter().map(|&x| half::f16::from_bits(x as u16)).collect()),
+            dt::UINT32 | dt::UINT64 => {
+                TensorData::I64(t.uint64_data.iter().map(|&x| x as i64).collect())
+            }
+            dt::FLOAT16 => TensorData::F16(
+                t.int32_data
+                    .iter()
+                    .map(|&x| half::f16::from_bits(x as u16))
+                    .collect(),
+            ),
             dt::UINT8 => TensorData::U8(t.int32_data.iter().map(|&x| x as u8).collect()),
             dt::INT8 => TensorData::I8(t.int32_data.iter().map(|&x| x as i8).collect()),
             dt::BOOL => TensorData::Bool(t.int32_data.iter().map(|&x| x != 0).collect()),
@@ -285,7 +352,8 @@ impl<'a> Attrs<'a> {
 
     /// A string attribute (lossy UTF-8).
     pub fn string(&self, name: &str) -> Option<String> {
-        self.get(name).map(|a| String::from_utf8_lossy(&a.s).into_owned())
+        self.get(name)
+            .map(|a| String::from_utf8_lossy(&a.s).into_owned())
     }
 
     /// A tensor attribute.

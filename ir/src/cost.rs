@@ -60,7 +60,9 @@ pub fn node_cost(g: &Graph, n: NodeId) -> NodeCost {
     };
     let flops = match &node.op {
         Op::Conv(_) | Op::ConvTranspose(_) | Op::Gemm(_) | Op::MatMul => 2 * macs,
-        Op::MaxPool(p) | Op::AveragePool { pool: p, .. } => out * (p.kernel[0] * p.kernel[1]) as u64,
+        Op::MaxPool(p) | Op::AveragePool { pool: p, .. } => {
+            out * (p.kernel[0] * p.kernel[1]) as u64
+        }
         Op::GlobalAveragePool | Op::GlobalMaxPool | Op::Reduce { .. } | Op::ArgMax { .. } => {
             numel(&in_shape(0)) as u64
         }
@@ -79,7 +81,11 @@ pub fn node_cost(g: &Graph, n: NodeId) -> NodeCost {
         | Op::Identity => 0,
         _ => out,
     };
-    NodeCost { params, macs, flops }
+    NodeCost {
+        params,
+        macs,
+        flops,
+    }
 }
 
 /// Total cost of a graph. Constants shared by several nodes count once in `params`.

@@ -137,7 +137,9 @@ impl Graph {
     ) -> Result<(NodeId, Vec<ValueId>), String> {
         let name = name.into();
         let tys: Vec<&TensorType> = inputs.iter().map(|&v| &self.value(v).ty).collect();
-        let out_tys = op.infer(&tys).map_err(|e| format!("node {name:?} ({}): {e}", op.kind()))?;
+        let out_tys = op
+            .infer(&tys)
+            .map_err(|e| format!("node {name:?} ({}): {e}", op.kind()))?;
         for t in &out_tys {
             let n = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
             if n.is_none_or(|n| n > MAX_ELEMENTS) {

@@ -69,4 +69,3 @@ pub fn multi_index(shape: &[usize], coords: &[Vec<usize>], st: &[usize]) -> Vec<
     }
     out
 }
-

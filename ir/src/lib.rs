@@ -53,9 +53,16 @@ mod tests {
             dilations: [1, 1],
             group: 1,
         });
-        let (_, y) = g.add_node("conv0", conv, vec![x, w], vec!["y".into()]).unwrap();
+        let (_, y) = g
+            .add_node("conv0", conv, vec![x, w], vec!["y".into()])
+            .unwrap();
         let (_, z) = g
-            .add_node("relu0", Op::Unary(UnaryOp::Relu), vec![y[0]], vec!["z".into()])
+            .add_node(
+                "relu0",
+                Op::Unary(UnaryOp::Relu),
+                vec![y[0]],
+                vec!["z".into()],
+            )
             .unwrap();
         g.add_output(z[0]);
         g
@@ -98,7 +105,12 @@ mod tests {
         let mut g = tiny();
         let x = g.inputs()[0];
         let (_, extra) = g
-            .add_node("unused", Op::Unary(UnaryOp::Tanh), vec![x], vec!["t".into()])
+            .add_node(
+                "unused",
+                Op::Unary(UnaryOp::Tanh),
+                vec![x],
+                vec!["t".into()],
+            )
             .unwrap();
         assert_eq!(g.use_count(extra[0]), 0);
         assert_eq!(g.remove_dead_nodes(), 1);

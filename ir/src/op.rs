@@ -563,7 +563,7 @@ impl Op {
                     return Err(format!("expects 4-D input and weight, got {x} and {w}"));
                 }
                 let g = c.group;
-                if g == 0 || x.shape[1] % g != 0 || w.shape[0] % g != 0 {
+                if g == 0 || !x.shape[1].is_multiple_of(g) || !w.shape[0].is_multiple_of(g) {
                     return Err(format!("group {g} does not divide channels of {x} / {w}"));
                 }
                 if w.shape[1] * g != x.shape[1] {
@@ -579,11 +579,31 @@ impl Op {
                 if let Some(b) = inputs.get(2)
                     && b.shape != [w.shape[0]]
                 {
-                    return Err(format!("bias {b} does not match {} output channels", w.shape[0]));
+                    return Err(format!(
+                        "bias {b} does not match {} output channels",
+                        w.shape[0]
+                    ));
                 }
-                let oh = conv_out(x.shape[2], c.kernel[0], c.strides[0], c.pads[0] + c.pads[2], c.dilations[0], false)?;
-                let ow = conv_out(x.shape[3], c.kernel[1], c.strides[1], c.pads[1] + c.pads[3], c.dilations[1], false)?;
-                Ok(vec![TensorType::new(x.dtype, vec![x.shape[0], w.shape[0], oh, ow])])
+                let oh = conv_out(
+                    x.shape[2],
+                    c.kernel[0],
+                    c.strides[0],
+                    c.pads[0] + c.pads[2],
+                    c.dilations[0],
+                    false,
+                )?;
+                let ow = conv_out(
+                    x.shape[3],
+                    c.kernel[1],
+                    c.strides[1],
+                    c.pads[1] + c.pads[3],
+                    c.dilations[1],
+                    false,
+                )?;
+                Ok(vec![TensorType::new(
+                    x.dtype,
+                    vec![x.shape[0], w.shape[0], oh, ow],
+                )])
             }
             Op::ConvTranspose(c) => {
                 float_in()?;
@@ -592,7 +612,7 @@ impl Op {
                     return Err(format!("expects 4-D input and weight, got {x} and {w}"));
                 }
                 let g = c.group;
-                if g == 0 || w.shape[0] != x.shape[1] || x.shape[1] % g != 0 {
+                if g == 0 || w.shape[0] != x.shape[1] || !x.shape[1].is_multiple_of(g) {
                     return Err(format!("weight {w} does not fit input {x} with group {g}"));
                 }
                 let m = w.shape[1] * g;
@@ -613,7 +633,10 @@ impl Op {
                     }
                     out[i] = full - cut;
                 }
-                Ok(vec![TensorType::new(x.dtype, vec![x.shape[0], m, out[0], out[1]])])
+                Ok(vec![TensorType::new(
+                    x.dtype,
+                    vec![x.shape[0], m, out[0], out[1]],
+                )])
             }
             Op::BatchNorm { .. } => {
                 float_in()?;
@@ -622,7 +645,10 @@ impl Op {
                 }
                 for p in &inputs[1..] {
                     if p.shape != [x.shape[1]] {
-                        return Err(format!("parameter {p} does not match {} channels", x.shape[1]));
+                        return Err(format!(
+                            "parameter {p} does not match {} channels",
+                            x.shape[1]
+                        ));
                     }
                 }
                 same(x)
@@ -662,7 +688,11 @@ impl Op {
                 }
                 let shape = broadcast_shapes(&x.shape, &y.shape)
                     .ok_or_else(|| format!("shapes {x} and {y} do not broadcast"))?;
-                let dtype = if b.is_comparison() { DType::Bool } else { x.dtype };
+                let dtype = if b.is_comparison() {
+                    DType::Bool
+                } else {
+                    x.dtype
+                };
                 Ok(vec![TensorType::new(dtype, shape)])
             }
             Op::Where => {
@@ -682,8 +712,22 @@ impl Op {
                 if x.rank() != 4 {
                     return Err(format!("expects a 4-D input, got {x}"));
                 }
-                let oh = conv_out(x.shape[2], p.kernel[0], p.strides[0], p.pads[0] + p.pads[2], p.dilations[0], p.ceil_mode)?;
-                let ow = conv_out(x.shape[3], p.kernel[1], p.strides[1], p.pads[1] + p.pads[3], p.dilations[1], p.ceil_mode)?;
+                let oh = conv_out(
+                    x.shape[2],
+                    p.kernel[0],
+                    p.strides[0],
+                    p.pads[0] + p.pads[2],
+                    p.dilations[0],
+                    p.ceil_mode,
+                )?;
+                let ow = conv_out(
+                    x.shape[3],
+                    p.kernel[1],
+                    p.strides[1],
+                    p.pads[1] + p.pads[3],
+                    p.dilations[1],
+                    p.ceil_mode,
+                )?;
                 let (oh, ow) = if p.ceil_mode {
                     (
                         ceil_fix(oh, p.strides[0], x.shape[2], p.pads[0]),
@@ -692,7 +736,10 @@ impl Op {
                 } else {
                     (oh, ow)
                 };
-                Ok(vec![TensorType::new(x.dtype, vec![x.shape[0], x.shape[1], oh, ow])])
+                Ok(vec![TensorType::new(
+                    x.dtype,
+                    vec![x.shape[0], x.shape[1], oh, ow],
+                )])
             }
             Op::GlobalAveragePool | Op::GlobalMaxPool => {
                 float_in()?;
@@ -710,8 +757,16 @@ impl Op {
                 if a.rank() != 2 || b.rank() != 2 {
                     return Err(format!("expects 2-D operands, got {a} and {b}"));
                 }
-                let (m, k) = if g.trans_a { (a.shape[1], a.shape[0]) } else { (a.shape[0], a.shape[1]) };
-                let (k2, n) = if g.trans_b { (b.shape[1], b.shape[0]) } else { (b.shape[0], b.shape[1]) };
+                let (m, k) = if g.trans_a {
+                    (a.shape[1], a.shape[0])
+                } else {
+                    (a.shape[0], a.shape[1])
+                };
+                let (k2, n) = if g.trans_b {
+                    (b.shape[1], b.shape[0])
+                } else {
+                    (b.shape[0], b.shape[1])
+                };
                 if k != k2 {
                     return Err(format!("inner dimensions differ: {a} and {b}"));
                 }
@@ -735,10 +790,17 @@ impl Op {
             }
             Op::Transpose { perm } => {
                 let mut seen = vec![false; x.rank()];
-                if perm.len() != x.rank() || perm.iter().any(|&p| p >= x.rank() || std::mem::replace(&mut seen[p], true)) {
+                if perm.len() != x.rank()
+                    || perm
+                        .iter()
+                        .any(|&p| p >= x.rank() || std::mem::replace(&mut seen[p], true))
+                {
                     return Err(format!("{perm:?} is not a permutation of the axes of {x}"));
                 }
-                Ok(vec![TensorType::new(x.dtype, perm.iter().map(|&p| x.shape[p]).collect::<Vec<_>>())])
+                Ok(vec![TensorType::new(
+                    x.dtype,
+                    perm.iter().map(|&p| x.shape[p]).collect::<Vec<_>>(),
+                )])
             }
             Op::Concat { axis } => {
                 if *axis >= x.rank() {
@@ -789,7 +851,11 @@ impl Op {
             Op::Pad { pads, .. } => {
                 let r = x.rank();
                 if pads.len() != 2 * r {
-                    return Err(format!("expects {} pad amounts for {x}, got {}", 2 * r, pads.len()));
+                    return Err(format!(
+                        "expects {} pad amounts for {x}, got {}",
+                        2 * r,
+                        pads.len()
+                    ));
                 }
                 let mut s = Vec::with_capacity(r);
                 for i in 0..r {
@@ -803,7 +869,10 @@ impl Op {
             }
             Op::Resize(r) => {
                 if r.out_shape.len() != x.rank() || r.scales.len() != x.rank() {
-                    return Err(format!("output shape {:?} does not match rank of {x}", r.out_shape));
+                    return Err(format!(
+                        "output shape {:?} does not match rank of {x}",
+                        r.out_shape
+                    ));
                 }
                 Ok(vec![TensorType::new(x.dtype, r.out_shape.clone())])
             }
@@ -814,19 +883,31 @@ impl Op {
                 }
                 same(x)
             }
-            Op::Reduce { axes, keep_dims, .. } => {
+            Op::Reduce {
+                axes, keep_dims, ..
+            } => {
                 if axes.iter().any(|&a| a >= x.rank()) {
                     return Err(format!("axes {axes:?} out of range for {x}"));
                 }
-                Ok(vec![TensorType::new(x.dtype, reduced_shape(&x.shape, axes, *keep_dims))])
+                Ok(vec![TensorType::new(
+                    x.dtype,
+                    reduced_shape(&x.shape, axes, *keep_dims),
+                )])
             }
             Op::ArgMax { axis, keep_dims } => {
                 if *axis >= x.rank() {
                     return Err(format!("axis {axis} out of range for {x}"));
                 }
-                Ok(vec![TensorType::new(DType::I64, reduced_shape(&x.shape, &[*axis], *keep_dims))])
+                Ok(vec![TensorType::new(
+                    DType::I64,
+                    reduced_shape(&x.shape, &[*axis], *keep_dims),
+                )])
             }
-            Op::Gather { axis, indices, indices_shape } => {
+            Op::Gather {
+                axis,
+                indices,
+                indices_shape,
+            } => {
                 let Some(&len) = x.shape.get(*axis) else {
                     return Err(format!("axis {axis} out of range for {x}"));
                 };
@@ -847,7 +928,14 @@ impl Op {
                 if repeats.len() != x.rank() {
                     return Err(format!("expects {} repeats for {x}", x.rank()));
                 }
-                Ok(vec![TensorType::new(x.dtype, x.shape.iter().zip(repeats).map(|(a, b)| a * b).collect::<Vec<_>>())])
+                Ok(vec![TensorType::new(
+                    x.dtype,
+                    x.shape
+                        .iter()
+                        .zip(repeats)
+                        .map(|(a, b)| a * b)
+                        .collect::<Vec<_>>(),
+                )])
             }
             Op::Cast { to } => Ok(vec![TensorType::new(*to, x.shape.clone())]),
             Op::Identity => same(x),
@@ -875,7 +963,11 @@ pub fn conv_out(
         ));
     }
     let span = padded - eff;
-    Ok(if ceil { span.div_ceil(stride) } else { span / stride } + 1)
+    Ok(if ceil {
+        span.div_ceil(stride)
+    } else {
+        span / stride
+    } + 1)
 }
 
 /// With `ceil_mode`, drops a last window that would start entirely in the end padding.
@@ -907,8 +999,16 @@ pub fn matmul_shape(a: &[usize], b: &[usize]) -> Option<Shape> {
     if a.is_empty() || b.is_empty() {
         return None;
     }
-    let a2: Shape = if a.len() == 1 { vec![1, a[0]] } else { a.to_vec() };
-    let b2: Shape = if b.len() == 1 { vec![b[0], 1] } else { b.to_vec() };
+    let a2: Shape = if a.len() == 1 {
+        vec![1, a[0]]
+    } else {
+        a.to_vec()
+    };
+    let b2: Shape = if b.len() == 1 {
+        vec![b[0], 1]
+    } else {
+        b.to_vec()
+    };
     let (m, k) = (a2[a2.len() - 2], a2[a2.len() - 1]);
     let (k2, n) = (b2[b2.len() - 2], b2[b2.len() - 1]);
     if k != k2 {
@@ -965,7 +1065,10 @@ impl fmt::Display for Op {
                 hw(p.dilations),
                 p.ceil_mode
             ),
-            Op::AveragePool { pool: p, count_include_pad } => write!(
+            Op::AveragePool {
+                pool: p,
+                count_include_pad,
+            } => write!(
                 f,
                 "{k} {{kernel={} stride={} pads={} ceil={} count_include_pad={}}}",
                 hw(p.kernel),
@@ -1000,12 +1103,23 @@ impl fmt::Display for Op {
                 "{k} {{mode={:?} coord={:?} nearest={:?} scales={:?} shape={:?}}}",
                 r.mode, r.coord, r.nearest, r.scales, r.out_shape
             ),
-            Op::Reduce { axes, keep_dims, .. } => {
+            Op::Reduce {
+                axes, keep_dims, ..
+            } => {
                 write!(f, "{k} {{axes={axes:?} keep_dims={keep_dims}}}")
             }
-            Op::ArgMax { axis, keep_dims } => write!(f, "{k} {{axis={axis} keep_dims={keep_dims}}}"),
-            Op::Gather { axis, indices, indices_shape } => {
-                write!(f, "{k} {{axis={axis} indices={indices:?} shape={indices_shape:?}}}")
+            Op::ArgMax { axis, keep_dims } => {
+                write!(f, "{k} {{axis={axis} keep_dims={keep_dims}}}")
+            }
+            Op::Gather {
+                axis,
+                indices,
+                indices_shape,
+            } => {
+                write!(
+                    f,
+                    "{k} {{axis={axis} indices={indices:?} shape={indices_shape:?}}}"
+                )
             }
             Op::Tile { repeats } => write!(f, "{k} {{repeats={repeats:?}}}"),
             Op::Cast { to } => write!(f, "{k} {{to={to}}}"),
@@ -1038,7 +1152,9 @@ mod tests {
             dilations: [1, 1],
             group: 1,
         });
-        let out = op.infer(&[&t(&[1, 3, 224, 224]), &t(&[32, 3, 3, 3])]).unwrap();
+        let out = op
+            .infer(&[&t(&[1, 3, 224, 224]), &t(&[32, 3, 3, 3])])
+            .unwrap();
         assert_eq!(out[0].shape, vec![1, 32, 112, 112]);
     }
 
@@ -1054,13 +1170,19 @@ mod tests {
                 ceil_mode: true,
             })
         };
-        assert_eq!(p(0).infer(&[&t(&[1, 1, 112, 112])]).unwrap()[0].shape[2], 56);
+        assert_eq!(
+            p(0).infer(&[&t(&[1, 1, 112, 112])]).unwrap()[0].shape[2],
+            56
+        );
         assert_eq!(p(1).infer(&[&t(&[1, 1, 6, 6])]).unwrap()[0].shape[2], 4);
     }
 
     #[test]
     fn matmul_broadcasts_batches() {
-        assert_eq!(matmul_shape(&[2, 1, 3, 4], &[5, 4, 6]), Some(vec![2, 5, 3, 6]));
+        assert_eq!(
+            matmul_shape(&[2, 1, 3, 4], &[5, 4, 6]),
+            Some(vec![2, 5, 3, 6])
+        );
         assert_eq!(matmul_shape(&[4], &[4, 6]), Some(vec![6]));
         assert_eq!(matmul_shape(&[3, 4], &[5, 6]), None);
     }

@@ -72,7 +72,11 @@ pub fn print(g: &Graph) -> String {
 
 fn preview(t: &crate::tensor::Tensor) -> String {
     let v = t.to_f64_vec();
-    let head: Vec<String> = v.iter().take(4).map(|x| format!("{:?}", *x as f32)).collect();
+    let head: Vec<String> = v
+        .iter()
+        .take(4)
+        .map(|x| format!("{:?}", *x as f32))
+        .collect();
     let more = if v.len() > 4 { ", …" } else { "" };
     format!("{{{}{}}}", head.join(", "), more)
 }

@@ -48,7 +48,10 @@ impl QuantParams {
                 zero_points,
             } => {
                 let Some(&len) = shape.get(*axis) else {
-                    return Err(format!("axis {axis} is out of range for rank {}", shape.len()));
+                    return Err(format!(
+                        "axis {axis} is out of range for rank {}",
+                        shape.len()
+                    ));
                 };
                 if scales.len() != len || zero_points.len() != len {
                     return Err(format!(

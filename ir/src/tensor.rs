@@ -123,7 +123,10 @@ impl TensorData {
             (TensorData::F32(_), DType::F32)
                 | (TensorData::F16(_), DType::F16)
                 | (TensorData::I64(_), DType::I64)
-                | (TensorData::I32(_), DType::I32 | DType::Int { .. } | DType::Bipolar)
+                | (
+                    TensorData::I32(_),
+                    DType::I32 | DType::Int { .. } | DType::Bipolar
+                )
                 | (TensorData::I8(_), DType::I8)
                 | (TensorData::U8(_), DType::U8)
                 | (TensorData::Bool(_), DType::Bool)

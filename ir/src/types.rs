@@ -84,7 +84,10 @@ impl DType {
             DType::Int { bits, signed: true } => {
                 Some((-(1i64 << (bits - 1)), (1i64 << (bits - 1)) - 1))
             }
-            DType::Int { bits, signed: false } => Some((0, (1i64 << bits) - 1)),
+            DType::Int {
+                bits,
+                signed: false,
+            } => Some((0, (1i64 << bits) - 1)),
             DType::Bipolar => Some((-1, 1)),
             DType::Bool => Some((0, 1)),
             DType::F32 | DType::F16 => None,
@@ -102,7 +105,10 @@ impl fmt::Display for DType {
             DType::I8 => f.write_str("i8"),
             DType::U8 => f.write_str("u8"),
             DType::Int { bits, signed: true } => write!(f, "i{bits}"),
-            DType::Int { bits, signed: false } => write!(f, "u{bits}"),
+            DType::Int {
+                bits,
+                signed: false,
+            } => write!(f, "u{bits}"),
             DType::Bipolar => f.write_str("bipolar"),
             DType::Bool => f.write_str("bool"),
         }
@@ -177,8 +183,16 @@ pub fn broadcast_shapes(a: &[usize], b: &[usize]) -> Option<Shape> {
     let rank = a.len().max(b.len());
     let mut out = vec![0; rank];
     for i in 0..rank {
-        let da = if i + a.len() >= rank { a[i + a.len() - rank] } else { 1 };
-        let db = if i + b.len() >= rank { b[i + b.len() - rank] } else { 1 };
+        let da = if i + a.len() >= rank {
+            a[i + a.len() - rank]
+        } else {
+            1
+        };
+        let db = if i + b.len() >= rank {
+            b[i + b.len() - rank]
+        } else {
+            1
+        };
         out[i] = match (da, db) {
             (x, y) if x == y => x,
             (1, y) => y,
@@ -211,7 +225,10 @@ mod tests {
 
     #[test]
     fn broadcast_follows_numpy() {
-        assert_eq!(broadcast_shapes(&[1, 3, 1, 5], &[4, 1]), Some(vec![1, 3, 4, 5]));
+        assert_eq!(
+            broadcast_shapes(&[1, 3, 1, 5], &[4, 1]),
+            Some(vec![1, 3, 4, 5])
+        );
         assert_eq!(broadcast_shapes(&[2, 3], &[3, 2]), None);
         assert_eq!(broadcast_shapes(&[], &[7]), Some(vec![7]));
         assert_eq!(broadcast_strides(&[3, 1], &[2, 3, 4]), vec![0, 1, 0]);
@@ -220,7 +237,13 @@ mod tests {
     #[test]
     fn int_types_normalise() {
         assert_eq!(DType::int(8, true), Some(DType::I8));
-        assert_eq!(DType::int(4, false), Some(DType::Int { bits: 4, signed: false }));
+        assert_eq!(
+            DType::int(4, false),
+            Some(DType::Int {
+                bits: 4,
+                signed: false
+            })
+        );
         assert_eq!(DType::int(0, true), None);
         assert_eq!(DType::int(3, true).unwrap().int_range(), Some((-4, 3)));
         assert_eq!(DType::int(4, false).unwrap().to_string(), "u4");

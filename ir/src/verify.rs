@@ -69,12 +69,20 @@ pub fn verify(g: &Graph) -> Result<(), VerifyError> {
                 if g.inputs().contains(&v) {
                     Ok(())
                 } else {
-                    Err(format!("value {:?} claims to be an input but is not one", val.name))
+                    Err(format!(
+                        "value {:?} claims to be an input but is not one",
+                        val.name
+                    ))
                 }
             }
             ValueDef::Const(t) => {
                 if t.ty() != val.ty {
-                    Err(format!("constant {:?} has type {} but data {}", val.name, val.ty, t.ty()))
+                    Err(format!(
+                        "constant {:?} has type {} but data {}",
+                        val.name,
+                        val.ty,
+                        t.ty()
+                    ))
                 } else if !t.data.storage_matches(t.dtype) || t.data.len() != t.numel() {
                     Err(format!("constant {:?} has inconsistent storage", val.name))
                 } else {
@@ -83,10 +91,16 @@ pub fn verify(g: &Graph) -> Result<(), VerifyError> {
             }
             ValueDef::Node { node, slot } => {
                 if !g.contains_node(*node) {
-                    return Err(format!("value {:?} is produced by a removed node", val.name));
+                    return Err(format!(
+                        "value {:?} is produced by a removed node",
+                        val.name
+                    ));
                 }
                 if g.node(*node).outputs.get(*slot) != Some(&v) {
-                    return Err(format!("value {:?} is not output {slot} of its producer", val.name));
+                    return Err(format!(
+                        "value {:?} is not output {slot} of its producer",
+                        val.name
+                    ));
                 }
                 Ok(())
             }
@@ -108,7 +122,10 @@ pub fn verify(g: &Graph) -> Result<(), VerifyError> {
         for (slot, &o) in node.outputs.iter().enumerate() {
             let val = g.value(o);
             if val.def != (ValueDef::Node { node: n, slot }) {
-                push(here, format!("output {:?} does not point back at its node", val.name));
+                push(
+                    here,
+                    format!("output {:?} does not point back at its node", val.name),
+                );
                 ok = false;
             }
         }
@@ -120,12 +137,25 @@ pub fn verify(g: &Graph) -> Result<(), VerifyError> {
             Err(e) => push(here, e),
             Ok(out) => {
                 if out.len() != node.outputs.len() {
-                    push(here, format!("has {} outputs, its op makes {}", node.outputs.len(), out.len()));
+                    push(
+                        here,
+                        format!(
+                            "has {} outputs, its op makes {}",
+                            node.outputs.len(),
+                            out.len()
+                        ),
+                    );
                 } else {
                     for (t, &o) in out.iter().zip(&node.outputs) {
                         let val = g.value(o);
                         if *t != val.ty {
-                            push(here, format!("output {:?} is typed {} but the op gives {t}", val.name, val.ty));
+                            push(
+                                here,
+                                format!(
+                                    "output {:?} is typed {} but the op gives {t}",
+                                    val.name, val.ty
+                                ),
+                            );
                         }
                     }
                 }
@@ -149,17 +179,26 @@ pub fn verify(g: &Graph) -> Result<(), VerifyError> {
         if let Some(q) = &val.quant
             && let Err(e) = q.check(&val.ty.shape)
         {
-            push(None, format!("value {:?}: quantisation annotation: {e}", val.name));
+            push(
+                None,
+                format!("value {:?}: quantisation annotation: {e}", val.name),
+            );
         }
     }
     for (name, count) in &value_names {
         if *count > 1 {
-            push(None, format!("value name {name:?} is used by {count} values"));
+            push(
+                None,
+                format!("value name {name:?} is used by {count} values"),
+            );
         }
     }
     if let Err(n) = g.topo_order() {
         let node = g.node(n);
-        push(Some((node.name.as_str(), node.op.kind())), "lies on a cycle".into());
+        push(
+            Some((node.name.as_str(), node.op.kind())),
+            "lies on a cycle".into(),
+        );
     }
     if problems.is_empty() {
         Ok(())

@@ -22,7 +22,9 @@ impl Pass for FoldBatchNorm {
                 continue;
             }
             let bn = g.node(n).clone();
-            let Op::BatchNorm { epsilon } = bn.op else { continue };
+            let Op::BatchNorm { epsilon } = bn.op else {
+                continue;
+            };
             let x = bn.inputs[0];
             let Some(conv) = g.producer(x) else { continue };
             let cnode = g.node(conv).clone();
@@ -39,12 +41,17 @@ impl Pass for FoldBatchNorm {
                 .map(|&i| g.const_of(i).and_then(|t| t.as_f32().map(|v| v.to_vec())))
                 .collect();
             let Some(params) = params else { continue };
-            let Some(w) = g.const_of(cnode.inputs[1]).and_then(|t| t.as_f32().map(|_| t.clone())) else {
+            let Some(w) = g
+                .const_of(cnode.inputs[1])
+                .and_then(|t| t.as_f32().map(|_| t.clone()))
+            else {
                 continue;
             };
             let (gamma, beta, mean, var) = (&params[0], &params[1], &params[2], &params[3]);
             let m = gamma.len();
-            let k: Vec<f32> = (0..m).map(|c| gamma[c] / (var[c] + epsilon).sqrt()).collect();
+            let k: Vec<f32> = (0..m)
+                .map(|c| gamma[c] / (var[c] + epsilon).sqrt())
+                .collect();
             let bias: Vec<f32> = match cnode.inputs.get(2) {
                 Some(&b) => match g.const_of(b).and_then(|t| t.as_f32().map(|v| v.to_vec())) {
                     Some(v) => v,
@@ -74,7 +81,9 @@ impl Pass for FoldBatchNorm {
                     chunk.iter_mut().for_each(|v| *v *= k[oc]);
                 }
             }
-            let nb: Vec<f32> = (0..m).map(|c| (bias[c] - mean[c]) * k[c] + beta[c]).collect();
+            let nb: Vec<f32> = (0..m)
+                .map(|c| (bias[c] - mean[c]) * k[c] + beta[c])
+                .collect();
             let wname = g.fresh_name(&format!("{}.weight.bnfolded", cnode.name));
             let bname = g.fresh_name(&format!("{}.bias.bnfolded", cnode.name));
             let wv = g.add_const(wname, Tensor::from_f32(w.shape.clone(), nw));

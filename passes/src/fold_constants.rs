@@ -21,14 +21,24 @@ impl Pass for FoldConstants {
             if node.inputs.is_empty() || !node.inputs.iter().all(|&i| g.const_of(i).is_some()) {
                 continue;
             }
-            let ins: Vec<_> = node.inputs.iter().map(|&i| g.const_of(i).expect("constant").clone()).collect();
+            let ins: Vec<_> = node
+                .inputs
+                .iter()
+                .map(|&i| g.const_of(i).expect("constant").clone())
+                .collect();
             let refs: Vec<_> = ins.iter().map(|t| t.as_ref()).collect();
-            let tys: Vec<TensorType> = node.outputs.iter().map(|&o| g.value(o).ty.clone()).collect();
+            let tys: Vec<TensorType> = node
+                .outputs
+                .iter()
+                .map(|&o| g.value(o).ty.clone())
+                .collect();
             let trefs: Vec<_> = tys.iter().collect();
-            let outs = trellis_interp::eval(&node.op, &refs, &trefs).map_err(|message| PassError::Node {
-                pass: "fold-constants",
-                node: node.name.clone(),
-                message,
+            let outs = trellis_interp::eval(&node.op, &refs, &trefs).map_err(|message| {
+                PassError::Node {
+                    pass: "fold-constants",
+                    node: node.name.clone(),
+                    message,
+                }
             })?;
             for (&o, t) in node.outputs.iter().zip(outs) {
                 let name = g.fresh_name(&format!("{}.folded", g.value(o).name));

@@ -79,7 +79,10 @@ impl PassManager {
         }
         for p in &self.passes {
             p.run(g)?;
-            verify(g).map_err(|source| PassError::Verify { pass: p.name(), source })?;
+            verify(g).map_err(|source| PassError::Verify {
+                pass: p.name(),
+                source,
+            })?;
             if dump_after.iter().any(|d| d == p.name()) {
                 dump(p.name(), g);
             }

@@ -41,7 +41,12 @@ fn assert_bad_input(o: &Output, needle: &str) {
     assert!(!e.contains("panicked"), "{e}");
 }
 
-const FIXTURES: [&str; 4] = ["mobilenet_v2_050", "mobilenet_v3_small", "tiny_resnet", "retinanet_core"];
+const FIXTURES: [&str; 4] = [
+    "mobilenet_v2_050",
+    "mobilenet_v3_small",
+    "tiny_resnet",
+    "retinanet_core",
+];
 
 #[test]
 fn inspect_snapshots() {
@@ -68,18 +73,42 @@ fn inspect_json_and_dot() {
     assert_eq!(macs, v["total"]["macs"].as_u64().unwrap());
     let o = trellis(&["inspect", "models/fixtures/tiny_resnet.onnx", "--dot"]);
     let dot = String::from_utf8(o.stdout).unwrap();
-    assert!(dot.starts_with("digraph trellis {") && dot.trim_end().ends_with('}'), "{dot}");
-    let raw = trellis(&["inspect", "models/fixtures/retinanet_core.onnx", "--raw", "--json"]);
+    assert!(
+        dot.starts_with("digraph trellis {") && dot.trim_end().ends_with('}'),
+        "{dot}"
+    );
+    let raw = trellis(&[
+        "inspect",
+        "models/fixtures/retinanet_core.onnx",
+        "--raw",
+        "--json",
+    ]);
     let v: serde_json::Value = serde_json::from_slice(&raw.stdout).unwrap();
-    assert!(v["ops"]["BatchNorm"].as_u64().unwrap() > 0, "--raw shows BatchNorm before folding");
+    assert!(
+        v["ops"]["BatchNorm"].as_u64().unwrap() > 0,
+        "--raw shows BatchNorm before folding"
+    );
 }
 
 #[test]
 fn dump_after_prints_ir_and_rejects_unknown_pass() {
-    let o = trellis(&["inspect", "models/fixtures/errors/tiny.onnx", "--dump-after", "fold-batchnorm"]);
+    let o = trellis(&[
+        "inspect",
+        "models/fixtures/errors/tiny.onnx",
+        "--dump-after",
+        "fold-batchnorm",
+    ]);
     let out = String::from_utf8(o.stdout).unwrap();
-    assert!(out.contains("// IR after fold-batchnorm") && out.contains("= Conv {kernel=3x3"), "{out}");
-    let o = trellis(&["inspect", "models/fixtures/errors/tiny.onnx", "--dump-after", "no-such-pass"]);
+    assert!(
+        out.contains("// IR after fold-batchnorm") && out.contains("= Conv {kernel=3x3"),
+        "{out}"
+    );
+    let o = trellis(&[
+        "inspect",
+        "models/fixtures/errors/tiny.onnx",
+        "--dump-after",
+        "no-such-pass",
+    ]);
     assert_bad_input(&o, "no such pass");
 }
 
@@ -107,10 +136,19 @@ fn run_matches_onnxruntime_on_retinanet_core() {
         let want = read_npy(&fixture(&format!("retinanet_core.output_{k}.npy")));
         assert_eq!(got.len(), want.len());
         let mag = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let diff = got.iter().zip(&want).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-        assert!(diff <= 1e-4 * mag, "output {k}: max diff {diff} vs magnitude {mag}");
+        let diff = got
+            .iter()
+            .zip(&want)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            diff <= 1e-4 * mag,
+            "output {k}: max diff {diff} vs magnitude {mag}"
+        );
     }
-    let names: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let names: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(names.len(), 2, "only the outputs are written: {names:?}");
 }
 
@@ -125,8 +163,18 @@ fn named_input_and_input_shape_override() {
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(o.status.success(), "the .npy shape resolves the dynamic dim: {}", stderr(&o));
-    let o = trellis(&["inspect", "models/fixtures/errors/dynamic_dim.onnx", "--input-shape", "x=1x3x16x8", "--json"]);
+    assert!(
+        o.status.success(),
+        "the .npy shape resolves the dynamic dim: {}",
+        stderr(&o)
+    );
+    let o = trellis(&[
+        "inspect",
+        "models/fixtures/errors/dynamic_dim.onnx",
+        "--input-shape",
+        "x=1x3x16x8",
+        "--json",
+    ]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["outputs"][0]["shape"], serde_json::json!([1, 4, 16, 8]));
 }
@@ -134,19 +182,71 @@ fn named_input_and_input_shape_override() {
 #[test]
 fn error_paths_exit_2_with_a_clear_message() {
     let e = "models/fixtures/errors";
-    assert_bad_input(&trellis(&["inspect", "no/such/model.onnx"]), "cannot read no/such/model.onnx");
-    assert_bad_input(&trellis(&["inspect", "Cargo.toml"]), "not a valid ONNX model");
+    assert_bad_input(
+        &trellis(&["inspect", "no/such/model.onnx"]),
+        "cannot read no/such/model.onnx",
+    );
+    assert_bad_input(
+        &trellis(&["inspect", "Cargo.toml"]),
+        "not a valid ONNX model",
+    );
     let o = trellis(&["inspect", &format!("{e}/unsupported_op.onnx")]);
-    assert_bad_input(&o, "node \"lrn0\" uses op \"LRN\" (domain \"\", opset 13), which Trellis does not support");
-    assert!(stderr(&o).contains("Supported ops of the default domain: Abs, Add"), "lists what is supported");
-    assert_bad_input(&trellis(&["inspect", &format!("{e}/custom_domain.onnx")]), "domain \"com.example\", opset 1");
-    assert_bad_input(&trellis(&["inspect", &format!("{e}/dynamic_dim.onnx")]), "input \"x\" has an unresolved dimension 2 (height)");
-    assert_bad_input(&trellis(&["inspect", &format!("{e}/dynamic_dim.onnx"), "--input-shape", "x=1x3xhx8"]), "positive integers");
-    assert_bad_input(&trellis(&["inspect", &format!("{e}/dynamic_dim.onnx"), "--input-shape", "nope=1x3x8x8"]), "the model has no such input (inputs: x)");
-    assert_bad_input(&trellis(&["inspect", &format!("{e}/tiny.onnx"), "--input-shape", "x=1x3x8"]), "rank 4");
-    assert_bad_input(&trellis(&["inspect", &format!("{e}/external_abs.onnx")]), "absolute paths are not allowed");
-    assert_bad_input(&trellis(&["inspect", &format!("{e}/external_dotdot.onnx")]), "'..'");
-    assert!(trellis(&["inspect", &format!("{e}/external_ok.onnx")]).status.success());
+    assert_bad_input(
+        &o,
+        "node \"lrn0\" uses op \"LRN\" (domain \"\", opset 13), which Trellis does not support",
+    );
+    assert!(
+        stderr(&o).contains("Supported ops of the default domain: Abs, Add"),
+        "lists what is supported"
+    );
+    assert_bad_input(
+        &trellis(&["inspect", &format!("{e}/custom_domain.onnx")]),
+        "domain \"com.example\", opset 1",
+    );
+    assert_bad_input(
+        &trellis(&["inspect", &format!("{e}/dynamic_dim.onnx")]),
+        "input \"x\" has an unresolved dimension 2 (height)",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "inspect",
+            &format!("{e}/dynamic_dim.onnx"),
+            "--input-shape",
+            "x=1x3xhx8",
+        ]),
+        "positive integers",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "inspect",
+            &format!("{e}/dynamic_dim.onnx"),
+            "--input-shape",
+            "nope=1x3x8x8",
+        ]),
+        "the model has no such input (inputs: x)",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "inspect",
+            &format!("{e}/tiny.onnx"),
+            "--input-shape",
+            "x=1x3x8",
+        ]),
+        "rank 4",
+    );
+    assert_bad_input(
+        &trellis(&["inspect", &format!("{e}/external_abs.onnx")]),
+        "absolute paths are not allowed",
+    );
+    assert_bad_input(
+        &trellis(&["inspect", &format!("{e}/external_dotdot.onnx")]),
+        "'..'",
+    );
+    assert!(
+        trellis(&["inspect", &format!("{e}/external_ok.onnx")])
+            .status
+            .success()
+    );
 }
 
 #[test]
@@ -154,16 +254,28 @@ fn external_data_symlink_leaving_the_directory_is_refused() {
     let dir = tmp("symlink");
     let model_dir = dir.join("model");
     std::fs::create_dir_all(&model_dir).unwrap();
-    std::fs::copy(fixture("errors/external_link.onnx"), model_dir.join("m.onnx")).unwrap();
+    std::fs::copy(
+        fixture("errors/external_link.onnx"),
+        model_dir.join("m.onnx"),
+    )
+    .unwrap();
     std::fs::copy(fixture("errors/external_ok.bin"), dir.join("outside.bin")).unwrap();
     std::os::unix::fs::symlink(dir.join("outside.bin"), model_dir.join("link.bin")).unwrap();
     let o = trellis(&["inspect", model_dir.join("m.onnx").to_str().unwrap()]);
     assert_bad_input(&o, "outside the model's directory");
     // A symlink that stays inside is fine.
     std::fs::remove_file(model_dir.join("link.bin")).unwrap();
-    std::fs::copy(fixture("errors/external_ok.bin"), model_dir.join("real.bin")).unwrap();
+    std::fs::copy(
+        fixture("errors/external_ok.bin"),
+        model_dir.join("real.bin"),
+    )
+    .unwrap();
     std::os::unix::fs::symlink(model_dir.join("real.bin"), model_dir.join("link.bin")).unwrap();
-    assert!(trellis(&["inspect", model_dir.join("m.onnx").to_str().unwrap()]).status.success());
+    assert!(
+        trellis(&["inspect", model_dir.join("m.onnx").to_str().unwrap()])
+            .status
+            .success()
+    );
 }
 
 #[test]
@@ -173,18 +285,56 @@ fn run_errors_leave_no_output() {
     let o_arg = out.join("o");
     let o = o_arg.to_str().unwrap();
     let cases: Vec<(Vec<String>, &str)> = vec![
-        (vec![format!("{e}/tiny.onnx"), "--input".into(), format!("{e}/wrong_shape.npy")], "input \"x\" must be f32[1,3,8,8] but the .npy holds f32[1,3,9,9]"),
-        (vec![format!("{e}/tiny.onnx"), "--input".into(), "y=whatever.npy".into()], "the model has no input \"y\" (inputs: x)"),
-        (vec![format!("{e}/tiny.onnx"), "--input".into(), "missing.npy".into()], "cannot read missing.npy"),
-        (vec![format!("{e}/tiny.onnx"), "--input".into(), format!("{e}/tiny.onnx")], "not a valid .npy file"),
-        (vec![format!("{e}/unsupported_op.onnx"), "--input".into(), format!("{e}/tiny.input.npy")], "LRN"),
+        (
+            vec![
+                format!("{e}/tiny.onnx"),
+                "--input".into(),
+                format!("{e}/wrong_shape.npy"),
+            ],
+            "input \"x\" must be f32[1,3,8,8] but the .npy holds f32[1,3,9,9]",
+        ),
+        (
+            vec![
+                format!("{e}/tiny.onnx"),
+                "--input".into(),
+                "y=whatever.npy".into(),
+            ],
+            "the model has no input \"y\" (inputs: x)",
+        ),
+        (
+            vec![
+                format!("{e}/tiny.onnx"),
+                "--input".into(),
+                "missing.npy".into(),
+            ],
+            "cannot read missing.npy",
+        ),
+        (
+            vec![
+                format!("{e}/tiny.onnx"),
+                "--input".into(),
+                format!("{e}/tiny.onnx"),
+            ],
+            "not a valid .npy file",
+        ),
+        (
+            vec![
+                format!("{e}/unsupported_op.onnx"),
+                "--input".into(),
+                format!("{e}/tiny.input.npy"),
+            ],
+            "LRN",
+        ),
     ];
     for (args, needle) in cases {
         let mut all: Vec<&str> = vec!["run"];
         all.extend(args.iter().map(|s| s.as_str()));
         all.extend(["--out", o]);
         assert_bad_input(&trellis(&all), needle);
-        assert!(!o_arg.exists() || std::fs::read_dir(&o_arg).unwrap().next().is_none(), "no partial output for {args:?}");
+        assert!(
+            !o_arg.exists() || std::fs::read_dir(&o_arg).unwrap().next().is_none(),
+            "no partial output for {args:?}"
+        );
     }
 }
 
@@ -192,7 +342,10 @@ fn run_errors_leave_no_output() {
 struct Lcg(u64);
 impl Lcg {
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         self.0 >> 33
     }
 }
@@ -200,9 +353,10 @@ impl Lcg {
 #[test]
 fn truncated_and_bit_flipped_models_never_crash() {
     let dir = tmp("fuzz");
-    let mut rng = Lcg(0x7e11_15);
+    let mut rng = Lcg(0x007e_1115);
     let mut cases = 0;
-    for (name, truncations, flips) in [("errors/tiny.onnx", 60, 120), ("tiny_resnet.onnx", 15, 40)] {
+    for (name, truncations, flips) in [("errors/tiny.onnx", 60, 120), ("tiny_resnet.onnx", 15, 40)]
+    {
         let bytes = std::fs::read(fixture(name)).unwrap();
         let mut corpus: Vec<Vec<u8>> = Vec::new();
         for k in 0..truncations {
@@ -211,7 +365,11 @@ fn truncated_and_bit_flipped_models_never_crash() {
         for _ in 0..flips {
             let mut b = bytes.clone();
             // Flip bits in the first 4 KiB (structure: headers, shapes, attributes) or anywhere.
-            let span = if rng.next() % 2 == 0 { b.len().min(4096) } else { b.len() };
+            let span = if rng.next().is_multiple_of(2) {
+                b.len().min(4096)
+            } else {
+                b.len()
+            };
             let pos = (rng.next() as usize) % span;
             b[pos] ^= 1 << (rng.next() % 8);
             corpus.push(b);
@@ -222,16 +380,30 @@ fn truncated_and_bit_flipped_models_never_crash() {
             let ps = p.to_str().unwrap();
             let o = trellis(&["inspect", ps]);
             let code = o.status.code();
-            assert!(code == Some(0) || code == Some(2), "{name} case {i}: exit {code:?}: {}", stderr(&o));
+            assert!(
+                code == Some(0) || code == Some(2),
+                "{name} case {i}: exit {code:?}: {}",
+                stderr(&o)
+            );
             assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
             if name == "errors/tiny.onnx" && code == Some(0) {
                 let out = dir.join(format!("out{i}"));
-                let o = trellis(&["run", ps, "--input", "models/fixtures/errors/tiny.input.npy", "--out", out.to_str().unwrap()]);
+                let o = trellis(&[
+                    "run",
+                    ps,
+                    "--input",
+                    "models/fixtures/errors/tiny.input.npy",
+                    "--out",
+                    out.to_str().unwrap(),
+                ]);
                 let code = o.status.code();
-                assert!(code == Some(0) || code == Some(2), "{name} run case {i}: exit {code:?}: {}", stderr(&o));
+                assert!(
+                    code == Some(0) || code == Some(2),
+                    "{name} run case {i}: exit {code:?}: {}",
+                    stderr(&o)
+                );
             }
         }
-        cases += 1;
     }
 }
 
@@ -244,5 +416,8 @@ fn help_explains_commands() {
     }
     let o = trellis(&["run", "--help"]);
     let h = String::from_utf8(o.stdout).unwrap();
-    assert!(h.contains("--input-shape") && h.contains("--threads"), "{h}");
+    assert!(
+        h.contains("--input-shape") && h.contains("--threads"),
+        "{h}"
+    );
 }

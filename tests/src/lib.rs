@@ -7,7 +7,10 @@ use trellis_ir::Tensor;
 
 /// The repository root.
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ has a parent")
+        .to_path_buf()
 }
 
 /// The Python interpreter of the project's virtual environment (`.venv`, made by `.ci/run`),
@@ -26,9 +29,20 @@ pub fn python() -> PathBuf {
 
 /// Runs a Python snippet in the project's environment and returns its stdout.
 pub fn python_eval(code: &str) -> String {
-    let out = Command::new(python()).arg("-c").arg(code).output().expect("python runs");
-    assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).expect("utf-8").trim().to_string()
+    let out = Command::new(python())
+        .arg("-c")
+        .arg(code)
+        .output()
+        .expect("python runs");
+    assert!(
+        out.status.success(),
+        "python failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout)
+        .expect("utf-8")
+        .trim()
+        .to_string()
 }
 
 /// The ONNX backend test data shipped in the `onnx` wheel.
@@ -36,13 +50,16 @@ pub fn onnx_backend_data() -> PathBuf {
     if let Ok(p) = std::env::var("ONNX_BACKEND_DATA") {
         return PathBuf::from(p);
     }
-    let dir = python_eval("import onnx, os; print(os.path.join(os.path.dirname(onnx.__file__), 'backend', 'test', 'data'))");
+    let dir = python_eval(
+        "import onnx, os; print(os.path.join(os.path.dirname(onnx.__file__), 'backend', 'test', 'data'))",
+    );
     PathBuf::from(dir)
 }
 
 /// Reads a `.npy` file.
 pub fn read_npy(path: &Path) -> Tensor {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    let bytes =
+        std::fs::read(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     trellis::npy::read(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
@@ -58,7 +75,11 @@ pub fn read_tensor_pb(path: &Path) -> Result<Tensor, String> {
 pub fn max_abs_diff(got: &Tensor, want: &Tensor) -> (f64, f64) {
     let (g, w) = (got.to_f64_vec(), want.to_f64_vec());
     assert_eq!(g.len(), w.len(), "element counts differ");
-    let diff = g.iter().zip(&w).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    let diff = g
+        .iter()
+        .zip(&w)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
     let mag = w.iter().map(|v| v.abs()).fold(0.0, f64::max);
     (diff, mag)
 }
@@ -67,7 +88,10 @@ pub fn max_abs_diff(got: &Tensor, want: &Tensor) -> (f64, f64) {
 /// naming the worst element when they disagree.
 pub fn allclose(got: &Tensor, want: &Tensor, rtol: f64, atol: f64) -> Result<(), String> {
     if got.shape != want.shape {
-        return Err(format!("shape {:?} != expected {:?}", got.shape, want.shape));
+        return Err(format!(
+            "shape {:?} != expected {:?}",
+            got.shape, want.shape
+        ));
     }
     let (g, w) = (got.to_f64_vec(), want.to_f64_vec());
     let mut worst: Option<(usize, f64)> = None;

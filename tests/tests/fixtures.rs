@@ -8,19 +8,30 @@ use trellis_frontend::ImportOptions;
 use trellis_ir::Tensor;
 use trellis_tests::{max_abs_diff, read_npy, repo_root};
 
-const FIXTURES: [(&str, usize); 4] = [("mobilenet_v2_050", 1), ("mobilenet_v3_small", 1), ("tiny_resnet", 1), ("retinanet_core", 2)];
+const FIXTURES: [(&str, usize); 4] = [
+    ("mobilenet_v2_050", 1),
+    ("mobilenet_v3_small", 1),
+    ("tiny_resnet", 1),
+    ("retinanet_core", 2),
+];
 
 fn run_trellis(name: &str, threads: usize) -> Vec<Tensor> {
     let path = repo_root().join(format!("models/fixtures/{name}.onnx"));
     let mut g = trellis_frontend::load_file(&path, &ImportOptions::default()).expect("imports");
-    trellis_passes::canonicalize().run(&mut g, &[], &mut |_, _| {}).expect("canonicalises");
+    trellis_passes::canonicalize()
+        .run(&mut g, &[], &mut |_, _| {})
+        .expect("canonicalises");
     let x = read_npy(&repo_root().join(format!("models/fixtures/{name}.input.npy")));
     let pool = rayon_pool(threads);
-    pool.install(|| trellis_interp::run(&g, &[x])).expect("runs")
+    pool.install(|| trellis_interp::run(&g, &[x]))
+        .expect("runs")
 }
 
 fn rayon_pool(threads: usize) -> rayon::ThreadPool {
-    rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap()
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
 }
 
 fn run_tract(name: &str) -> Vec<Tensor> {
@@ -33,8 +44,14 @@ fn run_tract(name: &str) -> Vec<Tensor> {
         .into_runnable()
         .expect("tract plans");
     let x = read_npy(&repo_root().join(format!("models/fixtures/{name}.input.npy")));
-    let input = tract_onnx::prelude::tract_ndarray::ArrayD::from_shape_vec(x.shape.clone(), x.as_f32().unwrap().to_vec()).unwrap();
-    let outs = model.run(tvec!(input.into_tensor().into())).expect("tract runs");
+    let input = tract_onnx::prelude::tract_ndarray::ArrayD::from_shape_vec(
+        x.shape.clone(),
+        x.as_f32().unwrap().to_vec(),
+    )
+    .unwrap();
+    let outs = model
+        .run(tvec!(input.into_tensor().into()))
+        .expect("tract runs");
     outs.iter()
         .map(|o| {
             let v = o.to_plain_array_view::<f32>().expect("f32 output");
@@ -46,9 +63,18 @@ fn run_tract(name: &str) -> Vec<Tensor> {
 fn check(name: &str, k: usize, got: &Tensor, want: &Tensor, peer: &str) {
     assert_eq!(got.shape, want.shape, "{name} output {k} shape vs {peer}");
     let (diff, mag) = max_abs_diff(got, want);
-    println!("{name} output {k}: max |trellis − {peer}| = {diff:.3e} (magnitude {mag:.3e}, ratio {:.2e})", diff / mag);
-    assert!(mag > 0.0, "{name}: {peer}'s output is all zeros; the fixture proves nothing");
-    assert!(diff <= 1e-4 * mag, "{name} output {k}: trellis differs from {peer} by {diff} (magnitude {mag})");
+    println!(
+        "{name} output {k}: max |trellis − {peer}| = {diff:.3e} (magnitude {mag:.3e}, ratio {:.2e})",
+        diff / mag
+    );
+    assert!(
+        mag > 0.0,
+        "{name}: {peer}'s output is all zeros; the fixture proves nothing"
+    );
+    assert!(
+        diff <= 1e-4 * mag,
+        "{name} output {k}: trellis differs from {peer} by {diff} (magnitude {mag})"
+    );
 }
 
 #[test]
@@ -57,7 +83,8 @@ fn fixtures_match_onnxruntime() {
         let outs = run_trellis(name, 2);
         assert_eq!(outs.len(), n_out);
         for (k, got) in outs.iter().enumerate() {
-            let want = read_npy(&repo_root().join(format!("models/fixtures/{name}.output_{k}.npy")));
+            let want =
+                read_npy(&repo_root().join(format!("models/fixtures/{name}.output_{k}.npy")));
             check(name, k, got, &want, "onnxruntime");
         }
     }

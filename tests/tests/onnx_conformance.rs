@@ -21,14 +21,20 @@ type DataSet = (Vec<Tensor>, Vec<Tensor>);
 /// runner's deterministic input `arange(n).reshape(shape) / n` and `<name>_output_0.pb`.
 fn data_sets(dir: &Path, model: &Path, g: &trellis_ir::Graph) -> Result<Vec<DataSet>, String> {
     if model.parent().is_some_and(|p| p.ends_with("light")) {
-        let expected = model.with_file_name(format!("{}_output_0.pb", model.file_stem().unwrap().to_string_lossy()));
+        let expected = model.with_file_name(format!(
+            "{}_output_0.pb",
+            model.file_stem().unwrap().to_string_lossy()
+        ));
         let inputs = g
             .inputs()
             .iter()
             .map(|&i| {
                 let ty = &g.value(i).ty;
                 let n = ty.numel();
-                Tensor::from_f32(ty.shape.clone(), (0..n).map(|k| (k as f64 / n as f64) as f32).collect())
+                Tensor::from_f32(
+                    ty.shape.clone(),
+                    (0..n).map(|k| (k as f64 / n as f64) as f32).collect(),
+                )
             })
             .collect();
         return Ok(vec![(inputs, vec![read_tensor_pb(&expected)?])]);
@@ -38,7 +44,11 @@ fn data_sets(dir: &Path, model: &Path, g: &trellis_ir::Graph) -> Result<Vec<Data
         .flatten()
         .flatten()
         .map(|e| e.path())
-        .filter(|p| p.is_dir() && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("test_data_set")))
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with("test_data_set"))
+        })
         .collect();
     sets.sort();
     let mut out = Vec::new();
@@ -62,11 +72,17 @@ fn data_sets(dir: &Path, model: &Path, g: &trellis_ir::Graph) -> Result<Vec<Data
 fn run_case(dir: &Path, model: &Path) -> Outcome {
     let g = match trellis_frontend::load_file(model, &ImportOptions::default()) {
         Ok(g) => g,
-        Err(e @ (FrontendError::UnsupportedOp { .. } | FrontendError::UnsupportedFeature { .. } | FrontendError::Opset(_))) => {
+        Err(
+            e @ (FrontendError::UnsupportedOp { .. }
+            | FrontendError::UnsupportedFeature { .. }
+            | FrontendError::Opset(_)),
+        ) => {
             let msg = e.to_string();
             return Outcome::Skip(msg.split(". Supported").next().unwrap_or(&msg).to_string());
         }
-        Err(FrontendError::InputShape { reason, .. }) if reason.contains("element type") => return Outcome::Skip(reason),
+        Err(FrontendError::InputShape { reason, .. }) if reason.contains("element type") => {
+            return Outcome::Skip(reason);
+        }
         Err(e) => return Outcome::Fail(format!("import: {e}")),
     };
     let mut g = g;
@@ -81,17 +97,27 @@ fn run_case(dir: &Path, model: &Path) -> Outcome {
         return Outcome::Skip("no test data set".into());
     }
     // The light models' tolerances follow the ONNX runner (densenet121 uses rtol 2e-3).
-    let rtol = if model.to_string_lossy().contains("densenet121") { 2e-3 } else { 1e-3 };
+    let rtol = if model.to_string_lossy().contains("densenet121") {
+        2e-3
+    } else {
+        1e-3
+    };
     for (k_set, (inputs, expected)) in sets.into_iter().enumerate() {
         if inputs.iter().any(|t| t.dtype != trellis_ir::DType::F32) {
-            return Outcome::Skip("non-f32 graph input (the FP32 interpreter computes in f32)".into());
+            return Outcome::Skip(
+                "non-f32 graph input (the FP32 interpreter computes in f32)".into(),
+            );
         }
         let outs = match trellis_interp::run(&g, &inputs) {
             Ok(o) => o,
             Err(e) => return Outcome::Fail(format!("run: {e}")),
         };
         if outs.len() != expected.len() {
-            return Outcome::Fail(format!("{} outputs, {} expected", outs.len(), expected.len()));
+            return Outcome::Fail(format!(
+                "{} outputs, {} expected",
+                outs.len(),
+                expected.len()
+            ));
         }
         for (k, (got, want)) in outs.iter().zip(&expected).enumerate() {
             // The ONNX backend suite's own tolerance.
@@ -124,7 +150,11 @@ fn onnx_backend_suites() {
                 continue;
             };
             let name = format!("{suite}/{}", case.file_name().unwrap().to_string_lossy());
-            let outcome = if model.exists() { run_case(&dir, &model) } else { Outcome::Skip("no model.onnx".into()) };
+            let outcome = if model.exists() {
+                run_case(&dir, &model)
+            } else {
+                Outcome::Skip("no model.onnx".into())
+            };
             match outcome {
                 Outcome::Pass => {
                     pass += 1;
@@ -141,7 +171,13 @@ fn onnx_backend_suites() {
             }
         }
     }
-    println!("{table}\nONNX backend conformance: {pass} passed, {} failed, {skip} skipped", fail.len());
+    println!(
+        "{table}\nONNX backend conformance: {pass} passed, {} failed, {skip} skipped",
+        fail.len()
+    );
     assert!(fail.is_empty(), "failing cases: {fail:?}");
-    assert!(pass >= 60, "only {pass} cases passed; the suite should exercise most of them");
+    assert!(
+        pass >= 60,
+        "only {pass} cases passed; the suite should exercise most of them"
+    );
 }

@@ -25,68 +25,77 @@ pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
     let g = c.group;
     let mut y = vec![0f32; n * m * oh * ow];
     if cg == 1 && g == ci && g > 1 {
-        depthwise(c, xd, wd, bias, (n, ci, h, w), m, (oh, ow), &mut y);
+        depthwise(c, xd, wd, bias, (ci, h, w), m, (oh, ow), &mut y);
         return Ok(vec![Tensor::from_f32(out.shape.clone(), y)]);
     }
     let mg = m / g;
     let k = cg * kh * kw;
     let np = oh * ow;
-    let pointwise = kh == 1
-        && kw == 1
-        && c.strides == [1, 1]
-        && c.pads == [0, 0, 0, 0]
-        && oh == h
-        && ow == w;
+    let pointwise =
+        kh == 1 && kw == 1 && c.strides == [1, 1] && c.pads == [0, 0, 0, 0] && oh == h && ow == w;
     let cs = chunk_cols(k, np, n * g);
     let chunks = np.div_ceil(cs);
     let yp = SharedMut(y.as_mut_ptr());
-    (0..n * g * chunks).into_par_iter().for_each_init(Vec::new, |col: &mut Vec<f32>, task| {
-        let yp = yp;
-        let (bg, ch) = (task / chunks, task % chunks);
-        let (b, gi) = (bg / g, bg % g);
-        let j0 = ch * cs;
-        let nc = cs.min(np - j0);
-        let x_off = (b * ci + gi * cg) * h * w;
-        let (bptr, rsb) = if pointwise {
-            (xd[x_off + j0..].as_ptr(), np as isize)
-        } else {
-            col.clear();
-            col.resize(k * nc, 0.0);
-            im2col(c, &xd[x_off..x_off + cg * h * w], (cg, h, w), (kh, kw), ow, j0, nc, col);
-            (col.as_ptr(), nc as isize)
-        };
-        let y_off = (b * m + gi * mg) * np + j0;
-        // SAFETY: each task writes the rows [gi*mg, gi*mg+mg) × columns [j0, j0+nc) of
-        // image b, a region no other task touches; all reads are within the slices above.
-        unsafe {
-            let yc = yp.0.add(y_off);
-            let beta = if let Some(bias) = bias {
-                for r in 0..mg {
-                    let row = std::slice::from_raw_parts_mut(yc.add(r * np), nc);
-                    row.fill(bias[gi * mg + r]);
-                }
-                1.0
+    (0..n * g * chunks)
+        .into_par_iter()
+        .for_each_init(Vec::new, |col: &mut Vec<f32>, task| {
+            // Capture the whole wrapper (not its raw-pointer field) so the closure is Send.
+            #[allow(clippy::redundant_locals)]
+            let yp = yp;
+            let (bg, ch) = (task / chunks, task % chunks);
+            let (b, gi) = (bg / g, bg % g);
+            let j0 = ch * cs;
+            let nc = cs.min(np - j0);
+            let x_off = (b * ci + gi * cg) * h * w;
+            let (bptr, rsb) = if pointwise {
+                (xd[x_off + j0..].as_ptr(), np as isize)
             } else {
-                0.0
+                col.clear();
+                col.resize(k * nc, 0.0);
+                im2col(
+                    c,
+                    &xd[x_off..x_off + cg * h * w],
+                    (cg, h, w),
+                    (kh, kw),
+                    ow,
+                    j0,
+                    nc,
+                    col,
+                );
+                (col.as_ptr(), nc as isize)
             };
-            matrixmultiply::sgemm(
-                mg,
-                k,
-                nc,
-                1.0,
-                wd[gi * mg * k..].as_ptr(),
-                k as isize,
-                1,
-                bptr,
-                rsb,
-                1,
-                beta,
-                yc,
-                np as isize,
-                1,
-            );
-        }
-    });
+            let y_off = (b * m + gi * mg) * np + j0;
+            // SAFETY: each task writes the rows [gi*mg, gi*mg+mg) × columns [j0, j0+nc) of
+            // image b, a region no other task touches; all reads are within the slices above.
+            unsafe {
+                let yc = yp.0.add(y_off);
+                let beta = if let Some(bias) = bias {
+                    for r in 0..mg {
+                        let row = std::slice::from_raw_parts_mut(yc.add(r * np), nc);
+                        row.fill(bias[gi * mg + r]);
+                    }
+                    1.0
+                } else {
+                    0.0
+                };
+                matrixmultiply::sgemm(
+                    mg,
+                    k,
+                    nc,
+                    1.0,
+                    wd[gi * mg * k..].as_ptr(),
+                    k as isize,
+                    1,
+                    bptr,
+                    rsb,
+                    1,
+                    beta,
+                    yc,
+                    np as isize,
+                    1,
+                );
+            }
+        });
     Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
 }
 
@@ -148,7 +157,7 @@ fn depthwise(
     x: &[f32],
     w: &[f32],
     bias: Option<&[f32]>,
-    (n, ci, h, wd): (usize, usize, usize, usize),
+    (ci, h, wd): (usize, usize, usize),
     m: usize,
     (oh, ow): (usize, usize),
     y: &mut [f32],
@@ -158,50 +167,55 @@ fn depthwise(
     let (sh, sw) = (c.strides[0], c.strides[1]);
     let (pt, pl) = (c.pads[0] as isize, c.pads[1] as isize);
     let (dh, dw) = (c.dilations[0], c.dilations[1]);
-    y.par_chunks_mut(oh * ow).enumerate().for_each(|(plane, out)| {
-        let (b, mo) = (plane / m, plane % m);
-        let cin = mo / mult;
-        let src = &x[(b * ci + cin) * h * wd..][..h * wd];
-        let wk = &w[mo * kh * kw..][..kh * kw];
-        out.fill(bias.map_or(0.0, |bb| bb[mo]));
-        for oy in 0..oh {
-            let orow = &mut out[oy * ow..(oy + 1) * ow];
-            for ki in 0..kh {
-                let iy = (oy * sh) as isize - pt + (ki * dh) as isize;
-                if iy < 0 || iy >= h as isize {
-                    continue;
-                }
-                let irow = &src[iy as usize * wd..][..wd];
-                for kj in 0..kw {
-                    let wv = wk[ki * kw + kj];
-                    let off = (kj * dw) as isize - pl;
-                    // Valid ox: 0 <= ox*sw + off < wd.
-                    let lo = if off >= 0 { 0 } else { ((-off) as usize).div_ceil(sw) };
-                    let hi_excl = if (wd as isize) - off <= 0 {
-                        0
-                    } else {
-                        ((wd as isize - off) as usize).div_ceil(sw)
-                    };
-                    let hi = hi_excl.min(ow);
-                    if lo >= hi {
+    y.par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each(|(plane, out)| {
+            let (b, mo) = (plane / m, plane % m);
+            let cin = mo / mult;
+            let src = &x[(b * ci + cin) * h * wd..][..h * wd];
+            let wk = &w[mo * kh * kw..][..kh * kw];
+            out.fill(bias.map_or(0.0, |bb| bb[mo]));
+            for oy in 0..oh {
+                let orow = &mut out[oy * ow..(oy + 1) * ow];
+                for ki in 0..kh {
+                    let iy = (oy * sh) as isize - pt + (ki * dh) as isize;
+                    if iy < 0 || iy >= h as isize {
                         continue;
                     }
-                    if sw == 1 {
-                        let start = (lo as isize + off) as usize;
-                        let ir = &irow[start..start + (hi - lo)];
-                        for (o, &v) in orow[lo..hi].iter_mut().zip(ir) {
-                            *o += wv * v;
+                    let irow = &src[iy as usize * wd..][..wd];
+                    for kj in 0..kw {
+                        let wv = wk[ki * kw + kj];
+                        let off = (kj * dw) as isize - pl;
+                        // Valid ox: 0 <= ox*sw + off < wd.
+                        let lo = if off >= 0 {
+                            0
+                        } else {
+                            ((-off) as usize).div_ceil(sw)
+                        };
+                        let hi_excl = if (wd as isize) - off <= 0 {
+                            0
+                        } else {
+                            ((wd as isize - off) as usize).div_ceil(sw)
+                        };
+                        let hi = hi_excl.min(ow);
+                        if lo >= hi {
+                            continue;
                         }
-                    } else {
-                        for ox in lo..hi {
-                            orow[ox] += wv * irow[(ox as isize * sw as isize + off) as usize];
+                        if sw == 1 {
+                            let start = (lo as isize + off) as usize;
+                            let ir = &irow[start..start + (hi - lo)];
+                            for (o, &v) in orow[lo..hi].iter_mut().zip(ir) {
+                                *o += wv * v;
+                            }
+                        } else {
+                            for ox in lo..hi {
+                                orow[ox] += wv * irow[(ox as isize * sw as isize + off) as usize];
+                            }
                         }
                     }
                 }
             }
-        }
-    });
-    let _ = n;
+        });
 }
 
 /// `ConvTranspose`: inputs `x` `[N,C,H,W]`, `w` `[C,M/g,kh,kw]`, optional bias `[M]`.
@@ -241,28 +255,31 @@ pub fn conv_transpose(c: &ConvTranspose, x: &[&Tensor], out: &TensorType) -> Ker
                 );
             }
             let planes = &mut y[(b * m + gi * mg) * oh * ow..][..mg * oh * ow];
-            planes.par_chunks_mut(oh * ow).enumerate().for_each(|(mo, plane)| {
-                plane.fill(bias.map_or(0.0, |bb| bb[gi * mg + mo]));
-                for ki in 0..kh {
-                    for kj in 0..kw {
-                        let src = &cols[((mo * kh + ki) * kw + kj) * np..][..np];
-                        for iy in 0..h {
-                            let oy = (iy * c.strides[0] + ki * c.dilations[0]) as isize
-                                - c.pads[0] as isize;
-                            if oy < 0 || oy >= oh as isize {
-                                continue;
-                            }
-                            for ix in 0..w {
-                                let ox = (ix * c.strides[1] + kj * c.dilations[1]) as isize
-                                    - c.pads[1] as isize;
-                                if ox >= 0 && ox < ow as isize {
-                                    plane[oy as usize * ow + ox as usize] += src[iy * w + ix];
+            planes
+                .par_chunks_mut(oh * ow)
+                .enumerate()
+                .for_each(|(mo, plane)| {
+                    plane.fill(bias.map_or(0.0, |bb| bb[gi * mg + mo]));
+                    for ki in 0..kh {
+                        for kj in 0..kw {
+                            let src = &cols[((mo * kh + ki) * kw + kj) * np..][..np];
+                            for iy in 0..h {
+                                let oy = (iy * c.strides[0] + ki * c.dilations[0]) as isize
+                                    - c.pads[0] as isize;
+                                if oy < 0 || oy >= oh as isize {
+                                    continue;
+                                }
+                                for ix in 0..w {
+                                    let ox = (ix * c.strides[1] + kj * c.dilations[1]) as isize
+                                        - c.pads[1] as isize;
+                                    if ox >= 0 && ox < ow as isize {
+                                        plane[oy as usize * ow + ox as usize] += src[iy * w + ix];
+                                    }
                                 }
                             }
                         }
                     }
-                }
-            });
+                });
         }
     }
     Ok(vec![Tensor::from_f32(out.shape.clone(), y)])

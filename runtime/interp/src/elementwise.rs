@@ -24,7 +24,8 @@ fn erf(x: f32) -> f32 {
     let x = x as f64;
     let t = 1.0 / (1.0 + 0.3275911 * x.abs());
     let poly = t
-        * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+        * (0.254829592
+            + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
     let mut y = 1.0 - poly * (-x * x).exp();
     if x < 0.0 {
         y = -y;
@@ -52,7 +53,10 @@ pub fn unary(u: UnaryOp, x: &Tensor) -> KernelResult {
             UnaryOp::Sign => i64::signum,
             _ => return Err(format!("{u:?} is not defined on i64")),
         };
-        return Ok(vec![Tensor::from_i64(x.shape.clone(), v.iter().map(|&a| g(a)).collect())]);
+        return Ok(vec![Tensor::from_i64(
+            x.shape.clone(),
+            v.iter().map(|&a| g(a)).collect(),
+        )]);
     }
     let f: fn(f32) -> f32 = match u {
         UnaryOp::Relu => |v| v.max(0.0),
@@ -93,7 +97,10 @@ pub fn activation(op: &Op, x: &Tensor) -> KernelResult {
         Op::Clip { min, max } => map_f32(x, move |v| v.max(min).min(max)),
         Op::LeakyRelu { alpha } => map_f32(x, move |v| if v >= 0.0 { v } else { alpha * v }),
         Op::HardSigmoid { alpha, beta } => map_f32(x, move |v| (alpha * v + beta).clamp(0.0, 1.0)),
-        Op::Elu { alpha } => map_f32(x, move |v| if v >= 0.0 { v } else { alpha * (v.exp() - 1.0) }),
+        Op::Elu { alpha } => map_f32(
+            x,
+            move |v| if v >= 0.0 { v } else { alpha * (v.exp() - 1.0) },
+        ),
         Op::Selu { alpha, gamma } => map_f32(x, move |v| {
             gamma * if v > 0.0 { v } else { alpha * (v.exp() - 1.0) }
         }),
@@ -155,11 +162,13 @@ pub fn broadcast_apply(
     }
     if b.len() == 1 && ashape == shape {
         let s = b[0];
-        out.par_chunks_mut(GRAIN).zip(a.par_chunks(GRAIN)).for_each(|(o, x)| {
-            for i in 0..o.len() {
-                o[i] = f(x[i], s);
-            }
-        });
+        out.par_chunks_mut(GRAIN)
+            .zip(a.par_chunks(GRAIN))
+            .for_each(|(o, x)| {
+                for i in 0..o.len() {
+                    o[i] = f(x[i], s);
+                }
+            });
         return out;
     }
     let inner = *shape.last().unwrap_or(&1);
@@ -179,9 +188,16 @@ pub fn broadcast_apply(
 
 /// `PRelu`: negative inputs scaled by the broadcast slope.
 pub fn prelu(x: &Tensor, slope: &Tensor) -> KernelResult {
-    let y = broadcast_apply(f32s(x)?, &x.shape, f32s(slope)?, &slope.shape, &x.shape, |v, s| {
-        if v >= 0.0 { v } else { s * v }
-    });
+    let y = broadcast_apply(
+        f32s(x)?,
+        &x.shape,
+        f32s(slope)?,
+        &slope.shape,
+        &x.shape,
+        |v, s| {
+            if v >= 0.0 { v } else { s * v }
+        },
+    );
     Ok(vec![Tensor::from_f32(x.shape.clone(), y)])
 }
 

@@ -122,7 +122,11 @@ pub fn run_observed(
         .collect()
 }
 
-fn fetch(g: &Graph, env: &HashMap<ValueId, Arc<Tensor>>, v: ValueId) -> Result<Arc<Tensor>, String> {
+fn fetch(
+    g: &Graph,
+    env: &HashMap<ValueId, Arc<Tensor>>,
+    v: ValueId,
+) -> Result<Arc<Tensor>, String> {
     match &g.value(v).def {
         ValueDef::Const(t) => Ok(t.clone()),
         _ => env

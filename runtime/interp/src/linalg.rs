@@ -10,9 +10,21 @@ pub fn gemm(g: &Gemm, x: &[&Tensor], out: &TensorType) -> KernelResult {
     let a = f32s(x[0])?;
     let b = f32s(x[1])?;
     let (m, n) = (out.shape[0], out.shape[1]);
-    let k = if g.trans_a { x[0].shape[0] } else { x[0].shape[1] };
-    let (rsa, csa) = if g.trans_a { (1, m as isize) } else { (k as isize, 1) };
-    let (rsb, csb) = if g.trans_b { (1, k as isize) } else { (n as isize, 1) };
+    let k = if g.trans_a {
+        x[0].shape[0]
+    } else {
+        x[0].shape[1]
+    };
+    let (rsa, csa) = if g.trans_a {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    let (rsb, csb) = if g.trans_b {
+        (1, k as isize)
+    } else {
+        (n as isize, 1)
+    };
     let mut y = match x.get(2) {
         Some(c) if g.beta != 0.0 => {
             let mut cb = f32s(&broadcast_to(c, &out.shape))?.to_vec();
@@ -45,12 +57,21 @@ pub fn gemm(g: &Gemm, x: &[&Tensor], out: &TensorType) -> KernelResult {
 
 /// NumPy `matmul`: batch dimensions broadcast; 1-D operands are promoted and squeezed.
 pub fn matmul(a: &Tensor, b: &Tensor, out: &TensorType) -> KernelResult {
-    let ashape: Vec<usize> = if a.shape.len() == 1 { vec![1, a.shape[0]] } else { a.shape.clone() };
-    let bshape: Vec<usize> = if b.shape.len() == 1 { vec![b.shape[0], 1] } else { b.shape.clone() };
+    let ashape: Vec<usize> = if a.shape.len() == 1 {
+        vec![1, a.shape[0]]
+    } else {
+        a.shape.clone()
+    };
+    let bshape: Vec<usize> = if b.shape.len() == 1 {
+        vec![b.shape[0], 1]
+    } else {
+        b.shape.clone()
+    };
     let (m, k) = (ashape[ashape.len() - 2], ashape[ashape.len() - 1]);
     let n = bshape[bshape.len() - 1];
-    let batch = trellis_ir::broadcast_shapes(&ashape[..ashape.len() - 2], &bshape[..bshape.len() - 2])
-        .ok_or("batch dimensions do not broadcast")?;
+    let batch =
+        trellis_ir::broadcast_shapes(&ashape[..ashape.len() - 2], &bshape[..bshape.len() - 2])
+            .ok_or("batch dimensions do not broadcast")?;
     let mut full_a = batch.clone();
     full_a.extend([m, k]);
     let mut full_b = batch.clone();
@@ -60,26 +81,28 @@ pub fn matmul(a: &Tensor, b: &Tensor, out: &TensorType) -> KernelResult {
     let (ad, bd) = (f32s(&a2)?, f32s(&b2)?);
     let nb: usize = batch.iter().product();
     let mut y = vec![0f32; nb * m * n];
-    y.par_chunks_mut((m * n).max(1)).enumerate().for_each(|(i, yc)| {
-        // SAFETY: each batch's operands are contiguous m×k and k×n blocks; yc is m×n.
-        unsafe {
-            matrixmultiply::sgemm(
-                m,
-                k,
-                n,
-                1.0,
-                ad[i * m * k..].as_ptr(),
-                k as isize,
-                1,
-                bd[i * k * n..].as_ptr(),
-                n as isize,
-                1,
-                0.0,
-                yc.as_mut_ptr(),
-                n as isize,
-                1,
-            );
-        }
-    });
+    y.par_chunks_mut((m * n).max(1))
+        .enumerate()
+        .for_each(|(i, yc)| {
+            // SAFETY: each batch's operands are contiguous m×k and k×n blocks; yc is m×n.
+            unsafe {
+                matrixmultiply::sgemm(
+                    m,
+                    k,
+                    n,
+                    1.0,
+                    ad[i * m * k..].as_ptr(),
+                    k as isize,
+                    1,
+                    bd[i * k * n..].as_ptr(),
+                    n as isize,
+                    1,
+                    0.0,
+                    yc.as_mut_ptr(),
+                    n as isize,
+                    1,
+                );
+            }
+        });
     Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
 }

@@ -5,8 +5,8 @@
 use crate::{KernelResult, f32s};
 pub use trellis_ir::index::{broadcast_index, multi_index, strided_index};
 use trellis_ir::{
-    CoordTransform, NearestMode, PadMode, Resize, ResizeMode, Shape, SliceAxis, Tensor,
-    TensorData, TensorType, strides,
+    CoordTransform, NearestMode, PadMode, Resize, ResizeMode, Shape, SliceAxis, Tensor, TensorData,
+    TensorType, strides,
 };
 
 fn with_data(t: &Tensor, shape: Shape, data: TensorData) -> Tensor {
@@ -22,7 +22,11 @@ pub fn broadcast_to(x: &Tensor, shape: &[usize]) -> Tensor {
     if x.shape == shape {
         return x.clone();
     }
-    with_data(x, shape.to_vec(), x.data.gather(&broadcast_index(&x.shape, shape)))
+    with_data(
+        x,
+        shape.to_vec(),
+        x.data.gather(&broadcast_index(&x.shape, shape)),
+    )
 }
 
 /// Permutes axes.
@@ -30,7 +34,11 @@ pub fn transpose(x: &Tensor, perm: &[usize]) -> Tensor {
     let st = strides(&x.shape);
     let out_shape: Shape = perm.iter().map(|&p| x.shape[p]).collect();
     let pst: Vec<usize> = perm.iter().map(|&p| st[p]).collect();
-    with_data(x, out_shape.clone(), x.data.gather(&strided_index(&out_shape, &pst, 0)))
+    with_data(
+        x,
+        out_shape.clone(),
+        x.data.gather(&strided_index(&out_shape, &pst, 0)),
+    )
 }
 
 /// Joins tensors along `axis`.
@@ -62,7 +70,11 @@ pub fn split(x: &Tensor, axis: usize, sizes: &[usize]) -> Vec<Tensor> {
         .map(|&len| {
             let mut shape = x.shape.clone();
             shape[axis] = len;
-            let t = with_data(x, shape.clone(), x.data.gather(&strided_index(&shape, &st, start * st[axis])));
+            let t = with_data(
+                x,
+                shape.clone(),
+                x.data.gather(&strided_index(&shape, &st, start * st[axis])),
+            );
             start += len;
             t
         })
@@ -75,7 +87,9 @@ pub fn slice(x: &Tensor, axes: &[SliceAxis], out: &TensorType) -> Tensor {
     // Per-axis list of source coordinates.
     let mut coords: Vec<Vec<usize>> = x.shape.iter().map(|&d| (0..d).collect()).collect();
     for a in axes {
-        coords[a.axis] = (0..a.len()).map(|i| (a.start + i as i64 * a.step) as usize).collect();
+        coords[a.axis] = (0..a.len())
+            .map(|i| (a.start + i as i64 * a.step) as usize)
+            .collect();
     }
     let idx = multi_index(&out.shape, &coords, &st);
     with_data(x, out.shape.clone(), x.data.gather(&idx))
@@ -173,7 +187,11 @@ pub fn tile(x: &Tensor, repeats: &[usize]) -> Tensor {
         .zip(&shape)
         .map(|(&d, &o)| (0..o).map(|i| i % d.max(1)).collect())
         .collect();
-    with_data(x, shape.clone(), x.data.gather(&multi_index(&shape, &coords, &st)))
+    with_data(
+        x,
+        shape.clone(),
+        x.data.gather(&multi_index(&shape, &coords, &st)),
+    )
 }
 
 /// Input coordinate of output coordinate `o` along an axis of `len_in` → `len_out`.
@@ -223,7 +241,11 @@ pub fn resize(r: &Resize, x: &Tensor) -> KernelResult {
                             let c = source_coord(r.coord, o, li, lo, r.scales[a]);
                             let i = match r.nearest {
                                 NearestMode::RoundPreferFloor => {
-                                    if c.fract() == 0.5 { c.floor() } else { c.round() }
+                                    if c.fract() == 0.5 {
+                                        c.floor()
+                                    } else {
+                                        c.round()
+                                    }
                                 }
                                 NearestMode::RoundPreferCeil => c.round(),
                                 NearestMode::Floor => c.floor(),

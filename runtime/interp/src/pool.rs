@@ -14,30 +14,35 @@ fn windows(
     let (h, w) = (x.shape[2], x.shape[3]);
     let (oh, ow) = (out.shape[2], out.shape[3]);
     let mut y = vec![0f32; out.numel()];
-    y.par_chunks_mut(oh * ow).enumerate().for_each_init(Vec::new, |taps, (plane, o)| {
-        let src = &xd[plane * h * w..][..h * w];
-        for oy in 0..oh {
-            for ox in 0..ow {
-                taps.clear();
-                let mut window = 0;
-                for ki in 0..p.kernel[0] {
-                    let iy = (oy * p.strides[0] + ki * p.dilations[0]) as isize - p.pads[0] as isize;
-                    for kj in 0..p.kernel[1] {
-                        let ix = (ox * p.strides[1] + kj * p.dilations[1]) as isize - p.pads[1] as isize;
-                        // Taps inside input + padding count toward the padded window size.
-                        let in_padded = iy < (h + p.pads[2]) as isize && ix < (w + p.pads[3]) as isize;
-                        if in_padded {
-                            window += 1;
-                        }
-                        if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
-                            taps.push((iy as usize, ix as usize));
+    y.par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each_init(Vec::new, |taps, (plane, o)| {
+            let src = &xd[plane * h * w..][..h * w];
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    taps.clear();
+                    let mut window = 0;
+                    for ki in 0..p.kernel[0] {
+                        let iy =
+                            (oy * p.strides[0] + ki * p.dilations[0]) as isize - p.pads[0] as isize;
+                        for kj in 0..p.kernel[1] {
+                            let ix = (ox * p.strides[1] + kj * p.dilations[1]) as isize
+                                - p.pads[1] as isize;
+                            // Taps inside input + padding count toward the padded window size.
+                            let in_padded =
+                                iy < (h + p.pads[2]) as isize && ix < (w + p.pads[3]) as isize;
+                            if in_padded {
+                                window += 1;
+                            }
+                            if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                taps.push((iy as usize, ix as usize));
+                            }
                         }
                     }
+                    o[oy * ow + ox] = f(src, taps, window);
                 }
-                o[oy * ow + ox] = f(src, taps, window);
             }
-        }
-    });
+        });
     Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
 }
 
@@ -45,7 +50,8 @@ fn windows(
 pub fn max_pool(p: &Pool, x: &Tensor, out: &TensorType) -> KernelResult {
     let w = x.shape[3];
     windows(p, x, out, |src, taps, _| {
-        taps.iter().fold(f32::NEG_INFINITY, |m, &(iy, ix)| m.max(src[iy * w + ix]))
+        taps.iter()
+            .fold(f32::NEG_INFINITY, |m, &(iy, ix)| m.max(src[iy * w + ix]))
     })
 }
 
@@ -55,7 +61,11 @@ pub fn avg_pool(p: &Pool, count_include_pad: bool, x: &Tensor, out: &TensorType)
     let w = x.shape[3];
     windows(p, x, out, |src, taps, window| {
         let s: f32 = taps.iter().map(|&(iy, ix)| src[iy * w + ix]).sum();
-        let d = if count_include_pad { window } else { taps.len() };
+        let d = if count_include_pad {
+            window
+        } else {
+            taps.len()
+        };
         if d == 0 { 0.0 } else { s / d as f32 }
     })
 }

@@ -13,15 +13,17 @@ pub fn batch_norm(eps: f32, x: &[&Tensor]) -> KernelResult {
     let c = x[0].shape[1];
     let inner: usize = x[0].shape[2..].iter().product();
     let mut y = vec![0f32; xd.len()];
-    y.par_chunks_mut(inner.max(1)).enumerate().for_each(|(p, o)| {
-        let ch = p % c;
-        let k = scale[ch] / (var[ch] + eps).sqrt();
-        let b = bias[ch] - mean[ch] * k;
-        let src = &xd[p * inner..][..inner];
-        for i in 0..inner {
-            o[i] = src[i] * k + b;
-        }
-    });
+    y.par_chunks_mut(inner.max(1))
+        .enumerate()
+        .for_each(|(p, o)| {
+            let ch = p % c;
+            let k = scale[ch] / (var[ch] + eps).sqrt();
+            let b = bias[ch] - mean[ch] * k;
+            let src = &xd[p * inner..][..inner];
+            for i in 0..inner {
+                o[i] = src[i] * k + b;
+            }
+        });
     Ok(vec![Tensor::from_f32(x[0].shape.clone(), y)])
 }
 
@@ -30,23 +32,25 @@ pub fn softmax(x: &Tensor, axis: usize, log: bool) -> KernelResult {
     let xd = f32s(x)?;
     let len = x.shape[axis];
     let inner: usize = x.shape[axis + 1..].iter().product();
-    let outer: usize = x.shape[..axis].iter().product();
     let mut y = vec![0f32; xd.len()];
     if len == 0 || xd.is_empty() {
         return Ok(vec![Tensor::from_f32(x.shape.clone(), y)]);
     }
-    y.par_chunks_mut(len * inner).enumerate().for_each(|(ob, o)| {
-        let src = &xd[ob * len * inner..][..len * inner];
-        for i in 0..inner {
-            let m = (0..len).map(|k| src[k * inner + i]).fold(f32::NEG_INFINITY, f32::max);
-            let s: f32 = (0..len).map(|k| (src[k * inner + i] - m).exp()).sum();
-            for k in 0..len {
-                let v = src[k * inner + i] - m;
-                o[k * inner + i] = if log { v - s.ln() } else { v.exp() / s };
+    y.par_chunks_mut(len * inner)
+        .enumerate()
+        .for_each(|(ob, o)| {
+            let src = &xd[ob * len * inner..][..len * inner];
+            for i in 0..inner {
+                let m = (0..len)
+                    .map(|k| src[k * inner + i])
+                    .fold(f32::NEG_INFINITY, f32::max);
+                let s: f32 = (0..len).map(|k| (src[k * inner + i] - m).exp()).sum();
+                for k in 0..len {
+                    let v = src[k * inner + i] - m;
+                    o[k * inner + i] = if log { v - s.ln() } else { v.exp() / s };
+                }
             }
-        }
-    });
-    let _ = outer;
+        });
     Ok(vec![Tensor::from_f32(x.shape.clone(), y)])
 }
 
