@@ -354,9 +354,8 @@ impl Lcg {
 fn truncated_and_bit_flipped_models_never_crash() {
     let dir = tmp("fuzz");
     let mut rng = Lcg(0x007e_1115);
-    let mut cases = 0;
-    for (name, truncations, flips) in [("errors/tiny.onnx", 60, 120), ("tiny_resnet.onnx", 15, 40)]
-    {
+    let corpora = [("errors/tiny.onnx", 60, 120), ("tiny_resnet.onnx", 15, 40)];
+    for (cases, (name, truncations, flips)) in corpora.into_iter().enumerate() {
         let bytes = std::fs::read(fixture(name)).unwrap();
         let mut corpus: Vec<Vec<u8>> = Vec::new();
         for k in 0..truncations {
