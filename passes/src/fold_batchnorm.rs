@@ -96,3 +96,77 @@ impl Pass for FoldBatchNorm {
         Ok(changed)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use trellis_ir::{Conv, TensorType, verify};
+
+    /// Conv (bias-free, grouped) → BatchNorm, checked against the unfolded graph and
+    /// against the BatchNorm formula evaluated by hand for one element.
+    #[test]
+    fn folding_preserves_outputs() {
+        let mut g = Graph::new("bn");
+        let x = g.add_input("x", TensorType::f32(vec![1, 4, 5, 5]));
+        let w: Vec<f32> = (0..6 * 2 * 9)
+            .map(|i| ((i * 37 % 17) as f32 - 8.0) / 10.0)
+            .collect();
+        let w = g.add_const("w", Tensor::from_f32(vec![6, 2, 3, 3], w));
+        let conv = Op::Conv(Conv {
+            kernel: [3, 3],
+            strides: [1, 1],
+            pads: [1, 1, 1, 1],
+            dilations: [1, 1],
+            group: 2,
+        });
+        let (_, c) = g
+            .add_node("conv", conv, vec![x, w], vec!["c".into()])
+            .unwrap();
+        let p = |v: [f32; 6]| Tensor::from_f32(vec![6], v.to_vec());
+        let gamma = g.add_const("gamma", p([1.0, 0.5, 2.0, -1.0, 0.1, 3.0]));
+        let beta = g.add_const("beta", p([0.0, 1.0, -1.0, 0.5, 0.2, -0.3]));
+        let mean = g.add_const("mean", p([0.1, -0.2, 0.3, 0.0, 1.0, -1.0]));
+        let var = g.add_const("var", p([1.0, 0.25, 4.0, 0.5, 2.0, 0.01]));
+        let (_, y) = g
+            .add_node(
+                "bn",
+                Op::BatchNorm { epsilon: 1e-5 },
+                vec![c[0], gamma, beta, mean, var],
+                vec!["y".into()],
+            )
+            .unwrap();
+        g.add_output(y[0]);
+        let input = Tensor::from_f32(
+            vec![1, 4, 5, 5],
+            (0..100).map(|i| (i as f32 * 0.37).sin()).collect(),
+        );
+        let before = trellis_interp::run(&g, std::slice::from_ref(&input)).unwrap();
+        let conv_only = {
+            let mut h = g.clone();
+            h.replace_uses(y[0], c[0]);
+            h.remove_dead_nodes();
+            trellis_interp::run(&h, std::slice::from_ref(&input)).unwrap()
+        };
+        assert!(FoldBatchNorm.run(&mut g).unwrap());
+        verify(&g).unwrap();
+        assert!(!trellis_ir::print(&g).contains("BatchNorm"));
+        let after = trellis_interp::run(&g, &[input]).unwrap();
+        let (b, a) = (before[0].as_f32().unwrap(), after[0].as_f32().unwrap());
+        for (u, v) in b.iter().zip(a) {
+            assert!((u - v).abs() <= 1e-5 * (1.0 + u.abs()), "{u} vs {v}");
+        }
+        // Channel 5, element 7 by the formula: gamma (c - mean) / sqrt(var + eps) + beta.
+        let cv = conv_only[0].as_f32().unwrap()[5 * 25 + 7];
+        let want = 3.0 * (cv + 1.0) / (0.01f32 + 1e-5).sqrt() - 0.3;
+        assert!(
+            (a[5 * 25 + 7] - want).abs() < 1e-4,
+            "{} vs {want}",
+            a[5 * 25 + 7]
+        );
+        assert_eq!(
+            g.value(g.outputs()[0]).name,
+            "y",
+            "the output keeps its name"
+        );
+    }
+}
