@@ -366,7 +366,7 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
     for (i, d) in s.dim.iter().enumerate() {
         match &d.value {
             Some(D::DimValue(v)) if *v > 0 => shape.push(*v as usize),
-            _ if hint.is_some_and(|h| h[i] > 0) => shape.push(hint.expect("checked")[i]),
+            _ if let Some(h) = hint => shape.push(h[i]),
             other => {
                 if i == 0 && s.dim.len() > 1 {
                     shape.push(1); // a dynamic batch defaults to 1

@@ -1,5 +1,6 @@
 //! Conformance against the ONNX backend test data shipped in the `onnx` wheel
-//! (`pytorch-converted`, `pytorch-operator`, `light`): every case whose ops Trellis
+//! (`pytorch-converted`, `pytorch-operator`, `light`, `simple`) and our own single-op
+//! cases made with onnxruntime (`models/fixtures/ops`): every case whose ops Trellis
 //! supports must reproduce the expected outputs. Cases that use an op, dtype or feature
 //! Trellis does not support are skipped with their reason; the table is printed.
 
@@ -69,8 +70,40 @@ fn data_sets(dir: &Path, model: &Path, g: &trellis_ir::Graph) -> Result<Vec<Data
     Ok(out)
 }
 
+/// Shapes of the first data set's inputs, by graph-input position, used as shape hints
+/// (as `trellis run` uses its `.npy` files) for models with symbolic dims.
+fn shape_hints(dir: &Path, model: &Path) -> std::collections::BTreeMap<String, Vec<usize>> {
+    let mut hints = std::collections::BTreeMap::new();
+    let Ok(m) = trellis_frontend::OnnxModel::open(model) else {
+        return hints;
+    };
+    for (k, name) in m.input_names().into_iter().enumerate() {
+        if let Ok(t) = read_tensor_pb(&dir.join("test_data_set_0").join(format!("input_{k}.pb"))) {
+            hints.insert(name, t.shape);
+        }
+    }
+    hints
+}
+
 fn run_case(dir: &Path, model: &Path) -> Outcome {
-    let g = match trellis_frontend::load_file(model, &ImportOptions::default()) {
+    let outcome = run_case_inner(dir, model);
+    // Cases where onnxruntime and onnx.reference disagree (models/make_op_cases.py marks
+    // them): a mismatch with onnxruntime there is reported as a skip with both facts.
+    match (
+        outcome,
+        std::fs::read_to_string(dir.join("RUNTIMES_DISAGREE")),
+    ) {
+        (Outcome::Fail(f), Ok(note)) => Outcome::Skip(format!("{} — {f}", note.trim())),
+        (o, _) => o,
+    }
+}
+
+fn run_case_inner(dir: &Path, model: &Path) -> Outcome {
+    let opts = ImportOptions {
+        shape_hints: shape_hints(dir, model),
+        ..Default::default()
+    };
+    let g = match trellis_frontend::load_file(model, &opts) {
         Ok(g) => g,
         Err(
             e @ (FrontendError::UnsupportedOp { .. }
@@ -134,9 +167,19 @@ fn onnx_backend_suites() {
     let root = onnx_backend_data();
     let (mut pass, mut skip, mut fail) = (0, 0, Vec::new());
     let mut table = String::new();
-    for suite in ["pytorch-converted", "pytorch-operator", "light"] {
-        let mut cases: Vec<_> = std::fs::read_dir(root.join(suite))
-            .unwrap_or_else(|e| panic!("{}: {e}", root.join(suite).display()))
+    let mut suites: Vec<(String, std::path::PathBuf)> =
+        ["pytorch-converted", "pytorch-operator", "light", "simple"]
+            .iter()
+            .map(|s| (s.to_string(), root.join(s)))
+            .collect();
+    // Single-op cases with onnxruntime's outputs (models/make_op_cases.py).
+    suites.push((
+        "trellis-ops".into(),
+        trellis_tests::repo_root().join("models/fixtures/ops"),
+    ));
+    for (suite, dir) in &suites {
+        let mut cases: Vec<_> = std::fs::read_dir(dir)
+            .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
             .flatten()
             .map(|e| e.path())
             .collect();

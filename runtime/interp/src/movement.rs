@@ -194,14 +194,29 @@ pub fn tile(x: &Tensor, repeats: &[usize]) -> Tensor {
     )
 }
 
+/// The scale the coordinate transform divides by, in f64: the exact ratio `out / in` when
+/// the f32 scale is that ratio (the model gave sizes), otherwise the model's scale.
+fn exact_scale(len_in: usize, len_out: usize, scale: f32) -> f64 {
+    let ratio = len_out as f64 / len_in as f64;
+    if ratio as f32 == scale {
+        ratio
+    } else {
+        scale as f64
+    }
+}
+
 /// Input coordinate of output coordinate `o` along an axis of `len_in` → `len_out`.
-fn source_coord(coord: CoordTransform, o: usize, len_in: usize, len_out: usize, scale: f32) -> f32 {
-    let o = o as f32;
+/// Computed in f64 with the exact `out / in` ratio, so nearest-neighbour ties (an exact .5)
+/// resolve as onnxruntime and the ONNX reference do rather than by f32 rounding noise;
+/// `half_pixel_symmetric` is evaluated in f32, which is what onnxruntime matches.
+fn source_coord(coord: CoordTransform, o: usize, len_in: usize, len_out: usize, scale: f32) -> f64 {
+    let o = o as f64;
+    let s = exact_scale(len_in, len_out, scale);
     match coord {
-        CoordTransform::HalfPixel => (o + 0.5) / scale - 0.5,
+        CoordTransform::HalfPixel => (o + 0.5) / s - 0.5,
         CoordTransform::PytorchHalfPixel => {
             if len_out > 1 {
-                (o + 0.5) / scale - 0.5
+                (o + 0.5) / s - 0.5
             } else {
                 0.0
             }
@@ -210,16 +225,18 @@ fn source_coord(coord: CoordTransform, o: usize, len_in: usize, len_out: usize, 
             if len_out == 1 {
                 0.0
             } else {
-                o * (len_in as f32 - 1.0) / (len_out as f32 - 1.0)
+                o * (len_in as f64 - 1.0) / (len_out as f64 - 1.0)
             }
         }
-        CoordTransform::Asymmetric => o / scale,
-        CoordTransform::TfHalfPixelForNn => (o + 0.5) / scale,
+        CoordTransform::Asymmetric => o / s,
+        CoordTransform::TfHalfPixelForNn => (o + 0.5) / s,
         CoordTransform::HalfPixelSymmetric => {
+            // In f32, as onnxruntime evaluates it.
+            let (o, scale) = (o as f32, scale);
             let adjustment = len_out as f32 / (scale * len_in as f32);
             let center = len_in as f32 / 2.0;
             let offset = center * (1.0 - adjustment);
-            offset + (o + 0.5) / scale - 0.5
+            (offset + (o + 0.5) / scale - 0.5) as f64
         }
     }
 }
@@ -267,7 +284,7 @@ pub fn resize(r: &Resize, x: &Tensor) -> KernelResult {
                     continue;
                 }
                 cur = linear_axis(&cur, a, lo, |o| {
-                    source_coord(r.coord, o, li, lo, r.scales[a]).clamp(0.0, li as f32 - 1.0)
+                    source_coord(r.coord, o, li, lo, r.scales[a]).clamp(0.0, li as f64 - 1.0)
                 });
             }
             Ok(vec![cur])
@@ -275,7 +292,7 @@ pub fn resize(r: &Resize, x: &Tensor) -> KernelResult {
     }
 }
 
-fn linear_axis(x: &Tensor, axis: usize, len_out: usize, src: impl Fn(usize) -> f32) -> Tensor {
+fn linear_axis(x: &Tensor, axis: usize, len_out: usize, src: impl Fn(usize) -> f64) -> Tensor {
     let xd = x.as_f32().expect("f32 checked by caller");
     let outer: usize = x.shape[..axis].iter().product();
     let inner: usize = x.shape[axis + 1..].iter().product();
@@ -285,7 +302,7 @@ fn linear_axis(x: &Tensor, axis: usize, len_out: usize, src: impl Fn(usize) -> f
             let c = src(o);
             let i0 = c.floor() as usize;
             let i1 = (i0 + 1).min(li - 1);
-            (i0, i1, c - i0 as f32)
+            (i0, i1, (c - i0 as f64) as f32)
         })
         .collect();
     let mut y = vec![0f32; outer * len_out * inner];
