@@ -1,18 +1,9 @@
 //! Convolution kernels: im2col + SGEMM for general convolutions, a direct kernel for
 //! depthwise ones, and GEMM + col2im for transposed convolution.
 
-use crate::{KernelResult, SharedMut, f32s};
+use crate::{KernelResult, f32s};
 use rayon::prelude::*;
 use trellis_ir::{Conv, ConvTranspose, Tensor, TensorType};
-
-/// Columns per im2col chunk: keep a chunk of `k` rows within ~256 KiB, and make enough
-/// chunks to feed every thread.
-fn chunk_cols(k: usize, n: usize, tasks_outside: usize) -> usize {
-    let by_cache = (65536 / k.max(1)).max(16);
-    let threads = rayon::current_num_threads().max(1);
-    let want_chunks = (4 * threads).div_ceil(tasks_outside.max(1)).max(1);
-    by_cache.min(n.div_ceil(want_chunks)).max(1)
-}
 
 /// `Conv`: inputs `x` `[N,C,H,W]`, `w` `[M,C/g,kh,kw]`, optional bias `[M]`.
 pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
@@ -28,125 +19,144 @@ pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
         depthwise(c, xd, wd, bias, (ci, h, w), m, (oh, ow), &mut y);
         return Ok(vec![Tensor::from_f32(out.shape.clone(), y)]);
     }
-    let mg = m / g;
     let k = cg * kh * kw;
     let np = oh * ow;
     let pointwise =
         kh == 1 && kw == 1 && c.strides == [1, 1] && c.pads == [0, 0, 0, 0] && oh == h && ow == w;
-    let cs = chunk_cols(k, np, n * g);
-    let chunks = np.div_ceil(cs);
-    let yp = SharedMut(y.as_mut_ptr());
-    (0..n * g * chunks)
-        .into_par_iter()
-        .for_each_init(Vec::new, |col: &mut Vec<f32>, task| {
-            // Capture the whole wrapper (not its raw-pointer field) so the closure is Send.
-            #[allow(clippy::redundant_locals)]
-            let yp = yp;
-            let (bg, ch) = (task / chunks, task % chunks);
-            let (b, gi) = (bg / g, bg % g);
-            let j0 = ch * cs;
-            let nc = cs.min(np - j0);
+    SCRATCH.with_borrow_mut(|col| {
+        if !pointwise && col.len() < k * np {
+            col.resize(k * np, 0.0);
+        }
+        conv_groups(
+            c,
+            xd,
+            wd,
+            bias,
+            (n, ci, h, w),
+            (m, cg, kh, kw),
+            (oh, ow),
+            pointwise,
+            col,
+            &mut y,
+        );
+    });
+    Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
+}
+
+thread_local! {
+    /// im2col scratch, kept across calls: a fresh buffer per convolution costs page faults
+    /// that outweigh the copy itself.
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn conv_groups(
+    c: &Conv,
+    xd: &[f32],
+    wd: &[f32],
+    bias: Option<&[f32]>,
+    (n, ci, h, w): (usize, usize, usize, usize),
+    (m, cg, kh, kw): (usize, usize, usize, usize),
+    (oh, ow): (usize, usize),
+    pointwise: bool,
+    col: &mut [f32],
+    y: &mut [f32],
+) {
+    let g = c.group;
+    let mg = m / g;
+    let k = cg * kh * kw;
+    let np = oh * ow;
+    for b in 0..n {
+        for gi in 0..g {
             let x_off = (b * ci + gi * cg) * h * w;
-            let (bptr, rsb) = if pointwise {
-                (xd[x_off + j0..].as_ptr(), np as isize)
+            let xg = &xd[x_off..x_off + cg * h * w];
+            let bptr = if pointwise {
+                xg.as_ptr()
             } else {
-                col.clear();
-                col.resize(k * nc, 0.0);
-                im2col(
-                    c,
-                    &xd[x_off..x_off + cg * h * w],
-                    (cg, h, w),
-                    (kh, kw),
-                    ow,
-                    j0,
-                    nc,
-                    col,
-                );
-                (col.as_ptr(), nc as isize)
+                im2col(c, xg, (cg, h, w), (kh, kw), (oh, ow), col);
+                col.as_ptr()
             };
-            let y_off = (b * m + gi * mg) * np + j0;
-            // SAFETY: each task writes the rows [gi*mg, gi*mg+mg) × columns [j0, j0+nc) of
-            // image b, a region no other task touches; all reads are within the slices above.
+            let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
+            if let Some(bias) = bias {
+                for (r, row) in yg.chunks_mut(np).enumerate() {
+                    row.fill(bias[gi * mg + r]);
+                }
+            }
+            // SAFETY: W_g is mg×k row-major inside wd, B is k×np row-major (x or col),
+            // yg is mg×np row-major; none alias.
             unsafe {
-                let yc = yp.0.add(y_off);
-                let beta = if let Some(bias) = bias {
-                    for r in 0..mg {
-                        let row = std::slice::from_raw_parts_mut(yc.add(r * np), nc);
-                        row.fill(bias[gi * mg + r]);
-                    }
-                    1.0
-                } else {
-                    0.0
-                };
-                matrixmultiply::sgemm(
-                    mg,
-                    k,
-                    nc,
-                    1.0,
-                    wd[gi * mg * k..].as_ptr(),
-                    k as isize,
-                    1,
-                    bptr,
-                    rsb,
-                    1,
-                    beta,
-                    yc,
-                    np as isize,
-                    1,
+                crate::sgemm(
+                    (mg, k, np),
+                    (wd[gi * mg * k..].as_ptr(), k as isize, 1),
+                    (bptr, np as isize, 1),
+                    (yg.as_mut_ptr(), np as isize, 1),
+                    bias.is_some(),
+                    true,
                 );
             }
-        });
-    Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
+        }
+    }
 }
 
 fn dims4(s: &[usize]) -> (usize, usize, usize, usize) {
     (s[0], s[1], s[2], s[3])
 }
 
-/// Writes columns `[j0, j0+nc)` of the im2col matrix of one group (`cg` channels).
+/// Fills the im2col matrix of one group: row `(ch, ki, kj)` holds, for every output
+/// position, the input tap it multiplies (0 in the padding). Rows are filled in parallel.
 fn im2col(
     c: &Conv,
     x: &[f32],
     (cg, h, w): (usize, usize, usize),
     (kh, kw): (usize, usize),
-    ow: usize,
-    j0: usize,
-    nc: usize,
+    (oh, ow): (usize, usize),
     col: &mut [f32],
 ) {
     let (sh, sw) = (c.strides[0] as isize, c.strides[1] as isize);
     let (pt, pl) = (c.pads[0] as isize, c.pads[1] as isize);
     let (dh, dw) = (c.dilations[0] as isize, c.dilations[1] as isize);
-    for ch in 0..cg {
-        let plane = &x[ch * h * w..(ch + 1) * h * w];
-        for ki in 0..kh {
-            for kj in 0..kw {
-                let row = &mut col[((ch * kh + ki) * kw + kj) * nc..][..nc];
-                let mut j = j0;
-                let mut t = 0;
-                while t < nc {
-                    let (oy, ox0) = (j / ow, j % ow);
-                    let run = (ow - ox0).min(nc - t);
-                    let iy = oy as isize * sh - pt + ki as isize * dh;
-                    if iy < 0 || iy >= h as isize {
-                        row[t..t + run].fill(0.0);
-                    } else {
-                        let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                        for r in 0..run {
-                            let ix = (ox0 + r) as isize * sw - pl + kj as isize * dw;
-                            row[t + r] = if ix < 0 || ix >= w as isize {
-                                0.0
-                            } else {
-                                src[ix as usize]
-                            };
-                        }
+    col[..cg * kh * kw * oh * ow]
+        .par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each(|(r, row)| {
+            let (ch, kk) = (r / (kh * kw), r % (kh * kw));
+            let (ki, kj) = ((kk / kw) as isize, (kk % kw) as isize);
+            let plane = &x[ch * h * w..(ch + 1) * h * w];
+            // Valid output columns: 0 <= ox*sw - pl + kj*dw < w.
+            let off = kj * dw - pl;
+            let lo = if off >= 0 {
+                0
+            } else {
+                ((-off) as usize).div_ceil(sw as usize)
+            };
+            let hi = if (w as isize) - off <= 0 {
+                0
+            } else {
+                ((w as isize - off) as usize).div_ceil(sw as usize).min(ow)
+            };
+            for oy in 0..oh {
+                let dst = &mut row[oy * ow..(oy + 1) * ow];
+                let iy = oy as isize * sh - pt + ki * dh;
+                if iy < 0 || iy >= h as isize || lo >= hi {
+                    dst.fill(0.0);
+                    continue;
+                }
+                let src = &plane[iy as usize * w..(iy as usize + 1) * w];
+                dst[..lo].fill(0.0);
+                dst[hi..].fill(0.0);
+                if sw == 1 {
+                    let start = (lo as isize + off) as usize;
+                    dst[lo..hi].copy_from_slice(&src[start..start + (hi - lo)]);
+                } else {
+                    let start = (lo as isize * sw + off) as usize;
+                    for (d, &v) in dst[lo..hi]
+                        .iter_mut()
+                        .zip(src[start..].iter().step_by(sw as usize))
+                    {
+                        *d = v;
                     }
-                    t += run;
-                    j += run;
                 }
             }
-        }
-    }
+        });
 }
 
 /// Direct depthwise convolution (group == C, one input channel per group), with a depth
@@ -235,23 +245,16 @@ pub fn conv_transpose(c: &ConvTranspose, x: &[&Tensor], out: &TensorType) -> Ker
     for b in 0..n {
         for gi in 0..g {
             let mut cols = vec![0f32; rows * np];
-            // SAFETY: operands are the in-bounds slices named; `cols` is rows × np.
+            // SAFETY: W_g^T is read from the cg×rows block of wd with swapped strides, X_g is
+            // cg×np, `cols` is rows×np; none alias.
             unsafe {
-                matrixmultiply::sgemm(
-                    rows,
-                    cg,
-                    np,
-                    1.0,
-                    wd[gi * cg * rows..].as_ptr(),
-                    1,
-                    rows as isize,
-                    xd[(b * ci + gi * cg) * np..].as_ptr(),
-                    np as isize,
-                    1,
-                    0.0,
-                    cols.as_mut_ptr(),
-                    np as isize,
-                    1,
+                crate::sgemm(
+                    (rows, cg, np),
+                    (wd[gi * cg * rows..].as_ptr(), 1, rows as isize),
+                    (xd[(b * ci + gi * cg) * np..].as_ptr(), np as isize, 1),
+                    (cols.as_mut_ptr(), np as isize, 1),
+                    false,
+                    true,
                 );
             }
             let planes = &mut y[(b * m + gi * mg) * oh * ow..][..mg * oh * ow];

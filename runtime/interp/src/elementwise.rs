@@ -33,32 +33,100 @@ fn erf(x: f32) -> f32 {
     y as f32
 }
 
-/// Applies a unary function.
-pub fn unary(u: UnaryOp, x: &Tensor) -> KernelResult {
-    if u == UnaryOp::Not {
-        return match &x.data {
-            TensorData::Bool(v) => Ok(vec![Tensor {
-                dtype: DType::Bool,
-                shape: x.shape.clone(),
-                data: TensorData::Bool(v.iter().map(|b| !b).collect()),
-            }]),
-            _ => Err("Not expects bool".into()),
-        };
+/// Calls `k` with the f32 function an element-wise op applies (monomorphised per op, so
+/// loops over it vectorise); `None` when the op is not element-wise on f32.
+fn with_scalar_fn<R>(op: &Op, k: impl ScalarKernel<R>) -> Option<R> {
+    Some(match *op {
+        Op::Unary(u) if u != UnaryOp::Not => k.call(unary_fn(u)),
+        Op::Clip { min, max } => k.call(move |v: f32| v.max(min).min(max)),
+        Op::LeakyRelu { alpha } => k.call(move |v: f32| if v >= 0.0 { v } else { alpha * v }),
+        Op::HardSigmoid { alpha, beta } => k.call(move |v: f32| (alpha * v + beta).clamp(0.0, 1.0)),
+        Op::Elu { alpha } => {
+            k.call(move |v: f32| if v >= 0.0 { v } else { alpha * (v.exp() - 1.0) })
+        }
+        Op::Selu { alpha, gamma } => {
+            k.call(move |v: f32| gamma * if v > 0.0 { v } else { alpha * (v.exp() - 1.0) })
+        }
+        _ => return None,
+    })
+}
+
+/// A computation generic over an element function (a hand-rolled generic closure).
+trait ScalarKernel<R> {
+    fn call(self, f: impl Fn(f32) -> f32 + Sync + Send) -> R;
+}
+
+struct MapInto<'a>(&'a Tensor);
+impl ScalarKernel<KernelResult> for MapInto<'_> {
+    fn call(self, f: impl Fn(f32) -> f32 + Sync + Send) -> KernelResult {
+        map_f32(self.0, f)
     }
-    if let TensorData::I64(v) = &x.data {
-        let g: fn(i64) -> i64 = match u {
-            UnaryOp::Neg => |a| -a,
-            UnaryOp::Abs => i64::abs,
-            UnaryOp::Relu => |a| a.max(0),
-            UnaryOp::Sign => i64::signum,
-            _ => return Err(format!("{u:?} is not defined on i64")),
-        };
-        return Ok(vec![Tensor::from_i64(
-            x.shape.clone(),
-            v.iter().map(|&a| g(a)).collect(),
-        )]);
+}
+
+struct InPlace<'a>(&'a mut [f32]);
+impl ScalarKernel<()> for InPlace<'_> {
+    fn call(self, f: impl Fn(f32) -> f32 + Sync + Send) {
+        self.0
+            .par_chunks_mut(GRAIN)
+            .for_each(|c| c.iter_mut().for_each(|e| *e = f(*e)));
     }
-    let f: fn(f32) -> f32 = match u {
+}
+
+/// Applies an element-wise op to `x` in place (the caller owns the only reference).
+/// Returns `false`, leaving `x` untouched, when the op has no in-place form for it.
+pub fn apply_inplace(op: &Op, x: &mut Tensor) -> bool {
+    let Some(v) = x.as_f32_mut() else {
+        return false;
+    };
+    with_scalar_fn(op, InPlace(v)).is_some()
+}
+
+/// Adds, subtracts, multiplies … `y` into `x` in place when `x` already has the output
+/// shape. Returns `false` when it does not apply.
+pub fn binary_inplace(b: BinaryOp, x: &mut Tensor, y: &Tensor) -> bool {
+    if b.is_comparison() || x.dtype != DType::F32 || y.dtype != DType::F32 {
+        return false;
+    }
+    let Some(out_shape) = trellis_ir::broadcast_shapes(&x.shape, &y.shape) else {
+        return false;
+    };
+    if out_shape != x.shape {
+        return false;
+    }
+    let f = binary_fn(b);
+    let yd = y.as_f32().expect("f32 checked");
+    let shape = x.shape.clone();
+    let xd = x.as_f32_mut().expect("f32 checked");
+    if y.shape == shape {
+        xd.par_chunks_mut(GRAIN)
+            .zip(yd.par_chunks(GRAIN))
+            .for_each(|(a, b)| {
+                a.iter_mut().zip(b).for_each(|(p, &q)| *p = f(*p, q));
+            });
+    } else {
+        let ib = broadcast_index(&y.shape, &shape);
+        xd.iter_mut().zip(ib).for_each(|(p, j)| *p = f(*p, yd[j]));
+    }
+    true
+}
+
+fn binary_fn(b: BinaryOp) -> fn(f32, f32) -> f32 {
+    match b {
+        BinaryOp::Add => |a, b| a + b,
+        BinaryOp::Sub => |a, b| a - b,
+        BinaryOp::Mul => |a, b| a * b,
+        BinaryOp::Div => |a, b| a / b,
+        BinaryOp::Max => f32::max,
+        BinaryOp::Min => f32::min,
+        BinaryOp::Pow => f32::powf,
+        BinaryOp::Equal => |a, b| (a == b) as u8 as f32,
+        BinaryOp::Less => |a, b| (a < b) as u8 as f32,
+        BinaryOp::Greater => |a, b| (a > b) as u8 as f32,
+    }
+}
+
+fn unary_fn(u: UnaryOp) -> fn(f32) -> f32 {
+    match u {
         UnaryOp::Relu => |v| v.max(0.0),
         UnaryOp::Sigmoid => |v| 1.0 / (1.0 + (-v).exp()),
         UnaryOp::Tanh => f32::tanh,
@@ -86,26 +154,42 @@ pub fn unary(u: UnaryOp, x: &Tensor) -> KernelResult {
         UnaryOp::Sin => f32::sin,
         UnaryOp::Cos => f32::cos,
         UnaryOp::Erf => erf,
-        UnaryOp::Not => unreachable!("handled above"),
-    };
-    map_f32(x, f)
+        UnaryOp::Not => |v| v,
+    }
+}
+
+/// Applies a unary function.
+pub fn unary(u: UnaryOp, x: &Tensor) -> KernelResult {
+    if u == UnaryOp::Not {
+        return match &x.data {
+            TensorData::Bool(v) => Ok(vec![Tensor {
+                dtype: DType::Bool,
+                shape: x.shape.clone(),
+                data: TensorData::Bool(v.iter().map(|b| !b).collect()),
+            }]),
+            _ => Err("Not expects bool".into()),
+        };
+    }
+    if let TensorData::I64(v) = &x.data {
+        let g: fn(i64) -> i64 = match u {
+            UnaryOp::Neg => |a| -a,
+            UnaryOp::Abs => i64::abs,
+            UnaryOp::Relu => |a| a.max(0),
+            UnaryOp::Sign => i64::signum,
+            _ => return Err(format!("{u:?} is not defined on i64")),
+        };
+        return Ok(vec![Tensor::from_i64(
+            x.shape.clone(),
+            v.iter().map(|&a| g(a)).collect(),
+        )]);
+    }
+    map_f32(x, unary_fn(u))
 }
 
 /// Parametric activations: Clip, LeakyRelu, HardSigmoid, Elu, Selu.
 pub fn activation(op: &Op, x: &Tensor) -> KernelResult {
-    match *op {
-        Op::Clip { min, max } => map_f32(x, move |v| v.max(min).min(max)),
-        Op::LeakyRelu { alpha } => map_f32(x, move |v| if v >= 0.0 { v } else { alpha * v }),
-        Op::HardSigmoid { alpha, beta } => map_f32(x, move |v| (alpha * v + beta).clamp(0.0, 1.0)),
-        Op::Elu { alpha } => map_f32(
-            x,
-            move |v| if v >= 0.0 { v } else { alpha * (v.exp() - 1.0) },
-        ),
-        Op::Selu { alpha, gamma } => map_f32(x, move |v| {
-            gamma * if v > 0.0 { v } else { alpha * (v.exp() - 1.0) }
-        }),
-        _ => Err(format!("{} is not an activation", op.kind())),
-    }
+    with_scalar_fn(op, MapInto(x))
+        .unwrap_or_else(|| Err(format!("{} is not an activation", op.kind())))
 }
 
 /// Broadcast binary op over f32 operands; comparisons give bool.
@@ -114,18 +198,7 @@ pub fn binary(b: BinaryOp, x: &Tensor, y: &Tensor, out: &TensorType) -> KernelRe
         return binary_int(b, x, y, out);
     }
     let (xd, yd) = (f32s(x)?, f32s(y)?);
-    let f: fn(f32, f32) -> f32 = match b {
-        BinaryOp::Add => |a, b| a + b,
-        BinaryOp::Sub => |a, b| a - b,
-        BinaryOp::Mul => |a, b| a * b,
-        BinaryOp::Div => |a, b| a / b,
-        BinaryOp::Max => f32::max,
-        BinaryOp::Min => f32::min,
-        BinaryOp::Pow => f32::powf,
-        BinaryOp::Equal => |a, b| (a == b) as u8 as f32,
-        BinaryOp::Less => |a, b| (a < b) as u8 as f32,
-        BinaryOp::Greater => |a, b| (a > b) as u8 as f32,
-    };
+    let f = binary_fn(b);
     let y_out = broadcast_apply(xd, &x.shape, yd, &y.shape, &out.shape, f);
     if b.is_comparison() {
         Ok(vec![Tensor {

@@ -4,7 +4,7 @@
 //! topological order. It is the FP32 reference every backend is compared against and the
 //! engine of calibration: [`run_observed`] hands every intermediate value to a callback.
 //!
-//! Kernels live one family per module: [`conv`] (im2col over `matrixmultiply`'s SGEMM,
+//! Kernels live one family per module: [`conv`] (im2col over the `gemm` crate's SGEMM,
 //! direct depthwise, col2im transposed convolution), [`linalg`] (Gemm, MatMul),
 //! [`pool`], [`elementwise`], [`reduce`] (reductions, softmax, normalisation) and
 //! [`movement`] (reshape, transpose, concat, slice, pad, gather, resize …).
@@ -149,15 +149,40 @@ fn run_node(
         op: node.op.kind().to_string(),
         message,
     };
-    let args: Vec<Arc<Tensor>> = node
+    let mut args: Vec<Arc<Tensor>> = node
         .inputs
         .iter()
         .map(|&i| fetch(g, env, i))
         .collect::<Result<_, _>>()
         .map_err(err)?;
-    let refs: Vec<&Tensor> = args.iter().map(|a| a.as_ref()).collect();
     let out_types: Vec<&TensorType> = node.outputs.iter().map(|&o| &g.value(o).ty).collect();
-    let outs = eval(&node.op, &refs, &out_types).map_err(err)?;
+    // Element-wise ops overwrite their first input when this node is its last reader.
+    let first = node.inputs[0];
+    let last_reader = remaining.get(&first) == Some(&1) && !node.inputs[1..].contains(&first);
+    let mut in_place = None;
+    if last_reader && matches!(g.value(first).def, ValueDef::Node { .. }) {
+        env.remove(&first);
+        if let Ok(mut owned) = Arc::try_unwrap(args.remove(0)) {
+            let done = match &node.op {
+                Op::Binary(b) => elementwise::binary_inplace(*b, &mut owned, &args[0]),
+                op => op.is_elementwise_unary() && elementwise::apply_inplace(op, &mut owned),
+            };
+            if done && owned.ty() == *out_types[0] {
+                in_place = Some(owned);
+            } else {
+                args.insert(0, Arc::new(owned));
+            }
+        } else {
+            return Err(err("an intermediate value is still shared".into()));
+        }
+    }
+    let outs = match in_place {
+        Some(t) => vec![t],
+        None => {
+            let refs: Vec<&Tensor> = args.iter().map(|a| a.as_ref()).collect();
+            eval(&node.op, &refs, &out_types).map_err(err)?
+        }
+    };
     drop(args);
     for (&v, t) in node.outputs.iter().zip(outs) {
         if t.ty() != g.value(v).ty {
@@ -236,10 +261,32 @@ pub(crate) fn f32s(t: &Tensor) -> Result<&[f32], String> {
         .ok_or_else(|| format!("the interpreter computes in f32, got a {} tensor", t.dtype))
 }
 
-/// A raw pointer that rayon tasks may share to write disjoint parts of one buffer.
-#[derive(Clone, Copy)]
-pub(crate) struct SharedMut(pub *mut f32);
-// SAFETY: only used to write disjoint regions, each by exactly one task.
-unsafe impl Send for SharedMut {}
-// SAFETY: as above.
-unsafe impl Sync for SharedMut {}
+/// `C (m×n) = A (m×k) · B (k×n)`, plus the old `C` when `accumulate`; every operand given
+/// by a pointer and its row and column strides in elements. Parallel over the current rayon
+/// pool. The `gemm` crate splits work over output tiles, never over `k`, so each element's
+/// sum runs in the same order whatever the thread count.
+///
+/// # Safety
+/// Each pointer must address a matrix of the stated shape and strides, and `c` must not
+/// alias `a` or `b`.
+pub(crate) unsafe fn sgemm(
+    (m, k, n): (usize, usize, usize),
+    a: (*const f32, isize, isize),
+    b: (*const f32, isize, isize),
+    c: (*mut f32, isize, isize),
+    accumulate: bool,
+    parallel: bool,
+) {
+    let par = if parallel {
+        gemm::Parallelism::Rayon(rayon::current_num_threads())
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: forwarded from the caller; gemm's argument order is (cols stride, rows stride).
+    unsafe {
+        gemm::gemm(
+            m, n, k, c.0, c.2, c.1, accumulate, a.0, a.2, a.1, b.0, b.2, b.1, 1.0, 1.0, false,
+            false, false, par,
+        );
+    }
+}

@@ -33,24 +33,20 @@ pub fn gemm(g: &Gemm, x: &[&Tensor], out: &TensorType) -> KernelResult {
         }
         _ => vec![0.0; m * n],
     };
-    // SAFETY: a is m×k (or k×m), b is k×n (or n×k), y is m×n, strides as computed.
+    let mut prod = vec![0f32; m * n];
+    // SAFETY: a is m×k (or k×m), b is k×n (or n×k), prod is m×n, strides as computed.
     unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            g.alpha,
-            a.as_ptr(),
-            rsa,
-            csa,
-            b.as_ptr(),
-            rsb,
-            csb,
-            1.0,
-            y.as_mut_ptr(),
-            n as isize,
-            1,
+        crate::sgemm(
+            (m, k, n),
+            (a.as_ptr(), rsa, csa),
+            (b.as_ptr(), rsb, csb),
+            (prod.as_mut_ptr(), n as isize, 1),
+            false,
+            true,
         );
+    }
+    for (o, p) in y.iter_mut().zip(prod) {
+        *o += g.alpha * p;
     }
     Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
 }
@@ -81,26 +77,19 @@ pub fn matmul(a: &Tensor, b: &Tensor, out: &TensorType) -> KernelResult {
     let (ad, bd) = (f32s(&a2)?, f32s(&b2)?);
     let nb: usize = batch.iter().product();
     let mut y = vec![0f32; nb * m * n];
+    let single = nb == 1;
     y.par_chunks_mut((m * n).max(1))
         .enumerate()
         .for_each(|(i, yc)| {
             // SAFETY: each batch's operands are contiguous m×k and k×n blocks; yc is m×n.
             unsafe {
-                matrixmultiply::sgemm(
-                    m,
-                    k,
-                    n,
-                    1.0,
-                    ad[i * m * k..].as_ptr(),
-                    k as isize,
-                    1,
-                    bd[i * k * n..].as_ptr(),
-                    n as isize,
-                    1,
-                    0.0,
-                    yc.as_mut_ptr(),
-                    n as isize,
-                    1,
+                crate::sgemm(
+                    (m, k, n),
+                    (ad[i * m * k..].as_ptr(), k as isize, 1),
+                    (bd[i * k * n..].as_ptr(), n as isize, 1),
+                    (yc.as_mut_ptr(), n as isize, 1),
+                    false,
+                    single,
                 );
             }
         });

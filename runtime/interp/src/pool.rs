@@ -4,67 +4,108 @@ use crate::{KernelResult, f32s};
 use rayon::prelude::*;
 use trellis_ir::{Pool, Tensor, TensorType};
 
+/// Runs `f(plane, window rows, window cols, padded-window size)` for every output position;
+/// the window is given as the clipped ranges of input rows and columns with their dilation.
 fn windows(
     p: &Pool,
     x: &Tensor,
     out: &TensorType,
-    f: impl Fn(&[f32], &[(usize, usize)], usize) -> f32 + Sync,
+    f: impl Fn(&[f32], Taps, usize) -> f32 + Sync,
 ) -> KernelResult {
     let xd = f32s(x)?;
     let (h, w) = (x.shape[2], x.shape[3]);
     let (oh, ow) = (out.shape[2], out.shape[3]);
     let mut y = vec![0f32; out.numel()];
+    let axis = |o: usize, a: usize, len: usize| -> (usize, usize, usize) {
+        // Taps i = o*s - pad + k*d for k in 0..kernel; keep those inside [0, len); count
+        // those inside the padded extent [-pad_begin, len + pad_end).
+        let (s, d, kn) = (p.strides[a], p.dilations[a], p.kernel[a]);
+        let (pb, pe) = (p.pads[a] as isize, p.pads[a + 2] as isize);
+        let base = (o * s) as isize - pb;
+        let (mut first, mut count, mut padded) = (usize::MAX, 0, 0);
+        for k in 0..kn {
+            let i = base + (k * d) as isize;
+            if i < len as isize + pe {
+                padded += 1;
+            }
+            if i >= 0 && i < len as isize {
+                if first == usize::MAX {
+                    first = i as usize;
+                }
+                count += 1;
+            }
+        }
+        (first, count, padded)
+    };
+    let rows: Vec<_> = (0..oh).map(|o| axis(o, 0, h)).collect();
+    let cols: Vec<_> = (0..ow).map(|o| axis(o, 1, w)).collect();
     y.par_chunks_mut(oh * ow)
         .enumerate()
-        .for_each_init(Vec::new, |taps, (plane, o)| {
+        .for_each(|(plane, o)| {
             let src = &xd[plane * h * w..][..h * w];
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    taps.clear();
-                    let mut window = 0;
-                    for ki in 0..p.kernel[0] {
-                        let iy =
-                            (oy * p.strides[0] + ki * p.dilations[0]) as isize - p.pads[0] as isize;
-                        for kj in 0..p.kernel[1] {
-                            let ix = (ox * p.strides[1] + kj * p.dilations[1]) as isize
-                                - p.pads[1] as isize;
-                            // Taps inside input + padding count toward the padded window size.
-                            let in_padded =
-                                iy < (h + p.pads[2]) as isize && ix < (w + p.pads[3]) as isize;
-                            if in_padded {
-                                window += 1;
-                            }
-                            if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
-                                taps.push((iy as usize, ix as usize));
-                            }
-                        }
-                    }
-                    o[oy * ow + ox] = f(src, taps, window);
+            for (oy, &(r0, nr, pr)) in rows.iter().enumerate() {
+                for (ox, &(c0, nc, pc)) in cols.iter().enumerate() {
+                    let taps = Taps {
+                        w,
+                        r0,
+                        nr,
+                        dr: p.dilations[0],
+                        c0,
+                        nc,
+                        dc: p.dilations[1],
+                    };
+                    o[oy * ow + ox] = f(src, taps, pr * pc);
                 }
             }
         });
     Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
 }
 
+/// The in-bounds taps of one pooling window.
+#[derive(Clone, Copy)]
+struct Taps {
+    w: usize,
+    r0: usize,
+    nr: usize,
+    dr: usize,
+    c0: usize,
+    nc: usize,
+    dc: usize,
+}
+
+impl Taps {
+    fn fold(self, src: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
+        let mut acc = init;
+        for r in 0..self.nr {
+            let row = &src[(self.r0 + r * self.dr) * self.w..];
+            for c in 0..self.nc {
+                acc = f(acc, row[self.c0 + c * self.dc]);
+            }
+        }
+        acc
+    }
+
+    fn count(self) -> usize {
+        self.nr * self.nc
+    }
+}
+
 /// 2-D max pooling; padding never wins (it is −∞).
 pub fn max_pool(p: &Pool, x: &Tensor, out: &TensorType) -> KernelResult {
-    let w = x.shape[3];
     windows(p, x, out, |src, taps, _| {
-        taps.iter()
-            .fold(f32::NEG_INFINITY, |m, &(iy, ix)| m.max(src[iy * w + ix]))
+        taps.fold(src, f32::NEG_INFINITY, f32::max)
     })
 }
 
 /// 2-D average pooling. With `count_include_pad` the divisor counts padded taps (but not
 /// the extra taps a ceil-mode window hangs past the padding, as ONNX Runtime and PyTorch do).
 pub fn avg_pool(p: &Pool, count_include_pad: bool, x: &Tensor, out: &TensorType) -> KernelResult {
-    let w = x.shape[3];
     windows(p, x, out, |src, taps, window| {
-        let s: f32 = taps.iter().map(|&(iy, ix)| src[iy * w + ix]).sum();
+        let s = taps.fold(src, 0.0, |a, v| a + v);
         let d = if count_include_pad {
             window
         } else {
-            taps.len()
+            taps.count()
         };
         if d == 0 { 0.0 } else { s / d as f32 }
     })
