@@ -173,6 +173,9 @@ def main():
     case("transpose_nhwc", n, [("x", s)])
     n = helper.make_node("GlobalAveragePool", ["x"], ["y"])
     case("globalaveragepool", n, [("x", s)])
+    for op in ("ReduceL2", "ReduceL1", "ReduceSumSquare"):
+        n = helper.make_node(op, ["x"], ["y"], axes=[1], keepdims=1)
+        case(f"{op.lower()}_axis1", n, [("x", s)])
     print(f"{len(os.listdir(OUT))} cases in {OUT}")
 
 

@@ -103,7 +103,7 @@ pub fn profile(g: &trellis_ir::Graph, inputs: &[trellis_ir::Tensor]) {
         .into_iter()
         .filter_map(|n| by_value.get(&g.node(n).outputs[0]).map(|d| (*d, n)))
         .collect();
-    nodes.sort_by(|a, b| b.0.cmp(&a.0));
+    nodes.sort_by_key(|e| std::cmp::Reverse(e.0));
     for (d, n) in nodes.into_iter().take(12) {
         let node = g.node(n);
         let c = trellis_ir::node_cost(g, n);

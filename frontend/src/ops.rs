@@ -63,11 +63,14 @@ pub const SUPPORTED_OPS: &[&str] = &[
     "PRelu",
     "Range",
     "Reciprocal",
+    "ReduceL1",
+    "ReduceL2",
     "ReduceMax",
     "ReduceMean",
     "ReduceMin",
     "ReduceProd",
     "ReduceSum",
+    "ReduceSumSquare",
     "Relu",
     "Reshape",
     "Resize",
@@ -598,12 +601,16 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 vec![s],
             )
         }
-        "ReduceMean" | "ReduceSum" | "ReduceMax" | "ReduceMin" | "ReduceProd" => {
+        "ReduceMean" | "ReduceSum" | "ReduceMax" | "ReduceMin" | "ReduceProd" | "ReduceL2"
+        | "ReduceL1" | "ReduceSumSquare" => {
             let op = match op_type.as_str() {
                 "ReduceMean" => ReduceOp::Mean,
                 "ReduceSum" => ReduceOp::Sum,
                 "ReduceMax" => ReduceOp::Max,
                 "ReduceMin" => ReduceOp::Min,
+                "ReduceL2" => ReduceOp::L2,
+                "ReduceL1" => ReduceOp::L1,
+                "ReduceSumSquare" => ReduceOp::SumSquare,
                 _ => ReduceOp::Prod,
             };
             let x = cx.arg(0)?;

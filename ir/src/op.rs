@@ -258,6 +258,12 @@ pub enum ReduceOp {
     Min,
     /// Product.
     Prod,
+    /// `sqrt(Σ x²)`.
+    L2,
+    /// `Σ |x|`.
+    L1,
+    /// `Σ x²`.
+    SumSquare,
 }
 
 /// An IR operation. The set is closed: backends match on it exhaustively.
@@ -493,6 +499,9 @@ impl Op {
                 ReduceOp::Max => "ReduceMax",
                 ReduceOp::Min => "ReduceMin",
                 ReduceOp::Prod => "ReduceProd",
+                ReduceOp::L2 => "ReduceL2",
+                ReduceOp::L1 => "ReduceL1",
+                ReduceOp::SumSquare => "ReduceSumSquare",
             },
             Op::ArgMax { .. } => "ArgMax",
             Op::Gather { .. } => "Gather",

@@ -76,7 +76,7 @@ pub fn reduce(op: ReduceOp, x: &Tensor, axes: &[usize], out: &TensorType) -> Ker
     let xd = f32s(x)?;
     let (map, n_out) = reduce_map(&x.shape, axes);
     let init = match op {
-        ReduceOp::Mean | ReduceOp::Sum => 0.0,
+        ReduceOp::Mean | ReduceOp::Sum | ReduceOp::L2 | ReduceOp::L1 | ReduceOp::SumSquare => 0.0,
         ReduceOp::Max => f32::NEG_INFINITY,
         ReduceOp::Min => f32::INFINITY,
         ReduceOp::Prod => 1.0,
@@ -89,7 +89,12 @@ pub fn reduce(op: ReduceOp, x: &Tensor, axes: &[usize], out: &TensorType) -> Ker
             ReduceOp::Max => a.max(v),
             ReduceOp::Min => a.min(v),
             ReduceOp::Prod => *a * v,
+            ReduceOp::L1 => *a + v.abs(),
+            ReduceOp::L2 | ReduceOp::SumSquare => *a + v * v,
         };
+    }
+    if op == ReduceOp::L2 {
+        acc.iter_mut().for_each(|a| *a = a.sqrt());
     }
     if op == ReduceOp::Mean {
         let count = (xd.len() / n_out.max(1)).max(1) as f32;
