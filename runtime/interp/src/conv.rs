@@ -160,8 +160,9 @@ fn im2col(
 }
 
 /// Direct depthwise convolution (group == C, one input channel per group), with a depth
-/// multiplier `m / c`. Accumulates tap by tap along output rows so the inner loop is a
-/// contiguous multiply-add when the stride is 1.
+/// multiplier `m / c`. Each plane is copied into a zero-padded scratch buffer (split into
+/// stride phases when the stride is > 1), so every tap is one contiguous multiply-add over
+/// an output row with no bounds logic — a loop the compiler vectorises.
 fn depthwise(
     c: &Conv,
     x: &[f32],
@@ -175,57 +176,73 @@ fn depthwise(
     let (kh, kw) = (c.kernel[0], c.kernel[1]);
     let mult = m / ci;
     let (sh, sw) = (c.strides[0], c.strides[1]);
-    let (pt, pl) = (c.pads[0] as isize, c.pads[1] as isize);
+    let (pt, pl) = (c.pads[0], c.pads[1]);
     let (dh, dw) = (c.dilations[0], c.dilations[1]);
-    y.par_chunks_mut(oh * ow)
-        .enumerate()
-        .for_each(|(plane, out)| {
+    // Padded extents actually read by the windows.
+    let ph = (oh - 1) * sh + (kh - 1) * dh + 1;
+    let pw = (ow - 1) * sw + (kw - 1) * dw + 1;
+    let pwp = pw.div_ceil(sw); // width of one stride phase
+    y.par_chunks_mut(oh * ow).enumerate().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(pad, phases): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
             let (b, mo) = (plane / m, plane % m);
             let cin = mo / mult;
             let src = &x[(b * ci + cin) * h * wd..][..h * wd];
             let wk = &w[mo * kh * kw..][..kh * kw];
-            out.fill(bias.map_or(0.0, |bb| bb[mo]));
+            pad.clear();
+            pad.resize(ph * pw, 0.0);
+            for r in 0..ph {
+                let iy = r as isize - pt as isize;
+                if iy < 0 || iy >= h as isize {
+                    continue;
+                }
+                let srow = &src[iy as usize * wd..][..wd];
+                // Padded column j holds input column j - pl.
+                let j0 = pl.min(pw);
+                let n = wd.min(pw.saturating_sub(pl));
+                pad[r * pw + j0..r * pw + j0 + n].copy_from_slice(&srow[..n]);
+            }
+            // Stride phases: phase p, row r, column j = padded column j*sw + p.
+            let data: &[f32] = if sw == 1 {
+                pad
+            } else {
+                phases.clear();
+                phases.resize(sw * ph * pwp, 0.0);
+                for p in 0..sw {
+                    for r in 0..ph {
+                        let prow = &mut phases[(p * ph + r) * pwp..][..pwp];
+                        for (j, v) in pad[r * pw..(r + 1) * pw]
+                            .iter()
+                            .skip(p)
+                            .step_by(sw)
+                            .enumerate()
+                        {
+                            prow[j] = *v;
+                        }
+                    }
+                }
+                phases
+            };
+            let row_len = if sw == 1 { pw } else { pwp };
+            out.fill(0.0);
             for oy in 0..oh {
                 let orow = &mut out[oy * ow..(oy + 1) * ow];
+                orow.fill(bias.map_or(0.0, |bb| bb[mo]));
                 for ki in 0..kh {
-                    let iy = (oy * sh) as isize - pt + (ki * dh) as isize;
-                    if iy < 0 || iy >= h as isize {
-                        continue;
-                    }
-                    let irow = &src[iy as usize * wd..][..wd];
+                    let r = oy * sh + ki * dh;
                     for kj in 0..kw {
+                        let col = kj * dw;
+                        let (p, j0) = (col % sw, col / sw);
+                        let seg = &data[(p * ph + r) * row_len + j0..][..ow];
                         let wv = wk[ki * kw + kj];
-                        let off = (kj * dw) as isize - pl;
-                        // Valid ox: 0 <= ox*sw + off < wd.
-                        let lo = if off >= 0 {
-                            0
-                        } else {
-                            ((-off) as usize).div_ceil(sw)
-                        };
-                        let hi_excl = if (wd as isize) - off <= 0 {
-                            0
-                        } else {
-                            ((wd as isize - off) as usize).div_ceil(sw)
-                        };
-                        let hi = hi_excl.min(ow);
-                        if lo >= hi {
-                            continue;
-                        }
-                        if sw == 1 {
-                            let start = (lo as isize + off) as usize;
-                            let ir = &irow[start..start + (hi - lo)];
-                            for (o, &v) in orow[lo..hi].iter_mut().zip(ir) {
-                                *o += wv * v;
-                            }
-                        } else {
-                            for ox in lo..hi {
-                                orow[ox] += wv * irow[(ox as isize * sw as isize + off) as usize];
-                            }
+                        for (o, &v) in orow.iter_mut().zip(seg) {
+                            *o += wv * v;
                         }
                     }
                 }
             }
-        });
+        },
+    );
 }
 
 /// `ConvTranspose`: inputs `x` `[N,C,H,W]`, `w` `[C,M/g,kh,kw]`, optional bias `[M]`.
