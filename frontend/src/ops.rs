@@ -940,8 +940,8 @@ fn pair(a: &Attrs<'_>, name: &str, default: usize) -> R<[usize; 2]> {
     }
 }
 
-/// Lifts a 1-D op (rank-3 input) to 2-D by inserting H = 1; returns the adjusted attributes
-/// reader input as a fake 2-D node and whether lifting happened.
+/// Widens a 1-D spatial attribute to 2-D with H first: `[k]` → `[fill, k]`; 1-D pads
+/// `[begin, end]` → `[0, begin, 0, end]`.
 fn lift_attr_1d(v: Option<Vec<i64>>, fill: i64, pads: bool) -> Option<Vec<i64>> {
     v.map(|v| {
         if pads && v.len() == 2 {
@@ -954,29 +954,40 @@ fn lift_attr_1d(v: Option<Vec<i64>>, fill: i64, pads: bool) -> Option<Vec<i64>> 
     })
 }
 
-fn conv(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+/// Input and weight of a (transposed) convolution, lifted to 2-D when the model's op is
+/// 1-D, with the node's attributes widened to match; the flag says whether it was lifted.
+fn conv_operands(cx: &mut NodeCx<'_>, what: &str) -> R<(Arg, Arg, bool, pb::NodeProto)> {
     let x = cx.arg(0)?;
     let w = cx.arg(1)?;
     let (tx, tw) = (cx.ty(&x), cx.ty(&w));
     let one_d = tx.rank() == 3;
     if !(tx.rank() == 4 || one_d) || tw.rank() != tx.rank() {
         return unsupported(format!(
-            "a convolution of input {tx} and weight {tw} (only 1-D and 2-D are)"
+            "{what} of input {tx} and weight {tw} (only 1-D and 2-D are)"
         ));
     }
     let node = lifted_node(cx.node, one_d);
+    if !one_d {
+        return Ok((x, w, false, node));
+    }
+    let xs = vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]];
+    let ws = vec![tw.shape[0], tw.shape[1], 1, tw.shape[2]];
+    Ok((
+        cx.reshape(x, xs, "lift_x")?,
+        cx.reshape(w, ws, "lift_w")?,
+        true,
+        node,
+    ))
+}
+
+fn conv(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    let (x, w, one_d, node) = conv_operands(cx, "a convolution")?;
     let a = Attrs::new(&node);
-    let (x, w) = if one_d {
-        let xs = vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]];
-        let ws = vec![tw.shape[0], tw.shape[1], 1, tw.shape[2]];
-        (cx.reshape(x, xs, "lift_x")?, cx.reshape(w, ws, "lift_w")?)
-    } else {
-        (x, w)
-    };
     let (tx, tw) = (cx.ty(&x), cx.ty(&w));
-    let kernel = match a.ints("kernel_shape") {
-        Some(k) => pair(&a, "kernel_shape", 1).map(|_| [k[0] as usize, k[1] as usize])?,
-        None => [tw.shape[2], tw.shape[3]],
+    let kernel = if a.has("kernel_shape") {
+        pair(&a, "kernel_shape", 1)?
+    } else {
+        [tw.shape[2], tw.shape[3]]
     };
     let strides = pair(&a, "strides", 1)?;
     let dilations = pair(&a, "dilations", 1)?;
@@ -1034,24 +1045,8 @@ fn finish_lifted(cx: &mut NodeCx<'_>, op: Op, ins: Vec<Arg>, one_d: bool) -> R<V
 }
 
 fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
-    let x = cx.arg(0)?;
-    let w = cx.arg(1)?;
-    let (tx, tw) = (cx.ty(&x), cx.ty(&w));
-    let one_d = tx.rank() == 3;
-    if !(tx.rank() == 4 || one_d) || tw.rank() != tx.rank() {
-        return unsupported(format!(
-            "a transposed convolution of input {tx} (only 1-D and 2-D are)"
-        ));
-    }
-    let node = lifted_node(cx.node, one_d);
+    let (x, w, one_d, node) = conv_operands(cx, "a transposed convolution")?;
     let a = Attrs::new(&node);
-    let (x, w) = if one_d {
-        let xs = vec![tx.shape[0], tx.shape[1], 1, tx.shape[2]];
-        let ws = vec![tw.shape[0], tw.shape[1], 1, tw.shape[2]];
-        (cx.reshape(x, xs, "lift_x")?, cx.reshape(w, ws, "lift_w")?)
-    } else {
-        (x, w)
-    };
     let (tx, tw) = (cx.ty(&x), cx.ty(&w));
     let kernel = [tw.shape[2], tw.shape[3]];
     let strides = pair(&a, "strides", 1)?;
@@ -1059,49 +1054,47 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     let output_padding = pair(&a, "output_padding", 0)?;
     let group = a.int_or("group", 1).max(1) as usize;
     let auto = a.string("auto_pad").unwrap_or_else(|| "NOTSET".into());
-    let pads = if let Some(os) = a.ints("output_shape") {
-        let os = &os[os.len().saturating_sub(2)..];
-        let mut p = [0usize; 4];
-        for i in 0..2 {
-            let full = strides[i] * (tx.shape[2 + i] - 1)
+    // The full (uncropped) output length per axis; the pads crop it to the target.
+    let full: Vec<usize> = (0..2)
+        .map(|i| {
+            strides[i] * (tx.shape[2 + i] - 1)
                 + output_padding[i]
                 + (kernel[i] - 1) * dilations[i]
-                + 1;
-            let total = full as i64 - os[i];
-            if total < 0 {
-                return bad(format!(
-                    "output_shape {os:?} is larger than the full output"
-                ));
+                + 1
+        })
+        .collect();
+    let target: Option<Vec<i64>> = match a.ints("output_shape") {
+        Some(os) => Some(os[os.len().saturating_sub(2)..].to_vec()),
+        None if auto == "SAME_UPPER" || auto == "SAME_LOWER" => Some(
+            (0..2)
+                .map(|i| (tx.shape[2 + i] * strides[i]) as i64)
+                .collect(),
+        ),
+        None => None,
+    };
+    let pads = match target {
+        Some(t) => {
+            let mut p = [0usize; 4];
+            for i in 0..2 {
+                let total = full[i] as i64 - t[i];
+                if total < 0 {
+                    return bad(format!(
+                        "output_shape {t:?} is larger than the full output {full:?}"
+                    ));
+                }
+                // ONNX: SAME_UPPER puts the odd pixel at the end, everything else at the start.
+                let total = total as usize;
+                let (b, e) = if auto == "SAME_UPPER" {
+                    (total / 2, total - total / 2)
+                } else {
+                    (total - total / 2, total / 2)
+                };
+                p[i] = b;
+                p[i + 2] = e;
             }
-            let total = total as usize;
-            let (b, e) = if auto == "SAME_UPPER" {
-                (total / 2, total - total / 2)
-            } else {
-                (total - total / 2, total / 2)
-            };
-            p[i] = b;
-            p[i + 2] = e;
+            p
         }
-        p
-    } else if auto == "SAME_UPPER" || auto == "SAME_LOWER" {
-        let mut p = [0usize; 4];
-        for i in 0..2 {
-            let full = strides[i] * (tx.shape[2 + i] - 1)
-                + output_padding[i]
-                + (kernel[i] - 1) * dilations[i]
-                + 1;
-            let total = full.saturating_sub(tx.shape[2 + i] * strides[i]);
-            let (b, e) = if auto == "SAME_UPPER" {
-                (total / 2, total - total / 2)
-            } else {
-                (total - total / 2, total / 2)
-            };
-            p[i] = b;
-            p[i + 2] = e;
-        }
-        p
-    } else {
-        spatial_pads(&a, [tx.shape[2], tx.shape[3]], kernel, strides, dilations)?
+        None => spatial_pads(&a, [tx.shape[2], tx.shape[3]], kernel, strides, dilations)?,
     };
     let op = Op::ConvTranspose(ConvTranspose {
         kernel,

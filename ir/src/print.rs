@@ -50,7 +50,7 @@ pub fn print(g: &Graph) -> String {
             if let ValueDef::Const(t) = &g.value(i).def
                 && shown.insert(i)
             {
-                let _ = writeln!(s, "  const {} = {}", annotated(g, i), preview(t));
+                let _ = writeln!(s, "  const {} = {}", annotated(g, i), t.preview());
             }
         }
         let outs: Vec<String> = node.outputs.iter().map(|&o| annotated(g, o)).collect();
@@ -68,15 +68,4 @@ pub fn print(g: &Graph) -> String {
         let _ = writeln!(s, "  output {}", value_ref(g, o));
     }
     s
-}
-
-fn preview(t: &crate::tensor::Tensor) -> String {
-    let v = t.to_f64_vec();
-    let head: Vec<String> = v
-        .iter()
-        .take(4)
-        .map(|x| format!("{:?}", *x as f32))
-        .collect();
-    let more = if v.len() > 4 { ", …" } else { "" };
-    format!("{{{}{}}}", head.join(", "), more)
 }

@@ -284,12 +284,29 @@ impl Tensor {
     }
 }
 
+impl Tensor {
+    /// Up to four leading elements in braces, `{0.1, -0.2, 0.3, 0.5, …}`, each printed at
+    /// its element type's precision (shortest round-trip form).
+    pub fn preview(&self) -> String {
+        let n = self.numel().min(4);
+        let head: Vec<String> = match &self.data {
+            TensorData::F32(v) => v[..n].iter().map(|x| format!("{x:?}")).collect(),
+            TensorData::F16(v) => v[..n].iter().map(|x| format!("{:?}", x.to_f32())).collect(),
+            d => d
+                .gather(&(0..n).collect::<Vec<_>>())
+                .to_f64_vec()
+                .iter()
+                .map(|x| format!("{}", *x as i64))
+                .collect(),
+        };
+        let more = if self.numel() > 4 { ", …" } else { "" };
+        format!("{{{}{}}}", head.join(", "), more)
+    }
+}
+
 impl fmt::Display for Tensor {
     /// Short summary: type and up to four leading elements.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let v = self.to_f64_vec();
-        let head: Vec<String> = v.iter().take(4).map(|x| format!("{x:?}")).collect();
-        let more = if v.len() > 4 { ", …" } else { "" };
-        write!(f, "{} {{{}{}}}", self.ty(), head.join(", "), more)
+        write!(f, "{} {}", self.ty(), self.preview())
     }
 }

@@ -60,6 +60,15 @@ fn inspect_snapshots() {
 }
 
 #[test]
+fn canonical_ir_snapshot() {
+    let o = trellis(&["inspect", "models/fixtures/errors/tiny.onnx", "--ir"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let ir = &text[text.find("graph \"g\"").expect("the IR follows the summary")..];
+    insta::assert_snapshot!("ir_tiny", ir);
+}
+
+#[test]
 fn inspect_json_and_dot() {
     let o = trellis(&["inspect", "models/fixtures/retinanet_core.onnx", "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
