@@ -176,6 +176,12 @@ def main():
     for op in ("ReduceL2", "ReduceL1", "ReduceSumSquare"):
         n = helper.make_node(op, ["x"], ["y"], axes=[1], keepdims=1)
         case(f"{op.lower()}_axis1", n, [("x", s)])
+    n = helper.make_node("ConvTranspose", ["x", "w"], ["y"], strides=[2], output_shape=[12])
+    case("convtranspose_1d_output_shape_larger", n, [("x", x(1, 3, 5))], [("w", x(3, 2, 3))])
+    n = helper.make_node("Conv", ["x", "w"], ["y"], strides=[2], pads=[1, 2], dilations=[2])
+    case("conv_1d_asym_pads", n, [("x", x(1, 3, 11))], [("w", x(4, 3, 3))])
+    n = helper.make_node("ConvTranspose", ["x", "w"], ["y"], strides=[2], output_shape=[10])
+    case("convtranspose_1d_output_shape", n, [("x", x(1, 3, 5))], [("w", x(3, 2, 3))])
     print(f"{len(os.listdir(OUT))} cases in {OUT}")
 
 

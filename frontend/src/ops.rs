@@ -940,20 +940,6 @@ fn pair(a: &Attrs<'_>, name: &str, default: usize) -> R<[usize; 2]> {
     }
 }
 
-/// Widens a 1-D spatial attribute to 2-D with H first: `[k]` → `[fill, k]`; 1-D pads
-/// `[begin, end]` → `[0, begin, 0, end]`.
-fn lift_attr_1d(v: Option<Vec<i64>>, fill: i64, pads: bool) -> Option<Vec<i64>> {
-    v.map(|v| {
-        if pads && v.len() == 2 {
-            vec![0, v[0], 0, v[1]]
-        } else if v.len() == 1 {
-            vec![fill, v[0]]
-        } else {
-            v
-        }
-    })
-}
-
 /// Input and weight of a (transposed) convolution, lifted to 2-D when the model's op is
 /// 1-D, with the node's attributes widened to match; the flag says whether it was lifted.
 fn conv_operands(cx: &mut NodeCx<'_>, what: &str) -> R<(Arg, Arg, bool, pb::NodeProto)> {
@@ -1010,22 +996,22 @@ fn conv(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
     finish_lifted(cx, op, ins, one_d)
 }
 
-/// A copy of `node` whose 1-D spatial attributes are widened to 2-D.
+/// A copy of `node` whose 1-D spatial attributes are widened to 2-D with a unit H axis
+/// first: `[k]` → `[1, k]` (`[0, k]` for `output_padding`), pads `[b, e]` → `[0, b, 0, e]`.
 fn lifted_node(node: &pb::NodeProto, one_d: bool) -> pb::NodeProto {
     let mut n = node.clone();
-    if one_d {
-        for at in &mut n.attribute {
-            let fill = match at.name.as_str() {
-                "kernel_shape" | "strides" | "dilations" => 1,
-                "output_padding" | "output_shape" => 0,
-                "pads" => {
-                    at.ints = lift_attr_1d(Some(at.ints.clone()), 0, true).unwrap_or_default();
-                    continue;
-                }
-                _ => continue,
-            };
-            at.ints = lift_attr_1d(Some(at.ints.clone()), fill, false).unwrap_or_default();
-        }
+    if !one_d {
+        return n;
+    }
+    for at in &mut n.attribute {
+        let v = &at.ints;
+        let widened = match (at.name.as_str(), v.len()) {
+            ("pads", 2) => vec![0, v[0], 0, v[1]],
+            ("kernel_shape" | "strides" | "dilations" | "output_shape", 1) => vec![1, v[0]],
+            ("output_padding", 1) => vec![0, v[0]],
+            _ => continue,
+        };
+        at.ints = widened;
     }
     n
 }
@@ -1078,8 +1064,8 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             for i in 0..2 {
                 let total = full[i] as i64 - t[i];
                 if total < 0 {
-                    return bad(format!(
-                        "output_shape {t:?} is larger than the full output {full:?}"
+                    return unsupported(format!(
+                        "an output_shape {t:?} larger than the full output {full:?} (negative implicit padding)"
                     ));
                 }
                 // ONNX: SAME_UPPER puts the odd pixel at the end, everything else at the start.

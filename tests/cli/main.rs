@@ -64,7 +64,9 @@ fn canonical_ir_snapshot() {
     let o = trellis(&["inspect", "models/fixtures/errors/tiny.onnx", "--ir"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = String::from_utf8(o.stdout).unwrap();
-    let ir = &text[text.find("graph \"g\"").expect("the IR follows the summary")..];
+    let ir = &text[text
+        .find("graph \"g\"")
+        .expect("the IR follows the summary")..];
     insta::assert_snapshot!("ir_tiny", ir);
 }
 
