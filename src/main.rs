@@ -85,6 +85,9 @@ struct RunArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Print the outputs written (path, name, type) and the run time as JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// A failure with its exit status.
@@ -486,9 +489,11 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         .num_threads(threads)
         .build()
         .map_err(internal)?;
+    let started = std::time::Instant::now();
     let outs = pool
         .install(|| trellis_interp::run(&g, &inputs))
         .map_err(|e| internal(anyhow::Error::new(e).context("the interpreter failed")))?;
+    let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
     let files: Vec<(String, Vec<u8>)> = outs
         .iter()
         .enumerate()
@@ -505,9 +510,35 @@ fn run(a: RunArgs) -> Result<(), Failure> {
     output::write_all(&a.out, &files)
         .with_context(|| format!("cannot write outputs to {}", a.out.display()))
         .map_err(internal)?;
-    for (k, &o) in g.outputs().iter().enumerate() {
-        let v = g.value(o);
-        println!("{}/{k}.npy  {}  {}", a.out.display(), v.name, v.ty);
+    let written: Vec<serde_json::Value> = g
+        .outputs()
+        .iter()
+        .enumerate()
+        .map(|(k, &o)| {
+            let v = g.value(o);
+            json!({"path": a.out.join(format!("{k}.npy")).display().to_string(), "name": v.name,
+                   "dtype": v.ty.dtype.to_string(), "shape": v.ty.shape})
+        })
+        .collect();
+    if a.json {
+        let threads = pool.current_num_threads();
+        println!(
+            "{}",
+            json!({"outputs": written, "run_ms": elapsed_ms, "threads": threads})
+        );
+    } else {
+        for (w, &o) in written.iter().zip(g.outputs()) {
+            println!(
+                "{}  {}  {}",
+                w["path"].as_str().unwrap_or(""),
+                g.value(o).name,
+                g.value(o).ty
+            );
+        }
+        println!(
+            "ran in {elapsed_ms:.1} ms on {} threads",
+            pool.current_num_threads()
+        );
     }
     Ok(())
 }
