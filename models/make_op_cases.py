@@ -182,6 +182,8 @@ def main():
     case("conv_1d_asym_pads", n, [("x", x(1, 3, 11))], [("w", x(4, 3, 3))])
     n = helper.make_node("ConvTranspose", ["x", "w"], ["y"], strides=[2], output_shape=[10])
     case("convtranspose_1d_output_shape", n, [("x", x(1, 3, 5))], [("w", x(3, 2, 3))])
+    n = helper.make_node("Conv", ["x", "w", "b"], ["y"], group=4, strides=[2, 3], dilations=[2, 1], pads=[2, 1, 1, 0])
+    case("conv_depthwise_odd_strides_dilated_asym", n, [("x", x(1, 4, 13, 14))], [("w", x(8, 1, 5, 3)), ("b", x(8))])
     print(f"{len(os.listdir(OUT))} cases in {OUT}")
 
 

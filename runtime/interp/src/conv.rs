@@ -160,9 +160,13 @@ fn im2col(
 }
 
 /// Direct depthwise convolution (group == C, one input channel per group), with a depth
-/// multiplier `m / c`. Each plane is copied into a zero-padded scratch buffer (split into
-/// stride phases when the stride is > 1), so every tap is one contiguous multiply-add over
-/// an output row with no bounds logic — a loop the compiler vectorises.
+/// multiplier `m / c`.
+///
+/// Each input plane is zero-padded and split into `sh × sw` stride phases (phase `(p, q)`
+/// holds padded rows `p, p + sh, …` and columns `q, q + sw, …`). In phase coordinates every
+/// tap reads a window that moves by one element per output element, so with the output kept
+/// at the phase width, each tap is one long contiguous multiply-add over all output rows —
+/// a loop the compiler vectorises — and the valid columns are copied out at the end.
 fn depthwise(
     c: &Conv,
     x: &[f32],
@@ -178,68 +182,58 @@ fn depthwise(
     let (sh, sw) = (c.strides[0], c.strides[1]);
     let (pt, pl) = (c.pads[0], c.pads[1]);
     let (dh, dw) = (c.dilations[0], c.dilations[1]);
-    // Padded extents actually read by the windows.
+    // Padded extent the windows read, and the phase-plane size covering it.
     let ph = (oh - 1) * sh + (kh - 1) * dh + 1;
     let pw = (ow - 1) * sw + (kw - 1) * dw + 1;
-    let pwp = pw.div_ceil(sw); // width of one stride phase
+    let (qh, qw) = (ph.div_ceil(sh), pw.div_ceil(sw));
+    let span = (oh - 1) * qw + ow; // output elements touched at phase width
+    let row_off: Vec<Option<usize>> = (0..h)
+        .map(|iy| {
+            let r = iy + pt;
+            (r < ph).then(|| (r % sh) * sw * qh * qw + (r / sh) * qw)
+        })
+        .collect();
+    let col_off: Vec<Option<usize>> = (0..wd)
+        .map(|ix| {
+            let col = ix + pl;
+            (col < pw).then(|| (col % sw) * qh * qw + col / sw)
+        })
+        .collect();
     y.par_chunks_mut(oh * ow).enumerate().for_each_init(
         || (Vec::new(), Vec::new()),
-        |(pad, phases): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
+        |(phases, acc): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
             let (b, mo) = (plane / m, plane % m);
             let cin = mo / mult;
             let src = &x[(b * ci + cin) * h * wd..][..h * wd];
             let wk = &w[mo * kh * kw..][..kh * kw];
-            pad.clear();
-            pad.resize(ph * pw, 0.0);
-            for r in 0..ph {
-                let iy = r as isize - pt as isize;
-                if iy < 0 || iy >= h as isize {
-                    continue;
+            phases.clear();
+            phases.resize(sh * sw * qh * qw, 0.0);
+            // Padded (r, col) = input (r - pt, col - pl); it lives in phase (r % sh, col % sw)
+            // at (r / sh, col / sw). The offsets split into a row part and a column part.
+            for (iy, srow) in src.chunks_exact(wd).enumerate() {
+                let Some(ro) = row_off[iy] else { continue };
+                let dst = &mut phases[ro..];
+                for (&v, co) in srow.iter().zip(&col_off) {
+                    if let Some(co) = *co {
+                        dst[co] = v;
+                    }
                 }
-                let srow = &src[iy as usize * wd..][..wd];
-                // Padded column j holds input column j - pl.
-                let j0 = pl.min(pw);
-                let n = wd.min(pw.saturating_sub(pl));
-                pad[r * pw + j0..r * pw + j0 + n].copy_from_slice(&srow[..n]);
             }
-            // Stride phases: phase p, row r, column j = padded column j*sw + p.
-            let data: &[f32] = if sw == 1 {
-                pad
-            } else {
-                phases.clear();
-                phases.resize(sw * ph * pwp, 0.0);
-                for p in 0..sw {
-                    for r in 0..ph {
-                        let prow = &mut phases[(p * ph + r) * pwp..][..pwp];
-                        for (j, v) in pad[r * pw..(r + 1) * pw]
-                            .iter()
-                            .skip(p)
-                            .step_by(sw)
-                            .enumerate()
-                        {
-                            prow[j] = *v;
-                        }
+            acc.clear();
+            acc.resize(span, bias.map_or(0.0, |bb| bb[mo]));
+            for ki in 0..kh {
+                for kj in 0..kw {
+                    let (r, col) = (ki * dh, kj * dw);
+                    let phase = (r % sh) * sw + col % sw;
+                    let start = (phase * qh + r / sh) * qw + col / sw;
+                    let wv = wk[ki * kw + kj];
+                    for (o, &v) in acc.iter_mut().zip(&phases[start..start + span]) {
+                        *o += wv * v;
                     }
                 }
-                phases
-            };
-            let row_len = if sw == 1 { pw } else { pwp };
-            out.fill(0.0);
+            }
             for oy in 0..oh {
-                let orow = &mut out[oy * ow..(oy + 1) * ow];
-                orow.fill(bias.map_or(0.0, |bb| bb[mo]));
-                for ki in 0..kh {
-                    let r = oy * sh + ki * dh;
-                    for kj in 0..kw {
-                        let col = kj * dw;
-                        let (p, j0) = (col % sw, col / sw);
-                        let seg = &data[(p * ph + r) * row_len + j0..][..ow];
-                        let wv = wk[ki * kw + kj];
-                        for (o, &v) in orow.iter_mut().zip(seg) {
-                            *o += wv * v;
-                        }
-                    }
-                }
+                out[oy * ow..(oy + 1) * ow].copy_from_slice(&acc[oy * qw..oy * qw + ow]);
             }
         },
     );
