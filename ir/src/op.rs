@@ -593,22 +593,8 @@ impl Op {
                         w.shape[0]
                     ));
                 }
-                let oh = conv_out(
-                    x.shape[2],
-                    c.kernel[0],
-                    c.strides[0],
-                    c.pads[0] + c.pads[2],
-                    c.dilations[0],
-                    false,
-                )?;
-                let ow = conv_out(
-                    x.shape[3],
-                    c.kernel[1],
-                    c.strides[1],
-                    c.pads[1] + c.pads[3],
-                    c.dilations[1],
-                    false,
-                )?;
+                let [oh, ow] =
+                    window_out(&x.shape, c.kernel, c.strides, c.pads, c.dilations, false)?;
                 Ok(vec![TensorType::new(
                     x.dtype,
                     vec![x.shape[0], w.shape[0], oh, ow],
@@ -721,30 +707,14 @@ impl Op {
                 if x.rank() != 4 {
                     return Err(format!("expects a 4-D input, got {x}"));
                 }
-                let oh = conv_out(
-                    x.shape[2],
-                    p.kernel[0],
-                    p.strides[0],
-                    p.pads[0] + p.pads[2],
-                    p.dilations[0],
+                let [oh, ow] = window_out(
+                    &x.shape,
+                    p.kernel,
+                    p.strides,
+                    p.pads,
+                    p.dilations,
                     p.ceil_mode,
                 )?;
-                let ow = conv_out(
-                    x.shape[3],
-                    p.kernel[1],
-                    p.strides[1],
-                    p.pads[1] + p.pads[3],
-                    p.dilations[1],
-                    p.ceil_mode,
-                )?;
-                let (oh, ow) = if p.ceil_mode {
-                    (
-                        ceil_fix(oh, p.strides[0], x.shape[2], p.pads[0]),
-                        ceil_fix(ow, p.strides[1], x.shape[3], p.pads[1]),
-                    )
-                } else {
-                    (oh, ow)
-                };
                 Ok(vec![TensorType::new(
                     x.dtype,
                     vec![x.shape[0], x.shape[1], oh, ow],
@@ -977,6 +947,35 @@ pub fn conv_out(
     } else {
         span / stride
     } + 1)
+}
+
+/// Output height and width of a 2-D window op over an NCHW input (with ceil-mode's rule
+/// that a last window starting in the end padding is dropped).
+fn window_out(
+    x: &[usize],
+    kernel: [usize; 2],
+    strides: [usize; 2],
+    pads: [usize; 4],
+    dilations: [usize; 2],
+    ceil: bool,
+) -> Result<[usize; 2], String> {
+    let mut out = [0; 2];
+    for i in 0..2 {
+        let o = conv_out(
+            x[2 + i],
+            kernel[i],
+            strides[i],
+            pads[i] + pads[i + 2],
+            dilations[i],
+            ceil,
+        )?;
+        out[i] = if ceil {
+            ceil_fix(o, strides[i], x[2 + i], pads[i])
+        } else {
+            o
+        };
+    }
+    Ok(out)
 }
 
 /// With `ceil_mode`, drops a last window that would start entirely in the end padding.
