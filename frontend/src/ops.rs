@@ -912,17 +912,21 @@ fn spatial_pads(
                 let o = input[i].div_ceil(strides[i]);
                 let eff = (kernel[i] - 1) * dil[i] + 1;
                 let total = ((o - 1) * strides[i] + eff).saturating_sub(input[i]);
-                let (b, e) = if auto == "SAME_UPPER" {
-                    (total / 2, total - total / 2)
-                } else {
-                    (total - total / 2, total / 2)
-                };
-                out[i] = b;
-                out[i + 2] = e;
+                (out[i], out[i + 2]) = split_padding(total, auto == "SAME_UPPER");
             }
             Ok(out)
         }
         other => bad(format!("auto_pad {other:?} is not valid")),
+    }
+}
+
+/// Splits a total padding into (begin, end): ONNX's SAME_UPPER puts the odd pixel at the
+/// end, SAME_LOWER (and ConvTranspose's `output_shape` rule) at the beginning.
+fn split_padding(total: usize, upper: bool) -> (usize, usize) {
+    if upper {
+        (total / 2, total - total / 2)
+    } else {
+        (total - total / 2, total / 2)
     }
 }
 
@@ -1068,15 +1072,7 @@ fn conv_transpose(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                         "an output_shape {t:?} larger than the full output {full:?} (negative implicit padding)"
                     ));
                 }
-                // ONNX: SAME_UPPER puts the odd pixel at the end, everything else at the start.
-                let total = total as usize;
-                let (b, e) = if auto == "SAME_UPPER" {
-                    (total / 2, total - total / 2)
-                } else {
-                    (total - total / 2, total / 2)
-                };
-                p[i] = b;
-                p[i + 2] = e;
+                (p[i], p[i + 2]) = split_padding(total as usize, auto == "SAME_UPPER");
             }
             p
         }
