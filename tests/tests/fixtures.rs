@@ -112,3 +112,45 @@ fn results_do_not_depend_on_thread_count() {
         assert_eq!(one, three, "{name}: 1 vs 3 threads");
     }
 }
+
+/// Calibration relies on `run_observed`: it must report every graph input and node output
+/// exactly once, and the graph outputs it reports must be the values `run` returns.
+#[test]
+fn observer_sees_every_value_once() {
+    let path = repo_root().join("models/fixtures/tiny_resnet.onnx");
+    let mut g = trellis_frontend::load_file(&path, &ImportOptions::default()).unwrap();
+    trellis_passes::canonicalize()
+        .run(&mut g, &[], &mut |_, _| {})
+        .unwrap();
+    let x = read_npy(&repo_root().join("models/fixtures/tiny_resnet.input.npy"));
+    let mut seen = std::collections::BTreeMap::new();
+    let outs = trellis_interp::run_observed(&g, std::slice::from_ref(&x), &mut |v, t| {
+        assert!(
+            seen.insert(v, t.clone()).is_none(),
+            "value {v:?} reported twice"
+        );
+    })
+    .unwrap();
+    let mut expected: std::collections::BTreeSet<_> = g.inputs().iter().copied().collect();
+    for n in g.topo_order().unwrap() {
+        expected.extend(g.node(n).outputs.iter().copied());
+    }
+    assert_eq!(
+        seen.keys()
+            .copied()
+            .collect::<std::collections::BTreeSet<_>>(),
+        expected
+    );
+    for (o, t) in g.outputs().iter().zip(&outs) {
+        assert_eq!(&seen[o], t, "observed output differs from the returned one");
+    }
+    assert_eq!(seen[&g.inputs()[0]], x);
+    // Observed intermediates are the values before any later in-place reuse: the first
+    // convolution's output has negative entries (its ReLU has not overwritten them).
+    let first_conv = g.topo_order().unwrap()[0];
+    let v = g.node(first_conv).outputs[0];
+    assert!(
+        seen[&v].as_f32().unwrap().iter().any(|&e| e < 0.0),
+        "pre-activation values are reported"
+    );
+}
