@@ -111,6 +111,9 @@ fn im2col(
     (oh, ow): (usize, usize),
     col: &mut [f32],
 ) {
+    if c.strides != [1, 1] {
+        return im2col_strided(c, x, (cg, h, w), (kh, kw), (oh, ow), col);
+    }
     let (sh, sw) = (c.strides[0] as isize, c.strides[1] as isize);
     let (pt, pl) = (c.pads[0] as isize, c.pads[1] as isize);
     let (dh, dw) = (c.dilations[0] as isize, c.dilations[1] as isize);
@@ -159,14 +162,125 @@ fn im2col(
         });
 }
 
-/// Direct depthwise convolution (group == C, one input channel per group), with a depth
-/// multiplier `m / c`.
+thread_local! {
+    /// Stride-phase scratch of strided im2col.
+    static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The zero-padded, stride-phase layout of one input plane, shared by strided im2col and
+/// the depthwise kernel.
 ///
-/// Each input plane is zero-padded and split into `sh × sw` stride phases (phase `(p, q)`
-/// holds padded rows `p, p + sh, …` and columns `q, q + sw, …`). In phase coordinates every
-/// tap reads a window that moves by one element per output element, so with the output kept
-/// at the phase width, each tap is one long contiguous multiply-add over all output rows —
-/// a loop the compiler vectorises — and the valid columns are copied out at the end.
+/// The padded plane (input shifted by the top/left padding, zeros around) is split into
+/// `sh × sw` phases: phase `(p, q)` holds padded rows `p, p + sh, …` and columns
+/// `q, q + sw, …`, each a `qh × qw` block. In phase coordinates a window tap moves by one
+/// element per output element, so reading a tap for a whole output row (or, at phase width,
+/// for all rows) is one contiguous slice.
+struct StridePhases {
+    strides: [usize; 2],
+    dilations: [usize; 2],
+    qh: usize,
+    qw: usize,
+    /// Offset of each input row's padded row within the layout, if the windows read it.
+    row_off: Vec<Option<usize>>,
+    /// Offset of each input column's padded column within a phase row, if read.
+    col_off: Vec<Option<usize>>,
+}
+
+impl StridePhases {
+    fn new(c: &Conv, (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Self {
+        let (sh, sw) = (c.strides[0], c.strides[1]);
+        let (dh, dw) = (c.dilations[0], c.dilations[1]);
+        // Padded extent the windows read.
+        let ph = (oh - 1) * sh + (c.kernel[0] - 1) * dh + 1;
+        let pw = (ow - 1) * sw + (c.kernel[1] - 1) * dw + 1;
+        let (qh, qw) = (ph.div_ceil(sh), pw.div_ceil(sw));
+        let row_off = (0..h)
+            .map(|iy| {
+                let r = iy + c.pads[0];
+                (r < ph).then(|| (r % sh) * sw * qh * qw + (r / sh) * qw)
+            })
+            .collect();
+        let col_off = (0..w)
+            .map(|ix| {
+                let col = ix + c.pads[1];
+                (col < pw).then(|| (col % sw) * qh * qw + col / sw)
+            })
+            .collect();
+        StridePhases {
+            strides: [sh, sw],
+            dilations: [dh, dw],
+            qh,
+            qw,
+            row_off,
+            col_off,
+        }
+    }
+
+    /// Elements of one plane's layout.
+    fn len(&self) -> usize {
+        self.strides[0] * self.strides[1] * self.qh * self.qw
+    }
+
+    /// Writes `plane` (`h × w`, row-major) into `dst` (`len()` zeros).
+    fn scatter(&self, plane: &[f32], dst: &mut [f32]) {
+        let w = self.col_off.len();
+        for (srow, ro) in plane.chunks_exact(w).zip(&self.row_off) {
+            let Some(ro) = *ro else { continue };
+            let d = &mut dst[ro..];
+            for (&v, co) in srow.iter().zip(&self.col_off) {
+                if let Some(co) = *co {
+                    d[co] = v;
+                }
+            }
+        }
+    }
+
+    /// Offset of tap `(ki, kj)` for output `(0, 0)`; output `(oy, ox)` is `+ oy·qw + ox`.
+    fn tap(&self, ki: usize, kj: usize) -> usize {
+        let (r, col) = (ki * self.dilations[0], kj * self.dilations[1]);
+        let (sh, sw) = (self.strides[0], self.strides[1]);
+        ((r % sh) * sw + col % sw) * self.qh * self.qw + (r / sh) * self.qw + col / sw
+    }
+}
+
+/// im2col for strides > 1: each channel goes into its [`StridePhases`] layout first, after
+/// which every row of the matrix is a run of contiguous copies, one per output row.
+fn im2col_strided(
+    c: &Conv,
+    x: &[f32],
+    (cg, h, w): (usize, usize, usize),
+    (kh, kw): (usize, usize),
+    (oh, ow): (usize, usize),
+    col: &mut [f32],
+) {
+    let sp = StridePhases::new(c, (h, w), (oh, ow));
+    let per_channel = sp.len();
+    PHASES.with_borrow_mut(|phases| {
+        phases.clear();
+        phases.resize(cg * per_channel, 0.0);
+        phases
+            .par_chunks_mut(per_channel)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(dst, plane)| sp.scatter(plane, dst));
+        let phases = &*phases;
+        col[..cg * kh * kw * oh * ow]
+            .par_chunks_mut(oh * ow)
+            .enumerate()
+            .for_each(|(r, row)| {
+                let (ch, kk) = (r / (kh * kw), r % (kh * kw));
+                let base = ch * per_channel + sp.tap(kk / kw, kk % kw);
+                for oy in 0..oh {
+                    let src = base + oy * sp.qw;
+                    row[oy * ow..(oy + 1) * ow].copy_from_slice(&phases[src..src + ow]);
+                }
+            });
+    });
+}
+
+/// Direct depthwise convolution (group == C, one input channel per group), with a depth
+/// multiplier `m / c`. Each plane goes into its [`StridePhases`] layout; with the output
+/// kept at the phase width, each tap is then one long contiguous multiply-add over all
+/// output rows — a loop the compiler vectorises — and the valid columns are copied out.
 fn depthwise(
     c: &Conv,
     x: &[f32],
@@ -179,53 +293,23 @@ fn depthwise(
 ) {
     let (kh, kw) = (c.kernel[0], c.kernel[1]);
     let mult = m / ci;
-    let (sh, sw) = (c.strides[0], c.strides[1]);
-    let (pt, pl) = (c.pads[0], c.pads[1]);
-    let (dh, dw) = (c.dilations[0], c.dilations[1]);
-    // Padded extent the windows read, and the phase-plane size covering it.
-    let ph = (oh - 1) * sh + (kh - 1) * dh + 1;
-    let pw = (ow - 1) * sw + (kw - 1) * dw + 1;
-    let (qh, qw) = (ph.div_ceil(sh), pw.div_ceil(sw));
+    let sp = StridePhases::new(c, (h, wd), (oh, ow));
+    let qw = sp.qw;
     let span = (oh - 1) * qw + ow; // output elements touched at phase width
-    let row_off: Vec<Option<usize>> = (0..h)
-        .map(|iy| {
-            let r = iy + pt;
-            (r < ph).then(|| (r % sh) * sw * qh * qw + (r / sh) * qw)
-        })
-        .collect();
-    let col_off: Vec<Option<usize>> = (0..wd)
-        .map(|ix| {
-            let col = ix + pl;
-            (col < pw).then(|| (col % sw) * qh * qw + col / sw)
-        })
-        .collect();
     y.par_chunks_mut(oh * ow).enumerate().for_each_init(
         || (Vec::new(), Vec::new()),
         |(phases, acc): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
             let (b, mo) = (plane / m, plane % m);
             let cin = mo / mult;
-            let src = &x[(b * ci + cin) * h * wd..][..h * wd];
             let wk = &w[mo * kh * kw..][..kh * kw];
             phases.clear();
-            phases.resize(sh * sw * qh * qw, 0.0);
-            // Padded (r, col) = input (r - pt, col - pl); it lives in phase (r % sh, col % sw)
-            // at (r / sh, col / sw). The offsets split into a row part and a column part.
-            for (iy, srow) in src.chunks_exact(wd).enumerate() {
-                let Some(ro) = row_off[iy] else { continue };
-                let dst = &mut phases[ro..];
-                for (&v, co) in srow.iter().zip(&col_off) {
-                    if let Some(co) = *co {
-                        dst[co] = v;
-                    }
-                }
-            }
+            phases.resize(sp.len(), 0.0);
+            sp.scatter(&x[(b * ci + cin) * h * wd..][..h * wd], phases);
             acc.clear();
             acc.resize(span, bias.map_or(0.0, |bb| bb[mo]));
             for ki in 0..kh {
                 for kj in 0..kw {
-                    let (r, col) = (ki * dh, kj * dw);
-                    let phase = (r % sh) * sw + col % sw;
-                    let start = (phase * qh + r / sh) * qw + col / sw;
+                    let start = sp.tap(ki, kj);
                     let wv = wk[ki * kw + kj];
                     for (o, &v) in acc.iter_mut().zip(&phases[start..start + span]) {
                         *o += wv * v;
