@@ -277,7 +277,8 @@ pub(crate) unsafe fn sgemm(
     accumulate: bool,
     parallel: bool,
 ) {
-    let par = if parallel {
+    // Below a few million MACs the threads cost more than they save.
+    let par = if parallel && m * n * k >= 1 << 22 {
         gemm::Parallelism::Rayon(rayon::current_num_threads())
     } else {
         gemm::Parallelism::None
