@@ -1,5 +1,6 @@
-//! Support code of the `trellis` command-line tool: `.npy` reading and writing and atomic
-//! file output. The commands themselves live in `main.rs`.
+//! Support code of the `trellis` command-line tool: `.npy` reading and writing, atomic
+//! file output and profile rendering. The commands themselves live in `main.rs`.
 
 pub mod npy;
 pub mod output;
+pub mod profile;

@@ -88,6 +88,9 @@ struct RunArgs {
     /// Print the outputs written (path, name, type) and the run time as JSON.
     #[arg(long)]
     json: bool,
+    /// Time every node and print where the time goes (per op kind, slowest nodes).
+    #[arg(long)]
+    profile: bool,
 }
 
 /// A failure with its exit status.
@@ -490,8 +493,14 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         .build()
         .map_err(internal)?;
     let started = std::time::Instant::now();
-    let outs = pool
-        .install(|| trellis_interp::run(&g, &inputs))
+    let (outs, times) = pool
+        .install(|| {
+            if a.profile {
+                trellis_interp::run_profiled(&g, &inputs).map(|(o, t)| (o, Some(t)))
+            } else {
+                trellis_interp::run(&g, &inputs).map(|o| (o, None))
+            }
+        })
         .map_err(|e| internal(anyhow::Error::new(e).context("the interpreter failed")))?;
     let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
     let files: Vec<(String, Vec<u8>)> = outs
@@ -522,10 +531,17 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         .collect();
     if a.json {
         let threads = pool.current_num_threads();
-        println!(
-            "{}",
-            json!({"outputs": written, "run_ms": elapsed_ms, "threads": threads})
-        );
+        let mut doc = json!({"outputs": written, "run_ms": elapsed_ms, "threads": threads});
+        if let Some(times) = &times {
+            doc["profile"] = times
+                .iter()
+                .map(|t| {
+                    let node = g.node(t.node);
+                    json!({"node": node.name, "op": node.op.kind(), "ms": t.time.as_secs_f64() * 1e3})
+                })
+                .collect();
+        }
+        println!("{doc}");
     } else {
         for (w, &o) in written.iter().zip(g.outputs()) {
             println!(
@@ -539,6 +555,11 @@ fn run(a: RunArgs) -> Result<(), Failure> {
             "ran in {elapsed_ms:.1} ms on {} threads",
             pool.current_num_threads()
         );
+        if let Some(times) = &times {
+            for line in trellis::profile::render(&g, times, 15) {
+                println!("{line}");
+            }
+        }
     }
     Ok(())
 }

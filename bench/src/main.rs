@@ -75,46 +75,11 @@ fn main() {
     );
 }
 
-/// Per-op-kind time of one run (time between successive observer calls is charged to the
-/// node whose output arrives), printed to stderr when `TRELLIS_PROFILE=1`.
+/// Per-op-kind and slowest-node times of one run, printed to stderr when
+/// `TRELLIS_PROFILE=1`.
 pub fn profile(g: &trellis_ir::Graph, inputs: &[trellis_ir::Tensor]) {
-    use std::collections::BTreeMap;
-    let mut by_value = BTreeMap::new();
-    let mut last = Instant::now();
-    trellis_interp::run_observed(g, inputs, &mut |v, _| {
-        let now = Instant::now();
-        by_value.insert(v, now - last);
-        last = Instant::now();
-    })
-    .expect("runs");
-    let mut by_kind: BTreeMap<&str, f64> = BTreeMap::new();
-    for n in g.topo_order().expect("acyclic") {
-        let node = g.node(n);
-        if let Some(d) = by_value.get(&node.outputs[0]) {
-            *by_kind.entry(node.op.kind()).or_default() += d.as_secs_f64() * 1e3;
-        }
-    }
-    for (k, ms) in by_kind {
-        eprintln!("  {k:<20} {ms:8.2} ms");
-    }
-    let mut nodes: Vec<_> = g
-        .topo_order()
-        .expect("acyclic")
-        .into_iter()
-        .filter_map(|n| by_value.get(&g.node(n).outputs[0]).map(|d| (*d, n)))
-        .collect();
-    nodes.sort_by_key(|e| std::cmp::Reverse(e.0));
-    for (d, n) in nodes.into_iter().take(12) {
-        let node = g.node(n);
-        let c = trellis_ir::node_cost(g, n);
-        let ms = d.as_secs_f64() * 1e3;
-        eprintln!(
-            "  {:>7.2} ms {:>6.1} GMAC/s  {} {} -> {}",
-            ms,
-            c.macs as f64 / ms / 1e6,
-            node.name,
-            node.op,
-            g.value(node.outputs[0]).ty
-        );
+    let (_, times) = trellis_interp::run_profiled(g, inputs).expect("runs");
+    for line in trellis::profile::render(g, &times, 12) {
+        eprintln!("{line}");
     }
 }

@@ -431,3 +431,47 @@ fn help_explains_commands() {
         "{h}"
     );
 }
+
+#[test]
+fn run_profile_reports_every_op_kind() {
+    let out = tmp("run_profile");
+    let o = trellis(&[
+        "run",
+        "models/fixtures/errors/tiny.onnx",
+        "--input",
+        "models/fixtures/errors/tiny.input.npy",
+        "--out",
+        out.to_str().unwrap(),
+        "--profile",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8(o.stdout).unwrap();
+    for needle in [
+        "profile:",
+        "  Conv ",
+        "  Relu ",
+        "conv0 (Conv)",
+        "relu0 (Relu)",
+        "GMAC/s",
+    ] {
+        assert!(text.contains(needle), "{needle:?} missing in {text}");
+    }
+    let o = trellis(&[
+        "run",
+        "models/fixtures/errors/tiny.onnx",
+        "--input",
+        "models/fixtures/errors/tiny.input.npy",
+        "--out",
+        out.to_str().unwrap(),
+        "--profile",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let ops: Vec<&str> = v["profile"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["op"].as_str().unwrap())
+        .collect();
+    assert_eq!(ops, ["Conv", "Relu"]);
+}

@@ -122,6 +122,41 @@ pub fn run_observed(
         .collect()
 }
 
+/// Time spent in one node.
+#[derive(Clone, Debug)]
+pub struct NodeTime {
+    /// The node.
+    pub node: NodeId,
+    /// Wall time from the previous value's arrival to this node's first output.
+    pub time: std::time::Duration,
+}
+
+/// Runs the graph and times every node through [`run_observed`]. Returns the outputs and
+/// the per-node times in execution order.
+pub fn run_profiled(
+    g: &Graph,
+    inputs: &[Tensor],
+) -> Result<(Vec<Tensor>, Vec<NodeTime>), InterpError> {
+    let mut arrived: HashMap<ValueId, std::time::Duration> = HashMap::new();
+    let mut last = std::time::Instant::now();
+    let outs = run_observed(g, inputs, &mut |v, _| {
+        arrived.insert(v, last.elapsed());
+        last = std::time::Instant::now();
+    })?;
+    let order = g
+        .topo_order()
+        .map_err(|_| InterpError::Malformed("cyclic graph".into()))?;
+    let times = order
+        .into_iter()
+        .filter_map(|n| {
+            arrived
+                .get(&g.node(n).outputs[0])
+                .map(|&time| NodeTime { node: n, time })
+        })
+        .collect();
+    Ok((outs, times))
+}
+
 fn fetch(
     g: &Graph,
     env: &HashMap<ValueId, Arc<Tensor>>,
