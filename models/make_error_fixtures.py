@@ -10,6 +10,9 @@ Writes into models/fixtures/errors/:
   external_abs.onnx      external data at an absolute path
   external_dotdot.onnx   external data at ../outside.bin
   external_link.onnx     external data through link.bin (the test makes it a symlink)
+  absurd_*.onnx          hostile attributes and shapes: zero stride, zero group, a kernel
+                         larger than the padded input, a huge Resize scale, a huge Expand,
+                         a huge input dimension, a negative reshape target, a huge Pad
 """
 import os
 
@@ -70,6 +73,26 @@ def main():
     external("external_abs.onnx", "/etc/passwd")
     external("external_dotdot.onnx", "../outside.bin")
     external("external_link.onnx", "link.bin")
+
+    def single(name, node, inits=(), shape=(1, 3, 8, 8), opset=13):
+        xi = helper.make_tensor_value_info("x", TensorProto.FLOAT, list(shape))
+        yo = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+        onnx.save(model([node], [xi], [yo], list(inits), opset), os.path.join(OUT, name))
+
+    w = numpy_helper.from_array(np.ones((4, 3, 3, 3), np.float32), "w")
+    single("absurd_zero_stride.onnx", helper.make_node("Conv", ["x", "w"], ["y"], strides=[0, 1]), [w])
+    single("absurd_zero_group.onnx", helper.make_node("Conv", ["x", "w"], ["y"], group=0), [w])
+    big = numpy_helper.from_array(np.ones((4, 3, 9, 9), np.float32), "w")
+    single("absurd_kernel_too_big.onnx", helper.make_node("Conv", ["x", "w"], ["y"]), [big])
+    scales = numpy_helper.from_array(np.array([1, 1, 1e6, 1e6], np.float32), "scales")
+    single("absurd_resize_scale.onnx", helper.make_node("Resize", ["x", "", "scales"], ["y"]), [scales])
+    shape = numpy_helper.from_array(np.array([1, 3, 1 << 20, 1 << 20], np.int64), "shape")
+    single("absurd_expand.onnx", helper.make_node("Expand", ["x", "shape"], ["y"]), [shape])
+    single("absurd_input_dim.onnx", helper.make_node("Relu", ["x"], ["y"]), shape=(1, 3, 1 << 30, 1 << 30))
+    target = numpy_helper.from_array(np.array([-5, 3], np.int64), "shape")
+    single("absurd_reshape.onnx", helper.make_node("Reshape", ["x", "shape"], ["y"]), [target])
+    pads = numpy_helper.from_array(np.array([0, 0, 1 << 40, 0, 0, 0, 0, 0], np.int64), "pads")
+    single("absurd_pad.onnx", helper.make_node("Pad", ["x", "pads"], ["y"]), [pads])
 
 
 if __name__ == "__main__":

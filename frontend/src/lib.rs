@@ -114,8 +114,8 @@ pub enum FrontendError {
         /// The symbolic name, or "unknown".
         name: String,
     },
-    /// An `--input-shape` override does not fit the model.
-    #[error("--input-shape {input}: {reason}")]
+    /// A graph input's type is unusable, or an `--input-shape` override does not fit it.
+    #[error("input {input:?}: {reason}")]
     InputShape {
         /// Input name.
         input: String,
@@ -278,7 +278,10 @@ pub fn import_model(
                 .collect();
             return Err(FrontendError::InputShape {
                 input: known.clone(),
-                reason: format!("the model has no such input (inputs: {})", names.join(", ")),
+                reason: format!(
+                    "--input-shape names an input the model does not have (inputs: {})",
+                    names.join(", ")
+                ),
             });
         }
     }
@@ -332,7 +335,7 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
             && s.dim.len() != shape.len()
         {
             return Err(bad(format!(
-                "the model gives rank {} but {shape:?} has rank {}",
+                "the model gives rank {} but --input-shape {shape:?} has rank {}",
                 s.dim.len(),
                 shape.len()
             )));
@@ -344,7 +347,7 @@ fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorTyp
                     && v as usize != want
                 {
                     return Err(bad(format!(
-                        "dimension {i} is fixed at {v} in the model, not {want}"
+                        "dimension {i} is fixed at {v} in the model, not {want} as --input-shape says"
                     )));
                 }
             }

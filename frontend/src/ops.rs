@@ -197,6 +197,10 @@ impl NodeCx<'_> {
         let out_tys = op
             .infer(&refs)
             .map_err(|e| OpError::Bad(format!("{}: {e}", op.kind())))?;
+        for t in &out_tys {
+            trellis_ir::graph::check_size(t)
+                .map_err(|e| OpError::Bad(format!("{}: {e}", op.kind())))?;
+        }
         if ins.iter().all(|a| matches!(a.1, Val::Const(_))) {
             let ts: Vec<&Tensor> = ins
                 .iter()

@@ -19,6 +19,15 @@ use std::sync::Arc;
 /// Largest element count of any value (2^31): beyond it a shape is taken to be corrupt.
 pub const MAX_ELEMENTS: usize = 1 << 31;
 
+/// Rejects a type with more than [`MAX_ELEMENTS`] elements (or an overflowing count).
+pub fn check_size(t: &TensorType) -> Result<(), String> {
+    let n = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    match n {
+        Some(n) if n <= MAX_ELEMENTS => Ok(()),
+        _ => Err(format!("output shape {:?} is absurdly large", t.shape)),
+    }
+}
+
 /// Handle of a node (an op instance).
 pub type NodeId = NodeIndex<u32>;
 
@@ -141,14 +150,7 @@ impl Graph {
             .infer(&tys)
             .map_err(|e| format!("node {name:?} ({}): {e}", op.kind()))?;
         for t in &out_tys {
-            let n = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
-            if n.is_none_or(|n| n > MAX_ELEMENTS) {
-                return Err(format!(
-                    "node {name:?} ({}): output shape {:?} is absurdly large",
-                    op.kind(),
-                    t.shape
-                ));
-            }
+            check_size(t).map_err(|e| format!("node {name:?} ({}): {e}", op.kind()))?;
         }
         if out_tys.len() != output_names.len() {
             return Err(format!(

@@ -234,7 +234,7 @@ fn error_paths_exit_2_with_a_clear_message() {
             "--input-shape",
             "nope=1x3x8x8",
         ]),
-        "the model has no such input (inputs: x)",
+        "input \"nope\": --input-shape names an input the model does not have (inputs: x)",
     );
     assert_bad_input(
         &trellis(&[
@@ -258,6 +258,35 @@ fn error_paths_exit_2_with_a_clear_message() {
             .status
             .success()
     );
+}
+
+#[test]
+fn absurd_attributes_and_shapes_exit_2() {
+    let cases = [
+        ("absurd_zero_stride", "strides [0, 1] contains 0"),
+        ("absurd_zero_group", "group 0 is invalid"),
+        (
+            "absurd_kernel_too_big",
+            "window of 9 does not fit an axis of 8",
+        ),
+        ("absurd_resize_scale", "absurdly large"),
+        ("absurd_expand", "absurdly large"),
+        (
+            "absurd_input_dim",
+            "input \"x\": shape [1, 3, 1073741824, 1073741824] is absurdly large",
+        ),
+        ("absurd_reshape", "dimension -5 is invalid"),
+        (
+            "absurd_pad",
+            "Pad: output shape [1, 3, 1099511627784, 8] is absurdly large",
+        ),
+    ];
+    for (name, needle) in cases {
+        assert_bad_input(
+            &trellis(&["inspect", &format!("models/fixtures/errors/{name}.onnx")]),
+            needle,
+        );
+    }
 }
 
 #[test]
