@@ -66,8 +66,12 @@ pub enum InterpError {
 pub type KernelResult = Result<Vec<Tensor>, String>;
 
 /// Runs the graph on `inputs` (in graph-input order) and returns the graph outputs.
+///
+/// An element-wise activation that is the only reader of a node's output is applied to
+/// that output in place as soon as it is computed (the intermediate is never observed
+/// here), which saves a pass over memory; the arithmetic is the same.
 pub fn run(g: &Graph, inputs: &[Tensor]) -> Result<Vec<Tensor>, InterpError> {
-    run_observed(g, inputs, &mut |_, _| {})
+    execute(g, inputs, None)
 }
 
 /// Runs the graph, calling `observe(value, tensor)` for every graph input and every node
@@ -76,6 +80,43 @@ pub fn run_observed(
     g: &Graph,
     inputs: &[Tensor],
     observe: &mut dyn FnMut(ValueId, &Tensor),
+) -> Result<Vec<Tensor>, InterpError> {
+    execute(g, inputs, Some(observe))
+}
+
+/// For each node whose single output is read only by an element-wise activation (and is
+/// not a graph output), that activation node.
+fn fusable_activations(g: &Graph, order: &[NodeId]) -> HashMap<NodeId, NodeId> {
+    let mut readers: HashMap<ValueId, Vec<NodeId>> = HashMap::new();
+    for &n in order {
+        for &i in &g.node(n).inputs {
+            readers.entry(i).or_default().push(n);
+        }
+    }
+    let mut fused = HashMap::new();
+    for &n in order {
+        let node = g.node(n);
+        let [o] = node.outputs[..] else { continue };
+        if g.outputs().contains(&o) || g.value(o).ty.dtype != trellis_ir::DType::F32 {
+            continue;
+        }
+        if let Some([r]) = readers.get(&o).map(|v| &v[..])
+            && g.node(*r).op.is_elementwise_unary()
+            && g.node(*r).op != Op::Unary(trellis_ir::UnaryOp::Not)
+        {
+            fused.insert(n, *r);
+        }
+    }
+    fused
+}
+
+/// A callback receiving every computed value.
+type Observer<'a> = &'a mut dyn FnMut(ValueId, &Tensor);
+
+fn execute(
+    g: &Graph,
+    inputs: &[Tensor],
+    mut observe: Option<Observer<'_>>,
 ) -> Result<Vec<Tensor>, InterpError> {
     if inputs.len() != g.inputs().len() {
         return Err(InterpError::InputCount {
@@ -106,11 +147,31 @@ pub fn run_observed(
                 got: t.ty(),
             });
         }
-        observe(v, t);
+        if let Some(obs) = observe.as_mut() {
+            obs(v, t);
+        }
         env.insert(v, Arc::new(t.clone()));
     }
+    let fused = if observe.is_none() {
+        fusable_activations(g, &order)
+    } else {
+        HashMap::new()
+    };
+    let mut skip: std::collections::HashSet<NodeId> = std::collections::HashSet::new();
+    let mut no_observer = |_: ValueId, _: &Tensor| {};
     for &n in &order {
-        run_node(g, n, &mut env, &mut remaining, observe)?;
+        if skip.contains(&n) {
+            continue;
+        }
+        let obs: &mut dyn FnMut(ValueId, &Tensor) = match observe.as_mut() {
+            Some(o) => *o,
+            None => &mut no_observer,
+        };
+        let act = fused.get(&n).copied();
+        run_node(g, n, act, &mut env, &mut remaining, obs)?;
+        if let Some(a) = act {
+            skip.insert(a);
+        }
     }
     g.outputs()
         .iter()
@@ -174,6 +235,7 @@ fn fetch(
 fn run_node(
     g: &Graph,
     n: NodeId,
+    fused: Option<NodeId>,
     env: &mut HashMap<ValueId, Arc<Tensor>>,
     remaining: &mut HashMap<ValueId, usize>,
     observe: &mut dyn FnMut(ValueId, &Tensor),
@@ -219,7 +281,19 @@ fn run_node(
         }
     };
     drop(args);
-    for (&v, t) in node.outputs.iter().zip(outs) {
+    // A fused activation overwrites this node's output and stands in for its own node.
+    let (outputs, outs) = match fused {
+        Some(a) => {
+            let mut outs = outs;
+            let act = g.node(a);
+            if !(outs.len() == 1 && elementwise::apply_inplace(&act.op, &mut outs[0])) {
+                return Err(err(format!("cannot fuse {} into this node", act.op.kind())));
+            }
+            (act.outputs.clone(), outs)
+        }
+        None => (node.outputs.clone(), outs),
+    };
+    for (&v, t) in outputs.iter().zip(outs) {
         if t.ty() != g.value(v).ty {
             return Err(err(format!(
                 "kernel produced {} for output {:?} typed {}",
