@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
 # FP32 latency of Trellis' interpreter vs onnxruntime and tract, at 1 and 2 threads, on
 # the committed MobileNetV2 and RetinaNet-core fixtures. Release build; not a test.
-# Usage: bench/run.sh [ITERS]   (needs .venv from .ci/run)
+# Each configuration is measured in ROUNDS alternating rounds (trellis and tract in one
+# process, then onnxruntime), and the table reports the median over rounds, so a drift in
+# the machine's speed hits all three alike.
+# Usage: bench/run.sh [ITERS] [ROUNDS]   (needs .venv from .ci/run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 iters=${1:-30}
+rounds=${2:-3}
 cargo build --release -p trellis-bench --quiet
 printf '| model | threads | trellis ms | onnxruntime ms | tract ms (1 thread) | trellis / ort | trellis / tract |\n'
 printf '|---|---|---|---|---|---|---|\n'
@@ -12,13 +16,23 @@ for m in mobilenet_v2_050 retinanet_core; do
     for t in 1 2; do
         model=models/fixtures/$m.onnx
         input=models/fixtures/$m.input.npy
-        j=$(target/release/trellis-bench "$model" "$input" "$t" "$iters")
-        ort=$(.venv/bin/python bench/ort_latency.py "$model" "$input" "$t" "$iters")
-        .venv/bin/python - "$m" "$t" "$j" "$ort" <<'PY'
-import json, sys
-m, t, j, ort = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), float(sys.argv[4])
-tr, ta = j["trellis_ms"], j["tract_ms"]
-print(f"| {m} | {t} | {tr:.2f} | {ort:.2f} | {ta:.2f} | {tr / ort:.2f}x | {tr / ta:.2f}x |")
+        samples=()
+        for _ in $(seq "$rounds"); do
+            j=$(target/release/trellis-bench "$model" "$input" "$t" "$iters")
+            ort=$(.venv/bin/python bench/ort_latency.py "$model" "$input" "$t" "$iters")
+            samples+=("$j|$ort")
+        done
+        .venv/bin/python - "$m" "$t" "${samples[@]}" <<'PY'
+import json, statistics, sys
+m, t, rounds = sys.argv[1], sys.argv[2], sys.argv[3:]
+tr, ta, ort = [], [], []
+for r in rounds:
+    j, o = r.split("|")
+    j = json.loads(j)
+    tr.append(j["trellis_ms"]); ta.append(j["tract_ms"]); ort.append(float(o))
+med = statistics.median
+print(f"| {m} | {t} | {med(tr):.2f} | {med(ort):.2f} | {med(ta):.2f} | "
+      f"{med(a / b for a, b in zip(tr, ort)):.2f}x | {med(a / b for a, b in zip(tr, ta)):.2f}x |")
 PY
     done
 done
