@@ -116,7 +116,7 @@ class RetinaNetCore(nn.Module):
     """Backbone + FPN P3–P7 (LastLevelP6P7: P6 from P5, ReLU, P7) + class/box subnets.
     Outputs the raw head tensors; no anchor decoding."""
 
-    def __init__(self, num_classes=4, fpn=64):
+    def __init__(self, num_classes=4, fpn=48):
         super().__init__()
         self.backbone = TinyResNet(widths=(16, 32, 64, 128))
         self.fpn = FeaturePyramidNetwork([32, 64, 128], fpn, extra_blocks=LastLevelP6P7(fpn, fpn))
@@ -159,7 +159,7 @@ def main():
     torch.set_num_threads(2)
     manifest = []
     manifest.append(export(torchvision.models.mobilenet_v2(width_mult=0.5, num_classes=4), "mobilenet_v2_050", 160, args.out, rng))
-    manifest.append(export(torchvision.models.mobilenet_v3_small(num_classes=4), "mobilenet_v3_small", 160, args.out, rng))
+    manifest.append(export(torchvision.models.mobilenet_v3_small(width_mult=0.75, num_classes=4), "mobilenet_v3_small", 160, args.out, rng))
     manifest.append(export(TinyResNet(num_classes=4), "tiny_resnet", 128, args.out, rng, fold=False))
     manifest.append(export(RetinaNetCore(), "retinanet_core", 320, args.out, rng, output_names=("cls_logits", "bbox_regression"), fold=False))
     with open(os.path.join(args.out, "MANIFEST.json"), "w") as f:

@@ -461,18 +461,32 @@ fn help_explains_commands() {
     );
 }
 
-#[test]
-fn run_profile_reports_every_op_kind() {
-    let out = tmp("run_profile");
-    let o = trellis(&[
+/// `trellis run` on the small Conv → Relu model, writing into `out`, with extra flags.
+fn run_tiny(out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
         "run",
         "models/fixtures/errors/tiny.onnx",
         "--input",
         "models/fixtures/errors/tiny.input.npy",
         "--out",
         out.to_str().unwrap(),
-        "--profile",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    trellis(&args)
+}
+
+#[test]
+fn run_json_and_profile() {
+    let out = tmp("run_profile");
+    let o = run_tiny(&out, &["--json", "--threads", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["outputs"][0]["shape"], serde_json::json!([1, 4, 8, 8]));
+    assert_eq!(v["outputs"][0]["name"], "y");
+    assert_eq!(v["threads"], 1);
+    assert!(v.get("profile").is_none(), "no profile unless asked");
+
+    let o = run_tiny(&out, &["--profile"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = String::from_utf8(o.stdout).unwrap();
     for needle in [
@@ -485,16 +499,7 @@ fn run_profile_reports_every_op_kind() {
     ] {
         assert!(text.contains(needle), "{needle:?} missing in {text}");
     }
-    let o = trellis(&[
-        "run",
-        "models/fixtures/errors/tiny.onnx",
-        "--input",
-        "models/fixtures/errors/tiny.input.npy",
-        "--out",
-        out.to_str().unwrap(),
-        "--profile",
-        "--json",
-    ]);
+    let o = run_tiny(&out, &["--profile", "--json"]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let ops: Vec<&str> = v["profile"]
         .as_array()
