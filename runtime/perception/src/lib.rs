@@ -1,5 +1,14 @@
-//! # trellis-perception — the robot-side runtime (reserved)
+//! # trellis-perception — the robot-side runtime
 //!
-//! Will hold what a robot runs beside the network: box decoding, NMS, tiling, VOC metrics,
-//! the ripeness classifier and the 3D fruit-localisation estimators. It knows nothing of the
-//! IR, so a robot links it without the compiler. The code arrives with its own issues.
+//! What a harvesting robot runs beside the network. It knows nothing of the compiler's IR,
+//! so a robot links it alone.
+//!
+//! - [`localise`]: 3D fruit localisation from an eye-in-hand monocular camera (thesis
+//!   chapter 4): the camera model, the MonoVisual3DFilter histogram filter, the
+//!   best-viewpoint estimator with its extended Kalman filter, their ensemble, the
+//!   observation-file contract and a bounding-box-camera simulator.
+//!
+//! Box decoding, NMS, tiling, VOC metrics and the ripeness classifier arrive with their
+//! own issue.
+
+pub mod localise;

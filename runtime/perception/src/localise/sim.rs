@@ -1,0 +1,936 @@
+//! The bounding-box-camera simulator and the error metrics (eqs. 4.11–4.14).
+//!
+//! A world holds fruits (spheres), a camera, fixed viewpoints for the histogram filter and,
+//! optionally, a best-viewpoint configuration for the BVE + EKF. The bounding-box camera
+//! projects each sphere's silhouette exactly: the box edges are the image lines whose planes
+//! through the optical centre are tangent to the sphere, the roots t of
+//! (Z² − r²) t² − 2XZ t + X² − r² = 0 with t = (u − c_x)/f_x (and likewise for v). Fruits
+//! behind the camera or wholly outside the image are not seen; boxes are clipped to the
+//! image; fruits do not occlude each other. Noise follows §4.3: Gaussian noise on the box
+//! centre and size with σ a fraction of the size (0.05 in the thesis), a detection drop
+//! rate (2 %), and Gaussian range noise for the EKF (eq. 4.48).
+//!
+//! Runs are seeded (ChaCha8), so a world, a method and a seed give the same numbers on every
+//! machine and thread count.
+
+use super::bve::{self, Approach, Bve, Constraints, Kinematics, Loss};
+use super::camera::{Intrinsics, Pose};
+use super::ekf::Ekf;
+use super::histogram::{BBox, DEFAULT_REACH, Grid, HistogramFilter, Kernel};
+use super::objects::{self, Centre, ExtractOptions, ViewRef};
+use super::observation::{CameraSpec, GridSpec, parse_json};
+use super::{LocaliseError, Mat3, Result, Vec3};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::Deserialize;
+
+/// A fruit in a world file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FruitSpec {
+    /// Centre, base frame, metres.
+    pub centre: [f64; 3],
+    /// Radius, metres.
+    pub radius: f64,
+}
+
+/// A fixed viewpoint: a position and either an orientation or a point to look at.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewpointSpec {
+    /// Camera position.
+    pub position: [f64; 3],
+    /// Body orientation (x, y, z, w).
+    pub orientation: Option<[f64; 4]>,
+    /// A point the optical axis passes through (body y kept horizontal).
+    pub look_at: Option<[f64; 3]>,
+}
+
+/// The noise model.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct NoiseSpec {
+    /// σ of the box centre and size noise as a fraction of the size.
+    #[serde(default)]
+    pub bbox: f64,
+    /// Probability that a detection is dropped.
+    #[serde(default)]
+    pub drop: f64,
+    /// σ of the EKF's range measurement, metres (default: √Σ_c,xx).
+    pub range: Option<f64>,
+}
+
+/// Histogram-filter settings.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FilterSpec {
+    /// `square` or `gaussian`.
+    #[serde(default = "default_kernel")]
+    pub kernel: String,
+    /// Gaussian σ as a fraction of the box size.
+    #[serde(default = "default_sigma")]
+    pub sigma: f64,
+    /// `weighted` or `geometric`.
+    #[serde(default = "default_centre")]
+    pub centre: String,
+    /// Grid resolution, metres.
+    #[serde(default = "default_resolution")]
+    pub resolution: f64,
+}
+
+fn default_kernel() -> String {
+    "gaussian".into()
+}
+fn default_sigma() -> f64 {
+    0.5
+}
+fn default_centre() -> String {
+    "weighted".into()
+}
+fn default_resolution() -> f64 {
+    0.01
+}
+
+impl Default for FilterSpec {
+    fn default() -> Self {
+        FilterSpec {
+            kernel: default_kernel(),
+            sigma: default_sigma(),
+            centre: default_centre(),
+            resolution: default_resolution(),
+        }
+    }
+}
+
+/// The workspace sphere.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SphereSpec {
+    /// Centre m.
+    pub centre: [f64; 3],
+    /// Radius r_m.
+    pub radius: f64,
+}
+
+/// Constraint settings of the BVE (each optional).
+#[derive(Debug, Clone, Copy, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ConstraintSpec {
+    /// [l_min, l_max].
+    pub distance: Option<[f64; 2]>,
+    /// Workspace sphere.
+    pub workspace: Option<SphereSpec>,
+    /// Fruit radius r_k.
+    pub fruit_radius: Option<f64>,
+    /// Field-of-view constraint on (uses the camera's HFOV).
+    #[serde(default)]
+    pub fov: bool,
+    /// Plant-row plane distance d.
+    pub plane: Option<f64>,
+    /// Step radius r_d.
+    pub step: Option<f64>,
+    /// Kinematic stand-in.
+    pub kinematics: Option<KinematicsSpec>,
+}
+
+/// Kinematic stand-in settings.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KinematicsSpec {
+    /// Dead-zone radius around the workspace centre.
+    pub inner_radius: f64,
+    /// Floor height.
+    pub min_height: f64,
+}
+
+/// Approach-term settings (eq. 4.31).
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ApproachSpec {
+    /// α.
+    pub alpha: f64,
+    /// β.
+    pub beta: f64,
+    /// a.
+    pub a: f64,
+    /// b.
+    pub b: f64,
+}
+
+/// BVE + EKF settings.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BveSpec {
+    /// A thesis experiment, `E2.1` … `E2.10`, which sets the loss and the constraints.
+    pub experiment: Option<String>,
+    /// `dispersion` or `max-eigenvalue` (when no experiment is named).
+    pub loss: Option<String>,
+    /// Constraints (when no experiment is named).
+    #[serde(default)]
+    pub constraints: ConstraintSpec,
+    /// Approach term.
+    pub approach: Option<ApproachSpec>,
+    /// Viewpoints to plan (EKF corrections after the first view).
+    #[serde(default = "default_iterations")]
+    pub iterations: usize,
+    /// Starting camera position.
+    pub start: [f64; 3],
+    /// Size of the initial estimate's error, metres (direction random per run).
+    #[serde(default = "default_initial_error")]
+    pub initial_error: f64,
+    /// σ of Σ_c along the optical axis and across it, metres.
+    #[serde(default = "default_camera_sigma")]
+    pub camera_sigma: [f64; 3],
+}
+
+fn default_iterations() -> usize {
+    50
+}
+fn default_initial_error() -> f64 {
+    0.1
+}
+fn default_camera_sigma() -> [f64; 3] {
+    [0.05, 0.01, 0.01]
+}
+
+/// A world file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorldFile {
+    /// Camera.
+    pub camera: CameraSpec,
+    /// Fruits.
+    pub fruits: Vec<FruitSpec>,
+    /// Fixed viewpoints for the histogram filter.
+    #[serde(default)]
+    pub views: Vec<ViewpointSpec>,
+    /// Grid (default: the domain around the first view).
+    pub grid: Option<GridSpec>,
+    /// Number of fruits the filter is told (default: the largest count of boxes in a view).
+    pub objects: Option<usize>,
+    /// Noise model.
+    #[serde(default)]
+    pub noise: NoiseSpec,
+    /// Histogram-filter settings.
+    #[serde(default)]
+    pub filter: FilterSpec,
+    /// BVE + EKF settings.
+    pub bve: Option<BveSpec>,
+}
+
+/// A fruit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fruit {
+    /// Centre.
+    pub centre: Vec3,
+    /// Radius.
+    pub radius: f64,
+}
+
+/// BVE + EKF scenario.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BveScenario {
+    /// The estimator.
+    pub bve: Bve,
+    /// Viewpoints planned per run.
+    pub iterations: usize,
+    /// Starting camera position.
+    pub start: Vec3,
+    /// Initial estimate error, metres.
+    pub initial_error: f64,
+    /// Range noise σ.
+    pub range_sigma: f64,
+}
+
+/// A validated world.
+#[derive(Debug, Clone, PartialEq)]
+pub struct World {
+    /// Camera.
+    pub intrinsics: Intrinsics,
+    /// Fruits.
+    pub fruits: Vec<Fruit>,
+    /// Fixed views.
+    pub views: Vec<Pose>,
+    /// Grid.
+    pub grid: Grid,
+    /// Fruits the filter is told of.
+    pub objects: Option<usize>,
+    /// Noise.
+    pub noise: NoiseSpec,
+    /// Kernel.
+    pub kernel: Kernel,
+    /// Centre.
+    pub centre: Centre,
+    /// BVE scenario.
+    pub bve: Option<BveScenario>,
+}
+
+/// Parses a kernel name with its σ.
+pub fn parse_kernel(name: &str, sigma: f64, field: &str) -> Result<Kernel> {
+    match name {
+        "square" => Ok(Kernel::Square),
+        "gaussian" => Ok(Kernel::Gaussian { sigma }),
+        other => Err(LocaliseError::invalid(
+            field,
+            format!("unknown kernel {other:?} (square, gaussian)"),
+        )),
+    }
+}
+
+/// Parses a centre name.
+pub fn parse_centre(name: &str, field: &str) -> Result<Centre> {
+    match name {
+        "weighted" => Ok(Centre::Weighted),
+        "geometric" => Ok(Centre::Geometric),
+        other => Err(LocaliseError::invalid(
+            field,
+            format!("unknown centre {other:?} (weighted, geometric)"),
+        )),
+    }
+}
+
+/// The thesis' experiment protocol (§4.2.2.2): loss and constraints of E2.1 … E2.10, with
+/// its parameters: band 1.0 ± 0.1 m, workspace m = (0, 0, 0.159), r_m = 0.645 m, plane
+/// d = 0.1 m, step 0.02 m, and our kinematic stand-in for E2.5/E2.10.
+pub fn experiment(name: &str, hfov: f64, fruit_radius: f64) -> Result<(Loss, Constraints)> {
+    let n: usize = name
+        .strip_prefix("E2.")
+        .and_then(|s| s.parse().ok())
+        .filter(|n| (1..=10).contains(n))
+        .ok_or_else(|| {
+            LocaliseError::invalid(
+                "bve.experiment",
+                format!("{name:?} is not one of E2.1 … E2.10"),
+            )
+        })?;
+    let loss = if n <= 5 {
+        Loss::Dispersion
+    } else {
+        Loss::MaxEigenvalue
+    };
+    let level = (n - 1) % 5 + 1;
+    let mut c = Constraints {
+        step: Some(0.02),
+        ..Default::default()
+    };
+    let workspace = Some((Vec3::new(0.0, 0.0, 0.159), 0.645));
+    match level {
+        1 => c.distance = Some((0.9, 1.1)),
+        2 => {
+            c.distance = Some((0.9, 1.1));
+            c.workspace = workspace;
+        }
+        _ => {
+            c.workspace = workspace;
+            c.fruit_radius = Some(fruit_radius);
+            c.fov = Some(hfov);
+            if level >= 4 {
+                c.plane = Some(0.1);
+            }
+            if level >= 5 {
+                c.kinematics = Some(Kinematics {
+                    inner_radius: 0.2,
+                    min_height: 0.05,
+                });
+            }
+        }
+    }
+    Ok((loss, c))
+}
+
+fn vec3(a: [f64; 3], field: &str) -> Result<Vec3> {
+    if a.iter().any(|v| !v.is_finite()) {
+        return Err(LocaliseError::invalid(
+            field,
+            "must be three finite numbers",
+        ));
+    }
+    Ok(Vec3::from(a))
+}
+
+impl World {
+    /// Parses and validates a world file.
+    pub fn parse(text: &str) -> Result<Self> {
+        let f: WorldFile = parse_json(text)?;
+        let intrinsics = f.camera.intrinsics()?;
+        if f.fruits.is_empty() {
+            return Err(LocaliseError::invalid("fruits", "needs at least one fruit"));
+        }
+        let mut fruits = Vec::new();
+        for (i, fr) in f.fruits.iter().enumerate() {
+            if !(fr.radius.is_finite() && fr.radius > 0.0) {
+                return Err(LocaliseError::invalid(
+                    format!("fruits[{i}].radius"),
+                    "must be positive",
+                ));
+            }
+            fruits.push(Fruit {
+                centre: vec3(fr.centre, &format!("fruits[{i}].centre"))?,
+                radius: fr.radius,
+            });
+        }
+        let mut views = Vec::new();
+        for (i, v) in f.views.iter().enumerate() {
+            let field = format!("views[{i}]");
+            let pose = match (v.orientation, v.look_at) {
+                (Some(q), None) => Pose::from_xyzw(v.position, q, &field)?,
+                (None, Some(t)) => {
+                    let p = vec3(v.position, &format!("{field}.position"))?;
+                    let t = vec3(t, &format!("{field}.look_at"))?;
+                    if (t - p).norm() < 1e-9 {
+                        return Err(LocaliseError::invalid(
+                            format!("{field}.look_at"),
+                            "equals the position",
+                        ));
+                    }
+                    Pose::look_at(p, t)
+                }
+                _ => {
+                    return Err(LocaliseError::invalid(
+                        &field,
+                        "give exactly one of orientation and look_at",
+                    ));
+                }
+            };
+            views.push(pose);
+        }
+        for (name, v) in [("noise.bbox", f.noise.bbox), ("noise.drop", f.noise.drop)] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                return Err(LocaliseError::invalid(
+                    name,
+                    format!("must be in [0, 1], got {v}"),
+                ));
+            }
+        }
+        if let Some(r) = f.noise.range
+            && !(r.is_finite() && r >= 0.0)
+        {
+            return Err(LocaliseError::invalid(
+                "noise.range",
+                "must be a non-negative length",
+            ));
+        }
+        let kernel = parse_kernel(&f.filter.kernel, f.filter.sigma, "filter.kernel")?;
+        if !(f.filter.sigma.is_finite() && f.filter.sigma > 0.0) {
+            return Err(LocaliseError::invalid("filter.sigma", "must be positive"));
+        }
+        let centre = parse_centre(&f.filter.centre, "filter.centre")?;
+        let res = f.filter.resolution;
+        let grid = match (&f.grid, views.first()) {
+            (Some(g), _) => Grid::axis_aligned(g.min, g.max, g.resolution)?,
+            (None, Some(first)) => Grid::default_domain(first, DEFAULT_REACH, res)?,
+            (None, None) => Grid::axis_aligned([0.0; 3], [0.01; 3], 0.01)?,
+        };
+        if f.objects == Some(0) {
+            return Err(LocaliseError::invalid("objects", "must be at least 1"));
+        }
+        let bve = match &f.bve {
+            None => None,
+            Some(b) => Some(parse_bve(b, &intrinsics, &fruits, f.noise.range)?),
+        };
+        if views.is_empty() && bve.is_none() {
+            return Err(LocaliseError::invalid(
+                "views",
+                "a world needs fixed views, a bve section, or both",
+            ));
+        }
+        Ok(World {
+            intrinsics,
+            fruits,
+            views,
+            grid,
+            objects: f.objects,
+            noise: f.noise,
+            kernel,
+            centre,
+            bve,
+        })
+    }
+}
+
+fn parse_bve(
+    b: &BveSpec,
+    k: &Intrinsics,
+    fruits: &[Fruit],
+    range: Option<f64>,
+) -> Result<BveScenario> {
+    let mean_radius = fruits.iter().map(|f| f.radius).sum::<f64>() / fruits.len() as f64;
+    let (loss, constraints) = match &b.experiment {
+        Some(e) => experiment(e, k.hfov(), mean_radius)?,
+        None => {
+            let loss = match b.loss.as_deref().unwrap_or("dispersion") {
+                "dispersion" => Loss::Dispersion,
+                "max-eigenvalue" => Loss::MaxEigenvalue,
+                other => {
+                    return Err(LocaliseError::invalid(
+                        "bve.loss",
+                        format!("unknown loss {other:?} (dispersion, max-eigenvalue)"),
+                    ));
+                }
+            };
+            let c = &b.constraints;
+            let cons = Constraints {
+                distance: c.distance.map(|d| (d[0], d[1])),
+                workspace: c.workspace.map(|w| (Vec3::from(w.centre), w.radius)),
+                fruit_radius: c.fruit_radius,
+                fov: c.fov.then(|| k.hfov()),
+                plane: c.plane,
+                step: c.step,
+                kinematics: c.kinematics.map(|k| Kinematics {
+                    inner_radius: k.inner_radius,
+                    min_height: k.min_height,
+                }),
+            };
+            if let Some((lo, hi)) = cons.distance
+                && !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi)
+            {
+                return Err(LocaliseError::invalid(
+                    "bve.constraints.distance",
+                    "need 0 ≤ l_min < l_max",
+                ));
+            }
+            (loss, cons)
+        }
+    };
+    if b.iterations == 0 || b.iterations > 100_000 {
+        return Err(LocaliseError::invalid(
+            "bve.iterations",
+            "must be between 1 and 100000",
+        ));
+    }
+    if b.camera_sigma.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+        return Err(LocaliseError::invalid(
+            "bve.camera_sigma",
+            "must be three positive lengths",
+        ));
+    }
+    if !(b.initial_error.is_finite() && b.initial_error >= 0.0) {
+        return Err(LocaliseError::invalid(
+            "bve.initial_error",
+            "must be a non-negative length",
+        ));
+    }
+    let s = b.camera_sigma;
+    Ok(BveScenario {
+        bve: Bve {
+            loss,
+            camera_cov: Mat3::from_diagonal(&Vec3::new(s[0] * s[0], s[1] * s[1], s[2] * s[2])),
+            constraints,
+            approach: b.approach.map(|a| Approach {
+                alpha: a.alpha,
+                beta: a.beta,
+                a: a.a,
+                b: a.b,
+            }),
+        },
+        iterations: b.iterations,
+        start: vec3(b.start, "bve.start")?,
+        initial_error: b.initial_error,
+        range_sigma: range.unwrap_or(s[0]),
+    })
+}
+
+/// The exact bounding box of a sphere's silhouette, clipped to the image; `None` when the
+/// sphere is behind the camera, contains it, or falls wholly outside the image.
+pub fn sphere_box(k: &Intrinsics, pose: &Pose, centre: &Vec3, radius: f64) -> Option<BBox> {
+    let (m, t) = pose.world_to_optical();
+    let q = m * centre + t;
+    let (x, y, z, r) = (q.x, q.y, q.z, radius);
+    if z <= r * 1.000001 {
+        return None;
+    }
+    let roots = |a: f64| {
+        let den = z * z - r * r;
+        let disc = (r * r * (a * a + z * z - r * r)).sqrt();
+        ((a * z - disc) / den, (a * z + disc) / den)
+    };
+    let (tu0, tu1) = roots(x);
+    let (tv0, tv1) = roots(y);
+    let b = [
+        k.fx * tu0 + k.cx,
+        k.fy * tv0 + k.cy,
+        k.fx * tu1 + k.cx,
+        k.fy * tv1 + k.cy,
+    ];
+    let (w, h) = (k.width as f64, k.height as f64);
+    let c = [b[0].max(0.0), b[1].max(0.0), b[2].min(w), b[3].min(h)];
+    if c[0] >= c[2] || c[1] >= c[3] {
+        return None;
+    }
+    Some(c)
+}
+
+/// Simulated detections of every fruit from `pose`, with noise.
+pub fn detect(world: &World, pose: &Pose, rng: &mut ChaCha8Rng) -> Vec<BBox> {
+    let mut out = Vec::new();
+    for f in &world.fruits {
+        let Some(b) = sphere_box(&world.intrinsics, pose, &f.centre, f.radius) else {
+            continue;
+        };
+        if world.noise.drop > 0.0 && rng.random::<f64>() < world.noise.drop {
+            continue;
+        }
+        let s = world.noise.bbox;
+        let (mut cu, mut cv) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
+        let (mut w, mut h) = (b[2] - b[0], b[3] - b[1]);
+        if s > 0.0 {
+            let n: [f64; 4] = std::array::from_fn(|_| StandardNormal.sample(rng));
+            cu += n[0] * s * w;
+            cv += n[1] * s * h;
+            w = (w * (1.0 + n[2] * s)).max(1.0);
+            h = (h * (1.0 + n[3] * s)).max(1.0);
+        }
+        out.push([cu - 0.5 * w, cv - 0.5 * h, cu + 0.5 * w, cv + 0.5 * h]);
+    }
+    out
+}
+
+/// Errors of one estimate set against the truth.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Errors {
+    /// Σ |μ − μ̂| over coordinates.
+    pub abs: f64,
+    /// Σ (μ − μ̂)² over coordinates.
+    pub sq: f64,
+    /// Σ |(μ − μ̂)/μ| over coordinates with μ ≠ 0.
+    pub rel: f64,
+    /// Coordinates counted in `rel`.
+    pub rel_n: usize,
+    /// Σ ‖μ − μ̂‖ over fruits.
+    pub euclid: f64,
+    /// Largest ‖μ − μ̂‖.
+    pub max_euclid: f64,
+    /// Matched fruits.
+    pub matched: usize,
+    /// Fruits without an estimate.
+    pub lost: usize,
+    /// Estimates without a fruit.
+    pub spurious: usize,
+}
+
+impl Errors {
+    /// Adds the errors of `estimates` against `truth`, matching nearest pairs first (each
+    /// used once).
+    pub fn add(&mut self, truth: &[Vec3], estimates: &[Vec3]) {
+        let mut pairs = Vec::new();
+        for (i, t) in truth.iter().enumerate() {
+            for (j, e) in estimates.iter().enumerate() {
+                pairs.push(((t - e).norm(), i, j));
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let (mut ut, mut ue) = (vec![false; truth.len()], vec![false; estimates.len()]);
+        for (d, i, j) in pairs {
+            if ut[i] || ue[j] {
+                continue;
+            }
+            ut[i] = true;
+            ue[j] = true;
+            let diff = truth[i] - estimates[j];
+            for a in 0..3 {
+                self.abs += diff[a].abs();
+                self.sq += diff[a] * diff[a];
+                if truth[i][a].abs() > 1e-12 {
+                    self.rel += (diff[a] / truth[i][a]).abs();
+                    self.rel_n += 1;
+                }
+            }
+            self.euclid += d;
+            self.max_euclid = self.max_euclid.max(d);
+            self.matched += 1;
+        }
+        self.lost += ut.iter().filter(|u| !**u).count();
+        self.spurious += ue.iter().filter(|u| !**u).count();
+    }
+
+    /// The summary metrics.
+    pub fn metrics(&self) -> Metrics {
+        let n = (3 * self.matched).max(1) as f64;
+        Metrics {
+            mae: self.abs / n,
+            mse: self.sq / n,
+            rmse: (self.sq / n).sqrt(),
+            mape: 100.0 * self.rel / self.rel_n.max(1) as f64,
+            euclidean: self.euclid / self.matched.max(1) as f64,
+            max_euclidean: self.max_euclid,
+            matched: self.matched,
+            lost: self.lost,
+            spurious: self.spurious,
+        }
+    }
+}
+
+/// MAE (4.11), MSE (4.12), RMSE (4.13), MAPE (4.14) and the mean Euclidean error, over
+/// every coordinate of every matched fruit of every run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Metrics {
+    /// Mean absolute error per coordinate, metres.
+    pub mae: f64,
+    /// Mean squared error per coordinate, m².
+    pub mse: f64,
+    /// Root of the MSE, metres.
+    pub rmse: f64,
+    /// Mean absolute percentage error per coordinate, %.
+    pub mape: f64,
+    /// Mean Euclidean distance, metres.
+    pub euclidean: f64,
+    /// Largest Euclidean distance, metres.
+    pub max_euclidean: f64,
+    /// Fruit estimates matched.
+    pub matched: usize,
+    /// Fruits missed.
+    pub lost: usize,
+    /// Estimates matching no fruit.
+    pub spurious: usize,
+}
+
+/// What the histogram filter did in one run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HistogramRun {
+    /// Estimates with covariances.
+    pub objects: Vec<objects::Object>,
+    /// Blobs rejected.
+    pub rejected: usize,
+}
+
+/// One histogram-filter run: detect from every fixed view, filter, extract.
+pub fn run_histogram(
+    world: &World,
+    reject_ghosts: bool,
+    rng: &mut ChaCha8Rng,
+) -> Result<HistogramRun> {
+    let mut filter = HistogramFilter::new(world.grid.clone(), world.kernel)?;
+    let boxes: Vec<Vec<BBox>> = world.views.iter().map(|p| detect(world, p, rng)).collect();
+    for (p, b) in world.views.iter().zip(&boxes) {
+        filter.update(&world.intrinsics, p, b);
+    }
+    let refs: Vec<ViewRef<'_>> = world
+        .views
+        .iter()
+        .zip(&boxes)
+        .filter(|(_, b)| !b.is_empty())
+        .map(|(p, b)| ViewRef {
+            intrinsics: &world.intrinsics,
+            pose: p,
+            boxes: b,
+        })
+        .collect();
+    let ex = objects::extract(
+        &mut filter,
+        &refs,
+        &ExtractOptions {
+            objects: world.objects,
+            centre: world.centre,
+            reject_ghosts,
+            ..Default::default()
+        },
+    );
+    Ok(HistogramRun {
+        rejected: ex.rejected(),
+        objects: ex.objects,
+    })
+}
+
+/// The trace of one BVE + EKF run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BveRun {
+    /// Final estimate.
+    pub estimate: Vec3,
+    /// Final EKF covariance.
+    pub covariance: Mat3,
+    /// Camera positions, the start first.
+    pub path: Vec<Vec3>,
+    /// Seconds spent in the viewpoint optimiser.
+    pub optimiser_seconds: f64,
+}
+
+/// A random unit vector.
+fn unit(rng: &mut ChaCha8Rng) -> Vec3 {
+    loop {
+        let v = Vec3::new(
+            StandardNormal.sample(rng),
+            StandardNormal.sample(rng),
+            StandardNormal.sample(rng),
+        );
+        if v.norm() > 1e-9 {
+            return v.normalize();
+        }
+    }
+}
+
+/// One BVE + EKF run for `fruit`: start from an estimate `initial_error` away in a random
+/// direction, observe from the start, then plan, move, measure the range and correct, as
+/// many times as the scenario says. Σ_o follows the product of Gaussians (4.25); the
+/// estimate the BVE plans around is the EKF's.
+pub fn run_bve(s: &BveScenario, fruit: &Fruit, initial_error: f64, rng: &mut ChaCha8Rng) -> BveRun {
+    let truth = fruit.centre;
+    let mut c = s.start;
+    let x0 = truth + unit(rng) * initial_error;
+    let p0 = Mat3::identity() * initial_error.max(0.01).powi(2);
+    let mut ekf = Ekf::new(x0, p0, Mat3::identity() * 1e-8);
+    let r = s.range_sigma * s.range_sigma;
+    let measure = |c: &Vec3, rng: &mut ChaCha8Rng| {
+        let e: f64 = StandardNormal.sample(rng);
+        (truth - c).norm() + e * s.range_sigma
+    };
+    let z = measure(&c, rng);
+    ekf.update_range(&c, z, r);
+    let mut sigma_o = bve::observation_cov(&s.bve.camera_cov, &ekf.x, &c);
+    let mut path = vec![c];
+    let mut secs = 0.0;
+    for i in 1..=s.iterations {
+        let t0 = std::time::Instant::now();
+        let vp = s.bve.next_viewpoint(&c, &ekf.x, &sigma_o, i);
+        secs += t0.elapsed().as_secs_f64();
+        c = vp.position;
+        sigma_o = bve::fused_cov(&sigma_o, &s.bve.camera_cov, &ekf.x, &c);
+        ekf.predict();
+        let z = measure(&c, rng);
+        ekf.update_range(&c, z, r);
+        path.push(c);
+    }
+    BveRun {
+        estimate: ekf.x,
+        covariance: ekf.p,
+        path,
+        optimiser_seconds: secs,
+    }
+}
+
+/// Which estimator a simulation runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimMethod {
+    /// The histogram filter over the fixed views.
+    Histogram,
+    /// BVE + EKF per fruit.
+    Ekf,
+    /// Both and their fusion.
+    Ensemble,
+}
+
+/// The metrics of a simulation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimReport {
+    /// Histogram filter (histogram and ensemble methods).
+    pub histogram: Option<Metrics>,
+    /// BVE + EKF (ekf and ensemble methods).
+    pub ekf: Option<Metrics>,
+    /// The fusion (ensemble method).
+    pub ensemble: Option<Metrics>,
+    /// Blobs rejected by the histogram extractor, over all runs.
+    pub rejected_blobs: usize,
+    /// Mean seconds per BVE step.
+    pub bve_step_seconds: Option<f64>,
+    /// Runs.
+    pub runs: usize,
+}
+
+/// Options for [`simulate`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimOptions {
+    /// Method.
+    pub method: SimMethod,
+    /// Runs.
+    pub runs: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Reject ghosts in the histogram extractor.
+    pub reject_ghosts: bool,
+    /// Override of the BVE initial error.
+    pub initial_error: Option<f64>,
+}
+
+/// Runs a simulation; `progress` is called after each run with the number done.
+pub fn simulate(
+    world: &World,
+    opts: &SimOptions,
+    progress: &mut dyn FnMut(usize),
+) -> Result<SimReport> {
+    let need_views = matches!(opts.method, SimMethod::Histogram | SimMethod::Ensemble);
+    let need_bve = matches!(opts.method, SimMethod::Ekf | SimMethod::Ensemble);
+    if need_views && world.views.is_empty() {
+        return Err(LocaliseError::invalid(
+            "views",
+            "this method needs fixed views",
+        ));
+    }
+    let bve = if need_bve {
+        Some(
+            world
+                .bve
+                .as_ref()
+                .ok_or_else(|| LocaliseError::invalid("bve", "this method needs a bve section"))?,
+        )
+    } else {
+        None
+    };
+    simulate_inner(world, opts, bve, progress)
+}
+
+fn simulate_inner(
+    world: &World,
+    opts: &SimOptions,
+    bve: Option<&BveScenario>,
+    progress: &mut dyn FnMut(usize),
+) -> Result<SimReport> {
+    let truth: Vec<Vec3> = world.fruits.iter().map(|f| f.centre).collect();
+    let (mut eh, mut ee, mut ef) = (Errors::default(), Errors::default(), Errors::default());
+    let mut rejected = 0;
+    let (mut bve_secs, mut bve_steps) = (0.0, 0usize);
+    for run in 0..opts.runs {
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            opts.seed
+                .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                .wrapping_add(run as u64),
+        );
+        let hist = if opts.method != SimMethod::Ekf {
+            let h = run_histogram(world, opts.reject_ghosts, &mut rng)?;
+            rejected += h.rejected;
+            eh.add(
+                &truth,
+                &h.objects.iter().map(|o| o.position).collect::<Vec<_>>(),
+            );
+            Some(h)
+        } else {
+            None
+        };
+        if let Some(s) = bve {
+            let err = opts.initial_error.unwrap_or(s.initial_error);
+            let runs: Vec<BveRun> = world
+                .fruits
+                .iter()
+                .map(|f| run_bve(s, f, err, &mut rng))
+                .collect();
+            bve_secs += runs.iter().map(|r| r.optimiser_seconds).sum::<f64>();
+            bve_steps += runs.len() * s.iterations;
+            ee.add(&truth, &runs.iter().map(|r| r.estimate).collect::<Vec<_>>());
+            if let Some(h) = &hist {
+                // fuse each fruit's EKF estimate with the histogram object nearest to it
+                let ekf_objects: Vec<objects::Object> = runs
+                    .iter()
+                    .map(|r| objects::Object {
+                        position: r.estimate,
+                        confidence: 1.0,
+                        covariance: r.covariance,
+                        cells: 0,
+                    })
+                    .collect();
+                let fused = super::observation::fuse_estimates(&h.objects, &ekf_objects);
+                ef.add(
+                    &truth,
+                    &fused.iter().map(|o| o.position).collect::<Vec<_>>(),
+                );
+            }
+        }
+        progress(run + 1);
+    }
+    Ok(SimReport {
+        histogram: (opts.method != SimMethod::Ekf).then(|| eh.metrics()),
+        ekf: bve.map(|_| ee.metrics()),
+        ensemble: (opts.method == SimMethod::Ensemble).then(|| ef.metrics()),
+        rejected_blobs: rejected,
+        bve_step_seconds: (bve_steps > 0).then(|| bve_secs / bve_steps as f64),
+        runs: opts.runs,
+    })
+}
