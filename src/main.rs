@@ -13,6 +13,8 @@ use trellis::{npy, output};
 use trellis_frontend::{ImportOptions, OnnxModel};
 use trellis_ir::{Graph, Op, Tensor};
 
+mod localize;
+
 #[derive(Parser)]
 #[command(
     name = "trellis",
@@ -33,6 +35,12 @@ enum Cmd {
     Inspect(InspectArgs),
     /// Run a model with the FP32 reference interpreter and write its outputs as .npy files.
     Run(RunArgs),
+    /// Estimate 3D fruit positions from camera poses and detection boxes (histogram
+    /// filter, EKF, or their ensemble).
+    Localize(localize::LocalizeArgs),
+    /// Simulate a bounding-box camera over a world of fruits and report the estimators'
+    /// errors (MAE, MSE, RMSE, MAPE, Euclidean).
+    Simulate(localize::SimulateArgs),
     /// List the ONNX ops Trellis imports.
     Ops {
         /// Print JSON.
@@ -118,6 +126,8 @@ fn main() -> ExitCode {
     let result = std::panic::catch_unwind(|| match cli.cmd {
         Cmd::Inspect(a) => inspect(a),
         Cmd::Run(a) => run(a),
+        Cmd::Localize(a) => localize::localize(a),
+        Cmd::Simulate(a) => localize::simulate(a),
         Cmd::Ops { json } => {
             list_ops(json);
             Ok(())

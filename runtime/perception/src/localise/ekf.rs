@@ -49,13 +49,34 @@ impl Ekf {
         self.p = 0.5 * (self.p + self.p.transpose());
     }
 
-    /// Correction with the pixel position `(u, v)` of the fruit's centre seen from `pose`,
-    /// with per-axis variance `r` (pixels²). Points behind the camera are ignored.
-    pub fn update_pixel(&mut self, k: &Intrinsics, pose: &Pose, u: f64, v: f64, r: f64) {
+    /// The squared Mahalanobis distance of a pixel measurement from the prediction,
+    /// yᵀ S⁻¹ y with S = H P Hᵀ + r·I: the association gate. `None` behind the camera.
+    pub fn pixel_distance(
+        &self,
+        k: &Intrinsics,
+        pose: &Pose,
+        u: f64,
+        v: f64,
+        r: f64,
+    ) -> Option<f64> {
+        let (y, h) = self.pixel_model(k, pose, u, v)?;
+        let s = h * self.p * h.transpose() + Matrix2::identity() * r;
+        let s_inv = s.try_inverse()?;
+        Some((y.transpose() * s_inv * y)[(0, 0)])
+    }
+
+    /// Innovation and Jacobian of a pixel measurement.
+    fn pixel_model(
+        &self,
+        k: &Intrinsics,
+        pose: &Pose,
+        u: f64,
+        v: f64,
+    ) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
         let (m, t) = pose.world_to_optical();
         let q = m * self.x + t;
         if q.z <= 1e-6 {
-            return;
+            return None;
         }
         let pred = Vector2::new(k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy);
         // d(u, v)/dq, then through the rotation m
@@ -67,11 +88,35 @@ impl Ekf {
             k.fy / q.z,
             -k.fy * q.y / (q.z * q.z),
         );
-        let h = j * m;
-        let s = h * self.p * h.transpose() + Matrix2::identity() * r;
-        let Some(s_inv) = s.try_inverse() else { return };
-        let gain = self.p * h.transpose() * s_inv;
-        self.x += gain * (Vector2::new(u, v) - pred);
+        Some((Vector2::new(u, v) - pred, j * m))
+    }
+
+    /// Correction with the pixel position `(u, v)` of the fruit's centre seen from `pose`,
+    /// with per-axis variance `r` (pixels²). Points behind the camera are ignored.
+    pub fn update_pixel(&mut self, k: &Intrinsics, pose: &Pose, u: f64, v: f64, r: f64) {
+        // Iterated EKF (Gauss–Newton on the posterior): the projection is strongly non-linear
+        // in depth, so the update is re-linearised about its own result a few times.
+        let prior = self.x;
+        let mut x = prior;
+        let mut last = None;
+        for _ in 0..5 {
+            let probe = Ekf { x, ..self.clone() };
+            let Some((y, h)) = probe.pixel_model(k, pose, u, v) else {
+                return;
+            };
+            let s = h * self.p * h.transpose() + Matrix2::identity() * r;
+            let Some(s_inv) = s.try_inverse() else { return };
+            let gain = self.p * h.transpose() * s_inv;
+            let next = prior + gain * (y - h * (prior - x));
+            let step = (next - x).norm();
+            x = next;
+            last = Some((gain, h));
+            if step < 1e-9 {
+                break;
+            }
+        }
+        let Some((gain, h)) = last else { return };
+        self.x = x;
         self.p = (Mat3::identity() - gain * h) * self.p;
         self.p = 0.5 * (self.p + self.p.transpose());
     }

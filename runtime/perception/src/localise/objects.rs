@@ -19,9 +19,14 @@
 //! A blob whose inconsistency exceeds [`ExtractOptions::ghost_ratio`] or that is explained
 //! away is discarded. Blobs lighter than [`ExtractOptions::min_mass`] of the heaviest are
 //! discarded too (slivers at box corners). k-means then runs over the cells of the kept
-//! blobs, started at the blob centres (and, when fewer blobs than fruits are left, at the
-//! cells farthest from the centres so far), and the centres follow eq. 4.10 with the weights
+//! blobs, started at the blob centres, and the centres follow eq. 4.10 with the weights
 //! normalised by their sum (the thesis' printed 1/N is a typo for the weight sum).
+//!
+//! **Never invent a fruit.** When fewer consistent blobs than fruits are left — a fruit was
+//! missed in some view, so no cell is inside a box in every view — fewer fruits are
+//! reported. The thesis' k-means would split a real fruit or take a ghost to make up the
+//! count; with ghost rejection off ([`ExtractOptions::reject_ghosts`]) that is what
+//! happens, seeded at the farthest points.
 
 use super::camera::{Intrinsics, Pose};
 use super::histogram::{BBox, HistogramFilter};
@@ -49,6 +54,8 @@ pub struct ExtractOptions {
     pub ghost_ratio: f64,
     /// Blobs lighter than this fraction of the heaviest blob's mass are dropped.
     pub min_mass: f64,
+    /// σ of a box centre as a fraction of the box size, for the covariance of each centre.
+    pub box_noise: f64,
 }
 
 impl Default for ExtractOptions {
@@ -59,6 +66,7 @@ impl Default for ExtractOptions {
             reject_ghosts: true,
             ghost_ratio: 1.5,
             min_mass: 0.01,
+            box_noise: 0.05,
         }
     }
 }
@@ -81,8 +89,12 @@ pub struct Object {
     pub position: Vec3,
     /// The highest normalised probability in the cluster, in (0, 1].
     pub confidence: f64,
-    /// Weighted spatial covariance of the cluster plus the cell's own (r²/12 per axis).
+    /// Uncertainty of `position`: the triangulation covariance of the box centres that hold it
+    /// (see [`triangulation_cov`]) plus the cell's own r²/12 per axis.
     pub covariance: Mat3,
+    /// Weighted spatial covariance of the cluster's cells: the extent of the blob, not the
+    /// uncertainty of its centre.
+    pub spread: Mat3,
     /// Cells in the cluster.
     pub cells: usize,
 }
@@ -263,28 +275,27 @@ pub fn extract(
         };
     }
     let points: Vec<Vec3> = cells.iter().map(|&c| centre_of(c)).collect();
-    let mut seeds: Vec<Vec3> = if opts.reject_ghosts {
-        kept.iter().map(|&b| blobs[b].centre).collect()
-    } else {
-        vec![points[0]]
-    };
+    let mut seeds: Vec<Vec3> = kept.iter().map(|&b| blobs[b].centre).collect();
     seeds.truncate(k_target);
-    while seeds.len() < k_target.min(points.len()) {
-        // farthest point from the seeds so far (deterministic k-means++ flavour)
-        let far = points
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                (
-                    i,
-                    seeds
-                        .iter()
-                        .map(|s| (p - s).norm_squared())
-                        .fold(f64::INFINITY, f64::min),
-                )
-            })
-            .fold((0, -1.0), |best, x| if x.1 > best.1 { x } else { best });
-        seeds.push(points[far.0]);
+    if !opts.reject_ghosts {
+        // the thesis' k-means: as many clusters as fruits, seeded at the farthest points
+        seeds.truncate(1);
+        while seeds.len() < k_target.min(points.len()) {
+            let far = points
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    (
+                        i,
+                        seeds
+                            .iter()
+                            .map(|s| (p - s).norm_squared())
+                            .fold(f64::INFINITY, f64::min),
+                    )
+                })
+                .fold((0, -1.0), |best, x| if x.1 > best.1 { x } else { best });
+            seeds.push(points[far.0]);
+        }
     }
     let assign = kmeans(&points, &mut seeds, 100);
 
@@ -305,16 +316,19 @@ pub fn extract(
             Centre::Geometric => *mu,
             Centre::Weighted => wc,
         };
-        let mut cov = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
+        let cell = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
+        let mut spread = cell;
         for (&i, &wi) in members.iter().zip(&w) {
             let d = points[i] - wc;
-            cov += d * d.transpose() * (wi / wsum);
+            spread += d * d.transpose() * (wi / wsum);
         }
+        let cov = triangulation_cov(&position, views, opts.box_noise).map_or(spread, |t| t + cell);
         let confidence = w.iter().copied().fold(0.0, f64::max);
         objects.push(Object {
             position,
             confidence,
             covariance: cov,
+            spread,
             cells: members.len(),
         });
     }
@@ -375,6 +389,41 @@ pub fn inconsistency(p: &Vec3, views: &[ViewRef<'_>]) -> (f64, Vec<Option<usize>
         dmax / dmin
     };
     (ratio, owners)
+}
+
+/// The covariance of a point triangulated from the centres of the boxes that hold it:
+/// (Σ_v J_vᵀ J_v / σ_v²)⁻¹ with J_v the 2×3 Jacobian of view v's projection at `p` and
+/// σ_v = `box_noise` × the box size (at least half a pixel). `None` with fewer than two views
+/// or a degenerate geometry. This is what the position of a fruit is uncertain by; the
+/// ensemble weighs the histogram filter with it.
+pub fn triangulation_cov(p: &Vec3, views: &[ViewRef<'_>], box_noise: f64) -> Option<Mat3> {
+    let owners = inconsistency(p, views).1;
+    let mut info = Mat3::zeros();
+    let mut used = 0;
+    for (v, o) in views.iter().zip(&owners) {
+        let Some(o) = o else { continue };
+        let b = v.boxes[*o];
+        let (m, t) = v.pose.world_to_optical();
+        let q = m * p + t;
+        let k = v.intrinsics;
+        let j = nalgebra::Matrix2x3::new(
+            k.fx / q.z,
+            0.0,
+            -k.fx * q.x / (q.z * q.z),
+            0.0,
+            k.fy / q.z,
+            -k.fy * q.y / (q.z * q.z),
+        ) * m;
+        let size = 0.5 * ((b[2] - b[0]) + (b[3] - b[1]));
+        let sigma = (box_noise * size).max(0.5);
+        info += j.transpose() * j / (sigma * sigma);
+        used += 1;
+    }
+    if used < 2 {
+        return None;
+    }
+    info.try_inverse()
+        .filter(|c| c.iter().all(|v| v.is_finite()))
 }
 
 /// Lloyd's k-means from the given centres; returns each point's cluster. Ties go to the

@@ -355,15 +355,18 @@ pub fn run_ekf(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
             }
             continue;
         }
-        // associate: all (track, box) pairs whose projection is inside the box, nearest first
+        // associate by the Mahalanobis distance of each box centre from each track's predicted
+        // pixel (its uncertainty stretches along the epipolar line), gated at χ²₂ 99 %, the
+        // closest pairs first
         let mut pairs = Vec::new();
         for (ti, (t, _)) in tracks.iter().enumerate() {
-            if let Some((u, vv)) = super::camera::project(k, &v.pose, &t.x) {
-                for (bi, b) in v.boxes.iter().enumerate() {
-                    if u >= b[0] && u <= b[2] && vv >= b[1] && vv <= b[3] {
-                        let d = (u - 0.5 * (b[0] + b[2])).hypot(vv - 0.5 * (b[1] + b[3]));
-                        pairs.push((d, ti, bi));
-                    }
+            for (bi, b) in v.boxes.iter().enumerate() {
+                let (u, vv) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
+                let r = pixel_variance(b, opts);
+                if let Some(d2) = t.pixel_distance(k, &v.pose, u, vv, r)
+                    && d2 <= CHI2_2_99
+                {
+                    pairs.push((d2, ti, bi));
                 }
             }
         }
@@ -379,11 +382,10 @@ pub fn run_ekf(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
             let b = v.boxes[bi];
             let (t, n) = &mut tracks[ti];
             t.predict();
-            let z = range_from_size(k, &b, opts.fruit_diameter);
-            t.update_range(&v.pose.position, z, (opts.size_noise * z).powi(2));
-            let size = 0.5 * ((b[2] - b[0]) + (b[3] - b[1]));
             let (u, vv) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
-            t.update_pixel(k, &v.pose, u, vv, (opts.size_noise * size).powi(2));
+            t.update_pixel(k, &v.pose, u, vv, pixel_variance(&b, opts));
+            let z = range_from_size(k, &b, opts.fruit_diameter);
+            t.update_range(&v.pose.position, z, (SIZE_SPREAD * z).powi(2));
             *n += 1;
         }
     }
@@ -393,6 +395,7 @@ pub fn run_ekf(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
             position: t.x,
             confidence: n as f64 / seen_views.max(1) as f64,
             covariance: t.p,
+            spread: t.p,
             cells: 0,
         })
         .collect();
@@ -406,6 +409,18 @@ pub fn run_ekf(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
         cells: 0,
         rejected_blobs: 0,
     })
+}
+
+/// χ² with two degrees of freedom at 99 %: the association gate.
+const CHI2_2_99: f64 = 9.21;
+/// χ² with three degrees of freedom at 99 %: the fusion gate.
+const CHI2_3_99: f64 = 11.34;
+/// Relative spread of fruit diameters about the mean: the uncertainty of a range from size.
+const SIZE_SPREAD: f64 = 0.25;
+
+fn pixel_variance(b: &BBox, opts: &LocalizeOptions) -> f64 {
+    let size = 0.5 * ((b[2] - b[0]) + (b[3] - b[1]));
+    (opts.size_noise * size).max(0.5).powi(2)
 }
 
 fn init_track(k: &Intrinsics, pose: &Pose, b: &BBox, opts: &LocalizeOptions) -> Ekf {
@@ -440,12 +455,21 @@ fn sort_objects(objects: &mut [Object]) {
 }
 
 /// Fuses each histogram fruit with the nearest EKF track (each track used once, nearest
-/// pairs first) by covariance; unmatched fruits keep the histogram's estimate.
-pub fn fuse_estimates(hist: &[Object], ekf: &[Object]) -> Vec<Object> {
+/// pairs first) by covariance, when the two agree — their difference within χ²₃ 99 % of
+/// P_h + P_e; otherwise, or without a partner, the histogram's estimate stands. Tracks left
+/// over (fruits the filter lost) are added, farthest from the others first, until there are
+/// `want` fruits.
+pub fn fuse_estimates(hist: &[Object], ekf: &[Object], want: usize) -> Vec<Object> {
     let mut pairs = Vec::new();
     for (i, h) in hist.iter().enumerate() {
         for (j, e) in ekf.iter().enumerate() {
-            pairs.push(((h.position - e.position).norm(), i, j));
+            let d = h.position - e.position;
+            let agree = (h.covariance + e.covariance)
+                .try_inverse()
+                .is_some_and(|s| (d.transpose() * s * d)[(0, 0)] <= CHI2_3_99);
+            if agree {
+                pairs.push((d.norm(), i, j));
+            }
         }
     }
     pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
@@ -476,6 +500,25 @@ pub fn fuse_estimates(hist: &[Object], ekf: &[Object]) -> Vec<Object> {
             }
         })
         .collect();
+    // fruits the filter lost (missed in some view) are still tracked by the EKF: while the
+    // count is short of `want`, add the unmatched tracks farthest from every fused fruit
+    let mut rest: Vec<(f64, usize)> = (0..ekf.len())
+        .filter(|&j| !used[j])
+        .map(|j| {
+            let d = out
+                .iter()
+                .map(|o| (o.position - ekf[j].position).norm())
+                .fold(f64::INFINITY, f64::min);
+            (d, j)
+        })
+        .collect();
+    rest.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    for (_, j) in rest {
+        if out.len() >= want {
+            break;
+        }
+        out.push(ekf[j].clone());
+    }
     sort_objects(&mut out);
     out
 }
@@ -488,8 +531,11 @@ pub fn localize(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> 
         Method::Ensemble => {
             let h = run_histogram(obs, opts)?;
             let e = run_ekf(obs, opts)?;
+            let want = obs
+                .objects
+                .unwrap_or_else(|| obs.views.iter().map(|v| v.boxes.len()).max().unwrap_or(0));
             Ok(Localized {
-                objects: fuse_estimates(&h.objects, &e.objects),
+                objects: fuse_estimates(&h.objects, &e.objects, want),
                 ..h
             })
         }

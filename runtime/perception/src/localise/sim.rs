@@ -449,6 +449,24 @@ impl World {
     }
 }
 
+impl World {
+    /// Replaces the BVE scenario's loss and constraints by those of a thesis experiment
+    /// (`E2.1` … `E2.10`, see [`experiment`]).
+    pub fn set_experiment(&mut self, name: &str) -> Result<()> {
+        let hfov = self.intrinsics.hfov();
+        let mean_radius =
+            self.fruits.iter().map(|f| f.radius).sum::<f64>() / self.fruits.len() as f64;
+        let s = self
+            .bve
+            .as_mut()
+            .ok_or_else(|| LocaliseError::invalid("bve", "an experiment needs a bve section"))?;
+        let (loss, constraints) = experiment(name, hfov, mean_radius)?;
+        s.bve.loss = loss;
+        s.bve.constraints = constraints;
+        Ok(())
+    }
+}
+
 fn parse_bve(
     b: &BveSpec,
     k: &Intrinsics,
@@ -612,7 +630,19 @@ pub struct Errors {
 impl Errors {
     /// Adds the errors of `estimates` against `truth`, matching nearest pairs first (each
     /// used once).
-    pub fn add(&mut self, truth: &[Vec3], estimates: &[Vec3]) {
+    pub fn add(&mut self, truth: &[Vec3], estimates: &[Vec3]) -> Vec<bool> {
+        self.add_where(truth, estimates, None)
+    }
+
+    /// Like [`Errors::add`], but only fruits with `only[i]` count (the matching still sees
+    /// every fruit). Returns which fruits were matched.
+    pub fn add_where(
+        &mut self,
+        truth: &[Vec3],
+        estimates: &[Vec3],
+        only: Option<&[bool]>,
+    ) -> Vec<bool> {
+        let counts = |i: usize| only.is_none_or(|o| o[i]);
         let mut pairs = Vec::new();
         for (i, t) in truth.iter().enumerate() {
             for (j, e) in estimates.iter().enumerate() {
@@ -627,6 +657,9 @@ impl Errors {
             }
             ut[i] = true;
             ue[j] = true;
+            if !counts(i) {
+                continue;
+            }
             let diff = truth[i] - estimates[j];
             for a in 0..3 {
                 self.abs += diff[a].abs();
@@ -640,8 +673,11 @@ impl Errors {
             self.max_euclid = self.max_euclid.max(d);
             self.matched += 1;
         }
-        self.lost += ut.iter().filter(|u| !**u).count();
-        self.spurious += ue.iter().filter(|u| !**u).count();
+        self.lost += (0..truth.len()).filter(|&i| !ut[i] && counts(i)).count();
+        if only.is_none() {
+            self.spurious += ue.iter().filter(|u| !**u).count();
+        }
+        ut
     }
 
     /// The summary metrics.
@@ -723,6 +759,7 @@ pub fn run_histogram(
             objects: world.objects,
             centre: world.centre,
             reject_ghosts,
+            box_noise: world.noise.bbox.max(0.01),
             ..Default::default()
         },
     );
@@ -816,8 +853,11 @@ pub struct SimReport {
     pub histogram: Option<Metrics>,
     /// BVE + EKF (ekf and ensemble methods).
     pub ekf: Option<Metrics>,
-    /// The fusion (ensemble method).
+    /// The fusion (ensemble method), over every fruit.
     pub ensemble: Option<Metrics>,
+    /// The fusion over the fruits the histogram filter also located: the like-for-like
+    /// comparison with `histogram`.
+    pub ensemble_common: Option<Metrics>,
     /// Blobs rejected by the histogram extractor, over all runs.
     pub rejected_blobs: usize,
     /// Mean seconds per BVE step.
@@ -876,6 +916,7 @@ fn simulate_inner(
 ) -> Result<SimReport> {
     let truth: Vec<Vec3> = world.fruits.iter().map(|f| f.centre).collect();
     let (mut eh, mut ee, mut ef) = (Errors::default(), Errors::default(), Errors::default());
+    let mut efc = Errors::default();
     let mut rejected = 0;
     let (mut bve_secs, mut bve_steps) = (0.0, 0usize);
     for run in 0..opts.runs {
@@ -887,11 +928,11 @@ fn simulate_inner(
         let hist = if opts.method != SimMethod::Ekf {
             let h = run_histogram(world, opts.reject_ghosts, &mut rng)?;
             rejected += h.rejected;
-            eh.add(
+            let found = eh.add(
                 &truth,
                 &h.objects.iter().map(|o| o.position).collect::<Vec<_>>(),
             );
-            Some(h)
+            Some((h, found))
         } else {
             None
         };
@@ -905,7 +946,7 @@ fn simulate_inner(
             bve_secs += runs.iter().map(|r| r.optimiser_seconds).sum::<f64>();
             bve_steps += runs.len() * s.iterations;
             ee.add(&truth, &runs.iter().map(|r| r.estimate).collect::<Vec<_>>());
-            if let Some(h) = &hist {
+            if let Some((h, found)) = &hist {
                 // fuse each fruit's EKF estimate with the histogram object nearest to it
                 let ekf_objects: Vec<objects::Object> = runs
                     .iter()
@@ -913,14 +954,18 @@ fn simulate_inner(
                         position: r.estimate,
                         confidence: 1.0,
                         covariance: r.covariance,
+                        spread: r.covariance,
                         cells: 0,
                     })
                     .collect();
-                let fused = super::observation::fuse_estimates(&h.objects, &ekf_objects);
-                ef.add(
-                    &truth,
-                    &fused.iter().map(|o| o.position).collect::<Vec<_>>(),
+                let fused = super::observation::fuse_estimates(
+                    &h.objects,
+                    &ekf_objects,
+                    world.fruits.len(),
                 );
+                let fused: Vec<Vec3> = fused.iter().map(|o| o.position).collect();
+                ef.add(&truth, &fused);
+                efc.add_where(&truth, &fused, Some(found));
             }
         }
         progress(run + 1);
@@ -929,8 +974,33 @@ fn simulate_inner(
         histogram: (opts.method != SimMethod::Ekf).then(|| eh.metrics()),
         ekf: bve.map(|_| ee.metrics()),
         ensemble: (opts.method == SimMethod::Ensemble).then(|| ef.metrics()),
+        ensemble_common: (opts.method == SimMethod::Ensemble).then(|| efc.metrics()),
         rejected_blobs: rejected,
         bve_step_seconds: (bve_steps > 0).then(|| bve_secs / bve_steps as f64),
         runs: opts.runs,
+    })
+}
+
+/// The detections of one simulated pass over the fixed views, written as an observation
+/// file (the `trellis localize` contract), with `objects` set to the number of fruits.
+pub fn observation_json(world: &World, seed: u64) -> serde_json::Value {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let k = &world.intrinsics;
+    let views: Vec<serde_json::Value> = world
+        .views
+        .iter()
+        .map(|pose| {
+            let (position, orientation) = pose.to_arrays();
+            let detections: Vec<serde_json::Value> = detect(world, pose, &mut rng)
+                .iter()
+                .map(|b| serde_json::json!({"bbox": b, "score": 1.0, "label": "tomato"}))
+                .collect();
+            serde_json::json!({"position": position, "orientation": orientation, "detections": detections})
+        })
+        .collect();
+    serde_json::json!({
+        "camera": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
+        "views": views,
+        "objects": world.objects.unwrap_or(world.fruits.len()),
     })
 }
