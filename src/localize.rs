@@ -266,7 +266,10 @@ impl Progress {
     fn tick(&self, done: usize) {
         if self.on {
             let width = 30;
-            let filled = (done * width).checked_div(self.total).unwrap_or(width).min(width);
+            let filled = (done * width)
+                .checked_div(self.total)
+                .unwrap_or(width)
+                .min(width);
             eprint!(
                 "\r{} [{}{}] {done}/{}",
                 self.label,

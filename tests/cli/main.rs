@@ -509,3 +509,232 @@ fn run_json_and_profile() {
         .collect();
     assert_eq!(ops, ["Conv", "Relu"]);
 }
+
+// ---- localize and simulate ----
+
+const OBS: &str = "models/worlds/six_spheres_obs.json";
+
+#[test]
+fn localize_json_is_the_documented_contract() {
+    let o = trellis(&["localize", OBS, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let top: Vec<&String> = v.as_object().unwrap().keys().collect();
+    assert_eq!(top, ["elapsed_ms", "objects"]);
+    assert!(v["elapsed_ms"].as_f64().unwrap() >= 0.0);
+    let objects = v["objects"].as_array().unwrap();
+    assert_eq!(objects.len(), 6);
+    for obj in objects {
+        let keys: Vec<&String> = obj.as_object().unwrap().keys().collect();
+        assert_eq!(keys, ["confidence", "position"]);
+        assert_eq!(obj["position"].as_array().unwrap().len(), 3);
+        let c = obj["confidence"].as_f64().unwrap();
+        assert!(c > 0.0 && c <= 1.0);
+    }
+    // deterministic: the same positions again, whatever the method
+    let again = trellis(&["localize", OBS, "--json"]);
+    let w: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
+    assert_eq!(v["objects"], w["objects"]);
+    for method in ["ekf", "ensemble"] {
+        let o = trellis(&[
+            "localize", OBS, "--json", "--method", method, "--kernel", "square",
+        ]);
+        assert!(o.status.success(), "{method}: {}", stderr(&o));
+    }
+    let text = trellis(&["localize", OBS]);
+    assert!(String::from_utf8_lossy(&text.stdout).contains("6 object(s) from 3 view(s)"));
+}
+
+#[test]
+fn bad_observation_files_name_the_field() {
+    let dir = tmp("bad_obs");
+    let good: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root().join(OBS)).unwrap()).unwrap();
+    let cases: Vec<(&str, Box<dyn Fn(&mut serde_json::Value)>, &str)> = vec![
+        (
+            "no_camera",
+            Box::new(|v| {
+                v.as_object_mut().unwrap().remove("camera");
+            }),
+            "missing field `camera`",
+        ),
+        (
+            "zero_quat",
+            Box::new(|v| v["views"][1]["orientation"] = serde_json::json!([0, 0, 0, 0])),
+            "views[1].orientation",
+        ),
+        (
+            "inverted_box",
+            Box::new(|v| {
+                v["views"][0]["detections"][2]["bbox"] = serde_json::json!([10, 10, 5, 20])
+            }),
+            "views[0].detections[2].bbox",
+        ),
+        (
+            "unknown_field",
+            Box::new(|v| v["views"][0]["pose"] = serde_json::json!(1)),
+            "views[0].pose: unknown field `pose`",
+        ),
+        (
+            "short_position",
+            Box::new(|v| v["views"][2]["position"] = serde_json::json!([1, 2])),
+            "views[2].position",
+        ),
+        (
+            "both_intrinsics",
+            Box::new(|v| v["camera"]["hfov_deg"] = serde_json::json!(60)),
+            "camera",
+        ),
+        (
+            "fine_grid",
+            Box::new(|v| {
+                v["grid"] =
+                    serde_json::json!({"min": [0, 0, 0], "max": [10, 10, 10], "resolution": 0.0001})
+            }),
+            "grid.resolution",
+        ),
+        (
+            "inverted_grid",
+            Box::new(|v| {
+                v["grid"] =
+                    serde_json::json!({"min": [0, 0, 0], "max": [1, -1, 1], "resolution": 0.01})
+            }),
+            "grid.max",
+        ),
+        (
+            "zero_objects",
+            Box::new(|v| v["objects"] = serde_json::json!(0)),
+            "objects",
+        ),
+        (
+            "no_views",
+            Box::new(|v| v["views"] = serde_json::json!([])),
+            "views",
+        ),
+        (
+            "wrong_type",
+            Box::new(|v| v["camera"]["width"] = serde_json::json!("wide")),
+            "camera.width",
+        ),
+    ];
+    for (name, edit, needle) in cases {
+        let mut v = good.clone();
+        edit(&mut v);
+        let path = dir.join(format!("{name}.json"));
+        std::fs::write(&path, serde_json::to_string(&v).unwrap()).unwrap();
+        let o = trellis(&["localize", path.to_str().unwrap()]);
+        assert_bad_input(&o, needle);
+    }
+    let path = dir.join("garbage.json");
+    std::fs::write(&path, b"{\"camera\": [1, 2").unwrap();
+    assert_bad_input(&trellis(&["localize", path.to_str().unwrap()]), "EOF");
+    assert_bad_input(&trellis(&["localize", "no/such/file.json"]), "cannot read");
+    assert_bad_input(
+        &trellis(&["localize", OBS, "--resolution", "0"]),
+        "--resolution",
+    );
+}
+
+#[test]
+fn simulate_reports_metrics_sweeps_and_plots() {
+    let o = trellis(&[
+        "simulate",
+        "models/worlds/six_spheres.json",
+        "--runs",
+        "1",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let h = &v["histogram"];
+    for key in ["mae", "mse", "rmse", "mape", "euclidean"] {
+        assert!(h[key].as_f64().is_some(), "{key} in {v}");
+    }
+    assert!(h["euclidean"].as_f64().unwrap() < 0.01);
+    assert_eq!(h["lost"], 0);
+
+    let dir = tmp("simulate");
+    let svg = dir.join("sweep.svg");
+    let o = trellis(&[
+        "simulate",
+        "models/worlds/bve_single.json",
+        "--method",
+        "ekf",
+        "--runs",
+        "2",
+        "--experiment",
+        "E2.1",
+        "--experiment",
+        "E2.6",
+        "--sweep-initial-error",
+        "0:0.02:0.01",
+        "--plot",
+        svg.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        v["sweep"].as_array().unwrap().len(),
+        6,
+        "two experiments × three levels"
+    );
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        text.starts_with("<svg") && text.contains("E2.6"),
+        "{}",
+        &text[..100.min(text.len())]
+    );
+
+    let obs = dir.join("obs.json");
+    let o = trellis(&[
+        "simulate",
+        "models/worlds/six_spheres_noisy.json",
+        "--runs",
+        "1",
+        "--emit-observation",
+        obs.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        trellis(&["localize", obs.to_str().unwrap()])
+            .status
+            .success()
+    );
+
+    assert_bad_input(
+        &trellis(&[
+            "simulate",
+            "models/worlds/bve_single.json",
+            "--method",
+            "ekf",
+            "--sweep-initial-error",
+            "1:0:0.1",
+        ]),
+        "START:END:STEP",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "simulate",
+            "models/worlds/bve_single.json",
+            "--method",
+            "ekf",
+            "--experiment",
+            "E3.1",
+        ]),
+        "bve.experiment",
+    );
+    assert_bad_input(
+        &trellis(&["simulate", "models/worlds/bve_single.json"]),
+        "fixed views",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "simulate",
+            "models/worlds/six_spheres.json",
+            "--method",
+            "ekf",
+        ]),
+        "bve",
+    );
+}

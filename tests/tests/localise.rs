@@ -1,0 +1,296 @@
+//! The 3D fruit estimators against independent references: the histogram filter against a
+//! NumPy implementation of Algorithm 1 written from the thesis, the bounding-box camera
+//! against a densely sampled sphere, and the simulated experiments against the thesis'
+//! claims (noise-free error under 1 cm, ghosts handled with six fruits and three views, the
+//! ensemble no worse than the better estimator, every BVE constraint respected).
+
+use rand::SeedableRng;
+use std::path::PathBuf;
+use trellis_perception::localise::camera::Pose;
+use trellis_perception::localise::histogram::{Grid, HistogramFilter, Kernel};
+use trellis_perception::localise::observation::{self, LocalizeOptions, Method, Observation};
+use trellis_perception::localise::sim::{self, SimMethod, SimOptions, World};
+use trellis_perception::localise::{Vec3, bve};
+use trellis_tests::{python, read_npy, repo_root};
+
+fn world(name: &str) -> World {
+    let text = std::fs::read_to_string(repo_root().join("models/worlds").join(name)).unwrap();
+    World::parse(&text).unwrap()
+}
+
+fn obs_path() -> PathBuf {
+    repo_root().join("models/worlds/six_spheres_obs.json")
+}
+
+fn opts(method: SimMethod, runs: usize, reject_ghosts: bool) -> SimOptions {
+    SimOptions {
+        method,
+        runs,
+        seed: 0,
+        reject_ghosts,
+        initial_error: None,
+    }
+}
+
+#[test]
+fn histogram_filter_matches_the_numpy_reference() {
+    let text = std::fs::read_to_string(obs_path()).unwrap();
+    let obs = Observation::parse(&text).unwrap();
+    let (min, max, res) = ([0.75, -0.3, 0.25], [1.25, 0.3, 0.75], 0.01);
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("mv3d_numpy");
+    std::fs::create_dir_all(&dir).unwrap();
+    for (kernel, name, sigma) in [
+        (Kernel::Square, "square", 0.5),
+        (Kernel::Gaussian { sigma: 0.5 }, "gaussian", 0.5),
+        (Kernel::Gaussian { sigma: 1.0 / 3.0 }, "gaussian", 1.0 / 3.0),
+    ] {
+        let out = dir.join(format!("{name}_{sigma:.3}.npy"));
+        let status = std::process::Command::new(python())
+            .arg(repo_root().join("bench/mv3d_numpy.py"))
+            .args([
+                obs_path().to_str().unwrap(),
+                "0.75,-0.3,0.25",
+                "1.25,0.3,0.75",
+                "0.01",
+                name,
+            ])
+            .arg(sigma.to_string())
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let want = read_npy(&out).to_f64_vec();
+
+        let grid = Grid::axis_aligned(min, max, res).unwrap();
+        assert_eq!(grid.len(), want.len());
+        let mut f = HistogramFilter::new(grid, kernel).unwrap();
+        for v in &obs.views {
+            f.update(&obs.intrinsics, &v.pose, &v.boxes);
+        }
+        let got = f.probabilities();
+        // f32 against f64: cells on a box edge may fall either side (square kernel)
+        let mut flips = 0;
+        let mut worst: f64 = 0.0;
+        for (g, w) in got.iter().zip(&want) {
+            let d = (*g as f64 - w).abs();
+            if d > 1e-3 {
+                flips += 1;
+            } else {
+                worst = worst.max(d);
+            }
+        }
+        assert!(
+            flips * 2000 <= want.len(),
+            "{name} σ={sigma}: {flips} cells disagree"
+        );
+        assert!(worst < 2e-5, "{name} σ={sigma}: worst difference {worst}");
+        let mass: f64 = want.iter().sum();
+        assert!(
+            mass > 10.0,
+            "the reference state is not trivial: mass {mass}"
+        );
+    }
+}
+
+#[test]
+fn sphere_boxes_bound_the_sampled_silhouette() {
+    let w = world("six_spheres.json");
+    let k = &w.intrinsics;
+    for pose in &w.views {
+        for f in &w.fruits {
+            let b = sim::sphere_box(k, pose, &f.centre, f.radius).expect("visible");
+            let (mut lo_u, mut lo_v, mut hi_u, mut hi_v) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+            let n = 400;
+            for i in 0..n {
+                for j in 0..n {
+                    let th = std::f64::consts::PI * (i as f64 + 0.5) / n as f64;
+                    let ph = 2.0 * std::f64::consts::PI * j as f64 / n as f64;
+                    let p = f.centre
+                        + Vec3::new(th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos()) * f.radius;
+                    let (u, v) =
+                        trellis_perception::localise::camera::project(k, pose, &p).unwrap();
+                    lo_u = lo_u.min(u);
+                    hi_u = hi_u.max(u);
+                    lo_v = lo_v.min(v);
+                    hi_v = hi_v.max(v);
+                }
+            }
+            // every sample inside, and the extreme samples within a sampling step of the edge
+            for (edge, sample) in [(b[0], lo_u), (b[1], lo_v), (b[2], hi_u), (b[3], hi_v)] {
+                assert!(
+                    (edge - sample).abs() < 0.05,
+                    "box {b:?} vs samples {lo_u} {lo_v} {hi_u} {hi_v}"
+                );
+            }
+            assert!(
+                b[0] <= lo_u + 1e-9
+                    && b[1] <= lo_v + 1e-9
+                    && b[2] >= hi_u - 1e-9
+                    && b[3] >= hi_v - 1e-9
+            );
+        }
+    }
+}
+
+#[test]
+fn noise_free_error_is_below_one_centimetre() {
+    let mut w = world("six_spheres.json");
+    for kernel in [Kernel::Square, Kernel::Gaussian { sigma: 0.5 }] {
+        w.kernel = kernel;
+        let r = sim::simulate(&w, &opts(SimMethod::Histogram, 1, true), &mut |_| {}).unwrap();
+        let m = r.histogram.unwrap();
+        assert_eq!((m.matched, m.lost, m.spurious), (6, 0, 0), "{kernel:?}");
+        assert!(m.euclidean < 0.01 && m.mae < 0.01, "{kernel:?}: {m:?}");
+        assert!(m.max_euclidean < 0.015, "{kernel:?}: {m:?}");
+    }
+}
+
+#[test]
+fn ghosts_are_found_and_discarded() {
+    // six fruits, three views: crossing cones leave ghost blobs that plain k-means takes
+    let w = world("six_spheres.json");
+    let plain = sim::simulate(&w, &opts(SimMethod::Histogram, 1, false), &mut |_| {}).unwrap();
+    let ours = sim::simulate(&w, &opts(SimMethod::Histogram, 1, true), &mut |_| {}).unwrap();
+    let (p, o) = (plain.histogram.unwrap(), ours.histogram.unwrap());
+    assert!(
+        p.euclidean > 0.03,
+        "the scene must have ghosts for this test to mean anything: {p:?}"
+    );
+    assert!(ours.rejected_blobs >= 1);
+    assert!(o.euclidean < 0.01, "{o:?}");
+}
+
+#[test]
+fn noisy_simulation_keeps_the_thesis_accuracy() {
+    let w = world("six_spheres_noisy.json");
+    let r = sim::simulate(&w, &opts(SimMethod::Histogram, 20, true), &mut |_| {}).unwrap();
+    let m = r.histogram.unwrap();
+    assert!(m.mae < 0.01, "{m:?}");
+    assert_eq!(m.spurious, 0, "never invents a fruit");
+    assert!(
+        m.lost <= 12,
+        "a fruit is lost only when a detection drops: {m:?}"
+    );
+}
+
+#[test]
+fn ensemble_is_no_worse_than_the_better_estimator() {
+    let w = world("six_spheres_ensemble.json");
+    let r = sim::simulate(&w, &opts(SimMethod::Ensemble, 10, true), &mut |_| {}).unwrap();
+    let (h, e, f, fc) = (
+        r.histogram.unwrap(),
+        r.ekf.unwrap(),
+        r.ensemble.unwrap(),
+        r.ensemble_common.unwrap(),
+    );
+    // like for like: the fruits the histogram filter located
+    assert!(
+        fc.euclidean <= h.euclidean.min(e.euclidean),
+        "{fc:?} vs {h:?} / {e:?}"
+    );
+    assert!(fc.rmse <= h.rmse.min(e.rmse), "{fc:?} vs {h:?} / {e:?}");
+    // and over every fruit: none lost, and better than the EKF alone
+    assert_eq!(f.lost, 0);
+    assert!(f.euclidean < e.euclidean);
+}
+
+#[test]
+fn bve_paths_respect_every_constraint() {
+    let w = world("bve_single.json");
+    let fruit = w.fruits[0];
+    for n in 1..=10 {
+        let mut w = w.clone();
+        w.set_experiment(&format!("E2.{n}")).unwrap();
+        let s = w.bve.as_ref().unwrap();
+        let cs = s.bve.constraints;
+        let mut total = 0.0;
+        let runs = 10;
+        for seed in 0..runs {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let run = sim::run_bve(s, &fruit, 0.1, &mut rng);
+            assert_eq!(run.path.len(), s.iterations + 1);
+            total += (run.estimate - fruit.centre).norm();
+            for pair in run.path.windows(2) {
+                let c = pair[1];
+                assert!(
+                    (c - pair[0]).norm() <= 0.02 + 1e-5,
+                    "E2.{n}: step {}",
+                    (c - pair[0]).norm()
+                );
+                if let Some((m, r)) = cs.workspace {
+                    assert!((c - m).norm() <= r + 1e-5, "E2.{n}: outside the workspace");
+                }
+                if let Some(kin) = cs.kinematics {
+                    assert!(c.z >= kin.min_height - 1e-5);
+                }
+            }
+        }
+        let mean = total / runs as f64;
+        assert!(
+            mean < 0.1,
+            "E2.{n}: the estimate must improve on the 10 cm start on average, got {mean}"
+        );
+    }
+}
+
+#[test]
+fn bve_losses_agree_with_their_definitions() {
+    // eq. 4.29 = 1/λ_min(P) and eq. 4.28 = −ln det P on a generic P
+    let cam = trellis_perception::localise::Mat3::from_diagonal(&Vec3::new(0.0025, 1e-4, 2e-4));
+    let k = Vec3::new(1.0, 0.2, 0.5);
+    let so = bve::observation_cov(&cam, &k, &Vec3::new(0.0, 0.0, 0.5));
+    let su = bve::fused_cov(&so, &cam, &k, &Vec3::new(0.5, 0.9, 0.6));
+    let eig = su.symmetric_eigen().eigenvalues;
+    let p = su.try_inverse().unwrap();
+    let lam = bve::sym3_eigenvalues(&p);
+    assert!((1.0 / lam[0] - eig.max()).abs() < 1e-12 * eig.max());
+    assert!((p.determinant().ln() + su.determinant().ln()).abs() < 1e-9);
+}
+
+#[test]
+fn localize_methods_recover_the_fruits() {
+    let text = std::fs::read_to_string(obs_path()).unwrap();
+    let obs = Observation::parse(&text).unwrap();
+    let truth: Vec<Vec3> = world("six_spheres.json")
+        .fruits
+        .iter()
+        .map(|f| f.centre)
+        .collect();
+    for method in [Method::Histogram, Method::Ekf, Method::Ensemble] {
+        let out = observation::localize(
+            &obs,
+            &LocalizeOptions {
+                method,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut e = sim::Errors::default();
+        e.add(
+            &truth,
+            &out.objects.iter().map(|o| o.position).collect::<Vec<_>>(),
+        );
+        let m = e.metrics();
+        assert_eq!((m.matched, m.lost, m.spurious), (6, 0, 0), "{method:?}");
+        assert!(
+            m.euclidean < 0.01 && m.max_euclidean < 0.015,
+            "{method:?}: {m:?}"
+        );
+    }
+}
+
+#[test]
+fn default_domain_follows_the_first_camera() {
+    // a tilted first view: the grid axes are the camera body axes
+    let pose = Pose::look_at(Vec3::new(0.0, 0.0, 0.5), Vec3::new(1.0, 0.5, 0.0));
+    let g = Grid::default_domain(&pose, 0.3, 0.05).unwrap();
+    let ahead = pose.position + (Vec3::new(1.0, 0.5, 0.0) - pose.position).normalize() * 0.3;
+    // the cell containing a point on the optical axis 0.3 m ahead exists and is mid-grid
+    let local = g.axes.transpose() * (ahead - g.origin) / g.resolution;
+    assert!(
+        (local.x - 6.0).abs() < 1e-9
+            && (local.y - 6.0).abs() < 1e-9
+            && (local.z - 6.0).abs() < 1e-9,
+        "{local:?}"
+    );
+}
