@@ -550,7 +550,8 @@ fn bad_observation_files_name_the_field() {
     let dir = tmp("bad_obs");
     let good: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(root().join(OBS)).unwrap()).unwrap();
-    let cases: Vec<(&str, Box<dyn Fn(&mut serde_json::Value)>, &str)> = vec![
+    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "no_camera",
             Box::new(|v| {

@@ -261,20 +261,14 @@ impl HistogramFilter {
             .map_init(
                 || RowBuffers::new(nx),
                 |buf, (kz, (prob, hits))| {
-                    let mut local_max = 0f32;
-                    for j in 0..ny {
-                        let q0 = q000 + dj * j as f64 + dk * kz as f64;
-                        buf.project(q0, di, fx, fy, cx, cy);
-                        kern.evaluate(buf);
-                        let row = j * nx..(j + 1) * nx;
-                        local_max = local_max.max(fold_row(
-                            &mut prob[row.clone()],
-                            &mut hits[row],
-                            buf,
-                            scale,
-                        ));
-                    }
-                    local_max
+                    let slice = Slice {
+                        q0: q000 + dk * kz as f64,
+                        dj,
+                        di,
+                        cam: [fx, fy, cx, cy],
+                        scale,
+                    };
+                    slice.run(&kern, buf, prob, hits)
                 },
             )
             .reduce(|| 0f32, f32::max);
@@ -301,6 +295,71 @@ impl HistogramFilter {
     /// Per cell, the number of views in which it projected inside a box.
     pub fn hits(&self) -> &[u16] {
         &self.hits
+    }
+}
+
+/// One z-slice of the grid in one view.
+struct Slice {
+    q0: Vec3,
+    dj: Vec3,
+    di: Vec3,
+    cam: [f32; 4],
+    scale: f32,
+}
+
+impl Slice {
+    /// Folds the view into the slice's rows; returns the largest new probability. Dispatches
+    /// once to a copy compiled for AVX2 + FMA when the CPU has them (the kernels are the
+    /// same source; only the vector width differs).
+    fn run(
+        &self,
+        kern: &KernelBoxes,
+        buf: &mut RowBuffers,
+        prob: &mut [f32],
+        hits: &mut [u16],
+    ) -> f32 {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has the features the function was compiled for.
+            return unsafe { self.run_avx2(kern, buf, prob, hits) };
+        }
+        self.run_portable(kern, buf, prob, hits)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn run_avx2(
+        &self,
+        kern: &KernelBoxes,
+        buf: &mut RowBuffers,
+        prob: &mut [f32],
+        hits: &mut [u16],
+    ) -> f32 {
+        self.run_portable(kern, buf, prob, hits)
+    }
+
+    #[inline(always)]
+    fn run_portable(
+        &self,
+        kern: &KernelBoxes,
+        buf: &mut RowBuffers,
+        prob: &mut [f32],
+        hits: &mut [u16],
+    ) -> f32 {
+        let nx = buf.u.len();
+        let [fx, fy, cx, cy] = self.cam;
+        let mut local_max = 0f32;
+        for (j, (prow, hrow)) in prob
+            .chunks_exact_mut(nx)
+            .zip(hits.chunks_exact_mut(nx))
+            .enumerate()
+        {
+            buf.project(self.q0 + self.dj * j as f64, self.di, fx, fy, cx, cy);
+            kern.evaluate(buf);
+            local_max = local_max.max(fold_row(prow, hrow, buf, self.scale));
+        }
+        local_max
     }
 }
 
@@ -341,24 +400,51 @@ impl KernelBoxes {
     }
 
     /// Fills `buf.mix` with the kernel sum and `buf.inside` with whether any box holds the cell.
+    ///
+    /// A row of cells is a 3D segment; when it is wholly in front of the camera it projects
+    /// to the 2D segment between its end points. A box whose kernel cannot reach that segment
+    /// — the square kernel's box misses it, or the Gaussian's exponent exceeds
+    /// [`CULL_EXPONENT`] everywhere on it — is skipped for the row. Most rows of a large
+    /// grid see no box at all.
+    #[inline(always)]
     fn evaluate(&self, buf: &mut RowBuffers) {
         let n = buf.u.len();
         let (mix, inside) = (&mut buf.mix[..n], &mut buf.inside[..n]);
         mix.fill(0.0);
         inside.fill(0);
+        let (u, v) = (&buf.u[..n], &buf.v[..n]);
+        let in_front = buf.valid[0] > 0.0 && buf.valid[n - 1] > 0.0;
+        let segment = ([u[0], v[0]], [u[n - 1], v[n - 1]]);
         for b in &self.b {
-            let (u, v) = (&buf.u[..n], &buf.v[..n]);
-            for i in 0..n {
-                let ins = (u[i] >= b[0]) & (u[i] <= b[2]) & (v[i] >= b[1]) & (v[i] <= b[3]);
-                inside[i] |= ins as u8;
-            }
+            // the cells of the row the box's kernel can reach
+            let (lo, hi) = if in_front {
+                let t = if self.square {
+                    segment_box_interval(segment.0, segment.1, b)
+                } else {
+                    segment_gaussian_interval(segment.0, segment.1, b)
+                };
+                match t {
+                    None => continue,
+                    Some((t0, t1)) => (
+                        cell_at(t0, buf.z_ends, n).saturating_sub(1),
+                        (cell_at(t1, buf.z_ends, n) + 2).min(n),
+                    ),
+                }
+            } else {
+                (0, n)
+            };
+            let (u, v) = (&u[lo..hi], &v[lo..hi]);
+            let (mix, inside) = (&mut mix[lo..hi], &mut inside[lo..hi]);
             if self.square {
-                for i in 0..n {
+                for i in 0..u.len() {
                     let ins = (u[i] >= b[0]) & (u[i] <= b[2]) & (v[i] >= b[1]) & (v[i] <= b[3]);
+                    inside[i] |= ins as u8;
                     mix[i] += ins as u8 as f32;
                 }
             } else {
-                for i in 0..n {
+                for i in 0..u.len() {
+                    let ins = (u[i] >= b[0]) & (u[i] <= b[2]) & (v[i] >= b[1]) & (v[i] <= b[3]);
+                    inside[i] |= ins as u8;
                     let du = u[i] - b[4];
                     let dv = v[i] - b[5];
                     mix[i] += exp_neg(du * du * b[6] + dv * dv * b[7]);
@@ -373,6 +459,75 @@ impl KernelBoxes {
     }
 }
 
+/// Gaussian contributions below e^−25 (1.4·10⁻¹¹ of a box centre's) are left out.
+pub const CULL_EXPONENT: f32 = 25.0;
+
+/// The image-segment parameters t ∈ [0, 1] of p0 + t(p1 − p0) where the Gaussian exponent
+/// a(u−u0)² + b(v−v0)² is at most [`CULL_EXPONENT`] (a disc in coordinates scaled by √a, √b).
+#[inline(always)]
+fn segment_gaussian_interval(p0: [f32; 2], p1: [f32; 2], b: &[f32; 8]) -> Option<(f32, f32)> {
+    let (sa, sb) = (b[6].sqrt(), b[7].sqrt());
+    let (x0, y0) = ((p0[0] - b[4]) * sa, (p0[1] - b[5]) * sb);
+    let (dx, dy) = ((p1[0] - p0[0]) * sa, (p1[1] - p0[1]) * sb);
+    // |(x0, y0) + t (dx, dy)|² ≤ T
+    let a = dx * dx + dy * dy;
+    let bb = x0 * dx + y0 * dy;
+    let c = x0 * x0 + y0 * y0 - CULL_EXPONENT;
+    if a <= 1e-12 {
+        return (c <= 0.0).then_some((0.0, 1.0));
+    }
+    let disc = bb * bb - a * c;
+    if disc < 0.0 {
+        return None;
+    }
+    let r = disc.sqrt();
+    let (t0, t1) = ((-bb - r) / a, (-bb + r) / a);
+    (t1 >= 0.0 && t0 <= 1.0).then_some((t0.max(0.0), t1.min(1.0)))
+}
+
+/// The parameters t ∈ [0, 1] where the segment p0–p1 is inside the box widened by a pixel
+/// (Liang–Barsky clipping).
+#[inline(always)]
+fn segment_box_interval(p0: [f32; 2], p1: [f32; 2], b: &[f32; 8]) -> Option<(f32, f32)> {
+    let (dx, dy) = (p1[0] - p0[0], p1[1] - p0[1]);
+    let (mut t0, mut t1) = (0f32, 1f32);
+    for (p, q) in [
+        (-dx, p0[0] - (b[0] - 1.0)),
+        (dx, (b[2] + 1.0) - p0[0]),
+        (-dy, p0[1] - (b[1] - 1.0)),
+        (dy, (b[3] + 1.0) - p0[1]),
+    ] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                t0 = t0.max(r);
+            } else {
+                t1 = t1.min(r);
+            }
+        }
+    }
+    (t0 <= t1).then_some((t0, t1))
+}
+
+/// The cell index of image-segment parameter t on a row whose end cells lie at depths
+/// `z_ends`: perspective maps the 3D parameter λ to t = λ z₁ / ((1 − λ) z₀ + λ z₁), so
+/// λ = t z₀ / ((1 − t) z₁ + t z₀).
+#[inline(always)]
+fn cell_at(t: f32, z_ends: [f32; 2], n: usize) -> usize {
+    let [z0, z1] = z_ends;
+    let den = (1.0 - t) * z1 + t * z0;
+    let lambda = if den > 0.0 {
+        (t * z0 / den).clamp(0.0, 1.0)
+    } else {
+        t
+    };
+    (lambda * (n - 1) as f32) as usize
+}
+
 /// Per-thread buffers for one grid row.
 struct RowBuffers {
     u: Vec<f32>,
@@ -380,11 +535,14 @@ struct RowBuffers {
     valid: Vec<f32>,
     mix: Vec<f32>,
     inside: Vec<u8>,
+    /// Depths of the row's first and last cells.
+    z_ends: [f32; 2],
 }
 
 impl RowBuffers {
     fn new(n: usize) -> Self {
         RowBuffers {
+            z_ends: [1.0, 1.0],
             u: vec![0.0; n],
             v: vec![0.0; n],
             valid: vec![0.0; n],
@@ -394,13 +552,15 @@ impl RowBuffers {
     }
 
     /// Pixel coordinates of the row's cells: optical point q0 + i·d.
+    #[inline(always)]
     fn project(&mut self, q0: Vec3, d: Vec3, fx: f32, fy: f32, cx: f32, cy: f32) {
         let n = self.u.len();
         // f64 origin per row, f32 increments: errors stay far below a pixel for any sane grid
         let (x0, y0, z0) = (q0.x as f32, q0.y as f32, q0.z as f32);
         let (dx, dy, dz) = (d.x as f32, d.y as f32, d.z as f32);
+        self.z_ends = [z0, z0 + dz * (n - 1) as f32];
         for i in 0..n {
-            let fi = i as f32;
+            let fi = i as i32 as f32; // i32 → f32 converts in vector registers, usize does not
             let x = x0 + dx * fi;
             let y = y0 + dy * fi;
             let z = z0 + dz * fi;
@@ -413,18 +573,40 @@ impl RowBuffers {
     }
 }
 
-/// state ← state · scale · mix; counts the views a cell was inside a box; returns the row max.
+/// Probabilities below this (relative to the last maximum, which is one) are flushed to
+/// zero, so repeated products never reach subnormal floats, which are a hundred times
+/// slower on x86.
+pub const FLUSH_BELOW: f32 = 1e-30;
+
+/// state ← state · scale · mix (flushed below [`FLUSH_BELOW`]); counts the views a cell was
+/// inside a box; returns the row max.
+#[inline(always)]
 fn fold_row(prob: &mut [f32], hits: &mut [u16], buf: &RowBuffers, scale: f32) -> f32 {
     let n = prob.len();
     let (mix, inside) = (&buf.mix[..n], &buf.inside[..n]);
-    let mut m = 0f32;
-    for i in 0..n {
-        let p = prob[i] * scale * mix[i];
+    // eight running maxima written as compare-and-select, so the loop vectorises
+    let mut lanes = [0f32; 8];
+    let step = |p: f32, m: f32| {
+        let p = if p < FLUSH_BELOW { 0.0 } else { p };
+        (p, if p > m { p } else { m })
+    };
+    let whole = n / 8 * 8;
+    for c in (0..whole).step_by(8) {
+        for l in 0..8 {
+            let (p, m) = step(prob[c + l] * scale * mix[c + l], lanes[l]);
+            prob[c + l] = p;
+            lanes[l] = m;
+        }
+    }
+    for i in whole..n {
+        let (p, m) = step(prob[i] * scale * mix[i], lanes[0]);
         prob[i] = p;
-        m = m.max(p);
+        lanes[0] = m;
+    }
+    for i in 0..n {
         hits[i] += inside[i] as u16;
     }
-    m
+    lanes.iter().fold(0f32, |a, &b| if b > a { b } else { a })
 }
 
 /// e^(−x) for x ≥ 0 in f32, branch-free so whole rows vectorise: Cody–Waite reduction and a
@@ -436,13 +618,17 @@ pub fn exp_neg(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer
-    let n = (x * LOG2E + MAGIC) - MAGIC;
+    let k = x * LOG2E + MAGIC;
+    let n = k - MAGIC;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let bits = ((n as i32 + 127).max(0) as u32) << 23;
+    // k = MAGIC + n exactly, so its bits are MAGIC's plus n: 2^n without a float-to-int
+    // conversion (which would stop the loop from vectorising). x ≥ −87 keeps n ≥ −126.
+    let n_bits = k.to_bits().wrapping_sub(MAGIC.to_bits());
+    let bits = n_bits.wrapping_add(127) << 23;
     let v = p * f32::from_bits(bits);
     if x <= -87.0 { 0.0 } else { v }
 }
