@@ -112,7 +112,8 @@ pub struct SimulateArgs {
     /// (the thesis: 0:0.5:0.01 with 10 runs each).
     #[arg(long, value_name = "START:END:STEP")]
     sweep_initial_error: Option<String>,
-    /// Write the sweep's mean Euclidean error against the initial error as SVG.
+    /// Write the sweep's mean Euclidean error against the initial error as SVG (and its MAPE
+    /// beside it, as `<stem>_mape.svg`).
     #[arg(long, value_name = "FILE.svg", requires = "sweep_initial_error")]
     plot: Option<PathBuf>,
     /// Also write the detections of one simulated pass (run 0 of `--seed`) as an
@@ -376,9 +377,9 @@ pub fn simulate(a: SimulateArgs) -> Result<(), Failure> {
 
     if let Some(levels) = sweep {
         let mut rows = Vec::new();
-        let mut series = Vec::new();
+        let (mut series, mut mape_series) = (Vec::new(), Vec::new());
         for (label, world) in &configs {
-            let mut points = Vec::new();
+            let (mut points, mut mape) = (Vec::new(), Vec::new());
             for &e in &levels {
                 let opts = SimOptions {
                     initial_error: Some(e),
@@ -387,23 +388,42 @@ pub fn simulate(a: SimulateArgs) -> Result<(), Failure> {
                 let r = run(world, &opts, &format!("{label} e0={:.0} cm", e * 100.0))?;
                 let m = r.ekf.expect("ekf method");
                 points.push((e * 100.0, m.euclidean * 100.0));
+                mape.push((e * 100.0, m.mape));
                 rows.push((label.clone(), e, m));
             }
             series.push(plot::Series {
                 label: label.clone(),
                 points,
             });
+            mape_series.push(plot::Series {
+                label: label.clone(),
+                points: mape,
+            });
         }
         if let Some(path) = &a.plot {
-            let svg = plot::line_plot(
-                "BVE + EKF recoverability",
-                "initial estimate error (cm)",
-                "mean Euclidean error (cm)",
-                &series,
-            )
-            .map_err(|e| internal(anyhow::anyhow!("plot: {e}")))?;
-            output::write_one(path, svg.as_bytes())
-                .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", path.display())))?;
+            let mape_path = path.with_file_name(format!(
+                "{}_mape.svg",
+                path.file_stem().unwrap_or_default().to_string_lossy()
+            ));
+            let plots = [
+                (path.clone(), "mean Euclidean error (cm)", &series),
+                (mape_path, "MAPE (%)", &mape_series),
+            ];
+            let mut files = Vec::new();
+            for (p, y, s) in plots {
+                let svg = plot::line_plot(
+                    "BVE + EKF recoverability",
+                    "initial estimate error (cm)",
+                    y,
+                    s,
+                )
+                .map_err(|e| internal(anyhow::anyhow!("plot: {e}")))?;
+                files.push((p, svg));
+            }
+            for (p, svg) in files {
+                output::write_one(&p, svg.as_bytes())
+                    .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", p.display())))?;
+            }
         }
         if a.json {
             let v: Vec<Value> = rows

@@ -121,7 +121,26 @@ fn internal(err: impl Into<anyhow::Error>) -> Failure {
     }
 }
 
+/// Whether a panic payload is the standard library's "failed printing to stdout" after the
+/// reader of a pipe went away (`trellis … | head`).
+fn is_broken_pipe(payload: &dyn std::any::Any) -> bool {
+    let msg = payload
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| payload.downcast_ref::<&str>().copied())
+        .unwrap_or("");
+    msg.contains("Broken pipe")
+}
+
 fn main() -> ExitCode {
+    // a closed pipe ends the command quietly, like any Unix filter; other panics keep the
+    // default report
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !is_broken_pipe(info.payload()) {
+            default_hook(info);
+        }
+    }));
     let cli = Cli::parse();
     let result = std::panic::catch_unwind(|| match cli.cmd {
         Cmd::Inspect(a) => inspect(a),
@@ -139,6 +158,7 @@ fn main() -> ExitCode {
             eprintln!("error: {:#}", f.err);
             ExitCode::from(f.code)
         }
+        Err(payload) if is_broken_pipe(payload.as_ref()) => ExitCode::from(141),
         Err(_) => {
             eprintln!(
                 "error: internal failure (a bug in Trellis); please report it with the model that caused it"
