@@ -739,3 +739,77 @@ fn simulate_reports_metrics_sweeps_and_plots() {
         "bve",
     );
 }
+
+#[test]
+fn bad_world_files_name_the_field() {
+    let dir = tmp("bad_world");
+    let good: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("models/worlds/six_spheres_ensemble.json")).unwrap(),
+    )
+    .unwrap();
+    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        (
+            "radius",
+            Box::new(|v| v["fruits"][3]["radius"] = serde_json::json!(-1)),
+            "fruits[3].radius",
+        ),
+        (
+            "no_fruits",
+            Box::new(|v| v["fruits"] = serde_json::json!([])),
+            "fruits",
+        ),
+        (
+            "both_poses",
+            Box::new(|v| v["views"][0]["orientation"] = serde_json::json!([0, 0, 0, 1])),
+            "views[0]",
+        ),
+        (
+            "look_at_self",
+            Box::new(|v| v["views"][1]["look_at"] = v["views"][1]["position"].clone()),
+            "views[1].look_at",
+        ),
+        (
+            "drop",
+            Box::new(|v| v["noise"]["drop"] = serde_json::json!(1.5)),
+            "noise.drop",
+        ),
+        (
+            "kernel",
+            Box::new(|v| v["filter"]["kernel"] = serde_json::json!("box")),
+            "filter.kernel",
+        ),
+        (
+            "experiment",
+            Box::new(|v| v["bve"]["experiment"] = serde_json::json!("E2.11")),
+            "bve.experiment",
+        ),
+        (
+            "iterations",
+            Box::new(|v| v["bve"]["iterations"] = serde_json::json!(0)),
+            "bve.iterations",
+        ),
+        (
+            "sigma",
+            Box::new(|v| v["bve"]["camera_sigma"] = serde_json::json!([0.05, 0, 0.01])),
+            "bve.camera_sigma",
+        ),
+        (
+            "resolution",
+            Box::new(|v| v["filter"]["resolution"] = serde_json::json!(0.0001)),
+            "grid.resolution",
+        ),
+    ];
+    for (name, edit, needle) in cases {
+        let mut v = good.clone();
+        edit(&mut v);
+        let path = dir.join(format!("{name}.json"));
+        std::fs::write(&path, serde_json::to_string(&v).unwrap()).unwrap();
+        let o = trellis(&["simulate", path.to_str().unwrap(), "--runs", "1"]);
+        assert_bad_input(&o, needle);
+    }
+    assert_bad_input(
+        &trellis(&["simulate", "models/worlds/six_spheres.json", "--runs", "0"]),
+        "--runs",
+    );
+}

@@ -361,6 +361,43 @@ mod tests {
     }
 
     #[test]
+    fn the_approach_term_pulls_the_camera_in_once_active() {
+        // eq. 4.31: with act(i, a, b) ≈ 0 the distance term is off; well past b it dominates
+        let cam = Mat3::from_diagonal(&Vec3::new(0.0025, 0.0001, 0.0001));
+        let k = Vec3::new(1.0, 0.0, 0.5);
+        let c0 = Vec3::new(0.1, 0.05, 0.5);
+        let so = observation_cov(&cam, &k, &c0);
+        let bve = Bve {
+            loss: Loss::Dispersion,
+            camera_cov: cam,
+            constraints: Constraints {
+                step: Some(0.02),
+                ..Default::default()
+            },
+            approach: Some(Approach {
+                alpha: 1.0,
+                beta: 50.0,
+                a: 2.0,
+                b: 20.0,
+            }),
+        };
+        assert!(act(0.0, 2.0, 20.0) < 1e-15 && (act(20.0, 2.0, 20.0) - 0.5).abs() < 1e-15);
+        let early = bve.next_viewpoint(&c0, &k, &so, 0);
+        let late = bve.next_viewpoint(&c0, &k, &so, 40);
+        let d0 = (k - c0).norm();
+        assert!(
+            (k - late.position).norm() < d0 - 0.019,
+            "late: {:?}",
+            late.position
+        );
+        assert!(
+            (k - early.position).norm() > (k - late.position).norm() + 0.01,
+            "early: {:?}",
+            early.position
+        );
+    }
+
+    #[test]
     fn step_radius_and_workspace_hold() {
         let cam = Mat3::from_diagonal(&Vec3::new(0.0025, 0.0001, 0.0001));
         let k = Vec3::new(1.0, 0.1, 0.5);
