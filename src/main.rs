@@ -14,6 +14,7 @@ use trellis_frontend::{ImportOptions, OnnxModel};
 use trellis_ir::{Graph, Op, Tensor};
 
 mod localize;
+mod metrics;
 
 #[derive(Parser)]
 #[command(
@@ -41,6 +42,9 @@ enum Cmd {
     /// Simulate a bounding-box camera over a world of fruits and report the estimators'
     /// errors (MAE, MSE, RMSE, MAPE, Euclidean).
     Simulate(localize::SimulateArgs),
+    /// Pascal VOC metrics (mAP@IoU, precision, recall, F1) of detection files against VOC
+    /// annotations.
+    Metrics(metrics::MetricsArgs),
     /// List the ONNX ops Trellis imports.
     Ops {
         /// Print JSON.
@@ -147,6 +151,7 @@ fn main() -> ExitCode {
         Cmd::Run(a) => run(a),
         Cmd::Localize(a) => localize::localize(a),
         Cmd::Simulate(a) => localize::simulate(a),
+        Cmd::Metrics(a) => metrics::run(a),
         Cmd::Ops { json } => {
             list_ops(json);
             Ok(())

@@ -813,3 +813,121 @@ fn bad_world_files_name_the_field() {
         "--runs",
     );
 }
+
+// ---- metrics ----
+
+#[test]
+fn metrics_json_and_errors() {
+    let dir = tmp("metrics");
+    let (ann, det) = (dir.join("ann"), dir.join("det"));
+    std::fs::create_dir_all(&ann).unwrap();
+    std::fs::create_dir_all(&det).unwrap();
+    let voc = |objs: &[(&str, [i32; 4], u8)]| {
+        let mut s = String::from("<annotation><filename>x.png</filename>");
+        for (n, b, d) in objs {
+            s += &format!(
+                "<object><name>{n}</name><difficult>{d}</difficult><bndbox><xmin>{}</xmin><ymin>{}</ymin><xmax>{}</xmax><ymax>{}</ymax></bndbox></object>",
+                b[0], b[1], b[2], b[3]
+            );
+        }
+        s + "</annotation>"
+    };
+    std::fs::write(
+        ann.join("a.xml"),
+        voc(&[
+            ("Red", [0, 0, 10, 10], 0),
+            ("Red", [20, 20, 30, 30], 0),
+            ("Green", [50, 50, 60, 60], 1),
+        ]),
+    )
+    .unwrap();
+    std::fs::write(ann.join("b.xml"), voc(&[("Red", [0, 0, 10, 10], 0)])).unwrap();
+    std::fs::write(
+        det.join("a.txt"),
+        "Red 0.9 0 0 10 10\nRed 0.8 1 1 10 10\nGreen 0.7 50 50 60 60\nRed 0.6 70 70 80 80\n",
+    )
+    .unwrap();
+    std::fs::write(det.join("b.txt"), "Red 0.5 0 0 10 11\n").unwrap();
+    let o = trellis(&[
+        "metrics",
+        "--detections",
+        det.to_str().unwrap(),
+        "--annotations",
+        ann.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let keys: Vec<&String> = v.as_object().unwrap().keys().collect();
+    assert_eq!(keys, ["classes", "f1", "mAP", "precision", "recall"]);
+    let red = &v["classes"]["Red"];
+    let ck: Vec<&String> = red.as_object().unwrap().keys().collect();
+    assert_eq!(ck, ["ap", "fn", "fp", "precision", "recall", "tp"]);
+    // Red: TP, FP (duplicate), FP, TP over 3 positives → AP = 1/3 + 1/3·1/2 = 0.5
+    assert_eq!(
+        (red["tp"].as_u64(), red["fp"].as_u64(), red["fn"].as_u64()),
+        (Some(2), Some(2), Some(1))
+    );
+    assert!((red["ap"].as_f64().unwrap() - 0.5).abs() < 1e-12);
+    // Green's only box is difficult: its detection counts neither way, and it has no AP
+    assert_eq!(
+        (
+            v["classes"]["Green"]["tp"].as_u64(),
+            v["classes"]["Green"]["fp"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
+    assert!((v["mAP"].as_f64().unwrap() - 0.5).abs() < 1e-12);
+    assert!((v["precision"].as_f64().unwrap() - 0.5).abs() < 1e-12);
+
+    std::fs::write(det.join("b.txt"), "Red 0.5 0 0 10\n").unwrap();
+    assert_bad_input(
+        &trellis(&[
+            "metrics",
+            "--detections",
+            det.to_str().unwrap(),
+            "--annotations",
+            ann.to_str().unwrap(),
+        ]),
+        "b.txt:1",
+    );
+    std::fs::write(det.join("b.txt"), "Red high 0 0 10 10\n").unwrap();
+    assert_bad_input(
+        &trellis(&[
+            "metrics",
+            "--detections",
+            det.to_str().unwrap(),
+            "--annotations",
+            ann.to_str().unwrap(),
+        ]),
+        "score \"high\"",
+    );
+    std::fs::write(det.join("b.txt"), "").unwrap();
+    std::fs::write(det.join("c.txt"), "Red 0.5 0 0 10 10\n").unwrap();
+    assert_bad_input(
+        &trellis(&[
+            "metrics",
+            "--detections",
+            det.to_str().unwrap(),
+            "--annotations",
+            ann.to_str().unwrap(),
+        ]),
+        "no annotation c.xml",
+    );
+    std::fs::remove_file(det.join("c.txt")).unwrap();
+    std::fs::write(
+        ann.join("b.xml"),
+        "<annotation><object><name>Red</name></object>",
+    )
+    .unwrap();
+    assert_bad_input(
+        &trellis(&[
+            "metrics",
+            "--detections",
+            det.to_str().unwrap(),
+            "--annotations",
+            ann.to_str().unwrap(),
+        ]),
+        "b.xml",
+    );
+}

@@ -8,7 +8,10 @@
 //!   best-viewpoint estimator with its extended Kalman filter, their ensemble, the
 //!   observation-file contract and a bounding-box-camera simulator.
 //!
-//! Box decoding, NMS, tiling, VOC metrics and the ripeness classifier arrive with their
-//! own issue.
+//! - [`metrics`]: Pascal VOC detection metrics (annotation and detection readers, matching,
+//!   all-point AP, totals).
+//!
+//! Box decoding, NMS, tiling and the ripeness classifier arrive with their own issue.
 
 pub mod localise;
+pub mod metrics;

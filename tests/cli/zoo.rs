@@ -1,0 +1,213 @@
+//! The model zoo (models/<name>/, made by models/zoo/): every committed model loads through
+//! `trellis inspect` and runs through `trellis run` with onnxruntime's outputs on its sample
+//! input; its card's decoding section describes exactly the outputs the network has; and the
+//! card's fixture metrics are reproduced by the committed evaluation script
+//! (models/zoo/evaluate.py, onnxruntime) on the committed test images.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The project's Python (`.venv`, made by `.ci/run`), or `$TRELLIS_PYTHON`.
+fn python() -> PathBuf {
+    std::env::var_os("TRELLIS_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo_root().join(".venv/bin/python"))
+}
+
+struct Array {
+    shape: Vec<usize>,
+    data: Vec<f64>,
+}
+
+fn read_npy(path: &Path) -> Array {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let t = trellis::npy::read(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    Array {
+        shape: t.shape.clone(),
+        data: t.to_f64_vec(),
+    }
+}
+
+const MODELS: [&str; 5] = [
+    "tomato_retinanet",
+    "tomato_ssd_mobilenetv2",
+    "vineyard_yolov4tiny",
+    "rg2c_cnv",
+    "rg2c_mobilenetv1",
+];
+
+fn card(name: &str) -> serde_json::Value {
+    let path = repo_root().join("models").join(name).join("card.json");
+    serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap()
+}
+
+fn trellis() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_trellis"))
+}
+
+#[test]
+fn every_model_inspects_and_runs_like_onnxruntime() {
+    let out_root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("zoo");
+    for name in MODELS {
+        let dir = repo_root().join("models").join(name);
+        let model = dir.join("model.onnx");
+        let o = Command::new(trellis())
+            .args(["inspect", model.to_str().unwrap(), "--json"])
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(
+            v["inputs"][0]["shape"],
+            card(name)["input"]["shape"],
+            "{name}: input shape"
+        );
+
+        let out = out_root.join(name);
+        let o = Command::new(trellis())
+            .args(["run", model.to_str().unwrap(), "--input"])
+            .arg(dir.join("sample.input.npy"))
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let mut k = 0;
+        while dir.join(format!("sample.output_{k}.npy")).exists() {
+            let want = read_npy(&dir.join(format!("sample.output_{k}.npy")));
+            let got = read_npy(&out.join(format!("{k}.npy")));
+            assert_eq!(got.shape, want.shape, "{name} output {k}");
+            let scale = want.data.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-6);
+            let d = got
+                .data
+                .iter()
+                .zip(&want.data)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                d <= 1e-4 * scale,
+                "{name} output {k}: max diff {d} (scale {scale})"
+            );
+            k += 1;
+        }
+        assert!(k > 0, "{name}: no sample outputs");
+    }
+}
+
+fn anchors_in(dec: &serde_json::Value) -> usize {
+    dec["anchors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|lv| {
+            let fs = lv["feature_size"].as_array().unwrap();
+            (fs[0].as_u64().unwrap() * fs[1].as_u64().unwrap()) as usize
+                * lv["boxes"].as_array().unwrap().len()
+        })
+        .sum()
+}
+
+#[test]
+fn cards_describe_the_outputs() {
+    for name in MODELS {
+        let c = card(name);
+        let dir = repo_root().join("models").join(name);
+        assert!(dir.join("README.md").exists(), "{name}: README.md");
+        let classes = c["classes"].as_array().unwrap().len();
+        if c["task"] == "detection" {
+            let dec = &c["decoding"];
+            match dec["kind"].as_str().unwrap() {
+                "retinanet" | "ssd" => {
+                    // outputs: scores (1, anchors, classes [+ background]) and boxes (1, anchors, 4)
+                    let scores = read_npy(&dir.join("sample.output_0.npy"));
+                    let boxes = read_npy(&dir.join("sample.output_1.npy"));
+                    let n = anchors_in(dec);
+                    let bg = usize::from(!dec["background_class"].is_null());
+                    assert_eq!(scores.shape, vec![1, n, classes + bg], "{name}");
+                    assert_eq!(boxes.shape, vec![1, n, 4], "{name}");
+                }
+                "yolo" => {
+                    for (k, head) in dec["heads"].as_array().unwrap().iter().enumerate() {
+                        let t = read_npy(&dir.join(format!("sample.output_{k}.npy")));
+                        let a = head["anchors"].as_array().unwrap().len();
+                        let size = c["input"]["shape"][2].as_u64().unwrap() as usize;
+                        let g = size / head["stride"].as_u64().unwrap() as usize;
+                        assert_eq!(t.shape, vec![1, a * (5 + classes), g, g], "{name}");
+                    }
+                }
+                other => panic!("{name}: unknown decoding kind {other}"),
+            }
+        }
+        assert!(
+            c["metrics"]["fp32"].is_object() && c["metrics"]["fixture"].is_object(),
+            "{name}"
+        );
+    }
+}
+
+fn approx(a: &serde_json::Value, b: &serde_json::Value, path: &str) {
+    match (a, b) {
+        (serde_json::Value::Number(x), serde_json::Value::Number(y)) => {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!(
+                (x - y).abs() <= 1e-9 * (1.0 + y.abs()),
+                "{path}: {x} vs {y}"
+            );
+        }
+        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+            for (k, v) in y {
+                if k == "data" {
+                    continue;
+                }
+                approx(&x[k], v, &format!("{path}.{k}"));
+            }
+        }
+        (serde_json::Value::Array(x), serde_json::Value::Array(y)) => {
+            assert_eq!(x.len(), y.len(), "{path}");
+            for (i, (p, q)) in x.iter().zip(y).enumerate() {
+                approx(p, q, &format!("{path}[{i}]"));
+            }
+        }
+        _ => assert_eq!(a, b, "{path}"),
+    }
+}
+
+#[test]
+fn fixture_metrics_are_reproduced_by_the_evaluation_script() {
+    for name in MODELS {
+        let c = card(name);
+        let ds = c["training"]["dataset"].as_str().unwrap();
+        let split = if ds == "rg2c" { "." } else { "test" };
+        let data = repo_root().join("models/data");
+        let o = Command::new(python())
+            .arg(repo_root().join("models/zoo/evaluate.py"))
+            .arg(Path::new("models").join(name))
+            .arg("--data")
+            .arg(&data)
+            .args(["--split", split, "--dataset-dir", "test32"])
+            .current_dir(repo_root())
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let got: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let mut want = c["metrics"]["fixture"].clone();
+        want.as_object_mut().unwrap().remove("split");
+        approx(&got, &want, name);
+    }
+}
