@@ -385,12 +385,12 @@ fn ratio(a: usize, b: usize) -> f64 {
     if b == 0 { 0.0 } else { a as f64 / b as f64 }
 }
 
+/// One image: its name (the annotation's file stem), ground truth and detections.
+pub type Image = (String, Vec<GroundTruth>, Vec<Detection>);
+
 /// Reads `annotations/*.xml` and the matching `detections/<stem>.txt` (absent: no
 /// detections). A detection file with no annotation is an error.
-pub fn load_dirs(
-    detections: &Path,
-    annotations: &Path,
-) -> Result<Vec<(String, Vec<GroundTruth>, Vec<Detection>)>, MetricsError> {
+pub fn load_dirs(detections: &Path, annotations: &Path) -> Result<Vec<Image>, MetricsError> {
     let list = |dir: &Path, ext: &str| -> Result<Vec<PathBuf>, MetricsError> {
         let rd = std::fs::read_dir(dir).map_err(|e| MetricsError::Io {
             path: dir.to_path_buf(),
