@@ -211,3 +211,99 @@ fn fixture_metrics_are_reproduced_by_the_evaluation_script() {
         approx(&got, &want, name);
     }
 }
+
+#[test]
+fn metrics_command_agrees_with_the_evaluation_script() {
+    // detections of the bundled tomato detector on the committed test tiles, written as
+    // `trellis metrics` files by the evaluation script's decoder; then both implementations
+    // of the VOC metrics (Python, Rust) over every detection
+    let det = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("zoo_metrics_det");
+    let _ = std::fs::remove_dir_all(&det);
+    std::fs::create_dir_all(&det).unwrap();
+    let code = format!(
+        r#"
+import json, os, sys
+sys.path.insert(0, "models/zoo")
+import evaluate as ev, numpy as np, onnxruntime as ort
+from common import load_voc, image_array
+card = json.load(open("models/tomato_retinanet/card.json"))
+sess = ort.InferenceSession("models/tomato_retinanet/model.onnx", providers=["CPUExecutionProvider"])
+items = load_voc("models/data/tomato/test32", "test", card["classes"])
+dets, gts = [], []
+for path, b, l, d in items:
+    ds = ev.detect(sess, card, image_array(path))
+    dets.append(ds); gts.append((b, l, d))
+    with open(os.path.join("{det}", os.path.basename(path)[:-4] + ".txt"), "w") as f:
+        for c, s, bb in ds:
+            f.write(card["classes"][c].replace(" ", "_") + " " + repr(s) + " " + " ".join(repr(float(v)) for v in bb) + "\n")
+rows, npos = ev.match(dets, gts, len(card["classes"]))
+m = ev.detection_metrics(rows, npos, card["classes"])
+kept = [r for r in rows if not r[3]]
+tp = sum(r[2] for r in kept); fp = len(kept) - tp; fn = int(npos.sum()) - tp
+print(json.dumps({{"ap": {{k.replace(" ", "_"): v for k, v in m["ap50"].items()}}, "map": m["map50"], "tp": tp, "fp": fp, "fn": fn}}))
+"#,
+        det = det.display()
+    );
+    let o = Command::new(python())
+        .arg("-c")
+        .arg(&code)
+        .current_dir(repo_root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // VOC annotations use "Light Red"; detection labels cannot hold spaces, so rename in a copy
+    let ann = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("zoo_metrics_ann");
+    let _ = std::fs::remove_dir_all(&ann);
+    std::fs::create_dir_all(&ann).unwrap();
+    let src = repo_root().join("models/data/tomato/test32/annotations/test");
+    for e in std::fs::read_dir(&src).unwrap() {
+        let p = e.unwrap().path();
+        let text = std::fs::read_to_string(&p)
+            .unwrap()
+            .replace("<name>Light Red</name>", "<name>Light_Red</name>");
+        std::fs::write(ann.join(p.file_name().unwrap()), text).unwrap();
+    }
+    let o = Command::new(trellis())
+        .args([
+            "metrics",
+            "--json",
+            "--detections",
+            det.to_str().unwrap(),
+            "--annotations",
+            ann.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let close = |a: f64, b: f64, what: &str| assert!((a - b).abs() < 1e-9, "{what}: {a} vs {b}");
+    close(
+        got["mAP"].as_f64().unwrap(),
+        want["map"].as_f64().unwrap(),
+        "mAP",
+    );
+    for (label, ap) in want["ap"].as_object().unwrap() {
+        close(
+            got["classes"][label]["ap"].as_f64().unwrap(),
+            ap.as_f64().unwrap(),
+            label,
+        );
+    }
+    let sum = |k: &str| {
+        got["classes"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|c| c[k].as_u64().unwrap())
+            .sum::<u64>()
+    };
+    assert_eq!(
+        (sum("tp"), sum("fp"), sum("fn")),
+        (
+            want["tp"].as_u64().unwrap(),
+            want["fp"].as_u64().unwrap(),
+            want["fn"].as_u64().unwrap()
+        )
+    );
+}
