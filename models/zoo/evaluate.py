@@ -98,6 +98,7 @@ def detect(sess, card, img):
         if dec["score"] == "sigmoid":
             scores = 1 / (1 + np.exp(-logits.astype(np.float64)))
         else:
+            logits = logits.astype(np.float64)
             e = np.exp(logits - logits.max(1, keepdims=True))
             scores = (e / e.sum(1, keepdims=True))[:, 1:]  # drop the background column
     else:
@@ -113,8 +114,9 @@ def detect(sess, card, img):
             for a, (aw, ah) in enumerate(head["anchors"]):
                 cx = (sig(p[a, 0]) + gx) * s
                 cy = (sig(p[a, 1]) + gy) * s
-                w = np.exp(np.minimum(p[a, 2], 10)) * aw
-                h = np.exp(np.minimum(p[a, 3], 10)) * ah
+                clamp = dec.get("wh_clamp", 10.0)
+                w = np.exp(np.minimum(p[a, 2], clamp)) * aw
+                h = np.exp(np.minimum(p[a, 3], clamp)) * ah
                 all_b.append(np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], -1).reshape(-1, 4))
                 all_s.append((sig(p[a, 4])[..., None] * sig(p[a, 5:].transpose(1, 2, 0))).reshape(-1, nc))
         boxes, scores = np.concatenate(all_b), np.concatenate(all_s)

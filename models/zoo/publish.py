@@ -12,7 +12,7 @@ For each model directory models/<name>/ (with model.onnx and card.json from trai
 * README.md, the human model card.
 
 Per dataset, models/data/<dataset>/ receives the 32 test images with their annotations
-(test32/) and the calibration subset (calib/, 32 training images).
+(test32/) and the calibration subset (calib/: 16 training tiles, or 32 chunks for RG2C).
 """
 import argparse
 import json
@@ -54,7 +54,7 @@ def copy_fixtures(data_root, dataset):
     for t in tiles[::step][:32]:
         shutil.copy(os.path.join(src, "images", "test", t + ".png"), os.path.join(dst, "test32", "images", "test"))
         shutil.copy(os.path.join(src, "annotations", "test", t + ".xml"), os.path.join(dst, "test32", "annotations", "test"))
-    calib = [line.strip() for line in open(os.path.join(src, "calib.txt")) if line.strip()][:32]
+    calib = [line.strip() for line in open(os.path.join(src, "calib.txt")) if line.strip()][:16]
     os.makedirs(os.path.join(dst, "calib"), exist_ok=True)
     for t in calib:
         shutil.copy(os.path.join(src, "images", "train", t + ".png"), os.path.join(dst, "calib"))

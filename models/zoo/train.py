@@ -136,8 +136,9 @@ def build_retinanet():
     from torchvision.models.detection.anchor_utils import AnchorGenerator
     from torchvision.models.detection.retinanet import RetinaNetHead
 
-    sizes = tuple(tuple(int(round(s * 2 ** (k / 3))) for k in range(3)) for s in (16, 32, 64, 128, 256))
-    ag = AnchorGenerator(sizes, ((0.5, 1.0, 2.0),) * 5)
+    # tomatoes are round: one size per level and three aspect ratios near one are enough
+    sizes = ((20,), (40,), (80,), (160,), (256,))
+    ag = AnchorGenerator(sizes, ((0.6, 1.0, 1.6),) * 5)
     backbone = SmallResNetFPN()
     head = RetinaNetHead(backbone.out_channels, ag.num_anchors_per_location()[0], len(TOMATO_CLASSES))
     for h in (head.classification_head, head.regression_head):
@@ -185,7 +186,7 @@ def train_retinanet(a):
         losses = m(list(imgs), list(targets))
         return losses["classification"] + losses["bbox_regression"]
 
-    train_loop(model, loader(Detections(train, augment=True), 8, True), a.epochs or 24, 2e-3, step, print)
+    train_loop(model, loader(Detections(train, augment=True), 8, True), a.epochs or 20, 3e-3, step, print)
     model.eval()
     name = "tomato_retinanet"
     out = os.path.join(ROOT, name)
@@ -206,7 +207,7 @@ def train_retinanet(a):
         "score": "sigmoid",
         "background_class": None,
         "anchors": anchor_levels(per_level, shapes, strides, 0.0),
-        "anchor_generation": {"sizes": [list(s) for s in sizes], "aspect_ratios": [0.5, 1.0, 2.0]},
+        "anchor_generation": {"sizes": [list(s) for s in sizes], "aspect_ratios": [0.6, 1.0, 1.6]},
         "box_coder": {"encoding": "dx,dy,dw,dh", "weights": [1.0, 1.0, 1.0, 1.0], "dwh_clamp": BOX_CLAMP},
         "nms": {"iou": 0.5, "score_threshold": 0.05, "top_k": 300, "per_class": True},
     }
@@ -438,7 +439,8 @@ def train_yolo(a):
         "kind": "yolo",
         "score": "sigmoid(objectness) × sigmoid(class)",
         "layout": "channel a·(5 + C) + k of anchor a: tx, ty, tw, th, objectness, class 0 … C−1",
-        "box": "cx = (sigmoid(tx) + x)·stride, cy = (sigmoid(ty) + y)·stride, w = exp(tw)·anchor_w, h = exp(th)·anchor_h",
+        "box": "cx = (sigmoid(tx) + x)·stride, cy = (sigmoid(ty) + y)·stride, w = exp(min(tw, wh_clamp))·anchor_w, h = exp(min(th, wh_clamp))·anchor_h",
+        "wh_clamp": 10.0,
         "heads": [
             {"output": "yolo_s32", "stride": 32, "anchors": [list(v) for v in YOLO_ANCHORS[32]]},
             {"output": "yolo_s16", "stride": 16, "anchors": [list(v) for v in YOLO_ANCHORS[16]]},

@@ -307,3 +307,177 @@ print(json.dumps({{"ap": {{k.replace(" ", "_"): v for k, v in m["ap50"].items()}
         )
     );
 }
+
+#[test]
+fn metrics_command_agrees_with_padilla_et_al() {
+    // the metrics tool the thesis used (Padilla et al., PyPI object-detection-metrics):
+    // random detections around the committed tomato annotations, difficult flags cleared
+    // (that tool has none), every class, all-point AP at IoU 0.5
+    let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("padilla");
+    let (det, ann) = (root.join("det"), root.join("ann"));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&det).unwrap();
+    std::fs::create_dir_all(&ann).unwrap();
+    let code = format!(
+        r#"
+import glob, json, os, random
+import xml.etree.ElementTree as ET
+from podm.metrics import BoundingBox, get_pascal_voc_metrics, MethodAveragePrecision, MetricPerClass
+random.seed(7)
+gold, preds = [], []
+for path in sorted(glob.glob("models/data/tomato/test32/annotations/test/*.xml")):
+    stem = os.path.basename(path)[:-4]
+    t = ET.parse(path)
+    lines = []
+    for o in t.getroot().findall("object"):
+        o.find("difficult").text = "0"
+        name = o.find("name").text.replace(" ", "_")
+        o.find("name").text = name
+        b = [float(o.find("bndbox/" + k).text) for k in ("xmin", "ymin", "xmax", "ymax")]
+        gold.append(BoundingBox.of_bbox(stem, name, *b))
+        for _ in range(random.randint(0, 3)):
+            w, h = b[2] - b[0], b[3] - b[1]
+            j = [random.gauss(0, 0.25) * s for s in (w, h, w, h)]
+            d = [b[0] + j[0], b[1] + j[1], max(b[0] + j[0] + 1, b[2] + j[2]), max(b[1] + j[1] + 1, b[3] + j[3])]
+            label = name if random.random() < 0.8 else random.choice(["Green", "Turning", "Light_Red", "Red"])
+            s = round(random.random(), 3)
+            lines.append((label, s, d))
+    for _ in range(random.randint(0, 2)):
+        x, y = random.uniform(0, 250), random.uniform(0, 250)
+        lines.append((random.choice(["Green", "Red"]), round(random.random(), 3), [x, y, x + 40, y + 40]))
+    t.write(os.path.join("{ann}", stem + ".xml"))
+    if lines:
+        with open(os.path.join("{det}", stem + ".txt"), "w") as f:
+            for label, s, d in lines:
+                f.write(f"{{label}} {{s!r}} " + " ".join(repr(v) for v in d) + "\n")
+                preds.append(BoundingBox.of_bbox(stem, label, *d, score=s))
+r = get_pascal_voc_metrics(gold, preds, 0.5, MethodAveragePrecision.AllPointsInterpolation)
+print(json.dumps({{"mAP": MetricPerClass.mAP(r), "classes": {{k: {{"ap": v.ap, "tp": int(v.tp), "fp": int(v.fp)}} for k, v in r.items()}}}}))
+"#,
+        ann = ann.display(),
+        det = det.display()
+    );
+    let o = Command::new(python())
+        .arg("-c")
+        .arg(&code)
+        .current_dir(repo_root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = Command::new(trellis())
+        .args([
+            "metrics",
+            "--json",
+            "--detections",
+            det.to_str().unwrap(),
+            "--annotations",
+            ann.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(
+        (got["mAP"].as_f64().unwrap() - want["mAP"].as_f64().unwrap()).abs() < 1e-6,
+        "{got} vs {want}"
+    );
+    for (label, c) in want["classes"].as_object().unwrap() {
+        let g = &got["classes"][label];
+        assert!(
+            (g["ap"].as_f64().unwrap() - c["ap"].as_f64().unwrap()).abs() < 1e-6,
+            "{label}: {g} vs {c}"
+        );
+        assert_eq!(
+            (g["tp"].as_u64(), g["fp"].as_u64()),
+            (c["tp"].as_u64(), c["fp"].as_u64()),
+            "{label}"
+        );
+    }
+}
+
+#[test]
+fn rust_decoding_matches_the_evaluation_script() {
+    use trellis_perception::decode::{self, Decoding, Output};
+    for name in [
+        "tomato_retinanet",
+        "tomato_ssd_mobilenetv2",
+        "vineyard_yolov4tiny",
+    ] {
+        let c = card(name);
+        let ds = c["training"]["dataset"].as_str().unwrap();
+        let code = format!(
+            r#"
+import json, os, sys
+sys.path.insert(0, "models/zoo")
+import evaluate as ev, onnxruntime as ort
+from common import image_array
+card = json.load(open("models/{name}/card.json"))
+d = "models/data/{ds}/test32/images/test"
+img = image_array(os.path.join(d, sorted(os.listdir(d))[0]))
+sess = ort.InferenceSession("models/{name}/model.onnx", providers=["CPUExecutionProvider"])
+print(json.dumps({{"size": [img.shape[1], img.shape[0]], "dets": [[c, s, [float(v) for v in b]] for c, s, b in ev.detect(sess, card, img)]}}))
+"#
+        );
+        let o = Command::new(python())
+            .arg("-c")
+            .arg(&code)
+            .current_dir(repo_root())
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let want: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+
+        let dec: Decoding = serde_json::from_value(c["decoding"].clone()).unwrap();
+        let dir = repo_root().join("models").join(name);
+        let names: Vec<String> = match &dec {
+            Decoding::Retinanet { outputs, .. } | Decoding::Ssd { outputs, .. } => {
+                vec![outputs.scores.clone(), outputs.boxes.clone()]
+            }
+            Decoding::Yolo { heads, .. } => heads.iter().map(|h| h.output.clone()).collect(),
+        };
+        let arrays: Vec<(Vec<usize>, Vec<f32>)> = (0..names.len())
+            .map(|k| {
+                let a = read_npy(&dir.join(format!("sample.output_{k}.npy")));
+                (a.shape, a.data.iter().map(|&v| v as f32).collect())
+            })
+            .collect();
+        let outs: Vec<Output<'_>> = names
+            .iter()
+            .zip(&arrays)
+            .map(|(n, (s, d))| Output {
+                name: n,
+                shape: s,
+                data: d,
+            })
+            .collect();
+        let size = &c["preprocess"]["size"];
+        let input = (size[0].as_f64().unwrap(), size[1].as_f64().unwrap());
+        let image = (
+            want["size"][0].as_f64().unwrap(),
+            want["size"][1].as_f64().unwrap(),
+        );
+        let classes = c["classes"].as_array().unwrap().len();
+        let got = decode::decode(&dec, &outs, classes, input, image).unwrap();
+        let want = want["dets"].as_array().unwrap();
+        assert_eq!(got.len(), want.len(), "{name}: detection count");
+        assert!(!got.is_empty(), "{name}: the sample image has detections");
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (g.score - w[1].as_f64().unwrap()).abs() < 1e-6,
+                "{name}: {g:?} vs {w}"
+            );
+            for k in 0..4 {
+                assert!(
+                    (g.bbox[k] - w[2][k].as_f64().unwrap()).abs() < 1e-4,
+                    "{name}: {g:?} vs {w}"
+                );
+            }
+            assert_eq!(g.class as u64, w[0].as_u64().unwrap(), "{name}");
+        }
+    }
+}

@@ -11,7 +11,10 @@
 //! - [`metrics`]: Pascal VOC detection metrics (annotation and detection readers, matching,
 //!   all-point AP, totals).
 //!
-//! Box decoding, NMS, tiling and the ripeness classifier arrive with their own issue.
+//! - [`decode`]: detector output decoding driven by a model card, and NMS.
+//!
+//! Tiling and the ripeness classifier arrive with their own issue.
 
+pub mod decode;
 pub mod localise;
 pub mod metrics;
