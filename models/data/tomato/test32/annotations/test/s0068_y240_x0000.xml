@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0068_y240_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>Turning</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>108</xmin>
+      <ymin>0</ymin>
+      <xmax>171</xmax>
+      <ymax>48</ymax>
+    </bndbox>
+  </object>
+</annotation>

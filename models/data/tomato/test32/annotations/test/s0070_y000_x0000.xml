@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0070_y000_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>Light Red</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>280</xmin>
+      <ymin>112</ymin>
+      <xmax>300</xmax>
+      <ymax>143</ymax>
+    </bndbox>
+  </object>
+</annotation>

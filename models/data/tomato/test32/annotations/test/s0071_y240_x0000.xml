@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0071_y240_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>Red</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>257</xmin>
+      <ymin>136</ymin>
+      <xmax>300</xmax>
+      <ymax>201</ymax>
+    </bndbox>
+  </object>
+</annotation>

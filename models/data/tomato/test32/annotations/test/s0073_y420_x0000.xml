@@ -1,0 +1,8 @@
+<annotation>
+  <filename>s0073_y420_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+</annotation>

@@ -1,0 +1,8 @@
+<annotation>
+  <filename>s0075_y240_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+</annotation>

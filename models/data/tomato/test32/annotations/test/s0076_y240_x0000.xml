@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0076_y240_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>Red</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>64</xmin>
+      <ymin>73</ymin>
+      <xmax>125</xmax>
+      <ymax>136</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0051_y000_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>150</xmin>
+      <ymin>213</ymin>
+      <xmax>194</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,32 @@
+<annotation>
+  <filename>s0051_y240_x0960.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>tiny_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>62</xmin>
+      <ymin>195</ymin>
+      <xmax>90</xmax>
+      <ymax>237</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>tiny_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>87</xmin>
+      <ymin>193</ymin>
+      <xmax>118</xmax>
+      <ymax>234</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,32 @@
+<annotation>
+  <filename>s0052_y240_x0240.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>126</xmin>
+      <ymin>64</ymin>
+      <xmax>162</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>tiny_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>39</xmin>
+      <ymin>156</ymin>
+      <xmax>72</xmax>
+      <ymax>202</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,32 @@
+<annotation>
+  <filename>s0052_y420_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>tiny_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>284</xmin>
+      <ymin>0</ymin>
+      <xmax>300</xmax>
+      <ymax>22</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>tiny_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>148</xmin>
+      <ymin>81</ymin>
+      <xmax>181</xmax>
+      <ymax>123</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0052_y420_x0980.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>45</xmin>
+      <ymin>0</ymin>
+      <xmax>93</xmax>
+      <ymax>204</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0054_y000_x0240.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>267</xmin>
+      <ymin>238</ymin>
+      <xmax>300</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0054_y240_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>114</xmin>
+      <ymin>25</ymin>
+      <xmax>149</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,32 @@
+<annotation>
+  <filename>s0054_y420_x0960.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>116</xmin>
+      <ymin>0</ymin>
+      <xmax>147</xmax>
+      <ymax>297</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>medium_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>0</xmin>
+      <ymin>35</ymin>
+      <xmax>47</xmax>
+      <ymax>104</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,32 @@
+<annotation>
+  <filename>s0055_y000_x0720.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>0</xmin>
+      <ymin>209</ymin>
+      <xmax>43</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>41</xmin>
+      <ymin>186</ymin>
+      <xmax>81</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,32 @@
+<annotation>
+  <filename>s0055_y240_x0480.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>233</xmin>
+      <ymin>0</ymin>
+      <xmax>277</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>269</xmin>
+      <ymin>0</ymin>
+      <xmax>300</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0055_y420_x0240.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>68</xmin>
+      <ymin>0</ymin>
+      <xmax>109</xmax>
+      <ymax>291</ymax>
+    </bndbox>
+  </object>
+</annotation>

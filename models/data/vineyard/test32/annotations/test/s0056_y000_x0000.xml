@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0056_y000_x0000.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>202</xmin>
+      <ymin>215</ymin>
+      <xmax>237</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,32 @@
+<annotation>
+  <filename>s0056_y000_x0980.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>77</xmin>
+      <ymin>216</ymin>
+      <xmax>108</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>187</xmin>
+      <ymin>186</ymin>
+      <xmax>228</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+</annotation>

@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0057_y240_x0240.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>262</xmin>
+      <ymin>83</ymin>
+      <xmax>300</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
+</annotation>

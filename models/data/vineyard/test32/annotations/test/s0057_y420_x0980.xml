@@ -1,0 +1,20 @@
+<annotation>
+  <filename>s0057_y420_x0980.png</filename>
+  <size>
+    <width>300</width>
+    <height>300</height>
+    <depth>3</depth>
+  </size>
+  <object>
+    <name>trunk</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
+    <bndbox>
+      <xmin>98</xmin>
+      <ymin>0</ymin>
+      <xmax>137</xmax>
+      <ymax>195</ymax>
+    </bndbox>
+  </object>
+</annotation>
