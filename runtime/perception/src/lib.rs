@@ -12,9 +12,13 @@
 //!   all-point AP, totals).
 //!
 //! - [`decode`]: detector output decoding driven by a model card, and NMS.
+//! - [`tiling`]: S×S tiles with overlap, and merging their detections over the seams.
+//! - [`ripeness`]: the HSV hue + Gaussian-mixture ripeness classifier.
 //!
-//! Tiling and the ripeness classifier arrive with their own issue.
+//! `trellis eval` arrives with its own issue.
 
 pub mod decode;
 pub mod localise;
 pub mod metrics;
+pub mod ripeness;
+pub mod tiling;
