@@ -96,7 +96,8 @@ def detect(sess, card, img):
         boxes = decode_deltas(deltas.astype(np.float64), anchors(dec["anchors"]),
                               dec["box_coder"]["weights"], dec["box_coder"]["dwh_clamp"])
         if dec["score"] == "sigmoid":
-            scores = 1 / (1 + np.exp(-logits.astype(np.float64)))
+            with np.errstate(over="ignore"):  # exp(+large) = inf gives a score of exactly 0
+                scores = 1 / (1 + np.exp(-logits.astype(np.float64)))
         else:
             logits = logits.astype(np.float64)
             e = np.exp(logits - logits.max(1, keepdims=True))

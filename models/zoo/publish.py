@@ -130,6 +130,8 @@ def main():
         fixture = fn(d, card, fixture_root if ds == "rg2c" else fixture_root, "." if ds == "rg2c" else "test")
         full["split"], fixture["split"] = "test", "test32"
         card["metrics"] = {"fp32": full, "fixture": fixture}
+        key, target, _ = TARGETS[card["task"]]
+        card["target"] = {"metric": key, "at_least": target, "met": bool(full[key] >= target)}
         with open(os.path.join(d, "card.json"), "w") as f:
             json.dump(card, f, indent=2)
             f.write("\n")

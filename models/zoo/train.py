@@ -186,7 +186,7 @@ def train_retinanet(a):
         losses = m(list(imgs), list(targets))
         return losses["classification"] + losses["bbox_regression"]
 
-    train_loop(model, loader(Detections(train, augment=True), 8, True), a.epochs or 20, 3e-3, step, print)
+    train_loop(model, loader(Detections(train, augment=True), 8, True), a.epochs or 30, 3e-3, step, print)
     model.eval()
     name = "tomato_retinanet"
     out = os.path.join(ROOT, name)
@@ -275,7 +275,7 @@ def train_ssd(a):
         losses = m(list(imgs), list(targets))
         return losses["classification"] + losses["bbox_regression"]
 
-    train_loop(model, loader(Detections(train, augment=True, label_offset=1), 8, True), a.epochs or 30, 3e-3, step, print)
+    train_loop(model, loader(Detections(train, augment=True, label_offset=1), 8, True), a.epochs or 8, 3e-3, step, print)
     model.eval()
     name = "tomato_ssd_mobilenetv2"
     out = os.path.join(ROOT, name)
@@ -423,7 +423,7 @@ def train_yolo(a):
         return yolo_loss(m(x), targets, nc)
 
     train_loop(model, loader(Detections(train, size=(YOLO_SIZE, YOLO_SIZE), augment=True), 8, True),
-               a.epochs or 40, 2e-3, step, print)
+               a.epochs or 30, 2e-3, step, print)
     model.eval()
     name = "vineyard_yolov4tiny"
     out = os.path.join(ROOT, name)
@@ -533,6 +533,7 @@ def train_classifier(a, name, model, epochs, lr):
     save_weights(model, name)
     export(model, torch.zeros(1, 3, 32, 32), os.path.join(out, "model.onnx"), "images", ["logits"])
     card = base_card(name, "classification", "rg2c", a, size=(32, 32))
+    card["training"]["epochs"] = epochs
     card["preprocess"] = preprocess_card((32, 32), [0.5] * 3, [0.5] * 3)
     card["architecture"] = model.__doc__.strip().split("\n")[0] if model.__doc__ else name
     card["classes"] = RG2C_CLASSES
