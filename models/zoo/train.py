@@ -162,7 +162,8 @@ class RetinaCore(nn.Module):
 
 
 def torchvision_anchors(model, size):
-    """The anchors torchvision trained with, per level, for a `size` (h, w) input."""
+    """The anchors torchvision trained with, per level, for a `size` (h, w) input (its
+    AnchorGenerator or SSD's DefaultBoxGenerator)."""
     from torchvision.models.detection.image_list import ImageList
 
     x = torch.zeros(1, 3, *size)
@@ -283,15 +284,7 @@ def train_ssd(a):
     save_weights(model, name)
     export(SSDCore(model), torch.zeros(1, 3, 300, 300), os.path.join(out, "model.onnx"), "images",
            ["cls_logits", "bbox_regression"])
-    from torchvision.models.detection.image_list import ImageList
-
-    x = torch.zeros(1, 3, 300, 300)
-    with torch.no_grad():
-        feats = list(model.backbone(x).values())
-        anchors = model.anchor_generator(ImageList(x, [(300, 300)]), feats)[0].numpy()
-    shapes = [tuple(f.shape[-2:]) for f in feats]
-    counts = [h * w * k for (h, w), k in zip(shapes, model.anchor_generator.num_anchors_per_location())]
-    per_level = np.split(anchors, np.cumsum(counts)[:-1])
+    per_level, shapes = torchvision_anchors(model, (300, 300))
     strides = [(300 / h, 300 / w) for h, w in shapes]
     card = base_card(name, "detection", "tomato", a, size=(300, 300))
     card["architecture"] = "SSD: MobileNetV2 ×0.5 (strides 16 and 32) + four extra layers, torchvision SSDHead"

@@ -170,6 +170,30 @@ pub fn project(k: &Intrinsics, pose: &Pose, p: &Vec3) -> Option<(f64, f64)> {
     Some((k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy))
 }
 
+/// The Jacobian d(u, v)/dp of the projection of base-frame point `p` from `pose`, and its
+/// optical-frame position; `None` when the point is not in front of the camera.
+pub fn projection_jacobian(
+    k: &Intrinsics,
+    pose: &Pose,
+    p: &Vec3,
+) -> Option<(nalgebra::Matrix2x3<f64>, Vec3)> {
+    let (m, t) = pose.world_to_optical();
+    let q = m * p + t;
+    if q.z <= 1e-6 {
+        return None;
+    }
+    // d(u, v)/dq, then through the rotation m
+    let j = nalgebra::Matrix2x3::new(
+        k.fx / q.z,
+        0.0,
+        -k.fx * q.x / (q.z * q.z),
+        0.0,
+        k.fy / q.z,
+        -k.fy * q.y / (q.z * q.z),
+    );
+    Some((j * m, q))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -73,22 +73,9 @@ impl Ekf {
         u: f64,
         v: f64,
     ) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
-        let (m, t) = pose.world_to_optical();
-        let q = m * self.x + t;
-        if q.z <= 1e-6 {
-            return None;
-        }
+        let (h, q) = super::camera::projection_jacobian(k, pose, &self.x)?;
         let pred = Vector2::new(k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy);
-        // d(u, v)/dq, then through the rotation m
-        let j = Matrix2x3::new(
-            k.fx / q.z,
-            0.0,
-            -k.fx * q.x / (q.z * q.z),
-            0.0,
-            k.fy / q.z,
-            -k.fy * q.y / (q.z * q.z),
-        );
-        Some((Vector2::new(u, v) - pred, j * m))
+        Some((Vector2::new(u, v) - pred, h))
     }
 
     /// Correction with the pixel position `(u, v)` of the fruit's centre seen from `pose`,

@@ -403,17 +403,9 @@ pub fn triangulation_cov(p: &Vec3, views: &[ViewRef<'_>], box_noise: f64) -> Opt
     for (v, o) in views.iter().zip(&owners) {
         let Some(o) = o else { continue };
         let b = v.boxes[*o];
-        let (m, t) = v.pose.world_to_optical();
-        let q = m * p + t;
-        let k = v.intrinsics;
-        let j = nalgebra::Matrix2x3::new(
-            k.fx / q.z,
-            0.0,
-            -k.fx * q.x / (q.z * q.z),
-            0.0,
-            k.fy / q.z,
-            -k.fy * q.y / (q.z * q.z),
-        ) * m;
+        let Some((j, _)) = super::camera::projection_jacobian(v.intrinsics, v.pose, p) else {
+            continue;
+        };
         let size = 0.5 * ((b[2] - b[0]) + (b[3] - b[1]));
         let sigma = (box_noise * size).max(0.5);
         info += j.transpose() * j / (sigma * sigma);
