@@ -512,6 +512,29 @@ fn run_json_and_profile() {
 
 // ---- localize and simulate ----
 
+/// An edit of a good JSON file, and the text its error must contain.
+type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+
+/// Writes each edited copy of `good` and checks `trellis COMMAND FILE ARGS…` refuses it
+/// (exit 2) with a message naming the field.
+fn assert_each_edit_is_refused(
+    good: &serde_json::Value,
+    dir: &Path,
+    cases: Vec<(&str, Edit, &str)>,
+    command: &str,
+    args: &[&str],
+) {
+    for (name, edit, needle) in cases {
+        let mut v = good.clone();
+        edit(&mut v);
+        let path = dir.join(format!("{name}.json"));
+        std::fs::write(&path, serde_json::to_string(&v).unwrap()).unwrap();
+        let mut all = vec![command, path.to_str().unwrap()];
+        all.extend_from_slice(args);
+        assert_bad_input(&trellis(&all), needle);
+    }
+}
+
 const OBS: &str = "models/worlds/six_spheres_obs.json";
 
 #[test]
@@ -550,7 +573,6 @@ fn bad_observation_files_name_the_field() {
     let dir = tmp("bad_obs");
     let good: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(root().join(OBS)).unwrap()).unwrap();
-    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
     let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "no_camera",
@@ -618,14 +640,7 @@ fn bad_observation_files_name_the_field() {
             "camera.width",
         ),
     ];
-    for (name, edit, needle) in cases {
-        let mut v = good.clone();
-        edit(&mut v);
-        let path = dir.join(format!("{name}.json"));
-        std::fs::write(&path, serde_json::to_string(&v).unwrap()).unwrap();
-        let o = trellis(&["localize", path.to_str().unwrap()]);
-        assert_bad_input(&o, needle);
-    }
+    assert_each_edit_is_refused(&good, &dir, cases, "localize", &[]);
     let path = dir.join("garbage.json");
     std::fs::write(&path, b"{\"camera\": [1, 2").unwrap();
     assert_bad_input(&trellis(&["localize", path.to_str().unwrap()]), "EOF");
@@ -747,7 +762,6 @@ fn bad_world_files_name_the_field() {
         &std::fs::read_to_string(root().join("models/worlds/six_spheres_ensemble.json")).unwrap(),
     )
     .unwrap();
-    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
     let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "radius",
@@ -800,14 +814,7 @@ fn bad_world_files_name_the_field() {
             "grid.resolution",
         ),
     ];
-    for (name, edit, needle) in cases {
-        let mut v = good.clone();
-        edit(&mut v);
-        let path = dir.join(format!("{name}.json"));
-        std::fs::write(&path, serde_json::to_string(&v).unwrap()).unwrap();
-        let o = trellis(&["simulate", path.to_str().unwrap(), "--runs", "1"]);
-        assert_bad_input(&o, needle);
-    }
+    assert_each_edit_is_refused(&good, &dir, cases, "simulate", &["--runs", "1"]);
     assert_bad_input(
         &trellis(&["simulate", "models/worlds/six_spheres.json", "--runs", "0"]),
         "--runs",
