@@ -7,7 +7,7 @@
 //! petgraph; every mutation goes through [`Graph`]'s methods, which keep both in step.
 
 use crate::op::Op;
-use crate::quant::QuantParams;
+use crate::quant::Quant;
 use crate::tensor::Tensor;
 use crate::types::TensorType;
 use petgraph::Direction;
@@ -61,7 +61,7 @@ pub struct Value {
     /// Static type.
     pub ty: TensorType,
     /// Optional quantisation annotation.
-    pub quant: Option<QuantParams>,
+    pub quant: Option<Quant>,
     /// Producer.
     pub def: ValueDef,
 }

@@ -33,7 +33,7 @@ pub use op::{
     Resize, ResizeMode, SliceAxis, UnaryOp,
 };
 pub use print::print;
-pub use quant::QuantParams;
+pub use quant::{Quant, QuantParams, Rounding};
 pub use tensor::{Tensor, TensorData, TensorError};
 pub use types::{DType, Shape, TensorType, broadcast_shapes, broadcast_strides, numel, strides};
 pub use verify::{Problem, VerifyError, verify};
@@ -108,50 +108,70 @@ mod tests {
             .find(|(_, v)| v.name == "w")
             .map(|(id, _)| id)
             .unwrap();
-        g.value_mut(w).quant = Some(QuantParams::PerAxis {
+        g.value_mut(w).quant = Some(Quant::i8(QuantParams::PerAxis {
             axis: 0,
             scales: vec![0.5, 0.25, 0.125, 1.0],
             zero_points: vec![0; 4],
-        });
+        }));
         let y = g.outputs()[0];
-        g.value_mut(y).quant = Some(QuantParams::PerTensor {
+        g.value_mut(y).quant = Some(Quant::i8(QuantParams::PerTensor {
             scale: 0.02,
             zero_point: -128,
-        });
+        }));
         verify(&g).unwrap();
         let text = print(&g);
         assert!(
             text.contains(
-                "const %w: f32[4,3,3,3] q(axis=0, scales=[0.5, 0.25, 0.125, 1.0], zps=[0, 0, 0, 0])"
+                "const %w: f32[4,3,3,3] i8:q(axis=0, scales=[0.5, 0.25, 0.125, 1.0], zps=[0, 0, 0, 0])"
             ),
             "{text}"
         );
         assert!(
-            text.contains("%z: f32[1,4,8,8] q(scale=0.02, zp=-128)"),
+            text.contains("%z: f32[1,4,8,8] i8:q(scale=0.02, zp=-128)"),
             "{text}"
         );
         // Three scales for four output channels, and a non-positive scale, are rejected.
-        g.value_mut(w).quant = Some(QuantParams::PerAxis {
+        g.value_mut(w).quant = Some(Quant::i8(QuantParams::PerAxis {
             axis: 0,
             scales: vec![1.0; 3],
             zero_points: vec![0; 3],
-        });
+        }));
         assert!(
             verify(&g)
                 .unwrap_err()
                 .to_string()
                 .contains("3 scales and 3 zero points for axis 0 of length 4")
         );
-        g.value_mut(w).quant = Some(QuantParams::PowerOfTwo { fix_pos: 7 });
-        g.value_mut(y).quant = Some(QuantParams::PerTensor {
+        g.value_mut(w).quant = Some(Quant::i8(QuantParams::PowerOfTwo { fix_pos: 7 }));
+        g.value_mut(y).quant = Some(Quant::i8(QuantParams::PerTensor {
             scale: 0.0,
             zero_point: 0,
-        });
+        }));
         assert!(
             verify(&g)
                 .unwrap_err()
                 .to_string()
                 .contains("scale 0 is not a positive finite number")
+        );
+        g.value_mut(y).quant = Some(Quant::i8(QuantParams::PerTensor {
+            scale: 0.5,
+            zero_point: 200,
+        }));
+        assert!(
+            verify(&g)
+                .unwrap_err()
+                .to_string()
+                .contains("zero point 200 is outside the i8 range -128..=127")
+        );
+        g.value_mut(y).quant = Some(Quant {
+            dtype: DType::F32,
+            params: QuantParams::PowerOfTwo { fix_pos: 3 },
+        });
+        assert!(
+            verify(&g)
+                .unwrap_err()
+                .to_string()
+                .contains("f32 is not an integer storage type")
         );
     }
 

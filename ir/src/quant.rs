@@ -2,10 +2,59 @@
 //!
 //! A value may say how its real numbers map to integers. Three schemes cover every board:
 //! affine per-tensor (TFLite, TensorRT), affine per-axis (per-channel weights) and
-//! power-of-two fix positions (the Vitis AI DPU). FINN thresholds are ops, not annotations.
+//! power-of-two fix positions (the Vitis AI DPU). A [`Quant`] pairs those parameters with
+//! the integer type the target stores ([`DType::I8`] for the 8-bit schemes, an n-bit
+//! [`DType::Int`] or [`DType::Bipolar`] for FINN, [`DType::I32`] for TFLite biases).
 
+use crate::types::DType;
 use serde::{Deserialize, Serialize};
 use std::fmt;
+
+/// A value's quantisation: the stored integer type and how it maps to real numbers.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Quant {
+    /// Integer type of the stored values (its range is the clamp range).
+    pub dtype: DType,
+    /// Mapping between stored integers and real numbers.
+    pub params: QuantParams,
+}
+
+impl Quant {
+    /// An int8 annotation.
+    pub fn i8(params: QuantParams) -> Quant {
+        Quant {
+            dtype: DType::I8,
+            params,
+        }
+    }
+
+    /// Checks the parameters against the value's shape and the stored type: the type is an
+    /// integer type and every zero point lies in its range.
+    pub fn check(&self, shape: &[usize]) -> Result<(), String> {
+        let Some((lo, hi)) = self.dtype.int_range().filter(|_| self.dtype != DType::Bool) else {
+            return Err(format!("{} is not an integer storage type", self.dtype));
+        };
+        self.params.check(shape)?;
+        let zps: &[i32] = match &self.params {
+            QuantParams::PerTensor { zero_point, .. } => std::slice::from_ref(zero_point),
+            QuantParams::PerAxis { zero_points, .. } => zero_points,
+            QuantParams::PowerOfTwo { .. } => &[],
+        };
+        if let Some(z) = zps.iter().find(|&&z| (z as i64) < lo || (z as i64) > hi) {
+            return Err(format!(
+                "zero point {z} is outside the {} range {lo}..={hi}",
+                self.dtype
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl fmt::Display for Quant {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}:{}", self.dtype, self.params)
+    }
+}
 
 /// How a value's real numbers relate to the integers a target stores.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -87,5 +136,137 @@ impl fmt::Display for QuantParams {
             } => write!(f, "q(axis={axis}, scales={scales:?}, zps={zero_points:?})"),
             QuantParams::PowerOfTwo { fix_pos } => write!(f, "q(fix_pos={fix_pos})"),
         }
+    }
+}
+
+/// How a real number is rounded to the nearest integer when it is quantised.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Rounding {
+    /// Ties away from zero (C's `round`, TFLite's `TfLiteRound`, XIR's `STD_ROUND`).
+    HalfAwayFromZero,
+    /// Ties to even (`nearbyint`; ONNX QuantizeLinear, TensorRT).
+    HalfToEven,
+    /// Ties toward +∞ (XIR's `DPU_ROUND`: 2.5 → 3, −2.5 → −2).
+    HalfUp,
+}
+
+impl Rounding {
+    /// Rounds `x` to an integer-valued f64.
+    pub fn round(self, x: f64) -> f64 {
+        match self {
+            Rounding::HalfAwayFromZero => x.round(),
+            Rounding::HalfToEven => x.round_ties_even(),
+            Rounding::HalfUp => (x + 0.5).floor(),
+        }
+    }
+
+    /// Rounds `x` in f32 (the precision TFLite and onnxruntime round in).
+    pub fn round_f32(self, x: f32) -> f32 {
+        match self {
+            Rounding::HalfAwayFromZero => x.round(),
+            Rounding::HalfToEven => x.round_ties_even(),
+            Rounding::HalfUp => {
+                let f = x.floor();
+                if x - f >= 0.5 { f + 1.0 } else { f }
+            }
+        }
+    }
+}
+
+impl Quant {
+    /// The clamp range of the stored type.
+    pub fn range(&self) -> (i64, i64) {
+        self.dtype.int_range().unwrap_or((i64::MIN, i64::MAX))
+    }
+
+    /// `(scale, zero point)` of index `c` along the parameter axis (per-tensor parameters
+    /// ignore `c`; a fix position `p` gives `(2^-p, 0)`).
+    pub fn scale_zp(&self, c: usize) -> (f64, i64) {
+        match &self.params {
+            QuantParams::PerTensor { scale, zero_point } => (*scale as f64, *zero_point as i64),
+            QuantParams::PerAxis {
+                scales,
+                zero_points,
+                ..
+            } => (scales[c] as f64, zero_points[c] as i64),
+            QuantParams::PowerOfTwo { fix_pos } => ((-*fix_pos as f64).exp2(), 0),
+        }
+    }
+
+    /// Quantises a row-major tensor of `shape`: `clamp(round(x / scale) + zp)`, the division
+    /// done in f32 as TFLite's and onnxruntime's quantisers do (a power-of-two scale is
+    /// exact either way).
+    pub fn quantize(&self, x: &[f32], shape: &[usize], rounding: Rounding) -> Vec<i32> {
+        let (lo, hi) = self.range();
+        let (axis, inner) = match &self.params {
+            QuantParams::PerAxis { axis, .. } => {
+                (Some(*axis), shape[axis + 1..].iter().product::<usize>())
+            }
+            _ => (None, 1),
+        };
+        let n_axis = axis.map_or(1, |a| shape[a]);
+        x.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let c = if axis.is_some() { (i / inner) % n_axis } else { 0 };
+                let (s, zp) = self.scale_zp(c);
+                let q = rounding.round_f32(v / s as f32) as i64 + zp;
+                q.clamp(lo, hi) as i32
+            })
+            .collect()
+    }
+
+    /// Real value of stored integers (`scale * (q - zp)`, in f64 then rounded to f32).
+    pub fn dequantize(&self, q: &[i32], shape: &[usize]) -> Vec<f32> {
+        let (axis, inner) = match &self.params {
+            QuantParams::PerAxis { axis, .. } => {
+                (Some(*axis), shape[axis + 1..].iter().product::<usize>())
+            }
+            _ => (None, 1),
+        };
+        let n_axis = axis.map_or(1, |a| shape[a]);
+        q.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let c = if axis.is_some() { (i / inner) % n_axis } else { 0 };
+                let (s, zp) = self.scale_zp(c);
+                (s * (v as i64 - zp) as f64) as f32
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rounding_modes_break_ties_as_named() {
+        let cases = [(2.5, 3.0, 2.0, 3.0), (-2.5, -3.0, -2.0, -2.0), (0.5, 1.0, 0.0, 1.0)];
+        for (x, away, even, up) in cases {
+            assert_eq!(Rounding::HalfAwayFromZero.round(x), away);
+            assert_eq!(Rounding::HalfToEven.round(x), even);
+            assert_eq!(Rounding::HalfUp.round(x), up);
+            assert_eq!(Rounding::HalfAwayFromZero.round_f32(x as f32), away as f32);
+            assert_eq!(Rounding::HalfToEven.round_f32(x as f32), even as f32);
+            assert_eq!(Rounding::HalfUp.round_f32(x as f32), up as f32);
+        }
+        assert_eq!(Rounding::HalfUp.round(-2.4), -2.0);
+        assert_eq!(Rounding::HalfUp.round(-2.6), -3.0);
+    }
+
+    #[test]
+    fn per_axis_quantisation_uses_each_channels_scale() {
+        let q = Quant::i8(QuantParams::PerAxis {
+            axis: 0,
+            scales: vec![0.5, 0.25],
+            zero_points: vec![0, 0],
+        });
+        let x = [1.0, -1.26, 100.0, 1.0, -0.125, -100.0];
+        let v = q.quantize(&x, &[2, 3], Rounding::HalfAwayFromZero);
+        assert_eq!(v, vec![2, -3, 127, 4, -1, -128]);
+        assert_eq!(q.dequantize(&v, &[2, 3]), vec![1.0, -1.5, 63.5, 1.0, -0.25, -32.0]);
+        let p = Quant::i8(QuantParams::PowerOfTwo { fix_pos: 3 });
+        assert_eq!(p.quantize(&[0.1875, -0.1875], &[2], Rounding::HalfUp), vec![2, -1]);
     }
 }

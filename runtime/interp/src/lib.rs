@@ -20,6 +20,7 @@ pub mod elementwise;
 pub mod linalg;
 pub mod movement;
 pub mod pool;
+pub mod quant;
 pub mod reduce;
 
 use std::collections::HashMap;
@@ -81,7 +82,18 @@ pub fn run_observed(
     inputs: &[Tensor],
     observe: &mut dyn FnMut(ValueId, &Tensor),
 ) -> Result<Vec<Tensor>, InterpError> {
-    execute(g, inputs, Some(observe))
+    execute(g, inputs, Some(&mut |v, t: &mut Tensor| observe(v, t)))
+}
+
+/// Runs the graph, letting `hook(value, tensor)` rewrite every graph input and node output
+/// as soon as it is computed and before any reader sees it (constants are not passed).
+/// This is how quantisation is simulated: the hook rounds a value onto its integer grid.
+pub fn run_hooked(
+    g: &Graph,
+    inputs: &[Tensor],
+    hook: &mut dyn FnMut(ValueId, &mut Tensor),
+) -> Result<Vec<Tensor>, InterpError> {
+    execute(g, inputs, Some(hook))
 }
 
 /// For each node whose single output is read only by an element-wise activation (and is
@@ -110,8 +122,8 @@ fn fusable_activations(g: &Graph, order: &[NodeId]) -> HashMap<NodeId, NodeId> {
     fused
 }
 
-/// A callback receiving every computed value.
-type Observer<'a> = &'a mut dyn FnMut(ValueId, &Tensor);
+/// A callback receiving (and possibly rewriting) every computed value.
+type Observer<'a> = &'a mut dyn FnMut(ValueId, &mut Tensor);
 
 fn execute(
     g: &Graph,
@@ -147,10 +159,11 @@ fn execute(
                 got: t.ty(),
             });
         }
+        let mut t = t.clone();
         if let Some(obs) = observe.as_mut() {
-            obs(v, t);
+            obs(v, &mut t);
         }
-        env.insert(v, Arc::new(t.clone()));
+        env.insert(v, Arc::new(t));
     }
     let fused = if observe.is_none() {
         fusable_activations(g, &order)
@@ -158,12 +171,12 @@ fn execute(
         HashMap::new()
     };
     let mut skip: std::collections::HashSet<NodeId> = std::collections::HashSet::new();
-    let mut no_observer = |_: ValueId, _: &Tensor| {};
+    let mut no_observer = |_: ValueId, _: &mut Tensor| {};
     for &n in &order {
         if skip.contains(&n) {
             continue;
         }
-        let obs: &mut dyn FnMut(ValueId, &Tensor) = match observe.as_mut() {
+        let obs: &mut dyn FnMut(ValueId, &mut Tensor) = match observe.as_mut() {
             Some(o) => *o,
             None => &mut no_observer,
         };
@@ -238,7 +251,7 @@ fn run_node(
     fused: Option<NodeId>,
     env: &mut HashMap<ValueId, Arc<Tensor>>,
     remaining: &mut HashMap<ValueId, usize>,
-    observe: &mut dyn FnMut(ValueId, &Tensor),
+    observe: &mut dyn FnMut(ValueId, &mut Tensor),
 ) -> Result<(), InterpError> {
     let node = g.node(n);
     let err = |message: String| InterpError::Node {
@@ -293,7 +306,7 @@ fn run_node(
         }
         None => (node.outputs.clone(), outs),
     };
-    for (&v, t) in outputs.iter().zip(outs) {
+    for (&v, mut t) in outputs.iter().zip(outs) {
         if t.ty() != g.value(v).ty {
             return Err(err(format!(
                 "kernel produced {} for output {:?} typed {}",
@@ -302,7 +315,7 @@ fn run_node(
                 g.value(v).ty
             )));
         }
-        observe(v, &t);
+        observe(v, &mut t);
         env.insert(v, Arc::new(t));
     }
     for &i in &node.inputs {

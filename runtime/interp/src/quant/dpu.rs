@@ -1,0 +1,247 @@
+//! The Vitis AI DPU's power-of-two fixed point.
+//!
+//! Every tensor is an int8 `q · 2^-p`. A convolution accumulates `Σ w_q · x_q` exactly,
+//! adds the 8-bit bias aligned to the accumulator's position (`2^(p_w + p_in − p_b)`), and
+//! shifts the sum to the output position, rounding half up (XIR's `DPU_ROUND`). Element-wise
+//! add and multiply, average pooling and LeakyReLU compute the exact result of their
+//! fixed-point operands and round it onto the output position the same way. The DPU's
+//! hardware approximations of division (average pooling over a window whose size is not a
+//! power of two) are not modelled: the mean is exact before rounding.
+
+use super::{
+    Arg, Numerics, QTensor, accumulate, bias_values, broadcast_source, fix_pos, weights,
+};
+use trellis_ir::{BinaryOp, Op, Quant, QuantParams, Rounding, TensorType};
+
+/// The DPU kernel for `op`, or `None` when the shared kernel applies.
+pub(super) fn kernel(
+    op: &Op,
+    args: &[Arg],
+    oq: &[&Quant],
+    out: &[&TensorType],
+) -> Option<Result<Vec<QTensor>, String>> {
+    Some(match op {
+        Op::Conv(_) | Op::Gemm(_) | Op::MatMul => weighted(op, args, oq[0], out[0]).map(|q| vec![q]),
+        Op::Binary(b @ (BinaryOp::Add | BinaryOp::Sub | BinaryOp::Mul)) => {
+            binary(*b, args, oq[0], out[0]).map(|q| vec![q])
+        }
+        Op::AveragePool { pool, count_include_pad } => avg_pool(
+            args,
+            oq[0],
+            out[0],
+            pool.kernel,
+            pool.strides,
+            [pool.pads[0], pool.pads[1]],
+            *count_include_pad,
+        )
+        .map(|q| vec![q]),
+        Op::GlobalAveragePool => {
+            let x = args[0].q()?;
+            let k = [x.shape[2], x.shape[3]];
+            avg_pool(args, oq[0], out[0], k, [1, 1], [0, 0], false).map(|q| vec![q])
+        }
+        Op::LeakyRelu { alpha } => {
+            let x = args[0].q()?;
+            let scale = (fix_pos(oq[0]) - fix_pos(&x.q)) as f64;
+            Ok(vec![map_exact(x, oq[0], |v| {
+                let v = v as f64;
+                (if v >= 0.0 { v } else { v * *alpha as f64 }) * scale.exp2()
+            })])
+        }
+        _ => return None,
+    })
+}
+
+/// Rounds an exact real (in units of the output's step) onto the output's int8 grid.
+fn round_out(v: f64, oq: &Quant) -> i32 {
+    let (lo, hi) = oq.range();
+    (Rounding::HalfUp.round(v) as i64).clamp(lo, hi) as i32
+}
+
+fn map_exact(x: &QTensor, oq: &Quant, f: impl Fn(i32) -> f64) -> QTensor {
+    QTensor {
+        shape: x.shape.clone(),
+        data: x.data.iter().map(|&v| round_out(f(v), oq)).collect(),
+        q: oq.clone(),
+    }
+}
+
+fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+    let x = args[0].q().ok_or("the input must be an activation")?;
+    let (w, wt, wq) = weights(args, Numerics::Dpu)?;
+    if !matches!(wq.params, QuantParams::PowerOfTwo { .. }) {
+        return Err("DPU weights need a power-of-two annotation".into());
+    }
+    let a = accumulate(op, x, &w, &wt.shape, out)?;
+    let (pw, pi, po) = (fix_pos(wq), fix_pos(&x.q), fix_pos(oq));
+    // The bias as an 8-bit fixed-point number at its own position, aligned to the
+    // accumulator (whose unit is 2^-(p_w + p_in)).
+    let bias: Vec<f64> = match bias_values(args, a.channels)? {
+        Some((b, Some(bq))) => {
+            let pb = fix_pos(bq);
+            let ints = bq.quantize(b, &[b.len()], Numerics::Dpu.weight_rounding());
+            ints.iter()
+                .map(|&v| v as f64 * ((pw + pi - pb) as f64).exp2())
+                .collect()
+        }
+        Some((_, None)) => return Err("a DPU bias needs a power-of-two annotation".into()),
+        None => vec![0.0; a.channels],
+    };
+    let shift = ((po - pw - pi) as f64).exp2();
+    let data = a
+        .acc
+        .iter()
+        .enumerate()
+        .map(|(i, &acc)| round_out((acc + bias[a.channel(i)]) * shift, oq))
+        .collect();
+    Ok(QTensor {
+        shape: out.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+fn operand(a: &Arg) -> Result<QTensor, String> {
+    match a {
+        Arg::Q(q) => Ok((*q).clone()),
+        Arg::Const(t, Some(q)) => super::quantize_activation(t, q, Numerics::Dpu.weight_rounding()),
+        Arg::Const(_, None) => Err("a constant operand needs a quantisation annotation".into()),
+    }
+}
+
+fn binary(b: BinaryOp, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+    let (x1, x2) = (operand(&args[0])?, operand(&args[1])?);
+    let (s1, s2) = (x1.scale_zp().0, x2.scale_zp().0);
+    let so = oq.scale_zp(0).0;
+    let n = trellis_ir::numel(&out.shape);
+    let data = (0..n)
+        .map(|i| {
+            let a = x1.data[broadcast_source(i, &x1.shape, &out.shape)] as f64 * s1;
+            let c = x2.data[broadcast_source(i, &x2.shape, &out.shape)] as f64 * s2;
+            let v = match b {
+                BinaryOp::Add => a + c,
+                BinaryOp::Sub => a - c,
+                _ => a * c,
+            };
+            round_out(v / so, oq)
+        })
+        .collect();
+    Ok(QTensor {
+        shape: out.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+fn avg_pool(
+    args: &[Arg],
+    oq: &Quant,
+    out: &TensorType,
+    kernel: [usize; 2],
+    strides: [usize; 2],
+    pads: [usize; 2],
+    count_include_pad: bool,
+) -> Result<QTensor, String> {
+    let x = args[0].q().ok_or("the input must be an activation")?;
+    let (n, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+    let (oh, ow) = (out.shape[2], out.shape[3]);
+    let shift = ((fix_pos(oq) - fix_pos(&x.q)) as f64).exp2();
+    let mut data = vec![0i32; n * c * oh * ow];
+    for p in 0..n * c {
+        let plane = &x.data[p * h * w..][..h * w];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let y0 = (oy * strides[0]) as isize - pads[0] as isize;
+                let x0 = (ox * strides[1]) as isize - pads[1] as isize;
+                let (ys, ye) = (y0.max(0), (y0 + kernel[0] as isize).min(h as isize));
+                let (xs, xe) = (x0.max(0), (x0 + kernel[1] as isize).min(w as isize));
+                let mut sum = 0i64;
+                for iy in ys..ye {
+                    for ix in xs..xe {
+                        sum += plane[iy as usize * w + ix as usize] as i64;
+                    }
+                }
+                let count = if count_include_pad {
+                    kernel[0] * kernel[1]
+                } else {
+                    ((ye - ys) * (xe - xs)).max(1) as usize
+                };
+                data[(p * oh + oy) * ow + ox] = round_out(sum as f64 / count as f64 * shift, oq);
+            }
+        }
+    }
+    Ok(QTensor {
+        shape: out.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use trellis_ir::{Conv, Tensor};
+
+    fn p2(p: i32) -> Quant {
+        Quant::i8(QuantParams::PowerOfTwo { fix_pos: p })
+    }
+
+    #[test]
+    fn conv_aligns_the_bias_and_shifts_half_up() {
+        // x at p=4: q [16, -24] = [1.0, -1.5]; w at p=6: 0.75 → 48; bias at p=5: 0.3 →
+        // round(9.6) = 10 (0.3125). acc unit 2^-10: 48·16 = 768, 48·-24 = -1152; bias
+        // 10 · 2^(6+4-5) = 320. Sum 1088 and -832; output p=3: shift 7 →
+        // 1088/128 = 8.5 → 9; -832/128 = -6.5 → -6 (half up).
+        let x = QTensor {
+            shape: vec![1, 1, 1, 2],
+            data: vec![16, -24],
+            q: p2(4),
+        };
+        let w = Tensor::from_f32(vec![1, 1, 1, 1], vec![0.75]);
+        let b = Tensor::from_f32(vec![1], vec![0.3]);
+        let (wq, bq) = (p2(6), p2(5));
+        let op = Op::Conv(Conv {
+            kernel: [1, 1],
+            strides: [1, 1],
+            pads: [0; 4],
+            dilations: [1, 1],
+            group: 1,
+        });
+        let out = TensorType::f32(vec![1, 1, 1, 2]);
+        let args = [Arg::Q(&x), Arg::Const(&w, Some(&wq)), Arg::Const(&b, Some(&bq))];
+        let y = kernel(&op, &args, &[&p2(3)], &[&out]).unwrap().unwrap();
+        assert_eq!(y[0].data, vec![9, -6]);
+    }
+
+    #[test]
+    fn eltwise_and_leaky_round_half_up() {
+        // 0.5 (p=1: 1) + 0.25 (p=2: 1) at p=1 → 0.75 · 2 = 1.5 → 2; −0.75 → −1.5 → −1.
+        let a = QTensor {
+            shape: vec![2],
+            data: vec![1, -1],
+            q: p2(1),
+        };
+        let b = QTensor {
+            shape: vec![2],
+            data: vec![1, -1],
+            q: p2(2),
+        };
+        let out = TensorType::f32(vec![2]);
+        let y = kernel(&Op::Binary(BinaryOp::Add), &[Arg::Q(&a), Arg::Q(&b)], &[&p2(1)], &[&out])
+            .unwrap()
+            .unwrap();
+        assert_eq!(y[0].data, vec![2, -1]);
+        // LeakyReLU with the DPU's 26/256: −20 · 26/256 = −2.03125 → −2; −16 → −1.625 → −2;
+        // −4 → −0.40625 → 0.
+        let x = QTensor {
+            shape: vec![3],
+            data: vec![-20, -16, -4],
+            q: p2(0),
+        };
+        let out = TensorType::f32(vec![3]);
+        let y = kernel(&Op::LeakyRelu { alpha: 26.0 / 256.0 }, &[Arg::Q(&x)], &[&p2(0)], &[&out])
+            .unwrap()
+            .unwrap();
+        assert_eq!(y[0].data, vec![-2, -2, 0]);
+    }
+}

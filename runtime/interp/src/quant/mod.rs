@@ -1,0 +1,690 @@
+//! # Quantised execution — what each board computes
+//!
+//! A quantised graph is the FP32 graph with a [`Quant`] annotation on every value the
+//! target stores as integers (weights per channel or per tensor, activations per tensor or
+//! as a power-of-two fix position). This module executes such a graph in the exact
+//! arithmetic of a target:
+//!
+//! * [`Numerics::Tflite`] — TFLite's reference int8 kernels: int32 accumulation,
+//!   requantisation by a Q31 multiplier with double rounding ([`arith`]), LOGISTIC through
+//!   its float table, average pooling and resizes as the reference kernels compute them.
+//! * [`Numerics::Dpu`] — the Vitis AI DPU's power-of-two fixed point: exact integer
+//!   accumulation, shifts that round half up, weights and biases rounded half away.
+//! * [`run_qdq`] — TensorRT / onnxruntime Q/DQ simulation: float kernels with every
+//!   annotated value quantised (ties to even), clamped and dequantised in place.
+//!
+//! A node runs in integers when every data input and output is annotated and the target
+//! has a kernel for it; otherwise it runs in float between a dequantise and a quantise, as
+//! a TFLite model does around a float op ([`float_nodes`] lists those nodes). Graph
+//! inputs are quantised on entry and outputs dequantised on exit, so callers feed and read
+//! f32 tensors as they do with [`crate::run`].
+
+pub mod accum;
+pub mod arith;
+mod dpu;
+pub mod qdq;
+mod tflite;
+
+pub use qdq::run_qdq;
+
+use crate::{InterpError, eval};
+use std::collections::HashMap;
+use std::sync::Arc;
+use trellis_ir::{
+    DType, Graph, NodeId, Op, Quant, QuantParams, Rounding, Tensor, TensorType, ValueDef, ValueId,
+};
+
+/// Integer arithmetic of a target.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Numerics {
+    /// TFLite int8 reference kernels (what LiteRT's `BUILTIN_REF` resolver computes).
+    Tflite,
+    /// Vitis AI DPU power-of-two fixed point.
+    Dpu,
+}
+
+impl Numerics {
+    /// How activations are rounded when a float becomes an integer.
+    pub fn activation_rounding(self) -> Rounding {
+        match self {
+            Numerics::Tflite => Rounding::HalfAwayFromZero,
+            Numerics::Dpu => Rounding::HalfUp,
+        }
+    }
+
+    /// How weights and biases are rounded.
+    pub fn weight_rounding(self) -> Rounding {
+        Rounding::HalfAwayFromZero
+    }
+}
+
+/// An integer activation: values, shape and their per-tensor (or fix-position) mapping.
+#[derive(Clone, Debug, PartialEq)]
+pub struct QTensor {
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Stored integers (int8 values held in i32).
+    pub data: Vec<i32>,
+    /// How they map to real numbers.
+    pub q: Quant,
+}
+
+impl QTensor {
+    /// Per-tensor `(scale, zero point)` (a fix position `p` gives `(2^-p, 0)`).
+    pub fn scale_zp(&self) -> (f64, i64) {
+        self.q.scale_zp(0)
+    }
+
+    /// The real values.
+    pub fn dequantize(&self) -> Tensor {
+        Tensor::from_f32(self.shape.clone(), self.q.dequantize(&self.data, &self.shape))
+    }
+
+    /// The stored integers as an exact f32 tensor (for data-movement kernels).
+    fn as_f32_ints(&self) -> Tensor {
+        Tensor::from_f32(
+            self.shape.clone(),
+            self.data.iter().map(|&v| v as f32).collect(),
+        )
+    }
+
+    /// A tensor with the same mapping and new integer data from an f32 tensor of integers.
+    fn with_f32_ints(&self, t: &Tensor) -> QTensor {
+        QTensor {
+            shape: t.shape.clone(),
+            data: t
+                .as_f32()
+                .map(|v| v.iter().map(|&x| x as i32).collect())
+                .unwrap_or_default(),
+            q: self.q.clone(),
+        }
+    }
+}
+
+/// A runtime value: float or integer.
+#[derive(Clone, Debug)]
+enum Slot {
+    F(Arc<Tensor>),
+    Q(Arc<QTensor>),
+}
+
+/// An argument handed to an integer kernel.
+pub(crate) enum Arg<'a> {
+    /// A computed integer activation.
+    Q(&'a QTensor),
+    /// A constant with its annotation (weights, biases, constant operands).
+    Const(&'a Tensor, Option<&'a Quant>),
+}
+
+impl<'a> Arg<'a> {
+    pub(crate) fn q(&self) -> Option<&'a QTensor> {
+        match self {
+            Arg::Q(q) => Some(q),
+            Arg::Const(..) => None,
+        }
+    }
+}
+
+/// Per-tensor annotation of a value (activations), if it has one.
+fn activation_quant(q: Option<&Quant>) -> Option<&Quant> {
+    q.filter(|q| {
+        matches!(
+            q.params,
+            QuantParams::PerTensor { .. } | QuantParams::PowerOfTwo { .. }
+        )
+    })
+}
+
+/// Quantises a float tensor onto an activation annotation.
+pub fn quantize_activation(t: &Tensor, q: &Quant, rounding: Rounding) -> Result<QTensor, String> {
+    let x = t
+        .as_f32()
+        .ok_or_else(|| format!("cannot quantise a {} tensor", t.dtype))?;
+    Ok(QTensor {
+        shape: t.shape.clone(),
+        data: q.quantize(x, &t.shape, rounding),
+        q: q.clone(),
+    })
+}
+
+/// Requantises integers onto another mapping as the target does (TFLite: a QUANTIZE
+/// int8→int8 with a Q31 multiplier; DPU: a rounding shift).
+pub(crate) fn requantize(x: &QTensor, to: &Quant, numerics: Numerics) -> QTensor {
+    if x.q == *to {
+        return x.clone();
+    }
+    let (lo, hi) = to.range();
+    let data = match numerics {
+        Numerics::Tflite => {
+            let (si, zi) = x.scale_zp();
+            let (so, zo) = to.scale_zp(0);
+            let m = arith::Multiplier::new(si / so);
+            x.data
+                .iter()
+                .map(|&v| (zo + m.apply(v - zi as i32) as i64).clamp(lo, hi) as i32)
+                .collect()
+        }
+        Numerics::Dpu => {
+            let shift = fix_pos(&x.q) - fix_pos(to);
+            x.data
+                .iter()
+                .map(|&v| arith::shift_round_half_up(v as i64, shift).clamp(lo, hi) as i32)
+                .collect()
+        }
+    };
+    QTensor {
+        shape: x.shape.clone(),
+        data,
+        q: to.clone(),
+    }
+}
+
+/// The fix position of a power-of-two annotation (0 for anything else).
+pub(crate) fn fix_pos(q: &Quant) -> i32 {
+    match q.params {
+        QuantParams::PowerOfTwo { fix_pos } => fix_pos,
+        _ => 0,
+    }
+}
+
+/// Whether `numerics` has an integer kernel for node `n` as annotated (otherwise it runs in
+/// float between a dequantise and a quantise).
+pub fn has_integer_kernel(g: &Graph, n: NodeId, _numerics: Numerics) -> bool {
+    let node = g.node(n);
+    let data_inputs_quantised = node.inputs.iter().all(|&i| {
+        let v = g.value(i);
+        v.constant().is_some() || activation_quant(v.quant.as_ref()).is_some()
+    });
+    let outputs_quantised = node
+        .outputs
+        .iter()
+        .all(|&o| activation_quant(g.value(o).quant.as_ref()).is_some());
+    if !(data_inputs_quantised && outputs_quantised) {
+        return false;
+    }
+    let consts_ok = |slots: &[usize]| {
+        slots
+            .iter()
+            .all(|&s| node.inputs.get(s).is_none_or(|&i| g.value(i).constant().is_some()))
+    };
+    let annotated = |s: usize| {
+        node.inputs
+            .get(s)
+            .is_some_and(|&i| g.value(i).quant.is_some())
+    };
+    let no_const_activations = node.inputs.iter().all(|&i| g.value(i).constant().is_none());
+    match &node.op {
+        Op::Conv(_) => consts_ok(&[1, 2]) && annotated(1) && g.value(node.inputs[0]).constant().is_none(),
+        Op::Gemm(gm) => {
+            gm.alpha == 1.0
+                && gm.beta == 1.0
+                && !gm.trans_a
+                && gm.trans_b
+                && consts_ok(&[1, 2])
+                && annotated(1)
+                && g.value(node.inputs[0]).ty.rank() == 2
+        }
+        Op::MatMul => {
+            consts_ok(&[1])
+                && annotated(1)
+                && g.value(node.inputs[1]).ty.rank() == 2
+                && g.value(node.inputs[0]).ty.rank() == 2
+        }
+        Op::Binary(b) => {
+            matches!(
+                b,
+                trellis_ir::BinaryOp::Add | trellis_ir::BinaryOp::Sub | trellis_ir::BinaryOp::Mul
+            ) && node.inputs.iter().all(|&i| g.value(i).quant.is_some())
+        }
+        Op::AveragePool { .. } | Op::GlobalAveragePool => no_const_activations,
+        Op::MaxPool(_)
+        | Op::Reshape { .. }
+        | Op::Transpose { .. }
+        | Op::Slice { .. }
+        | Op::Identity
+        | Op::Split { .. }
+        | Op::Concat { .. } => no_const_activations,
+        Op::Pad { mode, .. } => *mode == trellis_ir::PadMode::Constant && no_const_activations,
+        Op::Resize(r) => r.mode == trellis_ir::ResizeMode::Nearest && no_const_activations,
+        op if op.is_elementwise_unary() => no_const_activations,
+        _ => false,
+    }
+}
+
+/// Nodes that run in float under `numerics` (no integer kernel, or a value left in float).
+pub fn float_nodes(g: &Graph, numerics: Numerics) -> Vec<NodeId> {
+    g.topo_order()
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|&n| !has_integer_kernel(g, n, numerics))
+        .collect()
+}
+
+/// Runs an annotated graph in a target's integer arithmetic. Inputs and outputs are f32;
+/// `observe` receives the real value (dequantised where integer) of every graph input and
+/// node output.
+pub fn run_integer(
+    g: &Graph,
+    numerics: Numerics,
+    inputs: &[Tensor],
+    mut observe: Option<&mut dyn FnMut(ValueId, &Tensor)>,
+) -> Result<Vec<Tensor>, InterpError> {
+    if inputs.len() != g.inputs().len() {
+        return Err(InterpError::InputCount {
+            expected: g.inputs().len(),
+            got: inputs.len(),
+        });
+    }
+    let order = g.topo_order().map_err(|n| {
+        InterpError::Malformed(format!("node {:?} lies on a cycle", g.node(n).name))
+    })?;
+    let mut remaining: HashMap<ValueId, usize> = HashMap::new();
+    for &n in &order {
+        for &i in &g.node(n).inputs {
+            *remaining.entry(i).or_default() += 1;
+        }
+    }
+    for &o in g.outputs() {
+        *remaining.entry(o).or_default() += 1;
+    }
+    let mut env: HashMap<ValueId, Slot> = HashMap::new();
+    let rounding = numerics.activation_rounding();
+    for (&v, t) in g.inputs().iter().zip(inputs) {
+        let val = g.value(v);
+        if t.ty() != val.ty {
+            return Err(InterpError::InputType {
+                name: val.name.clone(),
+                expected: val.ty.clone(),
+                got: t.ty(),
+            });
+        }
+        let slot = match activation_quant(val.quant.as_ref()) {
+            Some(q) => Slot::Q(Arc::new(quantize_activation(t, q, rounding).map_err(
+                |m| InterpError::Node {
+                    node: val.name.clone(),
+                    op: "Quantize".into(),
+                    message: m,
+                },
+            )?)),
+            None => Slot::F(Arc::new(t.clone())),
+        };
+        if let Some(obs) = observe.as_mut() {
+            obs(v, &real(&slot));
+        }
+        env.insert(v, slot);
+    }
+    for &n in &order {
+        let node = g.node(n);
+        let err = |message: String| InterpError::Node {
+            node: node.name.clone(),
+            op: node.op.kind().to_string(),
+            message,
+        };
+        let slots: Vec<Option<Slot>> = node
+            .inputs
+            .iter()
+            .map(|&i| match &g.value(i).def {
+                ValueDef::Const(_) => Ok(None),
+                _ => env.get(&i).cloned().map(Some).ok_or_else(|| {
+                    err(format!("value {:?} is read before it is computed", g.value(i).name))
+                }),
+            })
+            .collect::<Result<_, _>>()?;
+        let out_types: Vec<&TensorType> = node.outputs.iter().map(|&o| &g.value(o).ty).collect();
+        let out_q: Vec<Option<&Quant>> = node
+            .outputs
+            .iter()
+            .map(|&o| activation_quant(g.value(o).quant.as_ref()))
+            .collect();
+        let integer = has_integer_kernel(g, n, numerics)
+            && slots.iter().all(|s| !matches!(s, Some(Slot::F(_))));
+        let outs: Vec<Slot> = if integer {
+            let args: Vec<Arg> = node
+                .inputs
+                .iter()
+                .zip(&slots)
+                .map(|(&i, s)| match s {
+                    Some(Slot::Q(q)) => Arg::Q(q),
+                    _ => Arg::Const(
+                        g.value(i).constant().expect("constant input"),
+                        g.value(i).quant.as_ref(),
+                    ),
+                })
+                .collect();
+            let oq: Vec<&Quant> = out_q.iter().map(|q| q.expect("annotated output")).collect();
+            let res = match numerics {
+                Numerics::Tflite => tflite::kernel(&node.op, &args, &oq, &out_types),
+                Numerics::Dpu => dpu::kernel(&node.op, &args, &oq, &out_types),
+            };
+            let res = match res {
+                Some(r) => r,
+                None => shared_kernel(&node.op, &args, &oq, &out_types, numerics),
+            };
+            res.map_err(err)?
+                .into_iter()
+                .map(|q| Slot::Q(Arc::new(q)))
+                .collect()
+        } else {
+            // Float between a dequantise and a quantise.
+            let floats: Vec<Arc<Tensor>> = node
+                .inputs
+                .iter()
+                .zip(&slots)
+                .map(|(&i, s)| match s {
+                    Some(Slot::F(t)) => t.clone(),
+                    Some(Slot::Q(q)) => Arc::new(q.dequantize()),
+                    None => g.value(i).constant().expect("constant input").clone(),
+                })
+                .collect();
+            let refs: Vec<&Tensor> = floats.iter().map(|t| t.as_ref()).collect();
+            let outs = eval(&node.op, &refs, &out_types).map_err(err)?;
+            outs.into_iter()
+                .zip(&out_q)
+                .map(|(t, q)| match q {
+                    Some(q) => quantize_activation(&t, q, rounding).map(|q| Slot::Q(Arc::new(q))),
+                    None => Ok(Slot::F(Arc::new(t))),
+                })
+                .collect::<Result<_, _>>()
+                .map_err(err)?
+        };
+        for (&v, slot) in node.outputs.iter().zip(outs) {
+            let shape = match &slot {
+                Slot::F(t) => t.shape.clone(),
+                Slot::Q(q) => q.shape.clone(),
+            };
+            if shape != g.value(v).ty.shape {
+                return Err(err(format!(
+                    "kernel produced shape {:?} for output {:?} typed {}",
+                    shape,
+                    g.value(v).name,
+                    g.value(v).ty
+                )));
+            }
+            if let Some(obs) = observe.as_mut() {
+                obs(v, &real(&slot));
+            }
+            env.insert(v, slot);
+        }
+        for &i in &node.inputs {
+            if let Some(r) = remaining.get_mut(&i) {
+                *r -= 1;
+                if *r == 0 {
+                    env.remove(&i);
+                }
+            }
+        }
+    }
+    g.outputs()
+        .iter()
+        .map(|o| match &g.value(*o).def {
+            ValueDef::Const(t) => Ok((**t).clone()),
+            _ => env
+                .get(o)
+                .map(real)
+                .ok_or_else(|| InterpError::Malformed(format!("output {:?} not computed", g.value(*o).name))),
+        })
+        .collect()
+}
+
+/// The real value of a slot.
+fn real(s: &Slot) -> Tensor {
+    match s {
+        Slot::F(t) => (**t).clone(),
+        Slot::Q(q) => q.dequantize(),
+    }
+}
+
+/// Kernels whose integer semantics both targets share: data movement (values copied,
+/// the output requantised when its mapping differs), max pooling, nearest resize,
+/// concatenation (each input requantised onto the output's mapping), and element-wise
+/// activations through a table of every input integer.
+fn shared_kernel(
+    op: &Op,
+    args: &[Arg],
+    oq: &[&Quant],
+    out: &[&TensorType],
+    numerics: Numerics,
+) -> Result<Vec<QTensor>, String> {
+    let x = args[0].q().ok_or("the first input must be an activation")?;
+    let moved = |t: Tensor| requantize(&x.with_f32_ints(&t), oq[0], numerics);
+    let ints = x.as_f32_ints();
+    Ok(match op {
+        Op::Concat { axis } => {
+            let parts: Vec<Tensor> = args
+                .iter()
+                .map(|a| {
+                    let q = a.q().ok_or("concat of a constant")?;
+                    Ok(requantize(q, oq[0], numerics).as_f32_ints())
+                })
+                .collect::<Result<_, String>>()?;
+            let refs: Vec<&Tensor> = parts.iter().collect();
+            let t = crate::movement::concat(&refs, *axis, out[0])?.remove(0);
+            vec![QTensor {
+                shape: t.shape.clone(),
+                data: t.as_f32().unwrap().iter().map(|&v| v as i32).collect(),
+                q: oq[0].clone(),
+            }]
+        }
+        Op::Split { axis, sizes } => crate::movement::split(&ints, *axis, sizes)
+            .into_iter()
+            .zip(oq)
+            .map(|(t, q)| requantize(&x.with_f32_ints(&t), q, numerics))
+            .collect(),
+        Op::Pad { pads, mode, value } => {
+            // The pad value is the real value's integer on the input's grid (the zero
+            // point for zero padding).
+            let (s, zp) = x.scale_zp();
+            let qv = numerics.activation_rounding().round(*value as f64 / s) + zp as f64;
+            let t = crate::movement::pad(&ints, pads, *mode, qv as f32, out[0])?.remove(0);
+            vec![moved(t)]
+        }
+        Op::MaxPool(_)
+        | Op::Reshape { .. }
+        | Op::Transpose { .. }
+        | Op::Slice { .. }
+        | Op::Identity
+        | Op::Resize(_) => {
+            let t = eval(op, &[&ints], out)?.remove(0);
+            vec![moved(t)]
+        }
+        Op::Unary(trellis_ir::UnaryOp::Relu) | Op::Clip { .. } => {
+            vec![clamp_activation(op, x, oq[0], numerics)]
+        }
+        op if op.is_elementwise_unary() => vec![table(op, x, oq[0], numerics)?],
+        other => return Err(format!("no integer kernel for {}", other.kind())),
+    })
+}
+
+/// RELU / RELU6 / Clip: requantise onto the output, then clamp to the quantised bounds
+/// (`Quantize(f) = zp + round(f / scale)` in f32, as TFLite's activation range).
+fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTensor {
+    let (lo_f, hi_f) = match *op {
+        Op::Clip { min, max } => (min, max),
+        _ => (0.0, f32::INFINITY),
+    };
+    let mut y = requantize(x, to, numerics);
+    let (s, zp) = to.scale_zp(0);
+    let (lo, hi) = to.range();
+    let qlo = if lo_f.is_finite() {
+        (arith::quantize_bound(lo_f, s as f32, zp as i32) as i64).max(lo)
+    } else {
+        lo
+    };
+    let qhi = if hi_f.is_finite() {
+        (arith::quantize_bound(hi_f, s as f32, zp as i32) as i64).min(hi)
+    } else {
+        hi
+    };
+    for v in &mut y.data {
+        *v = (*v as i64).clamp(qlo, qhi) as i32;
+    }
+    y
+}
+
+/// An element-wise activation through a table over every input integer: dequantise in
+/// f32, apply the op, quantise onto the output (the way TFLite evaluates LOGISTIC and
+/// TANH on int8, and how a DPU's CPU fallback would).
+fn table(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> Result<QTensor, String> {
+    let (lo, hi) = x.q.range();
+    if hi - lo > 1 << 16 {
+        return Err(format!("a table over {} input levels is too large", hi - lo + 1));
+    }
+    let (s, zp) = x.scale_zp();
+    let inputs: Vec<f32> = (lo..=hi).map(|q| s as f32 * (q - zp) as f32).collect();
+    let n = inputs.len();
+    let ys = eval(op, &[&Tensor::from_f32(vec![n], inputs)], &[&TensorType::f32(vec![n])])?;
+    let lut = to.quantize(ys[0].as_f32().unwrap(), &[n], numerics.activation_rounding());
+    Ok(QTensor {
+        shape: x.shape.clone(),
+        data: x.data.iter().map(|&v| lut[(v as i64 - lo) as usize]).collect(),
+        q: to.clone(),
+    })
+}
+
+/// Integer weights of a constant: its annotation applied with the weight rounding.
+pub(crate) fn weight_ints(t: &Tensor, q: &Quant, numerics: Numerics) -> Result<Vec<i32>, String> {
+    let x = t
+        .as_f32()
+        .ok_or_else(|| format!("weights must be f32, got {}", t.dtype))?;
+    Ok(q.quantize(x, &t.shape, numerics.weight_rounding()))
+}
+
+/// Index of `i` in a tensor of `shape` read as broadcast to `out` (row-major).
+pub(crate) fn broadcast_source(i: usize, shape: &[usize], out: &[usize]) -> usize {
+    let strides = trellis_ir::broadcast_strides(shape, out);
+    let mut rem = i;
+    let mut idx = 0;
+    for d in (0..out.len()).rev() {
+        let c = rem % out[d];
+        rem /= out[d];
+        idx += c * strides[d];
+    }
+    idx
+}
+
+/// Storage type checks shared by the kernels: 8-bit activations only.
+pub(crate) fn require_8bit(q: &Quant) -> Result<(), String> {
+    match q.dtype {
+        DType::I8 | DType::U8 => Ok(()),
+        d => Err(format!("8-bit kernels cannot compute {d} activations")),
+    }
+}
+
+/// Exact integer sums of a weighted op (Conv, Gemm, MatMul) before requantisation.
+pub(crate) struct Accumulated {
+    /// One exact sum per output element.
+    pub acc: Vec<f64>,
+    /// Output channels (the weights' output axis).
+    pub channels: usize,
+    /// Elements per channel run: element `i` belongs to channel `(i / inner) % channels`.
+    pub inner: usize,
+}
+
+impl Accumulated {
+    /// The output channel of element `i`.
+    pub fn channel(&self, i: usize) -> usize {
+        (i / self.inner) % self.channels
+    }
+}
+
+/// `Σ w·(x − zp_x)` for every output of a Conv, Gemm (weights `[N,K]`, transB) or MatMul
+/// (weights `[K,N]`); padding contributes nothing (TFLite skips taps outside the image,
+/// the DPU pads with zero, which is its zero point).
+pub(crate) fn accumulate(
+    op: &Op,
+    x: &QTensor,
+    w: &[i32],
+    w_shape: &[usize],
+    out: &TensorType,
+) -> Result<Accumulated, String> {
+    let (_, zp) = x.scale_zp();
+    let xf: Vec<f64> = x.data.iter().map(|&v| (v as i64 - zp) as f64).collect();
+    let wf: Vec<f64> = w.iter().map(|&v| v as f64).collect();
+    match op {
+        Op::Conv(c) => {
+            let acc = accum::conv(c, &xf, &x.shape, &wf, w_shape, (out.shape[2], out.shape[3]));
+            Ok(Accumulated {
+                acc,
+                channels: w_shape[0],
+                inner: out.shape[2] * out.shape[3],
+            })
+        }
+        Op::Gemm(_) => {
+            let (rows, k, n) = (x.shape[0], x.shape[1], w_shape[0]);
+            Ok(Accumulated {
+                acc: accum::fully_connected(&xf, rows, k, &wf, n),
+                channels: n,
+                inner: 1,
+            })
+        }
+        Op::MatMul => {
+            let (rows, k, n) = (x.shape[0], x.shape[1], w_shape[1]);
+            let mut wt = vec![0f64; k * n];
+            for i in 0..k {
+                for o in 0..n {
+                    wt[o * k + i] = wf[i * n + o];
+                }
+            }
+            Ok(Accumulated {
+                acc: accum::fully_connected(&xf, rows, k, &wt, n),
+                channels: n,
+                inner: 1,
+            })
+        }
+        other => Err(format!("{} has no weights to accumulate", other.kind())),
+    }
+}
+
+/// The scale of each of `channels` output channels of a weight annotation.
+pub(crate) fn channel_scales(q: &Quant, channels: usize) -> Vec<f64> {
+    match &q.params {
+        QuantParams::PerAxis { scales, .. } => scales.iter().map(|&s| s as f64).collect(),
+        _ => vec![q.scale_zp(0).0; channels],
+    }
+}
+
+/// The weight argument of a weighted op, quantised.
+pub(crate) fn weights<'a>(args: &'a [Arg], numerics: Numerics) -> Result<(Vec<i32>, &'a Tensor, &'a Quant), String> {
+    match args.get(1) {
+        Some(Arg::Const(t, Some(q))) => Ok((weight_ints(t, q, numerics)?, t, q)),
+        _ => Err("the weights must be an annotated constant".into()),
+    }
+}
+
+/// The optional bias of a weighted op as f32 values, one per output channel.
+pub(crate) fn bias_values<'a>(
+    args: &'a [Arg],
+    channels: usize,
+) -> Result<Option<(&'a [f32], Option<&'a Quant>)>, String> {
+    match args.get(2) {
+        None => Ok(None),
+        Some(Arg::Const(t, q)) => {
+            let b = t.as_f32().ok_or("the bias must be f32")?;
+            if b.len() != channels {
+                return Err(format!("the bias has {} values for {channels} channels", b.len()));
+            }
+            Ok(Some((b, *q)))
+        }
+        Some(Arg::Q(_)) => Err("the bias must be a constant".into()),
+    }
+}
+
+/// TFLite's int32 bias: `round(b / (input_scale · weight_scale[c]))`, half away from zero,
+/// saturated to int32. The TFLite writer stores exactly these integers.
+pub fn tflite_bias(b: &[f32], input_scale: f32, weight_scales: &[f64]) -> Vec<i32> {
+    b.iter()
+        .zip(weight_scales)
+        .map(|(&v, &ws)| {
+            let s = input_scale as f64 * ws;
+            (v as f64 / s).round().clamp(i32::MIN as f64, i32::MAX as f64) as i32
+        })
+        .collect()
+}
+
+/// Checks that an exact sum fits the int32 accumulator.
+pub(crate) fn to_i32(acc: f64) -> Result<i32, String> {
+    if acc.abs() > i32::MAX as f64 {
+        return Err(format!("an accumulator of {acc} overflows int32"));
+    }
+    Ok(acc as i32)
+}

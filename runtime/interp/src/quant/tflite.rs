@@ -1,0 +1,352 @@
+//! TFLite's int8 reference kernels: CONV_2D / DEPTHWISE_CONV_2D / FULLY_CONNECTED with
+//! per-channel requantisation, ADD / SUB with the 20-bit left shift, MUL, AVERAGE_POOL_2D,
+//! LEAKY_RELU with its two multipliers and LOGISTIC through its float table. Everything
+//! else int8 TFLite computes is shared with the DPU (see the parent module).
+
+use super::arith::{Multiplier, rounded_average};
+use super::{
+    Arg, QTensor, accumulate, bias_values, broadcast_source, channel_scales, require_8bit,
+    requantize, tflite_bias, to_i32, weights, Numerics,
+};
+use trellis_ir::{BinaryOp, Op, Quant, TensorType, UnaryOp};
+
+/// The TFLite kernel for `op`, or `None` when the shared kernel applies.
+pub(super) fn kernel(
+    op: &Op,
+    args: &[Arg],
+    oq: &[&Quant],
+    out: &[&TensorType],
+) -> Option<Result<Vec<QTensor>, String>> {
+    Some(match op {
+        Op::Conv(_) | Op::Gemm(_) | Op::MatMul => weighted(op, args, oq[0], out[0]).map(|q| vec![q]),
+        Op::Binary(b @ (BinaryOp::Add | BinaryOp::Sub)) => {
+            add_sub(*b, args, oq[0], out[0]).map(|q| vec![q])
+        }
+        Op::Binary(BinaryOp::Mul) => mul(args, oq[0], out[0]).map(|q| vec![q]),
+        Op::AveragePool {
+            pool,
+            count_include_pad,
+        } => {
+            if *count_include_pad && pool.pads.iter().any(|&p| p > 0) {
+                return Some(Err(
+                    "TFLite averages over the taps inside the image; count_include_pad with padding has no TFLite form".into(),
+                ));
+            }
+            avg_pool(args, oq[0], out[0], pool.kernel, pool.strides, [pool.pads[0], pool.pads[1]])
+                .map(|q| vec![q])
+        }
+        Op::GlobalAveragePool => {
+            let x = args[0].q()?;
+            let k = [x.shape[2], x.shape[3]];
+            avg_pool(args, oq[0], out[0], k, [1, 1], [0, 0]).map(|q| vec![q])
+        }
+        Op::LeakyRelu { alpha } => leaky_relu(*alpha, args, oq[0]).map(|q| vec![q]),
+        Op::Unary(UnaryOp::Sigmoid) => logistic(args, oq[0]).map(|q| vec![q]),
+        _ => return None,
+    })
+}
+
+fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+    let x = args[0].q().ok_or("the input must be an activation")?;
+    require_8bit(&x.q)?;
+    let (w, wt, wq) = weights(args, Numerics::Tflite)?;
+    let a = accumulate(op, x, &w, &wt.shape, out)?;
+    let (s_in, _) = x.scale_zp();
+    let (s_out, zp_out) = oq.scale_zp(0);
+    let ws = channel_scales(wq, a.channels);
+    let bias = match bias_values(args, a.channels)? {
+        Some((b, _)) => tflite_bias(b, s_in as f32, &ws),
+        None => vec![0; a.channels],
+    };
+    // eff[c] = input_scale * filter_scale[c] / output_scale, from the f32 scales in f64.
+    let mult: Vec<Multiplier> = ws.iter().map(|&w| Multiplier::new(s_in * w / s_out)).collect();
+    let (lo, hi) = oq.range();
+    let data = a
+        .acc
+        .iter()
+        .enumerate()
+        .map(|(i, &acc)| {
+            let c = a.channel(i);
+            let acc = to_i32(acc)?.wrapping_add(bias[c]);
+            Ok((mult[c].apply(acc) as i64 + zp_out).clamp(lo, hi) as i32)
+        })
+        .collect::<Result<_, String>>()?;
+    Ok(QTensor {
+        shape: out.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+/// An operand of a binary op: a computed activation or a constant quantised on its own
+/// annotation.
+fn operand(a: &Arg) -> Result<QTensor, String> {
+    match a {
+        Arg::Q(q) => Ok((*q).clone()),
+        Arg::Const(t, Some(q)) => {
+            super::quantize_activation(t, q, trellis_ir::Rounding::HalfAwayFromZero)
+        }
+        Arg::Const(_, None) => Err("a constant operand needs a quantisation annotation".into()),
+    }
+}
+
+/// ADD / SUB int8 (`reference_integer_ops::Add`): both inputs shifted left by 20 bits,
+/// rescaled to twice the larger input scale, summed and rescaled to the output.
+fn add_sub(b: BinaryOp, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+    let (x1, x2) = (operand(&args[0])?, operand(&args[1])?);
+    let (s1, z1) = x1.scale_zp();
+    let (s2, z2) = x2.scale_zp();
+    let (so, zo) = oq.scale_zp(0);
+    let left_shift = 20;
+    let twice_max = 2.0 * s1.max(s2);
+    let m1 = Multiplier::new(s1 / twice_max);
+    let m2 = Multiplier::new(s2 / twice_max);
+    let mo = Multiplier::new(twice_max / ((1i64 << left_shift) as f64 * so));
+    let (lo, hi) = oq.range();
+    let n = trellis_ir::numel(&out.shape);
+    let data = (0..n)
+        .map(|i| {
+            let a = x1.data[broadcast_source(i, &x1.shape, &out.shape)] - z1 as i32;
+            let c = x2.data[broadcast_source(i, &x2.shape, &out.shape)] - z2 as i32;
+            let v1 = m1.apply(a << left_shift);
+            let v2 = m2.apply(c << left_shift);
+            let raw = if b == BinaryOp::Add { v1 + v2 } else { v1 - v2 };
+            (mo.apply(raw) as i64 + zo).clamp(lo, hi) as i32
+        })
+        .collect();
+    Ok(QTensor {
+        shape: out.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+/// MUL int8: `zp_out + (x1 − zp1)(x2 − zp2) · s1·s2/s_out`.
+fn mul(args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+    let (x1, x2) = (operand(&args[0])?, operand(&args[1])?);
+    let (s1, z1) = x1.scale_zp();
+    let (s2, z2) = x2.scale_zp();
+    let (so, zo) = oq.scale_zp(0);
+    let m = Multiplier::new(s1 * s2 / so);
+    let (lo, hi) = oq.range();
+    let n = trellis_ir::numel(&out.shape);
+    let data = (0..n)
+        .map(|i| {
+            let a = x1.data[broadcast_source(i, &x1.shape, &out.shape)] - z1 as i32;
+            let c = x2.data[broadcast_source(i, &x2.shape, &out.shape)] - z2 as i32;
+            (m.apply(a * c) as i64 + zo).clamp(lo, hi) as i32
+        })
+        .collect();
+    Ok(QTensor {
+        shape: out.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+/// AVERAGE_POOL_2D int8: the sum of the taps inside the image divided by their count,
+/// rounded half away from zero; the output keeps the input's mapping (requantised if the
+/// annotation differs, which a TFLite model expresses with a QUANTIZE op).
+fn avg_pool(
+    args: &[Arg],
+    oq: &Quant,
+    out: &TensorType,
+    kernel: [usize; 2],
+    strides: [usize; 2],
+    pads: [usize; 2],
+) -> Result<QTensor, String> {
+    let x = args[0].q().ok_or("the input must be an activation")?;
+    let (n, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+    let (oh, ow) = (out.shape[2], out.shape[3]);
+    let mut data = vec![0i32; n * c * oh * ow];
+    for p in 0..n * c {
+        let plane = &x.data[p * h * w..][..h * w];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let y0 = (oy * strides[0]) as isize - pads[0] as isize;
+                let x0 = (ox * strides[1]) as isize - pads[1] as isize;
+                let (ys, ye) = (y0.max(0), (y0 + kernel[0] as isize).min(h as isize));
+                let (xs, xe) = (x0.max(0), (x0 + kernel[1] as isize).min(w as isize));
+                let mut sum = 0i32;
+                for iy in ys..ye {
+                    for ix in xs..xe {
+                        sum += plane[iy as usize * w + ix as usize];
+                    }
+                }
+                let count = ((ye - ys) * (xe - xs)) as i32;
+                data[(p * oh + oy) * ow + ox] = rounded_average(sum, count.max(1)).clamp(-128, 127);
+            }
+        }
+    }
+    let pooled = QTensor {
+        shape: out.shape.clone(),
+        data,
+        q: x.q.clone(),
+    };
+    Ok(requantize(&pooled, oq, Numerics::Tflite))
+}
+
+/// LEAKY_RELU int8: an identity multiplier `s_in/s_out` for x ≥ zp and `α·s_in/s_out` below,
+/// each formed in f32 as TFLite's Prepare does.
+fn leaky_relu(alpha: f32, args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
+    let x = args[0].q().ok_or("the input must be an activation")?;
+    let (si, zi) = x.scale_zp();
+    let (so, zo) = oq.scale_zp(0);
+    let identity = Multiplier::new((si as f32 / so as f32) as f64);
+    let scaled = Multiplier::new((si as f32 * alpha / so as f32) as f64);
+    let (lo, hi) = oq.range();
+    let data = x
+        .data
+        .iter()
+        .map(|&v| {
+            let d = v - zi as i32;
+            let m = if d >= 0 { identity } else { scaled };
+            (m.apply(d) as i64 + zo).clamp(lo, hi) as i32
+        })
+        .collect();
+    Ok(QTensor {
+        shape: x.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+/// LOGISTIC int8 through the 256-entry float table of `LUTPopulateInt8`:
+/// `x = s_in·(q − zp_in)`, `y = 1/(1 + e^−x)`, `q_out = clamp(round(y · (1/s_out)) + zp_out)`,
+/// all in f32.
+fn logistic(args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
+    let x = args[0].q().ok_or("the input must be an activation")?;
+    require_8bit(&x.q)?;
+    let (si, zi) = x.scale_zp();
+    let (so, zo) = oq.scale_zp(0);
+    let (lo, hi) = oq.range();
+    let inv = 1.0f32 / so as f32;
+    let lut: Vec<i32> = (-128i32..=127)
+        .map(|q| {
+            let xv = si as f32 * (q - zi as i32) as f32;
+            let y = 1.0f32 / (1.0f32 + (-xv).exp());
+            let r = (y * inv).round();
+            ((r as i64) + zo).clamp(lo, hi) as i32
+        })
+        .collect();
+    let data = x.data.iter().map(|&v| lut[(v + 128) as usize]).collect();
+    Ok(QTensor {
+        shape: x.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use trellis_ir::{Conv, QuantParams, Tensor};
+
+    fn q(scale: f32, zp: i32) -> Quant {
+        Quant::i8(QuantParams::PerTensor {
+            scale,
+            zero_point: zp,
+        })
+    }
+
+    fn qt(shape: Vec<usize>, data: Vec<i32>, quant: Quant) -> QTensor {
+        QTensor {
+            shape,
+            data,
+            q: quant,
+        }
+    }
+
+    #[test]
+    fn conv_requantises_per_channel_with_bias() {
+        // One input channel, two output channels, 1×1 kernel, 2 pixels.
+        // x: scale 0.5, zp -10; q = [-10, 0] → real [0, 5].
+        // w channel 0: 1.0 (scale 1/127 → q 127); channel 1: -0.5 (scale 0.5/127 → q -127).
+        // bias [0.25, 1.0] → int32 round(0.25 / (0.5 · 1/127)) = round(63.5) = 64,
+        // round(1.0 / (0.5 · 0.5/127)) = 508.
+        // acc ch0 = 127·[0, 10] + 64 = [64, 1334]; eff = 0.5·(1/127)/0.1 = 0.03937…
+        // out = round(acc · eff) + zp_out(3) = [round(2.5197), round(52.52)] + 3 = [6, 56].
+        // ch1: acc = -127·[0, 10] + 508 = [508, -762]; eff = 0.5·(0.5/127)/0.1 = 0.019685…
+        // out = [round(10.0), round(-15.0)] + 3 = [13, -12].
+        let x = qt(vec![1, 1, 1, 2], vec![-10, 0], q(0.5, -10));
+        let w = Tensor::from_f32(vec![2, 1, 1, 1], vec![1.0, -0.5]);
+        let wq = Quant::i8(QuantParams::PerAxis {
+            axis: 0,
+            scales: vec![1.0 / 127.0, 0.5 / 127.0],
+            zero_points: vec![0, 0],
+        });
+        let b = Tensor::from_f32(vec![2], vec![0.25, 1.0]);
+        let op = Op::Conv(Conv {
+            kernel: [1, 1],
+            strides: [1, 1],
+            pads: [0; 4],
+            dilations: [1, 1],
+            group: 1,
+        });
+        let out = TensorType::f32(vec![1, 2, 1, 2]);
+        let args = [Arg::Q(&x), Arg::Const(&w, Some(&wq)), Arg::Const(&b, None)];
+        let y = kernel(&op, &args, &[&q(0.1, 3)], &[&out]).unwrap().unwrap();
+        assert_eq!(y[0].data, vec![6, 56, 13, -12]);
+    }
+
+    #[test]
+    fn add_follows_the_twenty_bit_recipe() {
+        // s1 = 0.1, s2 = 0.2, s_out = 0.3: twice_max = 0.4; m1 = 0.25, m2 = 0.5,
+        // mo = 0.4 / (2^20 · 0.3). x1 = 7 (0.7), x2 = 4 (0.8): exact sum 1.5 / 0.3 = 5.
+        // v1 = 7·2^20·0.25 = 1835008, v2 = 4·2^20·0.5 = 2097152, sum 3932160,
+        // · 0.4/(2^20·0.3) = 5.0 → 5 + zp 1 = 6.
+        let x1 = qt(vec![1], vec![7], q(0.1, 0));
+        let x2 = qt(vec![1], vec![4], q(0.2, 0));
+        let out = TensorType::f32(vec![1]);
+        let y = kernel(
+            &Op::Binary(BinaryOp::Add),
+            &[Arg::Q(&x1), Arg::Q(&x2)],
+            &[&q(0.3, 1)],
+            &[&out],
+        )
+        .unwrap()
+        .unwrap();
+        assert_eq!(y[0].data, vec![6]);
+        // Broadcasting a [1] operand over [3]; SUB.
+        let x3 = qt(vec![3], vec![10, 0, -10], q(0.1, 0));
+        let out3 = TensorType::f32(vec![3]);
+        let y = kernel(
+            &Op::Binary(BinaryOp::Sub),
+            &[Arg::Q(&x3), Arg::Q(&x2)],
+            &[&q(0.1, 0)],
+            &[&out3],
+        )
+        .unwrap()
+        .unwrap();
+        // 1.0 - 0.8 = 0.2 → 2; 0 - 0.8 → -8; -1.0 - 0.8 → -18.
+        assert_eq!(y[0].data, vec![2, -8, -18]);
+    }
+
+    #[test]
+    fn average_pool_rounds_half_away_over_in_image_taps() {
+        // 2×2 plane [1, 2; 3, 5] with a 2×2 window, stride 1, pad 1 (top/left): the first
+        // output sees only 1 → 1; the centre sees all: 11/4 = 2.75 → 3.
+        let x = qt(vec![1, 1, 2, 2], vec![1, 2, 3, 5], q(0.5, 0));
+        let out = TensorType::f32(vec![1, 1, 2, 2]);
+        let y = avg_pool(&[Arg::Q(&x)], &q(0.5, 0), &out, [2, 2], [1, 1], [1, 1]).unwrap();
+        // Windows: (−1,−1): {1} → 1; (−1,0): {1,2} → 1.5 → 2; (0,−1): {1,3} → 2;
+        // (0,0): {1,2,3,5} → 2.75 → 3.
+        assert_eq!(y.data, vec![1, 2, 2, 3]);
+        let neg = qt(vec![1, 1, 1, 2], vec![-1, -2], q(0.5, 0));
+        let out = TensorType::f32(vec![1, 1, 1, 1]);
+        let y = avg_pool(&[Arg::Q(&neg)], &q(0.5, 0), &out, [1, 2], [1, 1], [0, 0]).unwrap();
+        assert_eq!(y.data, vec![-2]); // −1.5 → −2
+    }
+
+    #[test]
+    fn logistic_table_and_leaky_relu() {
+        let x = qt(vec![3], vec![-128, 0, 127], q(0.0625, 0));
+        let y = logistic(&[Arg::Q(&x)], &q(1.0 / 256.0, -128)).unwrap();
+        // x = −8: σ = 0.000335 → round(0.0859) = 0 → −128; x = 0: 0.5 → 128 − 128 = 0;
+        // x = 7.9375: σ = 0.999643 → round(255.9) = 256 → 128, clamped to 127.
+        assert_eq!(y.data, vec![-128, 0, 127]);
+        let x = qt(vec![2], vec![-20, 20], q(0.1, 0));
+        let y = leaky_relu(0.1, &[Arg::Q(&x)], &q(0.1, 0)).unwrap();
+        assert_eq!(y.data, vec![-2, 20]);
+    }
+}
