@@ -6,3 +6,4 @@ pub mod npy;
 pub mod output;
 pub mod plot;
 pub mod profile;
+pub mod progress;

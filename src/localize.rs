@@ -4,8 +4,8 @@
 use crate::{Failure, bad, internal};
 use clap::{Args, ValueEnum};
 use serde_json::{Value, json};
-use std::io::IsTerminal;
 use std::path::PathBuf;
+use trellis::progress::Progress;
 use trellis::{output, plot};
 use trellis_perception::localise::histogram::Kernel;
 use trellis_perception::localise::objects::Centre;
@@ -247,42 +247,6 @@ fn parse_sweep(s: &str) -> Result<Vec<f64>, Failure> {
         )));
     }
     Ok((0..n).map(|i| a + step * i as f64).collect())
-}
-
-/// A one-line progress indicator on stderr when it is a terminal.
-struct Progress {
-    on: bool,
-    total: usize,
-    label: String,
-}
-
-impl Progress {
-    fn new(total: usize, label: &str) -> Self {
-        Progress {
-            on: std::io::stderr().is_terminal(),
-            total,
-            label: label.to_string(),
-        }
-    }
-    fn tick(&self, done: usize) {
-        if self.on {
-            let width = 30;
-            let filled = (done * width)
-                .checked_div(self.total)
-                .unwrap_or(width)
-                .min(width);
-            eprint!(
-                "\r{} [{}{}] {done}/{}",
-                self.label,
-                "#".repeat(filled),
-                ".".repeat(width - filled),
-                self.total
-            );
-            if done == self.total {
-                eprintln!();
-            }
-        }
-    }
 }
 
 /// `trellis simulate`.

@@ -13,8 +13,10 @@ use trellis::{npy, output};
 use trellis_frontend::{ImportOptions, OnnxModel};
 use trellis_ir::{Graph, Op, Tensor};
 
+mod data;
 mod localize;
 mod metrics;
+mod quantize;
 
 #[derive(Parser)]
 #[command(
@@ -45,6 +47,9 @@ enum Cmd {
     /// Pascal VOC metrics (mAP@IoU, precision, recall, F1) of detection files against VOC
     /// annotations.
     Metrics(metrics::MetricsArgs),
+    /// Calibrate a model and quantise it for a target (tflite, tensorrt, dpu, nbit); write
+    /// the quantised model, the calibration table and an accuracy report against FP32.
+    Quantize(Box<quantize::QuantizeArgs>),
     /// List the ONNX ops Trellis imports.
     Ops {
         /// Print JSON.
@@ -152,6 +157,7 @@ fn main() -> ExitCode {
         Cmd::Localize(a) => localize::localize(a),
         Cmd::Simulate(a) => localize::simulate(a),
         Cmd::Metrics(a) => metrics::run(a),
+        Cmd::Quantize(a) => quantize::run(*a),
         Cmd::Ops { json } => {
             list_ops(json);
             Ok(())
@@ -200,9 +206,27 @@ fn parse_shapes(specs: &[String]) -> Result<BTreeMap<String, Vec<usize>>, Failur
 }
 
 fn open_model(m: &ModelArgs) -> Result<OnnxModel, Failure> {
-    OnnxModel::open(&m.model).map_err(|e| {
-        bad(anyhow::Error::new(e).context(format!("cannot load {}", m.model.display())))
-    })
+    open_path(&m.model)
+}
+
+fn open_path(path: &Path) -> Result<OnnxModel, Failure> {
+    OnnxModel::open(path)
+        .map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot load {}", path.display()))))
+}
+
+/// `dir/name` for a file name recorded in an artefact, refusing anything that is not a
+/// plain name (absolute paths, separators, `..`).
+fn confined(dir: &Path, name: &str) -> Result<PathBuf, Failure> {
+    let p = Path::new(name);
+    let plain = p.components().count() == 1
+        && matches!(p.components().next(), Some(std::path::Component::Normal(_)));
+    if !plain {
+        return Err(bad(anyhow::anyhow!(
+            "{}: {name:?} is not a plain file name inside the folder",
+            dir.display()
+        )));
+    }
+    Ok(dir.join(p))
 }
 
 fn import(model: &OnnxModel, path: &Path, opts: ImportOptions) -> Result<Graph, Failure> {

@@ -208,8 +208,16 @@ impl Quant {
         x.iter()
             .enumerate()
             .map(|(i, &v)| {
-                let c = if axis.is_some() { (i / inner) % n_axis } else { 0 };
+                let c = if axis.is_some() {
+                    (i / inner) % n_axis
+                } else {
+                    0
+                };
                 let (s, zp) = self.scale_zp(c);
+                if self.dtype == DType::Bipolar {
+                    // Bipolar values are ±1; zero maps to +1 (FINN's sign convention).
+                    return if v >= 0.0 { 1 } else { -1 };
+                }
                 let q = rounding.round_f32(v / s as f32) as i64 + zp;
                 q.clamp(lo, hi) as i32
             })
@@ -228,7 +236,11 @@ impl Quant {
         q.iter()
             .enumerate()
             .map(|(i, &v)| {
-                let c = if axis.is_some() { (i / inner) % n_axis } else { 0 };
+                let c = if axis.is_some() {
+                    (i / inner) % n_axis
+                } else {
+                    0
+                };
                 let (s, zp) = self.scale_zp(c);
                 (s * (v as i64 - zp) as f64) as f32
             })
@@ -242,7 +254,11 @@ mod tests {
 
     #[test]
     fn rounding_modes_break_ties_as_named() {
-        let cases = [(2.5, 3.0, 2.0, 3.0), (-2.5, -3.0, -2.0, -2.0), (0.5, 1.0, 0.0, 1.0)];
+        let cases = [
+            (2.5, 3.0, 2.0, 3.0),
+            (-2.5, -3.0, -2.0, -2.0),
+            (0.5, 1.0, 0.0, 1.0),
+        ];
         for (x, away, even, up) in cases {
             assert_eq!(Rounding::HalfAwayFromZero.round(x), away);
             assert_eq!(Rounding::HalfToEven.round(x), even);
@@ -265,8 +281,26 @@ mod tests {
         let x = [1.0, -1.26, 100.0, 1.0, -0.125, -100.0];
         let v = q.quantize(&x, &[2, 3], Rounding::HalfAwayFromZero);
         assert_eq!(v, vec![2, -3, 127, 4, -1, -128]);
-        assert_eq!(q.dequantize(&v, &[2, 3]), vec![1.0, -1.5, 63.5, 1.0, -0.25, -32.0]);
+        assert_eq!(
+            q.dequantize(&v, &[2, 3]),
+            vec![1.0, -1.5, 63.5, 1.0, -0.25, -32.0]
+        );
+        let b = Quant {
+            dtype: DType::Bipolar,
+            params: QuantParams::PerTensor {
+                scale: 0.5,
+                zero_point: 0,
+            },
+        };
+        assert_eq!(
+            b.quantize(&[0.3, 0.0, -0.01], &[3], Rounding::HalfToEven),
+            vec![1, 1, -1]
+        );
+        assert_eq!(b.dequantize(&[1, -1], &[2]), vec![0.5, -0.5]);
         let p = Quant::i8(QuantParams::PowerOfTwo { fix_pos: 3 });
-        assert_eq!(p.quantize(&[0.1875, -0.1875], &[2], Rounding::HalfUp), vec![2, -1]);
+        assert_eq!(
+            p.quantize(&[0.1875, -0.1875], &[2], Rounding::HalfUp),
+            vec![2, -1]
+        );
     }
 }

@@ -7,9 +7,11 @@
 //!
 //! Passes live one per module. A pass that changes numerics says so in its doc comment.
 
+pub mod calibrate;
 pub mod dead_code;
 pub mod fold_batchnorm;
 pub mod fold_constants;
+pub mod quantize;
 pub mod remove_noops;
 
 use trellis_ir::{Graph, VerifyError, verify};
@@ -49,13 +51,13 @@ pub trait Pass {
 }
 
 /// Runs passes in order, verifying after each.
-pub struct PassManager {
-    passes: Vec<Box<dyn Pass>>,
+pub struct PassManager<'a> {
+    passes: Vec<Box<dyn Pass + 'a>>,
 }
 
-impl PassManager {
-    /// A manager for the given pipeline.
-    pub fn new(passes: Vec<Box<dyn Pass>>) -> Self {
+impl<'a> PassManager<'a> {
+    /// A manager for the given pipeline (passes may borrow, e.g. a calibration).
+    pub fn new(passes: Vec<Box<dyn Pass + 'a>>) -> Self {
         PassManager { passes }
     }
 
@@ -93,7 +95,7 @@ impl PassManager {
 
 /// The canonicalisation pipeline: fold constants, fold BatchNorm into the preceding
 /// convolution, remove no-ops, drop dead nodes.
-pub fn canonicalize() -> PassManager {
+pub fn canonicalize() -> PassManager<'static> {
     PassManager::new(vec![
         Box::new(fold_constants::FoldConstants),
         Box::new(fold_batchnorm::FoldBatchNorm),

@@ -20,5 +20,6 @@
 pub mod decode;
 pub mod localise;
 pub mod metrics;
+pub mod preprocess;
 pub mod ripeness;
 pub mod tiling;

@@ -73,8 +73,8 @@ pub fn conv(
                 for ox in 0..ow {
                     let mut s = 0.0;
                     for ky in 0..kh {
-                        let iy = (oy * c.strides[0] + ky * c.dilations[0]) as isize
-                            - c.pads[0] as isize;
+                        let iy =
+                            (oy * c.strides[0] + ky * c.dilations[0]) as isize - c.pads[0] as isize;
                         if iy < 0 || iy >= h as isize {
                             continue;
                         }
@@ -101,15 +101,17 @@ pub fn conv(
                 let (ch, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
                 let plane = &xg[ch * h * wd..][..h * wd];
                 for oy in 0..oh {
-                    let iy = (oy * c.strides[0] + ky * c.dilations[0]) as isize - c.pads[0] as isize;
+                    let iy =
+                        (oy * c.strides[0] + ky * c.dilations[0]) as isize - c.pads[0] as isize;
                     for ox in 0..ow {
                         let ix =
                             (ox * c.strides[1] + kx * c.dilations[1]) as isize - c.pads[1] as isize;
-                        row[oy * ow + ox] = if iy < 0 || iy >= h as isize || ix < 0 || ix >= wd as isize {
-                            0.0
-                        } else {
-                            plane[iy as usize * wd + ix as usize]
-                        };
+                        row[oy * ow + ox] =
+                            if iy < 0 || iy >= h as isize || ix < 0 || ix >= wd as isize {
+                                0.0
+                            } else {
+                                plane[iy as usize * wd + ix as usize]
+                            };
                     }
                 }
             });
@@ -164,7 +166,10 @@ mod tests {
         // Channel 0, output (1,1): sum of x[0..3, 0..3] = rows 0-2, cols 0-2.
         let s: f64 = [0, 1, 2, 4, 5, 6, 8, 9, 10].iter().map(|&i| x2[i]).sum();
         assert_eq!(y2[5], s);
-        let s1: f64 = [0, 1, 2, 4, 5, 6, 8, 9, 10].iter().map(|&i| x2[16 + i]).sum();
+        let s1: f64 = [0, 1, 2, 4, 5, 6, 8, 9, 10]
+            .iter()
+            .map(|&i| x2[16 + i])
+            .sum();
         assert_eq!(y2[16 + 5], -2.0 * s1);
         let fc = fully_connected(&[1.0, 2.0, 3.0], 1, 3, &[1.0, 0.0, -1.0, 2.0, 2.0, 2.0], 2);
         assert_eq!(fc, vec![-2.0, 12.0]);

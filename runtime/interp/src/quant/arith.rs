@@ -47,7 +47,11 @@ pub fn srdhm(a: i32, b: i32) -> i32 {
         return i32::MAX;
     }
     let ab = a as i64 * b as i64;
-    let nudge = if ab >= 0 { 1i64 << 30 } else { 1 - (1i64 << 30) };
+    let nudge = if ab >= 0 {
+        1i64 << 30
+    } else {
+        1 - (1i64 << 30)
+    };
     ((ab + nudge) / (1i64 << 31)) as i32
 }
 
@@ -168,7 +172,13 @@ mod tests {
         // m = 0.25 + 2^-31 → significand 0.5 + 2^-30, q = 2^30 + 2, shift -1.
         // srdhm(3, q) = round(1.5000000028) = 2, then 2 / 2 = 1.
         let m = Multiplier::new(0.25 + 2f64.powi(-31));
-        assert_eq!(m, Multiplier { q: (1 << 30) + 2, shift: -1 });
+        assert_eq!(
+            m,
+            Multiplier {
+                q: (1 << 30) + 2,
+                shift: -1
+            }
+        );
         assert_eq!(m.apply(3), 1);
         // m = 0.375: q = 0.75*2^31, shift -1. x = 1: srdhm = round(0.75) = 1, rdbpot(1,1) = 1
         // (0.5 → 1) while the exact product 0.375 rounds to 0: the double rounding.

@@ -8,9 +8,7 @@
 //! hardware approximations of division (average pooling over a window whose size is not a
 //! power of two) are not modelled: the mean is exact before rounding.
 
-use super::{
-    Arg, Numerics, QTensor, accumulate, bias_values, broadcast_source, fix_pos, weights,
-};
+use super::{Arg, Numerics, QTensor, accumulate, bias_values, broadcast_source, fix_pos, weights};
 use trellis_ir::{BinaryOp, Op, Quant, QuantParams, Rounding, TensorType};
 
 /// The DPU kernel for `op`, or `None` when the shared kernel applies.
@@ -21,11 +19,16 @@ pub(super) fn kernel(
     out: &[&TensorType],
 ) -> Option<Result<Vec<QTensor>, String>> {
     Some(match op {
-        Op::Conv(_) | Op::Gemm(_) | Op::MatMul => weighted(op, args, oq[0], out[0]).map(|q| vec![q]),
+        Op::Conv(_) | Op::Gemm(_) | Op::MatMul => {
+            weighted(op, args, oq[0], out[0]).map(|q| vec![q])
+        }
         Op::Binary(b @ (BinaryOp::Add | BinaryOp::Sub | BinaryOp::Mul)) => {
             binary(*b, args, oq[0], out[0]).map(|q| vec![q])
         }
-        Op::AveragePool { pool, count_include_pad } => avg_pool(
+        Op::AveragePool {
+            pool,
+            count_include_pad,
+        } => avg_pool(
             args,
             oq[0],
             out[0],
@@ -208,7 +211,11 @@ mod tests {
             group: 1,
         });
         let out = TensorType::f32(vec![1, 1, 1, 2]);
-        let args = [Arg::Q(&x), Arg::Const(&w, Some(&wq)), Arg::Const(&b, Some(&bq))];
+        let args = [
+            Arg::Q(&x),
+            Arg::Const(&w, Some(&wq)),
+            Arg::Const(&b, Some(&bq)),
+        ];
         let y = kernel(&op, &args, &[&p2(3)], &[&out]).unwrap().unwrap();
         assert_eq!(y[0].data, vec![9, -6]);
     }
@@ -227,9 +234,14 @@ mod tests {
             q: p2(2),
         };
         let out = TensorType::f32(vec![2]);
-        let y = kernel(&Op::Binary(BinaryOp::Add), &[Arg::Q(&a), Arg::Q(&b)], &[&p2(1)], &[&out])
-            .unwrap()
-            .unwrap();
+        let y = kernel(
+            &Op::Binary(BinaryOp::Add),
+            &[Arg::Q(&a), Arg::Q(&b)],
+            &[&p2(1)],
+            &[&out],
+        )
+        .unwrap()
+        .unwrap();
         assert_eq!(y[0].data, vec![2, -1]);
         // LeakyReLU with the DPU's 26/256: −20 · 26/256 = −2.03125 → −2; −16 → −1.625 → −2;
         // −4 → −0.40625 → 0.
@@ -239,9 +251,16 @@ mod tests {
             q: p2(0),
         };
         let out = TensorType::f32(vec![3]);
-        let y = kernel(&Op::LeakyRelu { alpha: 26.0 / 256.0 }, &[Arg::Q(&x)], &[&p2(0)], &[&out])
-            .unwrap()
-            .unwrap();
+        let y = kernel(
+            &Op::LeakyRelu {
+                alpha: 26.0 / 256.0,
+            },
+            &[Arg::Q(&x)],
+            &[&p2(0)],
+            &[&out],
+        )
+        .unwrap()
+        .unwrap();
         assert_eq!(y[0].data, vec![-2, -2, 0]);
     }
 }

@@ -28,11 +28,17 @@ mod tflite;
 pub use qdq::run_qdq;
 
 use crate::{InterpError, eval};
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 use std::sync::Arc;
 use trellis_ir::{
     DType, Graph, NodeId, Op, Quant, QuantParams, Rounding, Tensor, TensorType, ValueDef, ValueId,
 };
+
+/// A callback receiving each computed value (as its real numbers).
+pub type Observe<'a> = Option<&'a mut dyn FnMut(ValueId, &Tensor)>;
+
+/// A constant bias: its values and annotation.
+pub(crate) type Bias<'a> = Option<(&'a [f32], Option<&'a Quant>)>;
 
 /// Integer arithmetic of a target.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -77,7 +83,10 @@ impl QTensor {
 
     /// The real values.
     pub fn dequantize(&self) -> Tensor {
-        Tensor::from_f32(self.shape.clone(), self.q.dequantize(&self.data, &self.shape))
+        Tensor::from_f32(
+            self.shape.clone(),
+            self.q.dequantize(&self.data, &self.shape),
+        )
     }
 
     /// The stored integers as an exact f32 tensor (for data-movement kernels).
@@ -188,9 +197,18 @@ pub(crate) fn fix_pos(q: &Quant) -> i32 {
 }
 
 /// Whether `numerics` has an integer kernel for node `n` as annotated (otherwise it runs in
-/// float between a dequantise and a quantise).
-pub fn has_integer_kernel(g: &Graph, n: NodeId, _numerics: Numerics) -> bool {
+/// float between a dequantise and a quantise). Nodes named in `keep_float` always run in
+/// float.
+pub fn has_integer_kernel(
+    g: &Graph,
+    n: NodeId,
+    _numerics: Numerics,
+    keep_float: &BTreeSet<String>,
+) -> bool {
     let node = g.node(n);
+    if keep_float.contains(&node.name) {
+        return false;
+    }
     let data_inputs_quantised = node.inputs.iter().all(|&i| {
         let v = g.value(i);
         v.constant().is_some() || activation_quant(v.quant.as_ref()).is_some()
@@ -203,9 +221,11 @@ pub fn has_integer_kernel(g: &Graph, n: NodeId, _numerics: Numerics) -> bool {
         return false;
     }
     let consts_ok = |slots: &[usize]| {
-        slots
-            .iter()
-            .all(|&s| node.inputs.get(s).is_none_or(|&i| g.value(i).constant().is_some()))
+        slots.iter().all(|&s| {
+            node.inputs
+                .get(s)
+                .is_none_or(|&i| g.value(i).constant().is_some())
+        })
     };
     let annotated = |s: usize| {
         node.inputs
@@ -214,7 +234,9 @@ pub fn has_integer_kernel(g: &Graph, n: NodeId, _numerics: Numerics) -> bool {
     };
     let no_const_activations = node.inputs.iter().all(|&i| g.value(i).constant().is_none());
     match &node.op {
-        Op::Conv(_) => consts_ok(&[1, 2]) && annotated(1) && g.value(node.inputs[0]).constant().is_none(),
+        Op::Conv(_) => {
+            consts_ok(&[1, 2]) && annotated(1) && g.value(node.inputs[0]).constant().is_none()
+        }
         Op::Gemm(gm) => {
             gm.alpha == 1.0
                 && gm.beta == 1.0
@@ -251,23 +273,25 @@ pub fn has_integer_kernel(g: &Graph, n: NodeId, _numerics: Numerics) -> bool {
     }
 }
 
-/// Nodes that run in float under `numerics` (no integer kernel, or a value left in float).
-pub fn float_nodes(g: &Graph, numerics: Numerics) -> Vec<NodeId> {
+/// Nodes that run in float under `numerics` (kept in float, no integer kernel, or a value
+/// left in float).
+pub fn float_nodes(g: &Graph, numerics: Numerics, keep_float: &BTreeSet<String>) -> Vec<NodeId> {
     g.topo_order()
         .unwrap_or_default()
         .into_iter()
-        .filter(|&n| !has_integer_kernel(g, n, numerics))
+        .filter(|&n| !has_integer_kernel(g, n, numerics, keep_float))
         .collect()
 }
 
 /// Runs an annotated graph in a target's integer arithmetic. Inputs and outputs are f32;
-/// `observe` receives the real value (dequantised where integer) of every graph input and
-/// node output.
+/// nodes named in `keep_float` run in float; `observe` receives the real value
+/// (dequantised where integer) of every graph input and node output.
 pub fn run_integer(
     g: &Graph,
     numerics: Numerics,
+    keep_float: &BTreeSet<String>,
     inputs: &[Tensor],
-    mut observe: Option<&mut dyn FnMut(ValueId, &Tensor)>,
+    mut observe: Observe<'_>,
 ) -> Result<Vec<Tensor>, InterpError> {
     if inputs.len() != g.inputs().len() {
         return Err(InterpError::InputCount {
@@ -326,7 +350,10 @@ pub fn run_integer(
             .map(|&i| match &g.value(i).def {
                 ValueDef::Const(_) => Ok(None),
                 _ => env.get(&i).cloned().map(Some).ok_or_else(|| {
-                    err(format!("value {:?} is read before it is computed", g.value(i).name))
+                    err(format!(
+                        "value {:?} is read before it is computed",
+                        g.value(i).name
+                    ))
                 }),
             })
             .collect::<Result<_, _>>()?;
@@ -336,7 +363,7 @@ pub fn run_integer(
             .iter()
             .map(|&o| activation_quant(g.value(o).quant.as_ref()))
             .collect();
-        let integer = has_integer_kernel(g, n, numerics)
+        let integer = has_integer_kernel(g, n, numerics, keep_float)
             && slots.iter().all(|s| !matches!(s, Some(Slot::F(_))));
         let outs: Vec<Slot> = if integer {
             let args: Vec<Arg> = node
@@ -418,10 +445,9 @@ pub fn run_integer(
         .iter()
         .map(|o| match &g.value(*o).def {
             ValueDef::Const(t) => Ok((**t).clone()),
-            _ => env
-                .get(o)
-                .map(real)
-                .ok_or_else(|| InterpError::Malformed(format!("output {:?} not computed", g.value(*o).name))),
+            _ => env.get(o).map(real).ok_or_else(|| {
+                InterpError::Malformed(format!("output {:?} not computed", g.value(*o).name))
+            }),
         })
         .collect()
 }
@@ -527,16 +553,31 @@ fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTe
 fn table(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> Result<QTensor, String> {
     let (lo, hi) = x.q.range();
     if hi - lo > 1 << 16 {
-        return Err(format!("a table over {} input levels is too large", hi - lo + 1));
+        return Err(format!(
+            "a table over {} input levels is too large",
+            hi - lo + 1
+        ));
     }
     let (s, zp) = x.scale_zp();
     let inputs: Vec<f32> = (lo..=hi).map(|q| s as f32 * (q - zp) as f32).collect();
     let n = inputs.len();
-    let ys = eval(op, &[&Tensor::from_f32(vec![n], inputs)], &[&TensorType::f32(vec![n])])?;
-    let lut = to.quantize(ys[0].as_f32().unwrap(), &[n], numerics.activation_rounding());
+    let ys = eval(
+        op,
+        &[&Tensor::from_f32(vec![n], inputs)],
+        &[&TensorType::f32(vec![n])],
+    )?;
+    let lut = to.quantize(
+        ys[0].as_f32().unwrap(),
+        &[n],
+        numerics.activation_rounding(),
+    );
     Ok(QTensor {
         shape: x.shape.clone(),
-        data: x.data.iter().map(|&v| lut[(v as i64 - lo) as usize]).collect(),
+        data: x
+            .data
+            .iter()
+            .map(|&v| lut[(v as i64 - lo) as usize])
+            .collect(),
         q: to.clone(),
     })
 }
@@ -644,7 +685,10 @@ pub(crate) fn channel_scales(q: &Quant, channels: usize) -> Vec<f64> {
 }
 
 /// The weight argument of a weighted op, quantised.
-pub(crate) fn weights<'a>(args: &'a [Arg], numerics: Numerics) -> Result<(Vec<i32>, &'a Tensor, &'a Quant), String> {
+pub(crate) fn weights<'a>(
+    args: &'a [Arg],
+    numerics: Numerics,
+) -> Result<(Vec<i32>, &'a Tensor, &'a Quant), String> {
     match args.get(1) {
         Some(Arg::Const(t, Some(q))) => Ok((weight_ints(t, q, numerics)?, t, q)),
         _ => Err("the weights must be an annotated constant".into()),
@@ -652,16 +696,16 @@ pub(crate) fn weights<'a>(args: &'a [Arg], numerics: Numerics) -> Result<(Vec<i3
 }
 
 /// The optional bias of a weighted op as f32 values, one per output channel.
-pub(crate) fn bias_values<'a>(
-    args: &'a [Arg],
-    channels: usize,
-) -> Result<Option<(&'a [f32], Option<&'a Quant>)>, String> {
+pub(crate) fn bias_values<'a>(args: &'a [Arg], channels: usize) -> Result<Bias<'a>, String> {
     match args.get(2) {
         None => Ok(None),
         Some(Arg::Const(t, q)) => {
             let b = t.as_f32().ok_or("the bias must be f32")?;
             if b.len() != channels {
-                return Err(format!("the bias has {} values for {channels} channels", b.len()));
+                return Err(format!(
+                    "the bias has {} values for {channels} channels",
+                    b.len()
+                ));
             }
             Ok(Some((b, *q)))
         }
@@ -676,7 +720,9 @@ pub fn tflite_bias(b: &[f32], input_scale: f32, weight_scales: &[f64]) -> Vec<i3
         .zip(weight_scales)
         .map(|(&v, &ws)| {
             let s = input_scale as f64 * ws;
-            (v as f64 / s).round().clamp(i32::MIN as f64, i32::MAX as f64) as i32
+            (v as f64 / s)
+                .round()
+                .clamp(i32::MIN as f64, i32::MAX as f64) as i32
         })
         .collect()
 }

@@ -47,7 +47,7 @@ pub fn fake_quantize_constants(g: &Graph) -> Graph {
 pub fn run_qdq(
     g: &Graph,
     inputs: &[Tensor],
-    observe: Option<&mut dyn FnMut(ValueId, &Tensor)>,
+    observe: super::Observe<'_>,
 ) -> Result<Vec<Tensor>, InterpError> {
     run_qdq_prepared(&fake_quantize_constants(g), inputs, observe)
 }
@@ -56,7 +56,7 @@ pub fn run_qdq(
 pub fn run_qdq_prepared(
     g: &Graph,
     inputs: &[Tensor],
-    mut observe: Option<&mut dyn FnMut(ValueId, &Tensor)>,
+    mut observe: super::Observe<'_>,
 ) -> Result<Vec<Tensor>, InterpError> {
     run_hooked(g, inputs, &mut |v, t| {
         if let Some(q) = &g.value(v).quant {

@@ -5,8 +5,8 @@
 
 use super::arith::{Multiplier, rounded_average};
 use super::{
-    Arg, QTensor, accumulate, bias_values, broadcast_source, channel_scales, require_8bit,
-    requantize, tflite_bias, to_i32, weights, Numerics,
+    Arg, Numerics, QTensor, accumulate, bias_values, broadcast_source, channel_scales, requantize,
+    require_8bit, tflite_bias, to_i32, weights,
 };
 use trellis_ir::{BinaryOp, Op, Quant, TensorType, UnaryOp};
 
@@ -18,7 +18,9 @@ pub(super) fn kernel(
     out: &[&TensorType],
 ) -> Option<Result<Vec<QTensor>, String>> {
     Some(match op {
-        Op::Conv(_) | Op::Gemm(_) | Op::MatMul => weighted(op, args, oq[0], out[0]).map(|q| vec![q]),
+        Op::Conv(_) | Op::Gemm(_) | Op::MatMul => {
+            weighted(op, args, oq[0], out[0]).map(|q| vec![q])
+        }
         Op::Binary(b @ (BinaryOp::Add | BinaryOp::Sub)) => {
             add_sub(*b, args, oq[0], out[0]).map(|q| vec![q])
         }
@@ -32,8 +34,15 @@ pub(super) fn kernel(
                     "TFLite averages over the taps inside the image; count_include_pad with padding has no TFLite form".into(),
                 ));
             }
-            avg_pool(args, oq[0], out[0], pool.kernel, pool.strides, [pool.pads[0], pool.pads[1]])
-                .map(|q| vec![q])
+            avg_pool(
+                args,
+                oq[0],
+                out[0],
+                pool.kernel,
+                pool.strides,
+                [pool.pads[0], pool.pads[1]],
+            )
+            .map(|q| vec![q])
         }
         Op::GlobalAveragePool => {
             let x = args[0].q()?;
@@ -59,7 +68,10 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
         None => vec![0; a.channels],
     };
     // eff[c] = input_scale * filter_scale[c] / output_scale, from the f32 scales in f64.
-    let mult: Vec<Multiplier> = ws.iter().map(|&w| Multiplier::new(s_in * w / s_out)).collect();
+    let mult: Vec<Multiplier> = ws
+        .iter()
+        .map(|&w| Multiplier::new(s_in * w / s_out))
+        .collect();
     let (lo, hi) = oq.range();
     let data = a
         .acc

@@ -1,0 +1,279 @@
+//! Range observers: from the values a tensor took during calibration to the range its
+//! quantiser should cover.
+//!
+//! * **min-max** — the extremes seen;
+//! * **percentile** — the `p`-th percentile of |x| read from the histogram (the left edge
+//!   of the first bin whose cumulative share reaches `p`, as NVIDIA's histogram
+//!   calibrator reads it);
+//! * **entropy** — TensorRT's EntropyCalibration2 ([`entropy_amax`]);
+//! * **mse** — the clip that minimises the histogram-weighted squared error of an int8
+//!   fake quantiser ([`mse_amax`]);
+//! * **diffs** — the Vitis AI search for a power-of-two position ([`diffs_fix_pos`]).
+//!
+//! The histogram is NVIDIA's: 2048 bins of |x| over [0, max|x|] from the first batch;
+//! a later batch with a larger maximum extends it with bins of the same width, so batches
+//! merge without revisiting old data.
+
+use serde::{Deserialize, Serialize};
+use trellis_ir::Rounding;
+
+/// Bins of the first batch's histogram.
+pub const HISTOGRAM_BINS: usize = 2048;
+/// First candidate bin of the entropy and MSE searches.
+pub const START_BIN: usize = 128;
+/// Quantised levels of the entropy search (int8: 2^7).
+pub const QUANTIZED_LEVELS: usize = 128;
+
+/// A histogram of |x| with bins of one width starting at 0.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Histogram {
+    /// Bin width (0 until the first non-zero batch).
+    pub width: f64,
+    /// Counts per bin.
+    pub counts: Vec<f64>,
+}
+
+impl Histogram {
+    /// Upper edge of the last bin.
+    pub fn max_edge(&self) -> f64 {
+        self.width * self.counts.len() as f64
+    }
+
+    /// Adds a batch of values.
+    pub fn add(&mut self, xs: &[f32]) {
+        let amax = xs.iter().fold(0f32, |m, &v| m.max(v.abs())) as f64;
+        if self.counts.is_empty() || self.width == 0.0 {
+            if amax == 0.0 {
+                // Nothing to size the bins by yet: count the zeros in a single bin.
+                let zeros = self.counts.first().copied().unwrap_or(0.0);
+                self.counts = vec![zeros + xs.len() as f64];
+                self.width = 0.0;
+                return;
+            }
+            let carried = self.counts.first().copied().unwrap_or(0.0);
+            self.width = amax / HISTOGRAM_BINS as f64;
+            self.counts = vec![0.0; HISTOGRAM_BINS];
+            self.counts[0] = carried;
+        } else if amax > self.max_edge() {
+            let bins = (amax / self.width).ceil() as usize;
+            self.counts.resize(bins, 0.0);
+        }
+        let n = self.counts.len();
+        for &v in xs {
+            let i = ((v.abs() as f64 / self.width) as usize).min(n - 1);
+            self.counts[i] += 1.0;
+        }
+    }
+
+    /// Total count.
+    pub fn total(&self) -> f64 {
+        self.counts.iter().sum()
+    }
+}
+
+/// Left edge of the first bin whose cumulative share reaches `percentile` %.
+pub fn percentile_amax(h: &Histogram, percentile: f64) -> f64 {
+    let total = h.total();
+    if total == 0.0 || h.width == 0.0 {
+        return 0.0;
+    }
+    let target = percentile / 100.0;
+    let mut cdf = 0.0;
+    for (i, &c) in h.counts.iter().enumerate() {
+        cdf += c / total;
+        if cdf >= target {
+            return i as f64 * h.width;
+        }
+    }
+    h.max_edge()
+}
+
+/// TensorRT's EntropyCalibration2 threshold on a histogram of |x|.
+///
+/// With `bins[0]` replaced by `bins[1]`, for every candidate `i` from 128 to the number
+/// of bins: P is the first `i` bins with the mass beyond them folded into bin `i − 1`; Q
+/// merges the first `i` bins into 128 levels (bin `j` goes to level `⌊128 j / i⌋`), each
+/// level's mass spread evenly over its non-empty bins, empty bins staying empty. The
+/// divergence is KL(P‖Q) of the normalised distributions (∞ where Q is empty and P not).
+/// The last minimum wins and the threshold is the upper edge of bin `i − 1`, `i · width`.
+pub fn entropy_amax(h: &Histogram) -> f64 {
+    let n = h.counts.len();
+    if n < START_BIN || h.width == 0.0 {
+        return h.max_edge();
+    }
+    let mut bins = h.counts.clone();
+    bins[0] = bins[1];
+    let total: f64 = bins.iter().sum();
+    // Suffix sums: mass at and beyond each bin.
+    let mut beyond = vec![0f64; n + 1];
+    for j in (0..n).rev() {
+        beyond[j] = beyond[j + 1] + bins[j];
+    }
+    let mut best = (f64::INFINITY, n);
+    let mut level_sum = vec![0f64; QUANTIZED_LEVELS];
+    let mut level_nonempty = vec![0usize; QUANTIZED_LEVELS];
+    for i in START_BIN..=n {
+        level_sum.fill(0.0);
+        level_nonempty.fill(0);
+        for j in 0..i {
+            if bins[j] != 0.0 {
+                let k = j * QUANTIZED_LEVELS / i;
+                level_sum[k] += bins[j];
+                level_nonempty[k] += 1;
+            }
+        }
+        let outliers = beyond[i];
+        // Q's total is the mass of the first i bins; P's total is everything.
+        let q_total: f64 = level_sum.iter().sum();
+        let p_total = total;
+        let mut kl = 0.0;
+        for j in 0..i {
+            let mut p = bins[j];
+            if j == i - 1 {
+                p += outliers;
+            }
+            if p == 0.0 {
+                continue;
+            }
+            let q = if bins[j] != 0.0 {
+                let k = j * QUANTIZED_LEVELS / i;
+                level_sum[k] / level_nonempty[k] as f64
+            } else {
+                0.0
+            };
+            if q == 0.0 {
+                kl = f64::INFINITY;
+                break;
+            }
+            let (pn, qn) = (p / p_total, q / q_total);
+            kl += pn * (pn / qn).ln();
+        }
+        // `<=` so that the last minimum wins.
+        if kl <= best.0 {
+            best = (kl, i);
+        }
+    }
+    best.1 as f64 * h.width
+}
+
+/// The clip among the bin centres (from bin 128 on) that minimises the count-weighted
+/// squared error of symmetric int8 fake quantisation (scale 127/amax, ties to even,
+/// clamp to [-128, 127]) of the bin centres; the first minimum wins.
+pub fn mse_amax(h: &Histogram) -> f64 {
+    let n = h.counts.len();
+    if n <= START_BIN || h.width == 0.0 {
+        return h.max_edge();
+    }
+    let centres: Vec<f64> = (0..n).map(|i| (i as f64 + 0.5) * h.width).collect();
+    let mut best = (f64::INFINITY, centres[n - 1]);
+    for &amax in &centres[START_BIN..] {
+        let scale = 127.0 / amax;
+        let mse: f64 = centres
+            .iter()
+            .zip(&h.counts)
+            .map(|(&c, &w)| {
+                let q = (c * scale).round_ties_even().clamp(-128.0, 127.0) / scale;
+                (q - c) * (q - c) * w
+            })
+            .sum::<f64>()
+            / n as f64;
+        if mse < best.0 {
+            best = (mse, amax);
+        }
+    }
+    best.1
+}
+
+/// Largest fix position the DPU flow accepts for 8-bit tensors.
+pub const MAX_FIX_POS: i32 = 12;
+
+/// The Vitis AI "diffs" search on one batch: with `step = max(min / −128.5, max / 127.5)`
+/// the first position that cannot overflow is `fp0 = ⌊log2(1/step)⌋` (18 for an all-zero
+/// batch); positions `fp0 .. fp0 + scope` are tried and the one with the least squared
+/// error of `clamp(round(x · 2^fp), −128, 127) · 2^−fp` wins (the first on ties). Graph
+/// inputs search with `scope` 1, everything else with 5. The result is capped at
+/// [`MAX_FIX_POS`].
+pub fn diffs_fix_pos(xs: &[f32], scope: i32, rounding: Rounding) -> i32 {
+    let (mn, mx) = xs
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    let step = (mn as f64 / -128.5).max(mx as f64 / 127.5);
+    let fp0 = if step > f32::MIN_POSITIVE as f64 {
+        (1.0 / step).log2().floor() as i32
+    } else {
+        18
+    };
+    let mut best = (f64::INFINITY, fp0);
+    for fp in fp0..fp0 + scope.max(1) {
+        let s = (fp as f64).exp2();
+        let err: f64 = xs
+            .iter()
+            .map(|&v| {
+                let v = v as f64;
+                let q = rounding.round(v * s).clamp(-128.0, 127.0) / s;
+                (v - q) * (v - q)
+            })
+            .sum();
+        if err < best.0 {
+            best = (err, fp);
+        }
+    }
+    best.1.min(MAX_FIX_POS)
+}
+
+/// The most frequent position over batches (Vitis AI's "modal" statistic); ties go to the
+/// smaller position, which overflows less.
+pub fn modal(votes: &std::collections::BTreeMap<i32, usize>) -> Option<i32> {
+    let best = votes.values().copied().max()?;
+    votes.iter().find(|(_, c)| **c == best).map(|(fp, _)| *fp)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histogram_grows_with_the_same_width() {
+        let mut h = Histogram::default();
+        h.add(&[0.0, 1.0, -2.0]);
+        assert_eq!(h.counts.len(), 2048);
+        assert_eq!(h.width, 2.0 / 2048.0);
+        assert_eq!(h.counts[0], 1.0);
+        assert_eq!(h.counts[1024], 1.0);
+        assert_eq!(h.counts[2047], 1.0);
+        h.add(&[3.0]);
+        assert_eq!(h.counts.len(), 3072);
+        assert_eq!(h.counts[3071], 1.0);
+        assert_eq!(h.total(), 4.0);
+    }
+
+    #[test]
+    fn percentile_reads_the_left_edge() {
+        let mut h = Histogram::default();
+        let xs: Vec<f32> = (1..=2048).map(|i| i as f32).collect();
+        h.add(&xs);
+        // Width 1: value i lands in bin i, the maximum shares the last bin with 2047.
+        assert_eq!(percentile_amax(&h, 50.0), 1024.0);
+        assert_eq!(percentile_amax(&h, 100.0), 2047.0);
+    }
+
+    #[test]
+    fn diffs_prefers_saturating_a_lone_outlier() {
+        // 10000 values of 0.1 and one of 1.3: the no-overflow position is 6
+        // (1/step = 127.5/1.3 = 98 → ⌊log2⌋ = 6). At 6 each 0.1 rounds to 6/64 (error
+        // 3.9e-5 each, 0.39 in all); at 7 to 13/128 (2.4e-6 each, 0.024) while the outlier
+        // clips to 127/128 (0.095): 7 wins. At 8 the outlier costs 0.65.
+        let mut xs = vec![0.1f32; 10_000];
+        xs.push(1.3);
+        assert_eq!(diffs_fix_pos(&xs, 5, Rounding::HalfUp), 7);
+        assert_eq!(diffs_fix_pos(&xs, 1, Rounding::HalfUp), 6);
+        assert_eq!(diffs_fix_pos(&[0.0; 4], 5, Rounding::HalfUp), 12);
+        let mut votes = std::collections::BTreeMap::new();
+        votes.insert(5, 2);
+        votes.insert(4, 2);
+        votes.insert(6, 1);
+        assert_eq!(modal(&votes), Some(4));
+    }
+}

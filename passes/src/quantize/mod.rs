@@ -1,0 +1,469 @@
+//! # Quantisation schemes: one calibrated graph, one pass per target
+//!
+//! Each scheme is a [`Pass`](crate::Pass) that annotates the FP32 graph with the
+//! [`Quant`] parameters its target stores; none of them changes an op (the DPU pass
+//! also snaps LeakyReLU slopes to the DPU's 26/256 and says so). The annotated graph is
+//! what the interpreter's quantised executors run and what the backends lower.
+//!
+//! | pass | activations | weights | bias |
+//! |---|---|---|---|
+//! | [`tflite::QuantizeTflite`] | int8 asymmetric per tensor | int8 symmetric [-127, 127], per channel (conv), per tensor (fully connected) | int32, scale s_in·s_w |
+//! | [`tensorrt::QuantizeTensorrt`] | int8 symmetric at the Q/DQ points TensorRT recommends | int8 symmetric per channel | float |
+//! | [`dpu::QuantizeDpu`] | int8 power of two | int8 power of two per tensor | int8 power of two |
+//! | [`nbit::QuantizeNbit`] | n-bit symmetric (1 bit: bipolar) | n-bit symmetric per channel | float |
+//!
+//! Values that a target requires to share parameters (the input and output of pools,
+//! reshapes, resizes and pads, every input of a concatenation, a producer and the ReLU
+//! fused into it) are grouped ([`Groups`]) and the group takes the union of its members'
+//! ranges.
+
+pub mod dpu;
+pub mod nbit;
+pub mod tensorrt;
+pub mod tflite;
+
+use crate::calibrate::{Calibration, Method, Range};
+use std::collections::{BTreeSet, HashMap};
+use trellis_ir::{BinaryOp, DType, Graph, NodeId, Op, Quant, QuantParams, UnaryOp, ValueId};
+
+/// Options every scheme shares.
+#[derive(Clone, Debug)]
+pub struct QuantizeOptions {
+    /// Observer that turns statistics into ranges.
+    pub method: Method,
+    /// Percentile for [`Method::Percentile`].
+    pub percentile: f64,
+    /// Nodes left in float (by name).
+    pub keep_float: BTreeSet<String>,
+}
+
+impl Default for QuantizeOptions {
+    fn default() -> Self {
+        QuantizeOptions {
+            method: Method::MinMax,
+            percentile: 99.99,
+            keep_float: BTreeSet::new(),
+        }
+    }
+}
+
+/// Removes every quantisation annotation (so a scheme can be re-run on the same graph).
+pub fn clear(g: &mut Graph) {
+    let ids: Vec<ValueId> = g.values().map(|(id, _)| id).collect();
+    for id in ids {
+        g.value_mut(id).quant = None;
+    }
+}
+
+/// The f32 activation values of a graph: inputs and node outputs, in topological order.
+pub(crate) fn activations(g: &Graph) -> Vec<ValueId> {
+    let mut out: Vec<ValueId> = g
+        .inputs()
+        .iter()
+        .copied()
+        .filter(|&v| g.value(v).ty.dtype == DType::F32)
+        .collect();
+    for n in g.topo_order().unwrap_or_default() {
+        for &o in &g.node(n).outputs {
+            if g.value(o).ty.dtype == DType::F32 {
+                out.push(o);
+            }
+        }
+    }
+    out
+}
+
+/// The range calibration gives a value (by name), or `None` if it was never observed.
+pub(crate) fn observed(
+    cal: &Calibration,
+    g: &Graph,
+    v: ValueId,
+    opts: &QuantizeOptions,
+) -> Option<Range> {
+    cal.range(&g.value(v).name, opts.method, opts.percentile)
+}
+
+/// Ops whose output a target stores with its input's parameters (they move or select
+/// values without arithmetic).
+pub fn is_pass_through(op: &Op) -> bool {
+    matches!(
+        op,
+        Op::MaxPool(_)
+            | Op::Reshape { .. }
+            | Op::Transpose { .. }
+            | Op::Slice { .. }
+            | Op::Identity
+            | Op::Resize(_)
+            | Op::Pad { .. }
+            | Op::Split { .. }
+            | Op::Concat { .. }
+    )
+}
+
+/// A ReLU-like activation a target folds into the op before it (as its clamp).
+pub fn is_fusable_activation(op: &Op) -> bool {
+    match op {
+        Op::Unary(UnaryOp::Relu) => true,
+        Op::Clip { min, max } => {
+            (*min == 0.0 && (*max == 6.0 || max.is_infinite())) || (*min == -1.0 && *max == 1.0)
+        }
+        _ => false,
+    }
+}
+
+/// Ops that can absorb a following activation.
+pub fn absorbs_activation(op: &Op) -> bool {
+    matches!(
+        op,
+        Op::Conv(_)
+            | Op::Gemm(_)
+            | Op::MatMul
+            | Op::Binary(BinaryOp::Add | BinaryOp::Sub | BinaryOp::Mul)
+    )
+}
+
+/// Value groups that must share parameters, with the range of each.
+pub(crate) struct Groups {
+    parent: HashMap<ValueId, ValueId>,
+    /// Values whose own statistics do not count (a producer whose fused activation
+    /// clips it: the group's range is the activation's).
+    rangeless: BTreeSet<ValueId>,
+}
+
+impl Groups {
+    /// Groups for a graph: pass-through ops join output and inputs, fused activations join
+    /// producer and activation; values in `fixed` (parameters set by the target) and
+    /// nodes in `keep_float` join nothing.
+    pub fn new(g: &Graph, fixed: &BTreeSet<ValueId>, keep_float: &BTreeSet<String>) -> Groups {
+        let mut gr = Groups {
+            parent: HashMap::new(),
+            rangeless: BTreeSet::new(),
+        };
+        let order = g.topo_order().unwrap_or_default();
+        for &n in &order {
+            let node = g.node(n);
+            if keep_float.contains(&node.name) {
+                continue;
+            }
+            let acts = |v: &ValueId| g.value(*v).constant().is_none() && !fixed.contains(v);
+            if is_pass_through(&node.op) {
+                let ins: Vec<ValueId> = match node.op {
+                    Op::Concat { .. } => node.inputs.clone(),
+                    _ => vec![node.inputs[0]],
+                };
+                for i in ins.iter().filter(|v| acts(v)) {
+                    for o in node.outputs.iter().filter(|v| acts(v)) {
+                        gr.union(*i, *o);
+                    }
+                }
+            }
+            if is_fusable_activation(&node.op)
+                && let Some(p) = g.producer(node.inputs[0])
+                && absorbs_activation(&g.node(p).op)
+                && !keep_float.contains(&g.node(p).name)
+                && g.use_count(node.inputs[0]) == 1
+                && !g.outputs().contains(&node.inputs[0])
+                && acts(&node.inputs[0])
+                && acts(&node.outputs[0])
+            {
+                gr.union(node.inputs[0], node.outputs[0]);
+                gr.rangeless.insert(node.inputs[0]);
+            }
+        }
+        gr
+    }
+
+    fn find(&mut self, v: ValueId) -> ValueId {
+        let p = *self.parent.get(&v).unwrap_or(&v);
+        if p == v {
+            return v;
+        }
+        let r = self.find(p);
+        self.parent.insert(v, r);
+        r
+    }
+
+    fn union(&mut self, a: ValueId, b: ValueId) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra != rb {
+            // The smaller id becomes the root, so grouping is deterministic.
+            let (root, child) = if ra < rb { (ra, rb) } else { (rb, ra) };
+            self.parent.insert(child, root);
+        }
+    }
+
+    /// Every value's group representative.
+    pub fn classes(&mut self, values: &[ValueId]) -> HashMap<ValueId, ValueId> {
+        values.iter().map(|&v| (v, self.find(v))).collect()
+    }
+
+    /// Whether the value's own statistics are ignored.
+    pub fn is_rangeless(&self, v: ValueId) -> bool {
+        self.rangeless.contains(&v)
+    }
+}
+
+/// Symmetric per-channel (or per-tensor when `axis` is `None`) scales `max|w| / qmax`
+/// of a weight tensor; an all-zero channel gets scale 1.
+pub(crate) fn symmetric_scales(
+    w: &[f32],
+    shape: &[usize],
+    axis: Option<usize>,
+    qmax: f32,
+) -> Vec<f32> {
+    let scale = |m: f32| if m > 0.0 { m / qmax } else { 1.0 };
+    match axis {
+        None => vec![scale(w.iter().fold(0f32, |m, v| m.max(v.abs())))],
+        Some(a) => {
+            let inner: usize = shape[a + 1..].iter().product();
+            let n = shape[a];
+            let mut m = vec![0f32; n];
+            for (i, v) in w.iter().enumerate() {
+                let c = (i / inner) % n;
+                m[c] = m[c].max(v.abs());
+            }
+            m.into_iter().map(scale).collect()
+        }
+    }
+}
+
+/// A symmetric int8 weight annotation (zero points 0).
+pub(crate) fn weight_quant(scales: Vec<f32>, axis: Option<usize>, dtype: DType) -> Quant {
+    let params = match axis {
+        None => QuantParams::PerTensor {
+            scale: scales[0],
+            zero_point: 0,
+        },
+        Some(axis) => QuantParams::PerAxis {
+            axis,
+            zero_points: vec![0; scales.len()],
+            scales,
+        },
+    };
+    Quant { dtype, params }
+}
+
+/// The weight input of a weighted node and the axis its output channels run along.
+pub(crate) fn weight_axis(g: &Graph, n: NodeId) -> Option<(ValueId, usize)> {
+    let node = g.node(n);
+    let w = *node.inputs.get(1)?;
+    g.value(w).constant()?;
+    let axis = match &node.op {
+        Op::Conv(_) => 0,
+        Op::ConvTranspose(_) => 1,
+        Op::Gemm(gm) => usize::from(!gm.trans_b),
+        Op::MatMul if g.value(w).ty.rank() == 2 => 1,
+        _ => return None,
+    };
+    Some((w, axis))
+}
+
+/// Names of nodes in `keep_float` that the graph does not have.
+pub fn unknown_nodes(g: &Graph, keep_float: &BTreeSet<String>) -> Vec<String> {
+    let names: BTreeSet<&str> = g
+        .topo_order()
+        .unwrap_or_default()
+        .into_iter()
+        .map(|n| g.node(n).name.as_str())
+        .collect();
+    keep_float
+        .iter()
+        .filter(|k| !names.contains(k.as_str()))
+        .cloned()
+        .collect()
+}
+
+/// A target's quantisation scheme.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "name", rename_all = "kebab-case")]
+pub enum Scheme {
+    /// TFLite int8 (Edge TPU, TFLite on a CPU).
+    Tflite,
+    /// TensorRT explicit int8 (Q/DQ).
+    Tensorrt,
+    /// Vitis AI DPU power-of-two int8.
+    Dpu,
+    /// FINN n-bit.
+    Nbit {
+        /// Weight bits.
+        weight_bits: u8,
+        /// Activation bits.
+        act_bits: u8,
+    },
+}
+
+impl Scheme {
+    /// The CLI spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scheme::Tflite => "tflite",
+            Scheme::Tensorrt => "tensorrt",
+            Scheme::Dpu => "dpu",
+            Scheme::Nbit { .. } => "nbit",
+        }
+    }
+
+    /// The observer a scheme's own toolchain uses by default: TFLite's converter takes
+    /// min/max, TensorRT's calibrator entropy, Vitis AI "diffs".
+    pub fn default_method(self) -> Method {
+        match self {
+            Scheme::Tflite | Scheme::Nbit { .. } => Method::MinMax,
+            Scheme::Tensorrt => Method::Entropy,
+            Scheme::Dpu => Method::Diffs,
+        }
+    }
+
+    /// The integer executor that computes this scheme exactly, or `None` for the schemes
+    /// simulated with Q/DQ pairs.
+    pub fn numerics(self) -> Option<trellis_interp::quant::Numerics> {
+        match self {
+            Scheme::Tflite => Some(trellis_interp::quant::Numerics::Tflite),
+            Scheme::Dpu => Some(trellis_interp::quant::Numerics::Dpu),
+            Scheme::Tensorrt | Scheme::Nbit { .. } => None,
+        }
+    }
+
+    /// The scheme's pass over a calibrated graph.
+    pub fn pass<'a>(
+        self,
+        calibration: &'a Calibration,
+        options: QuantizeOptions,
+    ) -> Box<dyn crate::Pass + 'a> {
+        match self {
+            Scheme::Tflite => Box::new(tflite::QuantizeTflite {
+                calibration,
+                options,
+            }),
+            Scheme::Tensorrt => Box::new(tensorrt::QuantizeTensorrt {
+                calibration,
+                options,
+            }),
+            Scheme::Dpu => Box::new(dpu::QuantizeDpu {
+                calibration,
+                options,
+            }),
+            Scheme::Nbit {
+                weight_bits,
+                act_bits,
+            } => Box::new(nbit::QuantizeNbit {
+                calibration,
+                options,
+                weight_bits,
+                act_bits,
+            }),
+        }
+    }
+
+    /// Runs the quantised graph on f32 inputs in this scheme's numerics; `observe` sees
+    /// every graph input and node output as the target holds it (dequantised).
+    pub fn execute(
+        self,
+        g: &Graph,
+        keep_float: &BTreeSet<String>,
+        inputs: &[trellis_ir::Tensor],
+        observe: trellis_interp::quant::Observe<'_>,
+    ) -> Result<Vec<trellis_ir::Tensor>, trellis_interp::InterpError> {
+        match self.numerics() {
+            Some(n) => trellis_interp::quant::run_integer(g, n, keep_float, inputs, observe),
+            None => trellis_interp::quant::qdq::run_qdq_prepared(g, inputs, observe),
+        }
+    }
+
+    /// The graph [`Scheme::execute`] should be given: Q/DQ schemes fake-quantise their
+    /// constants once here.
+    pub fn prepare(self, g: &Graph) -> Graph {
+        match self.numerics() {
+            Some(_) => g.clone(),
+            None => trellis_interp::quant::qdq::fake_quantize_constants(g),
+        }
+    }
+}
+
+/// Version tag of [`QuantizedModel`] files.
+pub const QUANTIZED_FORMAT: &str = "trellis-quantized/1";
+
+/// The machine-readable quantised model: the source ONNX (by file name, next to this
+/// record), how it was quantised, and every annotation by value name. Loading re-imports
+/// the ONNX, canonicalises it and applies the record, which gives back exactly the graph
+/// that was quantised.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QuantizedModel {
+    /// Always [`QUANTIZED_FORMAT`].
+    pub format: String,
+    /// The ONNX file, relative to this record.
+    pub model: String,
+    /// The scheme.
+    pub scheme: Scheme,
+    /// The observer.
+    pub method: Method,
+    /// Percentile used by the percentile observer.
+    pub percentile: f64,
+    /// Nodes left in float.
+    pub keep_float: BTreeSet<String>,
+    /// Static input shapes given at import.
+    pub input_shapes: std::collections::BTreeMap<String, Vec<usize>>,
+    /// Every annotation, by value name.
+    pub values: std::collections::BTreeMap<String, Quant>,
+}
+
+impl QuantizedModel {
+    /// The record of a quantised graph.
+    pub fn from_graph(
+        g: &Graph,
+        model: &str,
+        scheme: Scheme,
+        options: &QuantizeOptions,
+        input_shapes: std::collections::BTreeMap<String, Vec<usize>>,
+    ) -> QuantizedModel {
+        QuantizedModel {
+            format: QUANTIZED_FORMAT.into(),
+            model: model.into(),
+            scheme,
+            method: options.method,
+            percentile: options.percentile,
+            keep_float: options.keep_float.clone(),
+            input_shapes,
+            values: g
+                .values()
+                .filter(|(id, _)| g.live_values().contains(id))
+                .filter_map(|(_, v)| v.quant.clone().map(|q| (v.name.clone(), q)))
+                .collect(),
+        }
+    }
+
+    /// Applies the record to the canonicalised graph of its ONNX model: the scheme's op
+    /// rewrites, then every annotation. Fails if the format is unknown, a named value is
+    /// missing, or the annotated graph does not verify.
+    pub fn apply(&self, g: &mut Graph) -> Result<(), String> {
+        if self.format != QUANTIZED_FORMAT {
+            return Err(format!(
+                "format {:?} is not {QUANTIZED_FORMAT:?}",
+                self.format
+            ));
+        }
+        clear(g);
+        if self.scheme == Scheme::Dpu {
+            dpu::snap_leaky_slopes(g, &self.keep_float);
+        }
+        let by_name: HashMap<String, ValueId> = g
+            .live_values()
+            .into_iter()
+            .map(|v| (g.value(v).name.clone(), v))
+            .collect();
+        for (name, q) in &self.values {
+            let v = by_name
+                .get(name)
+                .ok_or_else(|| format!("the model has no value {name:?}"))?;
+            g.value_mut(*v).quant = Some(q.clone());
+        }
+        let unknown = unknown_nodes(g, &self.keep_float);
+        if !unknown.is_empty() {
+            return Err(format!(
+                "keep_float names unknown nodes: {}",
+                unknown.join(", ")
+            ));
+        }
+        trellis_ir::verify(g).map_err(|e| e.to_string())
+    }
+}

@@ -1,0 +1,87 @@
+//! `quantize-nbit`: FINN-style n-bit quantisation (1–8 bits), the annotation the FINN
+//! backend streamlines into thresholds.
+//!
+//! Weights are symmetric per output channel on a signed `w`-bit grid (`scale = max|w| /
+//! (2^(w−1) − 1)`); activations symmetric per tensor on an `a`-bit grid, unsigned when
+//! the calibrated range is non-negative (after a ReLU). One bit means bipolar (±1 times a
+//! scale) for both. Biases stay float. The interpreter runs the result as a Q/DQ
+//! simulation. Changes no op.
+
+use super::{QuantizeOptions, activations, observed, symmetric_scales, weight_axis, weight_quant};
+use crate::calibrate::Calibration;
+use crate::{Pass, PassError};
+use trellis_ir::{DType, Graph, Quant, QuantParams};
+
+/// The n-bit quantisation pass.
+pub struct QuantizeNbit<'a> {
+    /// Calibration statistics.
+    pub calibration: &'a Calibration,
+    /// Shared options.
+    pub options: QuantizeOptions,
+    /// Weight bits, 1..=8.
+    pub weight_bits: u8,
+    /// Activation bits, 1..=8.
+    pub act_bits: u8,
+}
+
+/// The storage type and largest magnitude of an n-bit grid.
+pub fn grid(bits: u8, signed: bool) -> (DType, f32) {
+    if bits == 1 {
+        return (DType::Bipolar, 1.0);
+    }
+    let dtype = DType::int(bits, signed).expect("1..=8 bits");
+    let qmax = if signed {
+        ((1u32 << (bits - 1)) - 1) as f32
+    } else {
+        ((1u32 << bits) - 1) as f32
+    };
+    (dtype, qmax)
+}
+
+impl Pass for QuantizeNbit<'_> {
+    fn name(&self) -> &'static str {
+        "quantize-nbit"
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        for (what, b) in [("weight", self.weight_bits), ("activation", self.act_bits)] {
+            if !(1..=8).contains(&b) {
+                return Err(PassError::Node {
+                    pass: "quantize-nbit",
+                    node: String::new(),
+                    message: format!("{what} bits must be 1..=8, got {b}"),
+                });
+            }
+        }
+        super::clear(g);
+        for v in activations(g) {
+            let Some(r) = observed(self.calibration, g, v, &self.options) else {
+                continue;
+            };
+            let unsigned = r.lo >= 0.0 && self.act_bits > 1;
+            let (dtype, qmax) = grid(self.act_bits, !unsigned);
+            let amax = r.amax();
+            let scale = if amax > 0.0 { amax / qmax } else { 1.0 };
+            g.value_mut(v).quant = Some(Quant {
+                dtype,
+                params: QuantParams::PerTensor {
+                    scale,
+                    zero_point: 0,
+                },
+            });
+        }
+        for n in g.topo_order().unwrap_or_default() {
+            if self.options.keep_float.contains(&g.node(n).name) {
+                continue;
+            }
+            if let Some((w, axis)) = weight_axis(g, n) {
+                let t = g.value(w).constant().unwrap().clone();
+                let Some(x) = t.as_f32() else { continue };
+                let (dtype, qmax) = grid(self.weight_bits, true);
+                let scales = symmetric_scales(x, &t.shape, Some(axis), qmax);
+                g.value_mut(w).quant = Some(weight_quant(scales, Some(axis), dtype));
+            }
+        }
+        Ok(true)
+    }
+}

@@ -1,0 +1,125 @@
+//! `quantize-tensorrt`: TensorRT's explicit int8 scheme.
+//!
+//! Activations are symmetric per tensor (`scale = amax / 127`, zero point 0) and carry a
+//! Q/DQ pair only where TensorRT's placement guidance puts one: on the data input of every
+//! Conv, ConvTranspose, Gemm and MatMul (never on their outputs); on the inputs and the
+//! output of Concat, AveragePool and GlobalAveragePool; on the skip branch of a residual
+//! Add (the input not produced by a convolution, when the other one is). Weights are int8
+//! symmetric per output channel; biases stay float. What follows the last weighted layer
+//! (the detection head's tail) stays in float. Changes no op.
+
+use super::{QuantizeOptions, activations, observed, symmetric_scales, weight_axis, weight_quant};
+use crate::calibrate::Calibration;
+use crate::{Pass, PassError};
+use std::collections::BTreeSet;
+use trellis_ir::{BinaryOp, DType, Graph, Op, Quant, QuantParams, ValueId};
+
+/// The TensorRT int8 quantisation pass.
+pub struct QuantizeTensorrt<'a> {
+    /// Calibration statistics.
+    pub calibration: &'a Calibration,
+    /// Shared options.
+    pub options: QuantizeOptions,
+}
+
+/// The activation values that get a Q/DQ pair.
+pub fn qdq_points(g: &Graph, keep_float: &BTreeSet<String>) -> BTreeSet<ValueId> {
+    let mut points = BTreeSet::new();
+    let is_act = |v: ValueId| g.value(v).constant().is_none() && g.value(v).ty.dtype == DType::F32;
+    let weighted = |v: ValueId| {
+        g.producer(v).is_some_and(|p| {
+            matches!(
+                g.node(p).op,
+                Op::Conv(_) | Op::ConvTranspose(_) | Op::Gemm(_) | Op::MatMul
+            )
+        })
+    };
+    let order = g.topo_order().unwrap_or_default();
+    // Nodes from which a weighted layer is reachable: anything else is the head's tail.
+    let mut feeds_weighted: BTreeSet<trellis_ir::NodeId> = BTreeSet::new();
+    for &n in order.iter().rev() {
+        let node = g.node(n);
+        let is_weighted = matches!(
+            node.op,
+            Op::Conv(_) | Op::ConvTranspose(_) | Op::Gemm(_) | Op::MatMul
+        );
+        let downstream = node
+            .outputs
+            .iter()
+            .any(|&o| g.uses(o).iter().any(|(r, _)| feeds_weighted.contains(r)));
+        if is_weighted || downstream {
+            feeds_weighted.insert(n);
+        }
+    }
+    for &n in &order {
+        let node = g.node(n);
+        if keep_float.contains(&node.name) {
+            continue;
+        }
+        match &node.op {
+            Op::Conv(_) | Op::ConvTranspose(_) | Op::Gemm(_) | Op::MatMul
+                if is_act(node.inputs[0]) =>
+            {
+                points.insert(node.inputs[0]);
+            }
+            Op::Concat { .. } | Op::AveragePool { .. } | Op::GlobalAveragePool
+                if feeds_weighted.contains(&n) =>
+            {
+                points.extend(node.inputs.iter().copied().filter(|&v| is_act(v)));
+                points.extend(node.outputs.iter().copied().filter(|&v| is_act(v)));
+            }
+            Op::Binary(BinaryOp::Add) if node.inputs.len() == 2 => {
+                let (a, b) = (node.inputs[0], node.inputs[1]);
+                if is_act(a) && is_act(b) {
+                    match (weighted(a), weighted(b)) {
+                        (true, false) => {
+                            points.insert(b);
+                        }
+                        (false, true) => {
+                            points.insert(a);
+                        }
+                        _ => {}
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    points
+}
+
+impl Pass for QuantizeTensorrt<'_> {
+    fn name(&self) -> &'static str {
+        "quantize-tensorrt"
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        super::clear(g);
+        let points = qdq_points(g, &self.options.keep_float);
+        for v in activations(g) {
+            if !points.contains(&v) {
+                continue;
+            }
+            if let Some(r) = observed(self.calibration, g, v, &self.options) {
+                let amax = r.amax();
+                let scale = if amax > 0.0 { amax / 127.0 } else { 1.0 };
+                g.value_mut(v).quant = Some(Quant::i8(QuantParams::PerTensor {
+                    scale,
+                    zero_point: 0,
+                }));
+            }
+        }
+        for n in g.topo_order().unwrap_or_default() {
+            if self.options.keep_float.contains(&g.node(n).name) {
+                continue;
+            }
+            if let Some((w, axis)) = weight_axis(g, n) {
+                let t = g.value(w).constant().unwrap().clone();
+                let Some(x) = t.as_f32() else { continue };
+                let scales = symmetric_scales(x, &t.shape, Some(axis), 127.0);
+                g.value_mut(w).quant = Some(weight_quant(scales, Some(axis), DType::I8));
+            }
+        }
+        Ok(true)
+    }
+}

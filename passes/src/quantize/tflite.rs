@@ -1,0 +1,140 @@
+//! `quantize-tflite`: TFLite's int8 scheme.
+//!
+//! Activations are int8 per tensor and asymmetric: a range `[lo, hi]` widened to hold 0
+//! gives `scale = (hi − lo) / 255`, `zp = clamp(round(−128 − lo / scale))`. LOGISTIC and
+//! SOFTMAX outputs are fixed at (1/256, −128), TANH at (1/128, 0). Convolution weights are
+//! symmetric per output channel in [−127, 127] (axis 0 of the IR's `[M, C/g, kh, kw]`,
+//! which is the depthwise channel axis for a depthwise convolution); fully connected
+//! weights per tensor. Biases are int32 with scale `s_in · s_w[c]`. Constant operands of
+//! element-wise ops get their own asymmetric parameters. Changes no op.
+
+use super::{
+    Groups, QuantizeOptions, activations, observed, symmetric_scales, weight_axis, weight_quant,
+};
+use crate::calibrate::{Calibration, Range};
+use crate::{Pass, PassError};
+use std::collections::{BTreeSet, HashMap};
+use trellis_ir::{DType, Graph, Op, Quant, QuantParams, UnaryOp, ValueId};
+
+/// The TFLite int8 quantisation pass.
+pub struct QuantizeTflite<'a> {
+    /// Calibration statistics.
+    pub calibration: &'a Calibration,
+    /// Shared options.
+    pub options: QuantizeOptions,
+}
+
+/// TFLite's asymmetric int8 parameters for a range (0 always representable).
+pub fn asymmetric_int8(r: Range) -> QuantParams {
+    let lo = r.lo.min(0.0) as f64;
+    let mut hi = r.hi.max(0.0) as f64;
+    if hi - lo < 1e-12 {
+        hi = lo + 1e-6;
+    }
+    let scale = ((hi - lo) / 255.0) as f32;
+    let zp = (-128.0 - lo / scale as f64).round().clamp(-128.0, 127.0) as i32;
+    QuantParams::PerTensor {
+        scale,
+        zero_point: zp,
+    }
+}
+
+/// The fixed output parameters TFLite requires for `op`, if any.
+pub fn fixed_output(op: &Op) -> Option<QuantParams> {
+    let (scale, zero_point) = match op {
+        Op::Unary(UnaryOp::Sigmoid) | Op::Softmax { .. } => (1.0 / 256.0, -128),
+        Op::Unary(UnaryOp::Tanh) => (1.0 / 128.0, 0),
+        _ => return None,
+    };
+    Some(QuantParams::PerTensor { scale, zero_point })
+}
+
+impl Pass for QuantizeTflite<'_> {
+    fn name(&self) -> &'static str {
+        "quantize-tflite"
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        super::clear(g);
+        let order = g.topo_order().unwrap_or_default();
+        let keep = &self.options.keep_float;
+        // Fixed outputs first: they never join a group.
+        let mut fixed: HashMap<ValueId, QuantParams> = HashMap::new();
+        for &n in &order {
+            if let Some(p) = fixed_output(&g.node(n).op) {
+                fixed.insert(g.node(n).outputs[0], p);
+            }
+        }
+        let fixed_ids: BTreeSet<ValueId> = fixed.keys().copied().collect();
+        let mut groups = Groups::new(g, &fixed_ids, keep);
+        let acts = activations(g);
+        let classes = groups.classes(&acts);
+        let mut ranges: HashMap<ValueId, Range> = HashMap::new();
+        for &v in &acts {
+            if groups.is_rangeless(v) || fixed.contains_key(&v) {
+                continue;
+            }
+            if let Some(r) = observed(self.calibration, g, v, &self.options) {
+                let root = classes[&v];
+                let merged = ranges.get(&root).map_or(r, |m: &Range| m.union(r));
+                ranges.insert(root, merged);
+            }
+        }
+        for &v in &acts {
+            let params = match fixed.get(&v) {
+                Some(p) => Some(p.clone()),
+                None => ranges.get(&classes[&v]).map(|&r| asymmetric_int8(r)),
+            };
+            g.value_mut(v).quant = params.map(Quant::i8);
+        }
+        // Weights, biases and constant operands.
+        for &n in &order {
+            let node = g.node(n).clone();
+            if keep.contains(&node.name) {
+                continue;
+            }
+            if let Some((w, axis)) = weight_axis(g, n) {
+                let per_channel = matches!(node.op, Op::Conv(_));
+                let axis = per_channel.then_some(axis);
+                let t = g.value(w).constant().unwrap().clone();
+                let Some(x) = t.as_f32() else { continue };
+                let scales = symmetric_scales(x, &t.shape, axis, 127.0);
+                let wq = weight_quant(scales.clone(), axis, DType::I8);
+                g.value_mut(w).quant = Some(wq);
+                if let (Some(&b), Some(QuantParams::PerTensor { scale: s_in, .. })) = (
+                    node.inputs.get(2),
+                    g.value(node.inputs[0]).quant.as_ref().map(|q| &q.params),
+                ) && g.value(b).constant().is_some()
+                    && g.value(b).ty.rank() == 1
+                {
+                    let channels = g.value(b).ty.numel();
+                    let bs: Vec<f32> = (0..channels)
+                        .map(|c| s_in * scales[if scales.len() == 1 { 0 } else { c }])
+                        .collect();
+                    g.value_mut(b).quant = Some(Quant {
+                        dtype: DType::I32,
+                        params: QuantParams::PerAxis {
+                            axis: 0,
+                            zero_points: vec![0; channels],
+                            scales: bs,
+                        },
+                    });
+                }
+                continue;
+            }
+            if matches!(node.op, Op::Binary(_)) {
+                for &i in &node.inputs {
+                    if let Some(t) = g.value(i).constant().cloned()
+                        && let Some(x) = t.as_f32()
+                    {
+                        let (lo, hi) = x
+                            .iter()
+                            .fold((0f32, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
+                        g.value_mut(i).quant = Some(Quant::i8(asymmetric_int8(Range { lo, hi })));
+                    }
+                }
+            }
+        }
+        Ok(true)
+    }
+}

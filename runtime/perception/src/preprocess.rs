@@ -1,0 +1,406 @@
+//! Image preprocessing: from a PNG or JPEG file to the network's input tensor.
+//!
+//! A [`PreprocessSpec`] is the contract between calibration, evaluation and the robot: the
+//! same spec is stored with every quantised model and deployment bundle, so all three feed
+//! the network identically. A pixel `p` (0–255) of each channel becomes
+//! `(p · scale − mean[c]) / std[c]`, computed in f32 in that order. `size` is
+//! `[width, height]`. `stretch` resizes to the size bilinearly (half-pixel centres);
+//! `letterbox` scales to fit, keeping the aspect ratio, and pads with `pad_value`
+//! centred. An image already at the size is used as is. With `tile`, an image is cut into
+//! `tile × tile` crops with the thesis' overlap rule (see [`crate::tiling`]), each crop one
+//! sample.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Tensor layout of the network input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Layout {
+    /// Channels first.
+    #[serde(rename = "NCHW")]
+    Nchw,
+    /// Channels last.
+    #[serde(rename = "NHWC")]
+    Nhwc,
+}
+
+/// Channel order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Colour {
+    /// Red, green, blue.
+    #[serde(rename = "RGB")]
+    Rgb,
+    /// Blue, green, red (OpenCV's order).
+    #[serde(rename = "BGR")]
+    Bgr,
+}
+
+/// How an image is brought to the network's size.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ResizeMode {
+    /// Resize both axes independently.
+    Stretch,
+    /// Fit inside, keep the aspect ratio, pad the rest.
+    Letterbox,
+}
+
+/// Tiling of large images before preprocessing.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Tiling {
+    /// Tile side in pixels.
+    pub size: usize,
+    /// Overlap between neighbouring tiles, as a fraction of the tile (0 ≤ overlap < 1).
+    pub overlap: f64,
+}
+
+/// The preprocessing a network expects.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PreprocessSpec {
+    /// Input layout.
+    pub layout: Layout,
+    /// Channel order.
+    pub colour: Colour,
+    /// Resize mode.
+    pub resize: ResizeMode,
+    /// `[width, height]` of the network input.
+    pub size: [usize; 2],
+    /// Multiplier applied to each 0–255 pixel first.
+    pub scale: f32,
+    /// Per-channel mean subtracted after scaling (in the spec's channel order).
+    #[serde(default = "zeros")]
+    pub mean: [f32; 3],
+    /// Per-channel divisor applied last.
+    #[serde(default = "ones")]
+    pub std: [f32; 3],
+    /// Pixel value of letterbox padding.
+    #[serde(default)]
+    pub pad_value: u8,
+    /// Optional tiling.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tile: Option<Tiling>,
+    /// A human-readable formula (ignored; model cards carry one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub formula: Option<String>,
+}
+
+fn zeros() -> [f32; 3] {
+    [0.0; 3]
+}
+
+fn ones() -> [f32; 3] {
+    [1.0; 3]
+}
+
+/// Why an image could not be preprocessed.
+#[derive(Debug, thiserror::Error)]
+pub enum PreprocessError {
+    /// The file could not be read or decoded.
+    #[error("{path}: {message}")]
+    Decode {
+        /// The image file.
+        path: String,
+        /// The decoder's message.
+        message: String,
+    },
+    /// The spec is inconsistent.
+    #[error("preprocessing spec: {0}")]
+    Spec(String),
+}
+
+/// An 8-bit RGB image, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RgbImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// `width · height · 3` bytes, RGB.
+    pub data: Vec<u8>,
+}
+
+/// Largest image side accepted (a guard against decompression bombs).
+pub const MAX_SIDE: usize = 16_384;
+
+/// Decodes a PNG or JPEG file to RGB.
+pub fn load_image(path: &Path) -> Result<RgbImage, PreprocessError> {
+    let err = |m: String| PreprocessError::Decode {
+        path: path.display().to_string(),
+        message: m,
+    };
+    let mut reader = image::ImageReader::open(path)
+        .map_err(|e| err(e.to_string()))?
+        .with_guessed_format()
+        .map_err(|e| err(e.to_string()))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_SIDE as u32);
+    limits.max_image_height = Some(MAX_SIDE as u32);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| err(e.to_string()))?.to_rgb8();
+    Ok(RgbImage {
+        width: img.width() as usize,
+        height: img.height() as usize,
+        data: img.into_raw(),
+    })
+}
+
+/// `(width, height)` of an image file, read from its header.
+pub fn image_size(path: &Path) -> Result<(usize, usize), PreprocessError> {
+    image::image_dimensions(path)
+        .map(|(w, h)| (w as usize, h as usize))
+        .map_err(|e| PreprocessError::Decode {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })
+}
+
+impl RgbImage {
+    /// The `w × h` crop at `(x, y)` (clipped to the image, padded with zeros beyond it).
+    pub fn crop(&self, x: usize, y: usize, w: usize, h: usize) -> RgbImage {
+        let mut data = vec![0u8; w * h * 3];
+        for r in 0..h.min(self.height.saturating_sub(y)) {
+            let n = w.min(self.width.saturating_sub(x));
+            let src = ((y + r) * self.width + x) * 3;
+            data[r * w * 3..r * w * 3 + n * 3].copy_from_slice(&self.data[src..src + n * 3]);
+        }
+        RgbImage {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    /// Bilinear resize with half-pixel centres (edge pixels repeated), rounding to u8.
+    pub fn resize(&self, w: usize, h: usize) -> RgbImage {
+        if (w, h) == (self.width, self.height) {
+            return self.clone();
+        }
+        let sx = self.width as f32 / w as f32;
+        let sy = self.height as f32 / h as f32;
+        let mut data = vec![0u8; w * h * 3];
+        for oy in 0..h {
+            let fy = ((oy as f32 + 0.5) * sy - 0.5).max(0.0);
+            let y0 = (fy as usize).min(self.height - 1);
+            let y1 = (y0 + 1).min(self.height - 1);
+            let dy = fy - y0 as f32;
+            for ox in 0..w {
+                let fx = ((ox as f32 + 0.5) * sx - 0.5).max(0.0);
+                let x0 = (fx as usize).min(self.width - 1);
+                let x1 = (x0 + 1).min(self.width - 1);
+                let dx = fx - x0 as f32;
+                for c in 0..3 {
+                    let p = |x: usize, y: usize| self.data[(y * self.width + x) * 3 + c] as f32;
+                    let top = p(x0, y0) * (1.0 - dx) + p(x1, y0) * dx;
+                    let bot = p(x0, y1) * (1.0 - dx) + p(x1, y1) * dx;
+                    data[(oy * w + ox) * 3 + c] = (top * (1.0 - dy) + bot * dy).round() as u8;
+                }
+            }
+        }
+        RgbImage {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+}
+
+impl PreprocessSpec {
+    /// Checks the spec's numbers.
+    pub fn validate(&self) -> Result<(), PreprocessError> {
+        let [w, h] = self.size;
+        if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
+            return Err(PreprocessError::Spec(format!(
+                "size {w}×{h} is outside 1..={MAX_SIDE}"
+            )));
+        }
+        if !self.scale.is_finite() || self.std.iter().any(|s| !s.is_finite() || *s == 0.0) {
+            return Err(PreprocessError::Spec(
+                "scale must be finite and every std non-zero".into(),
+            ));
+        }
+        if let Some(t) = self.tile
+            && (t.size == 0 || t.size > MAX_SIDE || !(0.0..1.0).contains(&t.overlap))
+        {
+            return Err(PreprocessError::Spec(format!(
+                "tile {} with overlap {} (need 1..={MAX_SIDE} and 0 ≤ overlap < 1)",
+                t.size, t.overlap
+            )));
+        }
+        Ok(())
+    }
+
+    /// The input shape this spec produces (batch 1).
+    pub fn shape(&self) -> Vec<usize> {
+        let [w, h] = self.size;
+        match self.layout {
+            Layout::Nchw => vec![1, 3, h, w],
+            Layout::Nhwc => vec![1, h, w, 3],
+        }
+    }
+
+    /// The network input for one image (or tile).
+    pub fn tensor(&self, img: &RgbImage) -> Vec<f32> {
+        let [w, h] = self.size;
+        let fitted = match self.resize {
+            ResizeMode::Stretch => img.resize(w, h),
+            ResizeMode::Letterbox => {
+                let r = (w as f64 / img.width as f64).min(h as f64 / img.height as f64);
+                let nw = ((img.width as f64 * r).round() as usize).clamp(1, w);
+                let nh = ((img.height as f64 * r).round() as usize).clamp(1, h);
+                let inner = img.resize(nw, nh);
+                let mut canvas = RgbImage {
+                    width: w,
+                    height: h,
+                    data: vec![self.pad_value; w * h * 3],
+                };
+                let (ox, oy) = ((w - nw) / 2, (h - nh) / 2);
+                for r in 0..nh {
+                    let dst = ((oy + r) * w + ox) * 3;
+                    canvas.data[dst..dst + nw * 3]
+                        .copy_from_slice(&inner.data[r * nw * 3..(r + 1) * nw * 3]);
+                }
+                canvas
+            }
+        };
+        let mut out = vec![0f32; w * h * 3];
+        for i in 0..w * h {
+            for c in 0..3 {
+                let src = match self.colour {
+                    Colour::Rgb => c,
+                    Colour::Bgr => 2 - c,
+                };
+                let p = fitted.data[i * 3 + src] as f32;
+                let v = (p * self.scale - self.mean[c]) / self.std[c];
+                match self.layout {
+                    Layout::Nchw => out[c * w * h + i] = v,
+                    Layout::Nhwc => out[i * 3 + c] = v,
+                }
+            }
+        }
+        out
+    }
+
+    /// How many samples an image of `(width, height)` gives.
+    pub fn samples_per_image(&self, (width, height): (usize, usize)) -> usize {
+        match self.tile {
+            None => 1,
+            Some(t) => crate::tiling::tiles(width, height, t.size, t.overlap).len(),
+        }
+    }
+
+    /// The samples one image gives: the whole image, or one per tile.
+    pub fn samples(&self, img: &RgbImage) -> Vec<Vec<f32>> {
+        match self.tile {
+            None => vec![self.tensor(img)],
+            Some(t) => crate::tiling::tiles(img.width, img.height, t.size, t.overlap)
+                .into_iter()
+                .map(|(x, y)| self.tensor(&img.crop(x, y, t.size, t.size)))
+                .collect(),
+        }
+    }
+}
+
+/// The image files (`.png`, `.jpg`, `.jpeg`, any case) in `dir` and its sub-folders (a
+/// classification set keeps one folder per class), sorted by path. Symbolic links are not
+/// followed.
+pub fn image_files(dir: &Path) -> std::io::Result<Vec<std::path::PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d)? {
+            let e = e?;
+            let ft = e.file_type()?;
+            let p = e.path();
+            if ft.is_dir() {
+                stack.push(p);
+            } else if ft.is_file()
+                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                    matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
+                })
+            {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> PreprocessSpec {
+        PreprocessSpec {
+            layout: Layout::Nchw,
+            colour: Colour::Rgb,
+            resize: ResizeMode::Stretch,
+            size: [2, 1],
+            scale: 1.0 / 255.0,
+            mean: [0.5, 0.0, 0.0],
+            std: [0.5, 1.0, 2.0],
+            pad_value: 0,
+            tile: None,
+            formula: None,
+        }
+    }
+
+    #[test]
+    fn pixels_become_normalised_channels() {
+        let img = RgbImage {
+            width: 2,
+            height: 1,
+            data: vec![255, 0, 255, 0, 255, 51],
+        };
+        let t = spec().tensor(&img);
+        // R: (1 − 0.5)/0.5 = 1, (0 − 0.5)/0.5 = −1; G: 0, 1; B: 0.5, (51/255)/2, in f32.
+        let b = 51.0f32 * (1.0 / 255.0) / 2.0;
+        assert_eq!(t, vec![1.0, -1.0, 0.0, 1.0, 0.5, b]);
+        let bgr = PreprocessSpec {
+            colour: Colour::Bgr,
+            layout: Layout::Nhwc,
+            ..spec()
+        };
+        let t = bgr.tensor(&img);
+        // Pixel 0 in BGR order: B=255 → (1−0.5)/0.5, G=0 → 0, R=255 → 0.5.
+        assert_eq!(&t[..3], &[1.0, 0.0, 0.5]);
+    }
+
+    #[test]
+    fn letterbox_pads_the_short_side_and_tiles_cover_the_image() {
+        let img = RgbImage {
+            width: 4,
+            height: 2,
+            data: vec![200; 24],
+        };
+        let s = PreprocessSpec {
+            size: [4, 4],
+            resize: ResizeMode::Letterbox,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+            scale: 1.0,
+            ..spec()
+        };
+        let t = s.tensor(&img);
+        // Rows 1 and 2 hold the image, rows 0 and 3 the padding.
+        assert_eq!(&t[..4], &[0.0; 4]);
+        assert_eq!(&t[4..12], &[200.0; 8]);
+        assert_eq!(&t[12..16], &[0.0; 4]);
+        let tiled = PreprocessSpec {
+            size: [2, 2],
+            tile: Some(Tiling {
+                size: 2,
+                overlap: 0.0,
+            }),
+            ..s
+        };
+        assert_eq!(tiled.samples(&img).len(), 2);
+        assert!(tiled.validate().is_ok());
+        let bad = PreprocessSpec {
+            size: [0, 2],
+            ..spec()
+        };
+        assert!(bad.validate().unwrap_err().to_string().contains("size 0×2"));
+    }
+}
