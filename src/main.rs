@@ -14,6 +14,7 @@ use trellis_frontend::{ImportOptions, OnnxModel};
 use trellis_ir::{Graph, Op, Tensor};
 
 mod data;
+mod eval;
 mod localize;
 mod metrics;
 mod quantize;
@@ -60,7 +61,8 @@ enum Cmd {
 
 #[derive(Args)]
 struct ModelArgs {
-    /// The ONNX model.
+    /// The ONNX model, or a folder written by `trellis quantize` (then the model runs in
+    /// its target's arithmetic).
     model: PathBuf,
     /// Static shape for a graph input, e.g. `--input-shape images=1x3x320x320`.
     /// A dynamic batch defaults to 1; other dynamic dims must be given.
@@ -205,10 +207,6 @@ fn parse_shapes(specs: &[String]) -> Result<BTreeMap<String, Vec<usize>>, Failur
     Ok(out)
 }
 
-fn open_model(m: &ModelArgs) -> Result<OnnxModel, Failure> {
-    open_path(&m.model)
-}
-
 fn open_path(path: &Path) -> Result<OnnxModel, Failure> {
     OnnxModel::open(path)
         .map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot load {}", path.display()))))
@@ -248,20 +246,29 @@ fn canonicalize(g: &mut Graph, dump_after: &[String]) -> Result<(), Failure> {
 }
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
-    let model = open_model(&a.m)?;
+    let record = quantize::quantized_record(&a.m.model)?;
+    let onnx = record.as_ref().map_or(a.m.model.clone(), |r| r.0.clone());
+    let model = open_path(&onnx)?;
+    let mut shapes = parse_shapes(&a.m.input_shape)?;
+    if let Some((_, rec)) = &record {
+        shapes.extend(rec.input_shapes.clone());
+    }
     let opts = ImportOptions {
-        input_shapes: parse_shapes(&a.m.input_shape)?,
+        input_shapes: shapes,
         ..Default::default()
     };
-    let mut g = import(&model, &a.m.model, opts)?;
-    if !a.raw {
+    let mut g = import(&model, &onnx, opts)?;
+    if !a.raw || record.is_some() {
         canonicalize(&mut g, &a.dump_after)?;
+    }
+    if let Some((_, rec)) = &record {
+        quantize::apply_record(&mut g, rec, &a.m.model)?;
     }
     if a.dot {
         print!("{}", dot(&g));
         return Ok(());
     }
-    let summary = summarize(&g, &model, &a.m.model);
+    let summary = summarize(&g, &model, &onnx);
     if a.json {
         println!(
             "{}",
@@ -480,7 +487,14 @@ fn dot(g: &Graph) -> String {
 }
 
 fn run(a: RunArgs) -> Result<(), Failure> {
-    let model = open_model(&a.m)?;
+    let record = quantize::quantized_record(&a.m.model)?;
+    let onnx = record.as_ref().map_or(a.m.model.clone(), |r| r.0.clone());
+    if record.is_some() && a.profile {
+        return Err(bad(anyhow::anyhow!(
+            "--profile times the FP32 interpreter; give the ONNX model, not a quantised folder"
+        )));
+    }
+    let model = open_path(&onnx)?;
     let names = model.input_names();
     // Bind inputs to names; an unnamed one goes to the first graph input.
     let mut bound: BTreeMap<String, Tensor> = BTreeMap::new();
@@ -514,12 +528,20 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         .iter()
         .map(|(n, t)| (n.clone(), t.shape.clone()))
         .collect();
+    let mut shapes = parse_shapes(&a.m.input_shape)?;
+    if let Some((_, rec)) = &record {
+        shapes.extend(rec.input_shapes.clone());
+    }
     let opts = ImportOptions {
-        input_shapes: parse_shapes(&a.m.input_shape)?,
+        input_shapes: shapes,
         shape_hints: hints,
     };
-    let mut g = import(&model, &a.m.model, opts)?;
+    let mut g = import(&model, &onnx, opts)?;
     canonicalize(&mut g, &[])?;
+    if let Some((_, rec)) = &record {
+        quantize::apply_record(&mut g, rec, &a.m.model)?;
+    }
+    let prepared = record.as_ref().map(|(_, rec)| rec.scheme.prepare(&g));
     let mut inputs = Vec::new();
     for &i in g.inputs() {
         let val = g.value(i);
@@ -554,7 +576,11 @@ fn run(a: RunArgs) -> Result<(), Failure> {
     let started = std::time::Instant::now();
     let (outs, times) = pool
         .install(|| {
-            if a.profile {
+            if let (Some((_, rec)), Some(p)) = (&record, &prepared) {
+                rec.scheme
+                    .execute(p, &rec.keep_float, &inputs, None)
+                    .map(|o| (o, None))
+            } else if a.profile {
                 trellis_interp::run_profiled(&g, &inputs).map(|(o, t)| (o, Some(t)))
             } else {
                 trellis_interp::run(&g, &inputs).map(|o| (o, None))

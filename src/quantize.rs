@@ -90,6 +90,11 @@ pub struct QuantizeArgs {
     /// Samples of the test data the report uses.
     #[arg(long, default_value_t = 8)]
     test_samples: usize,
+    /// A labelled folder (detection: images/ + annotations/ with Pascal VOC XML;
+    /// classification: one sub-folder per class) on which to measure the mAP, F1 or
+    /// accuracy drop against FP32. Needs the model card.
+    #[arg(long, value_name = "DIR")]
+    eval: Option<PathBuf>,
     /// Output folder: model.onnx, quantized.json, quantized.txt, calibration.json,
     /// report.json, report.txt, sqnr.svg (and preprocess.json, card.json when known).
     #[arg(long, value_name = "DIR")]
@@ -455,6 +460,53 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         "keep_float": keep_float,
     });
 
+    let mut report = report;
+    if let Some(dir) = &a.eval {
+        let card = files.card.as_ref().ok_or_else(|| {
+            bad(anyhow::anyhow!(
+                "--eval needs the model card: pass the model folder (model.onnx + card.json)"
+            ))
+        })?;
+        let spec = spec.as_ref().ok_or_else(|| {
+            bad(anyhow::anyhow!(
+                "--eval needs a preprocessing spec (card or --preprocess)"
+            ))
+        })?;
+        let dataset = crate::eval::open_dataset(dir, card)?;
+        let names: Vec<String> = g
+            .outputs()
+            .iter()
+            .map(|&o| g.value(o).name.clone())
+            .collect();
+        let (fp, _) = crate::eval::evaluate(
+            card,
+            spec,
+            &dataset,
+            &names,
+            &mut |x| trellis_interp::run(&g, &x).map_err(|e| bad(anyhow::anyhow!("FP32 run: {e}"))),
+            "eval fp32",
+        )?;
+        let prepared = scheme.prepare(&qg);
+        let (qm, _) = crate::eval::evaluate(
+            card,
+            spec,
+            &dataset,
+            &names,
+            &mut |x| {
+                scheme
+                    .execute(&prepared, &keep_float, &x, None)
+                    .map_err(|e| internal(anyhow::anyhow!("{} execution: {e}", scheme.name())))
+            },
+            &format!("eval {}", scheme.name()),
+        )?;
+        report["eval"] = json!({
+            "data": dir.display().to_string(),
+            "fp32": fp,
+            scheme.name(): qm,
+            "drop": crate::eval::drops(&fp, &qm),
+        });
+    }
+
     // Artefacts.
     let record = QuantizedModel::from_graph(&qg, "model.onnx", scheme, &qopts, shapes);
     let onnx_bytes = std::fs::read(&files.onnx)
@@ -589,6 +641,25 @@ fn render(r: &Value) -> String {
             db(&l["sqnr_db"])
         );
     }
+    if let Some(e) = r.get("eval") {
+        let scheme = r["scheme"].as_str().unwrap_or("");
+        let _ = writeln!(s, "\naccuracy on {}:", e["data"].as_str().unwrap_or(""));
+        let _ = writeln!(
+            s,
+            "  {:<18} {:>9} {:>9} {:>9}",
+            "metric", "fp32", scheme, "drop"
+        );
+        for (k, d) in e["drop"].as_object().into_iter().flatten() {
+            let _ = writeln!(
+                s,
+                "  {:<18} {:>9.4} {:>9.4} {:>+9.4}",
+                k,
+                e["fp32"][k].as_f64().unwrap_or(0.0),
+                e[scheme][k].as_f64().unwrap_or(0.0),
+                d.as_f64().unwrap_or(0.0)
+            );
+        }
+    }
     let floats: Vec<&str> = r["float_nodes"]
         .as_array()
         .into_iter()
@@ -607,36 +678,27 @@ fn render(r: &Value) -> String {
     s
 }
 
-/// Loads a quantised model folder written by `trellis quantize`: the canonicalised graph
-/// with its annotations, the record, and the preprocessing if stored.
-#[allow(dead_code)]
-pub fn load_quantized(
-    dir: &Path,
-) -> Result<(Graph, QuantizedModel, Option<PreprocessSpec>), Failure> {
-    let rec_path = dir.join("quantized.json");
+/// If `path` is a folder written by `trellis quantize`, its ONNX file and record.
+pub fn quantized_record(path: &Path) -> Result<Option<(PathBuf, QuantizedModel)>, Failure> {
+    let rec_path = path.join("quantized.json");
+    if !(path.is_dir() && rec_path.is_file()) {
+        return Ok(None);
+    }
     let text = std::fs::read_to_string(&rec_path)
         .map_err(|e| bad(anyhow::anyhow!("{}: {e}", rec_path.display())))?;
     let mut de = serde_json::Deserializer::from_str(&text);
     let rec: QuantizedModel = serde_path_to_error::deserialize(&mut de)
         .map_err(|e| bad(anyhow::anyhow!("{}: {e}", rec_path.display())))?;
-    let onnx = crate::confined(dir, &rec.model)?;
-    let model = crate::open_path(&onnx)?;
-    let mut g = crate::import(
-        &model,
-        &onnx,
-        trellis_frontend::ImportOptions {
-            input_shapes: rec.input_shapes.clone(),
-            ..Default::default()
-        },
-    )?;
-    crate::canonicalize(&mut g, &[])?;
-    rec.apply(&mut g)
-        .map_err(|e| bad(anyhow::anyhow!("{}: {e}", rec_path.display())))?;
-    let spec_path = dir.join("preprocess.json");
-    let spec = if spec_path.is_file() {
-        Some(data::read_spec(&spec_path)?)
-    } else {
-        None
-    };
-    Ok((g, rec, spec))
+    let onnx = crate::confined(path, &rec.model)?;
+    Ok(Some((onnx, rec)))
+}
+
+/// Applies a record to the canonicalised graph of its model, naming the record on failure.
+pub fn apply_record(g: &mut Graph, rec: &QuantizedModel, dir: &Path) -> Result<(), Failure> {
+    rec.apply(g).map_err(|e| {
+        bad(anyhow::anyhow!(
+            "{}: {e}",
+            dir.join("quantized.json").display()
+        ))
+    })
 }

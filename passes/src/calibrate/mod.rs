@@ -19,6 +19,7 @@ use trellis_ir::{DType, Graph, Rounding, Tensor, ValueId};
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     /// The extremes seen.
+    #[serde(rename = "minmax")]
     MinMax,
     /// A percentile of |x| (see [`CalibrateOptions::percentile`]).
     Percentile,

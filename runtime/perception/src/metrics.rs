@@ -381,6 +381,147 @@ pub fn evaluate(images: &[(&[GroundTruth], &[Detection])], iou_threshold: f64) -
     }
 }
 
+/// 11-point interpolated AP (VOC 2007): the mean over recall levels 0, 0.1, …, 1 of the
+/// highest precision at a recall at least that level.
+pub fn average_precision_11(curve: &[(f64, f64)]) -> f64 {
+    (0..=10)
+        .map(|k| {
+            let r = k as f64 / 10.0;
+            curve
+                .iter()
+                .filter(|(rec, _)| *rec >= r - 1e-12)
+                .map(|&(_, p)| p)
+                .fold(0.0, f64::max)
+        })
+        .sum::<f64>()
+        / 11.0
+}
+
+/// Totals at one confidence threshold.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SweepPoint {
+    /// Detections with a score at least this are kept.
+    pub threshold: f64,
+    /// Total precision.
+    pub precision: f64,
+    /// Total recall.
+    pub recall: f64,
+    /// Total F1.
+    pub f1: f64,
+    /// True positives.
+    pub tp: usize,
+    /// False positives.
+    pub fp: usize,
+    /// Ground truths missed.
+    pub fn_: usize,
+}
+
+/// The thesis' confidence sweep: totals at every threshold 0, 0.01, …, 1 (detections with a
+/// score ≥ the threshold kept; matching is greedy by score, so it does not change with
+/// the threshold). Returns every point and the index of the first F1 maximum.
+pub fn confidence_sweep(
+    images: &[(&[GroundTruth], &[Detection])],
+    iou_threshold: f64,
+) -> (Vec<SweepPoint>, usize) {
+    let mut labels: Vec<&str> = images
+        .iter()
+        .flat_map(|(g, d)| {
+            g.iter()
+                .map(|x| x.label.as_str())
+                .chain(d.iter().map(|x| x.label.as_str()))
+        })
+        .collect();
+    labels.sort_unstable();
+    labels.dedup();
+    let mut rows: Vec<(f64, bool)> = Vec::new();
+    let mut positives = 0;
+    for label in labels {
+        let (m, p) = match_class(images, label, iou_threshold);
+        rows.extend(m);
+        positives += p;
+    }
+    let points: Vec<SweepPoint> = (0..=100)
+        .map(|t| {
+            let threshold = t as f64 / 100.0;
+            let kept = rows.iter().filter(|r| r.0 >= threshold);
+            let (tp, n) = kept.fold((0, 0), |(tp, n), r| (tp + usize::from(r.1), n + 1));
+            let fp = n - tp;
+            let fn_ = positives - tp;
+            let precision = ratio(tp, tp + fp);
+            let recall = ratio(tp, tp + fn_);
+            let f1 = if precision + recall > 0.0 {
+                2.0 * precision * recall / (precision + recall)
+            } else {
+                0.0
+            };
+            SweepPoint {
+                threshold,
+                precision,
+                recall,
+                f1,
+                tp,
+                fp,
+                fn_,
+            }
+        })
+        .collect();
+    let best = points
+        .iter()
+        .enumerate()
+        .fold(0, |b, (i, p)| if p.f1 > points[b].f1 { i } else { b });
+    (points, best)
+}
+
+/// Classification results from a confusion matrix (`confusion[truth][predicted]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Classification {
+    /// Correct / all.
+    pub accuracy: f64,
+    /// Mean per-class recall over the classes present.
+    pub balanced_accuracy: f64,
+    /// Mean per-class F1 over all classes.
+    pub macro_f1: f64,
+    /// The matrix itself.
+    pub confusion: Vec<Vec<usize>>,
+}
+
+/// Accuracy, balanced accuracy and macro F1 of a confusion matrix.
+pub fn classification(confusion: Vec<Vec<usize>>) -> Classification {
+    let k = confusion.len();
+    let total: usize = confusion.iter().flatten().sum();
+    let correct: usize = (0..k).map(|i| confusion[i][i]).sum();
+    let mut recalls = Vec::new();
+    let mut f1s = Vec::new();
+    for c in 0..k {
+        let tp = confusion[c][c];
+        let actual: usize = confusion[c].iter().sum();
+        let predicted: usize = (0..k).map(|r| confusion[r][c]).sum();
+        if actual > 0 {
+            recalls.push(tp as f64 / actual as f64);
+        }
+        let p = ratio(tp, predicted);
+        let r = ratio(tp, actual);
+        f1s.push(if p + r > 0.0 {
+            2.0 * p * r / (p + r)
+        } else {
+            0.0
+        });
+    }
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    Classification {
+        accuracy: ratio(correct, total),
+        balanced_accuracy: mean(&recalls),
+        macro_f1: mean(&f1s),
+        confusion,
+    }
+}
+
 fn ratio(a: usize, b: usize) -> f64 {
     if b == 0 { 0.0 } else { a as f64 / b as f64 }
 }
@@ -466,6 +607,45 @@ mod tests {
             score: s,
             bbox: b,
         }
+    }
+
+    #[test]
+    fn eleven_point_ap_and_the_confidence_sweep() {
+        // Two positives; detections: hit (0.9), miss (0.6), hit (0.3).
+        // Curve: (0.5, 1), (0.5, 0.5), (1, 2/3). 11-point: recall ≤ 0.5 → 1 (6 levels),
+        // 0.6..1.0 → 2/3 (5 levels): (6 + 10/3) / 11.
+        let curve = [(0.5, 1.0), (0.5, 0.5), (1.0, 2.0 / 3.0)];
+        assert!((average_precision_11(&curve) - (6.0 + 10.0 / 3.0) / 11.0).abs() < 1e-12);
+        let g = vec![
+            gt("a", [0.0, 0.0, 10.0, 10.0], false),
+            gt("a", [20.0, 20.0, 30.0, 30.0], false),
+        ];
+        let d = vec![
+            det("a", 0.9, [0.0, 0.0, 10.0, 10.0]),
+            det("a", 0.6, [40.0, 40.0, 50.0, 50.0]),
+            det("a", 0.3, [20.0, 20.0, 30.0, 30.0]),
+        ];
+        let (points, best) = confidence_sweep(&[(&g, &d)], 0.5);
+        assert_eq!(points.len(), 101);
+        // Thresholds ≤ 0.30 keep all three: P 2/3, R 1, F1 0.8; up to 0.60: P 1/2, R 1/2;
+        // up to 0.90: P 1, R 1/2, F1 2/3. The first maximum is at 0.
+        assert_eq!(best, 0);
+        assert!((points[30].f1 - 0.8).abs() < 1e-12);
+        assert_eq!((points[31].tp, points[31].fp, points[31].fn_), (1, 1, 1));
+        assert!((points[61].precision - 1.0).abs() < 1e-12);
+        assert_eq!(points[91].tp, 0);
+    }
+
+    #[test]
+    fn classification_metrics_from_a_confusion_matrix() {
+        // truth × predicted: class 0: 8 right, 2 wrong; class 1: 1 wrong, 9 right;
+        // class 2 never occurs but is predicted once (from class 1's row).
+        let c = classification(vec![vec![8, 2, 0], vec![0, 9, 1], vec![0, 0, 0]]);
+        assert!((c.accuracy - 17.0 / 20.0).abs() < 1e-12);
+        assert!((c.balanced_accuracy - (0.8 + 0.9) / 2.0).abs() < 1e-12);
+        // F1: class 0: P 1, R 0.8 → 8/9; class 1: P 9/11, R 0.9 → 0.857142…; class 2: 0.
+        let f1_1 = 2.0 * (9.0 / 11.0) * 0.9 / (9.0 / 11.0 + 0.9);
+        assert!((c.macro_f1 - (8.0 / 9.0 + f1_1) / 3.0).abs() < 1e-12);
     }
 
     #[test]

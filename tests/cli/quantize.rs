@@ -1,0 +1,524 @@
+//! `trellis quantize` end to end: every model in models/ under each 8-bit scheme, the
+//! artefacts and report it writes, determinism, the round trip through `inspect` and
+//! `run`, `--keep-float`, `--eval` against the model card's metrics (computed by
+//! onnxruntime and the evaluation script), and its error paths.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn trellis(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_trellis"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("the binary runs")
+}
+
+fn out_dir(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join("quantize")
+        .join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "exit {:?}: {}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn assert_bad_input(o: &Output, needle: &str) {
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "expected exit 2, stderr: {e}");
+    assert!(e.starts_with("error: "), "{e}");
+    assert!(e.contains(needle), "expected {needle:?} in: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+}
+
+/// (model argument, calibration data) for every model in models/.
+fn models() -> Vec<(String, String)> {
+    let mut v: Vec<(String, String)> = [
+        ("tomato_retinanet", "tomato"),
+        ("tomato_ssd_mobilenetv2", "tomato"),
+        ("vineyard_yolov4tiny", "vineyard"),
+        ("rg2c_cnv", "rg2c"),
+        ("rg2c_mobilenetv1", "rg2c"),
+    ]
+    .iter()
+    .map(|(m, d)| (format!("models/{m}"), format!("models/data/{d}/calib")))
+    .collect();
+    for f in [
+        "mobilenet_v2_050",
+        "mobilenet_v3_small",
+        "tiny_resnet",
+        "retinanet_core",
+    ] {
+        v.push((
+            format!("models/fixtures/{f}.onnx"),
+            format!("models/fixtures/{f}.input.npy"),
+        ));
+    }
+    v
+}
+
+/// The least output SQNR (dB) and cosine similarity a model's int8 simulation must reach
+/// under min-max calibration. The trained models stay well above 12 dB in every scheme (a
+/// broken kernel lands near 0 dB or below). The fixtures carry random weights that no tool
+/// quantises well: onnxruntime's own quantize_static reaches 2.1 dB on MobileNetV2 ×0.5
+/// (book: Benchmarks), so their floors are regression floors below the values measured.
+fn floor(model: &str) -> (f64, f64) {
+    if model.starts_with("models/fixtures/") {
+        match Path::new(model).file_stem().unwrap().to_str().unwrap() {
+            "tiny_resnet" => (20.0, 0.99),
+            "retinanet_core" => (5.0, 0.85),
+            "mobilenet_v3_small" => (5.0, 0.85),
+            _ => (0.5, 0.45),
+        }
+    } else {
+        (12.0, 0.9)
+    }
+}
+
+const ARTEFACTS: [&str; 7] = [
+    "model.onnx",
+    "quantized.json",
+    "quantized.txt",
+    "calibration.json",
+    "report.json",
+    "report.txt",
+    "sqnr.svg",
+];
+
+#[test]
+fn every_model_quantises_under_every_8bit_scheme() {
+    for (model, calib) in models() {
+        for scheme in ["tflite", "tensorrt", "dpu"] {
+            let tag = format!(
+                "{}_{scheme}",
+                Path::new(&model).file_stem().unwrap().to_str().unwrap()
+            );
+            let out = out_dir(&tag);
+            // Min-max everywhere so that the floor below measures the arithmetic, not an
+            // observer's clipping; the schemes' own observers are exercised separately.
+            let stdout = ok(&trellis(&[
+                "quantize",
+                &model,
+                "--calib",
+                &calib,
+                "--scheme",
+                scheme,
+                "--method",
+                "minmax",
+                "--max-samples",
+                "4",
+                "--test-samples",
+                "2",
+                "--out",
+                out.to_str().unwrap(),
+            ]));
+            for f in ARTEFACTS {
+                assert!(out.join(f).is_file(), "{tag}: {f} missing");
+            }
+            let r = json(&out.join("report.json"));
+            assert_eq!(r["scheme"], scheme, "{tag}");
+            assert!(
+                stdout.starts_with(&std::fs::read_to_string(out.join("report.txt")).unwrap()),
+                "{tag}: the printed table is report.txt"
+            );
+            let (floor_db, floor_cos) = floor(&model);
+            for o in r["outputs"].as_array().unwrap() {
+                let db = o["sqnr_db"].as_f64().unwrap_or(f64::INFINITY);
+                assert!(db > floor_db, "{tag}: output {} SQNR {db} dB", o["name"]);
+                assert!(o["cosine"].as_f64().unwrap() > floor_cos, "{tag}: {o}");
+            }
+            assert!(!r["layers"].as_array().unwrap().is_empty(), "{tag}");
+            assert!(!r["worst_layers"].as_array().unwrap().is_empty(), "{tag}");
+            let svg = std::fs::read_to_string(out.join("sqnr.svg")).unwrap();
+            assert!(svg.starts_with("<svg"), "{tag}");
+            // Every weighted layer's weights are annotated as the scheme requires.
+            let rec = json(&out.join("quantized.json"));
+            let values = rec["values"].as_object().unwrap();
+            let text = std::fs::read_to_string(out.join("quantized.txt")).unwrap();
+            let want = match scheme {
+                "tflite" => "i8:q(axis=0",
+                "tensorrt" => "i8:q(axis=0",
+                _ => "i8:q(fix_pos=",
+            };
+            assert!(text.contains(want), "{tag}: no {want} in quantized.txt");
+            assert!(values.len() > 3, "{tag}");
+        }
+    }
+}
+
+#[test]
+fn schemes_use_their_own_observers_by_default() {
+    for (scheme, method) in [
+        ("tflite", "minmax"),
+        ("tensorrt", "entropy"),
+        ("dpu", "diffs"),
+    ] {
+        let out = out_dir(&format!("default_{scheme}"));
+        ok(&trellis(&[
+            "quantize",
+            "models/fixtures/tiny_resnet.onnx",
+            "--calib",
+            "models/fixtures/tiny_resnet.input.npy",
+            "--scheme",
+            scheme,
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        let r = json(&out.join("report.json"));
+        assert_eq!(r["method"], method);
+        let cal = json(&out.join("calibration.json"));
+        assert_eq!(cal["method"], method);
+        if scheme == "dpu" {
+            let any_fix = cal["values"]
+                .as_object()
+                .unwrap()
+                .values()
+                .any(|v| v["fix_pos"].is_i64());
+            assert!(any_fix, "diffs records fix positions");
+        }
+    }
+    // The percentile observer with a custom percentile, and the n-bit scheme.
+    let out = out_dir("percentile");
+    ok(&trellis(&[
+        "quantize",
+        "models/fixtures/tiny_resnet.onnx",
+        "--calib",
+        "models/fixtures/tiny_resnet.input.npy",
+        "--scheme",
+        "tflite",
+        "--method",
+        "percentile",
+        "--percentile",
+        "99.9",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    assert_eq!(json(&out.join("calibration.json"))["percentile"], 99.9);
+    let out = out_dir("nbit");
+    ok(&trellis(&[
+        "quantize",
+        "models/fixtures/tiny_resnet.onnx",
+        "--calib",
+        "models/fixtures/tiny_resnet.input.npy",
+        "--scheme",
+        "nbit",
+        "--weight-bits",
+        "1",
+        "--act-bits",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let text = std::fs::read_to_string(out.join("quantized.txt")).unwrap();
+    assert!(text.contains("bipolar:q("), "1-bit weights are bipolar");
+    assert!(
+        text.contains("u4:q(") || text.contains("i4:q("),
+        "4-bit activations"
+    );
+}
+
+#[test]
+fn artefacts_are_deterministic_and_round_trip() {
+    let run = |threads: &str, name: &str| {
+        let out = out_dir(name);
+        ok(&trellis(&[
+            "quantize",
+            "models/rg2c_cnv",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "tflite",
+            "--max-samples",
+            "6",
+            "--test-samples",
+            "2",
+            "--threads",
+            threads,
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        out
+    };
+    let a = run("1", "det_a");
+    let b = run("2", "det_b");
+    for f in ARTEFACTS.iter().chain(&["preprocess.json", "card.json"]) {
+        let (x, y) = (
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+        );
+        assert!(x == y, "{f} differs between runs");
+    }
+    // `inspect` loads the folder and prints the same annotated IR.
+    let ir = ok(&trellis(&["inspect", a.to_str().unwrap(), "--ir"]));
+    let text = std::fs::read_to_string(a.join("quantized.txt")).unwrap();
+    assert!(
+        ir.ends_with(&text),
+        "inspect of the folder prints quantized.txt"
+    );
+    // `run` on the folder computes in int8: close to FP32 but not equal to it.
+    let ro = out_dir("det_run");
+    ok(&trellis(&[
+        "run",
+        a.to_str().unwrap(),
+        "--input",
+        "models/rg2c_cnv/sample.input.npy",
+        "--out",
+        ro.to_str().unwrap(),
+    ]));
+    let read = |p: &Path| {
+        trellis::npy::read(&std::fs::read(p).unwrap())
+            .unwrap()
+            .to_f64_vec()
+    };
+    let q = read(&ro.join("0.npy"));
+    let f = read(&root().join("models/rg2c_cnv/sample.output_0.npy"));
+    assert_ne!(q, f, "the quantised run differs from FP32");
+    assert!(
+        (q[0] - f[0]).abs() < 0.05 * f[0].abs().max(1.0),
+        "{q:?} vs {f:?}"
+    );
+    // A record naming a value the model lacks is refused.
+    let rec = std::fs::read_to_string(a.join("quantized.json")).unwrap();
+    std::fs::write(
+        a.join("quantized.json"),
+        rec.replace("\"logits\"", "\"nope\""),
+    )
+    .unwrap();
+    assert_bad_input(
+        &trellis(&["inspect", a.to_str().unwrap()]),
+        "the model has no value \"nope\"",
+    );
+    std::fs::write(
+        a.join("quantized.json"),
+        rec.replace("\"model.onnx\"", "\"../model.onnx\""),
+    )
+    .unwrap();
+    assert_bad_input(
+        &trellis(&["inspect", a.to_str().unwrap()]),
+        "is not a plain file name",
+    );
+}
+
+#[test]
+fn keep_float_leaves_a_node_in_float() {
+    let out = out_dir("keep_float");
+    let node = "/features/features.0/features.0.0/Conv";
+    ok(&trellis(&[
+        "quantize",
+        "models/rg2c_cnv",
+        "--calib",
+        "models/data/rg2c/calib",
+        "--scheme",
+        "tflite",
+        "--max-samples",
+        "2",
+        "--test-samples",
+        "1",
+        "--keep-float",
+        node,
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let r = json(&out.join("report.json"));
+    let floats: Vec<&str> = r["float_nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    assert!(floats.contains(&node), "{floats:?}");
+    let text = std::fs::read_to_string(out.join("quantized.txt")).unwrap();
+    let w = text
+        .lines()
+        .find(|l| l.contains("const %onnx::Conv_82"))
+        .unwrap();
+    assert!(!w.contains("q("), "its weights stay float: {w}");
+}
+
+#[test]
+fn eval_reproduces_the_card_and_reports_the_drop() {
+    let out = out_dir("eval_ssd");
+    ok(&trellis(&[
+        "quantize",
+        "models/tomato_ssd_mobilenetv2",
+        "--calib",
+        "models/data/tomato/calib",
+        "--scheme",
+        "tflite",
+        "--max-samples",
+        "8",
+        "--test-samples",
+        "1",
+        "--eval",
+        "models/data/tomato/test32",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let r = json(&out.join("report.json"));
+    let card = json(&root().join("models/tomato_ssd_mobilenetv2/card.json"));
+    let want = &card["metrics"]["fixture"];
+    let got = &r["eval"]["fp32"];
+    // The card's numbers come from onnxruntime and models/zoo/evaluate.py.
+    for k in ["map50", "f1", "precision", "recall", "threshold"] {
+        let (g, w) = (got[k].as_f64().unwrap(), want[k].as_f64().unwrap());
+        assert!((g - w).abs() < 1e-9, "{k}: {g} vs card {w}");
+    }
+    for k in ["tp", "fp", "fn", "images"] {
+        assert_eq!(got[k], want[k], "{k}");
+    }
+    let q = &r["eval"]["tflite"];
+    let drop = r["eval"]["drop"]["map50"].as_f64().unwrap();
+    assert!((drop - (got["map50"].as_f64().unwrap() - q["map50"].as_f64().unwrap())).abs() < 1e-12);
+    let text = std::fs::read_to_string(out.join("report.txt")).unwrap();
+    assert!(
+        text.contains("accuracy on models/data/tomato/test32"),
+        "{text}"
+    );
+}
+
+#[test]
+fn bad_input_exits_2_and_writes_nothing() {
+    let out = out_dir("bad");
+    let o = out.to_str().unwrap();
+    let q = |extra: &[&str]| {
+        let mut args = vec!["quantize"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--out", o]);
+        trellis(&args)
+    };
+    assert_bad_input(
+        &q(&[
+            "models/rg2c_cnv",
+            "--calib",
+            "models/fixtures/tiny_resnet.input.npy",
+            "--scheme",
+            "tflite",
+        ]),
+        "is neither the model input [1, 3, 32, 32] nor a batch",
+    );
+    assert_bad_input(
+        &q(&[
+            "models/rg2c_cnv",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "tflite",
+            "--keep-float",
+            "no_such_node",
+        ]),
+        "--keep-float names no node of the model: no_such_node",
+    );
+    assert_bad_input(
+        &q(&[
+            "models/fixtures/tiny_resnet.onnx",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "tflite",
+        ]),
+        "is a folder of images: give --preprocess",
+    );
+    assert_bad_input(
+        &q(&[
+            "models/fixtures/tiny_resnet.onnx",
+            "--calib",
+            "models/fixtures/tiny_resnet.input.npy",
+            "--scheme",
+            "tflite",
+            "--eval",
+            "models/data/rg2c/test32",
+        ]),
+        "--eval needs the model card",
+    );
+    assert_bad_input(
+        &q(&[
+            "models/rg2c_cnv",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "nbit",
+            "--weight-bits",
+            "9",
+        ]),
+        "--weight-bits must be 1..=8",
+    );
+    assert_bad_input(
+        &q(&[
+            "models/rg2c_cnv",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "tflite",
+            "--percentile",
+            "0",
+        ]),
+        "--percentile must be in (0, 100]",
+    );
+    // A spec with an unknown field, and one with a zero size.
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("quantize");
+    std::fs::create_dir_all(&dir).unwrap();
+    let spec = dir.join("bad_spec.json");
+    std::fs::write(&spec, r#"{"layout":"NCHW","colour":"RGB","resize":"stretch","size":[32,32],"scale":1.0,"sharpen":true}"#).unwrap();
+    assert_bad_input(
+        &q(&[
+            "models/rg2c_cnv",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "tflite",
+            "--preprocess",
+            spec.to_str().unwrap(),
+        ]),
+        "unknown field `sharpen`",
+    );
+    std::fs::write(
+        &spec,
+        r#"{"layout":"NCHW","colour":"RGB","resize":"stretch","size":[0,32],"scale":1.0}"#,
+    )
+    .unwrap();
+    assert_bad_input(
+        &q(&[
+            "models/rg2c_cnv",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "tflite",
+            "--preprocess",
+            spec.to_str().unwrap(),
+        ]),
+        "size 0×32",
+    );
+    // A corrupt image in the calibration folder is named.
+    let imgs = dir.join("bad_images");
+    let _ = std::fs::remove_dir_all(&imgs);
+    std::fs::create_dir_all(&imgs).unwrap();
+    std::fs::write(imgs.join("broken.png"), b"\x89PNG\r\n\x1a\nnot really").unwrap();
+    assert_bad_input(
+        &q(&[
+            "models/rg2c_cnv",
+            "--calib",
+            imgs.to_str().unwrap(),
+            "--scheme",
+            "tflite",
+        ]),
+        "broken.png",
+    );
+    assert!(!out.exists(), "no output after a refused run");
+}
