@@ -63,19 +63,16 @@ pub fn classes(card: &Value) -> Result<Vec<String>, Failure> {
         .ok_or_else(|| bad(anyhow::anyhow!("the model card has no classes")))
 }
 
-/// Opens a labelled folder for a card's task: a detection folder holds `images/` and
-/// `annotations/` (any depth, matched by stem); a classification folder one sub-folder
-/// per class name.
-pub fn open_dataset(dir: &Path, card: &Value) -> Result<Dataset, Failure> {
-    let task = card
-        .get("task")
-        .and_then(Value::as_str)
-        .unwrap_or("detection");
+/// Opens a labelled folder for a card's task. Detection: the images under `images` (any
+/// depth) and Pascal VOC files under `annotations`, matched by file stem. Classification:
+/// one sub-folder of `images` per class name.
+pub fn open_dataset(images: &Path, annotations: Option<&Path>, card: &Value) -> Result<Dataset, Failure> {
+    let task = card.get("task").and_then(Value::as_str).unwrap_or("detection");
     if task == "classification" {
         let names = classes(card)?;
         let mut items = Vec::new();
         for (k, c) in names.iter().enumerate() {
-            let d = dir.join(c);
+            let d = images.join(c);
             if d.is_dir() {
                 for f in preprocess::image_files(&d)
                     .map_err(|e| bad(anyhow::anyhow!("{}: {e}", d.display())))?
@@ -87,29 +84,30 @@ pub fn open_dataset(dir: &Path, card: &Value) -> Result<Dataset, Failure> {
         if items.is_empty() {
             return Err(bad(anyhow::anyhow!(
                 "{}: no images in class folders {}",
-                dir.display(),
+                images.display(),
                 names.join(", ")
             )));
         }
         return Ok(Dataset::Classification(items));
     }
-    let (img_dir, ann_dir) = (dir.join("images"), dir.join("annotations"));
-    if !img_dir.is_dir() || !ann_dir.is_dir() {
-        return Err(bad(anyhow::anyhow!(
-            "{}: a detection folder needs images/ and annotations/ sub-folders",
-            dir.display()
-        )));
+    let ann_dir = annotations.ok_or_else(|| {
+        bad(anyhow::anyhow!("a detector needs --annotations DIR (Pascal VOC XML)"))
+    })?;
+    for d in [images, ann_dir] {
+        if !d.is_dir() {
+            return Err(bad(anyhow::anyhow!("{} is not a folder", d.display())));
+        }
     }
     let mut xml: BTreeMap<String, PathBuf> = BTreeMap::new();
-    for p in files_with(&ann_dir, "xml")? {
+    for p in files_with(ann_dir, "xml")? {
         if let Some(stem) = p.file_stem().and_then(|s| s.to_str()) {
             xml.insert(stem.to_string(), p);
         }
     }
-    let images = preprocess::image_files(&img_dir)
-        .map_err(|e| bad(anyhow::anyhow!("{}: {e}", img_dir.display())))?;
+    let files = preprocess::image_files(images)
+        .map_err(|e| bad(anyhow::anyhow!("{}: {e}", images.display())))?;
     let mut items = Vec::new();
-    for img in images {
+    for img in files {
         let stem = img.file_stem().and_then(|s| s.to_str()).unwrap_or("");
         let ann = xml.get(stem).ok_or_else(|| {
             bad(anyhow::anyhow!(
@@ -121,9 +119,25 @@ pub fn open_dataset(dir: &Path, card: &Value) -> Result<Dataset, Failure> {
         items.push((img, ann.clone()));
     }
     if items.is_empty() {
-        return Err(bad(anyhow::anyhow!("{}: no images", img_dir.display())));
+        return Err(bad(anyhow::anyhow!("{}: no images", images.display())));
     }
     Ok(Dataset::Detection(items))
+}
+
+/// A labelled folder in `trellis quantize --eval` form: `images/` and `annotations/` for a
+/// detector, class sub-folders for a classifier.
+pub fn open_eval_dir(dir: &Path, card: &Value) -> Result<Dataset, Failure> {
+    if card.get("task").and_then(Value::as_str) == Some("classification") {
+        return open_dataset(dir, None, card);
+    }
+    let (i, a) = (dir.join("images"), dir.join("annotations"));
+    if !i.is_dir() || !a.is_dir() {
+        return Err(bad(anyhow::anyhow!(
+            "{}: a detection folder needs images/ and annotations/ sub-folders",
+            dir.display()
+        )));
+    }
+    open_dataset(&i, Some(&a), card)
 }
 
 /// Per-image results of a detector, kept for curves and side-by-side comparisons.
@@ -299,4 +313,410 @@ pub fn drops(base: &Value, other: &Value) -> Value {
         }
     }
     Value::Object(out)
+}
+
+/// Numerics `trellis eval` runs a model in.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Precision {
+    /// The FP32 reference interpreter.
+    Fp32,
+    /// TFLite int8 (the Edge TPU's and TFLite CPU's arithmetic).
+    Tflite,
+    /// TensorRT int8 (Q/DQ).
+    Tensorrt,
+    /// Vitis AI DPU power-of-two int8.
+    Dpu,
+}
+
+/// Arguments of `trellis eval`.
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// A model folder (model.onnx + card.json), or a folder written by `trellis quantize`
+    /// (evaluated in its scheme's arithmetic).
+    model: PathBuf,
+    /// Images: any depth for a detector; one sub-folder per class for a classifier.
+    #[arg(long, value_name = "DIR")]
+    images: PathBuf,
+    /// Pascal VOC annotations, matched to images by file stem (detectors).
+    #[arg(long, value_name = "DIR")]
+    annotations: Option<PathBuf>,
+    /// Numerics [default: fp32, or the quantised folder's scheme]. The int8 ones calibrate
+    /// first on --calib unless MODEL is a quantised folder.
+    #[arg(long, value_enum)]
+    precision: Option<Precision>,
+    /// Calibration images or .npy batch for an int8 --precision.
+    #[arg(long, value_name = "NPY|DIR")]
+    calib: Option<PathBuf>,
+    /// Calibration samples to use at most.
+    #[arg(long, default_value_t = 1000)]
+    max_samples: usize,
+    /// Choose the confidence threshold that maximises F1 (0 to 100 % in 1 % steps, the
+    /// thesis' sweep) instead of --threshold.
+    #[arg(long)]
+    tune_threshold: bool,
+    /// Confidence threshold for precision, recall and F1 [default: the card's tuned FP32
+    /// threshold, else 0.5].
+    #[arg(long)]
+    threshold: Option<f64>,
+    /// Also evaluate FP32 and show the drop in each metric.
+    #[arg(long, value_name = "fp32")]
+    compare: Option<String>,
+    /// Folder for metrics.json and the plots (pr_curves.svg, f1_threshold.svg).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Print metrics.json instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Headline detection metrics at a threshold (or the F1-optimal one), with per-class AP
+/// (all-point and 11-point).
+fn detection_summary(run: &DetectionRun, threshold: Option<f64>) -> (Value, Vec<metrics::SweepPoint>) {
+    let refs: Vec<(&[GroundTruth], &[Detection])> =
+        run.images.iter().map(|(g, d)| (&g[..], &d[..])).collect();
+    let rep = metrics::evaluate(&refs, 0.5);
+    let (points, best) = metrics::confidence_sweep(&refs, 0.5);
+    let p = match threshold {
+        Some(t) => metrics::at_threshold(&refs, 0.5, t),
+        None => points[best],
+    };
+    let classes: BTreeMap<&String, Value> = rep
+        .classes
+        .iter()
+        .filter(|(_, c)| c.positives > 0)
+        .map(|(n, c)| {
+            (
+                n,
+                json!({"ap50": c.ap, "ap50_11pt": metrics::average_precision_11(&c.curve), "positives": c.positives}),
+            )
+        })
+        .collect();
+    (
+        json!({
+            "map50": rep.map,
+            "threshold": p.threshold,
+            "precision": p.precision,
+            "recall": p.recall,
+            "f1": p.f1,
+            "tp": p.tp,
+            "fp": p.fp,
+            "fn": p.fn_,
+            "images": run.images.len(),
+            "classes": classes,
+        }),
+        points,
+    )
+}
+
+/// `trellis eval`.
+pub fn run(a: EvalArgs) -> Result<(), Failure> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads.unwrap_or(0))
+        .build()
+        .map_err(crate::internal)?;
+    pool.install(|| eval(a))
+}
+
+/// A model ready to evaluate: its graph in some numerics and a label.
+struct Runner {
+    label: String,
+    graph: trellis_ir::Graph,
+    scheme: Option<(trellis_passes::quantize::Scheme, std::collections::BTreeSet<String>)>,
+}
+
+impl Runner {
+    fn infer(&self, x: Vec<Tensor>) -> Result<Vec<Tensor>, Failure> {
+        match &self.scheme {
+            None => trellis_interp::run(&self.graph, &x)
+                .map_err(|e| bad(anyhow::anyhow!("FP32 run: {e}"))),
+            Some((s, keep)) => s
+                .execute(&self.graph, keep, &x, None)
+                .map_err(|e| crate::internal(anyhow::anyhow!("{} execution: {e}", s.name()))),
+        }
+    }
+}
+
+fn eval(a: EvalArgs) -> Result<(), Failure> {
+    use trellis_passes::quantize::{QuantizeOptions, Scheme};
+    if let Some(c) = &a.compare
+        && c != "fp32"
+    {
+        return Err(bad(anyhow::anyhow!("--compare takes fp32, got {c:?}")));
+    }
+    if let Some(t) = a.threshold
+        && !(0.0..=1.0).contains(&t)
+    {
+        return Err(bad(anyhow::anyhow!("--threshold must be in [0, 1], got {t}")));
+    }
+    let record = crate::quantize::quantized_record(&a.model)?;
+    let (onnx, card_path, spec_path) = match &record {
+        Some((onnx, _)) => (onnx.clone(), a.model.join("card.json"), Some(a.model.join("preprocess.json"))),
+        None => {
+            let f = crate::quantize::resolve_model(&a.model)?;
+            (f.onnx, a.model.join("card.json"), None)
+        }
+    };
+    let card: Value = {
+        let text = std::fs::read_to_string(&card_path).map_err(|e| {
+            bad(anyhow::anyhow!(
+                "{}: {e} (eval needs the model card for its decoding and classes)",
+                card_path.display()
+            ))
+        })?;
+        serde_json::from_str(&text).map_err(|e| bad(anyhow::anyhow!("{}: {e}", card_path.display())))?
+    };
+    let spec = match spec_path.filter(|p| p.is_file()) {
+        Some(p) => crate::data::read_spec(&p)?,
+        None => crate::quantize::card_spec(Some(&card))?
+            .ok_or_else(|| bad(anyhow::anyhow!("the model card has no preprocess section")))?,
+    };
+    spec.validate().map_err(bad)?;
+    let model = crate::open_path(&onnx)?;
+    let mut fp32 = crate::import(
+        &model,
+        &onnx,
+        trellis_frontend::ImportOptions {
+            input_shapes: record.as_ref().map(|r| r.1.input_shapes.clone()).unwrap_or_default(),
+            ..Default::default()
+        },
+    )?;
+    crate::canonicalize(&mut fp32, &[])?;
+    let names: Vec<String> = fp32.outputs().iter().map(|&o| fp32.value(o).name.clone()).collect();
+    let precision = a.precision.unwrap_or(match &record {
+        Some((_, r)) => match r.scheme {
+            Scheme::Tflite => Precision::Tflite,
+            Scheme::Tensorrt => Precision::Tensorrt,
+            Scheme::Dpu => Precision::Dpu,
+            Scheme::Nbit { .. } => Precision::Fp32,
+        },
+        None => Precision::Fp32,
+    });
+    let target = match (precision, &record) {
+        (Precision::Fp32, _) => Runner {
+            label: "fp32".into(),
+            graph: fp32.clone(),
+            scheme: None,
+        },
+        (p, Some((_, rec))) if rec.scheme.name() == precision_name(p) => {
+            let mut g = fp32.clone();
+            crate::quantize::apply_record(&mut g, rec, &a.model)?;
+            Runner {
+                label: rec.scheme.name().into(),
+                graph: rec.scheme.prepare(&g),
+                scheme: Some((rec.scheme, rec.keep_float.clone())),
+            }
+        }
+        (p, _) => {
+            let scheme = match p {
+                Precision::Tflite => Scheme::Tflite,
+                Precision::Tensorrt => Scheme::Tensorrt,
+                _ => Scheme::Dpu,
+            };
+            let calib = a.calib.as_ref().ok_or_else(|| {
+                bad(anyhow::anyhow!(
+                    "--precision {} needs --calib DATA (or a folder written by `trellis quantize`)",
+                    scheme.name()
+                ))
+            })?;
+            let shape = fp32.value(fp32.inputs()[0]).ty.shape.clone();
+            let src = crate::data::Source::open(calib, &shape, Some(&spec), "--calib")?;
+            let opts = QuantizeOptions {
+                method: scheme.default_method(),
+                ..Default::default()
+            };
+            let total = src.count()?.min(a.max_samples);
+            let g = crate::quantize::calibrate_and_quantize(
+                &fp32,
+                &src,
+                a.max_samples,
+                total,
+                scheme,
+                &opts,
+            )?
+            .graph;
+            Runner {
+                label: scheme.name().into(),
+                graph: scheme.prepare(&g),
+                scheme: Some((scheme, Default::default())),
+            }
+        }
+    };
+    let data = open_dataset(&a.images, a.annotations.as_deref(), &card)?;
+    let threshold = if a.tune_threshold {
+        None
+    } else {
+        Some(a.threshold.unwrap_or_else(|| {
+            card.pointer("/metrics/fp32/threshold")
+                .and_then(Value::as_f64)
+                .unwrap_or(0.5)
+        }))
+    };
+    let mut results: Vec<(String, Value, Option<DetectionRun>)> = Vec::new();
+    let mut runners = vec![&target];
+    let fp32_runner;
+    if a.compare.is_some() && target.scheme.is_some() {
+        fp32_runner = Runner {
+            label: "fp32".into(),
+            graph: fp32.clone(),
+            scheme: None,
+        };
+        runners.insert(0, &fp32_runner);
+    }
+    for r in runners {
+        let (m, det) = evaluate(&card, &spec, &data, &names, &mut |x| r.infer(x), &format!("eval {}", r.label))?;
+        results.push((r.label.clone(), m, det));
+    }
+    // Detection: headline metrics at the chosen threshold; curves.
+    let mut files: Vec<(String, Vec<u8>)> = Vec::new();
+    let mut report = serde_json::Map::new();
+    let mut f1_series = Vec::new();
+    let mut pr_series = Vec::new();
+    for (label, m, det) in &results {
+        let m = match det {
+            Some(d) => {
+                let (summary, points) = detection_summary(d, threshold);
+                f1_series.push(trellis::plot::Series {
+                    label: format!("F1 ({label})"),
+                    points: points.iter().map(|p| (p.threshold, p.f1)).collect(),
+                });
+                let refs: Vec<(&[GroundTruth], &[Detection])> =
+                    d.images.iter().map(|(g, d)| (&g[..], &d[..])).collect();
+                for (c, cr) in metrics::evaluate(&refs, 0.5).classes {
+                    if cr.positives > 0 {
+                        pr_series.push(trellis::plot::Series {
+                            label: format!("{c} ({label})"),
+                            points: cr.curve.clone(),
+                        });
+                    }
+                }
+                summary
+            }
+            None => m.clone(),
+        };
+        report.insert(label.clone(), m);
+    }
+    let mut doc = json!({
+        "model": a.model.display().to_string(),
+        "images": a.images.display().to_string(),
+        "precision": target.label,
+        "threshold": if a.tune_threshold { json!("tuned") } else { json!(threshold) },
+        "metrics": report,
+    });
+    if results.len() == 2 {
+        doc["drop"] = drops(&doc["metrics"]["fp32"], &doc["metrics"][&target.label]);
+    }
+    if let Some(out) = &a.out {
+        let pretty = |v: &Value| serde_json::to_string_pretty(v).map(|s| s + "\n");
+        files.push(("metrics.json".into(), pretty(&doc).map_err(crate::internal)?.into_bytes()));
+        if !pr_series.is_empty() {
+            let pr = trellis::plot::line_plot("Precision–recall (IoU 0.5)", "recall", "precision", &pr_series)
+                .map_err(|e| crate::internal(anyhow::anyhow!("plot: {e}")))?;
+            let f1 = trellis::plot::line_plot("F1 vs confidence threshold", "threshold", "F1", &f1_series)
+                .map_err(|e| crate::internal(anyhow::anyhow!("plot: {e}")))?;
+            files.push(("pr_curves.svg".into(), pr.into_bytes()));
+            files.push(("f1_threshold.svg".into(), f1.into_bytes()));
+        }
+        trellis::output::write_all(out, &files)
+            .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", out.display())))?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&doc).map_err(crate::internal)?);
+        return Ok(());
+    }
+    print!("{}", render(&doc));
+    if let Some(out) = &a.out {
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+fn precision_name(p: Precision) -> &'static str {
+    match p {
+        Precision::Fp32 => "fp32",
+        Precision::Tflite => "tflite",
+        Precision::Tensorrt => "tensorrt",
+        Precision::Dpu => "dpu",
+    }
+}
+
+/// The metrics table: one column per numerics, a drop column when comparing.
+fn render(doc: &Value) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let m = doc["metrics"].as_object().cloned().unwrap_or_default();
+    // FP32 first, then the target.
+    let mut cols: Vec<&String> = m.keys().collect();
+    cols.sort_by_key(|c| (c.as_str() != "fp32", c.as_str()));
+    let detector = m.values().any(|v| v.get("map50").is_some());
+    let _ = writeln!(
+        s,
+        "{} on {}{}",
+        doc["model"].as_str().unwrap_or(""),
+        doc["images"].as_str().unwrap_or(""),
+        if detector {
+            format!(" (threshold: {})", doc["threshold"])
+        } else {
+            String::new()
+        }
+    );
+    let mut header = format!("  {:<20}", "metric");
+    for c in &cols {
+        header += &format!(" {c:>10}");
+    }
+    if doc.get("drop").is_some() {
+        header += &format!(" {:>10}", "drop");
+    }
+    let _ = writeln!(s, "{header}");
+    let keys = [
+        "map50",
+        "threshold",
+        "precision",
+        "recall",
+        "f1",
+        "tp",
+        "fp",
+        "fn",
+        "accuracy",
+        "balanced_accuracy",
+        "macro_f1",
+        "images",
+    ];
+    for k in keys {
+        if cols.iter().all(|c| m[*c].get(k).is_none()) {
+            continue;
+        }
+        let mut line = format!("  {k:<20}");
+        for c in &cols {
+            line += &match m[*c].get(k) {
+                Some(v) if v.is_u64() => format!(" {:>10}", v.as_u64().unwrap_or(0)),
+                Some(v) => format!(" {:>10.4}", v.as_f64().unwrap_or(f64::NAN)),
+                None => format!(" {:>10}", "-"),
+            };
+        }
+        if let Some(d) = doc.get("drop").and_then(|d| d.get(k)) {
+            line += &format!(" {:>+10.4}", d.as_f64().unwrap_or(0.0));
+        }
+        let _ = writeln!(s, "{line}");
+    }
+    if let Some(first) = cols.first()
+        && let Some(classes) = m[*first].get("classes").and_then(Value::as_object)
+    {
+        let _ = writeln!(s, "\n  {:<20} {:>10} {:>10}  ({})", "class", "AP@0.5", "11-point", first);
+        for (c, v) in classes {
+            let _ = writeln!(
+                s,
+                "  {:<20} {:>10.4} {:>10.4}",
+                c,
+                v["ap50"].as_f64().unwrap_or(0.0),
+                v["ap50_11pt"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    if let Some(c) = m.values().next().and_then(|v| v.get("confusion")) {
+        let _ = writeln!(s, "\n  confusion (rows truth, columns predicted): {c}");
+    }
+    s
 }

@@ -18,6 +18,7 @@ mod eval;
 mod localize;
 mod metrics;
 mod quantize;
+mod ripeness;
 
 #[derive(Parser)]
 #[command(
@@ -45,12 +46,22 @@ enum Cmd {
     /// Simulate a bounding-box camera over a world of fruits and report the estimators'
     /// errors (MAE, MSE, RMSE, MAPE, Euclidean).
     Simulate(localize::SimulateArgs),
+    /// Accuracy of a model on labelled images in FP32 or a target's int8 arithmetic:
+    /// mAP, precision, recall, F1 (detectors) or accuracy, balanced accuracy, macro F1
+    /// (classifiers), with PR and F1-vs-threshold curves.
+    Eval(Box<eval::EvalArgs>),
     /// Pascal VOC metrics (mAP@IoU, precision, recall, F1) of detection files against VOC
     /// annotations.
     Metrics(metrics::MetricsArgs),
     /// Calibrate a model and quantise it for a target (tflite, tensorrt, dpu, nbit); write
     /// the quantised model, the calibration table and an accuracy report against FP32.
     Quantize(Box<quantize::QuantizeArgs>),
+    /// The HSV ripeness classifier (thesis §3.2.4.2): fit its hue → class map from
+    /// labelled boxes, or score it.
+    Ripeness {
+        #[command(subcommand)]
+        cmd: ripeness::RipenessCmd,
+    },
     /// List the ONNX ops Trellis imports.
     Ops {
         /// Print JSON.
@@ -160,6 +171,8 @@ fn main() -> ExitCode {
         Cmd::Simulate(a) => localize::simulate(a),
         Cmd::Metrics(a) => metrics::run(a),
         Cmd::Quantize(a) => quantize::run(*a),
+        Cmd::Eval(a) => eval::run(*a),
+        Cmd::Ripeness { cmd } => ripeness::run(cmd),
         Cmd::Ops { json } => {
             list_ops(json);
             Ok(())

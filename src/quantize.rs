@@ -262,6 +262,47 @@ fn compare(
     Ok((stats, n))
 }
 
+/// A graph quantised for a scheme, with the calibration behind it.
+pub struct Quantized {
+    /// The annotated graph.
+    pub graph: Graph,
+    /// The statistics (ranges precomputed for the method used).
+    pub calibration: calibrate::Calibration,
+    /// The scheme pass's name.
+    pub pass: &'static str,
+}
+
+/// Calibrates `g` on up to `max` samples of `src` (`total` for the progress bar) and runs
+/// the scheme's pass.
+pub fn calibrate_and_quantize(
+    g: &Graph,
+    src: &Source,
+    max: usize,
+    total: usize,
+    scheme: Scheme,
+    opts: &QuantizeOptions,
+) -> Result<Quantized, Failure> {
+    let copts = CalibrateOptions {
+        histograms: opts.method.needs_histogram(),
+        fix_positions: opts.method == Method::Diffs,
+    };
+    let bar = Progress::new(total, "calibrating");
+    let mut cal = calibrate::calibrate(g, &mut src.samples(max), &copts, &mut |n| bar.tick(n))
+        .map_err(bad)?;
+    cal.precompute(opts.method, opts.percentile);
+    let mut qg = g.clone();
+    let pass: Box<dyn Pass + '_> = scheme.pass(&cal, opts.clone());
+    let name = pass.name();
+    PassManager::new(vec![pass])
+        .run(&mut qg, &[], &mut |_, _| {})
+        .map_err(internal)?;
+    Ok(Quantized {
+        graph: qg,
+        calibration: cal,
+        pass: name,
+    })
+}
+
 fn fmt_db(v: Option<f64>) -> String {
     v.map_or("exact".into(), |d| format!("{d:.2}"))
 }
@@ -346,36 +387,22 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         });
     }
     let calib = Source::open(&a.calib, &in_shape, spec.as_ref(), "--calib")?;
-    let total = calib.count()?.min(a.max_samples);
 
-    // Calibrate.
+    // Calibrate and quantise.
     let t0 = Instant::now();
-    let copts = CalibrateOptions {
-        histograms: method.needs_histogram(),
-        fix_positions: method == Method::Diffs,
-    };
-    let bar = Progress::new(total, "calibrating");
-    let cal = calibrate::calibrate(&g, &mut calib.samples(a.max_samples), &copts, &mut |n| {
-        bar.tick(n)
-    })
-    .map_err(bad)?;
-    let calib_secs = t0.elapsed().as_secs_f64();
-
-    // Quantise.
     let qopts = QuantizeOptions {
         method,
         percentile: a.percentile,
         keep_float: keep_float.clone(),
     };
-    let mut qg = g.clone();
-    let pass_name = {
-        let pass: Box<dyn Pass + '_> = scheme.pass(&cal, qopts.clone());
-        let name = pass.name();
-        PassManager::new(vec![pass])
-            .run(&mut qg, &[], &mut |_, _| {})
-            .map_err(internal)?;
-        name
-    };
+    let total = calib.count()?.min(a.max_samples);
+    let Quantized {
+        graph: qg,
+        calibration: cal,
+        pass: pass_name,
+    } = calibrate_and_quantize(&g, &calib, a.max_samples, total, scheme, &qopts)?;
+    // Calibration time: statistics, range search and the scheme pass.
+    let calib_secs = t0.elapsed().as_secs_f64();
 
     // Report.
     let test_src = match &a.test {
@@ -472,7 +499,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
                 "--eval needs a preprocessing spec (card or --preprocess)"
             ))
         })?;
-        let dataset = crate::eval::open_dataset(dir, card)?;
+        let dataset = crate::eval::open_eval_dir(dir, card)?;
         let names: Vec<String> = g
             .outputs()
             .iter()

@@ -522,3 +522,189 @@ fn bad_input_exits_2_and_writes_nothing() {
     );
     assert!(!out.exists(), "no output after a refused run");
 }
+
+#[test]
+fn eval_reproduces_every_card_in_fp32() {
+    // The cards' fixture metrics were computed by onnxruntime and models/zoo/evaluate.py.
+    for (m, d) in [
+        ("tomato_retinanet", "tomato"),
+        ("tomato_ssd_mobilenetv2", "tomato"),
+        ("vineyard_yolov4tiny", "vineyard"),
+        ("rg2c_cnv", "rg2c"),
+        ("rg2c_mobilenetv1", "rg2c"),
+    ] {
+        let card = json(&root().join("models").join(m).join("card.json"));
+        let want = &card["metrics"]["fixture"];
+        let model = format!("models/{m}");
+        let base = format!("models/data/{d}/test32");
+        let mut args = vec!["eval", &model, "--json", "--tune-threshold"];
+        let (imgs, anns) = (format!("{base}/images"), format!("{base}/annotations"));
+        if card["task"] == "classification" {
+            args.extend_from_slice(&["--images", &base]);
+        } else {
+            args.extend_from_slice(&["--images", &imgs, "--annotations", &anns]);
+        }
+        let doc: serde_json::Value = serde_json::from_str(&ok(&trellis(&args))).unwrap();
+        let got = &doc["metrics"]["fp32"];
+        let keys: &[&str] = if card["task"] == "classification" {
+            &["accuracy", "balanced_accuracy", "macro_f1"]
+        } else {
+            &["map50", "f1", "precision", "recall", "threshold"]
+        };
+        for k in keys {
+            let (g, w) = (got[k].as_f64().unwrap(), want[k].as_f64().unwrap());
+            assert!((g - w).abs() < 1e-9, "{m}: {k} {g} vs card {w}");
+        }
+        for k in ["tp", "fp", "fn", "confusion", "images"] {
+            if want.get(k).is_some() {
+                assert_eq!(got[k], want[k], "{m}: {k}");
+            }
+        }
+        if card["task"] != "classification" {
+            for (c, ap) in want["ap50"].as_object().unwrap() {
+                let g = got["classes"][c]["ap50"].as_f64().unwrap();
+                assert!((g - ap.as_f64().unwrap()).abs() < 1e-9, "{m}: AP {c}");
+            }
+        }
+    }
+}
+
+#[test]
+fn eval_compares_a_target_with_fp32_and_writes_curves() {
+    let out = out_dir("eval_yolo");
+    let o = ok(&trellis(&[
+        "eval",
+        "models/vineyard_yolov4tiny",
+        "--images",
+        "models/data/vineyard/test32/images",
+        "--annotations",
+        "models/data/vineyard/test32/annotations",
+        "--precision",
+        "dpu",
+        "--calib",
+        "models/data/vineyard/calib",
+        "--max-samples",
+        "4",
+        "--compare",
+        "fp32",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    assert!(o.contains("drop"), "{o}");
+    let doc = json(&out.join("metrics.json"));
+    assert_eq!(doc["precision"], "dpu");
+    let (f, q) = (&doc["metrics"]["fp32"], &doc["metrics"]["dpu"]);
+    let d = doc["drop"]["map50"].as_f64().unwrap();
+    assert!((d - (f["map50"].as_f64().unwrap() - q["map50"].as_f64().unwrap())).abs() < 1e-12);
+    // Without --tune-threshold the card's tuned FP32 threshold applies to both.
+    let card = json(&root().join("models/vineyard_yolov4tiny/card.json"));
+    assert_eq!(doc["threshold"], card["metrics"]["fp32"]["threshold"]);
+    assert_eq!(f["threshold"], q["threshold"]);
+    for f in ["pr_curves.svg", "f1_threshold.svg"] {
+        assert!(std::fs::read_to_string(out.join(f)).unwrap().starts_with("<svg"), "{f}");
+    }
+}
+
+#[test]
+fn eval_bad_input_exits_2() {
+    assert_bad_input(
+        &trellis(&["eval", "models/tomato_ssd_mobilenetv2", "--images", "models/data/tomato/test32/images"]),
+        "a detector needs --annotations DIR",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "eval",
+            "models/rg2c_cnv",
+            "--images",
+            "models/data/rg2c/test32",
+            "--precision",
+            "tflite",
+        ]),
+        "--precision tflite needs --calib DATA",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "eval",
+            "models/rg2c_cnv",
+            "--images",
+            "models/data/rg2c/test32",
+            "--compare",
+            "int8",
+        ]),
+        "--compare takes fp32",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "eval",
+            "models/fixtures/tiny_resnet.onnx",
+            "--images",
+            "models/data/rg2c/test32",
+        ]),
+        "eval needs the model card",
+    );
+}
+
+/// The project's Python (`.venv`, made by `.ci/run`), or `$TRELLIS_PYTHON`.
+fn python() -> PathBuf {
+    std::env::var_os("TRELLIS_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(".venv/bin/python"))
+}
+
+#[test]
+fn ripeness_fit_is_least_squares_and_eval_scores_it() {
+    let dir = out_dir("ripeness");
+    std::fs::create_dir_all(&dir).unwrap();
+    let map = dir.join("map.json");
+    let boxes = [
+        "--images",
+        "models/data/tomato/test32/images",
+        "--annotations",
+        "models/data/tomato/test32/annotations",
+    ];
+    let mut args = vec!["ripeness", "fit", "--json", "--out", map.to_str().unwrap()];
+    args.extend_from_slice(&boxes);
+    let fit: serde_json::Value = serde_json::from_str(&ok(&trellis(&args))).unwrap();
+    let mut args = vec!["ripeness", "eval", "--json", "--map", map.to_str().unwrap()];
+    args.extend_from_slice(&boxes);
+    let ev: serde_json::Value = serde_json::from_str(&ok(&trellis(&args))).unwrap();
+    // numpy's polyfit on the same hues, and the metrics recomputed from the predictions.
+    let code = r#"
+import json, sys
+import numpy as np
+fit, ev = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+coef = np.polyfit(np.array(fit["hues"]), np.array(fit["truth"], float), 2)
+t, p = np.array(ev["truth"]), np.array(ev["predicted"])
+rec = [np.mean(p[t == c] == c) for c in range(4) if (t == c).any()]
+f1 = []
+for c in range(4):
+    tp = np.sum((p == c) & (t == c)); pp = np.sum(p == c); ap = np.sum(t == c)
+    pr = tp / pp if pp else 0.0; rc = tp / ap if ap else 0.0
+    f1.append(2 * pr * rc / (pr + rc) if pr + rc else 0.0)
+print(json.dumps({"coef": list(coef), "acc": float(np.mean(t == p)), "bal": float(np.mean(rec)), "f1": float(np.mean(f1))}))
+"#;
+    let o = Command::new(python())
+        .args(["-c", code, &fit.to_string(), &ev.to_string()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in 0..3 {
+        let (g, w) = (
+            fit["coefficients"][k].as_f64().unwrap(),
+            want["coef"][k].as_f64().unwrap(),
+        );
+        assert!((g - w).abs() <= 1e-6 * w.abs().max(1e-3), "coefficient {k}: {g} vs numpy {w}");
+    }
+    for (k, w) in [("accuracy", "acc"), ("balanced_accuracy", "bal"), ("macro_f1", "f1")] {
+        let (g, w) = (ev[k].as_f64().unwrap(), want[w].as_f64().unwrap());
+        assert!((g - w).abs() < 1e-12, "{k}: {g} vs {w}");
+    }
+    assert!(ev["boxes"].as_u64().unwrap() > 20);
+    // Ripeness is learnable from hue on this data: far better than chance (0.25).
+    assert!(ev["balanced_accuracy"].as_f64().unwrap() > 0.5, "{ev}");
+    std::fs::write(&map, r#"{"coefficients": [1, "x", 2]}"#).unwrap();
+    let mut args = vec!["ripeness", "eval", "--map", map.to_str().unwrap()];
+    args.extend_from_slice(&boxes);
+    assert_bad_input(&trellis(&args), "must be three finite numbers");
+}

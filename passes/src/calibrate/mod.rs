@@ -90,26 +90,79 @@ pub struct ValueStats {
     pub is_input: bool,
 }
 
-impl ValueStats {
-    fn add(&mut self, x: &[f32], opts: &CalibrateOptions) {
-        let (mn, mx) = x
-            .iter()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
-                (a.min(v), b.max(v))
+/// One sample's contribution to a value, computed independently of the other samples so
+/// that samples can run in parallel; merged in sample order, it gives exactly the
+/// statistics of a sequential pass.
+struct Partial {
+    min: f32,
+    max: f32,
+    fix: Option<i32>,
+    hist: Option<PartialHist>,
+}
+
+/// A sample's histogram contribution.
+enum PartialHist {
+    /// Counts per bin of the already known width (not yet clamped to the bin count).
+    Counts { counts: Vec<u32>, amax: f64 },
+    /// The values themselves, when the width is not known yet (no non-zero sample so far).
+    Raw(Vec<f32>),
+}
+
+impl Partial {
+    fn of(x: &[f32], width: Option<f64>, is_input: bool, opts: &CalibrateOptions) -> Partial {
+        use rayon::prelude::*;
+        // Fixed chunks, reduced in order: the same result whatever the thread count.
+        let (min, max) = x
+            .par_chunks(observers::CHUNK)
+            .map(observers::extremes)
+            .collect::<Vec<_>>()
+            .into_iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), (c, d)| {
+                (a.min(c), b.max(d))
             });
+        let hist = opts.histograms.then(|| match width {
+            Some(w) => {
+                let amax = (-min).max(max).max(0.0) as f64;
+                PartialHist::Counts {
+                    counts: observers::bin_counts(x, w),
+                    amax,
+                }
+            }
+            None => PartialHist::Raw(x.to_vec()),
+        });
+        let fix = opts.fix_positions.then(|| {
+            let scope = if is_input { 1 } else { 5 };
+            observers::diffs_fix_pos(x, scope, Rounding::HalfUp)
+        });
+        Partial {
+            min,
+            max,
+            fix,
+            hist,
+        }
+    }
+}
+
+impl ValueStats {
+    /// The histogram's bin width once known.
+    fn width(&self) -> Option<f64> {
+        (self.histogram.width > 0.0).then_some(self.histogram.width)
+    }
+
+    fn merge(&mut self, p: Partial) {
         if self.batches == 0 {
-            (self.min, self.max) = (mn, mx);
+            (self.min, self.max) = (p.min, p.max);
         } else {
-            self.min = self.min.min(mn);
-            self.max = self.max.max(mx);
+            self.min = self.min.min(p.min);
+            self.max = self.max.max(p.max);
         }
         self.batches += 1;
-        if opts.histograms {
-            self.histogram.add(x);
+        match p.hist {
+            Some(PartialHist::Counts { counts, amax }) => self.histogram.add_counts(&counts, amax),
+            Some(PartialHist::Raw(x)) => self.histogram.add(&x),
+            None => {}
         }
-        if opts.fix_positions {
-            let scope = if self.is_input { 1 } else { 5 };
-            let fp = observers::diffs_fix_pos(x, scope, Rounding::HalfUp);
+        if let Some(fp) = p.fix {
             *self.fix_votes.entry(fp).or_default() += 1;
         }
     }
@@ -146,6 +199,8 @@ pub struct Calibration {
     pub values: BTreeMap<String, ValueStats>,
     /// Samples seen.
     pub samples: usize,
+    /// Ranges already computed by [`Calibration::precompute`], for one method.
+    cache: Option<(Method, u64, BTreeMap<String, Option<Range>>)>,
 }
 
 /// Why calibration failed.
@@ -190,20 +245,58 @@ pub fn calibrate(
             },
         );
     }
+    // The first sample alone fixes the histograms' bin widths; then samples run in rounds,
+    // one per worker thread, each into its own partial records, merged in sample order.
+    let round = rayon::current_num_threads().max(1);
     let mut count = 0;
-    for (index, sample) in samples.enumerate() {
-        let inputs = sample.map_err(|message| CalibrationError::Sample { index, message })?;
-        trellis_interp::run_observed(g, &inputs, &mut |v, t| {
-            if t.dtype != DType::F32 {
-                return;
+    let mut index = 0;
+    loop {
+        let take = if count == 0 { 1 } else { round };
+        let mut batch = Vec::with_capacity(take);
+        for s in (&mut *samples).take(take) {
+            batch.push(s.map_err(|message| CalibrationError::Sample {
+                index: index + batch.len(),
+                message,
+            })?);
+        }
+        if batch.is_empty() {
+            break;
+        }
+        let widths: HashMap<ValueId, (Option<f64>, bool)> = stats
+            .iter()
+            .map(|(&v, s)| (v, (s.width(), s.is_input)))
+            .collect();
+        let inputs_set: std::collections::HashSet<ValueId> = g.inputs().iter().copied().collect();
+        let run = |inputs: &Vec<Tensor>| -> Result<Vec<(ValueId, Partial)>, trellis_interp::InterpError> {
+            let mut parts = Vec::new();
+            trellis_interp::run_observed(g, inputs, &mut |v, t| {
+                if t.dtype != DType::F32 {
+                    return;
+                }
+                if let Some(x) = t.as_f32() {
+                    let (w, is_input) = widths
+                        .get(&v)
+                        .copied()
+                        .unwrap_or((None, inputs_set.contains(&v)));
+                    parts.push((v, Partial::of(x, w, is_input, opts)));
+                }
+            })?;
+            Ok(parts)
+        };
+        use rayon::prelude::*;
+        let results: Vec<_> = batch.par_iter().map(run).collect();
+        for (k, r) in results.into_iter().enumerate() {
+            let parts = r.map_err(|source| CalibrationError::Run {
+                index: index + k,
+                source,
+            })?;
+            for (v, p) in parts {
+                stats.entry(v).or_default().merge(p);
             }
-            if let Some(x) = t.as_f32() {
-                stats.entry(v).or_default().add(x, opts);
-            }
-        })
-        .map_err(|source| CalibrationError::Run { index, source })?;
-        count += 1;
-        progress(count);
+            count += 1;
+            progress(count);
+        }
+        index += batch.len();
     }
     if count == 0 {
         return Err(CalibrationError::Empty);
@@ -214,6 +307,7 @@ pub fn calibrate(
             .map(|(v, s)| (g.value(v).name.clone(), s))
             .collect(),
         samples: count,
+        cache: None,
     })
 }
 
@@ -222,6 +316,30 @@ impl Calibration {
     /// The histogram methods choose a symmetric clip `amax` and intersect it with the
     /// observed extremes; "diffs" gives the range its fix position represents.
     pub fn range(&self, name: &str, method: Method, percentile: f64) -> Option<Range> {
+        if let Some((m, p, cache)) = &self.cache
+            && *m == method
+            && *p == percentile.to_bits()
+            && let Some(r) = cache.get(name)
+        {
+            return *r;
+        }
+        self.compute_range(name, method, percentile)
+    }
+
+    /// Computes every value's range by `method` once, in parallel over values (the
+    /// histogram searches are the expensive part of calibration); later
+    /// [`Calibration::range`] calls read the result.
+    pub fn precompute(&mut self, method: Method, percentile: f64) {
+        use rayon::prelude::*;
+        let names: Vec<&String> = self.values.keys().collect();
+        let ranges: BTreeMap<String, Option<Range>> = names
+            .par_iter()
+            .map(|n| ((*n).clone(), self.compute_range(n, method, percentile)))
+            .collect();
+        self.cache = Some((method, percentile.to_bits(), ranges));
+    }
+
+    fn compute_range(&self, name: &str, method: Method, percentile: f64) -> Option<Range> {
         let s = self.values.get(name)?;
         let seen = Range {
             lo: s.min.min(0.0),

@@ -17,6 +17,18 @@
 use serde::{Deserialize, Serialize};
 use trellis_ir::Rounding;
 
+/// Elements per parallel task; results are reduced chunk by chunk in order, so they do not
+/// depend on the thread count.
+pub const CHUNK: usize = 1 << 15;
+
+/// Smallest and largest value of a slice.
+pub fn extremes(xs: &[f32]) -> (f32, f32) {
+    xs.iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        })
+}
+
 /// Bins of the first batch's histogram.
 pub const HISTOGRAM_BINS: usize = 2048;
 /// First candidate bin of the entropy and MSE searches.
@@ -59,9 +71,44 @@ impl Histogram {
             self.counts.resize(bins, 0.0);
         }
         let n = self.counts.len();
-        for &v in xs {
-            let i = ((v.abs() as f64 / self.width) as usize).min(n - 1);
-            self.counts[i] += 1.0;
+        let width = self.width;
+        let bin = |v: f32| ((v.abs() as f64 / width) as usize).min(n - 1);
+        if xs.len() <= CHUNK {
+            for &v in xs {
+                self.counts[bin(v)] += 1.0;
+            }
+            return;
+        }
+        use rayon::prelude::*;
+        let parts: Vec<Vec<u32>> = xs
+            .par_chunks(CHUNK)
+            .map(|c| {
+                let mut h = vec![0u32; n];
+                for &v in c {
+                    h[bin(v)] += 1;
+                }
+                h
+            })
+            .collect();
+        for p in parts {
+            for (dst, c) in self.counts.iter_mut().zip(p) {
+                *dst += c as f64;
+            }
+        }
+    }
+
+    /// Adds one batch's [`bin_counts`] (made with this histogram's width; `amax` is the
+    /// batch's max |x|): the same result as [`Histogram::add`] on the batch itself.
+    pub fn add_counts(&mut self, counts: &[u32], amax: f64) {
+        let need = (amax / self.width).ceil() as usize;
+        if need > self.counts.len() {
+            self.counts.resize(need, 0.0);
+        }
+        let n = self.counts.len();
+        for (i, &c) in counts.iter().enumerate() {
+            if c > 0 {
+                self.counts[i.min(n - 1)] += c as f64;
+            }
         }
     }
 
@@ -69,6 +116,34 @@ impl Histogram {
     pub fn total(&self) -> f64 {
         self.counts.iter().sum()
     }
+}
+
+/// Counts of `xs` in bins `⌊|x| / width⌋` (as many bins as the largest index needs).
+pub fn bin_counts(xs: &[f32], width: f64) -> Vec<u32> {
+    use rayon::prelude::*;
+    let bin = |v: f32| (v.abs() as f64 / width) as usize;
+    let parts: Vec<Vec<u32>> = xs
+        .par_chunks(CHUNK)
+        .map(|c| {
+            let mut h: Vec<u32> = Vec::new();
+            for &v in c {
+                let i = bin(v);
+                if i >= h.len() {
+                    h.resize(i + 1, 0);
+                }
+                h[i] += 1;
+            }
+            h
+        })
+        .collect();
+    let n = parts.iter().map(Vec::len).max().unwrap_or(0);
+    let mut out = vec![0u32; n];
+    for p in parts {
+        for (o, c) in out.iter_mut().zip(p) {
+            *o += c;
+        }
+    }
+    out
 }
 
 /// Left edge of the first bin whose cumulative share reaches `percentile` %.
@@ -109,44 +184,64 @@ pub fn entropy_amax(h: &Histogram) -> f64 {
     for j in (0..n).rev() {
         beyond[j] = beyond[j + 1] + bins[j];
     }
+    // Prefix sums (exact: counts are integers) give each level's mass and number of
+    // non-empty bins in O(1); logarithms of the bins are taken once.
+    let mut mass = vec![0f64; n + 1];
+    let mut nonempty = vec![0usize; n + 1];
+    for j in 0..n {
+        mass[j + 1] = mass[j] + bins[j];
+        nonempty[j + 1] = nonempty[j] + usize::from(bins[j] != 0.0);
+    }
+    // KL(P‖Q) = Σ p (ln p − ln q). With p_j = b_j / total for the bins before the last,
+    // Σ p_j ln p_j is a prefix sum and Σ p_j ln q_j groups by level (q is constant on a
+    // level), so each candidate costs O(levels) instead of O(bins).
+    let ln_total = total.ln();
+    let mut c_prefix = vec![0f64; n + 1];
+    let mut p_prefix = vec![0f64; n + 1];
+    for j in 0..n {
+        let pn = bins[j] / total;
+        let c = if bins[j] > 0.0 {
+            pn * (bins[j].ln() - ln_total)
+        } else {
+            0.0
+        };
+        c_prefix[j + 1] = c_prefix[j] + c;
+        p_prefix[j + 1] = p_prefix[j] + pn;
+    }
     let mut best = (f64::INFINITY, n);
-    let mut level_sum = vec![0f64; QUANTIZED_LEVELS];
-    let mut level_nonempty = vec![0usize; QUANTIZED_LEVELS];
+    let mut ln_q = vec![0f64; QUANTIZED_LEVELS];
     for i in START_BIN..=n {
-        level_sum.fill(0.0);
-        level_nonempty.fill(0);
-        for j in 0..i {
-            if bins[j] != 0.0 {
-                let k = j * QUANTIZED_LEVELS / i;
-                level_sum[k] += bins[j];
-                level_nonempty[k] += 1;
+        // Level k holds bins j with ⌊128 j / i⌋ = k: j from ⌈k i / 128⌉.
+        let start = |k: usize| (k * i).div_ceil(QUANTIZED_LEVELS);
+        // Q's total is the mass of the first i bins; P's total is everything.
+        let ln_q_total = mass[i].ln();
+        let last = i - 1;
+        let mut kl = c_prefix[last];
+        for k in 0..QUANTIZED_LEVELS {
+            let (a, b) = (start(k), start(k + 1).min(i));
+            let cnt = nonempty[b] - nonempty[a];
+            if cnt == 0 {
+                ln_q[k] = f64::NEG_INFINITY;
+                continue;
+            }
+            ln_q[k] = ((mass[b] - mass[a]) / cnt as f64).ln() - ln_q_total;
+            // p mass of the level's bins before the last one.
+            let pm = p_prefix[b.min(last)] - p_prefix[a.min(last)];
+            if pm > 0.0 {
+                kl -= pm * ln_q[k];
             }
         }
         let outliers = beyond[i];
-        // Q's total is the mass of the first i bins; P's total is everything.
-        let q_total: f64 = level_sum.iter().sum();
-        let p_total = total;
-        let mut kl = 0.0;
-        for j in 0..i {
-            let mut p = bins[j];
-            if j == i - 1 {
-                p += outliers;
-            }
-            if p == 0.0 {
-                continue;
-            }
-            let q = if bins[j] != 0.0 {
-                let k = j * QUANTIZED_LEVELS / i;
-                level_sum[k] / level_nonempty[k] as f64
-            } else {
-                0.0
-            };
-            if q == 0.0 {
+        // The last bin carries the clipped mass too.
+        let last = i - 1;
+        let p = bins[last] + outliers;
+        if p > 0.0 {
+            if bins[last] == 0.0 {
                 kl = f64::INFINITY;
-                break;
+            } else {
+                let pn = p / total;
+                kl += pn * (p.ln() - ln_total - ln_q[last * QUANTIZED_LEVELS / i]);
             }
-            let (pn, qn) = (p / p_total, q / q_total);
-            kl += pn * (pn / qn).ln();
         }
         // `<=` so that the last minimum wins.
         if kl <= best.0 {
@@ -165,14 +260,24 @@ pub fn mse_amax(h: &Histogram) -> f64 {
         return h.max_edge();
     }
     let centres: Vec<f64> = (0..n).map(|i| (i as f64 + 0.5) * h.width).collect();
+    // Empty bins add nothing to the error; skip them (most bins of a ReLU output).
+    let occupied: Vec<(f64, f64)> = centres
+        .iter()
+        .zip(&h.counts)
+        .filter(|(_, w)| **w != 0.0)
+        .map(|(&c, &w)| (c, w))
+        .collect();
     let mut best = (f64::INFINITY, centres[n - 1]);
     for &amax in &centres[START_BIN..] {
         let scale = 127.0 / amax;
-        let mse: f64 = centres
+        // Ties-to-even rounding by the 1.5·2^52 trick: exact for |v| < 2^51 (here
+        // |v| ≤ 127 · bins / 128), and it vectorises where `round_ties_even` is a call.
+        const MAGIC: f64 = 6_755_399_441_055_744.0;
+        let mse: f64 = occupied
             .iter()
-            .zip(&h.counts)
-            .map(|(&c, &w)| {
-                let q = (c * scale).round_ties_even().clamp(-128.0, 127.0) / scale;
+            .map(|&(c, w)| {
+                let r = ((c * scale + MAGIC) - MAGIC).clamp(-128.0, 127.0);
+                let q = r / scale;
                 (q - c) * (q - c) * w
             })
             .sum::<f64>()
@@ -194,11 +299,8 @@ pub const MAX_FIX_POS: i32 = 12;
 /// inputs search with `scope` 1, everything else with 5. The result is capped at
 /// [`MAX_FIX_POS`].
 pub fn diffs_fix_pos(xs: &[f32], scope: i32, rounding: Rounding) -> i32 {
-    let (mn, mx) = xs
-        .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
-            (a.min(v), b.max(v))
-        });
+    use rayon::prelude::*;
+    let (mn, mx) = extremes(xs);
     let step = (mn as f64 / -128.5).max(mx as f64 / 127.5);
     let fp0 = if step > f32::MIN_POSITIVE as f64 {
         (1.0 / step).log2().floor() as i32
@@ -209,12 +311,18 @@ pub fn diffs_fix_pos(xs: &[f32], scope: i32, rounding: Rounding) -> i32 {
     for fp in fp0..fp0 + scope.max(1) {
         let s = (fp as f64).exp2();
         let err: f64 = xs
-            .iter()
-            .map(|&v| {
-                let v = v as f64;
-                let q = rounding.round(v * s).clamp(-128.0, 127.0) / s;
-                (v - q) * (v - q)
+            .par_chunks(CHUNK)
+            .map(|c| {
+                c.iter()
+                    .map(|&v| {
+                        let v = v as f64;
+                        let q = rounding.round(v * s).clamp(-128.0, 127.0) / s;
+                        (v - q) * (v - q)
+                    })
+                    .sum::<f64>()
             })
+            .collect::<Vec<f64>>()
+            .into_iter()
             .sum();
         if err < best.0 {
             best = (err, fp);
@@ -247,6 +355,13 @@ mod tests {
         assert_eq!(h.counts.len(), 3072);
         assert_eq!(h.counts[3071], 1.0);
         assert_eq!(h.total(), 4.0);
+        // Adding precomputed counts gives the same histogram as adding the values.
+        let mut a = h.clone();
+        let mut b = h.clone();
+        let batch = [0.5f32, -3.5, 3.0, 0.0, 2.99];
+        a.add(&batch);
+        b.add_counts(&bin_counts(&batch, b.width), 3.5);
+        assert_eq!(a, b);
     }
 
     #[test]

@@ -416,13 +416,9 @@ pub struct SweepPoint {
     pub fn_: usize,
 }
 
-/// The thesis' confidence sweep: totals at every threshold 0, 0.01, …, 1 (detections with a
-/// score ≥ the threshold kept; matching is greedy by score, so it does not change with
-/// the threshold). Returns every point and the index of the first F1 maximum.
-pub fn confidence_sweep(
-    images: &[(&[GroundTruth], &[Detection])],
-    iou_threshold: f64,
-) -> (Vec<SweepPoint>, usize) {
+/// Every counted detection of every class as (score, true positive?), and the number of
+/// non-difficult ground truths.
+fn matched_rows(images: &[(&[GroundTruth], &[Detection])], iou_threshold: f64) -> (Vec<(f64, bool)>, usize) {
     let mut labels: Vec<&str> = images
         .iter()
         .flat_map(|(g, d)| {
@@ -440,30 +436,54 @@ pub fn confidence_sweep(
         rows.extend(m);
         positives += p;
     }
+    (rows, positives)
+}
+
+fn point(rows: &[(f64, bool)], positives: usize, threshold: f64) -> SweepPoint {
+    let (tp, n) = rows
+        .iter()
+        .filter(|r| r.0 >= threshold)
+        .fold((0, 0), |(tp, n), r| (tp + usize::from(r.1), n + 1));
+    let fp = n - tp;
+    let fn_ = positives - tp;
+    let precision = ratio(tp, tp + fp);
+    let recall = ratio(tp, tp + fn_);
+    let f1 = if precision + recall > 0.0 {
+        2.0 * precision * recall / (precision + recall)
+    } else {
+        0.0
+    };
+    SweepPoint {
+        threshold,
+        precision,
+        recall,
+        f1,
+        tp,
+        fp,
+        fn_,
+    }
+}
+
+/// Totals over the detections with a score of at least `threshold`.
+pub fn at_threshold(
+    images: &[(&[GroundTruth], &[Detection])],
+    iou_threshold: f64,
+    threshold: f64,
+) -> SweepPoint {
+    let (rows, positives) = matched_rows(images, iou_threshold);
+    point(&rows, positives, threshold)
+}
+
+/// The thesis' confidence sweep: totals at every threshold 0, 0.01, …, 1 (detections with a
+/// score ≥ the threshold kept; matching is greedy by score, so it does not change with
+/// the threshold). Returns every point and the index of the first F1 maximum.
+pub fn confidence_sweep(
+    images: &[(&[GroundTruth], &[Detection])],
+    iou_threshold: f64,
+) -> (Vec<SweepPoint>, usize) {
+    let (rows, positives) = matched_rows(images, iou_threshold);
     let points: Vec<SweepPoint> = (0..=100)
-        .map(|t| {
-            let threshold = t as f64 / 100.0;
-            let kept = rows.iter().filter(|r| r.0 >= threshold);
-            let (tp, n) = kept.fold((0, 0), |(tp, n), r| (tp + usize::from(r.1), n + 1));
-            let fp = n - tp;
-            let fn_ = positives - tp;
-            let precision = ratio(tp, tp + fp);
-            let recall = ratio(tp, tp + fn_);
-            let f1 = if precision + recall > 0.0 {
-                2.0 * precision * recall / (precision + recall)
-            } else {
-                0.0
-            };
-            SweepPoint {
-                threshold,
-                precision,
-                recall,
-                f1,
-                tp,
-                fp,
-                fn_,
-            }
-        })
+        .map(|t| point(&rows, positives, t as f64 / 100.0))
         .collect();
     let best = points
         .iter()

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The zoo's accuracy under each 8-bit scheme, for the book: every model quantised with its
+# scheme's default observer on the committed calibration tiles and evaluated on the
+# committed test split, FP32 beside the target. Writes book/src/quantisation_results.md.
+# Release build; not a test. Usage: bench/quant_zoo.sh (needs .venv for nothing: pure Rust)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release -q -p trellis
+bin=target/release/trellis
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+{
+    echo '| model | scheme | observer | worst output SQNR (dB) | metric | FP32 | int8 | drop |'
+    echo '|---|---|---|---|---|---|---|---|'
+    for pair in tomato_retinanet:tomato tomato_ssd_mobilenetv2:tomato vineyard_yolov4tiny:vineyard rg2c_cnv:rg2c rg2c_mobilenetv1:rg2c; do
+        m=${pair%%:*}
+        d=${pair##*:}
+        for s in tflite tensorrt dpu; do
+            "$bin" quantize "models/$m" --calib "models/data/$d/calib" --scheme "$s" \
+                --eval "models/data/$d/test32" --out "$tmp/$m-$s" --json >"$tmp/r.json"
+            python3 - "$m" "$s" "$tmp/r.json" <<'PY'
+import json, sys
+m, s, path = sys.argv[1:]
+r = json.load(open(path))
+worst = min((o["sqnr_db"] if o["sqnr_db"] is not None else float("inf")) for o in r["outputs"])
+e = r["eval"]
+key = "map50" if "map50" in e["fp32"] else "balanced_accuracy"
+label = "mAP@0.5" if key == "map50" else "balanced accuracy"
+print(f"| {m} | {s} | {r['method']} | {worst:.1f} | {label} | {e['fp32'][key]:.3f} | {e[s][key]:.3f} | {e['drop'][key]:+.3f} |")
+if key == "map50":
+    print(f"| | | | | F1 (tuned) | {e['fp32']['f1']:.3f} | {e[s]['f1']:.3f} | {e['drop']['f1']:+.3f} |")
+PY
+        done
+    done
+} > book/src/quantisation_results.md
+cat book/src/quantisation_results.md
