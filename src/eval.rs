@@ -66,8 +66,15 @@ pub fn classes(card: &Value) -> Result<Vec<String>, Failure> {
 /// Opens a labelled folder for a card's task. Detection: the images under `images` (any
 /// depth) and Pascal VOC files under `annotations`, matched by file stem. Classification:
 /// one sub-folder of `images` per class name.
-pub fn open_dataset(images: &Path, annotations: Option<&Path>, card: &Value) -> Result<Dataset, Failure> {
-    let task = card.get("task").and_then(Value::as_str).unwrap_or("detection");
+pub fn open_dataset(
+    images: &Path,
+    annotations: Option<&Path>,
+    card: &Value,
+) -> Result<Dataset, Failure> {
+    let task = card
+        .get("task")
+        .and_then(Value::as_str)
+        .unwrap_or("detection");
     if task == "classification" {
         let names = classes(card)?;
         let mut items = Vec::new();
@@ -91,7 +98,9 @@ pub fn open_dataset(images: &Path, annotations: Option<&Path>, card: &Value) -> 
         return Ok(Dataset::Classification(items));
     }
     let ann_dir = annotations.ok_or_else(|| {
-        bad(anyhow::anyhow!("a detector needs --annotations DIR (Pascal VOC XML)"))
+        bad(anyhow::anyhow!(
+            "a detector needs --annotations DIR (Pascal VOC XML)"
+        ))
     })?;
     for d in [images, ann_dir] {
         if !d.is_dir() {
@@ -374,7 +383,10 @@ pub struct EvalArgs {
 
 /// Headline detection metrics at a threshold (or the F1-optimal one), with per-class AP
 /// (all-point and 11-point).
-fn detection_summary(run: &DetectionRun, threshold: Option<f64>) -> (Value, Vec<metrics::SweepPoint>) {
+fn detection_summary(
+    run: &DetectionRun,
+    threshold: Option<f64>,
+) -> (Value, Vec<metrics::SweepPoint>) {
     let refs: Vec<(&[GroundTruth], &[Detection])> =
         run.images.iter().map(|(g, d)| (&g[..], &d[..])).collect();
     let rep = metrics::evaluate(&refs, 0.5);
@@ -424,7 +436,10 @@ pub fn run(a: EvalArgs) -> Result<(), Failure> {
 struct Runner {
     label: String,
     graph: trellis_ir::Graph,
-    scheme: Option<(trellis_passes::quantize::Scheme, std::collections::BTreeSet<String>)>,
+    scheme: Option<(
+        trellis_passes::quantize::Scheme,
+        std::collections::BTreeSet<String>,
+    )>,
 }
 
 impl Runner {
@@ -449,11 +464,17 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
     if let Some(t) = a.threshold
         && !(0.0..=1.0).contains(&t)
     {
-        return Err(bad(anyhow::anyhow!("--threshold must be in [0, 1], got {t}")));
+        return Err(bad(anyhow::anyhow!(
+            "--threshold must be in [0, 1], got {t}"
+        )));
     }
     let record = crate::quantize::quantized_record(&a.model)?;
     let (onnx, card_path, spec_path) = match &record {
-        Some((onnx, _)) => (onnx.clone(), a.model.join("card.json"), Some(a.model.join("preprocess.json"))),
+        Some((onnx, _)) => (
+            onnx.clone(),
+            a.model.join("card.json"),
+            Some(a.model.join("preprocess.json")),
+        ),
         None => {
             let f = crate::quantize::resolve_model(&a.model)?;
             (f.onnx, a.model.join("card.json"), None)
@@ -466,7 +487,8 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
                 card_path.display()
             ))
         })?;
-        serde_json::from_str(&text).map_err(|e| bad(anyhow::anyhow!("{}: {e}", card_path.display())))?
+        serde_json::from_str(&text)
+            .map_err(|e| bad(anyhow::anyhow!("{}: {e}", card_path.display())))?
     };
     let spec = match spec_path.filter(|p| p.is_file()) {
         Some(p) => crate::data::read_spec(&p)?,
@@ -479,12 +501,19 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
         &model,
         &onnx,
         trellis_frontend::ImportOptions {
-            input_shapes: record.as_ref().map(|r| r.1.input_shapes.clone()).unwrap_or_default(),
+            input_shapes: record
+                .as_ref()
+                .map(|r| r.1.input_shapes.clone())
+                .unwrap_or_default(),
             ..Default::default()
         },
     )?;
     crate::canonicalize(&mut fp32, &[])?;
-    let names: Vec<String> = fp32.outputs().iter().map(|&o| fp32.value(o).name.clone()).collect();
+    let names: Vec<String> = fp32
+        .outputs()
+        .iter()
+        .map(|&o| fp32.value(o).name.clone())
+        .collect();
     let precision = a.precision.unwrap_or(match &record {
         Some((_, r)) => match r.scheme {
             Scheme::Tflite => Precision::Tflite,
@@ -566,7 +595,14 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
         runners.insert(0, &fp32_runner);
     }
     for r in runners {
-        let (m, det) = evaluate(&card, &spec, &data, &names, &mut |x| r.infer(x), &format!("eval {}", r.label))?;
+        let (m, det) = evaluate(
+            &card,
+            &spec,
+            &data,
+            &names,
+            &mut |x| r.infer(x),
+            &format!("eval {}", r.label),
+        )?;
         results.push((r.label.clone(), m, det));
     }
     // Detection: headline metrics at the chosen threshold; curves.
@@ -610,12 +646,25 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
     }
     if let Some(out) = &a.out {
         let pretty = |v: &Value| serde_json::to_string_pretty(v).map(|s| s + "\n");
-        files.push(("metrics.json".into(), pretty(&doc).map_err(crate::internal)?.into_bytes()));
+        files.push((
+            "metrics.json".into(),
+            pretty(&doc).map_err(crate::internal)?.into_bytes(),
+        ));
         if !pr_series.is_empty() {
-            let pr = trellis::plot::line_plot("Precision–recall (IoU 0.5)", "recall", "precision", &pr_series)
-                .map_err(|e| crate::internal(anyhow::anyhow!("plot: {e}")))?;
-            let f1 = trellis::plot::line_plot("F1 vs confidence threshold", "threshold", "F1", &f1_series)
-                .map_err(|e| crate::internal(anyhow::anyhow!("plot: {e}")))?;
+            let pr = trellis::plot::line_plot(
+                "Precision–recall (IoU 0.5)",
+                "recall",
+                "precision",
+                &pr_series,
+            )
+            .map_err(|e| crate::internal(anyhow::anyhow!("plot: {e}")))?;
+            let f1 = trellis::plot::line_plot(
+                "F1 vs confidence threshold",
+                "threshold",
+                "F1",
+                &f1_series,
+            )
+            .map_err(|e| crate::internal(anyhow::anyhow!("plot: {e}")))?;
             files.push(("pr_curves.svg".into(), pr.into_bytes()));
             files.push(("f1_threshold.svg".into(), f1.into_bytes()));
         }
@@ -623,7 +672,10 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
             .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", out.display())))?;
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&doc).map_err(crate::internal)?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&doc).map_err(crate::internal)?
+        );
         return Ok(());
     }
     print!("{}", render(&doc));
@@ -704,7 +756,11 @@ fn render(doc: &Value) -> String {
     if let Some(first) = cols.first()
         && let Some(classes) = m[*first].get("classes").and_then(Value::as_object)
     {
-        let _ = writeln!(s, "\n  {:<20} {:>10} {:>10}  ({})", "class", "AP@0.5", "11-point", first);
+        let _ = writeln!(
+            s,
+            "\n  {:<20} {:>10} {:>10}  ({})",
+            "class", "AP@0.5", "11-point", first
+        );
         for (c, v) in classes {
             let _ = writeln!(
                 s,

@@ -108,7 +108,10 @@ fn labelled_hues(a: &BoxesArgs) -> Result<Vec<(f64, usize)>, Failure> {
 /// The pixels inside a box (clipped to the image), as RGB triples.
 fn box_pixels(img: &RgbImage, b: &[f64; 4]) -> Vec<[u8; 3]> {
     let clip = |v: f64, hi: usize| (v.max(0.0) as usize).min(hi);
-    let (x0, y0) = (clip(b[0].floor(), img.width), clip(b[1].floor(), img.height));
+    let (x0, y0) = (
+        clip(b[0].floor(), img.width),
+        clip(b[1].floor(), img.height),
+    );
     let (x1, y1) = (clip(b[2].ceil(), img.width), clip(b[3].ceil(), img.height));
     let mut px = Vec::with_capacity((x1 - x0) * (y1 - y0));
     for y in y0..y1 {
@@ -211,7 +214,10 @@ pub fn run(cmd: RipenessCmd) -> Result<(), Failure> {
                     m.balanced_accuracy,
                     m.macro_f1
                 );
-                println!("confusion (rows truth, columns predicted; {}):", CLASSES.join(", "));
+                println!(
+                    "confusion (rows truth, columns predicted; {}):",
+                    CLASSES.join(", ")
+                );
                 for (name, row) in CLASSES.iter().zip(&m.confusion) {
                     println!("  {name:<10} {row:?}");
                 }

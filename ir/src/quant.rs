@@ -193,27 +193,29 @@ impl Quant {
         }
     }
 
+    /// The parameter index of element `i` of a row-major tensor of `shape` (0 unless per
+    /// axis).
+    fn channel_of(&self, shape: &[usize]) -> impl Fn(usize) -> usize {
+        let (inner, n) = match &self.params {
+            QuantParams::PerAxis { axis, .. } => (
+                shape[axis + 1..].iter().product::<usize>().max(1),
+                shape[*axis],
+            ),
+            _ => (1, 1),
+        };
+        move |i| (i / inner) % n
+    }
+
     /// Quantises a row-major tensor of `shape`: `clamp(round(x / scale) + zp)`, the division
     /// done in f32 as TFLite's and onnxruntime's quantisers do (a power-of-two scale is
     /// exact either way).
     pub fn quantize(&self, x: &[f32], shape: &[usize], rounding: Rounding) -> Vec<i32> {
         let (lo, hi) = self.range();
-        let (axis, inner) = match &self.params {
-            QuantParams::PerAxis { axis, .. } => {
-                (Some(*axis), shape[axis + 1..].iter().product::<usize>())
-            }
-            _ => (None, 1),
-        };
-        let n_axis = axis.map_or(1, |a| shape[a]);
+        let channel = self.channel_of(shape);
         x.iter()
             .enumerate()
             .map(|(i, &v)| {
-                let c = if axis.is_some() {
-                    (i / inner) % n_axis
-                } else {
-                    0
-                };
-                let (s, zp) = self.scale_zp(c);
+                let (s, zp) = self.scale_zp(channel(i));
                 if self.dtype == DType::Bipolar {
                     // Bipolar values are ±1; zero maps to +1 (FINN's sign convention).
                     return if v >= 0.0 { 1 } else { -1 };
@@ -226,22 +228,11 @@ impl Quant {
 
     /// Real value of stored integers (`scale * (q - zp)`, in f64 then rounded to f32).
     pub fn dequantize(&self, q: &[i32], shape: &[usize]) -> Vec<f32> {
-        let (axis, inner) = match &self.params {
-            QuantParams::PerAxis { axis, .. } => {
-                (Some(*axis), shape[axis + 1..].iter().product::<usize>())
-            }
-            _ => (None, 1),
-        };
-        let n_axis = axis.map_or(1, |a| shape[a]);
+        let channel = self.channel_of(shape);
         q.iter()
             .enumerate()
             .map(|(i, &v)| {
-                let c = if axis.is_some() {
-                    (i / inner) % n_axis
-                } else {
-                    0
-                };
-                let (s, zp) = self.scale_zp(c);
+                let (s, zp) = self.scale_zp(channel(i));
                 (s * (v as i64 - zp) as f64) as f32
             })
             .collect()

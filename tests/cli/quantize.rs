@@ -601,14 +601,24 @@ fn eval_compares_a_target_with_fp32_and_writes_curves() {
     assert_eq!(doc["threshold"], card["metrics"]["fp32"]["threshold"]);
     assert_eq!(f["threshold"], q["threshold"]);
     for f in ["pr_curves.svg", "f1_threshold.svg"] {
-        assert!(std::fs::read_to_string(out.join(f)).unwrap().starts_with("<svg"), "{f}");
+        assert!(
+            std::fs::read_to_string(out.join(f))
+                .unwrap()
+                .starts_with("<svg"),
+            "{f}"
+        );
     }
 }
 
 #[test]
 fn eval_bad_input_exits_2() {
     assert_bad_input(
-        &trellis(&["eval", "models/tomato_ssd_mobilenetv2", "--images", "models/data/tomato/test32/images"]),
+        &trellis(&[
+            "eval",
+            "models/tomato_ssd_mobilenetv2",
+            "--images",
+            "models/data/tomato/test32/images",
+        ]),
         "a detector needs --annotations DIR",
     );
     assert_bad_input(
@@ -694,9 +704,16 @@ print(json.dumps({"coef": list(coef), "acc": float(np.mean(t == p)), "bal": floa
             fit["coefficients"][k].as_f64().unwrap(),
             want["coef"][k].as_f64().unwrap(),
         );
-        assert!((g - w).abs() <= 1e-6 * w.abs().max(1e-3), "coefficient {k}: {g} vs numpy {w}");
+        assert!(
+            (g - w).abs() <= 1e-6 * w.abs().max(1e-3),
+            "coefficient {k}: {g} vs numpy {w}"
+        );
     }
-    for (k, w) in [("accuracy", "acc"), ("balanced_accuracy", "bal"), ("macro_f1", "f1")] {
+    for (k, w) in [
+        ("accuracy", "acc"),
+        ("balanced_accuracy", "bal"),
+        ("macro_f1", "f1"),
+    ] {
         let (g, w) = (ev[k].as_f64().unwrap(), want[w].as_f64().unwrap());
         assert!((g - w).abs() < 1e-12, "{k}: {g} vs {w}");
     }

@@ -40,7 +40,11 @@ fn main() {
         .unwrap();
     let img = preprocess::load_image(image).unwrap();
     let x = Tensor::from_f32(spec.shape(), spec.tensor(&img));
-    let names: Vec<String> = g.outputs().iter().map(|&o| g.value(o).name.clone()).collect();
+    let names: Vec<String> = g
+        .outputs()
+        .iter()
+        .map(|&o| g.value(o).name.clone())
+        .collect();
     // The network: median of 5 runs after a warm-up.
     let (outs, net_ms) = pool.install(|| {
         let outs = trellis_interp::run(&g, std::slice::from_ref(&x)).unwrap();

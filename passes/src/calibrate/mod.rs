@@ -267,22 +267,23 @@ pub fn calibrate(
             .map(|(&v, s)| (v, (s.width(), s.is_input)))
             .collect();
         let inputs_set: std::collections::HashSet<ValueId> = g.inputs().iter().copied().collect();
-        let run = |inputs: &Vec<Tensor>| -> Result<Vec<(ValueId, Partial)>, trellis_interp::InterpError> {
-            let mut parts = Vec::new();
-            trellis_interp::run_observed(g, inputs, &mut |v, t| {
-                if t.dtype != DType::F32 {
-                    return;
-                }
-                if let Some(x) = t.as_f32() {
-                    let (w, is_input) = widths
-                        .get(&v)
-                        .copied()
-                        .unwrap_or((None, inputs_set.contains(&v)));
-                    parts.push((v, Partial::of(x, w, is_input, opts)));
-                }
-            })?;
-            Ok(parts)
-        };
+        let run =
+            |inputs: &Vec<Tensor>| -> Result<Vec<(ValueId, Partial)>, trellis_interp::InterpError> {
+                let mut parts = Vec::new();
+                trellis_interp::run_observed(g, inputs, &mut |v, t| {
+                    if t.dtype != DType::F32 {
+                        return;
+                    }
+                    if let Some(x) = t.as_f32() {
+                        let (w, is_input) = widths
+                            .get(&v)
+                            .copied()
+                            .unwrap_or((None, inputs_set.contains(&v)));
+                        parts.push((v, Partial::of(x, w, is_input, opts)));
+                    }
+                })?;
+                Ok(parts)
+            };
         use rayon::prelude::*;
         let results: Vec<_> = batch.par_iter().map(run).collect();
         for (k, r) in results.into_iter().enumerate() {

@@ -243,6 +243,27 @@ pub(crate) fn weight_quant(scales: Vec<f32>, axis: Option<usize>, dtype: DType) 
     Quant { dtype, params }
 }
 
+/// Annotates the weights of every weighted node outside `keep_float` symmetrically per
+/// output channel on a grid of `qmax` steps each side, stored as `dtype`.
+pub(crate) fn annotate_weights_per_channel(
+    g: &mut Graph,
+    keep_float: &BTreeSet<String>,
+    qmax: f32,
+    dtype: DType,
+) {
+    for n in g.topo_order().unwrap_or_default() {
+        if keep_float.contains(&g.node(n).name) {
+            continue;
+        }
+        if let Some((w, axis)) = weight_axis(g, n) {
+            let t = g.value(w).constant().unwrap().clone();
+            let Some(x) = t.as_f32() else { continue };
+            let scales = symmetric_scales(x, &t.shape, Some(axis), qmax);
+            g.value_mut(w).quant = Some(weight_quant(scales, Some(axis), dtype));
+        }
+    }
+}
+
 /// The weight input of a weighted node and the axis its output channels run along.
 pub(crate) fn weight_axis(g: &Graph, n: NodeId) -> Option<(ValueId, usize)> {
     let node = g.node(n);

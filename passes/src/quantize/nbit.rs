@@ -7,7 +7,7 @@
 //! scale) for both. Biases stay float. The interpreter runs the result as a Q/DQ
 //! simulation. Changes no op.
 
-use super::{QuantizeOptions, activations, observed, symmetric_scales, weight_axis, weight_quant};
+use super::{QuantizeOptions, activations, observed};
 use crate::calibrate::Calibration;
 use crate::{Pass, PassError};
 use trellis_ir::{DType, Graph, Quant, QuantParams};
@@ -70,18 +70,8 @@ impl Pass for QuantizeNbit<'_> {
                 },
             });
         }
-        for n in g.topo_order().unwrap_or_default() {
-            if self.options.keep_float.contains(&g.node(n).name) {
-                continue;
-            }
-            if let Some((w, axis)) = weight_axis(g, n) {
-                let t = g.value(w).constant().unwrap().clone();
-                let Some(x) = t.as_f32() else { continue };
-                let (dtype, qmax) = grid(self.weight_bits, true);
-                let scales = symmetric_scales(x, &t.shape, Some(axis), qmax);
-                g.value_mut(w).quant = Some(weight_quant(scales, Some(axis), dtype));
-            }
-        }
+        let (dtype, qmax) = grid(self.weight_bits, true);
+        super::annotate_weights_per_channel(g, &self.options.keep_float, qmax, dtype);
         Ok(true)
     }
 }

@@ -8,7 +8,7 @@
 //! symmetric per output channel; biases stay float. What follows the last weighted layer
 //! (the detection head's tail) stays in float. Changes no op.
 
-use super::{QuantizeOptions, activations, observed, symmetric_scales, weight_axis, weight_quant};
+use super::{QuantizeOptions, activations, observed};
 use crate::calibrate::Calibration;
 use crate::{Pass, PassError};
 use std::collections::BTreeSet;
@@ -109,17 +109,7 @@ impl Pass for QuantizeTensorrt<'_> {
                 }));
             }
         }
-        for n in g.topo_order().unwrap_or_default() {
-            if self.options.keep_float.contains(&g.node(n).name) {
-                continue;
-            }
-            if let Some((w, axis)) = weight_axis(g, n) {
-                let t = g.value(w).constant().unwrap().clone();
-                let Some(x) = t.as_f32() else { continue };
-                let scales = symmetric_scales(x, &t.shape, Some(axis), 127.0);
-                g.value_mut(w).quant = Some(weight_quant(scales, Some(axis), DType::I8));
-            }
-        }
+        super::annotate_weights_per_channel(g, &self.options.keep_float, 127.0, DType::I8);
         Ok(true)
     }
 }

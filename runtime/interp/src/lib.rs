@@ -96,6 +96,33 @@ pub fn run_hooked(
     execute(g, inputs, Some(hook))
 }
 
+/// Checks the input count and returns the execution order and, per value, how many reads
+/// remain (so each intermediate is dropped after its last reader).
+pub(crate) fn schedule(
+    g: &Graph,
+    inputs: &[Tensor],
+) -> Result<(Vec<NodeId>, HashMap<ValueId, usize>), InterpError> {
+    if inputs.len() != g.inputs().len() {
+        return Err(InterpError::InputCount {
+            expected: g.inputs().len(),
+            got: inputs.len(),
+        });
+    }
+    let order = g.topo_order().map_err(|n| {
+        InterpError::Malformed(format!("node {:?} lies on a cycle", g.node(n).name))
+    })?;
+    let mut remaining: HashMap<ValueId, usize> = HashMap::new();
+    for &n in &order {
+        for &i in &g.node(n).inputs {
+            *remaining.entry(i).or_default() += 1;
+        }
+    }
+    for &o in g.outputs() {
+        *remaining.entry(o).or_default() += 1;
+    }
+    Ok((order, remaining))
+}
+
 /// For each node whose single output is read only by an element-wise activation (and is
 /// not a graph output), that activation node.
 fn fusable_activations(g: &Graph, order: &[NodeId]) -> HashMap<NodeId, NodeId> {
@@ -130,25 +157,7 @@ fn execute(
     inputs: &[Tensor],
     mut observe: Option<Observer<'_>>,
 ) -> Result<Vec<Tensor>, InterpError> {
-    if inputs.len() != g.inputs().len() {
-        return Err(InterpError::InputCount {
-            expected: g.inputs().len(),
-            got: inputs.len(),
-        });
-    }
-    let order = g.topo_order().map_err(|n| {
-        InterpError::Malformed(format!("node {:?} lies on a cycle", g.node(n).name))
-    })?;
-    // Remaining reads per value, so each intermediate is dropped after its last reader.
-    let mut remaining: HashMap<ValueId, usize> = HashMap::new();
-    for &n in &order {
-        for &i in &g.node(n).inputs {
-            *remaining.entry(i).or_default() += 1;
-        }
-    }
-    for &o in g.outputs() {
-        *remaining.entry(o).or_default() += 1;
-    }
+    let (order, mut remaining) = schedule(g, inputs)?;
     let mut env: HashMap<ValueId, Arc<Tensor>> = HashMap::new();
     for (&v, t) in g.inputs().iter().zip(inputs) {
         let val = g.value(v);

@@ -284,6 +284,21 @@ fn match_class(
     (out, positives)
 }
 
+/// Every label of the ground truth and the detections, sorted, once each.
+fn labels<'a>(images: &[(&'a [GroundTruth], &'a [Detection])]) -> Vec<&'a str> {
+    let mut labels: Vec<&str> = images
+        .iter()
+        .flat_map(|(g, d)| {
+            g.iter()
+                .map(|x| x.label.as_str())
+                .chain(d.iter().map(|x| x.label.as_str()))
+        })
+        .collect();
+    labels.sort_unstable();
+    labels.dedup();
+    labels
+}
+
 /// All-point interpolated AP of a precision–recall sequence.
 pub fn average_precision(curve: &[(f64, f64)]) -> f64 {
     // curve: (recall, precision) in detection order
@@ -306,16 +321,7 @@ pub fn average_precision(curve: &[(f64, f64)]) -> f64 {
 
 /// Evaluates detections against ground truth, image by image.
 pub fn evaluate(images: &[(&[GroundTruth], &[Detection])], iou_threshold: f64) -> Report {
-    let mut labels: Vec<&str> = images
-        .iter()
-        .flat_map(|(g, d)| {
-            g.iter()
-                .map(|x| x.label.as_str())
-                .chain(d.iter().map(|x| x.label.as_str()))
-        })
-        .collect();
-    labels.sort_unstable();
-    labels.dedup();
+    let labels = labels(images);
     let mut classes = BTreeMap::new();
     let (mut tp_all, mut fp_all, mut fn_all) = (0, 0, 0);
     let mut aps = Vec::new();
@@ -418,17 +424,11 @@ pub struct SweepPoint {
 
 /// Every counted detection of every class as (score, true positive?), and the number of
 /// non-difficult ground truths.
-fn matched_rows(images: &[(&[GroundTruth], &[Detection])], iou_threshold: f64) -> (Vec<(f64, bool)>, usize) {
-    let mut labels: Vec<&str> = images
-        .iter()
-        .flat_map(|(g, d)| {
-            g.iter()
-                .map(|x| x.label.as_str())
-                .chain(d.iter().map(|x| x.label.as_str()))
-        })
-        .collect();
-    labels.sort_unstable();
-    labels.dedup();
+fn matched_rows(
+    images: &[(&[GroundTruth], &[Detection])],
+    iou_threshold: f64,
+) -> (Vec<(f64, bool)>, usize) {
+    let labels = labels(images);
     let mut rows: Vec<(f64, bool)> = Vec::new();
     let mut positives = 0;
     for label in labels {

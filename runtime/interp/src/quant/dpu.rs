@@ -8,7 +8,9 @@
 //! hardware approximations of division (average pooling over a window whose size is not a
 //! power of two) are not modelled: the mean is exact before rounding.
 
-use super::{Arg, Numerics, QTensor, accumulate, bias_values, broadcast_source, fix_pos, weights};
+use super::{
+    Arg, Numerics, QTensor, accumulate, bias_values, broadcast_pairs, fix_pos, weights, window_sums,
+};
 use trellis_ir::{BinaryOp, Op, Quant, QuantParams, Rounding, TensorType};
 
 /// The DPU kernel for `op`, or `None` when the shared kernel applies.
@@ -116,11 +118,9 @@ fn binary(b: BinaryOp, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTe
     let (x1, x2) = (operand(&args[0])?, operand(&args[1])?);
     let (s1, s2) = (x1.scale_zp().0, x2.scale_zp().0);
     let so = oq.scale_zp(0).0;
-    let n = trellis_ir::numel(&out.shape);
-    let data = (0..n)
-        .map(|i| {
-            let a = x1.data[broadcast_source(i, &x1.shape, &out.shape)] as f64 * s1;
-            let c = x2.data[broadcast_source(i, &x2.shape, &out.shape)] as f64 * s2;
+    let data = broadcast_pairs(&x1, &x2, &out.shape)
+        .map(|(a, c)| {
+            let (a, c) = (a as f64 * s1, c as f64 * s2);
             let v = match b {
                 BinaryOp::Add => a + c,
                 BinaryOp::Sub => a - c,
@@ -146,33 +146,18 @@ fn avg_pool(
     count_include_pad: bool,
 ) -> Result<QTensor, String> {
     let x = args[0].q().ok_or("the input must be an activation")?;
-    let (n, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
-    let (oh, ow) = (out.shape[2], out.shape[3]);
     let shift = ((fix_pos(oq) - fix_pos(&x.q)) as f64).exp2();
-    let mut data = vec![0i32; n * c * oh * ow];
-    for p in 0..n * c {
-        let plane = &x.data[p * h * w..][..h * w];
-        for oy in 0..oh {
-            for ox in 0..ow {
-                let y0 = (oy * strides[0]) as isize - pads[0] as isize;
-                let x0 = (ox * strides[1]) as isize - pads[1] as isize;
-                let (ys, ye) = (y0.max(0), (y0 + kernel[0] as isize).min(h as isize));
-                let (xs, xe) = (x0.max(0), (x0 + kernel[1] as isize).min(w as isize));
-                let mut sum = 0i64;
-                for iy in ys..ye {
-                    for ix in xs..xe {
-                        sum += plane[iy as usize * w + ix as usize] as i64;
-                    }
-                }
-                let count = if count_include_pad {
-                    kernel[0] * kernel[1]
-                } else {
-                    ((ye - ys) * (xe - xs)).max(1) as usize
-                };
-                data[(p * oh + oy) * ow + ox] = round_out(sum as f64 / count as f64 * shift, oq);
-            }
-        }
-    }
+    let data = window_sums(x, (out.shape[2], out.shape[3]), kernel, strides, pads)
+        .into_iter()
+        .map(|(sum, inside)| {
+            let count = if count_include_pad {
+                kernel[0] * kernel[1]
+            } else {
+                inside.max(1)
+            };
+            round_out(sum as f64 / count as f64 * shift, oq)
+        })
+        .collect();
     Ok(QTensor {
         shape: out.shape.clone(),
         data,

@@ -267,7 +267,18 @@ pub fn has_integer_kernel(
         | Op::Split { .. }
         | Op::Concat { .. } => no_const_activations,
         Op::Pad { mode, .. } => *mode == trellis_ir::PadMode::Constant && no_const_activations,
-        Op::Resize(r) => r.mode == trellis_ir::ResizeMode::Nearest && no_const_activations,
+        Op::Resize(r) => {
+            (r.mode == trellis_ir::ResizeMode::Nearest
+                || (_numerics == Numerics::Tflite
+                    && matches!(
+                        r.coord,
+                        trellis_ir::CoordTransform::HalfPixel
+                            | trellis_ir::CoordTransform::PytorchHalfPixel
+                            | trellis_ir::CoordTransform::AlignCorners
+                            | trellis_ir::CoordTransform::Asymmetric
+                    )))
+                && no_const_activations
+        }
         op if op.is_elementwise_unary() => no_const_activations,
         _ => false,
     }
@@ -293,24 +304,7 @@ pub fn run_integer(
     inputs: &[Tensor],
     mut observe: Observe<'_>,
 ) -> Result<Vec<Tensor>, InterpError> {
-    if inputs.len() != g.inputs().len() {
-        return Err(InterpError::InputCount {
-            expected: g.inputs().len(),
-            got: inputs.len(),
-        });
-    }
-    let order = g.topo_order().map_err(|n| {
-        InterpError::Malformed(format!("node {:?} lies on a cycle", g.node(n).name))
-    })?;
-    let mut remaining: HashMap<ValueId, usize> = HashMap::new();
-    for &n in &order {
-        for &i in &g.node(n).inputs {
-            *remaining.entry(i).or_default() += 1;
-        }
-    }
-    for &o in g.outputs() {
-        *remaining.entry(o).or_default() += 1;
-    }
+    let (order, mut remaining) = crate::schedule(g, inputs)?;
     let mut env: HashMap<ValueId, Slot> = HashMap::new();
     let rounding = numerics.activation_rounding();
     for (&v, t) in g.inputs().iter().zip(inputs) {
@@ -601,6 +595,52 @@ pub(crate) fn broadcast_source(i: usize, shape: &[usize], out: &[usize]) -> usiz
         idx += c * strides[d];
     }
     idx
+}
+
+/// The sum of the in-image taps of every pooling window and their count, for a
+/// `[N, C, H, W]` activation and an output of `oh × ow` windows.
+pub(crate) fn window_sums(
+    x: &QTensor,
+    (oh, ow): (usize, usize),
+    kernel: [usize; 2],
+    strides: [usize; 2],
+    pads: [usize; 2],
+) -> Vec<(i64, usize)> {
+    let (n, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+    let mut out = Vec::with_capacity(n * c * oh * ow);
+    for p in 0..n * c {
+        let plane = &x.data[p * h * w..][..h * w];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let y0 = (oy * strides[0]) as isize - pads[0] as isize;
+                let x0 = (ox * strides[1]) as isize - pads[1] as isize;
+                let (ys, ye) = (y0.max(0), (y0 + kernel[0] as isize).min(h as isize));
+                let (xs, xe) = (x0.max(0), (x0 + kernel[1] as isize).min(w as isize));
+                let mut sum = 0i64;
+                for iy in ys..ye {
+                    for ix in xs..xe {
+                        sum += plane[iy as usize * w + ix as usize] as i64;
+                    }
+                }
+                out.push((sum, ((ye - ys) * (xe - xs)).max(0) as usize));
+            }
+        }
+    }
+    out
+}
+
+/// Element `i` of a broadcast binary op over two integer operands.
+pub(crate) fn broadcast_pairs<'a>(
+    a: &'a QTensor,
+    b: &'a QTensor,
+    out: &'a [usize],
+) -> impl Iterator<Item = (i32, i32)> + 'a {
+    (0..trellis_ir::numel(out)).map(move |i| {
+        (
+            a.data[broadcast_source(i, &a.shape, out)],
+            b.data[broadcast_source(i, &b.shape, out)],
+        )
+    })
 }
 
 /// Storage type checks shared by the kernels: 8-bit activations only.

@@ -5,10 +5,10 @@
 
 use super::arith::{Multiplier, rounded_average};
 use super::{
-    Arg, Numerics, QTensor, accumulate, bias_values, broadcast_source, channel_scales, requantize,
-    require_8bit, tflite_bias, to_i32, weights,
+    Arg, Numerics, QTensor, accumulate, bias_values, broadcast_pairs, channel_scales, requantize,
+    require_8bit, tflite_bias, to_i32, weights, window_sums,
 };
-use trellis_ir::{BinaryOp, Op, Quant, TensorType, UnaryOp};
+use trellis_ir::{BinaryOp, CoordTransform, Op, Quant, ResizeMode, TensorType, UnaryOp};
 
 /// The TFLite kernel for `op`, or `None` when the shared kernel applies.
 pub(super) fn kernel(
@@ -50,6 +50,22 @@ pub(super) fn kernel(
             avg_pool(args, oq[0], out[0], k, [1, 1], [0, 0]).map(|q| vec![q])
         }
         Op::LeakyRelu { alpha } => leaky_relu(*alpha, args, oq[0]).map(|q| vec![q]),
+        Op::Resize(r) if r.mode == ResizeMode::Linear => {
+            let mode = match r.coord {
+                CoordTransform::HalfPixel | CoordTransform::PytorchHalfPixel => {
+                    BilinearMode::HalfPixel
+                }
+                CoordTransform::AlignCorners => BilinearMode::AlignCorners,
+                CoordTransform::Asymmetric => BilinearMode::Asymmetric,
+                _ => return None,
+            };
+            let x = args[0].q()?;
+            if x.shape.len() != 4 || x.shape[..2] != out[0].shape[..2] {
+                return None;
+            }
+            let y = resize_bilinear(x, &out[0].shape, mode);
+            Ok(vec![requantize(&y, oq[0], Numerics::Tflite)])
+        }
         Op::Unary(UnaryOp::Sigmoid) => logistic(args, oq[0]).map(|q| vec![q]),
         _ => return None,
     })
@@ -115,11 +131,9 @@ fn add_sub(b: BinaryOp, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QT
     let m2 = Multiplier::new(s2 / twice_max);
     let mo = Multiplier::new(twice_max / ((1i64 << left_shift) as f64 * so));
     let (lo, hi) = oq.range();
-    let n = trellis_ir::numel(&out.shape);
-    let data = (0..n)
-        .map(|i| {
-            let a = x1.data[broadcast_source(i, &x1.shape, &out.shape)] - z1 as i32;
-            let c = x2.data[broadcast_source(i, &x2.shape, &out.shape)] - z2 as i32;
+    let data = broadcast_pairs(&x1, &x2, &out.shape)
+        .map(|(a, c)| {
+            let (a, c) = (a - z1 as i32, c - z2 as i32);
             let v1 = m1.apply(a << left_shift);
             let v2 = m2.apply(c << left_shift);
             let raw = if b == BinaryOp::Add { v1 + v2 } else { v1 - v2 };
@@ -141,11 +155,9 @@ fn mul(args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
     let (so, zo) = oq.scale_zp(0);
     let m = Multiplier::new(s1 * s2 / so);
     let (lo, hi) = oq.range();
-    let n = trellis_ir::numel(&out.shape);
-    let data = (0..n)
-        .map(|i| {
-            let a = x1.data[broadcast_source(i, &x1.shape, &out.shape)] - z1 as i32;
-            let c = x2.data[broadcast_source(i, &x2.shape, &out.shape)] - z2 as i32;
+    let data = broadcast_pairs(&x1, &x2, &out.shape)
+        .map(|(a, c)| {
+            let (a, c) = (a - z1 as i32, c - z2 as i32);
             (m.apply(a * c) as i64 + zo).clamp(lo, hi) as i32
         })
         .collect();
@@ -168,34 +180,82 @@ fn avg_pool(
     pads: [usize; 2],
 ) -> Result<QTensor, String> {
     let x = args[0].q().ok_or("the input must be an activation")?;
-    let (n, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
-    let (oh, ow) = (out.shape[2], out.shape[3]);
-    let mut data = vec![0i32; n * c * oh * ow];
-    for p in 0..n * c {
-        let plane = &x.data[p * h * w..][..h * w];
-        for oy in 0..oh {
-            for ox in 0..ow {
-                let y0 = (oy * strides[0]) as isize - pads[0] as isize;
-                let x0 = (ox * strides[1]) as isize - pads[1] as isize;
-                let (ys, ye) = (y0.max(0), (y0 + kernel[0] as isize).min(h as isize));
-                let (xs, xe) = (x0.max(0), (x0 + kernel[1] as isize).min(w as isize));
-                let mut sum = 0i32;
-                for iy in ys..ye {
-                    for ix in xs..xe {
-                        sum += plane[iy as usize * w + ix as usize];
-                    }
-                }
-                let count = ((ye - ys) * (xe - xs)) as i32;
-                data[(p * oh + oy) * ow + ox] = rounded_average(sum, count.max(1)).clamp(-128, 127);
-            }
-        }
-    }
+    let data = window_sums(x, (out.shape[2], out.shape[3]), kernel, strides, pads)
+        .into_iter()
+        .map(|(sum, count)| rounded_average(sum as i32, count.max(1) as i32).clamp(-128, 127))
+        .collect();
     let pooled = QTensor {
         shape: out.shape.clone(),
         data,
         q: x.q.clone(),
     };
     Ok(requantize(&pooled, oq, Numerics::Tflite))
+}
+
+/// How RESIZE_BILINEAR maps output to input coordinates.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub(super) enum BilinearMode {
+    /// `half_pixel_centers`.
+    HalfPixel,
+    /// `align_corners`.
+    AlignCorners,
+    /// Neither.
+    Asymmetric,
+}
+
+/// TFLite's `ComputeInterpolationValuesInteger`: the 10-bit fixed-point source coordinate
+/// and its two neighbours (C++ division truncates toward zero).
+fn interpolation(v: i32, scale_10: i32, mode: BilinearMode, size: i32) -> (i32, i32, i32) {
+    let scaled = if mode == BilinearMode::HalfPixel {
+        v * scale_10 + scale_10 / 2 - (1 << 9)
+    } else {
+        v * scale_10
+    };
+    let lower = (scaled / (1 << 10)).max(0);
+    let upper = ((scaled + (1 << 10) - 1) / (1 << 10)).min(size - 1);
+    (scaled, lower, upper)
+}
+
+/// RESIZE_BILINEAR int8 (`ResizeBilinearInteger`): a 10-bit fixed-point scale per axis
+/// (`((1 << 10)·in + out/2) / out`, or `(in − 1)/(out − 1)` for align_corners), four int64
+/// products of raw int8 values summed in 2^20 units and rounded half away from zero. The
+/// output keeps the input's mapping.
+pub(super) fn resize_bilinear(x: &QTensor, out_shape: &[usize], mode: BilinearMode) -> QTensor {
+    let (n, c, h, w) = (x.shape[0], x.shape[1], x.shape[2] as i32, x.shape[3] as i32);
+    let (oh, ow) = (out_shape[2] as i32, out_shape[3] as i32);
+    let scale = |i: i32, o: i32| {
+        if mode == BilinearMode::AlignCorners && o > 1 {
+            ((1 << 10) * (i - 1) + (o - 1) / 2) / (o - 1)
+        } else {
+            ((1 << 10) * i + o / 2) / o
+        }
+    };
+    let (sh, sw) = (scale(h, oh), scale(w, ow));
+    let mut data = vec![0i32; n * c * (oh * ow) as usize];
+    for p in 0..n * c {
+        let plane = &x.data[p * (h * w) as usize..][..(h * w) as usize];
+        for oy in 0..oh {
+            let (iy, y0, y1) = interpolation(oy, sh, mode, h);
+            let dy = (iy - (1 << 10) * y0) as i64;
+            for ox in 0..ow {
+                let (ix, x0, x1) = interpolation(ox, sw, mode, w);
+                let dx = (ix - (1 << 10) * x0) as i64;
+                let at = |y: i32, x: i32| plane[(y * w + x) as usize] as i64;
+                let o20 = at(y0, x0) * ((1 << 10) - dy) * ((1 << 10) - dx)
+                    + at(y1, x0) * dy * ((1 << 10) - dx)
+                    + at(y0, x1) * ((1 << 10) - dy) * dx
+                    + at(y1, x1) * dy * dx;
+                let round = if o20 > 0 { 1i64 << 19 } else { -(1i64 << 19) };
+                data[p * (oh * ow) as usize + (oy * ow + ox) as usize] =
+                    ((o20 + round) / (1 << 20)) as i32;
+            }
+        }
+    }
+    QTensor {
+        shape: out_shape.to_vec(),
+        data,
+        q: x.q.clone(),
+    }
 }
 
 /// LEAKY_RELU int8: an identity multiplier `s_in/s_out` for x ≥ zp and `α·s_in/s_out` below,
@@ -348,6 +408,29 @@ mod tests {
         let out = TensorType::f32(vec![1, 1, 1, 1]);
         let y = avg_pool(&[Arg::Q(&neg)], &q(0.5, 0), &out, [1, 2], [1, 1], [0, 0]).unwrap();
         assert_eq!(y.data, vec![-2]); // −1.5 → −2
+    }
+
+    #[test]
+    fn bilinear_resize_follows_the_ten_bit_recipe() {
+        // 1×2 → 1×4, half-pixel: scale_10 = (1024·2 + 2)/4 = 512; source x = 512·x − 256.
+        // x = 0: −256 → x0 = max(−256/1024, 0) = 0 (truncation), x1 = 0, dx = −256:
+        // weights 1280 and −256 on the same pixel → the pixel itself. x = 1: 256 → x0 0,
+        // x1 1, dx 256: (10·768 + 30·256)·1024 / 2^20 = 15. x = 2: 768 → 25.
+        // x = 3: 1280 → x0 1, x1 min(2, 1) = 1 → 30.
+        let x = qt(vec![1, 1, 1, 2], vec![10, 30], q(0.1, 0));
+        let y = resize_bilinear(&x, &[1, 1, 1, 4], BilinearMode::HalfPixel);
+        assert_eq!(y.data, vec![10, 15, 25, 30]);
+        // Asymmetric: scale 512, x = 1 → 512 → x0 0, x1 1, dx 512 → 20; x = 3 → 1536 →
+        // x0 1, x1 1 → 30. Rounding half away from zero on a negative sum: −11 and −12
+        // at dx 512 give −11.5 → −12.
+        let y = resize_bilinear(&x, &[1, 1, 1, 4], BilinearMode::Asymmetric);
+        assert_eq!(y.data, vec![10, 20, 30, 30]);
+        let neg = qt(vec![1, 1, 1, 2], vec![-11, -12], q(0.1, 0));
+        let y = resize_bilinear(&neg, &[1, 1, 1, 4], BilinearMode::Asymmetric);
+        assert_eq!(y.data[1], -12);
+        // Align corners 2 → 3: scale (1024 + 1)/2 = 512; x = 1 → 512 → 20.
+        let y = resize_bilinear(&x, &[1, 1, 1, 3], BilinearMode::AlignCorners);
+        assert_eq!(y.data, vec![10, 20, 30]);
     }
 
     #[test]
