@@ -11,7 +11,7 @@ use trellis::progress::Progress;
 use trellis_ir::Tensor;
 use trellis_perception::decode::{self, Decoding, Output};
 use trellis_perception::metrics::{self, Detection, GroundTruth};
-use trellis_perception::preprocess::{self, PreprocessSpec};
+use trellis_perception::preprocess::{self, PreprocessSpec, RgbImage};
 
 /// A labelled folder.
 pub enum Dataset {
@@ -239,25 +239,45 @@ pub fn evaluate(
             for (i, (path, ann)) in items.iter().enumerate() {
                 let gts = metrics::read_voc(ann).map_err(bad)?;
                 let img = preprocess::load_image(path).map_err(bad)?;
-                let outs = infer(vec![Tensor::from_f32(shape.clone(), spec.tensor(&img))])?;
-                let views: Vec<Output<'_>> = outs
-                    .iter()
-                    .zip(output_names)
-                    .map(|(t, n)| Output {
-                        name: n,
-                        shape: &t.shape,
-                        data: t.as_f32().unwrap_or(&[]),
-                    })
-                    .collect();
+                // The whole image, or each tile (decoded in tile pixels, then mapped back
+                // and merged with NMS over the seams).
                 let [w, h] = spec.size;
-                let dets = decode::decode(
-                    &dec,
-                    &views,
-                    names.len(),
-                    (w as f64, h as f64),
-                    (img.width as f64, img.height as f64),
-                )
-                .map_err(bad)?;
+                let regions: Vec<(usize, usize, RgbImage)> = match spec.tile {
+                    None => vec![(0, 0, img.clone())],
+                    Some(t) => {
+                        trellis_perception::tiling::tiles(img.width, img.height, t.size, t.overlap)
+                            .into_iter()
+                            .map(|(x, y)| (x, y, img.crop(x, y, t.size, t.size)))
+                            .collect()
+                    }
+                };
+                let mut per_tile = Vec::with_capacity(regions.len());
+                for (x, y, region) in &regions {
+                    let outs = infer(vec![Tensor::from_f32(shape.clone(), spec.tensor(region))])?;
+                    let views: Vec<Output<'_>> = outs
+                        .iter()
+                        .zip(output_names)
+                        .map(|(t, n)| Output {
+                            name: n,
+                            shape: &t.shape,
+                            data: t.as_f32().unwrap_or(&[]),
+                        })
+                        .collect();
+                    let d = decode::decode(
+                        &dec,
+                        &views,
+                        names.len(),
+                        (w as f64, h as f64),
+                        (region.width as f64, region.height as f64),
+                    )
+                    .map_err(bad)?;
+                    per_tile.push(((*x, *y), d));
+                }
+                let dets = if spec.tile.is_some() {
+                    trellis_perception::tiling::merge(&per_tile, dec.nms())
+                } else {
+                    per_tile.pop().map(|p| p.1).unwrap_or_default()
+                };
                 let dets: Vec<Detection> = dets
                     .into_iter()
                     .map(|d| Detection {
@@ -359,6 +379,16 @@ pub struct EvalArgs {
     /// Calibration samples to use at most.
     #[arg(long, default_value_t = 1000)]
     max_samples: usize,
+    /// Preprocessing spec (JSON), overriding the card's or the quantised folder's.
+    #[arg(long, value_name = "SPEC.json")]
+    preprocess: Option<PathBuf>,
+    /// Cut each image into TILE×TILE tiles, run each, and merge the detections with NMS
+    /// over the seams (the thesis uses 300).
+    #[arg(long)]
+    tile: Option<usize>,
+    /// Overlap between tiles, as a fraction of the tile.
+    #[arg(long, default_value_t = 0.2)]
+    overlap: f64,
     /// Choose the confidence threshold that maximises F1 (0 to 100 % in 1 % steps, the
     /// thesis' sweep) instead of --threshold.
     #[arg(long)]
@@ -490,11 +520,17 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
         serde_json::from_str(&text)
             .map_err(|e| bad(anyhow::anyhow!("{}: {e}", card_path.display())))?
     };
-    let spec = match spec_path.filter(|p| p.is_file()) {
-        Some(p) => crate::data::read_spec(&p)?,
-        None => crate::quantize::card_spec(Some(&card))?
+    let mut spec = match (a.preprocess.clone(), spec_path.filter(|p| p.is_file())) {
+        (Some(p), _) | (None, Some(p)) => crate::data::read_spec(&p)?,
+        (None, None) => crate::quantize::card_spec(Some(&card))?
             .ok_or_else(|| bad(anyhow::anyhow!("the model card has no preprocess section")))?,
     };
+    if let Some(t) = a.tile {
+        spec.tile = Some(trellis_perception::preprocess::Tiling {
+            size: t,
+            overlap: a.overlap,
+        });
+    }
     spec.validate().map_err(bad)?;
     let model = crate::open_path(&onnx)?;
     let mut fp32 = crate::import(

@@ -725,3 +725,96 @@ print(json.dumps({"coef": list(coef), "acc": float(np.mean(t == p)), "bal": floa
     args.extend_from_slice(&boxes);
     assert_bad_input(&trellis(&args), "must be three finite numbers");
 }
+
+#[test]
+fn tiled_eval_merges_tiles_like_separate_images() {
+    // Two committed 300×300 test tiles side by side in one 600×300 image, with both
+    // annotations (the second shifted by 300 px). Tiled at 300 with no overlap, the
+    // detector sees exactly the two tiles, so the mosaic's detections are the tiles'.
+    let dir = out_dir("mosaic");
+    let (imgs, anns) = (dir.join("images"), dir.join("annotations"));
+    std::fs::create_dir_all(&imgs).unwrap();
+    std::fs::create_dir_all(&anns).unwrap();
+    let src = root().join("models/data/tomato/test32");
+    let mut names: Vec<String> = std::fs::read_dir(src.join("images/test"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    // The two tiles with the most fruit.
+    let fruit = |n: &String| {
+        let x = format!("{}.xml", &n[..n.len() - 4]);
+        std::fs::read_to_string(src.join("annotations/test").join(x))
+            .unwrap()
+            .matches("<object>")
+            .count()
+    };
+    names.sort_by_key(|n| (std::cmp::Reverse(fruit(n)), n.clone()));
+    let (a, b) = (&names[0], &names[1]);
+    let code = r#"
+import sys, re
+from PIL import Image
+src, a, b, out_img, out_ann = sys.argv[1:]
+ia, ib = Image.open(f"{src}/images/test/{a}"), Image.open(f"{src}/images/test/{b}")
+m = Image.new("RGB", (ia.width + ib.width, ia.height))
+m.paste(ia, (0, 0)); m.paste(ib, (ia.width, 0)); m.save(out_img)
+def objects(name, dx):
+    x = open(f"{src}/annotations/test/{name[:-4]}.xml").read()
+    objs = re.findall(r"<object>.*?</object>", x, re.S)
+    def shift(o):
+        for t in ("xmin", "xmax"):
+            o = re.sub(rf"<{t}>([0-9.]+)</{t}>", lambda v: f"<{t}>{float(v.group(1)) + dx}</{t}>", o)
+        return o
+    return [shift(o) for o in objs]
+body = "".join(objects(a, 0) + objects(b, ia.width))
+open(out_ann, "w").write(f"<annotation><size><width>{m.width}</width><height>{m.height}</height><depth>3</depth></size>{body}</annotation>")
+"#;
+    let o = Command::new(python())
+        .args([
+            "-c",
+            code,
+            src.to_str().unwrap(),
+            a,
+            b,
+            imgs.join("mosaic.png").to_str().unwrap(),
+            anns.join("mosaic.xml").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // The two tiles as separate images.
+    let pair = out_dir("pair");
+    for sub in ["images", "annotations"] {
+        std::fs::create_dir_all(pair.join(sub)).unwrap();
+    }
+    for n in [a, b] {
+        std::fs::copy(src.join("images/test").join(n), pair.join("images").join(n)).unwrap();
+        let x = format!("{}.xml", &n[..n.len() - 4]);
+        std::fs::copy(
+            src.join("annotations/test").join(&x),
+            pair.join("annotations").join(&x),
+        )
+        .unwrap();
+    }
+    let eval = |images: &Path, annotations: &Path, extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "eval",
+            "models/tomato_ssd_mobilenetv2",
+            "--images",
+            images.to_str().unwrap(),
+            "--annotations",
+            annotations.to_str().unwrap(),
+            "--threshold",
+            "0.3",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        serde_json::from_str(&ok(&trellis(&args))).unwrap()
+    };
+    let tiled = eval(&imgs, &anns, &["--tile", "300", "--overlap", "0"]);
+    let separate = eval(&pair.join("images"), &pair.join("annotations"), &[]);
+    let (t, s) = (&tiled["metrics"]["fp32"], &separate["metrics"]["fp32"]);
+    for k in ["tp", "fp", "fn"] {
+        assert_eq!(t[k], s[k], "{k}: tiled {t} vs separate {s}");
+    }
+    assert!(t["tp"].as_u64().unwrap() > 0, "the tiles have detections");
+}

@@ -124,6 +124,17 @@ fn default_wh_clamp() -> f64 {
     10.0
 }
 
+impl Decoding {
+    /// The card's NMS settings.
+    pub fn nms(&self) -> &NmsConfig {
+        match self {
+            Decoding::Retinanet { nms, .. }
+            | Decoding::Ssd { nms, .. }
+            | Decoding::Yolo { nms, .. } => nms,
+        }
+    }
+}
+
 /// A decoded detection, in image pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Detection {
