@@ -373,6 +373,10 @@ pub struct EvalArgs {
     /// first on --calib unless MODEL is a quantised folder.
     #[arg(long, value_enum)]
     precision: Option<Precision>,
+    /// Evaluate in a board's numerics (see `trellis boards`); calibrates on --calib unless
+    /// MODEL is a quantised folder of the same scheme.
+    #[arg(long, value_name = "NAME", conflicts_with = "precision")]
+    board: Option<String>,
     /// Calibration images or .npy batch for an int8 --precision.
     #[arg(long, value_name = "NPY|DIR")]
     calib: Option<PathBuf>,
@@ -550,22 +554,25 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
         .iter()
         .map(|&o| fp32.value(o).name.clone())
         .collect();
-    let precision = a.precision.unwrap_or(match &record {
-        Some((_, r)) => match r.scheme {
-            Scheme::Tflite => Precision::Tflite,
-            Scheme::Tensorrt => Precision::Tensorrt,
-            Scheme::Dpu => Precision::Dpu,
-            Scheme::Nbit { .. } => Precision::Fp32,
-        },
-        None => Precision::Fp32,
-    });
-    let target = match (precision, &record) {
-        (Precision::Fp32, _) => Runner {
+    // The numerics: a board's, a precision's, or the quantised folder's.
+    let wanted: Option<Scheme> = match (&a.board, a.precision) {
+        (Some(b), _) => {
+            let board = trellis_backends::boards::find(b).map_err(bad)?;
+            Some(board.scheme())
+        }
+        (None, Some(Precision::Fp32)) => None,
+        (None, Some(Precision::Tflite)) => Some(Scheme::Tflite),
+        (None, Some(Precision::Tensorrt)) => Some(Scheme::Tensorrt),
+        (None, Some(Precision::Dpu)) => Some(Scheme::Dpu),
+        (None, None) => record.as_ref().map(|r| r.1.scheme),
+    };
+    let target = match (wanted, &record) {
+        (None, _) => Runner {
             label: "fp32".into(),
             graph: fp32.clone(),
             scheme: None,
         },
-        (p, Some((_, rec))) if rec.scheme.name() == precision_name(p) => {
+        (Some(w), Some((_, rec))) if rec.scheme == w => {
             let mut g = fp32.clone();
             crate::quantize::apply_record(&mut g, rec, &a.model)?;
             Runner {
@@ -574,15 +581,10 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
                 scheme: Some((rec.scheme, rec.keep_float.clone())),
             }
         }
-        (p, _) => {
-            let scheme = match p {
-                Precision::Tflite => Scheme::Tflite,
-                Precision::Tensorrt => Scheme::Tensorrt,
-                _ => Scheme::Dpu,
-            };
+        (Some(scheme), _) => {
             let calib = a.calib.as_ref().ok_or_else(|| {
                 bad(anyhow::anyhow!(
-                    "--precision {} needs --calib DATA (or a folder written by `trellis quantize`)",
+                    "{} numerics need --calib DATA (or a folder written by `trellis quantize`)",
                     scheme.name()
                 ))
             })?;
@@ -719,15 +721,6 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
         println!("wrote {}", out.display());
     }
     Ok(())
-}
-
-fn precision_name(p: Precision) -> &'static str {
-    match p {
-        Precision::Fp32 => "fp32",
-        Precision::Tflite => "tflite",
-        Precision::Tensorrt => "tensorrt",
-        Precision::Dpu => "dpu",
-    }
 }
 
 /// The metrics table: one column per numerics, a drop column when comparing.

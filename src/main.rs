@@ -62,6 +62,12 @@ enum Cmd {
         #[command(subcommand)]
         cmd: ripeness::RipenessCmd,
     },
+    /// List the boards Trellis deploys to, with their target and precisions.
+    Boards {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// List the ONNX ops Trellis imports.
     Ops {
         /// Print JSON.
@@ -173,6 +179,7 @@ fn main() -> ExitCode {
         Cmd::Quantize(a) => quantize::run(*a),
         Cmd::Eval(a) => eval::run(*a),
         Cmd::Ripeness { cmd } => ripeness::run(cmd),
+        Cmd::Boards { json } => list_boards(json),
         Cmd::Ops { json } => {
             list_ops(json);
             Ok(())
@@ -192,6 +199,27 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+fn list_boards(json: bool) -> Result<(), Failure> {
+    let boards = trellis_backends::boards::all().map_err(internal)?;
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&boards).map_err(internal)?
+        );
+        return Ok(());
+    }
+    for b in &boards {
+        println!(
+            "{:<16} {:<9} {:<22} {}",
+            b.name,
+            b.scheme().name(),
+            b.precisions.join(","),
+            b.description
+        );
+    }
+    Ok(())
 }
 
 fn parse_shapes(specs: &[String]) -> Result<BTreeMap<String, Vec<usize>>, Failure> {

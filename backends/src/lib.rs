@@ -1,6 +1,7 @@
-//! # trellis-backends — target backends (reserved)
+//! # trellis-backends — board profiles and target backends
 //!
-//! Will hold the board profiles and one module per target: `tflite` (+ Edge TPU),
-//! `tensorrt`, `dpu` and `finn`, each with options, a writer, an error enum, `emit` and
-//! `dump`. The crate exists now so the workspace has its final shape; the backends arrive
-//! with their own issues.
+//! [`boards`] holds the board profiles (data under `backends/boards/`). One module per
+//! target will follow — `tflite` (+ Edge TPU), `tensorrt`, `dpu` and `finn` — each with
+//! options, a writer, an error enum, `emit` and `dump`; they arrive with their own issues.
+
+pub mod boards;

@@ -818,3 +818,60 @@ open(out_ann, "w").write(f"<annotation><size><width>{m.width}</width><height>{m.
     }
     assert!(t["tp"].as_u64().unwrap() > 0, "the tiles have detections");
 }
+
+#[test]
+fn boards_list_and_eval_in_a_boards_numerics() {
+    let list: serde_json::Value =
+        serde_json::from_str(&ok(&trellis(&["boards", "--json"]))).unwrap();
+    let names: Vec<&str> = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b["name"].as_str().unwrap())
+        .collect();
+    for n in [
+        "coral-devboard",
+        "coral-usb",
+        "cpu-tflite",
+        "jetson-nano-2gb",
+        "jetson-nano-4gb",
+        "jetson-tx2",
+        "rtx3090",
+        "h100",
+        "zcu104",
+        "kv260",
+        "zcu104-finn",
+    ] {
+        assert!(names.contains(&n), "{n} in {names:?}");
+    }
+    let doc: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+        "eval",
+        "models/rg2c_cnv",
+        "--images",
+        "models/data/rg2c/test32",
+        "--board",
+        "kv260",
+        "--calib",
+        "models/data/rg2c/calib",
+        "--max-samples",
+        "4",
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(doc["precision"], "dpu");
+    assert!(
+        doc["metrics"]["dpu"]["accuracy"].as_f64().unwrap() > 0.9,
+        "{doc}"
+    );
+    assert_bad_input(
+        &trellis(&[
+            "eval",
+            "models/rg2c_cnv",
+            "--images",
+            "models/data/rg2c/test32",
+            "--board",
+            "coral-mini",
+        ]),
+        "no board \"coral-mini\" (boards: coral-devboard, coral-usb",
+    );
+}

@@ -267,23 +267,32 @@ pub fn mse_amax(h: &Histogram) -> f64 {
         .filter(|(_, w)| **w != 0.0)
         .map(|(&c, &w)| (c, w))
         .collect();
+    // Ties-to-even rounding by the 1.5·2^52 trick: exact for |v| < 2^51 (here
+    // |v| ≤ 127 · bins / 128), and it vectorises where `round_ties_even` is a call.
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    // Candidates in parallel (a grown histogram has many); each error is summed in bin
+    // order and the first minimum is taken in candidate order, so the result does not
+    // depend on the thread count.
+    use rayon::prelude::*;
+    let errors: Vec<f64> = centres[START_BIN..]
+        .par_iter()
+        .map(|&amax| {
+            let scale = 127.0 / amax;
+            occupied
+                .iter()
+                .map(|&(c, w)| {
+                    let r = ((c * scale + MAGIC) - MAGIC).clamp(-128.0, 127.0);
+                    let q = r / scale;
+                    (q - c) * (q - c) * w
+                })
+                .sum::<f64>()
+                / n as f64
+        })
+        .collect();
     let mut best = (f64::INFINITY, centres[n - 1]);
-    for &amax in &centres[START_BIN..] {
-        let scale = 127.0 / amax;
-        // Ties-to-even rounding by the 1.5·2^52 trick: exact for |v| < 2^51 (here
-        // |v| ≤ 127 · bins / 128), and it vectorises where `round_ties_even` is a call.
-        const MAGIC: f64 = 6_755_399_441_055_744.0;
-        let mse: f64 = occupied
-            .iter()
-            .map(|&(c, w)| {
-                let r = ((c * scale + MAGIC) - MAGIC).clamp(-128.0, 127.0);
-                let q = r / scale;
-                (q - c) * (q - c) * w
-            })
-            .sum::<f64>()
-            / n as f64;
+    for (k, &mse) in errors.iter().enumerate() {
         if mse < best.0 {
-            best = (mse, amax);
+            best = (mse, centres[START_BIN + k]);
         }
     }
     best.1
