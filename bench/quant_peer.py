@@ -164,7 +164,13 @@ def main():
             ref, names = ort_outputs(model, inp, test)
             ort_db, ort_t = {}, {}
             for meth in ort_methods:
-                q, t = ort_quantize(model, inp, calib, meth, tmp)
+                try:
+                    q, t = ort_quantize(model, inp, calib, meth, tmp)
+                except Exception as e:  # onnxruntime's own failure: record it, go on
+                    print(f"onnxruntime {meth} failed on {name}: {e}", file=sys.stderr)
+                    ort_db[meth] = [float("-inf")] * len(names)
+                    ort_t[meth] = float("nan")
+                    continue
                 got, _ = ort_outputs(q, inp, test)
                 ort_db[meth] = [sqnr(r, g) for r, g in zip(ref, got)]
                 ort_t[meth] = t

@@ -13,6 +13,9 @@
 //!   and a ReLU shares its producer's (the DPU fuses it);
 //! * a hard-sigmoid's output position is at least 7 and its input's at least 0.
 //!
+//! The head's tail (what follows the last weighted layer: a detector's reshapes,
+//! transposes and concatenations) is left in float, as Vitis AI runs it on the CPU.
+//!
 //! **Changes numerics:** LeakyReLU slopes become 26/256 = 0.1015625, the only slope the
 //! DPU computes.
 
@@ -72,8 +75,27 @@ impl Pass for QuantizeDpu<'_> {
         let keep = &self.options.keep_float;
         snap_leaky_slopes(g, keep);
         let order = g.topo_order().unwrap_or_default();
+        // The head's tail runs on the CPU in float, as Vitis AI partitions it: the last
+        // convolutions keep their own positions and their outputs are dequantised there.
+        let tail: BTreeSet<ValueId> = super::tail_nodes(g)
+            .into_iter()
+            .flat_map(|n| g.node(n).outputs.clone())
+            .collect();
+        let cpu: BTreeSet<String> = keep
+            .iter()
+            .cloned()
+            .chain(
+                super::tail_nodes(g)
+                    .into_iter()
+                    .map(|n| g.node(n).name.clone()),
+            )
+            .collect();
+        let keep = &cpu;
         let mut groups = Groups::new(g, &BTreeSet::new(), keep);
-        let acts = activations(g);
+        let acts: Vec<ValueId> = activations(g)
+            .into_iter()
+            .filter(|v| !tail.contains(v))
+            .collect();
         let classes = groups.classes(&acts);
         let mut group_fp: HashMap<ValueId, i32> = HashMap::new();
         for &v in &acts {
@@ -96,7 +118,10 @@ impl Pass for QuantizeDpu<'_> {
         for &n in &order {
             let node = g.node(n);
             if matches!(node.op, Op::HardSigmoid { .. }) {
-                if let Some(fp) = group_fp.get_mut(&classes[&node.outputs[0]]) {
+                if let Some(fp) = classes
+                    .get(&node.outputs[0])
+                    .and_then(|r| group_fp.get_mut(r))
+                {
                     *fp = (*fp).max(7);
                 }
                 if let Some(fp) = classes

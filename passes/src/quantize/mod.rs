@@ -279,6 +279,32 @@ pub(crate) fn weight_axis(g: &Graph, n: NodeId) -> Option<(ValueId, usize)> {
     Some((w, axis))
 }
 
+/// The head's tail: nodes that are not weighted layers and from which no weighted layer
+/// is reachable (the reshapes, transposes and concatenations after the last convolution
+/// of a detector). TensorRT leaves them in float; on a DPU board they run on the CPU.
+pub fn tail_nodes(g: &Graph) -> BTreeSet<NodeId> {
+    let order = g.topo_order().unwrap_or_default();
+    let mut feeds_weighted: BTreeSet<NodeId> = BTreeSet::new();
+    for &n in order.iter().rev() {
+        let node = g.node(n);
+        let is_weighted = matches!(
+            node.op,
+            Op::Conv(_) | Op::ConvTranspose(_) | Op::Gemm(_) | Op::MatMul
+        );
+        let downstream = node
+            .outputs
+            .iter()
+            .any(|&o| g.uses(o).iter().any(|(r, _)| feeds_weighted.contains(r)));
+        if is_weighted || downstream {
+            feeds_weighted.insert(n);
+        }
+    }
+    order
+        .into_iter()
+        .filter(|n| !feeds_weighted.contains(n))
+        .collect()
+}
+
 /// Names of nodes in `keep_float` that the graph does not have.
 pub fn unknown_nodes(g: &Graph, keep_float: &BTreeSet<String>) -> Vec<String> {
     let names: BTreeSet<&str> = g

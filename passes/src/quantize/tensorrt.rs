@@ -35,22 +35,7 @@ pub fn qdq_points(g: &Graph, keep_float: &BTreeSet<String>) -> BTreeSet<ValueId>
         })
     };
     let order = g.topo_order().unwrap_or_default();
-    // Nodes from which a weighted layer is reachable: anything else is the head's tail.
-    let mut feeds_weighted: BTreeSet<trellis_ir::NodeId> = BTreeSet::new();
-    for &n in order.iter().rev() {
-        let node = g.node(n);
-        let is_weighted = matches!(
-            node.op,
-            Op::Conv(_) | Op::ConvTranspose(_) | Op::Gemm(_) | Op::MatMul
-        );
-        let downstream = node
-            .outputs
-            .iter()
-            .any(|&o| g.uses(o).iter().any(|(r, _)| feeds_weighted.contains(r)));
-        if is_weighted || downstream {
-            feeds_weighted.insert(n);
-        }
-    }
+    let tail = super::tail_nodes(g);
     for &n in &order {
         let node = g.node(n);
         if keep_float.contains(&node.name) {
@@ -63,7 +48,7 @@ pub fn qdq_points(g: &Graph, keep_float: &BTreeSet<String>) -> BTreeSet<ValueId>
                 points.insert(node.inputs[0]);
             }
             Op::Concat { .. } | Op::AveragePool { .. } | Op::GlobalAveragePool
-                if feeds_weighted.contains(&n) =>
+                if !tail.contains(&n) =>
             {
                 points.extend(node.inputs.iter().copied().filter(|&v| is_act(v)));
                 points.extend(node.outputs.iter().copied().filter(|&v| is_act(v)));
