@@ -187,7 +187,8 @@ impl ErrStats {
         }
     }
 
-    /// SQNR in dB; `None` when the simulation is exact.
+    /// SQNR in dB; `None` when the simulation is exact (a value that is zero in FP32 but
+    /// not in the simulation has −∞, written as the string "-inf" in JSON).
     fn sqnr(&self) -> Option<f64> {
         (self.noise > 0.0).then(|| 10.0 * (self.signal / self.noise).log10())
     }
@@ -301,6 +302,15 @@ pub fn calibrate_and_quantize(
         calibration: cal,
         pass: name,
     })
+}
+
+/// An SQNR for JSON: a number, null when exact, "-inf" for a zero FP32 signal.
+fn db_json(v: Option<f64>) -> Value {
+    match v {
+        Some(d) if d.is_finite() => json!(d),
+        Some(_) => json!("-inf"),
+        None => Value::Null,
+    }
 }
 
 fn fmt_db(v: Option<f64>) -> String {
@@ -444,8 +454,10 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
             }
         }
     }
-    let mut worst: Vec<&(String, String, ValueId, Option<f64>)> =
-        layers.iter().filter(|l| l.3.is_some()).collect();
+    let mut worst: Vec<&(String, String, ValueId, Option<f64>)> = layers
+        .iter()
+        .filter(|l| l.3.is_some_and(f64::is_finite))
+        .collect();
     worst.sort_by(|x, y| x.3.partial_cmp(&y.3).unwrap().then(x.0.cmp(&y.0)));
     worst.truncate(5);
     let outputs: Vec<Value> = g
@@ -455,7 +467,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
             let s = stats.get(&o).cloned().unwrap_or_default();
             let mut v = json!({
                 "name": g.value(o).name,
-                "sqnr_db": s.sqnr(),
+                "sqnr_db": db_json(s.sqnr()),
                 "cosine": s.cosine(),
                 "max_abs_error": s.max_abs,
             });
@@ -480,7 +492,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         "test_samples": n_test,
         "outputs": outputs,
         "layers": layers.iter().map(|(node, op, v, db)| json!({
-            "node": node, "op": op, "value": g.value(*v).name, "sqnr_db": db,
+            "node": node, "op": op, "value": g.value(*v).name, "sqnr_db": db_json(*db),
         })).collect::<Vec<_>>(),
         "worst_layers": worst.iter().map(|l| json!({"node": l.0, "sqnr_db": l.3})).collect::<Vec<_>>(),
         "float_nodes": float_nodes,

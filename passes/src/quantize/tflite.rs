@@ -6,7 +6,9 @@
 //! symmetric per output channel in [−127, 127] (axis 0 of the IR's `[M, C/g, kh, kw]`,
 //! which is the depthwise channel axis for a depthwise convolution); fully connected
 //! weights per tensor. Biases are int32 with scale `s_in · s_w[c]`. Constant operands of
-//! element-wise ops get their own asymmetric parameters. Changes no op.
+//! element-wise ops get their own asymmetric parameters. A node kept in float
+//! (`--keep-float`) whose outputs are read only by float nodes, or returned by the graph,
+//! leaves them in float. Changes no op.
 
 use super::{
     Groups, QuantizeOptions, activations, observed, symmetric_scales, weight_axis, weight_quant,
@@ -86,6 +88,23 @@ impl Pass for QuantizeTflite<'_> {
                 None => ranges.get(&classes[&v]).map(|&r| asymmetric_int8(r)),
             };
             g.value_mut(v).quant = params.map(Quant::i8);
+        }
+        // A node kept in float whose outputs only float nodes read (or that the graph
+        // returns) hands them on in float: no QUANTIZE after it.
+        for &n in &order {
+            let node = g.node(n).clone();
+            if !keep.contains(&node.name) {
+                continue;
+            }
+            for o in node.outputs {
+                let readers_float = g
+                    .uses(o)
+                    .iter()
+                    .all(|(r, _)| keep.contains(&g.node(*r).name));
+                if readers_float || g.outputs().contains(&o) && g.uses(o).is_empty() {
+                    g.value_mut(o).quant = None;
+                }
+            }
         }
         // Weights, biases and constant operands.
         for &n in &order {
