@@ -630,7 +630,7 @@ fn eval_bad_input_exits_2() {
             "--precision",
             "tflite",
         ]),
-        "--precision tflite needs --calib DATA",
+        "tflite numerics need --calib DATA",
     );
     assert_bad_input(
         &trellis(&[
