@@ -420,7 +420,7 @@ pub struct EvalArgs {
 fn detection_summary(
     run: &DetectionRun,
     threshold: Option<f64>,
-) -> (Value, Vec<metrics::SweepPoint>) {
+) -> (Value, Vec<metrics::SweepPoint>, metrics::Report) {
     let refs: Vec<(&[GroundTruth], &[Detection])> =
         run.images.iter().map(|(g, d)| (&g[..], &d[..])).collect();
     let rep = metrics::evaluate(&refs, 0.5);
@@ -454,6 +454,7 @@ fn detection_summary(
             "classes": classes,
         }),
         points,
+        rep,
     )
 }
 
@@ -651,14 +652,12 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
     for (label, m, det) in &results {
         let m = match det {
             Some(d) => {
-                let (summary, points) = detection_summary(d, threshold);
+                let (summary, points, rep) = detection_summary(d, threshold);
                 f1_series.push(trellis::plot::Series {
                     label: format!("F1 ({label})"),
                     points: points.iter().map(|p| (p.threshold, p.f1)).collect(),
                 });
-                let refs: Vec<(&[GroundTruth], &[Detection])> =
-                    d.images.iter().map(|(g, d)| (&g[..], &d[..])).collect();
-                for (c, cr) in metrics::evaluate(&refs, 0.5).classes {
+                for (c, cr) in rep.classes {
                     if cr.positives > 0 {
                         pr_series.push(trellis::plot::Series {
                             label: format!("{c} ({label})"),

@@ -415,9 +415,13 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
     let calib_secs = t0.elapsed().as_secs_f64();
 
     // Report.
+    let test_owned;
     let test_src = match &a.test {
-        Some(p) => Source::open(p, &in_shape, spec.as_ref(), "--test")?,
-        None => Source::open(&a.calib, &in_shape, spec.as_ref(), "--calib")?,
+        Some(p) => {
+            test_owned = Source::open(p, &in_shape, spec.as_ref(), "--test")?;
+            &test_owned
+        }
+        None => &calib,
     };
     let test_total = test_src.count()?.min(a.test_samples);
     let bar = Progress::new(test_total, "comparing");

@@ -96,7 +96,7 @@ pub fn run_hooked(
     execute(g, inputs, Some(hook))
 }
 
-/// Checks the input count and returns the execution order and, per value, how many reads
+/// Checks the inputs' count and types and returns the execution order and, per value, how many reads
 /// remain (so each intermediate is dropped after its last reader).
 pub(crate) fn schedule(
     g: &Graph,
@@ -107,6 +107,16 @@ pub(crate) fn schedule(
             expected: g.inputs().len(),
             got: inputs.len(),
         });
+    }
+    for (&v, t) in g.inputs().iter().zip(inputs) {
+        let val = g.value(v);
+        if t.ty() != val.ty {
+            return Err(InterpError::InputType {
+                name: val.name.clone(),
+                expected: val.ty.clone(),
+                got: t.ty(),
+            });
+        }
     }
     let order = g.topo_order().map_err(|n| {
         InterpError::Malformed(format!("node {:?} lies on a cycle", g.node(n).name))
@@ -160,14 +170,6 @@ fn execute(
     let (order, mut remaining) = schedule(g, inputs)?;
     let mut env: HashMap<ValueId, Arc<Tensor>> = HashMap::new();
     for (&v, t) in g.inputs().iter().zip(inputs) {
-        let val = g.value(v);
-        if t.ty() != val.ty {
-            return Err(InterpError::InputType {
-                name: val.name.clone(),
-                expected: val.ty.clone(),
-                got: t.ty(),
-            });
-        }
         let mut t = t.clone();
         if let Some(obs) = observe.as_mut() {
             obs(v, &mut t);

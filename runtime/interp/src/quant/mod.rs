@@ -309,13 +309,6 @@ pub fn run_integer(
     let rounding = numerics.activation_rounding();
     for (&v, t) in g.inputs().iter().zip(inputs) {
         let val = g.value(v);
-        if t.ty() != val.ty {
-            return Err(InterpError::InputType {
-                name: val.name.clone(),
-                expected: val.ty.clone(),
-                got: t.ty(),
-            });
-        }
         let slot = match activation_quant(val.quant.as_ref()) {
             Some(q) => Slot::Q(Arc::new(quantize_activation(t, q, rounding).map_err(
                 |m| InterpError::Node {
