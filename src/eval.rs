@@ -413,6 +413,15 @@ pub struct EvalArgs {
     /// Print metrics.json instead of the table.
     #[arg(long)]
     json: bool,
+    /// Also write every preprocessed input (each tile) the evaluation runs, in order, as
+    /// DIR/input_00000.npy … (ONNX layout): the inputs to run on a board or in another
+    /// runtime for --outputs-from.
+    #[arg(long, value_name = "DIR")]
+    dump_inputs: Option<PathBuf>,
+    /// Score outputs computed elsewhere instead of running the model: DIR/output_K_J.npy is
+    /// output J (ONNX layout, f32) for input K of --dump-inputs' order.
+    #[arg(long, value_name = "DIR", conflicts_with = "compare")]
+    outputs_from: Option<PathBuf>,
 }
 
 /// Headline detection metrics at a threshold (or the F1-optimal one), with per-class AP
@@ -582,7 +591,7 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
                 scheme: Some((rec.scheme, rec.keep_float.clone())),
             }
         }
-        (Some(scheme), _) => {
+        (Some(scheme), _) if a.outputs_from.is_none() => {
             let calib = a.calib.as_ref().ok_or_else(|| {
                 bad(anyhow::anyhow!(
                     "{} numerics need --calib DATA (or a folder written by `trellis quantize`)",
@@ -596,8 +605,12 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
                 ..Default::default()
             };
             let total = src.count()?.min(a.max_samples);
+            let mut legal = fp32.clone();
+            trellis_passes::legalize(scheme)
+                .run(&mut legal, &[], &mut |_, _| {})
+                .map_err(crate::internal)?;
             let g = crate::quantize::calibrate_and_quantize(
-                &fp32,
+                &legal,
                 &src,
                 a.max_samples,
                 total,
@@ -611,6 +624,11 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
                 scheme: Some((scheme, Default::default())),
             }
         }
+        (Some(scheme), _) => Runner {
+            label: scheme.name().into(),
+            graph: fp32.clone(),
+            scheme: None,
+        },
     };
     let data = open_dataset(&a.images, a.annotations.as_deref(), &card)?;
     let threshold = if a.tune_threshold {
@@ -633,13 +651,52 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
         };
         runners.insert(0, &fp32_runner);
     }
+    if let Some(d) = &a.dump_inputs {
+        std::fs::create_dir_all(d)
+            .map_err(|e| bad(anyhow::anyhow!("cannot create {}: {e}", d.display())))?;
+    }
+    let external;
+    if a.outputs_from.is_some() {
+        external = Runner {
+            label: "external".into(),
+            graph: fp32.clone(),
+            scheme: None,
+        };
+        runners = vec![&external];
+    }
     for r in runners {
+        let mut k = 0usize;
         let (m, det) = evaluate(
             &card,
             &spec,
             &data,
             &names,
-            &mut |x| r.infer(x),
+            &mut |x| {
+                let idx = k;
+                k += 1;
+                if let (Some(d), Some(t)) = (&a.dump_inputs, x.first())
+                    && std::ptr::eq(r, &target)
+                {
+                    let bytes =
+                        trellis::npy::write(t).map_err(|e| crate::internal(anyhow::anyhow!(e)))?;
+                    trellis::output::write_one(&d.join(format!("input_{idx:05}.npy")), &bytes)
+                        .map_err(|e| {
+                            bad(anyhow::anyhow!("cannot write into {}: {e}", d.display()))
+                        })?;
+                }
+                match &a.outputs_from {
+                    Some(d) => (0..names.len())
+                        .map(|j| {
+                            let p = d.join(format!("output_{idx:05}_{j}.npy"));
+                            let bytes = std::fs::read(&p)
+                                .map_err(|e| bad(anyhow::anyhow!("{}: {e}", p.display())))?;
+                            trellis::npy::read(&bytes)
+                                .map_err(|e| bad(anyhow::anyhow!("{}: {e}", p.display())))
+                        })
+                        .collect(),
+                    None => r.infer(x),
+                }
+            },
             &format!("eval {}", r.label),
         )?;
         results.push((r.label.clone(), m, det));

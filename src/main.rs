@@ -13,6 +13,7 @@ use trellis::{npy, output};
 use trellis_frontend::{ImportOptions, OnnxModel};
 use trellis_ir::{Graph, Op, Tensor};
 
+mod compile;
 mod data;
 mod eval;
 mod localize;
@@ -56,6 +57,10 @@ enum Cmd {
     /// Calibrate a model and quantise it for a target (tflite, tensorrt, dpu, nbit); write
     /// the quantised model, the calibration table and an accuracy report against FP32.
     Quantize(Box<quantize::QuantizeArgs>),
+    /// Compile a model for a board: run its pipeline (legalise, calibrate, quantise) and
+    /// backend, and write a deployment bundle (artefact, preprocessing, decoding, report;
+    /// the predicted Edge TPU partition on Coral boards).
+    Compile(Box<compile::CompileArgs>),
     /// The HSV ripeness classifier (thesis §3.2.4.2): fit its hue → class map from
     /// labelled boxes, or score it.
     Ripeness {
@@ -79,7 +84,7 @@ enum Cmd {
 #[derive(Args)]
 struct ModelArgs {
     /// The ONNX model, or a folder written by `trellis quantize` (then the model runs in
-    /// its target's arithmetic).
+    /// its target's arithmetic); `inspect` also reads .tflite files.
     model: PathBuf,
     /// Static shape for a graph input, e.g. `--input-shape images=1x3x320x320`.
     /// A dynamic batch defaults to 1; other dynamic dims must be given.
@@ -106,6 +111,12 @@ struct InspectArgs {
     /// Print the IR after the named pass of the canonicalisation pipeline (repeatable).
     #[arg(long = "dump-after", value_name = "PASS")]
     dump_after: Vec<String>,
+    /// For a .tflite file: predict the Edge TPU compiler's partition instead of dumping.
+    #[arg(long)]
+    edgetpu: bool,
+    /// Edge TPU parameter cache assumed by --edgetpu, in bytes.
+    #[arg(long, default_value_t = 8 << 20)]
+    cache_bytes: u64,
 }
 
 #[derive(Args)]
@@ -127,6 +138,10 @@ struct RunArgs {
     /// Time every node and print where the time goes (per op kind, slowest nodes).
     #[arg(long)]
     profile: bool,
+    /// Round convolution and matrix weights and biases to float16 first: what a model with
+    /// float16 weights and float32 arithmetic (`trellis compile --precision fp16`) computes.
+    #[arg(long)]
+    fp16_weights: bool,
 }
 
 /// A failure with its exit status.
@@ -177,6 +192,7 @@ fn main() -> ExitCode {
         Cmd::Simulate(a) => localize::simulate(a),
         Cmd::Metrics(a) => metrics::run(a),
         Cmd::Quantize(a) => quantize::run(*a),
+        Cmd::Compile(a) => compile::run(*a),
         Cmd::Eval(a) => eval::run(*a),
         Cmd::Ripeness { cmd } => ripeness::run(cmd),
         Cmd::Boards { json } => list_boards(json),
@@ -287,6 +303,9 @@ fn canonicalize(g: &mut Graph, dump_after: &[String]) -> Result<(), Failure> {
 }
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
+    if is_tflite(&a.m.model) {
+        return inspect_tflite(&a);
+    }
     let record = quantize::quantized_record(&a.m.model)?;
     let onnx = record.as_ref().map_or(a.m.model.clone(), |r| r.0.clone());
     let model = open_path(&onnx)?;
@@ -321,6 +340,75 @@ fn inspect(a: InspectArgs) -> Result<(), Failure> {
     if a.ir {
         print!("{}", trellis_ir::print(&g));
     }
+    Ok(())
+}
+
+/// Rounds the weights and biases of every convolution and matrix product of `g` through
+/// float16 (what `compile --precision fp16` stores).
+fn round_constants_to_f16(g: &mut Graph) {
+    let mut ids = std::collections::BTreeSet::new();
+    for n in g.topo_order().unwrap_or_default() {
+        let node = g.node(n);
+        if matches!(node.op, Op::Conv(_) | Op::Gemm(_) | Op::MatMul) {
+            for &i in node.inputs.iter().skip(1) {
+                if g.value(i).constant().is_some_and(|t| t.as_f32().is_some()) {
+                    ids.insert(i);
+                }
+            }
+        }
+    }
+    for id in ids {
+        let t = g.value(id).constant().unwrap();
+        let data: Vec<f32> = t
+            .as_f32()
+            .unwrap()
+            .iter()
+            .map(|&x| half::f16::from_f32(x).to_f32())
+            .collect();
+        let r = Tensor::from_f32(t.shape.clone(), data);
+        g.value_mut(id).def = trellis_ir::ValueDef::Const(std::sync::Arc::new(r));
+    }
+}
+
+/// Whether a path is a TFLite flatbuffer (by extension or file identifier).
+fn is_tflite(p: &Path) -> bool {
+    if p.extension().is_some_and(|e| e == "tflite") {
+        return true;
+    }
+    let mut head = [0u8; 8];
+    std::fs::File::open(p)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .is_ok()
+        && &head[4..8] == b"TFL3"
+}
+
+/// `trellis inspect model.tflite`: the canonical dump, or the Edge TPU prediction.
+fn inspect_tflite(a: &InspectArgs) -> Result<(), Failure> {
+    use trellis_backends::tflite;
+    let p = &a.m.model;
+    let bytes = std::fs::read(p).map_err(|e| bad(anyhow::anyhow!("{}: {e}", p.display())))?;
+    let m = tflite::model::read(&bytes)
+        .map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot read {}", p.display()))))?;
+    let name = p
+        .file_name()
+        .map_or("model.tflite".into(), |n| n.to_string_lossy().into_owned());
+    if a.edgetpu {
+        let r = tflite::edgetpu::analyse(&m, bytes.len() as u64, a.cache_bytes);
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&r).map_err(internal)?);
+        } else {
+            print!("{}", r.summary(&name));
+            println!();
+            print!("{}", r.log(&name));
+        }
+        return Ok(());
+    }
+    if a.json {
+        return Err(bad(anyhow::anyhow!(
+            "--json for a .tflite file goes with --edgetpu; the dump itself is text"
+        )));
+    }
+    print!("{}", tflite::model::dump(&m));
     Ok(())
 }
 
@@ -581,6 +669,14 @@ fn run(a: RunArgs) -> Result<(), Failure> {
     canonicalize(&mut g, &[])?;
     if let Some((_, rec)) = &record {
         quantize::apply_record(&mut g, rec, &a.m.model)?;
+    }
+    if a.fp16_weights {
+        if record.is_some() {
+            return Err(bad(anyhow::anyhow!(
+                "--fp16-weights applies to a float model, not a quantised folder"
+            )));
+        }
+        round_constants_to_f16(&mut g);
     }
     let prepared = record.as_ref().map(|(_, rec)| rec.scheme.prepare(&g));
     let mut inputs = Vec::new();

@@ -45,3 +45,52 @@ pub fn write_one(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         .into_owned();
     write_all(dir, &[(name, bytes.to_vec())])
 }
+
+/// Writes a bundle folder all at once: the files go into a hidden sibling folder that is
+/// renamed to `dir` when complete (a previous `dir` is replaced only then), so the
+/// bundle appears complete or not at all.
+pub fn write_bundle(dir: &Path, files: &[(String, Vec<u8>)]) -> std::io::Result<()> {
+    let name = dir
+        .file_name()
+        .ok_or_else(|| {
+            std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "the output path has no folder name",
+            )
+        })?
+        .to_string_lossy()
+        .into_owned();
+    let parent = dir
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent)?;
+    let pid = std::process::id();
+    let stage = parent.join(format!(".{name}.{pid}.partial"));
+    let _ = std::fs::remove_dir_all(&stage);
+    std::fs::create_dir(&stage)?;
+    let result = (|| {
+        for (f, bytes) in files {
+            std::fs::write(stage.join(f), bytes)?;
+        }
+        if dir.exists() {
+            if !dir.is_dir() {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    format!("{} exists and is not a folder", dir.display()),
+                ));
+            }
+            let old = parent.join(format!(".{name}.{pid}.old"));
+            std::fs::rename(dir, &old)?;
+            std::fs::rename(&stage, dir)?;
+            std::fs::remove_dir_all(&old)?;
+        } else {
+            std::fs::rename(&stage, dir)?;
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&stage);
+    }
+    result
+}

@@ -29,7 +29,7 @@ enum SchemeArg {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
-enum MethodArg {
+pub(crate) enum MethodArg {
     /// Extremes seen.
     Minmax,
     /// A percentile of |x| (--percentile).
@@ -40,6 +40,19 @@ enum MethodArg {
     Mse,
     /// Vitis AI's power-of-two search.
     Diffs,
+}
+
+impl MethodArg {
+    /// The observer.
+    pub(crate) fn method(self) -> Method {
+        match self {
+            MethodArg::Minmax => Method::MinMax,
+            MethodArg::Percentile => Method::Percentile,
+            MethodArg::Entropy => Method::Entropy,
+            MethodArg::Mse => Method::Mse,
+            MethodArg::Diffs => Method::Diffs,
+        }
+    }
 }
 
 /// Arguments of `trellis quantize`.
@@ -165,12 +178,12 @@ pub fn card_spec(card: Option<&Value>) -> Result<Option<PreprocessSpec>, Failure
 
 /// Per-value error statistics of a simulation against FP32.
 #[derive(Default, Clone)]
-struct ErrStats {
+pub(crate) struct ErrStats {
     signal: f64,
     noise: f64,
     dot: f64,
     sim_sq: f64,
-    max_abs: f64,
+    pub(crate) max_abs: f64,
     top1_same: usize,
     top1_total: usize,
 }
@@ -189,11 +202,11 @@ impl ErrStats {
 
     /// SQNR in dB; `None` when the simulation is exact (a value that is zero in FP32 but
     /// not in the simulation has −∞, written as the string "-inf" in JSON).
-    fn sqnr(&self) -> Option<f64> {
+    pub(crate) fn sqnr(&self) -> Option<f64> {
         (self.noise > 0.0).then(|| 10.0 * (self.signal / self.noise).log10())
     }
 
-    fn cosine(&self) -> f64 {
+    pub(crate) fn cosine(&self) -> f64 {
         let d = (self.signal * self.sim_sq).sqrt();
         if d > 0.0 { self.dot / d } else { 1.0 }
     }
@@ -210,7 +223,7 @@ fn argmax(x: &[f32]) -> usize {
 }
 
 /// Compares the scheme's execution with FP32 on `samples`, value by value.
-fn compare(
+pub(crate) fn compare(
     fp32: &Graph,
     qg: &Graph,
     scheme: Scheme,
@@ -305,7 +318,7 @@ pub fn calibrate_and_quantize(
 }
 
 /// An SQNR for JSON: a number, null when exact, "-inf" for a zero FP32 signal.
-fn db_json(v: Option<f64>) -> Value {
+pub(crate) fn db_json(v: Option<f64>) -> Value {
     match v {
         Some(d) if d.is_finite() => json!(d),
         Some(_) => json!("-inf"),
@@ -313,7 +326,7 @@ fn db_json(v: Option<f64>) -> Value {
     }
 }
 
-fn fmt_db(v: Option<f64>) -> String {
+pub(crate) fn fmt_db(v: Option<f64>) -> String {
     v.map_or("exact".into(), |d| format!("{d:.2}"))
 }
 
@@ -359,14 +372,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
             }
         }
     };
-    let method = match a.method {
-        None => scheme.default_method(),
-        Some(MethodArg::Minmax) => Method::MinMax,
-        Some(MethodArg::Percentile) => Method::Percentile,
-        Some(MethodArg::Entropy) => Method::Entropy,
-        Some(MethodArg::Mse) => Method::Mse,
-        Some(MethodArg::Diffs) => Method::Diffs,
-    };
+    let method = a.method.map_or(scheme.default_method(), MethodArg::method);
     if !(a.percentile > 0.0 && a.percentile <= 100.0) {
         return Err(bad(anyhow::anyhow!(
             "--percentile must be in (0, 100], got {}",
@@ -378,6 +384,9 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
             "--max-samples and --test-samples must be at least 1"
         )));
     }
+    trellis_passes::legalize(scheme)
+        .run(&mut g, &[], &mut |_, _| {})
+        .map_err(internal)?;
     let keep_float: BTreeSet<String> = a.keep_float.iter().cloned().collect();
     let unknown = quantize::unknown_nodes(&g, &keep_float);
     if !unknown.is_empty() {
@@ -738,6 +747,9 @@ pub fn quantized_record(path: &Path) -> Result<Option<(PathBuf, QuantizedModel)>
 
 /// Applies a record to the canonicalised graph of its model, naming the record on failure.
 pub fn apply_record(g: &mut Graph, rec: &QuantizedModel, dir: &Path) -> Result<(), Failure> {
+    trellis_passes::legalize(rec.scheme)
+        .run(g, &[], &mut |_, _| {})
+        .map_err(internal)?;
     rec.apply(g).map_err(|e| {
         bad(anyhow::anyhow!(
             "{}: {e}",

@@ -1,7 +1,11 @@
 //! `fold-batchnorm`: folds an inference `BatchNorm` into the `Conv` (or `ConvTranspose`)
 //! that feeds it, when that convolution has constant weights and no other reader:
 //! `w' = w · k`, `b' = (b − mean) · k + beta` with `k = gamma / sqrt(var + eps)`.
-//! A BatchNorm with no convolution before it stays. Numerics: the folded form rounds
+//! A BatchNorm on the `[N, C]` output of a `MatMul` or `Gemm` (alpha = beta = 1, no
+//! transA) with constant weights folds the same way, column by column, into a `Gemm`
+//! with a bias and `[N, K]` (transB) weights (FINN's CNV has BatchNorm after its fully
+//! connected layers).
+//! A BatchNorm with no such producer stays. Numerics: the folded form rounds
 //! differently in the last bits of FP32 (well within 1e-5 relative).
 
 use crate::{Pass, PassError};
@@ -31,6 +35,12 @@ impl Pass for FoldBatchNorm {
             let transposed = match cnode.op {
                 Op::Conv(_) => false,
                 Op::ConvTranspose(_) => true,
+                Op::MatMul | Op::Gemm(_) => {
+                    if g.use_count(x) == 1 && !g.outputs().contains(&x) {
+                        changed |= fold_into_matmul(g, n, conv, epsilon);
+                    }
+                    continue;
+                }
                 _ => continue,
             };
             if g.use_count(x) != 1 || g.outputs().contains(&x) {
@@ -95,6 +105,89 @@ impl Pass for FoldBatchNorm {
         }
         Ok(changed)
     }
+}
+
+/// Folds BatchNorm node `bn` into the MatMul / Gemm `mm` that feeds it (rank-2 output,
+/// constant weights). Returns whether it did.
+fn fold_into_matmul(
+    g: &mut Graph,
+    bn: trellis_ir::NodeId,
+    mm: trellis_ir::NodeId,
+    eps: f32,
+) -> bool {
+    let bnode = g.node(bn).clone();
+    let mnode = g.node(mm).clone();
+    let trans_b = match &mnode.op {
+        Op::Gemm(gm) if gm.alpha == 1.0 && gm.beta == 1.0 && !gm.trans_a => gm.trans_b,
+        Op::MatMul => false,
+        _ => return false,
+    };
+    if g.value(mnode.inputs[0]).ty.rank() != 2 {
+        return false;
+    }
+    let Some(w) = g.const_of(mnode.inputs[1]).cloned() else {
+        return false;
+    };
+    let Some(wd) = w.as_f32() else { return false };
+    if w.shape.len() != 2 {
+        return false;
+    }
+    let m = if trans_b { w.shape[0] } else { w.shape[1] };
+    let params: Option<Vec<Vec<f32>>> = bnode.inputs[1..]
+        .iter()
+        .map(|&i| g.const_of(i).and_then(|t| t.as_f32().map(|v| v.to_vec())))
+        .collect();
+    let Some(params) = params else { return false };
+    if params.iter().any(|p| p.len() != m) {
+        return false;
+    }
+    let bias: Vec<f32> = match mnode.inputs.get(2) {
+        Some(&b) => match g.const_of(b) {
+            Some(t) if t.numel() == m && t.as_f32().is_some() => t.as_f32().unwrap().to_vec(),
+            _ => return false,
+        },
+        None => vec![0.0; m],
+    };
+    let (gamma, beta, mean, var) = (&params[0], &params[1], &params[2], &params[3]);
+    let k: Vec<f32> = (0..m).map(|c| gamma[c] / (var[c] + eps).sqrt()).collect();
+    // The folded weights as [N, K] (transB), the layout FULLY_CONNECTED stores.
+    let kdim = if trans_b { w.shape[1] } else { w.shape[0] };
+    let mut nw = vec![0f32; m * kdim];
+    for o in 0..m {
+        for i in 0..kdim {
+            let v = if trans_b {
+                wd[o * kdim + i]
+            } else {
+                wd[i * m + o]
+            };
+            nw[o * kdim + i] = v * k[o];
+        }
+    }
+    let nb: Vec<f32> = (0..m)
+        .map(|c| (bias[c] - mean[c]) * k[c] + beta[c])
+        .collect();
+    let wname = g.fresh_name(&format!("{}.weight.bnfolded", mnode.name));
+    let bname = g.fresh_name(&format!("{}.bias.bnfolded", mnode.name));
+    let wv = g.add_const(wname, Tensor::from_f32(vec![m, kdim], nw));
+    let bv = g.add_const(bname, Tensor::from_f32(vec![m], nb));
+    let gemm = Op::Gemm(trellis_ir::Gemm {
+        alpha: 1.0,
+        beta: 1.0,
+        trans_a: false,
+        trans_b: true,
+    });
+    let Ok((_, out)) = g.add_node(
+        g.fresh_name(&mnode.name),
+        gemm,
+        vec![mnode.inputs[0], wv, bv],
+        vec![g.fresh_name(&format!("{}.bnfolded", g.value(bnode.outputs[0]).name))],
+    ) else {
+        return false;
+    };
+    g.replace_uses(bnode.outputs[0], out[0]);
+    let _ = g.remove_node(bn);
+    let _ = g.remove_node(mm);
+    true
 }
 
 #[cfg(test)]
@@ -168,5 +261,53 @@ mod tests {
             "y",
             "the output keeps its name"
         );
+    }
+
+    /// MatMul → BatchNorm folds into a Gemm with a bias; the output equals the formula
+    /// `gamma (x·W − mean) / sqrt(var + eps) + beta` evaluated here by hand.
+    #[test]
+    fn folding_into_matmul() {
+        let mut g = Graph::new("bn_mm");
+        let x = g.add_input("x", TensorType::f32(vec![1, 3]));
+        let wv = [
+            0.5f32, -1.0, 2.0, 0.25, 1.5, 0.0, -0.5, 1.0, -2.0, 3.0, 0.75, -0.25,
+        ];
+        let w = g.add_const("w", Tensor::from_f32(vec![3, 4], wv.to_vec()));
+        let (_, mm) = g
+            .add_node("mm", Op::MatMul, vec![x, w], vec!["mm".into()])
+            .unwrap();
+        let p = |v: [f32; 4]| Tensor::from_f32(vec![4], v.to_vec());
+        let (gamma, beta) = ([1.0, 0.5, 2.0, -1.0], [0.0, 1.0, -1.0, 0.5]);
+        let (mean, var) = ([0.1, -0.2, 0.3, 0.0], [1.0, 0.25, 4.0, 0.5]);
+        let ins: Vec<_> = [gamma, beta, mean, var]
+            .iter()
+            .enumerate()
+            .map(|(i, v)| g.add_const(format!("p{i}"), p(*v)))
+            .collect();
+        let (_, y) = g
+            .add_node(
+                "bn",
+                Op::BatchNorm { epsilon: 1e-5 },
+                vec![mm[0], ins[0], ins[1], ins[2], ins[3]],
+                vec!["y".into()],
+            )
+            .unwrap();
+        g.add_output(y[0]);
+        assert!(FoldBatchNorm.run(&mut g).unwrap());
+        verify(&g).unwrap();
+        let text = trellis_ir::print(&g);
+        assert!(
+            !text.contains("BatchNorm") && text.contains("Gemm"),
+            "{text}"
+        );
+        let xin = [1.0f32, -2.0, 0.5];
+        let out = trellis_interp::run(&g, &[Tensor::from_f32(vec![1, 3], xin.to_vec())]).unwrap();
+        let a = out[0].as_f32().unwrap();
+        for c in 0..4 {
+            let dot: f32 = (0..3).map(|k| xin[k] * wv[k * 4 + c]).sum();
+            let want = gamma[c] * (dot - mean[c]) / (var[c] + 1e-5f32).sqrt() + beta[c];
+            assert!((a[c] - want).abs() < 1e-5, "column {c}: {} vs {want}", a[c]);
+        }
+        assert_eq!(g.value(g.outputs()[0]).name, "y");
     }
 }

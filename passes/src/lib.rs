@@ -11,6 +11,7 @@ pub mod calibrate;
 pub mod dead_code;
 pub mod fold_batchnorm;
 pub mod fold_constants;
+pub mod legalize_tflite;
 pub mod quantize;
 pub mod remove_noops;
 
@@ -90,6 +91,18 @@ impl<'a> PassManager<'a> {
             }
         }
         Ok(())
+    }
+}
+
+/// The pipeline a scheme runs after canonicalisation and before calibration: for TFLite
+/// (and so the Edge TPU), `legalize-tflite` then `dead-code`; nothing for the others.
+pub fn legalize(scheme: quantize::Scheme) -> PassManager<'static> {
+    match scheme {
+        quantize::Scheme::Tflite => PassManager::new(vec![
+            Box::new(legalize_tflite::LegalizeTflite),
+            Box::new(dead_code::DeadCode),
+        ]),
+        _ => PassManager::new(vec![]),
     }
 }
 

@@ -26,12 +26,14 @@ pub struct QuantizeTflite<'a> {
     pub options: QuantizeOptions,
 }
 
-/// TFLite's asymmetric int8 parameters for a range (0 always representable).
+/// TFLite's asymmetric int8 parameters for a range (0 always representable). A range
+/// that never left zero (a dead channel group) gets [0, 1]: a tiny scale would only make
+/// the next layer's requantisation multiplier huge, which XNNPACK refuses to prepare.
 pub fn asymmetric_int8(r: Range) -> QuantParams {
     let lo = r.lo.min(0.0) as f64;
     let mut hi = r.hi.max(0.0) as f64;
     if hi - lo < 1e-12 {
-        hi = lo + 1e-6;
+        hi = lo + 1.0;
     }
     let scale = ((hi - lo) / 255.0) as f32;
     let zp = (-128.0 - lo / scale as f64).round().clamp(-128.0, 127.0) as i32;

@@ -135,7 +135,7 @@ impl<'a> Arg<'a> {
 }
 
 /// Per-tensor annotation of a value (activations), if it has one.
-fn activation_quant(q: Option<&Quant>) -> Option<&Quant> {
+pub fn activation_quant(q: Option<&Quant>) -> Option<&Quant> {
     q.filter(|q| {
         matches!(
             q.params,
@@ -258,7 +258,18 @@ pub fn has_integer_kernel(
                 trellis_ir::BinaryOp::Add | trellis_ir::BinaryOp::Sub | trellis_ir::BinaryOp::Mul
             ) && node.inputs.iter().all(|&i| g.value(i).quant.is_some())
         }
-        Op::AveragePool { .. } | Op::GlobalAveragePool => no_const_activations,
+        // TFLite averages only the taps inside the image: a padded count_include_pad
+        // window has no int8 TFLite kernel and runs in float.
+        Op::AveragePool {
+            pool,
+            count_include_pad,
+        } => {
+            no_const_activations
+                && !(_numerics == Numerics::Tflite
+                    && *count_include_pad
+                    && pool.pads.iter().any(|&p| p > 0))
+        }
+        Op::GlobalAveragePool => no_const_activations,
         Op::MaxPool(_)
         | Op::Reshape { .. }
         | Op::Transpose { .. }
@@ -570,7 +581,7 @@ fn table(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> Result<QTensor
 }
 
 /// Integer weights of a constant: its annotation applied with the weight rounding.
-pub(crate) fn weight_ints(t: &Tensor, q: &Quant, numerics: Numerics) -> Result<Vec<i32>, String> {
+pub fn weight_ints(t: &Tensor, q: &Quant, numerics: Numerics) -> Result<Vec<i32>, String> {
     let x = t
         .as_f32()
         .ok_or_else(|| format!("weights must be f32, got {}", t.dtype))?;
@@ -710,7 +721,7 @@ pub(crate) fn accumulate(
 }
 
 /// The scale of each of `channels` output channels of a weight annotation.
-pub(crate) fn channel_scales(q: &Quant, channels: usize) -> Vec<f64> {
+pub fn channel_scales(q: &Quant, channels: usize) -> Vec<f64> {
     match &q.params {
         QuantParams::PerAxis { scales, .. } => scales.iter().map(|&s| s as f64).collect(),
         _ => vec![q.scale_zp(0).0; channels],

@@ -1,0 +1,896 @@
+//! `trellis compile` for the TFLite boards, proved against LiteRT (`ai-edge-litert`):
+//! every model in models/ on coral-devboard, coral-usb and cpu-tflite loads, runs
+//! bit-identically to the integer interpreter under the reference kernels and within a
+//! few LSB under XNNPACK; float32 and float16 variants agree with the FP32 interpreter;
+//! the detectors' mAP under LiteRT equals what `trellis quantize` predicted. Also: the
+//! Edge TPU report on the zoo and on hand-made models, snapshots of the canonical dumps,
+//! determinism, `inspect model.tflite`, and bad input.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn trellis(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_trellis"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("the binary runs")
+}
+
+fn out_dir(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join("compile")
+        .join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "exit {:?}: {}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn python() -> PathBuf {
+    std::env::var_os("TRELLIS_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(".venv/bin/python"))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn assert_bad_input(o: &Output, needle: &str) {
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "expected exit 2, stderr: {e}");
+    assert!(e.starts_with("error: "), "{e}");
+    assert!(e.contains(needle), "expected {needle:?} in: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+}
+
+/// (model argument, calibration data, test input) for every model in models/.
+fn models() -> Vec<(String, String, String)> {
+    let mut v: Vec<(String, String, String)> = [
+        ("tomato_retinanet", "tomato"),
+        ("tomato_ssd_mobilenetv2", "tomato"),
+        ("vineyard_yolov4tiny", "vineyard"),
+        ("rg2c_cnv", "rg2c"),
+        ("rg2c_mobilenetv1", "rg2c"),
+    ]
+    .iter()
+    .map(|(m, d)| {
+        (
+            format!("models/{m}"),
+            format!("models/data/{d}/calib"),
+            format!("models/{m}/sample.input.npy"),
+        )
+    })
+    .collect();
+    for f in [
+        "mobilenet_v2_050",
+        "mobilenet_v3_small",
+        "tiny_resnet",
+        "retinanet_core",
+    ] {
+        let x = format!("models/fixtures/{f}.input.npy");
+        v.push((format!("models/fixtures/{f}.onnx"), x.clone(), x));
+    }
+    v
+}
+
+/// Calibration samples the tests use (the same for `quantize` and `compile`).
+const SAMPLES: &str = "4";
+
+fn compile(model: &str, calib: &str, board: &str, out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "compile",
+        model,
+        "--board",
+        board,
+        "--calib",
+        calib,
+        "--max-samples",
+        SAMPLES,
+        "--test-samples",
+        "1",
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    ok(&trellis(&args));
+}
+
+/// Runs a bundle in LiteRT on ONNX-layout inputs; returns the output folder and what the
+/// script printed.
+fn litert(bundle: &Path, inputs: &[&str], out: &Path) -> serde_json::Value {
+    let mut cmd = Command::new(python());
+    cmd.arg(root().join("tests/python/litert_run.py"))
+        .arg(bundle)
+        .arg(out)
+        .args(inputs)
+        .current_dir(root());
+    let o = cmd.output().expect("python runs");
+    assert!(
+        o.status.success(),
+        "LiteRT failed on {}: {}",
+        bundle.display(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let line = String::from_utf8_lossy(&o.stdout);
+    serde_json::from_str(line.trim()).unwrap()
+}
+
+fn read_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
+    let t = trellis_npy(path);
+    (t.0, t.1)
+}
+
+/// f32 or int8 .npy as floats.
+fn trellis_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap();
+    let t = trellis::npy::read(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let v: Vec<f32> = match t.as_f32() {
+        Some(x) => x.to_vec(),
+        None => t.to_f64_vec().iter().map(|&x| x as f32).collect(),
+    };
+    (t.shape.clone(), v)
+}
+
+/// Every model on every TFLite board: LiteRT's reference kernels give exactly the
+/// integer interpreter's outputs (`trellis quantize` + `trellis run`, calibrated on the
+/// same samples); XNNPACK stays within a few LSB on the trained models (every maximum is
+/// printed).
+#[test]
+fn every_model_on_every_tflite_board_matches_litert() {
+    let mut worst: BTreeMap<String, i64> = BTreeMap::new();
+    for (model, calib, input) in models() {
+        let tag = Path::new(&model)
+            .file_stem()
+            .unwrap()
+            .to_string_lossy()
+            .into_owned();
+        let base = out_dir(&tag);
+        let q = base.join("quantized");
+        ok(&trellis(&[
+            "quantize",
+            &model,
+            "--scheme",
+            "tflite",
+            "--calib",
+            &calib,
+            "--max-samples",
+            SAMPLES,
+            "--test-samples",
+            "1",
+            "--out",
+            s(&q),
+        ]));
+        let interp = base.join("interp");
+        ok(&trellis(&[
+            "run",
+            s(&q),
+            "--input",
+            &input,
+            "--out",
+            s(&interp),
+        ]));
+        let mut tflites = Vec::new();
+        for board in ["coral-devboard", "coral-usb", "cpu-tflite"] {
+            let bundle = base.join(board);
+            compile(&model, &calib, board, &bundle, &[]);
+            for f in [
+                "model.tflite",
+                "model.tflite.txt",
+                "report.json",
+                "report.txt",
+            ] {
+                assert!(bundle.join(f).is_file(), "{tag} {board}: no {f}");
+            }
+            let coral = board.starts_with("coral");
+            for f in ["edgetpu_report.txt", "edgetpu.log", "compile_edgetpu.sh"] {
+                assert_eq!(bundle.join(f).is_file(), coral, "{tag} {board}: {f}");
+            }
+            let lite = base.join(format!("{board}_litert"));
+            let desc = litert(&bundle, &[&input], &lite);
+            let report = json(&bundle.join("report.json"));
+            let outs = report["outputs"].as_array().unwrap();
+            for (j, o) in outs.iter().enumerate() {
+                let name = o["name"].as_str().unwrap();
+                let (sa, a) = read_npy(&interp.join(format!("{j}.npy")));
+                let (sr, r) = read_npy(&lite.join(format!("ref/output_00000_{j}.npy")));
+                assert_eq!(sa, sr, "{tag} {board} {name}: shape");
+                let diff = a.iter().zip(&r).filter(|(x, y)| x != y).count();
+                assert_eq!(
+                    diff,
+                    0,
+                    "{tag} {board} {name}: {diff} of {} values differ from BUILTIN_REF",
+                    a.len()
+                );
+                // XNNPACK against the reference kernels, in LSB of the int8 output.
+                let (scale, _) = (
+                    desc["output_quantization"][name][0].as_f64().unwrap(),
+                    desc["output_quantization"][name][1].as_i64().unwrap(),
+                );
+                let (_, u) = read_npy(&lite.join(format!("auto/output_00000_{j}.npy")));
+                let lsb = r
+                    .iter()
+                    .zip(&u)
+                    .map(|(x, y)| ((x - y) as f64 / scale).abs().round() as i64)
+                    .max()
+                    .unwrap_or(0);
+                let int8 = lite.join(format!("ref/output_00000_{j}.int8.npy"));
+                assert!(int8.is_file(), "{tag}: no int8 output");
+                let w = worst.entry(format!("{tag}/{name}")).or_default();
+                *w = (*w).max(lsb);
+                eprintln!("{tag} {board} {name}: XNNPACK vs BUILTIN_REF {lsb} LSB");
+                // The trained models stay within a few LSB (8 measured, on YOLOv4-tiny);
+                // the random-weight fixtures amplify XNNPACK's different rounding through
+                // dozens of layers (up to 187 LSB on the RetinaNet core), so they are
+                // measured and printed, not bounded.
+                if !model.starts_with("models/fixtures") {
+                    assert!(
+                        lsb <= 16,
+                        "{tag} {board} {name}: XNNPACK differs by {lsb} LSB"
+                    );
+                }
+            }
+            tflites.push(std::fs::read(bundle.join("model.tflite")).unwrap());
+        }
+        // Both Coral boards get the same model.
+        assert!(
+            tflites[0] == tflites[1],
+            "{tag}: coral-devboard and coral-usb models differ"
+        );
+    }
+    eprintln!("XNNPACK vs BUILTIN_REF, max LSB per output: {worst:?}");
+}
+
+/// float32 and float16 models on cpu-tflite agree with the FP32 interpreter (float16
+/// against the interpreter run on the weights rounded to float16) to 1e-5 of each
+/// output's largest magnitude, under both resolvers — or, where two float32
+/// implementations already differ by more (onnxruntime's stored reference output against
+/// the interpreter: 1.0e-5 on the random-weight MobileNetV2 fixture), to three times that
+/// floor.
+#[test]
+fn float_variants_agree_with_the_fp32_interpreter() {
+    for (model, _, input) in models() {
+        let tag = Path::new(&model)
+            .file_stem()
+            .unwrap()
+            .to_string_lossy()
+            .into_owned();
+        let base = out_dir(&format!("float_{tag}"));
+        for precision in ["fp32", "fp16"] {
+            let bundle = base.join(precision);
+            ok(&trellis(&[
+                "compile",
+                &model,
+                "--board",
+                "cpu-tflite",
+                "--precision",
+                precision,
+                "--out",
+                s(&bundle),
+            ]));
+            let reference = base.join(format!("{precision}_interp"));
+            let mut args = vec!["run", &model, "--input", &input, "--out", s(&reference)];
+            if precision == "fp16" {
+                args.push("--fp16-weights");
+            }
+            // A model folder runs its model.onnx.
+            let onnx = if model.ends_with(".onnx") {
+                model.clone()
+            } else {
+                format!("{model}/model.onnx")
+            };
+            args[1] = &onnx;
+            ok(&trellis(&args));
+            let lite = base.join(format!("{precision}_litert"));
+            litert(&bundle, &[&input], &lite);
+            let report = json(&bundle.join("report.json"));
+            for (j, o) in report["outputs"].as_array().unwrap().iter().enumerate() {
+                let (_, a) = read_npy(&reference.join(format!("{j}.npy")));
+                let peak = a.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+                // onnxruntime's output (stored beside the input) against the interpreter.
+                let ort = PathBuf::from(input.replace(".input.npy", &format!(".output_{j}.npy")));
+                let (_, b) = read_npy(&root().join(ort));
+                let (_, fp) = read_npy(&base.join(format!("fp32_interp/{j}.npy")));
+                let floor = fp
+                    .iter()
+                    .zip(&b)
+                    .fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+                    / peak;
+                let tol = 1e-5f32.max(3.0 * floor);
+                for resolver in ["ref", "auto"] {
+                    let (_, r) = read_npy(&lite.join(format!("{resolver}/output_00000_{j}.npy")));
+                    let d = a
+                        .iter()
+                        .zip(&r)
+                        .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+                    assert!(
+                        d <= tol * peak,
+                        "{tag} {precision} {resolver} {}: max diff {d} vs peak {peak} (tolerance {tol:e}, float32 floor {floor:e})",
+                        o["name"]
+                    );
+                }
+            }
+        }
+        // float16 weights halve the file.
+        let (a, b) = (
+            std::fs::metadata(base.join("fp32/model.tflite"))
+                .unwrap()
+                .len(),
+            std::fs::metadata(base.join("fp16/model.tflite"))
+                .unwrap()
+                .len(),
+        );
+        assert!(b < a * 6 / 10, "{tag}: fp16 {b} bytes vs fp32 {a}");
+    }
+}
+
+/// The detectors evaluated on their test split: the mAP of LiteRT's outputs (reference
+/// kernels) equals the mAP `trellis quantize` predicts with the integer interpreter.
+#[test]
+fn detector_map_under_litert_equals_the_prediction() {
+    for (m, d) in [
+        ("tomato_ssd_mobilenetv2", "tomato"),
+        ("tomato_retinanet", "tomato"),
+        ("vineyard_yolov4tiny", "vineyard"),
+    ] {
+        let base = out_dir(&format!("map_{m}"));
+        let model = format!("models/{m}");
+        let calib = format!("models/data/{d}/calib");
+        let (imgs, anns) = (
+            format!("models/data/{d}/test32/images"),
+            format!("models/data/{d}/test32/annotations"),
+        );
+        let q = base.join("quantized");
+        ok(&trellis(&[
+            "quantize",
+            &model,
+            "--scheme",
+            "tflite",
+            "--calib",
+            &calib,
+            "--max-samples",
+            SAMPLES,
+            "--test-samples",
+            "1",
+            "--out",
+            s(&q),
+        ]));
+        let inputs = base.join("inputs");
+        let predicted: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+            "eval",
+            s(&q),
+            "--images",
+            &imgs,
+            "--annotations",
+            &anns,
+            "--dump-inputs",
+            s(&inputs),
+            "--json",
+        ])))
+        .unwrap();
+        let bundle = base.join("bundle");
+        compile(&model, &calib, "cpu-tflite", &bundle, &[]);
+        let lite = base.join("litert");
+        litert(&bundle, &[s(&inputs)], &lite);
+        let measured = |resolver: &str| -> serde_json::Value {
+            serde_json::from_str(&ok(&trellis(&[
+                "eval",
+                &model,
+                "--images",
+                &imgs,
+                "--annotations",
+                &anns,
+                "--outputs-from",
+                s(&lite.join(resolver)),
+                "--json",
+            ])))
+            .unwrap()
+        };
+        let r = measured("ref");
+        let p = &predicted["metrics"]["tflite"];
+        let g = &r["metrics"]["external"];
+        for k in ["map50", "f1", "precision", "recall"] {
+            assert_eq!(p[k], g[k], "{m}: {k} predicted {} vs LiteRT {}", p[k], g[k]);
+        }
+        let a = measured("auto");
+        eprintln!(
+            "{m}: mAP predicted {} / LiteRT reference kernels {} / XNNPACK {}",
+            p["map50"], g["map50"], a["metrics"]["external"]["map50"]
+        );
+    }
+}
+
+/// The Edge TPU prediction on the zoo: every model but YOLOv4-tiny maps as one segment
+/// with only the float QUANTIZE/DEQUANTIZE at the edges on the CPU. YOLOv4-tiny's
+/// LEAKY_RELU is not in the Edge TPU's table, so its first one ends the segment and the
+/// rest of the network runs on the CPU (the single-segment rule). The report has the
+/// compiler's layout.
+#[test]
+fn edgetpu_report_on_the_zoo() {
+    for (model, calib, _) in models() {
+        let tag = Path::new(&model)
+            .file_stem()
+            .unwrap()
+            .to_string_lossy()
+            .into_owned();
+        let bundle = out_dir(&format!("edgetpu_{tag}"));
+        compile(&model, &calib, "coral-devboard", &bundle, &[]);
+        let report = json(&bundle.join("report.json"));
+        let e = &report["edgetpu"];
+        let text = std::fs::read_to_string(bundle.join("edgetpu_report.txt")).unwrap();
+        for line in [
+            "Number of operations that will run on Edge TPU:",
+            "Number of operations that will run on CPU:",
+            "On-chip memory used for caching model parameters:",
+            "Off-chip memory used for streaming uncached model parameters:",
+            "Operator                       Count      Status",
+        ] {
+            assert!(text.contains(line), "{tag}: {line:?} missing in\n{text}");
+        }
+        assert_eq!(e["subgraphs"], 1, "{tag}");
+        let cpu: Vec<&str> = e["cpu"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["op"].as_str().unwrap())
+            .collect();
+        if tag == "vineyard_yolov4tiny" {
+            let ops = e["cpu"].as_array().unwrap();
+            assert_eq!(ops[1]["op"], "LEAKY_RELU", "{text}");
+            assert_eq!(ops[1]["status"], "Operation not supported");
+            assert_eq!(
+                e["tpu_operations"], 2,
+                "QUANTIZE on the CPU, then PAD, CONV_2D"
+            );
+            assert!(
+                ops[2..]
+                    .iter()
+                    .all(|c| c["status"] == "More than one subgraph is not supported"
+                        || c["op"] == "LEAKY_RELU"
+                        || c["op"] == "DEQUANTIZE"),
+                "{text}"
+            );
+        } else {
+            assert!(
+                cpu.iter()
+                    .all(|op| *op == "QUANTIZE" || *op == "DEQUANTIZE"),
+                "{tag}: CPU ops {cpu:?}\n{text}"
+            );
+        }
+        let script = std::fs::read_to_string(bundle.join("compile_edgetpu.sh")).unwrap();
+        assert!(script.contains("edgetpu_compiler -s -o . model.tflite"));
+    }
+}
+
+/// Canonical dumps of the emitted models for every fixture and board, and the Edge TPU
+/// summaries, under review as snapshots.
+#[test]
+fn snapshots_of_fixture_artefacts() {
+    for f in [
+        "mobilenet_v2_050",
+        "mobilenet_v3_small",
+        "tiny_resnet",
+        "retinanet_core",
+    ] {
+        let model = format!("models/fixtures/{f}.onnx");
+        let x = format!("models/fixtures/{f}.input.npy");
+        for board in ["coral-devboard", "coral-usb", "cpu-tflite"] {
+            let bundle = out_dir(&format!("snap_{f}_{board}"));
+            compile(&model, &x, board, &bundle, &[]);
+            let dump = ok(&trellis(&["inspect", s(&bundle.join("model.tflite"))]));
+            assert_eq!(
+                dump,
+                std::fs::read_to_string(bundle.join("model.tflite.txt")).unwrap()
+            );
+            insta::assert_snapshot!(format!("tflite_{f}_{board}"), dump);
+            if board != "cpu-tflite" {
+                let r = std::fs::read_to_string(bundle.join("edgetpu_report.txt")).unwrap();
+                insta::assert_snapshot!(format!("edgetpu_{f}_{board}"), r);
+            }
+        }
+    }
+}
+
+/// Same input, same bytes, at 1 and 2 threads; int8 I/O; the bundle's other files.
+#[test]
+fn bundles_are_deterministic_and_complete() {
+    let model = "models/tomato_ssd_mobilenetv2";
+    let calib = "models/data/tomato/calib";
+    let a = out_dir("det_a");
+    let b = out_dir("det_b");
+    compile(model, calib, "coral-devboard", &a, &["--threads", "1"]);
+    compile(model, calib, "coral-devboard", &b, &["--threads", "2"]);
+    for f in [
+        "model.tflite",
+        "model.tflite.txt",
+        "report.json",
+        "edgetpu_report.txt",
+        "preprocess.json",
+        "decoding.json",
+    ] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f} differs between runs"
+        );
+    }
+    let dec = json(&a.join("decoding.json"));
+    assert_eq!(dec["decoding"]["kind"], "ssd");
+    assert_eq!(dec["outputs"][0]["name"], "cls_logits");
+    let pre = json(&a.join("preprocess.json"));
+    assert_eq!(pre["size"], serde_json::json!([300, 300]));
+    // int8 I/O: int8 tensors at the edges, no QUANTIZE/DEQUANTIZE for them.
+    let c = out_dir("det_int8io");
+    compile(model, calib, "cpu-tflite", &c, &["--io", "int8"]);
+    let r = json(&c.join("report.json"));
+    assert_eq!(r["inputs"][0]["dtype"], "INT8");
+    assert_eq!(r["outputs"][0]["dtype"], "INT8");
+    assert!(r["inputs"][0]["quantization"]["scale"].as_f64().unwrap() > 0.0);
+    assert!(
+        r["operators"].get("QUANTIZE").is_none(),
+        "{}",
+        r["operators"]
+    );
+    assert!(r["operators"].get("DEQUANTIZE").is_none());
+    // And LiteRT runs it with the quantised input, bit-exact with the float-I/O model.
+    let lite_c = out_dir("det_int8io_litert");
+    let lite_a = out_dir("det_a_litert");
+    let x = "models/tomato_ssd_mobilenetv2/sample.input.npy";
+    litert(&c, &[x], &lite_c);
+    litert(&a, &[x], &lite_a);
+    let (_, qi) = read_npy(&lite_c.join("ref/output_00000_0.npy"));
+    let (_, qf) = read_npy(&lite_a.join("ref/output_00000_0.int8.npy"));
+    assert_eq!(
+        qi, qf,
+        "int8 I/O output differs from the float-I/O model's int8 tensor"
+    );
+}
+
+/// `trellis inspect` reads .tflite files, and `--edgetpu` predicts the partition of any
+/// of them.
+#[test]
+fn inspect_reads_tflite_files() {
+    let bundle = out_dir("inspect");
+    compile(
+        "models/fixtures/tiny_resnet.onnx",
+        "models/fixtures/tiny_resnet.input.npy",
+        "cpu-tflite",
+        &bundle,
+        &[],
+    );
+    let m = bundle.join("model.tflite");
+    let dump = ok(&trellis(&["inspect", s(&m)]));
+    assert!(dump.starts_with("tflite version 3"), "{dump}");
+    assert!(dump.contains("CONV_2D v3"), "{dump}");
+    let e: serde_json::Value =
+        serde_json::from_str(&ok(&trellis(&["inspect", s(&m), "--edgetpu", "--json"]))).unwrap();
+    assert_eq!(e["subgraphs"], 1);
+    let text = ok(&trellis(&["inspect", s(&m), "--edgetpu"]));
+    assert!(text.contains("Number of operations that will run on Edge TPU"));
+}
+
+#[test]
+fn bad_input_is_refused_with_exit_2() {
+    let x = "models/fixtures/tiny_resnet.input.npy";
+    let m = "models/fixtures/tiny_resnet.onnx";
+    let out = out_dir("bad");
+    let o = out.to_str().unwrap();
+    assert_bad_input(
+        &trellis(&["compile", m, "--board", "no-such", "--calib", x, "--out", o]),
+        "no board",
+    );
+    assert_bad_input(
+        &trellis(&["compile", m, "--board", "coral-devboard", "--out", o]),
+        "--calib",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "compile",
+            m,
+            "--board",
+            "coral-devboard",
+            "--precision",
+            "fp32",
+            "--out",
+            o,
+        ]),
+        "runs int8",
+    );
+    assert_bad_input(
+        &trellis(&["compile", m, "--board", "jetson-nano-4gb", "--out", o]),
+        "backend",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "compile",
+            m,
+            "--board",
+            "cpu-tflite",
+            "--precision",
+            "fp32",
+            "--io",
+            "int8",
+            "--out",
+            o,
+        ]),
+        "--io int8",
+    );
+    assert!(!out.exists(), "a failed compile left {}", out.display());
+    // Malformed .tflite files.
+    let junk = out_dir("junk");
+    std::fs::create_dir_all(&junk).unwrap();
+    let f = junk.join("junk.tflite");
+    std::fs::write(&f, b"not a flatbuffer at all").unwrap();
+    assert_bad_input(&trellis(&["inspect", s(&f)]), "TFL3");
+    let mut truncated = b"\x1c\x00\x00\x00TFL3".to_vec();
+    truncated.extend_from_slice(&[0u8; 12]);
+    std::fs::write(&f, &truncated).unwrap();
+    assert_bad_input(&trellis(&["inspect", s(&f)]), "malformed TFLite");
+}
+
+/// A model with an op TFLite cannot run exactly is refused with the node named, and no
+/// bundle appears.
+#[test]
+fn an_op_without_a_tflite_form_is_named() {
+    let dir = out_dir("erf_model");
+    std::fs::create_dir_all(&dir).unwrap();
+    let onnx = dir.join("erf.onnx");
+    let code = format!(
+        "import onnx, numpy as np\nfrom onnx import helper, TensorProto\n\
+x = helper.make_tensor_value_info('x', TensorProto.FLOAT, [1, 4])\n\
+y = helper.make_tensor_value_info('y', TensorProto.FLOAT, [1, 4])\n\
+g = helper.make_graph([helper.make_node('Erf', ['x'], ['y'], name='the_erf')], 'g', [x], [y])\n\
+onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid('', 13)]), {:?})\n\
+np.save({:?}, np.ones((1, 4), np.float32))\n",
+        s(&onnx),
+        s(&dir.join("x.npy"))
+    );
+    let o = Command::new(python()).arg("-c").arg(code).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = out_dir("erf_bundle");
+    let r = trellis(&[
+        "compile",
+        s(&onnx),
+        "--board",
+        "cpu-tflite",
+        "--calib",
+        s(&dir.join("x.npy")),
+        "--out",
+        s(&out),
+    ]);
+    assert_bad_input(&r, "the_erf");
+    assert!(!out.exists());
+}
+
+/// Runs `trellis` and classifies the result: `Ok(stdout)`, or `Err(stderr)` for a clean
+/// refusal (exit 2); anything else (a panic, an internal failure) fails the test.
+fn refused_or_ok(args: &[&str]) -> Result<String, String> {
+    let o = trellis(args);
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    match o.status.code() {
+        Some(0) => Ok(String::from_utf8_lossy(&o.stdout).into_owned()),
+        Some(2) if err.starts_with("error: ") && !err.contains("panicked") => Err(err),
+        c => panic!("{args:?}: exit {c:?}: {err}"),
+    }
+}
+
+/// The 166 single-op cases of `models/fixtures/ops` (every Resize mode, pooling and
+/// padding edge cases, grouped and depthwise convolutions, reductions, activations): each
+/// either compiles — and then its int8 file under LiteRT's reference kernels equals the
+/// integer interpreter bit for bit, and its float32 file equals the FP32 interpreter to
+/// 1e-5 of the output peak — or is refused with exit 2 and a message naming the node.
+/// The cases Trellis must lower are listed and checked.
+#[test]
+fn op_cases_lower_exactly_or_are_refused() {
+    let base = out_dir("ops");
+    std::fs::create_dir_all(&base).unwrap();
+    let cases_dir = root().join("models/fixtures/ops");
+    let mut cases: Vec<String> = std::fs::read_dir(&cases_dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    cases.sort();
+    // Inputs as .npy (one Python process for all).
+    let code = [
+        "import onnx, numpy as np, os, sys".to_string(),
+        "from onnx import numpy_helper".to_string(),
+        format!("src, dst = {:?}, {:?}", s(&cases_dir), s(&base)),
+        "for c in sys.argv[1:]:".to_string(),
+        "    t = onnx.TensorProto()".to_string(),
+        "    t.ParseFromString(open(os.path.join(src, c, 'test_data_set_0', 'input_0.pb'), 'rb').read())"
+            .to_string(),
+        "    os.makedirs(os.path.join(dst, c), exist_ok=True)".to_string(),
+        "    np.save(os.path.join(dst, c, 'input.npy'), numpy_helper.to_array(t))".to_string(),
+    ]
+    .join("\n");
+    let o = Command::new(python())
+        .arg("-c")
+        .arg(code)
+        .args(&cases)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut batch = String::new();
+    let mut lowered: BTreeMap<(String, &str), PathBuf> = BTreeMap::new();
+    let mut refusals: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for c in &cases {
+        let d = base.join(c);
+        let model = cases_dir.join(c).join("model.onnx");
+        let x = d.join("input.npy");
+        let (m, xs) = (s(&model), s(&x));
+        // Reference outputs: the integer interpreter and the FP32 interpreter.
+        let q = d.join("quantized");
+        let quantised = refused_or_ok(&[
+            "quantize",
+            m,
+            "--scheme",
+            "tflite",
+            "--calib",
+            xs,
+            "--max-samples",
+            "1",
+            "--test-samples",
+            "1",
+            "--out",
+            s(&q),
+        ]);
+        for (precision, reference) in [("int8", d.join("interp")), ("fp32", d.join("fp32"))] {
+            let bundle = d.join(format!("bundle_{precision}"));
+            let mut args = vec![
+                "compile",
+                m,
+                "--board",
+                "cpu-tflite",
+                "--precision",
+                precision,
+            ];
+            if precision == "int8" {
+                args.extend_from_slice(&[
+                    "--calib",
+                    xs,
+                    "--max-samples",
+                    "1",
+                    "--test-samples",
+                    "1",
+                ]);
+            }
+            args.extend_from_slice(&["--out", s(&bundle)]);
+            match refused_or_ok(&args) {
+                Ok(_) => {
+                    let src = if precision == "int8" {
+                        assert!(quantised.is_ok(), "{c}: compiles but does not quantise");
+                        s(&q).to_string()
+                    } else {
+                        m.to_string()
+                    };
+                    ok(&trellis(&[
+                        "run",
+                        &src,
+                        "--input",
+                        xs,
+                        "--out",
+                        s(&reference),
+                    ]));
+                    let lite = d.join(format!("litert_{precision}"));
+                    batch += &format!("{} {} {}\n", s(&bundle), s(&lite), xs);
+                    lowered.insert((c.clone(), precision), lite);
+                }
+                Err(e) => {
+                    assert!(!bundle.exists(), "{c}: a refused compile left a bundle");
+                    let first = e.lines().next().unwrap_or("").to_string();
+                    refusals
+                        .entry(c.clone())
+                        .or_default()
+                        .push(format!("{precision}: {first}"));
+                }
+            }
+        }
+    }
+    let list = base.join("batch.txt");
+    std::fs::write(&list, batch).unwrap();
+    let o = Command::new(python())
+        .arg(root().join("tests/python/litert_run.py"))
+        .arg("--batch")
+        .arg(&list)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for line in String::from_utf8_lossy(&o.stdout).lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert!(
+            v.get("error").is_none(),
+            "LiteRT refused {}: {}",
+            v["bundle"],
+            v["error"]
+        );
+    }
+    for ((c, precision), lite) in &lowered {
+        let d = base.join(c);
+        let reference = d.join(if *precision == "int8" {
+            "interp"
+        } else {
+            "fp32"
+        });
+        let (_, a) = read_npy(&reference.join("0.npy"));
+        let (_, r) = read_npy(&lite.join("ref/output_00000_0.npy"));
+        if *precision == "int8" {
+            let diff = a.iter().zip(&r).filter(|(x, y)| x != y).count();
+            assert_eq!(
+                diff,
+                0,
+                "{c}: {diff} of {} int8 values differ from BUILTIN_REF",
+                a.len()
+            );
+        } else {
+            let peak = a.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+            let d = a
+                .iter()
+                .zip(&r)
+                .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(d <= 1e-5 * peak, "{c}: fp32 differs by {d} (peak {peak})");
+        }
+    }
+    let n8 = lowered.keys().filter(|k| k.1 == "int8").count();
+    let n32 = lowered.keys().filter(|k| k.1 == "fp32").count();
+    eprintln!(
+        "op cases: {n8} lower to int8, {n32} to float32, of {}",
+        cases.len()
+    );
+    for (c, r) in &refusals {
+        eprintln!("  refused {c}: {}", r.join(" | "));
+    }
+    let must = [
+        "conv_autopad_same_lower",
+        "conv_autopad_same_upper",
+        "conv_autopad_valid",
+        "conv_depthwise_dilated",
+        "conv_depthwise_stride2",
+        "conv_grouped_dilated_asym",
+        "div_broadcast_channel",
+        "globalaveragepool",
+        "hardsigmoid_torch",
+        "leakyrelu_0_1",
+        "maxpool_autopad_same_upper",
+        "maxpool_ceil0_asym",
+        "maxpool_ceil1_asym",
+        "pad_constant",
+        "reducemean_axes13",
+        "resize_linear_align_corners_up_o13",
+        "resize_linear_asymmetric_up_o13",
+        "resize_linear_half_pixel_up_o13",
+        "resize_nearest_asymmetric_floor_up_o13",
+        "resize_nearest_align_corners_round_prefer_ceil_up_o13",
+        "softmax_axis1_o13",
+        "split_sizes_input",
+        "transpose_nhwc",
+        "upsample_opset9_nearest",
+    ];
+    for c in must {
+        for p in ["int8", "fp32"] {
+            assert!(
+                lowered.contains_key(&(c.to_string(), p)),
+                "{c} ({p}) must lower: {:?}",
+                refusals.get(c)
+            );
+        }
+    }
+}
