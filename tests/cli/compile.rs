@@ -868,6 +868,7 @@ fn op_cases_lower_exactly_or_are_refused() {
         "div_broadcast_channel",
         "globalaveragepool",
         "hardsigmoid_torch",
+        "hardswish",
         "leakyrelu_0_1",
         "maxpool_autopad_same_upper",
         "maxpool_ceil0_asym",

@@ -564,18 +564,15 @@ impl<'a> Lowering<'a> {
             Op::LeakyRelu { alpha } => {
                 self.unary(n, r, B::LEAKY_RELU, Options::LeakyRelu { alpha: *alpha })
             }
-            Op::Unary(u @ (UnaryOp::Tanh | UnaryOp::HardSwish | UnaryOp::Exp)) => {
+            Op::Unary(UnaryOp::HardSwish) => self.unary(n, r, B::HARD_SWISH, Options::None),
+            Op::Unary(u @ (UnaryOp::Tanh | UnaryOp::Exp)) => {
                 if r == Repr::Int8 {
                     return Err(self.err(
                         n,
                         "the interpreter evaluates this activation through a float table, which no int8 TFLite kernel reproduces; keep it in float (--keep-float)",
                     ));
                 }
-                let code = match u {
-                    UnaryOp::Tanh => B::TANH,
-                    UnaryOp::HardSwish => B::HARD_SWISH,
-                    _ => B::EXP,
-                };
+                let code = if *u == UnaryOp::Tanh { B::TANH } else { B::EXP };
                 self.unary(n, r, code, Options::None)
             }
             Op::Softmax { axis } => self.softmax(n, r, *axis),

@@ -67,6 +67,7 @@ pub(super) fn kernel(
             Ok(vec![requantize(&y, oq[0], Numerics::Tflite)])
         }
         Op::Unary(UnaryOp::Sigmoid) => logistic(args, oq[0]).map(|q| vec![q]),
+        Op::Unary(UnaryOp::HardSwish) => hard_swish(args, oq[0]).map(|q| vec![q]),
         _ => return None,
     })
 }
@@ -302,6 +303,98 @@ fn logistic(args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
         })
         .collect();
     let data = x.data.iter().map(|&v| lut[(v + 128) as usize]).collect();
+    Ok(QTensor {
+        shape: x.shape.clone(),
+        data,
+        q: oq.clone(),
+    })
+}
+
+/// gemmlowp's rounding doubling high multiply on int16 (ties toward +∞).
+fn srdhm16(a: i16, b: i16) -> i16 {
+    if a == i16::MIN && b == i16::MIN {
+        return i16::MAX;
+    }
+    let ab = a as i32 * b as i32;
+    let nudge = if ab >= 0 { 1 << 14 } else { 1 - (1 << 14) };
+    ((ab + nudge) / (1 << 15)) as i16
+}
+
+/// The doubling high multiply on int16 that truncates toward zero (ARM's SQDMULH).
+fn sdhm16(a: i16, b: i16) -> i16 {
+    if a == i16::MIN && b == i16::MIN {
+        return i16::MAX;
+    }
+    ((a as i32 * b as i32) / (1 << 15)) as i16
+}
+
+/// Rounding right shift on int16, ties away from zero.
+fn rdbpot16(x: i16, e: i32) -> i16 {
+    let (x, mask) = (x as i32, (1i32 << e) - 1);
+    let rem = x & mask;
+    let thr = (mask >> 1) + i32::from(x < 0);
+    ((x >> e) + i32::from(rem > thr)) as i16
+}
+
+/// `x · 2^amount`, saturated to int16.
+fn saturating_shl16(x: i16, amount: i32) -> i16 {
+    (x as i64 * (1i64 << amount)).clamp(i16::MIN as i64, i16::MAX as i64) as i16
+}
+
+/// A Q31 multiplier reduced to Q15 as TFLite rounds it (saturating near the top).
+fn q15(m: i32) -> i16 {
+    if m >= i32::MAX - (1 << 15) {
+        i16::MAX
+    } else {
+        ((m + (1 << 15)) >> 16) as i16
+    }
+}
+
+/// HARD_SWISH int8 (`reference_ops::HardSwish`): the input on a "high-resolution" scale
+/// (×2⁷) times a Q15 output multiplier, and a "relu-ish" factor in [0, 1] (the input
+/// rescaled so that 3.0 is 2¹⁵, saturated, mapped from [−1, 1] to [0, 1]); their
+/// truncating doubling product is shifted onto the output. The multipliers come from
+/// f32 ratios (`in_scale/128 / out_scale` and `in_scale/128 / (3/32768)`).
+fn hard_swish(args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
+    let x = args[0].q().ok_or("the input must be an activation")?;
+    require_8bit(&x.q)?;
+    let (si, zi) = x.scale_zp();
+    let (so, zo) = oq.scale_zp(0);
+    let hires = (1.0f32 / 128.0) * si as f32;
+    let out_m = hires / so as f32;
+    let relu_m = hires / (3.0f32 / 32768.0);
+    let (oq32, oexp) = super::arith::quantize_multiplier(out_m as f64);
+    let (rq32, rexp) = super::arith::quantize_multiplier(relu_m as f64);
+    if oexp > 0 {
+        return Err(format!(
+            "HARD_SWISH needs an output scale of at least the input's / 128 (multiplier exponent {oexp})"
+        ));
+    }
+    let (om, rm) = (q15(oq32), q15(rq32));
+    let (lo, hi) = oq.range();
+    let data = x
+        .data
+        .iter()
+        .map(|&v| {
+            let input = (v - zi as i32) as i16;
+            let hi_res = input.wrapping_mul(1 << 7);
+            let pre_out = srdhm16(hi_res, om);
+            let mut relu = hi_res;
+            if rexp > 0 {
+                relu = saturating_shl16(relu, rexp - 1);
+            }
+            relu = srdhm16(relu, rm);
+            if rexp > 0 {
+                relu = saturating_shl16(relu, 1);
+            }
+            if rexp < 0 {
+                relu = rdbpot16(relu, -rexp);
+            }
+            let relu = ((relu as i32 + (1 << 15)) >> 1) as i16;
+            let out = rdbpot16(sdhm16(relu, pre_out), -oexp) as i64 + zo;
+            out.clamp(lo, hi) as i32
+        })
+        .collect();
     Ok(QTensor {
         shape: x.shape.clone(),
         data,
