@@ -120,8 +120,8 @@ fn precision_of(board: &Board, p: Option<PrecisionArg>) -> Result<Precision, Fai
 }
 
 /// The board's pipeline after canonicalisation.
-fn legalize(g: &mut Graph) -> Result<Vec<&'static str>, Failure> {
-    let pm = trellis_passes::legalize(Scheme::Tflite);
+fn legalize(g: &mut Graph, scheme: Scheme) -> Result<Vec<&'static str>, Failure> {
+    let pm = trellis_passes::legalize(scheme);
     pm.run(g, &[], &mut |_, _| {}).map_err(internal)?;
     Ok(pm.names())
 }
@@ -133,17 +133,12 @@ fn estimate(
     keep_float: &BTreeSet<String>,
     src: &Source,
     samples: usize,
+    scheme: Scheme,
 ) -> Result<Value, Failure> {
     let total = src.count()?.min(samples);
     let bar = Progress::new(total, "estimating");
-    let (stats, n) = crate::quantize::compare(
-        g,
-        qg,
-        Scheme::Tflite,
-        keep_float,
-        &mut src.samples(samples),
-        &bar,
-    )?;
+    let (stats, n) =
+        crate::quantize::compare(g, qg, scheme, keep_float, &mut src.samples(samples), &bar)?;
     let outputs: Vec<Value> = g
         .outputs()
         .iter()
@@ -209,7 +204,9 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
     let mut g = crate::import(&model, &files.onnx, opts)?;
     crate::canonicalize(&mut g, &[])?;
     let mut passes: Vec<&str> = trellis_passes::canonicalize().names();
-    passes.extend(legalize(&mut g)?);
+    // The Edge TPU boards add their own rewrites (operators the TPU maps).
+    let scheme = board.scheme();
+    passes.extend(legalize(&mut g, scheme)?);
     let keep_float: BTreeSet<String> = a.keep_float.iter().cloned().collect();
     let unknown = trellis_passes::quantize::unknown_nodes(&g, &keep_float);
     if !unknown.is_empty() {
@@ -238,9 +235,7 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
             };
             let in_shape = g.value(*input).ty.shape.clone();
             let calib = Source::open(calib_path, &in_shape, spec.as_ref(), "--calib")?;
-            let method = a
-                .method
-                .map_or(Scheme::Tflite.default_method(), MethodArg::method);
+            let method = a.method.map_or(scheme.default_method(), MethodArg::method);
             let qopts = QuantizeOptions {
                 method,
                 percentile: a.percentile,
@@ -252,7 +247,7 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
                 &calib,
                 a.max_samples,
                 total,
-                Scheme::Tflite,
+                scheme,
                 &qopts,
             )?;
             passes.push(q.pass);
@@ -264,7 +259,7 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
                 }
                 None => &calib,
             };
-            let mut acc = estimate(&g, &q.graph, &keep_float, test, a.test_samples)?;
+            let mut acc = estimate(&g, &q.graph, &keep_float, test, a.test_samples, scheme)?;
             acc["method"] = json!(method.name());
             acc["calibration_samples"] = json!(q.calibration.samples);
             (q.graph, acc)
@@ -307,6 +302,7 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
         "target": format!("{:?}", board.target).to_lowercase(),
         "model": files.onnx.display().to_string(),
         "precision": precision.name(),
+        "scheme": scheme.name(),
         "io": match io { Io::Float => "float", Io::Int8 => "int8" },
         "passes": passes,
         "artefact": {"file": "model.tflite", "bytes": tfl.len()},

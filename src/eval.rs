@@ -349,8 +349,10 @@ pub fn drops(base: &Value, other: &Value) -> Value {
 pub enum Precision {
     /// The FP32 reference interpreter.
     Fp32,
-    /// TFLite int8 (the Edge TPU's and TFLite CPU's arithmetic).
+    /// TFLite int8 (TFLite on a CPU).
     Tflite,
+    /// TFLite int8 after the Edge TPU's rewrites.
+    Edgetpu,
     /// TensorRT int8 (Q/DQ).
     Tensorrt,
     /// Vitis AI DPU power-of-two int8.
@@ -572,6 +574,7 @@ fn eval(a: EvalArgs) -> Result<(), Failure> {
         }
         (None, Some(Precision::Fp32)) => None,
         (None, Some(Precision::Tflite)) => Some(Scheme::Tflite),
+        (None, Some(Precision::Edgetpu)) => Some(Scheme::Edgetpu),
         (None, Some(Precision::Tensorrt)) => Some(Scheme::Tensorrt),
         (None, Some(Precision::Dpu)) => Some(Scheme::Dpu),
         (None, None) => record.as_ref().map(|r| r.1.scheme),

@@ -18,8 +18,11 @@ use trellis_perception::preprocess::PreprocessSpec;
 
 #[derive(Clone, Copy, ValueEnum)]
 enum SchemeArg {
-    /// TFLite int8 (Edge TPU, TFLite on a CPU): asymmetric activations, per-channel conv weights.
+    /// TFLite int8 (TFLite on a CPU): asymmetric activations, per-channel conv weights.
     Tflite,
+    /// TFLite int8 after the Edge TPU's rewrites (LeakyReLU → MAXIMUM of x and αx, HardSwish
+    /// → ADD/RELU6/MUL), so every operator maps on the TPU.
+    Edgetpu,
     /// TensorRT explicit int8: symmetric activations at the Q/DQ points, per-channel weights.
     Tensorrt,
     /// Vitis AI DPU: power-of-two int8 everywhere.
@@ -358,6 +361,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
     let in_shape = g.value(*input).ty.shape.clone();
     let scheme = match a.scheme {
         SchemeArg::Tflite => Scheme::Tflite,
+        SchemeArg::Edgetpu => Scheme::Edgetpu,
         SchemeArg::Tensorrt => Scheme::Tensorrt,
         SchemeArg::Dpu => Scheme::Dpu,
         SchemeArg::Nbit => {

@@ -152,7 +152,8 @@ impl Board {
     /// The integer scheme the board computes (its first FINN precision for FINN).
     pub fn scheme(&self) -> Scheme {
         match self.target {
-            Target::Edgetpu | Target::Tflite => Scheme::Tflite,
+            Target::Edgetpu => Scheme::Edgetpu,
+            Target::Tflite => Scheme::Tflite,
             Target::Tensorrt => Scheme::Tensorrt,
             Target::Dpu => Scheme::Dpu,
             Target::Finn => {
@@ -175,7 +176,8 @@ mod tests {
         let boards = all().unwrap();
         assert_eq!(boards.len(), 11);
         let scheme = |n: &str| find(n).unwrap().scheme();
-        assert_eq!(scheme("coral-devboard"), Scheme::Tflite);
+        assert_eq!(scheme("coral-devboard"), Scheme::Edgetpu);
+        assert_eq!(scheme("cpu-tflite"), Scheme::Tflite);
         assert_eq!(scheme("jetson-tx2"), Scheme::Tensorrt);
         assert_eq!(scheme("kv260"), Scheme::Dpu);
         assert_eq!(

@@ -11,6 +11,7 @@ pub mod calibrate;
 pub mod dead_code;
 pub mod fold_batchnorm;
 pub mod fold_constants;
+pub mod legalize_edgetpu;
 pub mod legalize_tflite;
 pub mod quantize;
 pub mod remove_noops;
@@ -95,11 +96,17 @@ impl<'a> PassManager<'a> {
 }
 
 /// The pipeline a scheme runs after canonicalisation and before calibration: for TFLite
-/// (and so the Edge TPU), `legalize-tflite` then `dead-code`; nothing for the others.
+/// `legalize-tflite` then `dead-code`; for the Edge TPU also `legalize-edgetpu`; nothing
+/// for the others.
 pub fn legalize(scheme: quantize::Scheme) -> PassManager<'static> {
     match scheme {
         quantize::Scheme::Tflite => PassManager::new(vec![
             Box::new(legalize_tflite::LegalizeTflite),
+            Box::new(dead_code::DeadCode),
+        ]),
+        quantize::Scheme::Edgetpu => PassManager::new(vec![
+            Box::new(legalize_tflite::LegalizeTflite),
+            Box::new(legalize_edgetpu::LegalizeEdgetpu),
             Box::new(dead_code::DeadCode),
         ]),
         _ => PassManager::new(vec![]),

@@ -151,8 +151,8 @@ fn trellis_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
 }
 
 /// Every model on every TFLite board: LiteRT's reference kernels give exactly the
-/// integer interpreter's outputs (`trellis quantize` + `trellis run`, calibrated on the
-/// same samples); XNNPACK stays within a few LSB on the trained models (every maximum is
+/// integer interpreter's outputs (`trellis quantize` with the board's scheme + `trellis
+/// run`, calibrated on the same samples); XNNPACK stays within a few LSB on the trained models (every maximum is
 /// printed).
 #[test]
 fn every_model_on_every_tflite_board_matches_litert() {
@@ -164,30 +164,33 @@ fn every_model_on_every_tflite_board_matches_litert() {
             .to_string_lossy()
             .into_owned();
         let base = out_dir(&tag);
-        let q = base.join("quantized");
-        ok(&trellis(&[
-            "quantize",
-            &model,
-            "--scheme",
-            "tflite",
-            "--calib",
-            &calib,
-            "--max-samples",
-            SAMPLES,
-            "--test-samples",
-            "1",
-            "--out",
-            s(&q),
-        ]));
-        let interp = base.join("interp");
-        ok(&trellis(&[
-            "run",
-            s(&q),
-            "--input",
-            &input,
-            "--out",
-            s(&interp),
-        ]));
+        // The integer interpreter's outputs under each scheme (the Coral boards' adds the
+        // Edge TPU rewrites).
+        for scheme in ["tflite", "edgetpu"] {
+            let q = base.join(format!("quantized_{scheme}"));
+            ok(&trellis(&[
+                "quantize",
+                &model,
+                "--scheme",
+                scheme,
+                "--calib",
+                &calib,
+                "--max-samples",
+                SAMPLES,
+                "--test-samples",
+                "1",
+                "--out",
+                s(&q),
+            ]));
+            ok(&trellis(&[
+                "run",
+                s(&q),
+                "--input",
+                &input,
+                "--out",
+                s(&base.join(format!("interp_{scheme}"))),
+            ]));
+        }
         let mut tflites = Vec::new();
         for board in ["coral-devboard", "coral-usb", "cpu-tflite"] {
             let bundle = base.join(board);
@@ -207,6 +210,9 @@ fn every_model_on_every_tflite_board_matches_litert() {
             let lite = base.join(format!("{board}_litert"));
             let desc = litert(&bundle, &[&input], &lite);
             let report = json(&bundle.join("report.json"));
+            let scheme = if coral { "edgetpu" } else { "tflite" };
+            assert_eq!(report["scheme"], scheme);
+            let interp = base.join(format!("interp_{scheme}"));
             let outs = report["outputs"].as_array().unwrap();
             for (j, o) in outs.iter().enumerate() {
                 let name = o["name"].as_str().unwrap();
@@ -418,11 +424,12 @@ fn detector_map_under_litert_equals_the_prediction() {
     }
 }
 
-/// The Edge TPU prediction on the zoo: every model but YOLOv4-tiny maps as one segment
-/// with only the float QUANTIZE/DEQUANTIZE at the edges on the CPU. YOLOv4-tiny's
-/// LEAKY_RELU is not in the Edge TPU's table, so its first one ends the segment and the
-/// rest of the network runs on the CPU (the single-segment rule). The report has the
-/// compiler's layout.
+/// The Edge TPU prediction on the zoo: every model maps as one segment with only the
+/// float QUANTIZE/DEQUANTIZE at the edges on the CPU (YOLOv4-tiny's LeakyReLUs through
+/// `legalize-edgetpu`); the report has the compiler's layout. On a cpu-tflite build the
+/// same YOLOv4-tiny keeps LEAKY_RELU, which is not in the Edge TPU's table: the
+/// prediction for that file ends the segment at the first one (the single-segment rule);
+/// so does a node kept in float.
 #[test]
 fn edgetpu_report_on_the_zoo() {
     for (model, calib, _) in models() {
@@ -452,32 +459,58 @@ fn edgetpu_report_on_the_zoo() {
             .iter()
             .map(|c| c["op"].as_str().unwrap())
             .collect();
-        if tag == "vineyard_yolov4tiny" {
-            let ops = e["cpu"].as_array().unwrap();
-            assert_eq!(ops[1]["op"], "LEAKY_RELU", "{text}");
-            assert_eq!(ops[1]["status"], "Operation not supported");
-            assert_eq!(
-                e["tpu_operations"], 2,
-                "QUANTIZE on the CPU, then PAD, CONV_2D"
-            );
-            assert!(
-                ops[2..]
-                    .iter()
-                    .all(|c| c["status"] == "More than one subgraph is not supported"
-                        || c["op"] == "LEAKY_RELU"
-                        || c["op"] == "DEQUANTIZE"),
-                "{text}"
-            );
-        } else {
-            assert!(
-                cpu.iter()
-                    .all(|op| *op == "QUANTIZE" || *op == "DEQUANTIZE"),
-                "{tag}: CPU ops {cpu:?}\n{text}"
-            );
-        }
+        assert!(
+            cpu.iter()
+                .all(|op| *op == "QUANTIZE" || *op == "DEQUANTIZE"),
+            "{tag}: CPU ops {cpu:?}\n{text}"
+        );
         let script = std::fs::read_to_string(bundle.join("compile_edgetpu.sh")).unwrap();
         assert!(script.contains("edgetpu_compiler -s -o . model.tflite"));
     }
+    // The cpu-tflite YOLOv4-tiny, inspected for the Edge TPU.
+    let cpu = out_dir("edgetpu_yolo_cpu");
+    compile(
+        "models/vineyard_yolov4tiny",
+        "models/data/vineyard/calib",
+        "cpu-tflite",
+        &cpu,
+        &[],
+    );
+    let e: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+        "inspect",
+        s(&cpu.join("model.tflite")),
+        "--edgetpu",
+        "--json",
+    ])))
+    .unwrap();
+    let ops = e["ops"].as_array().unwrap();
+    let first_leaky = ops.iter().position(|o| o["op"] == "LEAKY_RELU").unwrap();
+    assert_eq!(ops[first_leaky]["status"], "Operation not supported");
+    assert!(ops[..first_leaky].iter().skip(1).all(|o| o["tpu"] == true));
+    assert!(ops[first_leaky + 1..].iter().all(|o| o["tpu"] == false));
+    assert!(
+        ops[first_leaky + 1..]
+            .iter()
+            .any(|o| o["status"] == "More than one subgraph is not supported")
+    );
+    // A node kept in float ends the segment there too.
+    let kept = out_dir("edgetpu_keep_float");
+    compile(
+        "models/fixtures/tiny_resnet.onnx",
+        "models/fixtures/tiny_resnet.input.npy",
+        "coral-devboard",
+        &kept,
+        &["--keep-float", "/stages.1/stages.1.0/conv1/Conv"],
+    );
+    let r = json(&kept.join("report.json"));
+    let cpu_ops = r["edgetpu"]["cpu"].as_array().unwrap();
+    assert!(cpu_ops.len() > 4, "{cpu_ops:?}");
+    assert!(
+        cpu_ops
+            .iter()
+            .any(|c| c["status"] == "More than one subgraph is not supported"),
+        "{cpu_ops:?}"
+    );
 }
 
 /// Canonical dumps of the emitted models for every fixture and board, and the Edge TPU

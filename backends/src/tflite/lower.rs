@@ -1089,10 +1089,11 @@ impl<'a> Lowering<'a> {
             BinaryOp::Sub => B::SUB,
             BinaryOp::Mul => B::MUL,
             BinaryOp::Div if r == Repr::Float => B::DIV,
-            BinaryOp::Max if r == Repr::Float => B::MAXIMUM,
-            BinaryOp::Min if r == Repr::Float => B::MINIMUM,
+            BinaryOp::Max => B::MAXIMUM,
+            BinaryOp::Min => B::MINIMUM,
             _ => return Err(self.err(n, format!("{b:?} has no TFLite lowering here"))),
         };
+        let select = matches!(b, BinaryOp::Max | BinaryOp::Min);
         let out_rank = self.g.value(node.outputs[0]).ty.rank();
         // The layout: the first computed operand's, when it has the output's rank.
         let act_inputs: Vec<ValueId> = node
@@ -1111,7 +1112,27 @@ impl<'a> Lowering<'a> {
             let t = if self.g.value(i).constant().is_some() {
                 self.const_operand(n, i, r, out_rank, &perm)?
             } else if self.g.value(i).ty.rank() == out_rank {
-                self.input(n, i, r, &perm)?
+                let t = self.input(n, i, r, &perm)?;
+                // MAXIMUM / MINIMUM compare raw integers on the output's parameters.
+                match self
+                    .annotation(node.outputs[0])
+                    .map(|q| self.act_qparams(q))
+                {
+                    Some(w) if select && r == Repr::Int8 && self.quant_of(t) != Some(w.clone()) => {
+                        let shape = self.shape_of(t);
+                        let name = format!("{}_requantized", self.g.value(i).name);
+                        let rq = self.tensor(&name, &shape, TType::I8, Some(w), None);
+                        self.op(
+                            B::QUANTIZE,
+                            true,
+                            vec![t],
+                            vec![rq],
+                            Options::Empty(BO::QuantizeOptions.0),
+                        );
+                        rq
+                    }
+                    _ => t,
+                }
             } else if perm == identity(out_rank) {
                 let p = identity(self.g.value(i).ty.rank());
                 self.input(n, i, r, &p)?

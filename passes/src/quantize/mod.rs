@@ -157,6 +157,12 @@ impl Groups {
                     }
                 }
             }
+            // MAXIMUM / MINIMUM compare raw integers: inputs and output share parameters.
+            if matches!(node.op, Op::Binary(BinaryOp::Max | BinaryOp::Min)) {
+                for i in node.inputs.iter().filter(|v| acts(v)) {
+                    gr.union(*i, node.outputs[0]);
+                }
+            }
             if is_fusable_activation(&node.op)
                 && let Some(p) = g.producer(node.inputs[0])
                 && absorbs_activation(&g.node(p).op)
@@ -324,8 +330,11 @@ pub fn unknown_nodes(g: &Graph, keep_float: &BTreeSet<String>) -> Vec<String> {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(tag = "name", rename_all = "kebab-case")]
 pub enum Scheme {
-    /// TFLite int8 (Edge TPU, TFLite on a CPU).
+    /// TFLite int8 (TFLite on a CPU).
     Tflite,
+    /// TFLite int8 after the Edge TPU's legalisation (`legalize-edgetpu`: LeakyReLU and
+    /// HardSwish rewritten into operators the Edge TPU maps); the same arithmetic.
+    Edgetpu,
     /// TensorRT explicit int8 (Q/DQ).
     Tensorrt,
     /// Vitis AI DPU power-of-two int8.
@@ -344,6 +353,7 @@ impl Scheme {
     pub fn name(self) -> &'static str {
         match self {
             Scheme::Tflite => "tflite",
+            Scheme::Edgetpu => "edgetpu",
             Scheme::Tensorrt => "tensorrt",
             Scheme::Dpu => "dpu",
             Scheme::Nbit { .. } => "nbit",
@@ -354,7 +364,7 @@ impl Scheme {
     /// min/max, TensorRT's calibrator entropy, Vitis AI "diffs".
     pub fn default_method(self) -> Method {
         match self {
-            Scheme::Tflite | Scheme::Nbit { .. } => Method::MinMax,
+            Scheme::Tflite | Scheme::Edgetpu | Scheme::Nbit { .. } => Method::MinMax,
             Scheme::Tensorrt => Method::Entropy,
             Scheme::Dpu => Method::Diffs,
         }
@@ -364,7 +374,7 @@ impl Scheme {
     /// simulated with Q/DQ pairs.
     pub fn numerics(self) -> Option<trellis_interp::quant::Numerics> {
         match self {
-            Scheme::Tflite => Some(trellis_interp::quant::Numerics::Tflite),
+            Scheme::Tflite | Scheme::Edgetpu => Some(trellis_interp::quant::Numerics::Tflite),
             Scheme::Dpu => Some(trellis_interp::quant::Numerics::Dpu),
             Scheme::Tensorrt | Scheme::Nbit { .. } => None,
         }
@@ -377,7 +387,7 @@ impl Scheme {
         options: QuantizeOptions,
     ) -> Box<dyn crate::Pass + 'a> {
         match self {
-            Scheme::Tflite => Box::new(tflite::QuantizeTflite {
+            Scheme::Tflite | Scheme::Edgetpu => Box::new(tflite::QuantizeTflite {
                 calibration,
                 options,
             }),

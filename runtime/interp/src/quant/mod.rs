@@ -253,10 +253,14 @@ pub fn has_integer_kernel(
                 && g.value(node.inputs[0]).ty.rank() == 2
         }
         Op::Binary(b) => {
-            matches!(
+            let arith = matches!(
                 b,
                 trellis_ir::BinaryOp::Add | trellis_ir::BinaryOp::Sub | trellis_ir::BinaryOp::Mul
-            ) && node.inputs.iter().all(|&i| g.value(i).quant.is_some())
+            ) && node.inputs.iter().all(|&i| g.value(i).quant.is_some());
+            // MAXIMUM / MINIMUM of activations (inputs requantised onto the output).
+            let select = matches!(b, trellis_ir::BinaryOp::Max | trellis_ir::BinaryOp::Min)
+                && no_const_activations;
+            arith || select
         }
         // TFLite averages only the taps inside the image: a padded count_include_pad
         // window has no int8 TFLite kernel and runs in float.
@@ -513,6 +517,27 @@ fn shared_kernel(
         }
         Op::Unary(trellis_ir::UnaryOp::Relu) | Op::Clip { .. } => {
             vec![clamp_activation(op, x, oq[0], numerics)]
+        }
+        Op::Binary(b @ (trellis_ir::BinaryOp::Max | trellis_ir::BinaryOp::Min)) => {
+            let a = requantize(x, oq[0], numerics);
+            let c = args[1]
+                .q()
+                .ok_or("the second input must be an activation")?;
+            let c = requantize(c, oq[0], numerics);
+            let data = broadcast_pairs(&a, &c, &out[0].shape)
+                .map(|(u, v)| {
+                    if *b == trellis_ir::BinaryOp::Max {
+                        u.max(v)
+                    } else {
+                        u.min(v)
+                    }
+                })
+                .collect();
+            vec![QTensor {
+                shape: out[0].shape.clone(),
+                data,
+                q: oq[0].clone(),
+            }]
         }
         op if op.is_elementwise_unary() => vec![table(op, x, oq[0], numerics)?],
         other => return Err(format!("no integer kernel for {}", other.kind())),
