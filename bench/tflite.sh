@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# TFLite backend benchmark, for the book: for every zoo model, the time `trellis compile`
+# takes for cpu-tflite (calibration included), the file's size against the ONNX model's,
+# and one inference of the int8 file in LiteRT (XNNPACK and the reference kernels, one
+# thread) against Trellis' integer interpreter on the same input (one thread), with the
+# ratios. Release build; not a test. Needs .venv (ai-edge-litert).
+# Usage: bench/tflite.sh   (writes book/src/tflite_results.md)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release -q -p trellis
+bin=target/release/trellis
+py=.venv/bin/python
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+{
+    echo '| model | compile (s) | ONNX (KiB) | int8 .tflite (KiB) | LiteRT XNNPACK (ms) | LiteRT reference (ms) | Trellis interpreter (ms) | interpreter / XNNPACK | interpreter / reference |'
+    echo '|---|---|---|---|---|---|---|---|---|'
+    for pair in tomato_retinanet:tomato tomato_ssd_mobilenetv2:tomato vineyard_yolov4tiny:vineyard rg2c_cnv:rg2c rg2c_mobilenetv1:rg2c; do
+        m=${pair%%:*}
+        d=${pair##*:}
+        start=$(date +%s.%N)
+        "$bin" compile "models/$m" --board cpu-tflite --calib "models/data/$d/calib" \
+            --out "$tmp/$m" --threads 1 >/dev/null 2>&1
+        end=$(date +%s.%N)
+        "$bin" quantize "models/$m" --scheme tflite --calib "models/data/$d/calib" \
+            --out "$tmp/$m-q" --threads 1 >/dev/null 2>&1
+        # The interpreter: median of 5 runs of one inference (`run --json` times the run).
+        times=()
+        for _ in 1 2 3 4 5; do
+            times+=("$("$bin" run "$tmp/$m-q" --input "models/$m/sample.input.npy" \
+                --out "$tmp/$m-out" --threads 1 --json | "$py" -c 'import json,sys; print(json.load(sys.stdin)["run_ms"])')")
+        done
+        "$py" - "$m" "$start" "$end" "$tmp/$m" "models/$m/model.onnx" \
+            "models/$m/sample.input.npy" "${times[@]}" <<'PY'
+import json, os, statistics, sys, time
+import numpy as np
+from ai_edge_litert.interpreter import Interpreter, OpResolverType
+
+m, start, end, bundle, onnx, x = sys.argv[1:7]
+interp_ms = statistics.median(float(t) for t in sys.argv[7:])
+rep = json.load(open(os.path.join(bundle, "report.json")))
+xin = np.ascontiguousarray(np.load(x).transpose(rep["inputs"][0]["perm_from_onnx"]))
+
+
+def median_ms(resolver, runs):
+    it = Interpreter(os.path.join(bundle, "model.tflite"), experimental_op_resolver_type=resolver, num_threads=1)
+    it.allocate_tensors()
+    idx = it.get_input_details()[0]["index"]
+    ts = []
+    for _ in range(runs + 1):
+        it.set_tensor(idx, xin)
+        t0 = time.perf_counter()
+        it.invoke()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(ts[1:])
+
+
+xnn = median_ms(OpResolverType.AUTO, 20)
+ref = median_ms(OpResolverType.BUILTIN_REF, 5)
+kib = lambda p: os.path.getsize(p) / 1024
+print(f"| {m} | {float(end) - float(start):.1f} | {kib(onnx):.0f} | {kib(os.path.join(bundle, 'model.tflite')):.0f} "
+      f"| {xnn:.2f} | {ref:.1f} | {interp_ms:.1f} | {interp_ms / xnn:.1f}× | {interp_ms / ref:.2f}× |")
+PY
+    done
+} > "$tmp/table.md"
+mv "$tmp/table.md" book/src/tflite_results.md
+cat book/src/tflite_results.md
