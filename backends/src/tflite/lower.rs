@@ -1210,7 +1210,7 @@ impl<'a> Lowering<'a> {
                     let span = (ys[2 + i] - 1) * strides[i] + kernel[i];
                     p[2 + i] = span.saturating_sub(xs[2 + i] + p[i]);
                 }
-                xt = self.pad_lowest(n, r, xt, x, &node.name, p);
+                xt = self.pad_lowest(r, xt, x, &node.name, p);
                 Padding::Valid
             }
             (None, _) => {
@@ -1242,15 +1242,7 @@ impl<'a> Lowering<'a> {
 
     /// An NHWC tensor padded spatially by `p` ([top, left, bottom, right]) with the
     /// lowest representable value.
-    fn pad_lowest(
-        &mut self,
-        _n: NodeId,
-        r: Repr,
-        xt: i32,
-        x: ValueId,
-        name: &str,
-        p: [usize; 4],
-    ) -> i32 {
+    fn pad_lowest(&mut self, r: Repr, xt: i32, x: ValueId, name: &str, p: [usize; 4]) -> i32 {
         let xs = self.g.value(x).ty.shape.clone();
         let padded = [xs[0], xs[2] + p[0] + p[2], xs[3] + p[1] + p[3], xs[1]];
         let q = self.quant_of(xt);
