@@ -2,7 +2,7 @@
 //! quantise) and its backend, and write a deployment bundle.
 
 use crate::data::{self, Source};
-use crate::quantize::{MethodArg, card_spec, resolve_model};
+use crate::quantize::{CalibrationArgs, card_spec, resolve_model};
 use crate::{Failure, bad, internal};
 use clap::{Args, ValueEnum};
 use serde_json::{Value, json};
@@ -13,7 +13,7 @@ use trellis::progress::Progress;
 use trellis_backends::boards::{self, Board, Target};
 use trellis_backends::tflite::{self, Io, LowerOptions, Precision, edgetpu};
 use trellis_ir::Graph;
-use trellis_passes::quantize::{QuantizeOptions, Scheme};
+use trellis_passes::quantize::Scheme;
 
 #[derive(Clone, Copy, ValueEnum)]
 enum PrecisionArg {
@@ -51,30 +51,14 @@ pub struct CompileArgs {
     /// Input/output types of an int8 model.
     #[arg(long, value_enum, default_value = "float")]
     io: IoArg,
-    /// Range observer for int8 calibration [default: minmax].
-    #[arg(long, value_enum)]
-    method: Option<MethodArg>,
-    /// Percentile of |x| for --method percentile.
-    #[arg(long, default_value_t = 99.99)]
-    percentile: f64,
-    /// Leave the named node in float (repeatable); it runs on the CPU.
-    #[arg(long = "keep-float", value_name = "NODE")]
-    keep_float: Vec<String>,
+    #[command(flatten)]
+    cal: CalibrationArgs,
     /// Static shape for a graph input, e.g. `--input-shape images=1x3x320x320`.
     #[arg(long = "input-shape", value_name = "NAME=DxDx…")]
     input_shape: Vec<String>,
     /// Preprocessing spec (JSON) for image folders; overrides the model card's.
     #[arg(long, value_name = "SPEC.json")]
     preprocess: Option<PathBuf>,
-    /// Use at most this many calibration samples.
-    #[arg(long, default_value_t = 1000)]
-    max_samples: usize,
-    /// Data for the accuracy estimate (same forms as --calib) [default: the calibration data].
-    #[arg(long, value_name = "NPY|DIR")]
-    test: Option<PathBuf>,
-    /// Samples of the test data the estimate uses.
-    #[arg(long, default_value_t = 8)]
-    test_samples: usize,
     /// Bundle folder: model.tflite, model.tflite.txt, report.json, report.txt,
     /// preprocess.json, decoding.json (when the card has one); on Edge TPU boards also
     /// edgetpu_report.txt, edgetpu.log and compile_edgetpu.sh.
@@ -189,11 +173,6 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
     if io == Io::Int8 && precision != Precision::Int8 {
         return Err(bad(anyhow::anyhow!("--io int8 needs --precision int8")));
     }
-    if a.max_samples == 0 || a.test_samples == 0 {
-        return Err(bad(anyhow::anyhow!(
-            "--max-samples and --test-samples must be at least 1"
-        )));
-    }
     let files = resolve_model(&a.model)?;
     let model = crate::open_path(&files.onnx)?;
     let shapes = crate::parse_shapes(&a.input_shape)?;
@@ -207,14 +186,8 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
     // The Edge TPU boards add their own rewrites (operators the TPU maps).
     let scheme = board.scheme();
     passes.extend(legalize(&mut g, scheme)?);
-    let keep_float: BTreeSet<String> = a.keep_float.iter().cloned().collect();
-    let unknown = trellis_passes::quantize::unknown_nodes(&g, &keep_float);
-    if !unknown.is_empty() {
-        return Err(bad(anyhow::anyhow!(
-            "--keep-float names no node of the model: {} (see `trellis inspect --ir`)",
-            unknown.join(", ")
-        )));
-    }
+    let qopts = a.cal.options(&g, scheme)?;
+    let keep_float = qopts.keep_float.clone();
     let spec = match &a.preprocess {
         Some(p) => Some(data::read_spec(p)?),
         None => card_spec(files.card.as_ref())?,
@@ -235,32 +208,26 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
             };
             let in_shape = g.value(*input).ty.shape.clone();
             let calib = Source::open(calib_path, &in_shape, spec.as_ref(), "--calib")?;
-            let method = a.method.map_or(scheme.default_method(), MethodArg::method);
-            let qopts = QuantizeOptions {
-                method,
-                percentile: a.percentile,
-                keep_float: keep_float.clone(),
-            };
-            let total = calib.count()?.min(a.max_samples);
+            let total = calib.count()?.min(a.cal.max_samples);
             let q = crate::quantize::calibrate_and_quantize(
                 &g,
                 &calib,
-                a.max_samples,
+                a.cal.max_samples,
                 total,
                 scheme,
                 &qopts,
             )?;
             passes.push(q.pass);
             let test_owned;
-            let test = match &a.test {
+            let test = match &a.cal.test {
                 Some(p) => {
                     test_owned = Source::open(p, &in_shape, spec.as_ref(), "--test")?;
                     &test_owned
                 }
                 None => &calib,
             };
-            let mut acc = estimate(&g, &q.graph, &keep_float, test, a.test_samples, scheme)?;
-            acc["method"] = json!(method.name());
+            let mut acc = estimate(&g, &q.graph, &keep_float, test, a.cal.test_samples, scheme)?;
+            acc["method"] = json!(qopts.method.name());
             acc["calibration_samples"] = json!(q.calibration.samples);
             (q.graph, acc)
         }

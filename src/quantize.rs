@@ -58,6 +58,63 @@ impl MethodArg {
     }
 }
 
+/// The calibration and accuracy-report options `quantize` and `compile` share.
+#[derive(Args)]
+pub(crate) struct CalibrationArgs {
+    /// Range observer [default: the scheme's: minmax for tflite, edgetpu and nbit, entropy
+    /// for tensorrt, diffs for dpu].
+    #[arg(long, value_enum)]
+    pub method: Option<MethodArg>,
+    /// Percentile of |x| for --method percentile.
+    #[arg(long, default_value_t = 99.99)]
+    pub percentile: f64,
+    /// Leave the named node in float (repeatable); on a board it runs on the CPU.
+    #[arg(long = "keep-float", value_name = "NODE")]
+    pub keep_float: Vec<String>,
+    /// Use at most this many calibration samples.
+    #[arg(long, default_value_t = 1000)]
+    pub max_samples: usize,
+    /// Data for the accuracy report (same forms as --calib) [default: the calibration data].
+    #[arg(long, value_name = "NPY|DIR")]
+    pub test: Option<PathBuf>,
+    /// Samples of the test data the report uses.
+    #[arg(long, default_value_t = 8)]
+    pub test_samples: usize,
+}
+
+impl CalibrationArgs {
+    /// Checks the numbers and the kept-float node names against `g`; returns the
+    /// quantisation options for `scheme`.
+    pub(crate) fn options(&self, g: &Graph, scheme: Scheme) -> Result<QuantizeOptions, Failure> {
+        if !(self.percentile > 0.0 && self.percentile <= 100.0) {
+            return Err(bad(anyhow::anyhow!(
+                "--percentile must be in (0, 100], got {}",
+                self.percentile
+            )));
+        }
+        if self.max_samples == 0 || self.test_samples == 0 {
+            return Err(bad(anyhow::anyhow!(
+                "--max-samples and --test-samples must be at least 1"
+            )));
+        }
+        let keep_float: BTreeSet<String> = self.keep_float.iter().cloned().collect();
+        let unknown = quantize::unknown_nodes(g, &keep_float);
+        if !unknown.is_empty() {
+            return Err(bad(anyhow::anyhow!(
+                "--keep-float names no node of the model: {} (see `trellis inspect --ir`)",
+                unknown.join(", ")
+            )));
+        }
+        Ok(QuantizeOptions {
+            method: self
+                .method
+                .map_or(scheme.default_method(), MethodArg::method),
+            percentile: self.percentile,
+            keep_float,
+        })
+    }
+}
+
 /// Arguments of `trellis quantize`.
 #[derive(Args)]
 pub struct QuantizeArgs {
@@ -73,15 +130,8 @@ pub struct QuantizeArgs {
     /// Target scheme.
     #[arg(long, value_enum)]
     scheme: SchemeArg,
-    /// Range observer [default: minmax for tflite and nbit, entropy for tensorrt, diffs for dpu].
-    #[arg(long, value_enum)]
-    method: Option<MethodArg>,
-    /// Percentile of |x| for --method percentile.
-    #[arg(long, default_value_t = 99.99)]
-    percentile: f64,
-    /// Leave the named node in float (repeatable).
-    #[arg(long = "keep-float", value_name = "NODE")]
-    keep_float: Vec<String>,
+    #[command(flatten)]
+    cal: CalibrationArgs,
     /// Weight bits for --scheme nbit (1 = bipolar).
     #[arg(long, default_value_t = 4)]
     weight_bits: u8,
@@ -97,15 +147,6 @@ pub struct QuantizeArgs {
     /// Overlap between tiles, as a fraction of the tile.
     #[arg(long, default_value_t = 0.2)]
     overlap: f64,
-    /// Use at most this many calibration samples.
-    #[arg(long, default_value_t = 1000)]
-    max_samples: usize,
-    /// Data for the accuracy report (same forms as --calib) [default: the calibration data].
-    #[arg(long, value_name = "NPY|DIR")]
-    test: Option<PathBuf>,
-    /// Samples of the test data the report uses.
-    #[arg(long, default_value_t = 8)]
-    test_samples: usize,
     /// A labelled folder (detection: images/ + annotations/ with Pascal VOC XML;
     /// classification: one sub-folder per class) on which to measure the mAP, F1 or
     /// accuracy drop against FP32. Needs the model card.
@@ -376,29 +417,11 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
             }
         }
     };
-    let method = a.method.map_or(scheme.default_method(), MethodArg::method);
-    if !(a.percentile > 0.0 && a.percentile <= 100.0) {
-        return Err(bad(anyhow::anyhow!(
-            "--percentile must be in (0, 100], got {}",
-            a.percentile
-        )));
-    }
-    if a.max_samples == 0 || a.test_samples == 0 {
-        return Err(bad(anyhow::anyhow!(
-            "--max-samples and --test-samples must be at least 1"
-        )));
-    }
     trellis_passes::legalize(scheme)
         .run(&mut g, &[], &mut |_, _| {})
         .map_err(internal)?;
-    let keep_float: BTreeSet<String> = a.keep_float.iter().cloned().collect();
-    let unknown = quantize::unknown_nodes(&g, &keep_float);
-    if !unknown.is_empty() {
-        return Err(bad(anyhow::anyhow!(
-            "--keep-float names no node of the model: {} (see `trellis inspect --ir`)",
-            unknown.join(", ")
-        )));
-    }
+    let qopts = a.cal.options(&g, scheme)?;
+    let (method, keep_float) = (qopts.method, qopts.keep_float.clone());
     let mut spec = match &a.preprocess {
         Some(p) => Some(data::read_spec(p)?),
         None => card_spec(files.card.as_ref())?,
@@ -413,37 +436,32 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
 
     // Calibrate and quantise.
     let t0 = Instant::now();
-    let qopts = QuantizeOptions {
-        method,
-        percentile: a.percentile,
-        keep_float: keep_float.clone(),
-    };
-    let total = calib.count()?.min(a.max_samples);
+    let total = calib.count()?.min(a.cal.max_samples);
     let Quantized {
         graph: qg,
         calibration: cal,
         pass: pass_name,
-    } = calibrate_and_quantize(&g, &calib, a.max_samples, total, scheme, &qopts)?;
+    } = calibrate_and_quantize(&g, &calib, a.cal.max_samples, total, scheme, &qopts)?;
     // Calibration time: statistics, range search and the scheme pass.
     let calib_secs = t0.elapsed().as_secs_f64();
 
     // Report.
     let test_owned;
-    let test_src = match &a.test {
+    let test_src = match &a.cal.test {
         Some(p) => {
             test_owned = Source::open(p, &in_shape, spec.as_ref(), "--test")?;
             &test_owned
         }
         None => &calib,
     };
-    let test_total = test_src.count()?.min(a.test_samples);
+    let test_total = test_src.count()?.min(a.cal.test_samples);
     let bar = Progress::new(test_total, "comparing");
     let (stats, n_test) = compare(
         &g,
         &qg,
         scheme,
         &keep_float,
-        &mut test_src.samples(a.test_samples),
+        &mut test_src.samples(a.cal.test_samples),
         &bar,
     )?;
     let float_nodes: Vec<String> = match scheme.numerics() {
@@ -499,7 +517,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         "scheme": scheme.name(),
         "pass": pass_name,
         "method": method.name(),
-        "percentile": (method == Method::Percentile).then_some(a.percentile),
+        "percentile": (method == Method::Percentile).then_some(a.cal.percentile),
         "numerics": match scheme.numerics() {
             Some(trellis_interp::quant::Numerics::Tflite) => "TFLite int8 reference kernels (exact integer simulation)",
             Some(trellis_interp::quant::Numerics::Dpu) => "DPU power-of-two fixed point (exact integer simulation)",
@@ -567,7 +585,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
     let record = QuantizedModel::from_graph(&qg, "model.onnx", scheme, &qopts, shapes);
     let onnx_bytes = std::fs::read(&files.onnx)
         .map_err(|e| bad(anyhow::anyhow!("{}: {e}", files.onnx.display())))?;
-    let table = cal.table(method, a.percentile);
+    let table = cal.table(method, a.cal.percentile);
     let series = vec![plot::Series {
         label: format!("{} / {}", scheme.name(), method.name()),
         points: layers

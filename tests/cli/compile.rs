@@ -8,58 +8,18 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn trellis(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_trellis"))
-        .args(args)
-        .current_dir(root())
-        .output()
-        .expect("the binary runs")
-}
+#[path = "common.rs"]
+mod common;
+use common::{assert_bad_input, json, ok, python, root, trellis};
 
 fn out_dir(name: &str) -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-        .join("compile")
-        .join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn ok(o: &Output) -> String {
-    assert!(
-        o.status.success(),
-        "exit {:?}: {}",
-        o.status.code(),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-fn python() -> PathBuf {
-    std::env::var_os("TRELLIS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join(".venv/bin/python"))
+    common::scratch("compile", name)
 }
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-fn assert_bad_input(o: &Output, needle: &str) {
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "expected exit 2, stderr: {e}");
-    assert!(e.starts_with("error: "), "{e}");
-    assert!(e.contains(needle), "expected {needle:?} in: {e}");
-    assert!(!e.contains("panicked"), "{e}");
 }
 
 /// (model argument, calibration data, test input) for every model in models/.
@@ -96,11 +56,28 @@ fn models() -> Vec<(String, String, String)> {
 const SAMPLES: &str = "4";
 
 fn compile(model: &str, calib: &str, board: &str, out: &Path, extra: &[&str]) {
+    calibrated("compile", model, ("--board", board), calib, out, extra);
+}
+
+/// `trellis quantize` on the same calibration samples `compile` uses in these tests.
+fn quantize(model: &str, calib: &str, scheme: &str, out: &Path) {
+    calibrated("quantize", model, ("--scheme", scheme), calib, out, &[]);
+}
+
+/// A calibrating command (`compile`, `quantize`) on `SAMPLES` samples, one test sample.
+fn calibrated(
+    cmd: &str,
+    model: &str,
+    target: (&str, &str),
+    calib: &str,
+    out: &Path,
+    extra: &[&str],
+) {
     let mut args = vec![
-        "compile",
+        cmd,
         model,
-        "--board",
-        board,
+        target.0,
+        target.1,
         "--calib",
         calib,
         "--max-samples",
@@ -168,20 +145,7 @@ fn every_model_on_every_tflite_board_matches_litert() {
         // Edge TPU rewrites).
         for scheme in ["tflite", "edgetpu"] {
             let q = base.join(format!("quantized_{scheme}"));
-            ok(&trellis(&[
-                "quantize",
-                &model,
-                "--scheme",
-                scheme,
-                "--calib",
-                &calib,
-                "--max-samples",
-                SAMPLES,
-                "--test-samples",
-                "1",
-                "--out",
-                s(&q),
-            ]));
+            quantize(&model, &calib, scheme, &q);
             ok(&trellis(&[
                 "run",
                 s(&q),
@@ -365,20 +329,7 @@ fn detector_map_under_litert_equals_the_prediction() {
             format!("models/data/{d}/test32/annotations"),
         );
         let q = base.join("quantized");
-        ok(&trellis(&[
-            "quantize",
-            &model,
-            "--scheme",
-            "tflite",
-            "--calib",
-            &calib,
-            "--max-samples",
-            SAMPLES,
-            "--test-samples",
-            "1",
-            "--out",
-            s(&q),
-        ]));
+        quantize(&model, &calib, "tflite", &q);
         let inputs = base.join("inputs");
         let predicted: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
             "eval",

@@ -4,48 +4,14 @@
 //! onnxruntime and the evaluation script), and its error paths.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn trellis(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_trellis"))
-        .args(args)
-        .current_dir(root())
-        .output()
-        .expect("the binary runs")
-}
+#[path = "common.rs"]
+mod common;
+use common::{assert_bad_input, json, ok, python, root, trellis};
 
 fn out_dir(name: &str) -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-        .join("quantize")
-        .join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn ok(o: &Output) -> String {
-    assert!(
-        o.status.success(),
-        "exit {:?}: {}",
-        o.status.code(),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-fn assert_bad_input(o: &Output, needle: &str) {
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "expected exit 2, stderr: {e}");
-    assert!(e.starts_with("error: "), "{e}");
-    assert!(e.contains(needle), "expected {needle:?} in: {e}");
-    assert!(!e.contains("panicked"), "{e}");
+    common::scratch("quantize", name)
 }
 
 /// (model argument, calibration data) for every model in models/.
@@ -652,13 +618,6 @@ fn eval_bad_input_exits_2() {
         ]),
         "eval needs the model card",
     );
-}
-
-/// The project's Python (`.venv`, made by `.ci/run`), or `$TRELLIS_PYTHON`.
-fn python() -> PathBuf {
-    std::env::var_os("TRELLIS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join(".venv/bin/python"))
 }
 
 #[test]

@@ -201,6 +201,18 @@ impl<'a> Lowering<'a> {
 
     fn op(&mut self, code: B, int8: bool, inputs: Vec<i32>, outputs: Vec<i32>, options: Options) {
         let v = version(code, int8, &options);
+        self.op_version(code, v, inputs, outputs, options);
+    }
+
+    /// An operator at an explicit version (registering its operator code once).
+    fn op_version(
+        &mut self,
+        code: B,
+        v: i32,
+        inputs: Vec<i32>,
+        outputs: Vec<i32>,
+        options: Options,
+    ) {
         let n = self.codes.len() as u32;
         let idx = *self.codes.entry((code.0, v)).or_insert(n);
         if idx == n {
@@ -267,21 +279,13 @@ impl<'a> Lowering<'a> {
             let t16 = self.tensor(&format!("{name}_fp16"), &t.shape, TType::F16, None, Some(h));
             let out = self.tensor(name, &t.shape, TType::F32, None, None);
             // DEQUANTIZE of float16 is version 3.
-            let n = self.codes.len() as u32;
-            let idx = *self.codes.entry((B::DEQUANTIZE.0, 3)).or_insert(n);
-            if idx == n {
-                self.m.opcodes.push(OpCode {
-                    code: B::DEQUANTIZE.0,
-                    version: 3,
-                    custom: None,
-                });
-            }
-            self.m.operators.push(Operator {
-                opcode: idx,
-                inputs: vec![t16],
-                outputs: vec![out],
-                options: Options::Empty(BO::DequantizeOptions.0),
-            });
+            self.op_version(
+                B::DEQUANTIZE,
+                3,
+                vec![t16],
+                vec![out],
+                Options::Empty(BO::DequantizeOptions.0),
+            );
             Ok(out)
         } else {
             Ok(self.tensor(name, &t.shape, TType::F32, None, Some(f32_bytes(x))))
@@ -370,6 +374,22 @@ impl<'a> Lowering<'a> {
         }
     }
 
+    /// A QUANTIZE of tensor `t` (float or int8) onto int8 parameters `q`, as a new tensor
+    /// named `name`.
+    fn quantize_to(&mut self, t: i32, q: QParams, name: &str) -> i32 {
+        let shape = self.shape_of(t);
+        let from_int8 = self.m.tensors[t as usize].ty == TType::I8;
+        let out = self.tensor(name, &shape, TType::I8, Some(q), None);
+        self.op(
+            B::QUANTIZE,
+            from_int8,
+            vec![t],
+            vec![out],
+            Options::Empty(BO::QuantizeOptions.0),
+        );
+        out
+    }
+
     /// Records tensor `t` (computed in `r`, stored by `perm`) as value `v`. An int8 tensor
     /// whose parameters differ from `v`'s annotation is requantised (QUANTIZE int8 →
     /// int8); a float result of an annotated value is quantised, as the interpreter does.
@@ -378,36 +398,20 @@ impl<'a> Lowering<'a> {
         let want = self.annotation(v).map(|q| self.act_qparams(q));
         match (r, want) {
             (Repr::Int8, Some(w)) => {
-                if self.quant_of(t).as_ref() == Some(&w) {
-                    self.q.insert(v, t);
+                let t = if self.quant_of(t).as_ref() == Some(&w) {
+                    t
                 } else {
-                    let shape = self.shape_of(t);
                     let name = format!("{}_requantized", self.g.value(v).name);
-                    let out = self.tensor(&name, &shape, TType::I8, Some(w), None);
-                    self.op(
-                        B::QUANTIZE,
-                        true,
-                        vec![t],
-                        vec![out],
-                        Options::Empty(BO::QuantizeOptions.0),
-                    );
-                    self.q.insert(v, out);
-                }
+                    self.quantize_to(t, w, &name)
+                };
+                self.q.insert(v, t);
             }
             (Repr::Int8, None) => {
                 self.q.insert(v, t);
             }
             (Repr::Float, Some(w)) if self.quantised => {
-                let shape = self.shape_of(t);
                 let name = format!("{}_int8", self.g.value(v).name);
-                let out = self.tensor(&name, &shape, TType::I8, Some(w), None);
-                self.op(
-                    B::QUANTIZE,
-                    false,
-                    vec![t],
-                    vec![out],
-                    Options::Empty(BO::QuantizeOptions.0),
-                );
+                let out = self.quantize_to(t, w, &name);
                 self.q.insert(v, out);
             }
             (Repr::Float, _) => {
@@ -662,22 +666,7 @@ impl<'a> Lowering<'a> {
                 let span = (ys[2 + i] - 1) * c.strides[i] + eff;
                 p[2 + i] = span.saturating_sub(xs[2 + i] + p[i]);
             }
-            let p = &p;
-            let padded = [xs[0], xs[2] + p[0] + p[2], xs[3] + p[1] + p[3], xs[1]];
-            let q = self.quant_of(xt);
-            let ty = self.m.tensors[xt as usize].ty;
-            let name = format!("{}/pad", node.name);
-            let out = self.tensor(&name, &padded, ty, q, None);
-            let pads = [0, 0, p[0], p[2], p[1], p[3], 0, 0].map(|v| v as i32);
-            let pt = self.const_i32(&format!("{name}/paddings"), &[4, 2], &pads);
-            self.op(
-                B::PAD,
-                r == Repr::Int8,
-                vec![xt, pt],
-                vec![out],
-                Options::Empty(BO::PadOptions.0),
-            );
-            xt = out;
+            xt = self.pad_spatial(r, xt, x, &node.name, p, false);
             rule = Some(Padding::Valid);
         }
         let padding = rule.unwrap();
@@ -1119,17 +1108,8 @@ impl<'a> Lowering<'a> {
                     .map(|q| self.act_qparams(q))
                 {
                     Some(w) if select && r == Repr::Int8 && self.quant_of(t) != Some(w.clone()) => {
-                        let shape = self.shape_of(t);
                         let name = format!("{}_requantized", self.g.value(i).name);
-                        let rq = self.tensor(&name, &shape, TType::I8, Some(w), None);
-                        self.op(
-                            B::QUANTIZE,
-                            true,
-                            vec![t],
-                            vec![rq],
-                            Options::Empty(BO::QuantizeOptions.0),
-                        );
-                        rq
+                        self.quantize_to(t, w, &name)
                     }
                     _ => t,
                 }
@@ -1210,7 +1190,7 @@ impl<'a> Lowering<'a> {
                     let span = (ys[2 + i] - 1) * strides[i] + kernel[i];
                     p[2 + i] = span.saturating_sub(xs[2 + i] + p[i]);
                 }
-                xt = self.pad_lowest(r, xt, x, &node.name, p);
+                xt = self.pad_spatial(r, xt, x, &node.name, p, true);
                 Padding::Valid
             }
             (None, _) => {
@@ -1240,9 +1220,17 @@ impl<'a> Lowering<'a> {
         Ok(())
     }
 
-    /// An NHWC tensor padded spatially by `p` ([top, left, bottom, right]) with the
-    /// lowest representable value.
-    fn pad_lowest(&mut self, r: Repr, xt: i32, x: ValueId, name: &str, p: [usize; 4]) -> i32 {
+    /// An NHWC tensor padded spatially by `p` ([top, left, bottom, right]) with zeros
+    /// (the zero point), or with the lowest representable value when `lowest`.
+    fn pad_spatial(
+        &mut self,
+        r: Repr,
+        xt: i32,
+        x: ValueId,
+        name: &str,
+        p: [usize; 4],
+        lowest: bool,
+    ) -> i32 {
         let xs = self.g.value(x).ty.shape.clone();
         let padded = [xs[0], xs[2] + p[0] + p[2], xs[3] + p[1] + p[3], xs[1]];
         let q = self.quant_of(xt);
@@ -1252,10 +1240,10 @@ impl<'a> Lowering<'a> {
         let pads = [0, 0, p[0], p[2], p[1], p[3], 0, 0].map(|v| v as i32);
         let pt = self.const_i32(&format!("{pname}/paddings"), &[4, 2], &pads);
         let zp_lowest = q.as_ref().is_some_and(|q| q.zero_point[0] == -128);
-        if r == Repr::Int8 && zp_lowest {
+        if !lowest || (r == Repr::Int8 && zp_lowest) {
             self.op(
                 B::PAD,
-                true,
+                r == Repr::Int8,
                 vec![xt, pt],
                 vec![out],
                 Options::Empty(BO::PadOptions.0),
@@ -1383,17 +1371,8 @@ impl<'a> Lowering<'a> {
             if let Some(w) = &want
                 && self.quant_of(t).as_ref() != Some(w)
             {
-                let shape = self.shape_of(t);
                 let name = format!("{}_requantized", self.g.value(i).name);
-                let rq = self.tensor(&name, &shape, TType::I8, Some(w.clone()), None);
-                self.op(
-                    B::QUANTIZE,
-                    true,
-                    vec![t],
-                    vec![rq],
-                    Options::Empty(BO::QuantizeOptions.0),
-                );
-                t = rq;
+                t = self.quantize_to(t, w.clone(), &name);
             }
             ins.push(t);
         }
@@ -1829,20 +1808,7 @@ pub fn lower(g: &Graph, opts: &LowerOptions) -> Result<Lowered, TfliteError> {
                 let t = l.tensor(&val.name, &shape, TType::F32, None, None);
                 l.m.inputs.push(t);
                 let qp = l.act_qparams(q);
-                let qt = l.tensor(
-                    &format!("{}_int8", val.name),
-                    &shape,
-                    TType::I8,
-                    Some(qp),
-                    None,
-                );
-                l.op(
-                    B::QUANTIZE,
-                    false,
-                    vec![t],
-                    vec![qt],
-                    Options::Empty(BO::QuantizeOptions.0),
-                );
+                let qt = l.quantize_to(t, qp, &format!("{}_int8", val.name));
                 // Float readers see the quantised input dequantised, as the
                 // interpreter computes them.
                 l.q.insert(v, qt);
