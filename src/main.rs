@@ -28,7 +28,9 @@ mod ripeness;
     about = "Deploy ONNX detectors and classifiers to harvesting-robot boards",
     long_about = "Trellis imports an ONNX model into one IR, runs it in each board's exact numerics \
 with a reference interpreter, and (in later releases) emits the artefact each board loads.\n\n\
-Exit status: 0 success, 2 bad input, 1 internal error."
+Exit status: 0 success, 2 bad input, 1 internal error.",
+    after_long_help = "Environment:\n  TRELLIS_ISA=avx512|avx2|portable  cap the instruction set of the interpreter's kernels \
+(default: the best the CPU offers). Every level computes the same bits; the cap exists to prove it."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -195,6 +197,10 @@ fn main() -> ExitCode {
         }
     }));
     let cli = Cli::parse();
+    if let Err(e) = trellis_interp::isa::env_cap() {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
     let result = std::panic::catch_unwind(|| match cli.cmd {
         Cmd::Inspect(a) => inspect(a),
         Cmd::Run(a) => run(a),

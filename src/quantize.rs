@@ -247,7 +247,7 @@ impl ErrStats {
     /// SQNR in dB; `None` when the simulation is exact (a value that is zero in FP32 but
     /// not in the simulation has −∞, written as the string "-inf" in JSON).
     pub(crate) fn sqnr(&self) -> Option<f64> {
-        (self.noise > 0.0).then(|| 10.0 * (self.signal / self.noise).log10())
+        (self.noise > 0.0).then(|| 10.0 * libm::log10(self.signal / self.noise))
     }
 
     pub(crate) fn cosine(&self) -> f64 {

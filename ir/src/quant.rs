@@ -173,6 +173,33 @@ impl Rounding {
     }
 }
 
+/// `2^e`, exactly (a power of two is exact in f64 from 2^-1074 to 2^1023; beyond, 0 or ∞).
+/// Bit arithmetic, not `exp2`: the C library's `exp2` varies by CPU and platform.
+pub fn pow2(e: i32) -> f64 {
+    match e {
+        -1022..=1023 => f64::from_bits(((e + 1023) as u64) << 52),
+        -1074..=-1023 => f64::from_bits(1u64 << (e + 1074)),
+        i32::MIN..=-1075 => 0.0,
+        _ => f64::INFINITY,
+    }
+}
+
+/// `⌊log2 x⌋` of a finite `x > 0`, exactly, from the binary exponent (`log2` rounds, and
+/// just below a power of two can round up to it); `None` for zero, negative or non-finite.
+pub fn floor_log2(x: f64) -> Option<i32> {
+    if !(x > 0.0 && x.is_finite()) {
+        return None;
+    }
+    let bits = x.to_bits();
+    let biased = (bits >> 52) as i32;
+    Some(if biased == 0 {
+        // Subnormal: the exponent of the leading set bit of the fraction.
+        63 - bits.leading_zeros() as i32 - 1074
+    } else {
+        biased - 1023
+    })
+}
+
 impl Quant {
     /// The clamp range of the stored type.
     pub fn range(&self) -> (i64, i64) {
@@ -189,7 +216,7 @@ impl Quant {
                 zero_points,
                 ..
             } => (scales[c] as f64, zero_points[c] as i64),
-            QuantParams::PowerOfTwo { fix_pos } => ((-*fix_pos as f64).exp2(), 0),
+            QuantParams::PowerOfTwo { fix_pos } => (pow2(-*fix_pos), 0),
         }
     }
 
@@ -242,6 +269,33 @@ impl Quant {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn powers_of_two_and_their_logarithms_are_exact() {
+        for e in -1074..=1023 {
+            let x = pow2(e);
+            // (subnormals in two steps: powi's 1/2^1074 would overflow first)
+            let want = if e < -1000 {
+                2f64.powi(e + 100) * 2f64.powi(-100)
+            } else {
+                2f64.powi(e)
+            };
+            assert_eq!(x, want, "2^{e}");
+            assert_eq!(floor_log2(x), Some(e), "log2 2^{e}");
+            // Just below and above a power of two (above 2^-1074 is 2^-1073 itself).
+            if e > -1074 {
+                assert_eq!(floor_log2(f64::from_bits(x.to_bits() + 1)), Some(e));
+                assert_eq!(floor_log2(f64::from_bits(x.to_bits() - 1)), Some(e - 1));
+            }
+        }
+        assert_eq!(pow2(-1075), 0.0);
+        assert_eq!(pow2(1024), f64::INFINITY);
+        assert_eq!(floor_log2(3.0), Some(1));
+        assert_eq!(floor_log2(0.75), Some(-1));
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert_eq!(floor_log2(bad), None);
+        }
+    }
 
     #[test]
     fn rounding_modes_break_ties_as_named() {

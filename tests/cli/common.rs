@@ -6,6 +6,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+pub use trellis_interp::isa::{self, Isa};
 
 /// The repository root (the binary runs there).
 pub fn root() -> PathBuf {
@@ -14,11 +15,31 @@ pub fn root() -> PathBuf {
 
 /// Runs `trellis` with `args` from the repository root.
 pub fn trellis(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_trellis"))
-        .args(args)
-        .current_dir(root())
+    trellis_cmd(args).output().expect("the binary runs")
+}
+
+fn trellis_cmd(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_trellis"));
+    c.args(args).current_dir(root());
+    c
+}
+
+/// Runs `trellis` with its interpreter capped at instruction-set level `level`
+/// (`TRELLIS_ISA`).
+pub fn trellis_at(level: Isa, args: &[&str]) -> Output {
+    trellis_cmd(args)
+        .env(isa::ENV, level.name())
         .output()
         .expect("the binary runs")
+}
+
+/// The instruction-set levels below this CPU's best: a command run at each must write the
+/// bytes it writes at the best.
+pub fn lower_levels() -> Vec<Isa> {
+    isa::available()
+        .into_iter()
+        .filter(|&l| l < isa::detected())
+        .collect()
 }
 
 /// An empty scratch folder `group/name` under the target's temporary folder.
@@ -141,6 +162,19 @@ pub fn calibrated(
     out: &Path,
     extra: &[&str],
 ) {
+    calibrated_at(None, cmd, model, target, calib, out, extra)
+}
+
+/// [`calibrated`] with the interpreter capped at `level` (none: the environment's).
+pub fn calibrated_at(
+    level: Option<Isa>,
+    cmd: &str,
+    model: &str,
+    target: (&str, &str),
+    calib: &str,
+    out: &Path,
+    extra: &[&str],
+) {
     let mut args = vec![
         cmd,
         model,
@@ -156,5 +190,8 @@ pub fn calibrated(
         s(out),
     ];
     args.extend_from_slice(extra);
-    ok(&trellis(&args));
+    ok(&match level {
+        Some(l) => trellis_at(l, &args),
+        None => trellis(&args),
+    });
 }

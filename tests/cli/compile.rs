@@ -438,7 +438,8 @@ fn snapshots_of_fixture_artefacts() {
     }
 }
 
-/// Same input, same bytes, at 1 and 2 threads; int8 I/O; the bundle's other files.
+/// Same input, same bytes, at 1 and 2 threads and at every instruction-set level; int8
+/// I/O; the bundle's other files.
 #[test]
 fn bundles_are_deterministic_and_complete() {
     let model = "models/tomato_ssd_mobilenetv2";
@@ -447,18 +448,21 @@ fn bundles_are_deterministic_and_complete() {
     let b = out_dir("det_b");
     compile(model, calib, "coral-devboard", &a, &["--threads", "1"]);
     compile(model, calib, "coral-devboard", &b, &["--threads", "2"]);
-    assert_same_files(
-        &a,
-        &b,
-        &[
-            "model.tflite",
-            "model.tflite.txt",
-            "report.json",
-            "edgetpu_report.txt",
-            "preprocess.json",
-            "decoding.json",
-        ],
-    );
+    let files = [
+        "model.tflite",
+        "model.tflite.txt",
+        "report.json",
+        "edgetpu_report.txt",
+        "preprocess.json",
+        "decoding.json",
+    ];
+    assert_same_files(&a, &b, &files);
+    for level in common::lower_levels() {
+        let c = out_dir(&format!("det_{level}"));
+        let board = ("--board", "coral-devboard");
+        common::calibrated_at(Some(level), "compile", model, board, calib, &c, &[]);
+        assert_same_files(&a, &c, &files);
+    }
     let dec = json(&a.join("decoding.json"));
     assert_eq!(dec["decoding"]["kind"], "ssd");
     assert_eq!(dec["outputs"][0]["name"], "cls_logits");

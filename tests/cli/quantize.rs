@@ -174,11 +174,12 @@ fn schemes_use_their_own_observers_by_default() {
     );
 }
 
+/// Same bytes at 1 and 2 threads and at every instruction-set level; the folder loads back.
 #[test]
 fn artefacts_are_deterministic_and_round_trip() {
-    let run = |threads: &str, name: &str| {
+    let run_at = |level: Option<common::Isa>, threads: &str, name: &str| {
         let out = out_dir(name);
-        ok(&trellis(&[
+        let args = [
             "quantize",
             "models/rg2c_cnv",
             "--calib",
@@ -193,17 +194,25 @@ fn artefacts_are_deterministic_and_round_trip() {
             threads,
             "--out",
             out.to_str().unwrap(),
-        ]));
+        ];
+        ok(&match level {
+            Some(l) => common::trellis_at(l, &args),
+            None => trellis(&args),
+        });
         out
     };
-    let a = run("1", "det_a");
-    let b = run("2", "det_b");
+    let a = run_at(None, "1", "det_a");
+    let b = run_at(None, "2", "det_b");
     let files: Vec<&str> = ARTEFACTS
         .iter()
         .chain(&["preprocess.json", "card.json"])
         .copied()
         .collect();
     assert_same_files(&a, &b, &files);
+    for level in common::lower_levels() {
+        let c = run_at(Some(level), "2", &format!("det_{level}"));
+        assert_same_files(&a, &c, &files);
+    }
     // `inspect` loads the folder and prints the same annotated IR.
     let ir = ok(&trellis(&["inspect", a.to_str().unwrap(), "--ir"]));
     let text = std::fs::read_to_string(a.join("quantized.txt")).unwrap();

@@ -528,7 +528,7 @@ fn snapshots_of_fixture_artefacts() {
     }
 }
 
-/// Same input, same bytes, at 1 and 2 threads.
+/// Same input, same bytes, at 1 and 2 threads and at every instruction-set level.
 #[test]
 fn bundles_are_deterministic() {
     let model = "models/tomato_ssd_mobilenetv2";
@@ -570,6 +570,12 @@ fn bundles_are_deterministic() {
         ]
     );
     assert_same_files(&a, &b, &names);
+    for level in common::lower_levels() {
+        let c = out_dir(&format!("det_{level}"));
+        let board = ("--board", "h100");
+        common::calibrated_at(Some(level), "compile", model, board, calib, &c, &[]);
+        assert_same_files(&a, &c, &names);
+    }
     let dec = json(&a.join("decoding.json"));
     assert_eq!(dec["decoding"]["kind"], "ssd");
     assert_eq!(dec["outputs"][0]["name"], "cls_logits");

@@ -2,7 +2,8 @@
 //! `trellis inspect` and runs through `trellis run` with onnxruntime's outputs on its sample
 //! input; its card's decoding section describes exactly the outputs the network has; and the
 //! card's fixture metrics are reproduced by the committed evaluation script
-//! (models/zoo/evaluate.py, onnxruntime) on the committed test images.
+//! (models/zoo/evaluate.py, onnxruntime) on the committed test images. `trellis run` writes
+//! the same bytes at every instruction-set level the CPU offers (`TRELLIS_ISA`).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -103,6 +104,27 @@ fn every_model_inspects_and_runs_like_onnxruntime() {
             k += 1;
         }
         assert!(k > 0, "{name}: no sample outputs");
+        // The same bytes at every lower instruction-set level.
+        for level in trellis_interp::isa::available() {
+            let other = out_root.join(format!("{name}_{level}"));
+            let o = Command::new(trellis())
+                .args(["run", model.to_str().unwrap(), "--input"])
+                .arg(dir.join("sample.input.npy"))
+                .arg("--out")
+                .arg(&other)
+                .env(trellis_interp::isa::ENV, level.name())
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{name} at {level}");
+            for i in 0..k {
+                let f = format!("{i}.npy");
+                assert!(
+                    std::fs::read(out.join(&f)).unwrap() == std::fs::read(other.join(&f)).unwrap(),
+                    "{name} output {i}: {level} differs from {}",
+                    trellis_interp::isa::detected()
+                );
+            }
+        }
     }
 }
 

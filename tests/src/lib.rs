@@ -71,6 +71,20 @@ pub fn read_tensor_pb(path: &Path) -> Result<Tensor, String> {
     trellis_frontend::proto::tensor_from_proto(&t, None).map_err(|e| e.to_string())
 }
 
+/// Whether two tensors are the same bits: shape, type and every element's bit pattern (so
+/// `-0.0` differs from `0.0` and a NaN equals only the same NaN).
+pub fn same_bits(a: &Tensor, b: &Tensor) -> bool {
+    use trellis_ir::TensorData;
+    a.shape == b.shape
+        && a.dtype == b.dtype
+        && match (&a.data, &b.data) {
+            (TensorData::F32(x), TensorData::F32(y)) => {
+                x.len() == y.len() && x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits())
+            }
+            _ => a == b,
+        }
+}
+
 /// Largest absolute difference and the largest magnitude of `want`.
 pub fn max_abs_diff(got: &Tensor, want: &Tensor) -> (f64, f64) {
     let (g, w) = (got.to_f64_vec(), want.to_f64_vec());

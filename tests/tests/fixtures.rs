@@ -1,12 +1,14 @@
 //! Every committed model fixture, run by the reference interpreter, against two independent
 //! implementations: onnxruntime's outputs (saved by models/generate.py) and tract-onnx run
 //! in-process. Tolerance: max |diff| ≤ 1e-4 × the output's largest magnitude.
-//! Also: results do not depend on the thread count.
+//! Also: results are the same bits whatever the thread count and whatever instruction-set
+//! level the kernels run at (every level this CPU offers).
 
 use tract_onnx::prelude::{Framework, InferenceModelExt, IntoRunnable, IntoTensor, tvec};
 use trellis_frontend::ImportOptions;
+use trellis_interp::isa;
 use trellis_ir::Tensor;
-use trellis_tests::{max_abs_diff, read_npy, repo_root};
+use trellis_tests::{max_abs_diff, read_npy, repo_root, same_bits};
 
 const FIXTURES: [(&str, usize); 4] = [
     ("mobilenet_v2_050", 1),
@@ -102,14 +104,41 @@ fn fixtures_match_tract() {
     }
 }
 
+/// The same bits at 1, 2 and 3 threads and at every instruction-set level this CPU runs
+/// (`TRELLIS_ISA`'s levels; an AVX-512 machine checks all three), for every fixture.
 #[test]
-fn results_do_not_depend_on_thread_count() {
-    for name in ["mobilenet_v3_small", "retinanet_core"] {
-        let one = run_trellis(name, 1);
-        let two = run_trellis(name, 2);
-        let three = run_trellis(name, 3);
-        assert_eq!(one, two, "{name}: 1 vs 2 threads");
-        assert_eq!(one, three, "{name}: 1 vs 3 threads");
+fn results_do_not_depend_on_threads_or_instruction_set() {
+    let levels = isa::available();
+    println!(
+        "instruction-set levels on this CPU: {}",
+        levels
+            .iter()
+            .map(|l| l.name())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    for (name, _) in FIXTURES {
+        let best = isa::with_cap(isa::detected(), || run_trellis(name, 2));
+        let mut runs = vec![];
+        for &level in &levels {
+            for threads in [1, 2, 3] {
+                runs.push((
+                    level,
+                    threads,
+                    isa::with_cap(level, || run_trellis(name, threads)),
+                ));
+            }
+        }
+        for (level, threads, outs) in runs {
+            assert_eq!(outs.len(), best.len());
+            for (k, (a, b)) in outs.iter().zip(&best).enumerate() {
+                assert!(
+                    same_bits(a, b),
+                    "{name} output {k}: {level} at {threads} threads differs from {} at 2",
+                    isa::detected()
+                );
+            }
+        }
     }
 }
 

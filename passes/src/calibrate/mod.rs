@@ -350,7 +350,7 @@ impl Calibration {
             Method::MinMax => return Some(seen),
             Method::Diffs => {
                 let fp = self.fix_pos(name)?;
-                let step = (-fp as f32).exp2();
+                let step = trellis_ir::pow2(-fp) as f32;
                 return Some(Range {
                     lo: -128.0 * step,
                     hi: 127.0 * step,

@@ -195,13 +195,13 @@ pub fn entropy_amax(h: &Histogram) -> f64 {
     // KL(P‖Q) = Σ p (ln p − ln q). With p_j = b_j / total for the bins before the last,
     // Σ p_j ln p_j is a prefix sum and Σ p_j ln q_j groups by level (q is constant on a
     // level), so each candidate costs O(levels) instead of O(bins).
-    let ln_total = total.ln();
+    let ln_total = libm::log(total);
     let mut c_prefix = vec![0f64; n + 1];
     let mut p_prefix = vec![0f64; n + 1];
     for j in 0..n {
         let pn = bins[j] / total;
         let c = if bins[j] > 0.0 {
-            pn * (bins[j].ln() - ln_total)
+            pn * (libm::log(bins[j]) - ln_total)
         } else {
             0.0
         };
@@ -214,7 +214,7 @@ pub fn entropy_amax(h: &Histogram) -> f64 {
         // Level k holds bins j with ⌊128 j / i⌋ = k: j from ⌈k i / 128⌉.
         let start = |k: usize| (k * i).div_ceil(QUANTIZED_LEVELS);
         // Q's total is the mass of the first i bins; P's total is everything.
-        let ln_q_total = mass[i].ln();
+        let ln_q_total = libm::log(mass[i]);
         let last = i - 1;
         let mut kl = c_prefix[last];
         for k in 0..QUANTIZED_LEVELS {
@@ -224,7 +224,7 @@ pub fn entropy_amax(h: &Histogram) -> f64 {
                 ln_q[k] = f64::NEG_INFINITY;
                 continue;
             }
-            ln_q[k] = ((mass[b] - mass[a]) / cnt as f64).ln() - ln_q_total;
+            ln_q[k] = libm::log((mass[b] - mass[a]) / cnt as f64) - ln_q_total;
             // p mass of the level's bins before the last one.
             let pm = p_prefix[b.min(last)] - p_prefix[a.min(last)];
             if pm > 0.0 {
@@ -240,7 +240,7 @@ pub fn entropy_amax(h: &Histogram) -> f64 {
                 kl = f64::INFINITY;
             } else {
                 let pn = p / total;
-                kl += pn * (p.ln() - ln_total - ln_q[last * QUANTIZED_LEVELS / i]);
+                kl += pn * (libm::log(p) - ln_total - ln_q[last * QUANTIZED_LEVELS / i]);
             }
         }
         // `<=` so that the last minimum wins.
@@ -312,13 +312,13 @@ pub fn diffs_fix_pos(xs: &[f32], scope: i32, rounding: Rounding) -> i32 {
     let (mn, mx) = extremes(xs);
     let step = (mn as f64 / -128.5).max(mx as f64 / 127.5);
     let fp0 = if step > f32::MIN_POSITIVE as f64 {
-        (1.0 / step).log2().floor() as i32
+        trellis_ir::floor_log2(1.0 / step).unwrap_or(18)
     } else {
         18
     };
     let mut best = (f64::INFINITY, fp0);
     for fp in fp0..fp0 + scope.max(1) {
-        let s = (fp as f64).exp2();
+        let s = trellis_ir::pow2(fp);
         let err: f64 = xs
             .par_chunks(CHUNK)
             .map(|c| {

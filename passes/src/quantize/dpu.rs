@@ -41,7 +41,7 @@ pub struct QuantizeDpu<'a> {
 pub fn fix_pos_for_range(r: Range) -> i32 {
     let step = (r.lo as f64 / -128.5).max(r.hi as f64 / 127.5);
     let fp = if step > f32::MIN_POSITIVE as f64 {
-        (1.0 / step).log2().floor() as i32
+        trellis_ir::floor_log2(1.0 / step).unwrap_or(18)
     } else {
         18
     };

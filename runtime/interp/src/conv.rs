@@ -76,11 +76,6 @@ fn conv_groups(
                 col.as_ptr()
             };
             let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
-            if let Some(bias) = bias {
-                for (r, row) in yg.chunks_mut(np).enumerate() {
-                    row.fill(bias[gi * mg + r]);
-                }
-            }
             // SAFETY: W_g is mg×k row-major inside wd, B is k×np row-major (x or col),
             // yg is mg×np row-major; none alias.
             unsafe {
@@ -89,9 +84,16 @@ fn conv_groups(
                     (wd[gi * mg * k..].as_ptr(), k as isize, 1),
                     (bptr, np as isize, 1),
                     (yg.as_mut_ptr(), np as isize, 1),
-                    bias.is_some(),
+                    false,
                     true,
                 );
+            }
+            // The bias joins the finished sum, as onnxruntime's and cuDNN's epilogues add it.
+            if let Some(bias) = bias {
+                for (r, row) in yg.chunks_mut(np).enumerate() {
+                    let bv = bias[gi * mg + r];
+                    row.iter_mut().for_each(|v| *v += bv);
+                }
             }
         }
     }
@@ -176,6 +178,7 @@ thread_local! {
 /// element per output element, so reading a tap for a whole output row (or, at phase width,
 /// for all rows) is one contiguous slice.
 struct StridePhases {
+    kernel: [usize; 2],
     strides: [usize; 2],
     dilations: [usize; 2],
     qh: usize,
@@ -207,6 +210,7 @@ impl StridePhases {
             })
             .collect();
         StridePhases {
+            kernel: c.kernel,
             strides: [sh, sw],
             dilations: [dh, dw],
             qh,
@@ -281,6 +285,9 @@ fn im2col_strided(
 /// multiplier `m / c`. Each plane goes into its [`StridePhases`] layout; with the output
 /// kept at the phase width, each tap is then one long contiguous multiply-add over all
 /// output rows — a loop the compiler vectorises — and the valid columns are copied out.
+/// Each output accumulates its taps in row-major kernel order with fused multiply-adds
+/// ([`crate::mac`]) from zero, at every instruction-set level; the bias joins the finished
+/// sum, as in the im2col path.
 fn depthwise(
     c: &Conv,
     x: &[f32],
@@ -291,36 +298,74 @@ fn depthwise(
     (oh, ow): (usize, usize),
     y: &mut [f32],
 ) {
-    let (kh, kw) = (c.kernel[0], c.kernel[1]);
     let mult = m / ci;
     let sp = StridePhases::new(c, (h, wd), (oh, ow));
-    let qw = sp.qw;
-    let span = (oh - 1) * qw + ow; // output elements touched at phase width
     y.par_chunks_mut(oh * ow).enumerate().for_each_init(
         || (Vec::new(), Vec::new()),
         |(phases, acc): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
             let (b, mo) = (plane / m, plane % m);
             let cin = mo / mult;
-            let wk = &w[mo * kh * kw..][..kh * kw];
             phases.clear();
             phases.resize(sp.len(), 0.0);
             sp.scatter(&x[(b * ci + cin) * h * wd..][..h * wd], phases);
-            acc.clear();
-            acc.resize(span, bias.map_or(0.0, |bb| bb[mo]));
-            for ki in 0..kh {
-                for kj in 0..kw {
-                    let start = sp.tap(ki, kj);
-                    let wv = wk[ki * kw + kj];
-                    for (o, &v) in acc.iter_mut().zip(&phases[start..start + span]) {
-                        *o += wv * v;
-                    }
-                }
-            }
-            for oy in 0..oh {
-                out[oy * ow..(oy + 1) * ow].copy_from_slice(&acc[oy * qw..oy * qw + ow]);
-            }
+            let kk = c.kernel[0] * c.kernel[1];
+            let plane = DepthwisePlane {
+                sp: &sp,
+                phases,
+                weights: &w[mo * kk..][..kk],
+                bias: bias.map_or(0.0, |bb| bb[mo]),
+                out_size: (oh, ow),
+            };
+            depthwise_plane(&plane, acc, out);
         },
     );
+}
+
+/// One output plane of a depthwise convolution, its input already in phase layout.
+struct DepthwisePlane<'a> {
+    sp: &'a StridePhases,
+    phases: &'a [f32],
+    /// The plane's `kh × kw` weights.
+    weights: &'a [f32],
+    bias: f32,
+    out_size: (usize, usize),
+}
+
+crate::mac::per_level! {
+    /// [`depthwise_plane_with`] at the active instruction-set level.
+    fn depthwise_plane(p: &DepthwisePlane, acc: &mut Vec<f32>, out: &mut [f32]) => depthwise_plane_with
+}
+
+#[inline(always)]
+fn depthwise_plane_with<M: crate::mac::Mac>(
+    p: &DepthwisePlane,
+    acc: &mut Vec<f32>,
+    out: &mut [f32],
+) {
+    let (oh, ow) = p.out_size;
+    let (kh, kw) = (p.sp.kernel[0], p.sp.kernel[1]);
+    let qw = p.sp.qw;
+    let span = (oh - 1) * qw + ow; // output elements touched at phase width
+    acc.clear();
+    acc.resize(span, 0.0);
+    for ki in 0..kh {
+        for kj in 0..kw {
+            let start = p.sp.tap(ki, kj);
+            let wv = p.weights[ki * kw + kj];
+            for (o, &v) in acc.iter_mut().zip(&p.phases[start..start + span]) {
+                *o = M::mac(*o, wv, v);
+            }
+        }
+    }
+    for oy in 0..oh {
+        let (dst, src) = (
+            &mut out[oy * ow..(oy + 1) * ow],
+            &acc[oy * qw..oy * qw + ow],
+        );
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d = s + p.bias;
+        }
+    }
 }
 
 /// `ConvTranspose`: inputs `x` `[N,C,H,W]`, `w` `[C,M/g,kh,kw]`, optional bias `[M]`.

@@ -1,5 +1,7 @@
 //! Element-wise kernels: unary functions, parametric activations, broadcast binary ops,
-//! `PRelu` and `Where`.
+//! `PRelu` and `Where`. Transcendental functions are `libm`'s (pure Rust, the same result
+//! on every CPU); square roots, rounding and the arithmetic operators are exact IEEE
+//! operations.
 
 use crate::movement::broadcast_index;
 use crate::{KernelResult, f32s};
@@ -18,21 +20,6 @@ fn map_f32(x: &Tensor, f: impl Fn(f32) -> f32 + Sync + Send) -> KernelResult {
     Ok(vec![Tensor::from_f32(x.shape.clone(), y)])
 }
 
-/// Error function, Abramowitz & Stegun 7.1.26 evaluated in f64 (absolute error below
-/// 1.5e-7 over the real line).
-fn erf(x: f32) -> f32 {
-    let x = x as f64;
-    let t = 1.0 / (1.0 + 0.3275911 * x.abs());
-    let poly = t
-        * (0.254829592
-            + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
-    let mut y = 1.0 - poly * (-x * x).exp();
-    if x < 0.0 {
-        y = -y;
-    }
-    y as f32
-}
-
 /// Calls `k` with the f32 function an element-wise op applies (monomorphised per op, so
 /// loops over it vectorise); `None` when the op is not element-wise on f32.
 fn with_scalar_fn<R>(op: &Op, k: impl ScalarKernel<R>) -> Option<R> {
@@ -41,12 +28,21 @@ fn with_scalar_fn<R>(op: &Op, k: impl ScalarKernel<R>) -> Option<R> {
         Op::Clip { min, max } => k.call(move |v: f32| v.max(min).min(max)),
         Op::LeakyRelu { alpha } => k.call(move |v: f32| if v >= 0.0 { v } else { alpha * v }),
         Op::HardSigmoid { alpha, beta } => k.call(move |v: f32| (alpha * v + beta).clamp(0.0, 1.0)),
-        Op::Elu { alpha } => {
-            k.call(move |v: f32| if v >= 0.0 { v } else { alpha * (v.exp() - 1.0) })
-        }
-        Op::Selu { alpha, gamma } => {
-            k.call(move |v: f32| gamma * if v > 0.0 { v } else { alpha * (v.exp() - 1.0) })
-        }
+        Op::Elu { alpha } => k.call(move |v: f32| {
+            if v >= 0.0 {
+                v
+            } else {
+                alpha * (libm::expf(v) - 1.0)
+            }
+        }),
+        Op::Selu { alpha, gamma } => k.call(move |v: f32| {
+            gamma
+                * if v > 0.0 {
+                    v
+                } else {
+                    alpha * (libm::expf(v) - 1.0)
+                }
+        }),
         _ => return None,
     })
 }
@@ -118,7 +114,7 @@ fn binary_fn(b: BinaryOp) -> fn(f32, f32) -> f32 {
         BinaryOp::Div => |a, b| a / b,
         BinaryOp::Max => f32::max,
         BinaryOp::Min => f32::min,
-        BinaryOp::Pow => f32::powf,
+        BinaryOp::Pow => libm::powf,
         BinaryOp::Equal => |a, b| (a == b) as u8 as f32,
         BinaryOp::Less => |a, b| (a < b) as u8 as f32,
         BinaryOp::Greater => |a, b| (a > b) as u8 as f32,
@@ -128,11 +124,11 @@ fn binary_fn(b: BinaryOp) -> fn(f32, f32) -> f32 {
 fn unary_fn(u: UnaryOp) -> fn(f32) -> f32 {
     match u {
         UnaryOp::Relu => |v| v.max(0.0),
-        UnaryOp::Sigmoid => |v| 1.0 / (1.0 + (-v).exp()),
-        UnaryOp::Tanh => f32::tanh,
+        UnaryOp::Sigmoid => |v| 1.0 / (1.0 + libm::expf(-v)),
+        UnaryOp::Tanh => libm::tanhf,
         UnaryOp::HardSwish => |v| v * (v + 3.0).clamp(0.0, 6.0) / 6.0,
-        UnaryOp::Exp => f32::exp,
-        UnaryOp::Log => f32::ln,
+        UnaryOp::Exp => libm::expf,
+        UnaryOp::Log => libm::logf,
         UnaryOp::Sqrt => f32::sqrt,
         UnaryOp::Neg => |v| -v,
         UnaryOp::Abs => f32::abs,
@@ -149,11 +145,17 @@ fn unary_fn(u: UnaryOp) -> fn(f32) -> f32 {
                 0.0
             }
         },
-        UnaryOp::Softplus => |v| if v > 20.0 { v } else { v.exp().ln_1p() },
+        UnaryOp::Softplus => |v| {
+            if v > 20.0 {
+                v
+            } else {
+                libm::log1pf(libm::expf(v))
+            }
+        },
         UnaryOp::Softsign => |v| v / (1.0 + v.abs()),
-        UnaryOp::Sin => f32::sin,
-        UnaryOp::Cos => f32::cos,
-        UnaryOp::Erf => erf,
+        UnaryOp::Sin => libm::sinf,
+        UnaryOp::Cos => libm::cosf,
+        UnaryOp::Erf => libm::erff,
         UnaryOp::Not => |v| v,
     }
 }

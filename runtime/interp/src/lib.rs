@@ -4,13 +4,20 @@
 //! topological order. It is the FP32 reference every backend is compared against and the
 //! engine of calibration: [`run_observed`] hands every intermediate value to a callback.
 //!
-//! Kernels live one family per module: [`conv`] (im2col over the `gemm` crate's SGEMM,
-//! direct depthwise, col2im transposed convolution), [`linalg`] (Gemm, MatMul),
+//! Kernels live one family per module: [`conv`] (im2col over our SGEMM, direct depthwise,
+//! col2im transposed convolution), [`linalg`] (Gemm, MatMul),
 //! [`pool`], [`elementwise`], [`reduce`] (reductions, softmax, normalisation) and
 //! [`movement`] (reshape, transpose, concat, slice, pad, gather, resize …).
 //! Work is spread with rayon across the current thread pool; a caller picks the thread
-//! count by running inside its own pool. Results do not depend on the thread count: every
-//! output element is computed by the same sequence of operations whatever the split.
+//! count by running inside its own pool.
+//!
+//! Results are the same bits on every machine: every output element is computed by one
+//! fixed sequence of IEEE operations whatever the thread count and whatever the
+//! instruction set the CPU offers ([`isa`]; `TRELLIS_ISA` caps it). Reductions run in one
+//! order along their axis and are never split between threads or vector lanes; no multiply
+//! is fused into an add; transcendental functions come from the pure-Rust `libm` (one
+//! implementation on every CPU and operating system, where the C library picks a variant
+//! by CPU).
 //!
 //! Intermediate values are freed after their last use, so memory follows the widest
 //! point of the graph, not its length.
@@ -18,7 +25,10 @@
 pub mod conv;
 pub mod elementwise;
 pub mod fp16;
+mod gemm;
+pub mod isa;
 pub mod linalg;
+mod mac;
 pub mod movement;
 pub mod pool;
 pub mod quant;
@@ -396,32 +406,33 @@ pub(crate) fn f32s(t: &Tensor) -> Result<&[f32], String> {
 }
 
 /// `C (m×n) = A (m×k) · B (k×n)`, plus the old `C` when `accumulate`; every operand given
-/// by a pointer and its row and column strides in elements. Parallel over the current rayon
-/// pool. The `gemm` crate splits work over output tiles, never over `k`, so each element's
-/// sum runs in the same order whatever the thread count.
+/// by a pointer and its row and column strides in elements (`C`'s column stride must be 1).
+/// Parallel over the current rayon pool; see [`gemm`] for why the result depends neither on
+/// the thread count nor on the instruction set.
 ///
 /// # Safety
 /// Each pointer must address a matrix of the stated shape and strides, and `c` must not
 /// alias `a` or `b`.
 pub(crate) unsafe fn sgemm(
-    (m, k, n): (usize, usize, usize),
+    dims: (usize, usize, usize),
     a: (*const f32, isize, isize),
     b: (*const f32, isize, isize),
     c: (*mut f32, isize, isize),
     accumulate: bool,
     parallel: bool,
 ) {
-    // Below a few million MACs the threads cost more than they save.
-    let par = if parallel && m * n * k >= 1 << 22 {
-        gemm::Parallelism::Rayon(rayon::current_num_threads())
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: forwarded from the caller; gemm's argument order is (cols stride, rows stride).
+    debug_assert_eq!(c.2, 1, "C must have unit column stride");
+    let mat = |(ptr, rs, cs): (*const f32, isize, isize)| gemm::Mat { ptr, rs, cs };
+    // SAFETY: forwarded from the caller.
     unsafe {
         gemm::gemm(
-            m, n, k, c.0, c.2, c.1, accumulate, a.0, a.2, a.1, b.0, b.2, b.1, 1.0, 1.0, false,
-            false, false, par,
+            dims,
+            mat(a),
+            mat(b),
+            c.0,
+            c.1 as usize,
+            accumulate,
+            parallel,
         );
     }
 }

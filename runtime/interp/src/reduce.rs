@@ -44,10 +44,14 @@ pub fn softmax(x: &Tensor, axis: usize, log: bool) -> KernelResult {
                 let m = (0..len)
                     .map(|k| src[k * inner + i])
                     .fold(f32::NEG_INFINITY, f32::max);
-                let s: f32 = (0..len).map(|k| (src[k * inner + i] - m).exp()).sum();
+                let s: f32 = (0..len).map(|k| libm::expf(src[k * inner + i] - m)).sum();
                 for k in 0..len {
                     let v = src[k * inner + i] - m;
-                    o[k * inner + i] = if log { v - s.ln() } else { v.exp() / s };
+                    o[k * inner + i] = if log {
+                        v - libm::logf(s)
+                    } else {
+                        libm::expf(v) / s
+                    };
                 }
             }
         });

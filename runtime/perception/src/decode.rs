@@ -13,6 +13,7 @@
 //!
 //! Boxes are mapped from the network input to the image by the stretch factors, clipped to
 //! the image, and suppressed per class (or across classes) by greedy NMS, highest score first.
+//! Exponentials come from the pure-Rust `libm`, so the boxes are the same bits on every CPU.
 
 use serde::Deserialize;
 use thiserror::Error;
@@ -173,7 +174,7 @@ pub fn decode_box(d: &[f32], a: &[f64; 4], c: &BoxCoder) -> [f64; 4] {
     let dw = (d[2] as f64 / c.weights[2]).min(c.dwh_clamp);
     let dh = (d[3] as f64 / c.weights[3]).min(c.dwh_clamp);
     let (pcx, pcy) = (dx * w + cx, dy * h + cy);
-    let (pw, ph) = (dw.exp() * w, dh.exp() * h);
+    let (pw, ph) = (libm::exp(dw) * w, libm::exp(dh) * h);
     [
         pcx - 0.5 * pw,
         pcy - 0.5 * ph,
@@ -183,7 +184,7 @@ pub fn decode_box(d: &[f32], a: &[f64; 4], c: &BoxCoder) -> [f64; 4] {
 }
 
 fn sigmoid(v: f64) -> f64 {
-    1.0 / (1.0 + (-v).exp())
+    1.0 / (1.0 + libm::exp(-v))
 }
 
 /// IoU of two boxes (continuous coordinates).
@@ -283,7 +284,7 @@ pub fn decode(
                     None => row.iter().map(|&v| sigmoid(v as f64)).collect(),
                     Some(bgc) => {
                         let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)) as f64;
-                        let e: Vec<f64> = row.iter().map(|&v| (v as f64 - m).exp()).collect();
+                        let e: Vec<f64> = row.iter().map(|&v| libm::exp(v as f64 - m)).collect();
                         let z: f64 = e.iter().sum();
                         e.iter()
                             .enumerate()
@@ -339,8 +340,8 @@ pub fn decode(
                                         let cx = (sigmoid(at(base, y, x)) + x as f64) * h.stride;
                                         let cy =
                                             (sigmoid(at(base + 1, y, x)) + y as f64) * h.stride;
-                                        let w = at(base + 2, y, x).min(*wh_clamp).exp() * aw;
-                                        let hh = at(base + 3, y, x).min(*wh_clamp).exp() * ah;
+                                        let w = libm::exp(at(base + 2, y, x).min(*wh_clamp)) * aw;
+                                        let hh = libm::exp(at(base + 3, y, x).min(*wh_clamp)) * ah;
                                         [cx - w / 2.0, cy - hh / 2.0, cx + w / 2.0, cy + hh / 2.0]
                                     });
                                     cands.push(Detection {

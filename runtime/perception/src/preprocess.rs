@@ -331,6 +331,48 @@ pub fn image_files(dir: &Path) -> std::io::Result<Vec<std::path::PathBuf>> {
 mod tests {
     use super::*;
 
+    /// Calibration and evaluation images decode to the same pixels on every CPU: the JPEG
+    /// decoder's SIMD paths (AVX2 IDCT, colour conversion and chroma upsampling, chosen at
+    /// run time) give exactly its portable integer paths' bytes.
+    #[test]
+    fn jpeg_decoding_does_not_depend_on_the_cpu() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/data");
+        let mut checked = 0;
+        for png in ["tomato/calib", "vineyard/calib"]
+            .iter()
+            .flat_map(|d| image_files(&dir.join(d)).unwrap().into_iter().take(3))
+        {
+            let img = image::open(&png).unwrap().to_rgb8();
+            for quality in [50, 90] {
+                let mut jpeg = Vec::new();
+                image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality)
+                    .encode_image(&img)
+                    .unwrap();
+                let path = std::env::temp_dir()
+                    .join(format!("trellis_jpeg_{}_{quality}.jpg", std::process::id()));
+                std::fs::write(&path, &jpeg).unwrap();
+                let ours = load_image(&path).unwrap();
+                std::fs::remove_file(&path).unwrap();
+                let opts = zune_core::options::DecoderOptions::default()
+                    .set_use_unsafe(false)
+                    .jpeg_set_out_colorspace(zune_core::colorspace::ColorSpace::RGB);
+                let scalar = zune_jpeg::JpegDecoder::new_with_options(
+                    zune_core::bytestream::ZCursor::new(&jpeg),
+                    opts,
+                )
+                .decode()
+                .unwrap();
+                assert!(
+                    ours.data == scalar,
+                    "{} at quality {quality}",
+                    png.display()
+                );
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 12);
+    }
+
     fn spec() -> PreprocessSpec {
         PreprocessSpec {
             layout: Layout::Nchw,

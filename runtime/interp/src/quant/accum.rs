@@ -3,7 +3,7 @@
 //! Integer convolutions and matrix products accumulate `Σ w·x` over int8 weights and
 //! offset int8 inputs. Every such product is below 2^16 in magnitude and a sum of 2^37 of
 //! them is still exactly representable in an f64, so the accumulation runs through the
-//! `gemm` crate's DGEMM and every result is the exact integer a target's int32
+//! interpreter's DGEMM and every result is the exact integer a target's int32
 //! accumulator holds (targets overflow only past 2^31, far beyond any layer here; the
 //! callers convert with a check).
 
@@ -12,35 +12,23 @@ use trellis_ir::Conv;
 
 /// `C (m×n) = A (m×k) · B (k×n)`, all row-major and contiguous.
 pub fn dgemm(m: usize, k: usize, n: usize, a: &[f64], b: &[f64], c: &mut [f64]) {
-    let par = if m * n * k >= 1 << 21 {
-        gemm::Parallelism::Rayon(rayon::current_num_threads())
-    } else {
-        gemm::Parallelism::None
-    };
     assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    let mat = |ptr: *const f64, rs: usize| crate::gemm::Mat {
+        ptr,
+        rs: rs as isize,
+        cs: 1,
+    };
     // SAFETY: the slices hold matrices of the stated shapes (checked above), row-major
     // with unit column stride; `c` is a distinct mutable slice.
     unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
+        crate::gemm::gemm(
+            (m, k, n),
+            mat(a.as_ptr(), k),
+            mat(b.as_ptr(), n),
             c.as_mut_ptr(),
-            1,
-            n as isize,
+            n,
             false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
+            true,
         );
     }
 }

@@ -47,10 +47,10 @@ pub(super) fn kernel(
         }
         Op::LeakyRelu { alpha } => {
             let x = args[0].q()?;
-            let scale = (fix_pos(oq[0]) - fix_pos(&x.q)) as f64;
+            let scale = trellis_ir::pow2(fix_pos(oq[0]) - fix_pos(&x.q));
             Ok(vec![map_exact(x, oq[0], |v| {
                 let v = v as f64;
-                (if v >= 0.0 { v } else { v * *alpha as f64 }) * scale.exp2()
+                (if v >= 0.0 { v } else { v * *alpha as f64 }) * scale
             })])
         }
         _ => return None,
@@ -86,13 +86,13 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
             let pb = fix_pos(bq);
             let ints = bq.quantize(b, &[b.len()], Numerics::Dpu.weight_rounding());
             ints.iter()
-                .map(|&v| v as f64 * ((pw + pi - pb) as f64).exp2())
+                .map(|&v| v as f64 * trellis_ir::pow2(pw + pi - pb))
                 .collect()
         }
         Some((_, None)) => return Err("a DPU bias needs a power-of-two annotation".into()),
         None => vec![0.0; a.channels],
     };
-    let shift = ((po - pw - pi) as f64).exp2();
+    let shift = trellis_ir::pow2(po - pw - pi);
     let data = a
         .acc
         .iter()
@@ -146,7 +146,7 @@ fn avg_pool(
     count_include_pad: bool,
 ) -> Result<QTensor, String> {
     let x = args[0].q().ok_or("the input must be an activation")?;
-    let shift = ((fix_pos(oq) - fix_pos(&x.q)) as f64).exp2();
+    let shift = trellis_ir::pow2(fix_pos(oq) - fix_pos(&x.q));
     let data = window_sums(x, (out.shape[2], out.shape[3]), kernel, strides, pads)
         .into_iter()
         .map(|(sum, inside)| {

@@ -297,7 +297,7 @@ fn logistic(args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
     let lut: Vec<i32> = (-128i32..=127)
         .map(|q| {
             let xv = si as f32 * (q - zi as i32) as f32;
-            let y = 1.0f32 / (1.0f32 + (-xv).exp());
+            let y = 1.0f32 / (1.0f32 + libm::expf(-xv));
             let r = (y * inv).round();
             ((r as i64) + zo).clamp(lo, hi) as i32
         })

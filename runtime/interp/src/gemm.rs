@@ -1,0 +1,727 @@
+//! Matrix products with one summation order on every CPU.
+//!
+//! `C = A · B` (or `C += A · B`) for `f32` (every float convolution and matrix product) and
+//! `f64` (the exact integer accumulations of the quantised kernels). Each element of `C` is
+//! computed by the same sequence of IEEE operations whatever the instruction set, the tile
+//! sizes or the thread count:
+//!
+//! ```text
+//! c = (accumulate ? c : 0);  for p in 0..k { c = fma(a[i][p], b[p][j], c) }
+//! ```
+//!
+//! with one rounding per step ([`crate::mac`]: the FMA instruction, or its exact software
+//! form at the portable level; the f64 sums are exact either way). Vectors run across columns of `C` — each lane is a
+//! different output element — and a reduction is never split between lanes, tiles or
+//! threads: work is divided over blocks of `C`, and a depth block's partial sums are kept in
+//! `C` itself, so continuing from them is the same sequence as never stopping.
+//!
+//! The layout is the classic packed one (Goto & van de Geijn): `A` is packed once into
+//! panels of `MR` rows, each task packs its slice of `B` into panels of `NR` columns per
+//! depth block, and an `MR × NR` register tile accumulates along the depth. The tile is
+//! generic Rust compiled once per instruction-set level ([`crate::isa`]) with that level's
+//! tile shape.
+
+use crate::isa::{self, Isa};
+#[cfg(target_arch = "x86_64")]
+use crate::mac::Fused;
+use crate::mac::{Mac, Portable};
+use rayon::prelude::*;
+use std::cell::RefCell;
+use std::ops::{Add, Mul};
+
+/// Depth of one packed block of `B` (and of the register tile's inner loop).
+const KC: usize = 256;
+/// Columns per task (rounded to the tile width).
+const NC: usize = 256;
+/// Rows per task (rounded to the tile height).
+const MC: usize = 128;
+
+/// An element the products run in.
+pub(crate) trait Elem:
+    Copy + Send + Sync + Add<Output = Self> + Mul<Output = Self> + PartialEq + 'static
+{
+    /// Additive identity.
+    const ZERO: Self;
+    /// `acc + a · b` as the products accumulate in this type with multiply-accumulate `M`.
+    fn mac<M: Mac>(acc: Self, a: Self, b: Self) -> Self;
+    /// The compiled tile loop for an instruction-set level.
+    fn kernel(isa: Isa) -> Kernel<Self>;
+    /// Runs `f` on this thread's packing buffer of at least `len` elements.
+    fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
+}
+
+/// One compiled tile loop: its tile shape, the function running a block of tiles and the
+/// one packing `B` into its panels.
+#[derive(Clone, Copy)]
+pub(crate) struct Kernel<T> {
+    mr: usize,
+    nr: usize,
+    run: unsafe fn(&Block<T>),
+    pack_a: unsafe fn(&PanelSource<T>, *mut T),
+    pack_b: unsafe fn(&PanelSource<T>, *mut T),
+}
+
+/// The part of an operand one panel packs: `rows × cols` of `b` from `(row0, col0)`.
+pub(crate) struct PanelSource<T> {
+    b: Mat<T>,
+    row0: usize,
+    rows: usize,
+    col0: usize,
+    cols: usize,
+}
+
+/// Packs up to `MR` rows of `A` (a [`PanelSource`] of `rows ≤ MR` rows, all `k` columns)
+/// into one `k × MR` panel: depth `p` holds column `p` of each row, zeros past the last row.
+///
+/// # Safety
+/// The source must lie inside `A`; `dst` must hold `k · MR` elements.
+#[inline(always)]
+unsafe fn pack_a<T: Elem, const MR: usize>(src: &PanelSource<T>, dst: *mut T) {
+    let a = src.b;
+    let rows: [*const T; MR] = std::array::from_fn(|i| {
+        let r = (src.row0 + i.min(src.rows - 1)) as isize;
+        // SAFETY: row r of A (the last valid row stands in for missing ones).
+        unsafe { a.ptr.offset(r * a.rs) }
+    });
+    for p in 0..src.cols {
+        let mut v = [T::ZERO; MR];
+        for (i, e) in v.iter_mut().enumerate().take(src.rows) {
+            // SAFETY: (row0 + i, p) lies inside A.
+            *e = unsafe { *rows[i].offset(p as isize * a.cs) };
+        }
+        // SAFETY: depth p of the panel.
+        unsafe { *(dst.add(p * MR) as *mut [T; MR]) = v };
+    }
+}
+
+/// Packs a [`PanelSource`] into `NR`-column panels of `rows × NR` (zeros past the last
+/// column), reading `B` a row at a time so a contiguous row is read in one pass.
+///
+/// # Safety
+/// The source must lie inside `B`; `dst` must hold `⌈cols / NR⌉ · rows · NR` elements.
+#[inline(always)]
+unsafe fn pack_b<T: Elem, const NR: usize>(src: &PanelSource<T>, dst: *mut T) {
+    let b = src.b;
+    let (kc, panels) = (src.rows, src.cols.div_ceil(NR));
+    for p in 0..kc {
+        // SAFETY: row row0 + p of B, from column col0.
+        let row = unsafe {
+            b.ptr
+                .offset((src.row0 + p) as isize * b.rs + src.col0 as isize * b.cs)
+        };
+        for jp in 0..panels {
+            // SAFETY: depth p of panel jp inside dst.
+            let d = unsafe { dst.add((jp * kc + p) * NR) };
+            let width = (src.cols - jp * NR).min(NR);
+            let first = (jp * NR) as isize;
+            if width == NR && b.cs == 1 {
+                // SAFETY: NR contiguous columns of the row lie inside B.
+                unsafe { *(d as *mut [T; NR]) = *(row.offset(first) as *const [T; NR]) };
+                continue;
+            }
+            let mut v = [T::ZERO; NR];
+            for (j, e) in v.iter_mut().enumerate().take(width) {
+                // SAFETY: column first + j < cols of the row lies inside B.
+                *e = unsafe { *row.offset((first + j as isize) * b.cs) };
+            }
+            // SAFETY: as above.
+            unsafe { *(d as *mut [T; NR]) = v };
+        }
+    }
+}
+
+/// A block of tiles for one depth slice: `rows × cols` of `C` from packed `A` and `B`.
+pub(crate) struct Block<T> {
+    kc: usize,
+    /// First packed `A` panel (already offset to the depth slice).
+    a: *const T,
+    /// Elements between consecutive `A` panels.
+    a_step: usize,
+    /// Packed `B` panels of this depth slice, `kc × NR` each, back to back.
+    b: *const T,
+    c: *mut T,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    /// Continue from `C` (else start from zero).
+    load: bool,
+}
+
+/// A read-only matrix operand: pointer, row stride and column stride (in elements).
+#[derive(Clone, Copy)]
+pub(crate) struct Mat<T> {
+    /// First element.
+    pub ptr: *const T,
+    /// Elements between rows.
+    pub rs: isize,
+    /// Elements between columns.
+    pub cs: isize,
+}
+
+/// Raw pointers handed to worker threads; the caller guarantees disjoint writes.
+#[derive(Clone, Copy)]
+struct Shared<T>(T);
+// SAFETY: used only for pointers into buffers that outlive the parallel section, read
+// concurrently or written at disjoint elements.
+unsafe impl<T> Send for Shared<T> {}
+// SAFETY: as above.
+unsafe impl<T> Sync for Shared<T> {}
+
+impl<T: Copy> Shared<T> {
+    /// The pointer (a method, so that closures capture the whole `Shared`).
+    fn get(&self) -> T {
+        self.0
+    }
+}
+
+/// `C (m×n, row stride ldc, unit column stride) = A (m×k) · B (k×n)`, or `+=` when
+/// `accumulate`. Parallel over the current rayon pool when `parallel` and the product is
+/// large enough to pay for it; the result is the same either way.
+///
+/// # Safety
+/// `a` and `b` must address matrices of the stated shapes and strides, `c` an `m × n`
+/// matrix with row stride `ldc` that aliases neither.
+pub(crate) unsafe fn gemm<T: Elem>(
+    (m, k, n): (usize, usize, usize),
+    a: Mat<T>,
+    b: Mat<T>,
+    c: *mut T,
+    ldc: usize,
+    accumulate: bool,
+    parallel: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                // SAFETY: row i of C lies within the caller's matrix.
+                unsafe { std::slice::from_raw_parts_mut(c.add(i * ldc), n).fill(T::ZERO) };
+            }
+        }
+        return;
+    }
+    let kern = T::kernel(isa::active());
+    let (mr, nr) = (kern.mr, kern.nr);
+    let par = parallel && m * n * k >= 1 << 21 && rayon::current_num_threads() > 1;
+    let panels = m.div_ceil(mr);
+    let mut apack = vec![T::ZERO; panels * k * mr];
+    let a = Shared(a);
+    let pack_a = |(ip, dst): (usize, &mut [T])| {
+        let src = PanelSource {
+            b: a.get(),
+            row0: ip * mr,
+            rows: (m - ip * mr).min(mr),
+            col0: 0,
+            cols: k,
+        };
+        // SAFETY: rows ip·MR .. of A, all k columns; dst holds k · MR.
+        unsafe { (kern.pack_a)(&src, dst.as_mut_ptr()) };
+    };
+    if par {
+        apack.par_chunks_mut(k * mr).enumerate().for_each(pack_a);
+    } else {
+        apack.chunks_mut(k * mr).enumerate().for_each(pack_a);
+    }
+    // Blocks of about MC × NC, balanced so no block is a sliver, in whole tiles.
+    let balanced = |len: usize, target: usize, tile: usize| {
+        let blocks = len.div_ceil(target);
+        len.div_ceil(blocks).div_ceil(tile) * tile
+    };
+    // In parallel, narrower column blocks so that every thread gets several (splitting
+    // columns repacks nothing; splitting rows would repack B).
+    let nc_target = if par {
+        (n / (4 * rayon::current_num_threads())).clamp(4 * nr, NC)
+    } else {
+        NC
+    };
+    let (mc, nc) = (balanced(m, MC, mr), balanced(n, nc_target, nr));
+    let (row_blocks, col_blocks) = (m.div_ceil(mc), n.div_ceil(nc));
+    let ap = Shared(apack.as_ptr());
+    let (b, c) = (Shared(b), Shared(c));
+    let task = |t: usize| {
+        let (r0, c0) = ((t / col_blocks) * mc, (t % col_blocks) * nc);
+        let (rows, cols) = ((m - r0).min(mc), (n - c0).min(nc));
+        let col_panels = cols.div_ceil(nr);
+        let (ap, b, c) = (ap.get(), b.get(), c.get());
+        T::with_scratch(KC * col_panels * nr, |bpack| {
+            for pc in (0..k).step_by(KC) {
+                let kc = (k - pc).min(KC);
+                let src = PanelSource {
+                    b,
+                    row0: pc,
+                    rows: kc,
+                    col0: c0,
+                    cols,
+                };
+                // SAFETY: the source lies inside B; bpack holds col_panels · kc · NR.
+                unsafe { (kern.pack_b)(&src, bpack.as_mut_ptr()) };
+                let block = Block {
+                    kc,
+                    // SAFETY: panel r0 / mr of the packed A, at depth pc.
+                    a: unsafe { ap.add((r0 / mr) * k * mr + pc * mr) },
+                    a_step: k * mr,
+                    b: bpack.as_ptr(),
+                    // SAFETY: (r0, c0) is inside C.
+                    c: unsafe { c.add(r0 * ldc + c0) },
+                    ldc,
+                    rows,
+                    cols,
+                    load: accumulate || pc > 0,
+                };
+                // SAFETY: the block's pointers address what `Block` promises; tasks write
+                // disjoint blocks of C.
+                unsafe { (kern.run)(&block) };
+            }
+        });
+    };
+    let tasks = row_blocks * col_blocks;
+    if par {
+        (0..tasks).into_par_iter().for_each(task);
+    } else {
+        (0..tasks).for_each(task);
+    }
+}
+
+/// Runs every tile of a block: `NR`-column panels outside (one stays in L1), `MR`-row
+/// panels inside.
+///
+/// # Safety
+/// The block's pointers must address what [`Block`] describes.
+#[inline(always)]
+unsafe fn run_block<T: Elem, M: Mac, const MR: usize, const NR: usize>(blk: &Block<T>) {
+    let (col_panels, row_panels) = (blk.cols.div_ceil(NR), blk.rows.div_ceil(MR));
+    for jp in 0..col_panels {
+        // SAFETY: panel jp of the packed B.
+        let b = unsafe { blk.b.add(jp * blk.kc * NR) };
+        let width = (blk.cols - jp * NR).min(NR);
+        for ip in 0..row_panels {
+            // SAFETY: panel ip of the packed A; tile (ip, jp) of C.
+            let a = unsafe { blk.a.add(ip * blk.a_step) };
+            let c = unsafe { blk.c.add(ip * MR * blk.ldc + jp * NR) };
+            let height = (blk.rows - ip * MR).min(MR);
+            if height == MR && width == NR {
+                // SAFETY: a full tile inside C.
+                unsafe { tile::<T, M, MR, NR>(blk.kc, a, b, c, blk.ldc, blk.load) };
+            } else {
+                // An edge tile runs on a copy: the same operations on the valid elements.
+                let mut buf = [[T::ZERO; NR]; MR];
+                for i in 0..height {
+                    for j in 0..width {
+                        if blk.load {
+                            // SAFETY: (i, j) < (height, width) lies inside C.
+                            buf[i][j] = unsafe { *c.add(i * blk.ldc + j) };
+                        }
+                    }
+                }
+                // SAFETY: buf is a full MR × NR tile with row stride NR.
+                unsafe {
+                    tile::<T, M, MR, NR>(blk.kc, a, b, buf.as_mut_ptr().cast(), NR, blk.load)
+                };
+                for i in 0..height {
+                    for j in 0..width {
+                        // SAFETY: as above.
+                        unsafe { *c.add(i * blk.ldc + j) = buf[i][j] };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One `MR × NR` register tile: `c = fma(a, b, c)` along `kc`.
+///
+/// # Safety
+/// `a` holds `kc × MR` packed values, `b` `kc × NR`, `c` an `MR × NR` tile (row stride `ldc`).
+#[inline(always)]
+unsafe fn tile<T: Elem, M: Mac, const MR: usize, const NR: usize>(
+    kc: usize,
+    a: *const T,
+    b: *const T,
+    c: *mut T,
+    ldc: usize,
+    load: bool,
+) {
+    let mut acc = [[T::ZERO; NR]; MR];
+    if load {
+        for (i, row) in acc.iter_mut().enumerate() {
+            // SAFETY: row i of the tile.
+            *row = unsafe { *(c.add(i * ldc) as *const [T; NR]) };
+        }
+    }
+    for p in 0..kc {
+        // SAFETY: depth p of the packed panels.
+        let bv = unsafe { *(b.add(p * NR) as *const [T; NR]) };
+        let av = unsafe { *(a.add(p * MR) as *const [T; MR]) };
+        for i in 0..MR {
+            for j in 0..NR {
+                acc[i][j] = T::mac::<M>(acc[i][j], av[i], bv[j]);
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        // SAFETY: row i of the tile.
+        unsafe { *(c.add(i * ldc) as *mut [T; NR]) = *row };
+    }
+}
+
+/// The tile loops of one instruction-set level: the `f32` and `f64` tile shapes, compiled
+/// with that level's target features.
+macro_rules! level {
+    ($module:ident, [$($feature:literal)?], $mac:ty, f32: ($mr32:literal, $nr32:literal), f64: ($mr64:literal, $nr64:literal)) => {
+        #[allow(dead_code)]
+        mod $module {
+            use super::*;
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
+            /// As [`run_block`]; the CPU must have the level's features.
+            pub(super) unsafe fn f32_block(b: &Block<f32>) {
+                // SAFETY: forwarded.
+                unsafe { run_block::<f32, $mac, $mr32, $nr32>(b) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
+            /// As [`pack_a`]; the CPU must have the level's features.
+            pub(super) unsafe fn f32_pack_a(s: &PanelSource<f32>, d: *mut f32) {
+                // SAFETY: forwarded.
+                unsafe { pack_a::<f32, $mr32>(s, d) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
+            /// As [`pack_a`]; the CPU must have the level's features.
+            pub(super) unsafe fn f64_pack_a(s: &PanelSource<f64>, d: *mut f64) {
+                // SAFETY: forwarded.
+                unsafe { pack_a::<f64, $mr64>(s, d) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
+            /// As [`pack_b`]; the CPU must have the level's features.
+            pub(super) unsafe fn f32_pack(s: &PanelSource<f32>, d: *mut f32) {
+                // SAFETY: forwarded.
+                unsafe { pack_b::<f32, $nr32>(s, d) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
+            /// As [`pack_b`]; the CPU must have the level's features.
+            pub(super) unsafe fn f64_pack(s: &PanelSource<f64>, d: *mut f64) {
+                // SAFETY: forwarded.
+                unsafe { pack_b::<f64, $nr64>(s, d) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
+            /// As [`run_block`]; the CPU must have the level's features.
+            pub(super) unsafe fn f64_block(b: &Block<f64>) {
+                // SAFETY: forwarded.
+                unsafe { run_block::<f64, $mac, $mr64, $nr64>(b) }
+            }
+            pub(super) const F32: (usize, usize) = ($mr32, $nr32);
+            pub(super) const F64: (usize, usize) = ($mr64, $nr64);
+        }
+    };
+}
+
+level!(baseline, [], Portable, f32: (4, 8), f64: (4, 4));
+#[cfg(target_arch = "x86_64")]
+level!(v3, ["avx2,fma"], Fused, f32: (6, 16), f64: (6, 8));
+#[cfg(target_arch = "x86_64")]
+level!(v4, ["avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma"], Fused, f32: (8, 32), f64: (8, 16));
+
+fn kernel_of<T>(
+    shape: (usize, usize),
+    run: unsafe fn(&Block<T>),
+    pack_a: unsafe fn(&PanelSource<T>, *mut T),
+    pack_b: unsafe fn(&PanelSource<T>, *mut T),
+) -> Kernel<T> {
+    Kernel {
+        mr: shape.0,
+        nr: shape.1,
+        run,
+        pack_a,
+        pack_b,
+    }
+}
+
+thread_local! {
+    static SCRATCH_F32: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static SCRATCH_F64: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
+}
+
+fn with<T: Copy, R>(
+    key: &'static std::thread::LocalKey<RefCell<Vec<T>>>,
+    zero: T,
+    len: usize,
+    f: impl FnOnce(&mut [T]) -> R,
+) -> R {
+    key.with_borrow_mut(|v| {
+        if v.len() < len {
+            v.resize(len, zero);
+        }
+        f(&mut v[..len])
+    })
+}
+
+impl Elem for f32 {
+    const ZERO: f32 = 0.0;
+    #[inline(always)]
+    fn mac<M: Mac>(acc: f32, a: f32, b: f32) -> f32 {
+        M::mac(acc, a, b)
+    }
+    fn kernel(isa: Isa) -> Kernel<f32> {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => kernel_of(v4::F32, v4::f32_block, v4::f32_pack_a, v4::f32_pack),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => kernel_of(v3::F32, v3::f32_block, v3::f32_pack_a, v3::f32_pack),
+            _ => kernel_of(
+                baseline::F32,
+                baseline::f32_block,
+                baseline::f32_pack_a,
+                baseline::f32_pack,
+            ),
+        }
+    }
+    fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+        with(&SCRATCH_F32, 0.0, len, f)
+    }
+}
+
+impl Elem for f64 {
+    const ZERO: f64 = 0.0;
+    /// The f64 products are exact integer sums (the quantised kernels): no rounding to
+    /// fuse, so a plain product and sum.
+    #[inline(always)]
+    fn mac<M: Mac>(acc: f64, a: f64, b: f64) -> f64 {
+        acc + a * b
+    }
+    fn kernel(isa: Isa) -> Kernel<f64> {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => kernel_of(v4::F64, v4::f64_block, v4::f64_pack_a, v4::f64_pack),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => kernel_of(v3::F64, v3::f64_block, v3::f64_pack_a, v3::f64_pack),
+            _ => kernel_of(
+                baseline::F64,
+                baseline::f64_block,
+                baseline::f64_pack_a,
+                baseline::f64_pack,
+            ),
+        }
+    }
+    fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f64]) -> R) -> R {
+        with(&SCRATCH_F64, 0.0, len, f)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The defining sequence, one element at a time.
+    fn naive(
+        (m, k, n): (usize, usize, usize),
+        a: &[f32],
+        (ars, acs): (usize, usize),
+        b: &[f32],
+        (brs, bcs): (usize, usize),
+        c: &mut [f32],
+        accumulate: bool,
+    ) {
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = if accumulate { c[i * n + j] } else { 0.0 };
+                for p in 0..k {
+                    s = libm::fmaf(a[i * ars + p * acs], b[p * brs + j * bcs], s);
+                }
+                c[i * n + j] = s;
+            }
+        }
+    }
+
+    /// Values of mixed magnitude and sign, so a different summation order shows.
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                let mant = (s % 2001) as f32 / 1000.0 - 1.0;
+                mant * [1e-3, 1.0, 37.0, 1e3][(s >> 20) as usize % 4]
+            })
+            .collect()
+    }
+
+    fn check(dims: (usize, usize, usize), trans: (bool, bool), accumulate: bool, par: bool) {
+        let (m, k, n) = dims;
+        let a = values(m * k, 1 + m as u32);
+        let b = values(k * n, 7 + n as u32);
+        let init = values(m * n, 3 + k as u32);
+        let sa = if trans.0 { (1, m) } else { (k, 1) };
+        let sb = if trans.1 { (1, k) } else { (n, 1) };
+        let mut want = init.clone();
+        naive(dims, &a, sa, &b, sb, &mut want, accumulate);
+        for level in isa::available() {
+            let mut got = init.clone();
+            isa::with_cap(level, || {
+                // SAFETY: the operands have the stated shapes and strides.
+                unsafe {
+                    gemm(
+                        dims,
+                        Mat {
+                            ptr: a.as_ptr(),
+                            rs: sa.0 as isize,
+                            cs: sa.1 as isize,
+                        },
+                        Mat {
+                            ptr: b.as_ptr(),
+                            rs: sb.0 as isize,
+                            cs: sb.1 as isize,
+                        },
+                        got.as_mut_ptr(),
+                        n,
+                        accumulate,
+                        par,
+                    )
+                }
+            });
+            let same = got
+                .iter()
+                .zip(&want)
+                .all(|(g, w)| g.to_bits() == w.to_bits());
+            assert!(same, "{level}: {dims:?} {trans:?} acc={accumulate} differs");
+        }
+    }
+
+    #[test]
+    fn every_level_computes_the_defining_sequence_bit_for_bit() {
+        for &dims in &[
+            (1, 1, 1),
+            (3, 5, 7),
+            (4, 8, 16),
+            (6, 16, 16),
+            (9, 300, 33),
+            (8, 257, 32),
+            (13, 513, 70),
+            (130, 40, 300),
+            (2, 1000, 1),
+        ] {
+            for trans in [(false, false), (true, false), (false, true), (true, true)] {
+                for accumulate in [false, true] {
+                    check(dims, trans, accumulate, false);
+                }
+            }
+        }
+        // Large enough to split over threads.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| check((150, 300, 700), (false, false), true, true));
+    }
+
+    #[test]
+    fn every_tile_shape_computes_the_same_sequence() {
+        // The wider levels' tile shapes, run here at the baseline: the tiling, not the
+        // vector width, is what could change an order, and it does not.
+        let (m, k, n) = (37, 300, 75);
+        let a = values(m * k, 5);
+        let b = values(k * n, 6);
+        let mut want = vec![0f32; m * n];
+        naive((m, k, n), &a, (k, 1), &b, (n, 1), &mut want, false);
+        type Run = unsafe fn(&Block<f32>);
+        let shapes: [(usize, usize, Run); 3] = [
+            (4, 8, run_block::<f32, Portable, 4, 8>),
+            (6, 16, run_block::<f32, Portable, 6, 16>),
+            (8, 32, run_block::<f32, Portable, 8, 32>),
+        ];
+        for (mr, nr, run) in shapes {
+            let mut got = vec![0f32; m * n];
+            // A one-off driver with this kernel: pack, then one block per depth slice.
+            let panels = m.div_ceil(mr);
+            let mut ap = vec![0f32; panels * k * mr];
+            for ip in 0..panels {
+                for p in 0..k {
+                    for i in 0..mr {
+                        if ip * mr + i < m {
+                            ap[ip * k * mr + p * mr + i] = a[(ip * mr + i) * k + p];
+                        }
+                    }
+                }
+            }
+            let cp = n.div_ceil(nr);
+            for pc in (0..k).step_by(KC) {
+                let kc = (k - pc).min(KC);
+                let mut bp = vec![0f32; cp * kc * nr];
+                for jp in 0..cp {
+                    for p in 0..kc {
+                        for j in 0..nr {
+                            if jp * nr + j < n {
+                                bp[jp * kc * nr + p * nr + j] = b[(pc + p) * n + jp * nr + j];
+                            }
+                        }
+                    }
+                }
+                let blk = Block {
+                    kc,
+                    a: ap[pc * mr..].as_ptr(),
+                    a_step: k * mr,
+                    b: bp.as_ptr(),
+                    c: got.as_mut_ptr(),
+                    ldc: n,
+                    rows: m,
+                    cols: n,
+                    load: pc > 0,
+                };
+                // SAFETY: the block addresses the buffers above.
+                unsafe { run(&blk) };
+            }
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(g, w)| g.to_bits() == w.to_bits()),
+                "tile {mr}×{nr} differs"
+            );
+        }
+    }
+
+    #[test]
+    fn f64_sums_of_integers_are_exact() {
+        let (m, k, n) = (5, 700, 19);
+        let a: Vec<f64> = (0..m * k)
+            .map(|i| ((i * 37) % 255) as f64 - 128.0)
+            .collect();
+        let b: Vec<f64> = (0..k * n)
+            .map(|i| ((i * 11) % 255) as f64 - 127.0)
+            .collect();
+        let mut c = vec![0f64; m * n];
+        // SAFETY: row-major operands of the stated shapes.
+        unsafe {
+            gemm(
+                (m, k, n),
+                Mat {
+                    ptr: a.as_ptr(),
+                    rs: k as isize,
+                    cs: 1,
+                },
+                Mat {
+                    ptr: b.as_ptr(),
+                    rs: n as isize,
+                    cs: 1,
+                },
+                c.as_mut_ptr(),
+                n,
+                false,
+                false,
+            )
+        };
+        for i in 0..m {
+            for j in 0..n {
+                let want: i64 = (0..k)
+                    .map(|p| a[i * k + p] as i64 * b[p * n + j] as i64)
+                    .sum();
+                assert_eq!(c[i * n + j], want as f64);
+            }
+        }
+    }
+}
