@@ -438,10 +438,8 @@ fn onnx_io(g: &Graph, values: &[trellis_ir::ValueId]) -> Value {
             .iter()
             .map(|&v| {
                 let val = g.value(v);
-                let dtype = trellis_frontend::export::onnx_dtype(val.ty.dtype).map_or_else(
-                    || val.ty.dtype.to_string(),
-                    trellis_frontend::export::type_name,
-                );
+                let dtype = trellis_onnx::export::onnx_dtype(val.ty.dtype)
+                    .map_or_else(|| val.ty.dtype.to_string(), trellis_onnx::dump::type_name);
                 json!({"name": val.name, "shape": val.ty.shape, "dtype": dtype})
             })
             .collect(),

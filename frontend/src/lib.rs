@@ -3,7 +3,8 @@
 //! Reads an ONNX model (opsets 6–21 of the default domain; the models Trellis targets use
 //! 9–21) into a verified [`trellis_ir::Graph`] with static shapes.
 //!
-//! * Protobuf types come from `tract_onnx::pb`; this is the only crate that sees tract.
+//! * Protobuf types, tensor decoding and the exporter live in `trellis-onnx`, which this
+//!   crate and the backends share.
 //! * Dynamic dimensions are resolved from `--input-shape NAME=1x3x320x320`; a dynamic batch
 //!   defaults to 1; any other unresolved dimension is an error naming the input and dim.
 //! * Constant sub-graphs — the `Shape → Gather → Concat → Reshape` chains exporters write —
@@ -12,18 +13,38 @@
 //!   Resize sizes, Slice bounds, Pad amounts) become typed attributes.
 //! * External data is read only from regular files inside the model's own directory.
 
-pub mod export;
+mod attrs;
 mod ops;
-pub mod proto;
 
 use prost::Message;
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use tract_onnx::pb;
 use trellis_ir::{Graph, NameSet, Tensor, TensorType, ValueId, VerifyError};
+use trellis_onnx::pb;
+use trellis_onnx::tensor as proto;
 
 pub use ops::SUPPORTED_OPS;
+
+impl From<trellis_onnx::OnnxError> for FrontendError {
+    fn from(e: trellis_onnx::OnnxError) -> Self {
+        use trellis_onnx::OnnxError as O;
+        match e {
+            O::Decode(m) => FrontendError::Decode(m),
+            O::NoGraph => FrontendError::NoGraph,
+            O::BadTensor { tensor, reason } => FrontendError::BadTensor { tensor, reason },
+            O::ExternalData {
+                tensor,
+                location,
+                reason,
+            } => FrontendError::ExternalData {
+                tensor,
+                location,
+                reason,
+            },
+        }
+    }
+}
 
 /// Lowest and highest default-domain opset accepted.
 pub const OPSET_RANGE: (i64, i64) = (6, 21);

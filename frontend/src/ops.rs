@@ -4,14 +4,15 @@
 //! Nodes whose inputs are all constants are evaluated on the spot with the reference
 //! interpreter, which is how shape arithmetic folds away.
 
-use crate::proto::{Attrs, dtype_name, dtype_of, tensor_from_proto};
+use crate::attrs::Attrs;
 use crate::{FrontendError, Importer, Val};
 use std::sync::Arc;
-use tract_onnx::pb;
 use trellis_ir::{
     BinaryOp, Conv, ConvTranspose, CoordTransform, DType, Gemm, NearestMode, Op, PadMode, Pool,
     ReduceOp, Resize, ResizeMode, Shape, SliceAxis, Tensor, TensorType, UnaryOp, numel,
 };
+use trellis_onnx::pb;
+use trellis_onnx::tensor::{dtype_name, dtype_of, tensor_from_proto};
 
 /// Default-domain op types the frontend imports.
 pub const SUPPORTED_OPS: &[&str] = &[
@@ -114,6 +115,12 @@ impl From<String> for OpError {
 impl From<FrontendError> for OpError {
     fn from(e: FrontendError) -> Self {
         OpError::Frontend(e)
+    }
+}
+
+impl From<trellis_onnx::OnnxError> for OpError {
+    fn from(e: trellis_onnx::OnnxError) -> Self {
+        OpError::Frontend(e.into())
     }
 }
 

@@ -67,8 +67,8 @@ pub fn read_npy(path: &Path) -> Tensor {
 pub fn read_tensor_pb(path: &Path) -> Result<Tensor, String> {
     use prost::Message;
     let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
-    let t = tract_onnx::pb::TensorProto::decode(bytes.as_slice()).map_err(|e| e.to_string())?;
-    trellis_frontend::proto::tensor_from_proto(&t, None).map_err(|e| e.to_string())
+    let t = trellis_onnx::pb::TensorProto::decode(bytes.as_slice()).map_err(|e| e.to_string())?;
+    trellis_onnx::tensor::tensor_from_proto(&t, None).map_err(|e| e.to_string())
 }
 
 /// Whether two tensors are the same bits: shape, type and every element's bit pattern (so

@@ -7,8 +7,8 @@
 
 use std::collections::BTreeMap;
 use std::process::Command;
-use trellis_frontend::export::{ExportOptions, export};
 use trellis_frontend::{ImportOptions, load_file};
+use trellis_onnx::export::{ExportOptions, export};
 use trellis_tests::{python, repo_root};
 
 /// Cases the exporter refuses (matched by a part of the case name), with the reason's

@@ -1,7 +1,7 @@
 //! # TensorRT backend
 //!
 //! The backend shape: [`TensorrtOptions`], writers (the ONNX exporter of
-//! `trellis-frontend`, [`cache::write`], [`recipe::script`]), an error enum
+//! `trellis-onnx`, [`cache::write`], [`recipe::script`]), an error enum
 //! ([`TensorrtError`]), [`emit`] returning named artefacts, and [`dump`] for the canonical
 //! text of each.
 //!
@@ -27,8 +27,8 @@ pub mod recipe;
 
 use crate::{Artefact, Precision};
 use std::collections::BTreeSet;
-use trellis_frontend::export::{self, ExportOptions, FloatType};
 use trellis_ir::{DType, Graph, QuantParams};
+use trellis_onnx::export::{self, ExportOptions, FloatType};
 
 /// A TensorRT release, `major.minor.patch`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -251,8 +251,8 @@ pub fn emit(g: &Graph, o: &TensorrtOptions) -> Result<(Vec<Artefact>, Emitted), 
             e.activation_pairs = acts;
             e.quantized_weights = weights;
             let bytes = export::export(g, &eo(FloatType::F32, true))?;
-            let text =
-                export::dump(&bytes).map_err(|err| TensorrtError::Malformed(err.to_string()))?;
+            let text = trellis_onnx::dump(&bytes)
+                .map_err(|err| TensorrtError::Malformed(err.to_string()))?;
             out.push(Artefact {
                 name: "model_qdq.onnx".into(),
                 bytes,
@@ -307,7 +307,7 @@ pub fn emit(g: &Graph, o: &TensorrtOptions) -> Result<(Vec<Artefact>, Emitted), 
 /// decoded (every scale with its amax), text files as they are.
 pub fn dump(name: &str, bytes: &[u8]) -> Result<String, TensorrtError> {
     if name.ends_with(".onnx") {
-        return export::dump(bytes).map_err(|e| TensorrtError::Malformed(e.to_string()));
+        return trellis_onnx::dump(bytes).map_err(|e| TensorrtError::Malformed(e.to_string()));
     }
     let text = std::str::from_utf8(bytes)
         .map_err(|_| TensorrtError::Malformed(format!("{name} is not UTF-8 text")))?;

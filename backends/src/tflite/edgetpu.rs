@@ -26,10 +26,10 @@
 //! TPU executable itself, which only `edgetpu_compiler` produces.
 
 use super::model::{Activation, Model, Operator, Options, TType};
+use super::schema::BuiltinOperator as B;
 use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write;
-use tract_tflite::tflite::BuiltinOperator as B;
 
 /// The compiler's status for a mapped operator.
 pub const MAPPED: &str = "Mapped to Edge TPU";

@@ -21,10 +21,10 @@
 use super::model::{
     Activation, Model, OpCode, Operator, Options, Padding, QParams, TType, TensorDef,
 };
+use super::schema::BuiltinOperator as B;
+use super::schema::BuiltinOptions as BO;
 use super::{Io, LowerOptions, Precision, TfliteError};
 use std::collections::{BTreeSet, HashMap, HashSet};
-use tract_tflite::tflite::BuiltinOperator as B;
-use tract_tflite::tflite::BuiltinOptions as BO;
 use trellis_interp::quant::{self as iq, Numerics};
 use trellis_ir::{
     BinaryOp, CoordTransform, DType, Graph, NameSet, NodeId, Op, Quant, QuantParams, ResizeMode,

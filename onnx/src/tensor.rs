@@ -1,9 +1,9 @@
-//! Reading ONNX protobuf values: tensors (inline and external data), value types and
-//! typed attribute access.
+//! `TensorProto` and the IR's tensors: the data-type codes, decoding (inline and external
+//! data, every type Trellis reads) and the safe resolution of external-data paths.
 
-use crate::FrontendError;
+use crate::OnnxError;
+use crate::pb;
 use std::path::{Component, Path};
-use tract_onnx::pb;
 use trellis_ir::{DType, Tensor, TensorData};
 
 /// ONNX `TensorProto.DataType` codes Trellis reads.
@@ -67,8 +67,8 @@ pub fn safe_external_path(
     base: &Path,
     location: &str,
     tensor: &str,
-) -> Result<std::path::PathBuf, FrontendError> {
-    let bad = |reason: &str| FrontendError::ExternalData {
+) -> Result<std::path::PathBuf, OnnxError> {
+    let bad = |reason: &str| OnnxError::ExternalData {
         tensor: tensor.to_string(),
         location: location.to_string(),
         reason: reason.to_string(),
@@ -106,11 +106,11 @@ pub fn safe_external_path(
     Ok(full_c)
 }
 
-fn external_bytes(t: &pb::TensorProto, base: Option<&Path>) -> Result<Vec<u8>, FrontendError> {
+fn external_bytes(t: &pb::TensorProto, base: Option<&Path>) -> Result<Vec<u8>, OnnxError> {
     let mut location = None;
     let mut offset = 0u64;
     let mut length = None;
-    let bad = |loc: &str, reason: String| FrontendError::ExternalData {
+    let bad = |loc: &str, reason: String| OnnxError::ExternalData {
         tensor: t.name.clone(),
         location: loc.to_string(),
         reason,
@@ -161,11 +161,8 @@ fn external_bytes(t: &pb::TensorProto, base: Option<&Path>) -> Result<Vec<u8>, F
 }
 
 /// Decodes a `TensorProto` into an IR tensor.
-pub fn tensor_from_proto(
-    t: &pb::TensorProto,
-    base: Option<&Path>,
-) -> Result<Tensor, FrontendError> {
-    let bad = |reason: String| FrontendError::BadTensor {
+pub fn tensor_from_proto(t: &pb::TensorProto, base: Option<&Path>) -> Result<Tensor, OnnxError> {
+    let bad = |reason: String| OnnxError::BadTensor {
         tensor: t.name.clone(),
         reason,
     };
@@ -184,7 +181,7 @@ pub fn tensor_from_proto(
     let code = t.data_type;
     let dtype =
         dtype_of(code).ok_or_else(|| bad(format!("{} is not supported", dtype_name(code))))?;
-    let external = t.data_location == Some(1);
+    let external = t.data_location == pb::tensor_proto::DataLocation::External as i32;
     let raw: Option<Vec<u8>> = if external {
         Some(external_bytes(t, base)?)
     } else if !t.raw_data.is_empty() || count == 0 {
@@ -298,66 +295,4 @@ pub fn tensor_from_proto(
 
 fn dtype_name_or(code: i32) -> String {
     dtype_of(code).map_or_else(|| dtype_name(code), |d| d.to_string())
-}
-
-/// Typed access to a node's attributes.
-pub struct Attrs<'a> {
-    node: &'a pb::NodeProto,
-}
-
-impl<'a> Attrs<'a> {
-    /// Attributes of `node`.
-    pub fn new(node: &'a pb::NodeProto) -> Self {
-        Attrs { node }
-    }
-
-    fn get(&self, name: &str) -> Option<&'a pb::AttributeProto> {
-        self.node.attribute.iter().find(|a| a.name == name)
-    }
-
-    /// Whether the attribute is present.
-    pub fn has(&self, name: &str) -> bool {
-        self.get(name).is_some()
-    }
-
-    /// An integer attribute.
-    pub fn int(&self, name: &str) -> Option<i64> {
-        self.get(name).map(|a| a.i)
-    }
-
-    /// An integer attribute or a default.
-    pub fn int_or(&self, name: &str, default: i64) -> i64 {
-        self.int(name).unwrap_or(default)
-    }
-
-    /// A float attribute.
-    pub fn float(&self, name: &str) -> Option<f32> {
-        self.get(name).map(|a| a.f)
-    }
-
-    /// A float attribute or a default.
-    pub fn float_or(&self, name: &str, default: f32) -> f32 {
-        self.float(name).unwrap_or(default)
-    }
-
-    /// An integer-list attribute.
-    pub fn ints(&self, name: &str) -> Option<Vec<i64>> {
-        self.get(name).map(|a| a.ints.clone())
-    }
-
-    /// A float-list attribute.
-    pub fn floats(&self, name: &str) -> Option<Vec<f32>> {
-        self.get(name).map(|a| a.floats.clone())
-    }
-
-    /// A string attribute (lossy UTF-8).
-    pub fn string(&self, name: &str) -> Option<String> {
-        self.get(name)
-            .map(|a| String::from_utf8_lossy(&a.s).into_owned())
-    }
-
-    /// A tensor attribute.
-    pub fn tensor(&self, name: &str) -> Option<&'a pb::TensorProto> {
-        self.get(name).and_then(|a| a.t.as_ref())
-    }
 }
