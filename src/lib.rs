@@ -1,9 +1,9 @@
-//! Support code of the `trellis` command-line tool: `.npy` reading and writing, atomic
-//! file output, profile rendering and SVG plots. The commands themselves live in `main.rs`
-//! and its modules.
+//! Support code of the `trellis` command-line tool: progress bars on the terminal and
+//! profile rendering. `.npy` files, atomic output and plots are the pipeline library's
+//! (re-exported here under their old paths). The commands live in `main.rs` and its
+//! modules.
 
-pub mod npy;
-pub mod output;
-pub mod plot;
+pub use trellis_pipeline::{npy, output, plot};
+
 pub mod profile;
 pub mod progress;

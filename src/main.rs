@@ -1,5 +1,6 @@
 //! `trellis`: deploy detectors and classifiers to the boards agricultural robots carry.
 //!
+//! The command line is argument parsing and printing; the work is `trellis-pipeline`'s.
 //! Exit status: 0 on success, 2 on bad input (malformed model, unsupported op, wrong
 //! shapes, missing or hostile files), 1 on an internal failure.
 
@@ -7,14 +8,15 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
-use trellis::{npy, output};
-use trellis_frontend::{ImportOptions, OnnxModel};
-use trellis_ir::{Graph, Op, Tensor};
+use trellis::npy;
+use trellis_frontend::ImportOptions;
+use trellis_ir::Tensor;
+use trellis_pipeline::dumps::Dumps;
+use trellis_pipeline::{PipelineError, inspect as insp, model};
 
 mod compile;
-mod data;
 mod eval;
 mod localize;
 mod metrics;
@@ -27,10 +29,11 @@ mod ripeness;
     version,
     about = "Deploy ONNX detectors and classifiers to harvesting-robot boards",
     long_about = "Trellis imports an ONNX model into one IR, runs it in each board's exact numerics \
-with a reference interpreter, and (in later releases) emits the artefact each board loads.\n\n\
+with a reference interpreter, and emits the artefact each board loads.\n\n\
 Exit status: 0 success, 2 bad input, 1 internal error.",
     after_long_help = "Environment:\n  TRELLIS_ISA=avx512|avx2|portable  cap the instruction set of the interpreter's kernels \
-(default: the best the CPU offers). Every level computes the same bits; the cap exists to prove it."
+(default: the best the CPU offers). Every level computes the same bits; the cap exists to prove it.\n  \
+TRELLIS_BOARDS=DIR  a folder of extra board profiles (*.toml), validated as the built-in ones."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -69,7 +72,8 @@ enum Cmd {
         #[command(subcommand)]
         cmd: ripeness::RipenessCmd,
     },
-    /// List the boards Trellis deploys to, with their target and precisions.
+    /// List the boards Trellis deploys to, with their target and precisions
+    /// (TRELLIS_BOARDS adds profiles).
     Boards {
         /// Print JSON.
         #[arg(long)]
@@ -77,6 +81,15 @@ enum Cmd {
     },
     /// List the ONNX ops Trellis imports.
     Ops {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// List the passes: every pass Trellis has, or the pipeline a board runs.
+    Passes {
+        /// The board whose pipeline to list (a name, or a profile FILE.toml).
+        #[arg(long)]
+        board: Option<String>,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -95,6 +108,24 @@ struct ModelArgs {
     input_shape: Vec<String>,
 }
 
+/// `--dump-before` / `--dump-after`, shared by the commands that run passes.
+#[derive(Args, Clone)]
+pub(crate) struct DumpArgs {
+    /// Print the IR before the named pass (repeatable; the pass must be in this
+    /// command's pipeline: `trellis passes --board NAME`).
+    #[arg(long = "dump-before", value_name = "PASS")]
+    pub dump_before: Vec<String>,
+    /// Print the IR after the named pass (repeatable).
+    #[arg(long = "dump-after", value_name = "PASS")]
+    pub dump_after: Vec<String>,
+}
+
+impl DumpArgs {
+    pub(crate) fn dumps(&self) -> Dumps {
+        Dumps::new(&self.dump_before, &self.dump_after)
+    }
+}
+
 #[derive(Args)]
 struct InspectArgs {
     #[command(flatten)]
@@ -111,9 +142,8 @@ struct InspectArgs {
     /// Show the graph as imported, before canonicalisation (BatchNorm folding, no-op removal).
     #[arg(long)]
     raw: bool,
-    /// Print the IR after the named pass of the canonicalisation pipeline (repeatable).
-    #[arg(long = "dump-after", value_name = "PASS")]
-    dump_after: Vec<String>,
+    #[command(flatten)]
+    dumps: DumpArgs,
     /// For a .tflite file: predict the Edge TPU compiler's partition instead of dumping.
     #[arg(long)]
     edgetpu: bool,
@@ -176,6 +206,16 @@ fn internal(err: impl Into<anyhow::Error>) -> Failure {
     }
 }
 
+impl From<PipelineError> for Failure {
+    fn from(e: PipelineError) -> Self {
+        Failure {
+            code: if e.is_bad_input() { 2 } else { 1 },
+            // The message already holds its causes.
+            err: anyhow::anyhow!("{e}"),
+        }
+    }
+}
+
 /// Whether a panic payload is the standard library's "failed printing to stdout" after the
 /// reader of a pipe went away (`trellis … | head`).
 fn is_broken_pipe(payload: &dyn std::any::Any) -> bool {
@@ -216,6 +256,7 @@ fn main() -> ExitCode {
             list_ops(json);
             Ok(())
         }
+        Cmd::Passes { board, json } => list_passes(board.as_deref(), json),
     });
     match result {
         Ok(Ok(())) => ExitCode::SUCCESS,
@@ -233,409 +274,114 @@ fn main() -> ExitCode {
     }
 }
 
+/// Pretty JSON of a value.
+fn pretty(v: &impl serde::Serialize) -> Result<String, Failure> {
+    serde_json::to_string_pretty(v).map_err(internal)
+}
+
 fn list_boards(json: bool) -> Result<(), Failure> {
-    let boards = trellis_backends::boards::all().map_err(internal)?;
+    let boards = trellis_backends::boards::all().map_err(PipelineError::from)?;
     if json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&boards).map_err(internal)?
-        );
+        println!("{}", pretty(&boards)?);
         return Ok(());
     }
     for b in &boards {
+        let scheme = trellis_backends::target_of(b).scheme(b, b.default_precision());
+        let precisions: Vec<String> = b.precisions.iter().map(|p| p.name()).collect();
         println!(
             "{:<16} {:<9} {:<22} {}",
             b.name,
-            b.scheme().name(),
-            b.precisions.join(","),
+            scheme.name(),
+            precisions.join(","),
             b.description
         );
     }
     Ok(())
 }
 
-fn parse_shapes(specs: &[String]) -> Result<BTreeMap<String, Vec<usize>>, Failure> {
-    let mut out = BTreeMap::new();
-    for s in specs {
-        let (name, dims) = s.split_once('=').ok_or_else(|| {
-            bad(anyhow::anyhow!(
-                "--input-shape {s:?}: expected NAME=DxDx…, e.g. images=1x3x320x320"
-            ))
-        })?;
-        let dims: Result<Vec<usize>, _> = dims
-            .split(['x', 'X', ','])
-            .map(|d| d.trim().parse::<usize>())
-            .collect();
-        match dims {
-            Ok(d) if !d.is_empty() && !d.contains(&0) => {
-                out.insert(name.to_string(), d);
-            }
-            _ => {
-                return Err(bad(anyhow::anyhow!(
-                    "--input-shape {s:?}: dimensions must be positive integers separated by 'x'"
-                )));
-            }
+fn list_passes(board: Option<&str>, json: bool) -> Result<(), Failure> {
+    let names: Vec<&str> = match board {
+        Some(b) => {
+            let board = trellis_backends::boards::find(b).map_err(PipelineError::from)?;
+            let request = trellis_backends::Request::default();
+            let p = trellis_pipeline::compile::Pipeline::for_board(board, &request)?;
+            p.passes(&Default::default())
         }
+        None => trellis_passes::PASSES.iter().map(|p| p.name).collect(),
+    };
+    let infos: Vec<&trellis_passes::PassInfo> = names
+        .iter()
+        .filter_map(|n| trellis_passes::pass_info(n))
+        .collect();
+    if json {
+        println!("{}", pretty(&infos)?);
+        return Ok(());
     }
-    Ok(out)
-}
-
-fn open_path(path: &Path) -> Result<OnnxModel, Failure> {
-    OnnxModel::open(path)
-        .map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot load {}", path.display()))))
-}
-
-/// `dir/name` for a file name recorded in an artefact, refusing anything that is not a
-/// plain name (absolute paths, separators, `..`).
-fn confined(dir: &Path, name: &str) -> Result<PathBuf, Failure> {
-    let p = Path::new(name);
-    let plain = p.components().count() == 1
-        && matches!(p.components().next(), Some(std::path::Component::Normal(_)));
-    if !plain {
-        return Err(bad(anyhow::anyhow!(
-            "{}: {name:?} is not a plain file name inside the folder",
-            dir.display()
-        )));
+    for p in infos {
+        let stage = serde_json::to_value(p.stage).map_err(internal)?;
+        println!(
+            "{:<18} {:<13} {}{}",
+            p.name,
+            stage.as_str().unwrap_or(""),
+            p.summary,
+            if p.changes_numerics {
+                " (changes numerics)"
+            } else {
+                ""
+            }
+        );
     }
-    Ok(dir.join(p))
-}
-
-fn import(model: &OnnxModel, path: &Path, opts: ImportOptions) -> Result<Graph, Failure> {
-    model.import(&opts).map_err(|e| {
-        bad(anyhow::Error::new(e).context(format!("cannot import {}", path.display())))
-    })
-}
-
-fn canonicalize(g: &mut Graph, dump_after: &[String]) -> Result<(), Failure> {
-    let pm = trellis_passes::canonicalize();
-    pm.run(g, dump_after, &mut |name, g| {
-        println!("// IR after {name}");
-        print!("{}", trellis_ir::print(g));
-    })
-    .map_err(|e| match e {
-        trellis_passes::PassError::UnknownPass(..) => bad(e),
-        _ => internal(e),
-    })
+    Ok(())
 }
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
-    if is_tflite(&a.m.model) {
-        return inspect_tflite(&a);
-    }
-    let p = &a.m.model;
-    let is_cache = p.extension().is_some_and(|e| e == "cache");
-    if a.proto || is_cache {
-        let bytes = std::fs::read(p)
-            .map_err(|e| bad(anyhow::anyhow!("cannot read {}: {e}", p.display())))?;
-        let name = p
-            .file_name()
-            .map_or(String::new(), |n| n.to_string_lossy().into_owned());
-        let name = if is_cache {
-            name
-        } else {
-            format!("{name}.onnx")
-        };
-        let text = trellis_backends::tensorrt::dump(&name, &bytes).map_err(|e| {
-            bad(anyhow::Error::new(e).context(format!("cannot read {}", p.display())))
-        })?;
+    let view = insp::ArtefactView {
+        edgetpu: a.edgetpu,
+        cache_bytes: a.cache_bytes,
+        json: a.json,
+        proto: a.proto,
+    };
+    if let Some(text) = insp::artefact_text(&a.m.model, view)? {
         print!("{text}");
         return Ok(());
     }
-    let record = quantize::quantized_record(&a.m.model)?;
-    let onnx = record.as_ref().map_or(a.m.model.clone(), |r| r.0.clone());
-    let model = open_path(&onnx)?;
-    let mut shapes = parse_shapes(&a.m.input_shape)?;
-    if let Some((_, rec)) = &record {
-        shapes.extend(rec.input_shapes.clone());
-    }
     let opts = ImportOptions {
-        input_shapes: shapes,
+        input_shapes: model::parse_shapes(&a.m.input_shape)?,
         ..Default::default()
     };
-    let mut g = import(&model, &onnx, opts)?;
-    if !a.raw || record.is_some() {
-        canonicalize(&mut g, &a.dump_after)?;
+    let mut dumps = a.dumps.dumps();
+    let mut pipeline = trellis_passes::canonicalize().names();
+    if let Some(f) = model::quantized_folder(&a.m.model)? {
+        pipeline.extend(
+            trellis_passes::legalize(f.record.scheme, &f.record.keep_float)
+                .iter()
+                .map(|p| p.name()),
+        );
     }
-    if let Some((_, rec)) = &record {
-        quantize::apply_record(&mut g, rec, &a.m.model)?;
-    }
+    dumps.check(&pipeline)?;
+    let loaded = model::load(&a.m.model, opts, a.raw, &mut dumps)?;
+    print!("{}", dumps.take());
+    let g = &loaded.graph;
     if a.dot {
-        print!("{}", dot(&g));
+        print!("{}", insp::dot(g)?);
         return Ok(());
     }
-    let summary = summarize(&g, &model, &onnx);
+    let summary = insp::summarize(g, &loaded.model, &loaded.onnx)?;
     if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&summary).map_err(internal)?
-        );
+        println!("{}", pretty(&summary)?);
     } else {
-        print!("{}", render_summary(&summary));
+        print!("{}", insp::render_summary(&summary));
     }
     if a.ir {
-        print!("{}", trellis_ir::print(&g));
+        print!("{}", trellis_ir::print(g));
     }
     Ok(())
 }
 
-/// Whether a path is a TFLite flatbuffer (by extension or file identifier).
-fn is_tflite(p: &Path) -> bool {
-    if p.extension().is_some_and(|e| e == "tflite") {
-        return true;
-    }
-    let mut head = [0u8; 8];
-    std::fs::File::open(p)
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
-        .is_ok()
-        && &head[4..8] == b"TFL3"
-}
-
-/// `trellis inspect model.tflite`: the canonical dump, or the Edge TPU prediction.
-fn inspect_tflite(a: &InspectArgs) -> Result<(), Failure> {
-    use trellis_backends::tflite;
-    let p = &a.m.model;
-    let bytes = std::fs::read(p).map_err(|e| bad(anyhow::anyhow!("{}: {e}", p.display())))?;
-    let m = tflite::model::read(&bytes)
-        .map_err(|e| bad(anyhow::Error::new(e).context(format!("cannot read {}", p.display()))))?;
-    let name = p
-        .file_name()
-        .map_or("model.tflite".into(), |n| n.to_string_lossy().into_owned());
-    if a.edgetpu {
-        let r = tflite::edgetpu::analyse(&m, bytes.len() as u64, a.cache_bytes);
-        if a.json {
-            println!("{}", serde_json::to_string_pretty(&r).map_err(internal)?);
-        } else {
-            print!("{}", r.summary(&name));
-            println!();
-            print!("{}", r.log(&name));
-        }
-        return Ok(());
-    }
-    if a.json {
-        return Err(bad(anyhow::anyhow!(
-            "--json for a .tflite file goes with --edgetpu; the dump itself is text"
-        )));
-    }
-    print!("{}", tflite::model::dump(&m));
-    Ok(())
-}
-
-fn shape_str(s: &[usize]) -> String {
-    s.iter()
-        .map(|d| d.to_string())
-        .collect::<Vec<_>>()
-        .join("x")
-}
-
-fn summarize(g: &Graph, model: &OnnxModel, path: &Path) -> serde_json::Value {
-    let io = |vs: &[trellis_ir::ValueId]| -> Vec<serde_json::Value> {
-        vs.iter()
-            .map(|&v| {
-                let val = g.value(v);
-                json!({"name": val.name, "dtype": val.ty.dtype.to_string(), "shape": val.ty.shape})
-            })
-            .collect()
-    };
-    let mut by_kind: BTreeMap<&str, usize> = BTreeMap::new();
-    let mut nodes = Vec::new();
-    let order = g.topo_order().unwrap_or_default();
-    for &n in &order {
-        let node = g.node(n);
-        *by_kind.entry(node.op.kind()).or_default() += 1;
-        let c = trellis_ir::node_cost(g, n);
-        let out = g.value(node.outputs[0]);
-        nodes.push(json!({
-            "name": node.name, "op": node.op.kind(), "output": out.name,
-            "shape": out.ty.shape, "params": c.params, "macs": c.macs, "flops": c.flops,
-        }));
-    }
-    let total = trellis_ir::graph_cost(g);
-    let mut warnings = Vec::new();
-    if model.opset() < 9 {
-        warnings.push(format!(
-            "opset {} predates 9; Trellis reads it on a best-effort basis",
-            model.opset()
-        ));
-    }
-    for &n in &order {
-        let node = g.node(n);
-        if matches!(node.op, Op::BatchNorm { .. }) {
-            warnings.push(format!(
-                "node {:?}: BatchNorm without a preceding convolution stays unfolded",
-                node.name
-            ));
-        }
-    }
-    json!({
-        "model": path.display().to_string(),
-        "graph": g.name,
-        "opset": model.opset(),
-        "producer": model.producer(),
-        "inputs": io(g.inputs()),
-        "outputs": io(g.outputs()),
-        "ops": by_kind,
-        "nodes": nodes,
-        "total": {"nodes": order.len(), "params": total.params, "macs": total.macs, "flops": total.flops},
-        "warnings": warnings,
-    })
-}
-
-fn human(n: u64) -> String {
-    let f = n as f64;
-    if f >= 1e9 {
-        format!("{:.2} G", f / 1e9)
-    } else if f >= 1e6 {
-        format!("{:.2} M", f / 1e6)
-    } else if f >= 1e3 {
-        format!("{:.1} k", f / 1e3)
-    } else {
-        n.to_string()
-    }
-}
-
-fn render_summary(s: &serde_json::Value) -> String {
-    use std::fmt::Write;
-    let mut o = String::new();
-    let u = |v: &serde_json::Value| v.as_u64().unwrap_or(0);
-    let _ = writeln!(o, "model    {}", s["model"].as_str().unwrap_or(""));
-    let _ = writeln!(
-        o,
-        "graph    {}  (opset {}, producer {:?})",
-        s["graph"].as_str().unwrap_or(""),
-        s["opset"],
-        s["producer"].as_str().unwrap_or("")
-    );
-    for (label, key) in [("input ", "inputs"), ("output", "outputs")] {
-        for v in s[key].as_array().into_iter().flatten() {
-            let shape: Vec<usize> = serde_json::from_value(v["shape"].clone()).unwrap_or_default();
-            let _ = writeln!(
-                o,
-                "{label}   {} {}[{}]",
-                v["name"].as_str().unwrap_or(""),
-                v["dtype"].as_str().unwrap_or(""),
-                shape_str(&shape)
-            );
-        }
-    }
-    let t = &s["total"];
-    let _ = writeln!(o, "nodes    {}", u(&t["nodes"]));
-    let _ = writeln!(
-        o,
-        "params   {} ({} as f32)",
-        u(&t["params"]),
-        human(u(&t["params"]) * 4) + "B"
-    );
-    let _ = writeln!(o, "MACs     {} ({})", u(&t["macs"]), human(u(&t["macs"])));
-    let _ = writeln!(o, "FLOPs    {} ({})", u(&t["flops"]), human(u(&t["flops"])));
-    let _ = writeln!(o, "\nops by kind");
-    for (k, v) in s["ops"].as_object().into_iter().flatten() {
-        let _ = writeln!(o, "  {k:<20} {}", v);
-    }
-    let _ = writeln!(
-        o,
-        "\n  {:<40} {:<18} {:<18} {:>10} {:>14}",
-        "node", "op", "output shape", "params", "MACs"
-    );
-    for n in s["nodes"].as_array().into_iter().flatten() {
-        let shape: Vec<usize> = serde_json::from_value(n["shape"].clone()).unwrap_or_default();
-        let _ = writeln!(
-            o,
-            "  {:<40} {:<18} {:<18} {:>10} {:>14}",
-            n["name"].as_str().unwrap_or(""),
-            n["op"].as_str().unwrap_or(""),
-            shape_str(&shape),
-            u(&n["params"]),
-            u(&n["macs"])
-        );
-    }
-    let warnings = s["warnings"].as_array().cloned().unwrap_or_default();
-    if !warnings.is_empty() {
-        let _ = writeln!(o, "\nwarnings");
-        for w in warnings {
-            let _ = writeln!(o, "  {}", w.as_str().unwrap_or(""));
-        }
-    }
-    o
-}
-
-fn dot(g: &Graph) -> String {
-    use std::fmt::Write;
-    let mut o = String::from(
-        "digraph trellis {\n  rankdir=TB;\n  node [shape=box, fontname=\"monospace\"];\n",
-    );
-    let order = g.topo_order().unwrap_or_default();
-    let esc = |s: &str| s.replace('\\', "\\\\").replace('"', "\\\"");
-    for &i in g.inputs() {
-        let v = g.value(i);
-        let _ = writeln!(
-            o,
-            "  \"v:{}\" [label=\"{}\\n{}\", shape=ellipse];",
-            esc(&v.name),
-            esc(&v.name),
-            v.ty
-        );
-    }
-    for &n in &order {
-        let node = g.node(n);
-        let _ = writeln!(
-            o,
-            "  \"n:{}\" [label=\"{}\\n{}\"];",
-            esc(&node.name),
-            esc(&node.name),
-            node.op.kind()
-        );
-    }
-    for &n in &order {
-        let node = g.node(n);
-        for &i in &node.inputs {
-            let v = g.value(i);
-            let src = match g.producer(i) {
-                Some(p) => format!("n:{}", esc(&g.node(p).name)),
-                None if g.inputs().contains(&i) => format!("v:{}", esc(&v.name)),
-                None => continue, // constants are not drawn
-            };
-            let _ = writeln!(
-                o,
-                "  \"{src}\" -> \"n:{}\" [label=\"{}\"];",
-                esc(&node.name),
-                v.ty
-            );
-        }
-    }
-    for &out in g.outputs() {
-        let v = g.value(out);
-        let _ = writeln!(
-            o,
-            "  \"out:{}\" [label=\"{}\", shape=ellipse];",
-            esc(&v.name),
-            esc(&v.name)
-        );
-        if let Some(p) = g.producer(out) {
-            let _ = writeln!(
-                o,
-                "  \"n:{}\" -> \"out:{}\";",
-                esc(&g.node(p).name),
-                esc(&v.name)
-            );
-        }
-    }
-    o.push_str("}\n");
-    o
-}
-
-fn run(a: RunArgs) -> Result<(), Failure> {
-    let record = quantize::quantized_record(&a.m.model)?;
-    let onnx = record.as_ref().map_or(a.m.model.clone(), |r| r.0.clone());
-    if record.is_some() && a.profile {
-        return Err(bad(anyhow::anyhow!(
-            "--profile times the FP32 interpreter; give the ONNX model, not a quantised folder"
-        )));
-    }
-    let model = open_path(&onnx)?;
-    let names = model.input_names();
-    // Bind inputs to names; an unnamed one goes to the first graph input.
+/// Reads the `--input` bindings: `NAME=FILE.npy`, or `FILE.npy` for the first input.
+fn bind_inputs(specs: &[String], names: &[String]) -> Result<BTreeMap<String, Tensor>, Failure> {
     let mut bound: BTreeMap<String, Tensor> = BTreeMap::new();
-    for spec in &a.input {
+    for spec in specs {
         let (name, file) = match spec.split_once('=') {
             Some((n, f)) => (n.to_string(), f.to_string()),
             None => {
@@ -661,25 +407,32 @@ fn run(a: RunArgs) -> Result<(), Failure> {
             return Err(bad(anyhow::anyhow!("input {name:?} is given twice")));
         }
     }
-    let hints = bound
-        .iter()
-        .map(|(n, t)| (n.clone(), t.shape.clone()))
-        .collect();
-    let mut shapes = parse_shapes(&a.m.input_shape)?;
-    if let Some((_, rec)) = &record {
-        shapes.extend(rec.input_shapes.clone());
+    Ok(bound)
+}
+
+fn run(a: RunArgs) -> Result<(), Failure> {
+    let folder = model::quantized_folder(&a.m.model)?;
+    if folder.is_some() && a.profile {
+        return Err(bad(anyhow::anyhow!(
+            "--profile times the FP32 interpreter; give the ONNX model, not a quantised folder"
+        )));
     }
+    let onnx = folder
+        .as_ref()
+        .map_or(a.m.model.clone(), |f| f.onnx.clone());
+    let names = model::open(&onnx)?.input_names();
+    let mut bound = bind_inputs(&a.input, &names)?;
     let opts = ImportOptions {
-        input_shapes: shapes,
-        shape_hints: hints,
+        input_shapes: model::parse_shapes(&a.m.input_shape)?,
+        shape_hints: bound
+            .iter()
+            .map(|(n, t)| (n.clone(), t.shape.clone()))
+            .collect(),
     };
-    let mut g = import(&model, &onnx, opts)?;
-    canonicalize(&mut g, &[])?;
-    if let Some((_, rec)) = &record {
-        quantize::apply_record(&mut g, rec, &a.m.model)?;
-    }
+    let loaded = model::load(&a.m.model, opts, false, &mut trellis_passes::NoObserver)?;
+    let mut g = loaded.graph;
     if a.fp16_weights || a.fp16 {
-        if record.is_some() {
+        if folder.is_some() {
             return Err(bad(anyhow::anyhow!(
                 "--fp16 and --fp16-weights apply to a float model, not a quantised folder"
             )));
@@ -690,7 +443,7 @@ fn run(a: RunArgs) -> Result<(), Failure> {
             trellis_interp::fp16::round_weights(&mut g);
         }
     }
-    let prepared = record.as_ref().map(|(_, rec)| rec.scheme.prepare(&g));
+    let prepared = folder.as_ref().map(|f| f.record.scheme.prepare(&g));
     let mut inputs = Vec::new();
     for &i in g.inputs() {
         let val = g.value(i);
@@ -717,17 +470,14 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         }
         inputs.push(t);
     }
-    let threads = a.threads.unwrap_or(0);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .map_err(internal)?;
+    let pool = trellis_pipeline::rayon_pool(a.threads)?;
     let started = std::time::Instant::now();
     let (outs, times) = pool
         .install(|| {
-            if let (Some((_, rec)), Some(p)) = (&record, &prepared) {
-                rec.scheme
-                    .execute(p, &rec.keep_float, &inputs, None)
+            if let (Some(f), Some(p)) = (&folder, &prepared) {
+                f.record
+                    .scheme
+                    .execute(p, &f.record.keep_float, &inputs, None)
                     .map(|o| (o, None))
             } else if a.fp16 {
                 trellis_interp::fp16::run_f16_storage(&g, &inputs).map(|o| (o, None))
@@ -752,7 +502,7 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         })
         .collect::<Result<_, _>>()
         .map_err(|e| internal(anyhow::anyhow!(e)))?;
-    output::write_all(&a.out, &files)
+    trellis::output::write_all(&a.out, &files)
         .with_context(|| format!("cannot write outputs to {}", a.out.display()))
         .map_err(internal)?;
     let written: Vec<serde_json::Value> = g
@@ -765,8 +515,8 @@ fn run(a: RunArgs) -> Result<(), Failure> {
                    "dtype": v.ty.dtype.to_string(), "shape": v.ty.shape})
         })
         .collect();
+    let threads = pool.current_num_threads();
     if a.json {
-        let threads = pool.current_num_threads();
         let mut doc = json!({"outputs": written, "run_ms": elapsed_ms, "threads": threads});
         if let Some(times) = &times {
             doc["profile"] = times
@@ -778,23 +528,20 @@ fn run(a: RunArgs) -> Result<(), Failure> {
                 .collect();
         }
         println!("{doc}");
-    } else {
-        for (w, &o) in written.iter().zip(g.outputs()) {
-            println!(
-                "{}  {}  {}",
-                w["path"].as_str().unwrap_or(""),
-                g.value(o).name,
-                g.value(o).ty
-            );
-        }
+        return Ok(());
+    }
+    for (w, &o) in written.iter().zip(g.outputs()) {
         println!(
-            "ran in {elapsed_ms:.1} ms on {} threads",
-            pool.current_num_threads()
+            "{}  {}  {}",
+            w["path"].as_str().unwrap_or(""),
+            g.value(o).name,
+            g.value(o).ty
         );
-        if let Some(times) = &times {
-            for line in trellis::profile::render(&g, times, 15) {
-                println!("{line}");
-            }
+    }
+    println!("ran in {elapsed_ms:.1} ms on {threads} threads");
+    if let Some(times) = &times {
+        for line in trellis::profile::render(&g, times, 15) {
+            println!("{line}");
         }
     }
     Ok(())

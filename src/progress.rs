@@ -2,6 +2,7 @@
 //! and pipes stay clean.
 
 use std::io::IsTerminal;
+use std::sync::Mutex;
 
 /// A one-line progress indicator on stderr when it is a terminal.
 pub struct Progress {
@@ -38,6 +39,29 @@ impl Progress {
             if done == self.total {
                 eprintln!();
             }
+        }
+    }
+}
+
+/// The pipeline's progress reports drawn as a [`Progress`] bar per step.
+#[derive(Default)]
+pub struct Bars {
+    current: Mutex<Option<Progress>>,
+}
+
+impl trellis_pipeline::progress::Progress for Bars {
+    fn start(&self, label: &str, total: usize) {
+        *self.current.lock().unwrap_or_else(|e| e.into_inner()) = Some(Progress::new(total, label));
+    }
+
+    fn tick(&self, done: usize) {
+        if let Some(p) = self
+            .current
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .as_ref()
+        {
+            p.tick(done);
         }
     }
 }

@@ -72,8 +72,8 @@ fn labelled_hues(a: &BoxesArgs) -> Result<Vec<(f64, usize)>, Failure> {
         )));
     }
     let card = json!({"task": "detection", "classes": CLASSES});
-    let crate::eval::Dataset::Detection(items) =
-        crate::eval::open_dataset(&a.images, Some(&a.annotations), &card)?
+    let trellis_pipeline::eval::Dataset::Detection(items) =
+        trellis_pipeline::eval::open_dataset(&a.images, Some(&a.annotations), &card)?
     else {
         return Err(internal(anyhow::anyhow!("expected a detection dataset")));
     };

@@ -24,7 +24,7 @@ fn main() {
 
     let mut g = trellis_frontend::load_file(model.as_ref(), &Default::default()).expect("imports");
     trellis_passes::canonicalize()
-        .run(&mut g, &[], &mut |_, _| {})
+        .run(&mut g, &mut trellis_passes::NoObserver)
         .expect("canonicalises");
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)

@@ -21,7 +21,7 @@ impl Pass for FoldBatchNorm {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         let mut changed = false;
-        for n in g.topo_order().unwrap_or_default() {
+        for n in crate::order(g)? {
             if !g.contains_node(n) {
                 continue;
             }

@@ -15,7 +15,7 @@ impl Pass for FoldConstants {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         let mut changed = false;
-        let order = g.topo_order().unwrap_or_default();
+        let order = crate::order(g)?;
         for n in order {
             let node = g.node(n).clone();
             if node.inputs.is_empty() || !node.inputs.iter().all(|&i| g.const_of(i).is_some()) {

@@ -84,7 +84,7 @@ impl Pass for LegalizeEdgetpu {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         let mut changed = false;
-        for n in g.topo_order().unwrap_or_default() {
+        for n in crate::order(g)? {
             let name = g.node(n).name.clone();
             changed |= rewrite(g, n).map_err(|message| PassError::Node {
                 pass: "legalize-edgetpu",

@@ -23,7 +23,7 @@ impl Pass for LegalizeTflite {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         let mut changed = false;
-        for n in g.topo_order().unwrap_or_default() {
+        for n in crate::order(g)? {
             let node = g.node(n).clone();
             let err = |message: String| PassError::Node {
                 pass: "legalize-tflite",

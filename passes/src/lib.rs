@@ -1,9 +1,11 @@
 //! # trellis-passes — graph rewrites and the pass manager
 //!
 //! A [`Pass`] is a small named rewrite of a [`Graph`]; a [`PassManager`] runs an explicit
-//! list of them, verifying the graph after each one and optionally handing the IR after a
-//! named pass to a dump callback (`--dump-after PASS`). Boards list their pipelines
-//! explicitly; [`canonicalize`] is the pipeline every board starts with.
+//! list of them, verifying the graph after each one and showing it to a [`PassObserver`]
+//! before and after each (`--dump-before PASS`, `--dump-after PASS`: rustc's MIR dumps).
+//! Pipelines are explicit lists: [`canonicalize`] is the one every board starts with,
+//! [`legalize`] a scheme's rewrites before calibration, and the schemes' passes
+//! ([`quantize::Scheme::pass`]) annotate after it. [`PASSES`] names every pass there is.
 //!
 //! Passes live one per module. A pass that changes numerics says so in its doc comment.
 
@@ -11,12 +13,14 @@ pub mod calibrate;
 pub mod dead_code;
 pub mod fold_batchnorm;
 pub mod fold_constants;
+pub mod legalize_dpu;
 pub mod legalize_edgetpu;
 pub mod legalize_tflite;
 pub mod quantize;
 pub mod remove_noops;
 
-use trellis_ir::{Graph, VerifyError, verify};
+use std::collections::BTreeSet;
+use trellis_ir::{Graph, NodeId, VerifyError, verify};
 
 /// Why a pass failed.
 #[derive(Debug, thiserror::Error)]
@@ -39,17 +43,138 @@ pub enum PassError {
         /// The verifier's findings.
         source: VerifyError,
     },
-    /// `--dump-after` named no pass of the pipeline.
-    #[error("--dump-after {0}: no such pass in this pipeline (passes: {1})")]
-    UnknownPass(String, String),
+    /// The graph has a cycle, so it has no order to rewrite it in.
+    #[error("the graph has a cycle through node {0:?}")]
+    Cycle(String),
 }
 
 /// A graph rewrite.
 pub trait Pass {
-    /// Stable kebab-case name, used by `--dump-after` and in errors.
+    /// Stable kebab-case name, used by `--dump-after` and in errors (listed in [`PASSES`]).
     fn name(&self) -> &'static str;
     /// Rewrites `g`; returns whether anything changed.
     fn run(&self, g: &mut Graph) -> Result<bool, PassError>;
+}
+
+/// The graph's nodes in its deterministic topological order, or the cycle as an error.
+pub fn order(g: &Graph) -> Result<Vec<NodeId>, PassError> {
+    g.topo_order()
+        .map_err(|n| PassError::Cycle(g.node(n).name.clone()))
+}
+
+/// Sees the graph around every pass a [`PassManager`] runs.
+pub trait PassObserver {
+    /// Before `pass` runs.
+    fn before(&mut self, _pass: &str, _g: &Graph) {}
+    /// After `pass` ran and the graph verified.
+    fn after(&mut self, _pass: &str, _g: &Graph) {}
+}
+
+/// An observer that looks at nothing.
+pub struct NoObserver;
+
+impl PassObserver for NoObserver {}
+
+/// Where in a board's pipeline a pass runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Stage {
+    /// Every board, right after import.
+    Canonicalize,
+    /// A target's rewrites before calibration.
+    Legalize,
+    /// A scheme's annotation after calibration.
+    Quantize,
+    /// A target's rewrites after quantisation.
+    Lower,
+}
+
+/// A pass as the registry lists it.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct PassInfo {
+    /// Its name.
+    pub name: &'static str,
+    /// Its stage.
+    pub stage: Stage,
+    /// Whether it changes what the graph computes (beyond the last bits of FP32).
+    pub changes_numerics: bool,
+    /// One line on what it does.
+    pub summary: &'static str,
+}
+
+/// Every pass Trellis has, in pipeline order.
+pub const PASSES: &[PassInfo] = &[
+    PassInfo {
+        name: "fold-constants",
+        stage: Stage::Canonicalize,
+        changes_numerics: false,
+        summary: "evaluate nodes whose inputs are all constant",
+    },
+    PassInfo {
+        name: "fold-batchnorm",
+        stage: Stage::Canonicalize,
+        changes_numerics: false,
+        summary: "fold inference BatchNorm into the convolution or matrix product before it",
+    },
+    PassInfo {
+        name: "remove-noops",
+        stage: Stage::Canonicalize,
+        changes_numerics: false,
+        summary: "remove identities, dropouts and reshapes to the same shape",
+    },
+    PassInfo {
+        name: "dead-code",
+        stage: Stage::Canonicalize,
+        changes_numerics: false,
+        summary: "remove nodes that reach no graph output",
+    },
+    PassInfo {
+        name: "legalize-tflite",
+        stage: Stage::Legalize,
+        changes_numerics: false,
+        summary: "rewrite ops without an int8 TFLite kernel (HardSigmoid, spatial Mean)",
+    },
+    PassInfo {
+        name: "legalize-edgetpu",
+        stage: Stage::Legalize,
+        changes_numerics: false,
+        summary: "rewrite LeakyReLU and HardSwish into operators the Edge TPU maps",
+    },
+    PassInfo {
+        name: "legalize-dpu",
+        stage: Stage::Legalize,
+        changes_numerics: true,
+        summary: "give every LeakyReLU the DPU's slope 26/256",
+    },
+    PassInfo {
+        name: "quantize-tflite",
+        stage: Stage::Quantize,
+        changes_numerics: true,
+        summary: "TFLite int8: asymmetric activations, per-channel weights, int32 biases",
+    },
+    PassInfo {
+        name: "quantize-tensorrt",
+        stage: Stage::Quantize,
+        changes_numerics: true,
+        summary: "TensorRT explicit int8: symmetric Q/DQ where TensorRT places them",
+    },
+    PassInfo {
+        name: "quantize-dpu",
+        stage: Stage::Quantize,
+        changes_numerics: true,
+        summary: "Vitis AI DPU: power-of-two int8 everywhere",
+    },
+    PassInfo {
+        name: "quantize-nbit",
+        stage: Stage::Quantize,
+        changes_numerics: true,
+        summary: "FINN n-bit: symmetric n-bit weights and activations, bipolar at one bit",
+    },
+];
+
+/// The registry entry of a pass name.
+pub fn pass_info(name: &str) -> Option<&'static PassInfo> {
+    PASSES.iter().find(|p| p.name == name)
 }
 
 /// Runs passes in order, verifying after each.
@@ -68,48 +193,40 @@ impl<'a> PassManager<'a> {
         self.passes.iter().map(|p| p.name()).collect()
     }
 
-    /// Runs every pass; after a pass named in `dump_after`, calls `dump(name, graph)`.
-    pub fn run(
-        &self,
-        g: &mut Graph,
-        dump_after: &[String],
-        dump: &mut dyn FnMut(&str, &Graph),
-    ) -> Result<(), PassError> {
-        let names = self.names();
-        for d in dump_after {
-            if !names.contains(&d.as_str()) {
-                return Err(PassError::UnknownPass(d.clone(), names.join(", ")));
-            }
-        }
+    /// Runs every pass, showing the graph to `observer` before and after each.
+    pub fn run(&self, g: &mut Graph, observer: &mut dyn PassObserver) -> Result<(), PassError> {
         for p in &self.passes {
+            observer.before(p.name(), g);
             p.run(g)?;
             verify(g).map_err(|source| PassError::Verify {
                 pass: p.name(),
                 source,
             })?;
-            if dump_after.iter().any(|d| d == p.name()) {
-                dump(p.name(), g);
-            }
+            observer.after(p.name(), g);
         }
         Ok(())
     }
 }
 
-/// The pipeline a scheme runs after canonicalisation and before calibration: for TFLite
-/// `legalize-tflite` then `dead-code`; for the Edge TPU also `legalize-edgetpu`; nothing
-/// for the others.
-pub fn legalize(scheme: quantize::Scheme) -> PassManager<'static> {
+/// The passes a scheme runs after canonicalisation and before calibration: for TFLite
+/// `legalize-tflite` then `dead-code`; for the Edge TPU `legalize-tflite`,
+/// `legalize-edgetpu`, `dead-code`; for the DPU `legalize-dpu` (LeakyReLUs outside
+/// `keep_float`); nothing for the others.
+pub fn legalize(scheme: quantize::Scheme, keep_float: &BTreeSet<String>) -> Vec<Box<dyn Pass>> {
     match scheme {
-        quantize::Scheme::Tflite => PassManager::new(vec![
+        quantize::Scheme::Tflite => vec![
             Box::new(legalize_tflite::LegalizeTflite),
             Box::new(dead_code::DeadCode),
-        ]),
-        quantize::Scheme::Edgetpu => PassManager::new(vec![
+        ],
+        quantize::Scheme::Edgetpu => vec![
             Box::new(legalize_tflite::LegalizeTflite),
             Box::new(legalize_edgetpu::LegalizeEdgetpu),
             Box::new(dead_code::DeadCode),
-        ]),
-        _ => PassManager::new(vec![]),
+        ],
+        quantize::Scheme::Dpu => vec![Box::new(legalize_dpu::LegalizeDpu {
+            keep_float: keep_float.clone(),
+        })],
+        _ => vec![],
     }
 }
 
@@ -122,4 +239,52 @@ pub fn canonicalize() -> PassManager<'static> {
         Box::new(remove_noops::RemoveNoops),
         Box::new(dead_code::DeadCode),
     ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quantize::Scheme;
+
+    /// Every pass a pipeline builds is in the registry, at the stage it runs in.
+    #[test]
+    fn every_pass_is_registered_at_its_stage() {
+        let at = |names: Vec<&str>, stage: Stage| {
+            for n in names {
+                let info = pass_info(n).unwrap_or_else(|| panic!("{n} is not registered"));
+                assert!(
+                    info.stage == stage || n == "dead-code",
+                    "{n} registered at {:?}",
+                    info.stage
+                );
+            }
+        };
+        at(canonicalize().names(), Stage::Canonicalize);
+        let schemes = [
+            Scheme::Tflite,
+            Scheme::Edgetpu,
+            Scheme::Tensorrt,
+            Scheme::Dpu,
+            Scheme::Nbit {
+                weight_bits: 4,
+                act_bits: 4,
+            },
+        ];
+        let cal = calibrate::Calibration::default();
+        for s in schemes {
+            at(
+                legalize(s, &BTreeSet::new())
+                    .iter()
+                    .map(|p| p.name())
+                    .collect(),
+                Stage::Legalize,
+            );
+            at(
+                vec![s.pass(&cal, Default::default()).name()],
+                Stage::Quantize,
+            );
+        }
+        let names: BTreeSet<&str> = PASSES.iter().map(|p| p.name).collect();
+        assert_eq!(names.len(), PASSES.len(), "a name registered twice");
+    }
 }

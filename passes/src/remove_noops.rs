@@ -38,7 +38,7 @@ impl Pass for RemoveNoops {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         let mut changed = false;
-        for n in g.topo_order().unwrap_or_default() {
+        for n in crate::order(g)? {
             if !is_noop(g, n) {
                 continue;
             }

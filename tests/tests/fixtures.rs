@@ -21,7 +21,7 @@ fn run_trellis(name: &str, threads: usize) -> Vec<Tensor> {
     let path = repo_root().join(format!("models/fixtures/{name}.onnx"));
     let mut g = trellis_frontend::load_file(&path, &ImportOptions::default()).expect("imports");
     trellis_passes::canonicalize()
-        .run(&mut g, &[], &mut |_, _| {})
+        .run(&mut g, &mut trellis_passes::NoObserver)
         .expect("canonicalises");
     let x = read_npy(&repo_root().join(format!("models/fixtures/{name}.input.npy")));
     let pool = rayon_pool(threads);
@@ -149,7 +149,7 @@ fn observer_sees_every_value_once() {
     let path = repo_root().join("models/fixtures/tiny_resnet.onnx");
     let mut g = trellis_frontend::load_file(&path, &ImportOptions::default()).unwrap();
     trellis_passes::canonicalize()
-        .run(&mut g, &[], &mut |_, _| {})
+        .run(&mut g, &mut trellis_passes::NoObserver)
         .unwrap();
     let x = read_npy(&repo_root().join("models/fixtures/tiny_resnet.input.npy"));
     let mut seen = std::collections::BTreeMap::new();

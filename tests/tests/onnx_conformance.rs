@@ -119,7 +119,7 @@ fn run_case_inner(dir: &Path, model: &Path) -> Outcome {
         Err(e) => return Outcome::Fail(format!("import: {e}")),
     };
     let mut g = g;
-    if let Err(e) = trellis_passes::canonicalize().run(&mut g, &[], &mut |_, _| {}) {
+    if let Err(e) = trellis_passes::canonicalize().run(&mut g, &mut trellis_passes::NoObserver) {
         return Outcome::Fail(format!("canonicalize: {e}"));
     }
     let sets = match data_sets(dir, model, &g) {

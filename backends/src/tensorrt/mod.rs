@@ -24,6 +24,12 @@
 
 pub mod cache;
 pub mod recipe;
+mod target;
+
+pub use target::{
+    Build, CacheInfo, OnnxIo, Placement, Qdq, TENSORRT, TensorrtProfile, TensorrtReport,
+    TensorrtTarget,
+};
 
 use crate::{Artefact, Precision};
 use std::collections::BTreeSet;
@@ -235,6 +241,12 @@ pub fn emit(g: &Graph, o: &TensorrtOptions) -> Result<(Vec<Artefact>, Emitted), 
         ..Default::default()
     };
     match o.precision {
+        Precision::Bits { .. } => {
+            return Err(TensorrtError::Options(format!(
+                "TensorRT has no {} form; it runs int8, fp16 and fp32",
+                o.precision
+            )));
+        }
         Precision::Fp32 => {}
         Precision::Fp16 => out.push(Artefact {
             name: "model_fp16.onnx".into(),

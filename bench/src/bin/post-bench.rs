@@ -36,7 +36,7 @@ fn main() {
     let model = trellis_frontend::OnnxModel::open(&dir.join("model.onnx")).unwrap();
     let mut g = model.import(&Default::default()).unwrap();
     trellis_passes::canonicalize()
-        .run(&mut g, &[], &mut |_, _| {})
+        .run(&mut g, &mut trellis_passes::NoObserver)
         .unwrap();
     let img = preprocess::load_image(image).unwrap();
     let x = Tensor::from_f32(spec.shape(), spec.tensor(&img));

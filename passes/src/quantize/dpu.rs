@@ -16,8 +16,8 @@
 //! The head's tail (what follows the last weighted layer: a detector's reshapes,
 //! transposes and concatenations) is left in float, as Vitis AI runs it on the CPU.
 //!
-//! **Changes numerics:** LeakyReLU slopes become 26/256 = 0.1015625, the only slope the
-//! DPU computes.
+//! Changes no op: the DPU's LeakyReLU slope (26/256) is `legalize-dpu`'s, before
+//! calibration.
 
 use super::{Groups, QuantizeOptions, activations, observed, weight_axis};
 use crate::calibrate::observers::{MAX_FIX_POS, diffs_fix_pos};
@@ -26,8 +26,7 @@ use crate::{Pass, PassError};
 use std::collections::{BTreeSet, HashMap};
 use trellis_ir::{Graph, Op, Quant, QuantParams, Rounding, ValueId};
 
-/// The DPU's only LeakyReLU slope.
-pub const DPU_LEAKY_ALPHA: f32 = 26.0 / 256.0;
+pub use crate::legalize_dpu::DPU_LEAKY_ALPHA;
 
 /// The DPU quantisation pass.
 pub struct QuantizeDpu<'a> {
@@ -48,19 +47,6 @@ pub fn fix_pos_for_range(r: Range) -> i32 {
     fp.min(MAX_FIX_POS)
 }
 
-/// Sets every LeakyReLU slope (outside `keep_float`) to the DPU's 26/256. **Changes
-/// numerics.** Loading a DPU-quantised model repeats it.
-pub fn snap_leaky_slopes(g: &mut Graph, keep_float: &BTreeSet<String>) {
-    for n in g.topo_order().unwrap_or_default() {
-        if keep_float.contains(&g.node(n).name) {
-            continue;
-        }
-        if let Op::LeakyRelu { alpha } = g.op_mut(n) {
-            *alpha = DPU_LEAKY_ALPHA;
-        }
-    }
-}
-
 fn p2(fix_pos: i32) -> Quant {
     Quant::i8(QuantParams::PowerOfTwo { fix_pos })
 }
@@ -73,11 +59,10 @@ impl Pass for QuantizeDpu<'_> {
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         super::clear(g);
         let keep = &self.options.keep_float;
-        snap_leaky_slopes(g, keep);
-        let order = g.topo_order().unwrap_or_default();
+        let order = crate::order(g)?;
         // The head's tail runs on the CPU in float, as Vitis AI partitions it: the last
         // convolutions keep their own positions and their outputs are dequantised there.
-        let tail: BTreeSet<ValueId> = super::tail_nodes(g)
+        let tail: BTreeSet<ValueId> = super::tail_nodes(g)?
             .into_iter()
             .flat_map(|n| g.node(n).outputs.clone())
             .collect();
@@ -85,14 +70,14 @@ impl Pass for QuantizeDpu<'_> {
             .iter()
             .cloned()
             .chain(
-                super::tail_nodes(g)
+                super::tail_nodes(g)?
                     .into_iter()
                     .map(|n| g.node(n).name.clone()),
             )
             .collect();
         let keep = &cpu;
-        let mut groups = Groups::new(g, &BTreeSet::new(), keep);
-        let acts: Vec<ValueId> = activations(g)
+        let mut groups = Groups::new(g, &BTreeSet::new(), keep)?;
+        let acts: Vec<ValueId> = activations(g)?
             .into_iter()
             .filter(|v| !tail.contains(v))
             .collect();

@@ -22,6 +22,7 @@ pub mod nbit;
 pub mod tensorrt;
 pub mod tflite;
 
+use crate::PassError;
 use crate::calibrate::{Calibration, Method, Range};
 use std::collections::{BTreeSet, HashMap};
 use trellis_ir::{BinaryOp, DType, Graph, NodeId, Op, Quant, QuantParams, UnaryOp, ValueId};
@@ -56,21 +57,21 @@ pub fn clear(g: &mut Graph) {
 }
 
 /// The f32 activation values of a graph: inputs and node outputs, in topological order.
-pub(crate) fn activations(g: &Graph) -> Vec<ValueId> {
+pub(crate) fn activations(g: &Graph) -> Result<Vec<ValueId>, PassError> {
     let mut out: Vec<ValueId> = g
         .inputs()
         .iter()
         .copied()
         .filter(|&v| g.value(v).ty.dtype == DType::F32)
         .collect();
-    for n in g.topo_order().unwrap_or_default() {
+    for n in crate::order(g)? {
         for &o in &g.node(n).outputs {
             if g.value(o).ty.dtype == DType::F32 {
                 out.push(o);
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// The range calibration gives a value (by name), or `None` if it was never observed.
@@ -134,13 +135,16 @@ impl Groups {
     /// Groups for a graph: pass-through ops join output and inputs, fused activations join
     /// producer and activation; values in `fixed` (parameters set by the target) and
     /// nodes in `keep_float` join nothing.
-    pub fn new(g: &Graph, fixed: &BTreeSet<ValueId>, keep_float: &BTreeSet<String>) -> Groups {
+    pub fn new(
+        g: &Graph,
+        fixed: &BTreeSet<ValueId>,
+        keep_float: &BTreeSet<String>,
+    ) -> Result<Groups, PassError> {
         let mut gr = Groups {
             parent: HashMap::new(),
             rangeless: BTreeSet::new(),
         };
-        let order = g.topo_order().unwrap_or_default();
-        for &n in &order {
+        for n in crate::order(g)? {
             let node = g.node(n);
             if keep_float.contains(&node.name) {
                 continue;
@@ -176,7 +180,7 @@ impl Groups {
                 gr.rangeless.insert(node.inputs[0]);
             }
         }
-        gr
+        Ok(gr)
     }
 
     fn find(&mut self, v: ValueId) -> ValueId {
@@ -256,8 +260,8 @@ pub(crate) fn annotate_weights_per_channel(
     keep_float: &BTreeSet<String>,
     qmax: f32,
     dtype: DType,
-) {
-    for n in g.topo_order().unwrap_or_default() {
+) -> Result<(), PassError> {
+    for n in crate::order(g)? {
         if keep_float.contains(&g.node(n).name) {
             continue;
         }
@@ -268,6 +272,7 @@ pub(crate) fn annotate_weights_per_channel(
             g.value_mut(w).quant = Some(weight_quant(scales, Some(axis), dtype));
         }
     }
+    Ok(())
 }
 
 /// The weight input of a weighted node and the axis its output channels run along.
@@ -288,8 +293,8 @@ pub(crate) fn weight_axis(g: &Graph, n: NodeId) -> Option<(ValueId, usize)> {
 /// The head's tail: nodes that are not weighted layers and from which no weighted layer
 /// is reachable (the reshapes, transposes and concatenations after the last convolution
 /// of a detector). TensorRT leaves them in float; on a DPU board they run on the CPU.
-pub fn tail_nodes(g: &Graph) -> BTreeSet<NodeId> {
-    let order = g.topo_order().unwrap_or_default();
+pub fn tail_nodes(g: &Graph) -> Result<BTreeSet<NodeId>, PassError> {
+    let order = crate::order(g)?;
     let mut feeds_weighted: BTreeSet<NodeId> = BTreeSet::new();
     for &n in order.iter().rev() {
         let node = g.node(n);
@@ -305,18 +310,17 @@ pub fn tail_nodes(g: &Graph) -> BTreeSet<NodeId> {
             feeds_weighted.insert(n);
         }
     }
-    order
+    Ok(order
         .into_iter()
         .filter(|n| !feeds_weighted.contains(n))
-        .collect()
+        .collect())
 }
 
 /// Names of nodes in `keep_float` that the graph does not have.
 pub fn unknown_nodes(g: &Graph, keep_float: &BTreeSet<String>) -> Vec<String> {
     let names: BTreeSet<&str> = g
-        .topo_order()
-        .unwrap_or_default()
-        .into_iter()
+        .dag()
+        .node_indices()
         .map(|n| g.node(n).name.as_str())
         .collect();
     keep_float
@@ -349,6 +353,29 @@ pub enum Scheme {
 }
 
 impl Scheme {
+    /// The names `--scheme` takes (`nbit` with its bit widths given apart).
+    pub const NAMES: [&'static str; 5] = ["tflite", "edgetpu", "tensorrt", "dpu", "nbit"];
+
+    /// The scheme a name means (`nbit` at 4 bits).
+    pub fn parse(name: &str) -> Option<Scheme> {
+        Some(match name {
+            "tflite" => Scheme::Tflite,
+            "edgetpu" => Scheme::Edgetpu,
+            "tensorrt" => Scheme::Tensorrt,
+            "dpu" => Scheme::Dpu,
+            "nbit" => Scheme::Nbit {
+                weight_bits: 4,
+                act_bits: 4,
+            },
+            _ => return None,
+        })
+    }
+
+    /// Whether the scheme stores 8-bit integers (every scheme but n-bit).
+    pub fn is_int8(self) -> bool {
+        !matches!(self, Scheme::Nbit { .. })
+    }
+
     /// The CLI spelling.
     pub fn name(self) -> &'static str {
         match self {
@@ -489,8 +516,8 @@ impl QuantizedModel {
         }
     }
 
-    /// Applies the record to the canonicalised graph of its ONNX model: the scheme's op
-    /// rewrites, then every annotation. Fails if the format is unknown, a named value is
+    /// Applies the record to the canonicalised and legalised graph of its ONNX model (the
+    /// scheme's [`crate::legalize`] passes already run): every annotation. Fails if the format is unknown, a named value is
     /// missing, or the annotated graph does not verify.
     pub fn apply(&self, g: &mut Graph) -> Result<(), String> {
         if self.format != QUANTIZED_FORMAT {
@@ -500,9 +527,6 @@ impl QuantizedModel {
             ));
         }
         clear(g);
-        if self.scheme == Scheme::Dpu {
-            dpu::snap_leaky_slopes(g, &self.keep_float);
-        }
         let by_name: HashMap<String, ValueId> = g
             .live_values()
             .into_iter()

@@ -54,7 +54,7 @@ impl Pass for QuantizeNbit<'_> {
             }
         }
         super::clear(g);
-        for v in activations(g) {
+        for v in activations(g)? {
             let Some(r) = observed(self.calibration, g, v, &self.options) else {
                 continue;
             };
@@ -71,7 +71,7 @@ impl Pass for QuantizeNbit<'_> {
             });
         }
         let (dtype, qmax) = grid(self.weight_bits, true);
-        super::annotate_weights_per_channel(g, &self.options.keep_float, qmax, dtype);
+        super::annotate_weights_per_channel(g, &self.options.keep_float, qmax, dtype)?;
         Ok(true)
     }
 }

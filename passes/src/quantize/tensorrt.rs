@@ -23,7 +23,10 @@ pub struct QuantizeTensorrt<'a> {
 }
 
 /// The activation values that get a Q/DQ pair.
-pub fn qdq_points(g: &Graph, keep_float: &BTreeSet<String>) -> BTreeSet<ValueId> {
+pub fn qdq_points(
+    g: &Graph,
+    keep_float: &BTreeSet<String>,
+) -> Result<BTreeSet<ValueId>, PassError> {
     let mut points = BTreeSet::new();
     let is_act = |v: ValueId| g.value(v).constant().is_none() && g.value(v).ty.dtype == DType::F32;
     let weighted = |v: ValueId| {
@@ -34,9 +37,8 @@ pub fn qdq_points(g: &Graph, keep_float: &BTreeSet<String>) -> BTreeSet<ValueId>
             )
         })
     };
-    let order = g.topo_order().unwrap_or_default();
-    let tail = super::tail_nodes(g);
-    for &n in &order {
+    let tail = super::tail_nodes(g)?;
+    for n in crate::order(g)? {
         let node = g.node(n);
         if keep_float.contains(&node.name) {
             continue;
@@ -70,7 +72,7 @@ pub fn qdq_points(g: &Graph, keep_float: &BTreeSet<String>) -> BTreeSet<ValueId>
             _ => {}
         }
     }
-    points
+    Ok(points)
 }
 
 /// The per-tensor scales of TensorRT's implicit calibration cache for an annotated graph:
@@ -83,16 +85,14 @@ pub fn cache_scales(
     g: &Graph,
     calibration: &Calibration,
     options: &QuantizeOptions,
-) -> Vec<(String, f32)> {
-    let tail = super::tail_nodes(g);
-    let skipped: BTreeSet<ValueId> = g
-        .topo_order()
-        .unwrap_or_default()
+) -> Result<Vec<(String, f32)>, PassError> {
+    let tail = super::tail_nodes(g)?;
+    let skipped: BTreeSet<ValueId> = crate::order(g)?
         .into_iter()
         .filter(|n| tail.contains(n) || options.keep_float.contains(&g.node(*n).name))
         .flat_map(|n| g.node(n).outputs.clone())
         .collect();
-    activations(g)
+    Ok(activations(g)?
         .into_iter()
         .filter(|v| !skipped.contains(v))
         .filter_map(|v| {
@@ -108,7 +108,7 @@ pub fn cache_scales(
             };
             Some((g.value(v).name.clone(), scale))
         })
-        .collect()
+        .collect())
 }
 
 impl Pass for QuantizeTensorrt<'_> {
@@ -118,8 +118,8 @@ impl Pass for QuantizeTensorrt<'_> {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         super::clear(g);
-        let points = qdq_points(g, &self.options.keep_float);
-        for v in activations(g) {
+        let points = qdq_points(g, &self.options.keep_float)?;
+        for v in activations(g)? {
             if !points.contains(&v) {
                 continue;
             }
@@ -132,7 +132,7 @@ impl Pass for QuantizeTensorrt<'_> {
                 }));
             }
         }
-        super::annotate_weights_per_channel(g, &self.options.keep_float, 127.0, DType::I8);
+        super::annotate_weights_per_channel(g, &self.options.keep_float, 127.0, DType::I8)?;
         Ok(true)
     }
 }

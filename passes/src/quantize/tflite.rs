@@ -60,7 +60,7 @@ impl Pass for QuantizeTflite<'_> {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         super::clear(g);
-        let order = g.topo_order().unwrap_or_default();
+        let order = crate::order(g)?;
         let keep = &self.options.keep_float;
         // Fixed outputs first: they never join a group.
         let mut fixed: HashMap<ValueId, QuantParams> = HashMap::new();
@@ -70,8 +70,8 @@ impl Pass for QuantizeTflite<'_> {
             }
         }
         let fixed_ids: BTreeSet<ValueId> = fixed.keys().copied().collect();
-        let mut groups = Groups::new(g, &fixed_ids, keep);
-        let acts = activations(g);
+        let mut groups = Groups::new(g, &fixed_ids, keep)?;
+        let acts = activations(g)?;
         let classes = groups.classes(&acts);
         let mut ranges: HashMap<ValueId, Range> = HashMap::new();
         for &v in &acts {

@@ -1,9 +1,8 @@
 //! Input data for calibration and evaluation: a `.npy` batch already preprocessed, or a
 //! folder of images with a preprocessing spec, streamed one image at a time.
 
-use crate::{Failure, bad};
+use crate::{Result, bad, npy};
 use std::path::{Path, PathBuf};
-use trellis::npy;
 use trellis_ir::Tensor;
 use trellis_perception::preprocess::{self, PreprocessSpec};
 
@@ -28,25 +27,25 @@ impl Source {
         shape: &[usize],
         spec: Option<&PreprocessSpec>,
         what: &str,
-    ) -> Result<Source, Failure> {
+    ) -> Result<Source> {
         if path.is_dir() {
             let files = preprocess::image_files(path)
-                .map_err(|e| bad(anyhow::anyhow!("{what} {}: {e}", path.display())))?;
+                .map_err(|e| bad(format!("{what} {}: {e}", path.display())))?;
             if files.is_empty() {
-                return Err(bad(anyhow::anyhow!(
+                return Err(bad(format!(
                     "{what} {}: no .png, .jpg or .jpeg files",
                     path.display()
                 )));
             }
             let spec = spec.cloned().ok_or_else(|| {
-                bad(anyhow::anyhow!(
+                bad(format!(
                     "{what} {} is a folder of images: give --preprocess SPEC.json, or a model folder whose card.json has a preprocess section",
                     path.display()
                 ))
             })?;
-            spec.validate().map_err(bad)?;
+            spec.validate().map_err(|e| bad(e.to_string()))?;
             if spec.shape() != shape {
-                return Err(bad(anyhow::anyhow!(
+                return Err(bad(format!(
                     "the preprocessing gives {:?} but the model input is {:?}",
                     spec.shape(),
                     shape
@@ -54,10 +53,9 @@ impl Source {
             }
             return Ok(Source::Images { files, spec });
         }
-        let bytes = std::fs::read(path)
-            .map_err(|e| bad(anyhow::anyhow!("{what} {}: {e}", path.display())))?;
-        let t = npy::read(&bytes)
-            .map_err(|e| bad(anyhow::anyhow!("{what} {}: {e}", path.display())))?;
+        let bytes =
+            std::fs::read(path).map_err(|e| bad(format!("{what} {}: {e}", path.display())))?;
+        let t = npy::read(&bytes).map_err(|e| bad(format!("{what} {}: {e}", path.display())))?;
         let t = t.cast(trellis_ir::DType::F32);
         if t.shape == shape {
             return Ok(Source::Batch(vec![t]));
@@ -70,7 +68,7 @@ impl Source {
                 .collect();
             return Ok(Source::Batch(samples));
         }
-        Err(bad(anyhow::anyhow!(
+        Err(bad(format!(
             "{what} {}: shape {:?} is neither the model input {:?} nor a batch [N, {}]",
             path.display(),
             t.shape,
@@ -85,13 +83,15 @@ impl Source {
     }
 
     /// How many samples the source gives (image headers are read for tiled folders).
-    pub fn count(&self) -> Result<usize, Failure> {
+    pub fn count(&self) -> Result<usize> {
         match self {
             Source::Batch(b) => Ok(b.len()),
             Source::Images { files, spec } if spec.tile.is_some() => {
                 let mut n = 0;
                 for f in files {
-                    n += spec.samples_per_image(preprocess::image_size(f).map_err(bad)?);
+                    n += spec.samples_per_image(
+                        preprocess::image_size(f).map_err(|e| bad(e.to_string()))?,
+                    );
                 }
                 Ok(n)
             }
@@ -103,7 +103,7 @@ impl Source {
     pub fn samples<'a>(
         &'a self,
         limit: usize,
-    ) -> Box<dyn Iterator<Item = Result<Vec<Tensor>, String>> + 'a> {
+    ) -> Box<dyn Iterator<Item = Result<Vec<Tensor>>> + 'a> {
         match self {
             Source::Batch(b) => Box::new(b.iter().take(limit).map(|t| Ok(vec![t.clone()]))),
             Source::Images { files, spec } => {
@@ -117,7 +117,7 @@ impl Source {
                                 .into_iter()
                                 .map(|s| Ok(vec![Tensor::from_f32(shape.clone(), s)]))
                                 .collect::<Vec<_>>(),
-                            Err(e) => vec![Err(e.to_string())],
+                            Err(e) => vec![Err(bad(e.to_string()))],
                         })
                         .take(limit),
                 )
@@ -127,10 +127,10 @@ impl Source {
 }
 
 /// Reads a preprocessing spec file.
-pub fn read_spec(path: &Path) -> Result<PreprocessSpec, Failure> {
+pub fn read_spec(path: &Path) -> Result<PreprocessSpec> {
     let text = std::fs::read_to_string(path)
-        .map_err(|e| bad(anyhow::anyhow!("--preprocess {}: {e}", path.display())))?;
+        .map_err(|e| bad(format!("--preprocess {}: {e}", path.display())))?;
     let mut de = serde_json::Deserializer::from_str(&text);
     serde_path_to_error::deserialize(&mut de)
-        .map_err(|e| bad(anyhow::anyhow!("--preprocess {}: {e}", path.display())))
+        .map_err(|e| bad(format!("--preprocess {}: {e}", path.display())))
 }

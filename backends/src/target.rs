@@ -1,0 +1,326 @@
+//! The [`Target`] trait: everything a board's target decides, behind one interface.
+//!
+//! A target owns, for a board and a precision: its legalisation passes (run after
+//! canonicalisation, before calibration), its quantisation scheme and default observer,
+//! its lowering passes (after quantisation), the interpreter [`Numerics`] that predict
+//! the board, and [`Target::emit`], which writes the bundle's artefacts and a typed
+//! [`TargetReport`]. The pipeline (`trellis-pipeline`) runs the stages in that order for
+//! whatever target [`crate::target_of`] gives; nothing above this crate names a target.
+
+use crate::{Artefact, Board, Precision, Profile};
+use serde::Serialize;
+use std::collections::BTreeSet;
+use trellis_ir::Graph;
+use trellis_passes::Pass;
+use trellis_passes::calibrate::{Calibration, Method};
+use trellis_passes::quantize::{QuantizeOptions, Scheme};
+
+/// What a user asks of a compile beyond the model and the board. Each field applies to
+/// some targets; a target refuses a field it does not take, by name.
+#[derive(Clone, Debug, Default)]
+pub struct Request {
+    /// Numeric form (`None`: the board's first precision).
+    pub precision: Option<Precision>,
+    /// Int8 graph inputs and outputs instead of float ones (TFLite int8 models).
+    pub int8_io: bool,
+    /// The board's exact TensorRT version, overriding the profile's (TensorRT boards).
+    pub tensorrt: Option<String>,
+}
+
+/// How the interpreter computes what a board computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Numerics {
+    /// The FP32 reference.
+    Fp32,
+    /// float16 weights, float32 arithmetic (TFLite's float16 models).
+    Fp16Weights,
+    /// float16 storage: every tensor rounded to float16 (a float16 ONNX model, a TensorRT
+    /// fp16 engine).
+    Fp16Storage,
+    /// A quantisation scheme's exact integer execution or Q/DQ simulation.
+    Quantized(Scheme),
+}
+
+impl Numerics {
+    /// The name `eval` reports the numerics under (`fp32`, `fp16`, or the scheme's name).
+    pub fn label(self) -> &'static str {
+        match self {
+            Numerics::Fp32 => "fp32",
+            Numerics::Fp16Weights | Numerics::Fp16Storage => "fp16",
+            Numerics::Quantized(s) => s.name(),
+        }
+    }
+
+    /// The numerics `eval --precision NAME` names: `fp32`, `fp16` (float16 storage) or a
+    /// quantisation scheme (`tflite`, `edgetpu`, `tensorrt`, `dpu`).
+    pub fn parse(name: &str) -> Option<Numerics> {
+        Some(match name {
+            "fp32" => Numerics::Fp32,
+            "fp16" => Numerics::Fp16Storage,
+            _ => Numerics::Quantized(Scheme::parse(name).filter(|s| s.is_int8())?),
+        })
+    }
+}
+
+/// A target: one family of boards with one artefact format and one numerics.
+pub trait Target: Sync {
+    /// The name profiles give as `kind` and reports print (`edgetpu`, `tflite`, …).
+    fn name(&self) -> &'static str;
+    /// Whether `emit` writes bundles yet (a target may exist for its numerics first).
+    fn emits(&self) -> bool {
+        true
+    }
+    /// Whether the target can emit `precision`.
+    fn supports(&self, precision: Precision) -> bool;
+    /// The precisions it emits, for messages (`int8, fp16, fp32`).
+    fn precision_forms(&self) -> &'static str;
+    /// Checks the target's part of a profile beyond what its types say.
+    fn validate(&self, _profile: &Profile) -> Result<(), String> {
+        Ok(())
+    }
+    /// The quantisation scheme the board computes at `precision` (the scheme its
+    /// toolchain would quantise with, also for a float precision).
+    fn scheme(&self, board: &Board, precision: Precision) -> Scheme;
+    /// The observer the target's own toolchain uses by default.
+    fn default_method(&self, board: &Board, precision: Precision) -> Method {
+        self.scheme(board, precision).default_method()
+    }
+    /// The legalisation passes, after canonicalisation and before calibration (nodes in
+    /// `keep_float` stay as they are where a rewrite would change their numerics).
+    fn legalize(
+        &self,
+        board: &Board,
+        precision: Precision,
+        keep_float: &BTreeSet<String>,
+    ) -> Vec<Box<dyn Pass>> {
+        trellis_passes::legalize(self.scheme(board, precision), keep_float)
+    }
+    /// The lowering passes, after quantisation and before `emit`.
+    fn lower(&self, _board: &Board, _precision: Precision) -> Vec<Box<dyn Pass>> {
+        Vec::new()
+    }
+    /// The interpreter numerics that predict the board's outputs at `precision`.
+    fn numerics(&self, board: &Board, precision: Precision) -> Numerics;
+    /// Checks a request before any work is done; returns the precision to build.
+    fn check(&self, board: &Board, request: &Request) -> Result<Precision, TargetError>;
+    /// Writes the bundle.
+    fn emit(&self, input: &EmitInput<'_>) -> Result<Bundle, TargetError>;
+}
+
+/// The precision a request asks for, checked against what the board runs.
+pub fn requested_precision(board: &Board, request: &Request) -> Result<Precision, TargetError> {
+    let p = request.precision.unwrap_or(board.default_precision());
+    if !board.precisions.contains(&p) {
+        return Err(TargetError::Request(format!(
+            "board {} runs {}; --precision {p} is not one of them",
+            board.name,
+            board
+                .precisions
+                .iter()
+                .map(|p| p.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )));
+    }
+    Ok(p)
+}
+
+/// What the pipeline hands a target to emit.
+pub struct EmitInput<'a> {
+    /// The board.
+    pub board: &'a Board,
+    /// The user's request.
+    pub request: &'a Request,
+    /// The checked precision.
+    pub precision: Precision,
+    /// The graph to write: annotated by the scheme's pass for an integer precision,
+    /// float otherwise; legalised and lowered.
+    pub graph: &'a Graph,
+    /// The statistics behind the annotations (integer precisions).
+    pub calibration: Option<&'a Calibration>,
+    /// The quantisation options used.
+    pub quantize: &'a QuantizeOptions,
+    /// What the pipeline reports for every target (the accuracy estimate among it).
+    pub common: &'a CommonReport,
+}
+
+/// A target's bundle: its files, its typed report and its warnings.
+pub struct Bundle {
+    /// The artefacts, in the order they are listed.
+    pub artefacts: Vec<Artefact>,
+    /// The target's part of the report.
+    pub report: Box<dyn TargetReport>,
+    /// Warnings (also in the report).
+    pub warnings: Vec<String>,
+    /// The graph outputs as the artefact stores them (`decoding.json`'s `outputs`).
+    pub outputs: serde_json::Value,
+    /// How those outputs relate to the layout a model card's decoding describes.
+    pub outputs_note: &'static str,
+}
+
+/// A target's part of the compile report.
+pub trait TargetReport: Send + Sync {
+    /// Its fields of `report.json`, beside the [`CommonReport`]'s.
+    fn fields(&self) -> serde_json::Map<String, serde_json::Value>;
+    /// `report.txt`, the common part included.
+    fn render(&self, common: &CommonReport) -> String;
+}
+
+/// Serialises a typed report into `report.json` fields (through `serde_json::Value`, so
+/// keys come out sorted and numbers as every report prints them).
+pub fn fields_of(r: &impl Serialize) -> serde_json::Map<String, serde_json::Value> {
+    match serde_json::to_value(r) {
+        Ok(serde_json::Value::Object(m)) => m,
+        _ => serde_json::Map::new(),
+    }
+}
+
+/// The part of the compile report every target shares.
+#[derive(Clone, Debug, Serialize)]
+pub struct CommonReport {
+    /// Board name.
+    pub board: String,
+    /// Target name.
+    pub target: &'static str,
+    /// The ONNX file.
+    pub model: String,
+    /// Precision built.
+    pub precision: String,
+    /// Quantisation scheme of the board.
+    pub scheme: &'static str,
+    /// Every pass that ran, in order.
+    pub passes: Vec<String>,
+    /// The interpreter's estimate of the board's accuracy against FP32.
+    pub accuracy_estimate: AccuracyEstimate,
+    /// Nodes kept in float.
+    pub keep_float: BTreeSet<String>,
+}
+
+/// The int8 simulation against FP32 on the test data, or a note for float precisions.
+#[derive(Clone, Debug, Serialize)]
+#[serde(untagged)]
+pub enum AccuracyEstimate {
+    /// Measured on test samples.
+    Measured {
+        /// Samples compared.
+        samples: usize,
+        /// Per graph output.
+        outputs: Vec<OutputAccuracy>,
+        /// The range observer.
+        method: &'static str,
+        /// Calibration samples.
+        calibration_samples: usize,
+    },
+    /// Float arithmetic: nothing to estimate.
+    Float {
+        /// What to compare with instead.
+        note: String,
+    },
+}
+
+impl AccuracyEstimate {
+    /// The lowest SQNR over the outputs, if measured and finite.
+    pub fn worst_sqnr(&self) -> Option<f64> {
+        match self {
+            AccuracyEstimate::Measured { outputs, .. } => outputs
+                .iter()
+                .filter_map(|o| o.sqnr_db.0.filter(|d| d.is_finite()))
+                .reduce(f64::min),
+            AccuracyEstimate::Float { .. } => None,
+        }
+    }
+}
+
+/// One output's agreement with FP32.
+#[derive(Clone, Debug, Serialize)]
+pub struct OutputAccuracy {
+    /// Output name.
+    pub name: String,
+    /// Signal-to-quantisation-noise ratio.
+    pub sqnr_db: Db,
+    /// Cosine similarity.
+    pub cosine: f64,
+    /// Largest absolute error.
+    pub max_abs_error: f64,
+}
+
+/// An SQNR: a number, `null` when the simulation is exact, `"-inf"` for a zero signal.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Db(pub Option<f64>);
+
+impl Serialize for Db {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self.0 {
+            Some(d) if d.is_finite() => s.serialize_f64(d),
+            Some(_) => s.serialize_str("-inf"),
+            None => s.serialize_none(),
+        }
+    }
+}
+
+impl CommonReport {
+    /// The accuracy section of `report.txt` (nothing for float precisions).
+    pub fn render_accuracy(&self) -> String {
+        let AccuracyEstimate::Measured {
+            samples, outputs, ..
+        } = &self.accuracy_estimate
+        else {
+            return String::new();
+        };
+        let mut s = format!("accuracy estimate (int8 vs FP32 on {samples} samples):\n");
+        for o in outputs {
+            let db = match o.sqnr_db.0 {
+                Some(d) if d.is_finite() => format!("{d:.2} dB"),
+                Some(_) => "\"-inf\"".into(),
+                None => "exact".into(),
+            };
+            s += &format!("  {:<24} SQNR {db}, cosine {:.5}\n", o.name, o.cosine);
+        }
+        s
+    }
+}
+
+/// Why a target cannot build what is asked. Always the user's input: exit 2.
+#[derive(Debug, thiserror::Error)]
+pub enum TargetError {
+    /// The TFLite writer refused the graph.
+    #[error(transparent)]
+    Tflite(#[from] crate::tflite::TfliteError),
+    /// The TensorRT writer refused the graph or an option.
+    #[error(transparent)]
+    Tensorrt(#[from] crate::tensorrt::TensorrtError),
+    /// A request the board or its target cannot honour.
+    #[error("{0}")]
+    Request(String),
+    /// The graph cannot be walked (a cycle).
+    #[error(transparent)]
+    Pass(#[from] trellis_passes::PassError),
+    /// The target has no writer yet.
+    #[error(
+        "board {board} targets {target}, whose backend is not built yet; boards with a backend: {with}"
+    )]
+    NotBuilt {
+        /// The board.
+        board: String,
+        /// Its target.
+        target: &'static str,
+        /// Built-in boards whose target emits.
+        with: String,
+    },
+}
+
+/// The [`TargetError::NotBuilt`] of a board.
+pub fn not_built(board: &Board, target: &'static str) -> TargetError {
+    let with = crate::boards::builtin()
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|b| crate::target_of(b).emits())
+        .map(|b| b.name)
+        .collect::<Vec<_>>()
+        .join(", ");
+    TargetError::NotBuilt {
+        board: board.name.clone(),
+        target,
+        with,
+    }
+}

@@ -1,0 +1,833 @@
+//! Accuracy of a model on a labelled folder, whatever computes it (the FP32 interpreter or
+//! a target's integer arithmetic): detection through the card's decoding and NMS to Pascal
+//! VOC metrics with the thesis' confidence sweep, classification to accuracy, balanced
+//! accuracy and macro F1.
+
+use crate::progress::Progress;
+use crate::{Result, bad};
+use serde_json::{Value, json};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use trellis_backends::Numerics;
+use trellis_ir::Tensor;
+use trellis_passes::quantize::Scheme;
+use trellis_perception::decode::{self, Decoding, Output};
+use trellis_perception::metrics::{self, Detection, GroundTruth};
+use trellis_perception::preprocess::{self, PreprocessSpec, RgbImage};
+
+/// A labelled folder.
+pub enum Dataset {
+    /// Images with Pascal VOC annotations (matched by file stem).
+    Detection(Vec<(PathBuf, PathBuf)>),
+    /// Images in one sub-folder per class; the class index of each.
+    Classification(Vec<(PathBuf, usize)>),
+}
+
+impl Dataset {
+    /// Whether the folder has no images.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Number of images.
+    pub fn len(&self) -> usize {
+        match self {
+            Dataset::Detection(v) => v.len(),
+            Dataset::Classification(v) => v.len(),
+        }
+    }
+}
+
+fn files_with(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let rd = std::fs::read_dir(&d).map_err(|e| bad(format!("{}: {e}", d.display())))?;
+        for e in rd.flatten() {
+            let p = e.path();
+            let Ok(ft) = e.file_type() else { continue };
+            if ft.is_dir() {
+                stack.push(p);
+            } else if ft.is_file() && p.extension().and_then(|x| x.to_str()) == Some(ext) {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The card's class names.
+pub fn classes(card: &Value) -> Result<Vec<String>> {
+    card.get("classes")
+        .and_then(Value::as_array)
+        .map(|a| {
+            a.iter()
+                .filter_map(|c| c.as_str().map(String::from))
+                .collect()
+        })
+        .filter(|v: &Vec<String>| !v.is_empty())
+        .ok_or_else(|| bad("the model card has no classes"))
+}
+
+/// Opens a labelled folder for a card's task. Detection: the images under `images` (any
+/// depth) and Pascal VOC files under `annotations`, matched by file stem. Classification:
+/// one sub-folder of `images` per class name.
+pub fn open_dataset(images: &Path, annotations: Option<&Path>, card: &Value) -> Result<Dataset> {
+    let task = card
+        .get("task")
+        .and_then(Value::as_str)
+        .unwrap_or("detection");
+    if task == "classification" {
+        let names = classes(card)?;
+        let mut items = Vec::new();
+        for (k, c) in names.iter().enumerate() {
+            let d = images.join(c);
+            if d.is_dir() {
+                for f in
+                    preprocess::image_files(&d).map_err(|e| bad(format!("{}: {e}", d.display())))?
+                {
+                    items.push((f, k));
+                }
+            }
+        }
+        if items.is_empty() {
+            return Err(bad(format!(
+                "{}: no images in class folders {}",
+                images.display(),
+                names.join(", ")
+            )));
+        }
+        return Ok(Dataset::Classification(items));
+    }
+    let ann_dir =
+        annotations.ok_or_else(|| bad("a detector needs --annotations DIR (Pascal VOC XML)"))?;
+    for d in [images, ann_dir] {
+        if !d.is_dir() {
+            return Err(bad(format!("{} is not a folder", d.display())));
+        }
+    }
+    let mut xml: BTreeMap<String, PathBuf> = BTreeMap::new();
+    for p in files_with(ann_dir, "xml")? {
+        if let Some(stem) = p.file_stem().and_then(|s| s.to_str()) {
+            xml.insert(stem.to_string(), p);
+        }
+    }
+    let files =
+        preprocess::image_files(images).map_err(|e| bad(format!("{}: {e}", images.display())))?;
+    let mut items = Vec::new();
+    for img in files {
+        let stem = img.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+        let ann = xml.get(stem).ok_or_else(|| {
+            bad(format!(
+                "{}: no annotation {stem}.xml under {}",
+                img.display(),
+                ann_dir.display()
+            ))
+        })?;
+        items.push((img, ann.clone()));
+    }
+    if items.is_empty() {
+        return Err(bad(format!("{}: no images", images.display())));
+    }
+    Ok(Dataset::Detection(items))
+}
+
+/// A labelled folder in `trellis quantize --eval` form: `images/` and `annotations/` for a
+/// detector, class sub-folders for a classifier.
+pub fn open_eval_dir(dir: &Path, card: &Value) -> Result<Dataset> {
+    if card.get("task").and_then(Value::as_str) == Some("classification") {
+        return open_dataset(dir, None, card);
+    }
+    let (i, a) = (dir.join("images"), dir.join("annotations"));
+    if !i.is_dir() || !a.is_dir() {
+        return Err(bad(format!(
+            "{}: a detection folder needs images/ and annotations/ sub-folders",
+            dir.display()
+        )));
+    }
+    open_dataset(&i, Some(&a), card)
+}
+
+/// Per-image results of a detector, kept for curves and side-by-side comparisons.
+pub struct DetectionRun {
+    /// Ground truth and detections per image.
+    pub images: Vec<(Vec<GroundTruth>, Vec<Detection>)>,
+}
+
+/// Runs `infer` over a dataset and returns the metrics as JSON (the model card's keys:
+/// `map50`, `ap50`, `threshold`, `precision`, `recall`, `f1`, `tp`, `fp`, `fn`, `images`
+/// for detection; `accuracy`, `balanced_accuracy`, `macro_f1`, `confusion`, `images` for
+/// classification) and, for detection, the per-image results.
+pub fn evaluate(
+    card: &Value,
+    spec: &PreprocessSpec,
+    data: &Dataset,
+    output_names: &[String],
+    infer: &mut dyn FnMut(Vec<Tensor>) -> Result<Vec<Tensor>>,
+    label: &str,
+    progress: &dyn Progress,
+) -> Result<(Value, Option<DetectionRun>)> {
+    let shape = spec.shape();
+    progress.start(label, data.len());
+    let bar = progress;
+    match data {
+        Dataset::Classification(items) => {
+            let names = classes(card)?;
+            let mut confusion = vec![vec![0usize; names.len()]; names.len()];
+            let out_spec = card.get("output");
+            for (i, (path, truth)) in items.iter().enumerate() {
+                let img = preprocess::load_image(path).map_err(|e| bad(e.to_string()))?;
+                let outs = infer(vec![Tensor::from_f32(shape.clone(), spec.tensor(&img))])?;
+                let y = outs
+                    .first()
+                    .and_then(|t| t.as_f32())
+                    .ok_or_else(|| bad("the model gave no f32 output"))?;
+                let pred = match out_spec.and_then(|o| o.get("kind")).and_then(Value::as_str) {
+                    Some("binary-logit") => {
+                        let pos = out_spec
+                            .and_then(|o| o.get("positive_class"))
+                            .and_then(Value::as_str)
+                            .and_then(|p| names.iter().position(|n| n == p))
+                            .ok_or_else(|| bad("card output.positive_class is not a class"))?;
+                        let thr = out_spec
+                            .and_then(|o| o.get("threshold"))
+                            .and_then(Value::as_f64)
+                            .unwrap_or(0.0);
+                        if (y[0] as f64) > thr { pos } else { 1 - pos }
+                    }
+                    _ => {
+                        y.iter()
+                            .enumerate()
+                            .fold(
+                                (0, f32::NEG_INFINITY),
+                                |b, (k, &v)| if v > b.1 { (k, v) } else { b },
+                            )
+                            .0
+                    }
+                };
+                if pred >= names.len() {
+                    return Err(bad(format!(
+                        "the model predicts class {pred} of {}",
+                        names.len()
+                    )));
+                }
+                confusion[*truth][pred] += 1;
+                bar.tick(i + 1);
+            }
+            let c = metrics::classification(confusion);
+            Ok((
+                json!({
+                    "accuracy": c.accuracy,
+                    "balanced_accuracy": c.balanced_accuracy,
+                    "macro_f1": c.macro_f1,
+                    "confusion": c.confusion,
+                    "images": items.len(),
+                }),
+                None,
+            ))
+        }
+        Dataset::Detection(items) => {
+            let names = classes(card)?;
+            let dec: Decoding = serde_path_to_error::deserialize(
+                card.get("decoding")
+                    .cloned()
+                    .ok_or_else(|| bad("the model card has no decoding"))?,
+            )
+            .map_err(|e| bad(format!("card.json decoding: {e}")))?;
+            let mut images = Vec::new();
+            for (i, (path, ann)) in items.iter().enumerate() {
+                let gts = metrics::read_voc(ann).map_err(|e| bad(e.to_string()))?;
+                let img = preprocess::load_image(path).map_err(|e| bad(e.to_string()))?;
+                // The whole image, or each tile (decoded in tile pixels, then mapped back
+                // and merged with NMS over the seams).
+                let [w, h] = spec.size;
+                let regions: Vec<(usize, usize, RgbImage)> = match spec.tile {
+                    None => vec![(0, 0, img.clone())],
+                    Some(t) => {
+                        trellis_perception::tiling::tiles(img.width, img.height, t.size, t.overlap)
+                            .into_iter()
+                            .map(|(x, y)| (x, y, img.crop(x, y, t.size, t.size)))
+                            .collect()
+                    }
+                };
+                let mut per_tile = Vec::with_capacity(regions.len());
+                for (x, y, region) in &regions {
+                    let outs = infer(vec![Tensor::from_f32(shape.clone(), spec.tensor(region))])?;
+                    let views: Vec<Output<'_>> = outs
+                        .iter()
+                        .zip(output_names)
+                        .map(|(t, n)| Output {
+                            name: n,
+                            shape: &t.shape,
+                            data: t.as_f32().unwrap_or(&[]),
+                        })
+                        .collect();
+                    let d = decode::decode(
+                        &dec,
+                        &views,
+                        names.len(),
+                        (w as f64, h as f64),
+                        (region.width as f64, region.height as f64),
+                    )
+                    .map_err(|e| bad(e.to_string()))?;
+                    per_tile.push(((*x, *y), d));
+                }
+                let dets = if spec.tile.is_some() {
+                    trellis_perception::tiling::merge(&per_tile, dec.nms())
+                } else {
+                    per_tile.pop().map(|p| p.1).unwrap_or_default()
+                };
+                let dets: Vec<Detection> = dets
+                    .into_iter()
+                    .map(|d| Detection {
+                        label: names
+                            .get(d.class)
+                            .cloned()
+                            .unwrap_or_else(|| d.class.to_string()),
+                        score: d.score,
+                        bbox: d.bbox,
+                    })
+                    .collect();
+                images.push((gts, dets));
+                bar.tick(i + 1);
+            }
+            let refs: Vec<(&[GroundTruth], &[Detection])> =
+                images.iter().map(|(g, d)| (&g[..], &d[..])).collect();
+            let rep = metrics::evaluate(&refs, 0.5);
+            let (points, best) = metrics::confidence_sweep(&refs, 0.5);
+            let b = points[best];
+            let ap50: BTreeMap<&String, f64> = rep
+                .classes
+                .iter()
+                .filter(|(_, c)| c.positives > 0)
+                .map(|(n, c)| (n, c.ap))
+                .collect();
+            Ok((
+                json!({
+                    "map50": rep.map,
+                    "ap50": ap50,
+                    "threshold": b.threshold,
+                    "precision": b.precision,
+                    "recall": b.recall,
+                    "f1": b.f1,
+                    "tp": b.tp,
+                    "fp": b.fp,
+                    "fn": b.fn_,
+                    "images": items.len(),
+                }),
+                Some(DetectionRun { images }),
+            ))
+        }
+    }
+}
+
+/// The drop of each headline metric from `base` to `other` (base − other).
+pub fn drops(base: &Value, other: &Value) -> Value {
+    let mut out = serde_json::Map::new();
+    for k in [
+        "map50",
+        "f1",
+        "precision",
+        "recall",
+        "accuracy",
+        "balanced_accuracy",
+        "macro_f1",
+    ] {
+        if let (Some(a), Some(b)) = (
+            base.get(k).and_then(Value::as_f64),
+            other.get(k).and_then(Value::as_f64),
+        ) {
+            out.insert(k.to_string(), json!(a - b));
+        }
+    }
+    Value::Object(out)
+}
+
+/// Headline detection metrics at a threshold (or the F1-optimal one), with per-class AP
+/// (all-point and 11-point).
+fn detection_summary(
+    run: &DetectionRun,
+    threshold: Option<f64>,
+) -> (Value, Vec<metrics::SweepPoint>, metrics::Report) {
+    let refs: Vec<(&[GroundTruth], &[Detection])> =
+        run.images.iter().map(|(g, d)| (&g[..], &d[..])).collect();
+    let rep = metrics::evaluate(&refs, 0.5);
+    let (points, best) = metrics::confidence_sweep(&refs, 0.5);
+    let p = match threshold {
+        Some(t) => metrics::at_threshold(&refs, 0.5, t),
+        None => points[best],
+    };
+    let classes: BTreeMap<&String, Value> = rep
+        .classes
+        .iter()
+        .filter(|(_, c)| c.positives > 0)
+        .map(|(n, c)| {
+            (
+                n,
+                json!({"ap50": c.ap, "ap50_11pt": metrics::average_precision_11(&c.curve), "positives": c.positives}),
+            )
+        })
+        .collect();
+    (
+        json!({
+            "map50": rep.map,
+            "threshold": p.threshold,
+            "precision": p.precision,
+            "recall": p.recall,
+            "f1": p.f1,
+            "tp": p.tp,
+            "fp": p.fp,
+            "fn": p.fn_,
+            "images": run.images.len(),
+            "classes": classes,
+        }),
+        points,
+        rep,
+    )
+}
+
+/// What `trellis eval` is asked.
+pub struct EvalJob {
+    /// A model folder, or a folder written by `trellis quantize`.
+    pub model: PathBuf,
+    /// Images.
+    pub images: PathBuf,
+    /// Pascal VOC annotations (detectors).
+    pub annotations: Option<PathBuf>,
+    /// The numerics (`None`: FP32, or the quantised folder's scheme).
+    pub numerics: Option<Numerics>,
+    /// A board whose (integer) numerics to use instead.
+    pub board: Option<String>,
+    /// Calibration data for integer numerics of a float model.
+    pub calib: Option<PathBuf>,
+    /// Calibration samples at most.
+    pub max_samples: usize,
+    /// A preprocessing spec file overriding the card's or the folder's.
+    pub preprocess: Option<PathBuf>,
+    /// Cut images into tiles of this side.
+    pub tile: Option<usize>,
+    /// Tile overlap.
+    pub overlap: f64,
+    /// Choose the F1-optimal confidence threshold.
+    pub tune_threshold: bool,
+    /// The confidence threshold (`None`: the card's tuned FP32 one, else 0.5).
+    pub threshold: Option<f64>,
+    /// Also evaluate FP32 and report the drop.
+    pub compare_fp32: bool,
+    /// Write every preprocessed input here.
+    pub dump_inputs: Option<PathBuf>,
+    /// Score outputs computed elsewhere, read from here.
+    pub outputs_from: Option<PathBuf>,
+}
+
+/// What `trellis eval` produced.
+pub struct EvalOutcome {
+    /// `metrics.json`.
+    pub doc: Value,
+    /// `metrics.json` and the plots, for `--out`.
+    pub files: Vec<(String, Vec<u8>)>,
+    /// The metrics table.
+    pub text: String,
+}
+
+/// A model ready to evaluate: its graph in some numerics and a label.
+struct Runner {
+    label: String,
+    graph: trellis_ir::Graph,
+    /// Run in float16 storage (the graph's constants already rounded).
+    fp16: bool,
+    scheme: Option<(Scheme, std::collections::BTreeSet<String>)>,
+}
+
+impl Runner {
+    fn float(label: &str, graph: &trellis_ir::Graph) -> Runner {
+        Runner {
+            label: label.into(),
+            graph: graph.clone(),
+            fp16: false,
+            scheme: None,
+        }
+    }
+
+    fn infer(&self, x: Vec<Tensor>) -> Result<Vec<Tensor>> {
+        match &self.scheme {
+            None if self.fp16 => trellis_interp::fp16::run_f16_storage(&self.graph, &x)
+                .map_err(|e| bad(format!("float16 run: {e}"))),
+            None => trellis_interp::run(&self.graph, &x).map_err(|e| bad(format!("FP32 run: {e}"))),
+            Some((s, keep)) => s.execute(&self.graph, keep, &x, None).map_err(|source| {
+                crate::PipelineError::Interp {
+                    what: format!("{} execution", s.name()),
+                    source,
+                }
+            }),
+        }
+    }
+}
+
+/// The numerics `eval --board` predicts a board with: its first integer precision's (the
+/// Jetsons' TensorRT int8, the FINN board's w4a4), else its default precision's.
+pub fn board_numerics(board: &trellis_backends::Board) -> Numerics {
+    let precision = board
+        .precisions
+        .iter()
+        .copied()
+        .find(|p| p.is_integer())
+        .unwrap_or(board.default_precision());
+    trellis_backends::target_of(board).numerics(board, precision)
+}
+
+/// `trellis eval`: the metrics of a model in some numerics on a labelled folder.
+pub fn eval(
+    job: &EvalJob,
+    progress: &dyn Progress,
+    dumps: &mut crate::dumps::Dumps,
+) -> Result<EvalOutcome> {
+    use trellis_passes::quantize::QuantizeOptions;
+    if let Some(t) = job.threshold
+        && !(0.0..=1.0).contains(&t)
+    {
+        return Err(bad(format!("--threshold must be in [0, 1], got {t}")));
+    }
+    let folder = crate::model::quantized_folder(&job.model)?;
+    // The numerics: a board's, a precision's, or the quantised folder's.
+    let numerics = match (&job.board, job.numerics) {
+        (Some(b), _) => board_numerics(&trellis_backends::boards::find(b)?),
+        (None, Some(n)) => n,
+        (None, None) => folder
+            .as_ref()
+            .map_or(Numerics::Fp32, |f| Numerics::Quantized(f.record.scheme)),
+    };
+    let mut pipeline = trellis_passes::canonicalize().names();
+    if let Numerics::Quantized(scheme) = numerics {
+        let keep = folder
+            .as_ref()
+            .map(|f| f.record.keep_float.clone())
+            .unwrap_or_default();
+        pipeline.extend(
+            trellis_passes::legalize(scheme, &keep)
+                .iter()
+                .map(|p| p.name()),
+        );
+        if folder.as_ref().is_none_or(|f| f.record.scheme != scheme) && job.outputs_from.is_none() {
+            let cal = trellis_passes::calibrate::Calibration::default();
+            pipeline.push(scheme.pass(&cal, Default::default()).name());
+        }
+    }
+    dumps.check(&pipeline)?;
+    let (onnx, card_path, spec_path) = match &folder {
+        Some(f) => (
+            f.onnx.clone(),
+            job.model.join("card.json"),
+            Some(job.model.join("preprocess.json")),
+        ),
+        None => {
+            let f = crate::model::resolve(&job.model)?;
+            (f.onnx, job.model.join("card.json"), None)
+        }
+    };
+    let card: Value = {
+        let text = std::fs::read_to_string(&card_path).map_err(|e| {
+            bad(format!(
+                "{}: {e} (eval needs the model card for its decoding and classes)",
+                card_path.display()
+            ))
+        })?;
+        serde_json::from_str(&text).map_err(|e| bad(format!("{}: {e}", card_path.display())))?
+    };
+    let mut spec = match (job.preprocess.clone(), spec_path.filter(|p| p.is_file())) {
+        (Some(p), _) | (None, Some(p)) => crate::data::read_spec(&p)?,
+        (None, None) => crate::model::card_spec(Some(&card))?
+            .ok_or_else(|| bad("the model card has no preprocess section"))?,
+    };
+    if let Some(t) = job.tile {
+        spec.tile = Some(trellis_perception::preprocess::Tiling {
+            size: t,
+            overlap: job.overlap,
+        });
+    }
+    spec.validate().map_err(|e| bad(e.to_string()))?;
+    let model = crate::model::open(&onnx)?;
+    let opts = trellis_frontend::ImportOptions {
+        input_shapes: folder
+            .as_ref()
+            .map(|f| f.record.input_shapes.clone())
+            .unwrap_or_default(),
+        ..Default::default()
+    };
+    let mut fp32 = crate::model::import(&model, &onnx, &opts)?;
+    crate::model::canonicalize(&mut fp32, dumps)?;
+    let names: Vec<String> = fp32
+        .outputs()
+        .iter()
+        .map(|&o| fp32.value(o).name.clone())
+        .collect();
+    let target = match numerics {
+        Numerics::Fp16Storage | Numerics::Fp16Weights => {
+            if folder.is_some() {
+                return Err(bad(
+                    "--precision fp16 evaluates a float model, not a quantised folder",
+                ));
+            }
+            let mut g = fp32.clone();
+            trellis_interp::fp16::round_constants(&mut g);
+            Runner {
+                label: "fp16".into(),
+                graph: g,
+                fp16: true,
+                scheme: None,
+            }
+        }
+        Numerics::Fp32 => Runner::float("fp32", &fp32),
+        Numerics::Quantized(w) if folder.as_ref().is_some_and(|f| f.record.scheme == w) => {
+            let f = folder.as_ref().expect("checked");
+            let mut g = fp32.clone();
+            f.apply(&mut g, dumps)?;
+            Runner {
+                fp16: false,
+                label: w.name().into(),
+                graph: w.prepare(&g),
+                scheme: Some((w, f.record.keep_float.clone())),
+            }
+        }
+        Numerics::Quantized(scheme) if job.outputs_from.is_none() => {
+            let calib = job.calib.as_ref().ok_or_else(|| {
+                bad(format!(
+                    "{} numerics need --calib DATA (or a folder written by `trellis quantize`)",
+                    scheme.name()
+                ))
+            })?;
+            let shape = fp32.value(fp32.inputs()[0]).ty.shape.clone();
+            let src = crate::data::Source::open(calib, &shape, Some(&spec), "--calib")?;
+            let opts = QuantizeOptions {
+                method: scheme.default_method(),
+                ..Default::default()
+            };
+            let mut legal = fp32.clone();
+            crate::model::run_passes(
+                &mut legal,
+                trellis_passes::PassManager::new(trellis_passes::legalize(
+                    scheme,
+                    &Default::default(),
+                )),
+                dumps,
+            )?;
+            let g = crate::quantize::calibrate_and_quantize(
+                &legal,
+                &src,
+                job.max_samples,
+                scheme,
+                &opts,
+                progress,
+                dumps,
+            )?
+            .graph;
+            Runner {
+                fp16: false,
+                label: scheme.name().into(),
+                graph: scheme.prepare(&g),
+                scheme: Some((scheme, Default::default())),
+            }
+        }
+        Numerics::Quantized(scheme) => Runner::float(scheme.name(), &fp32),
+    };
+    let data = open_dataset(&job.images, job.annotations.as_deref(), &card)?;
+    let threshold = if job.tune_threshold {
+        None
+    } else {
+        Some(job.threshold.unwrap_or_else(|| {
+            card.pointer("/metrics/fp32/threshold")
+                .and_then(Value::as_f64)
+                .unwrap_or(0.5)
+        }))
+    };
+    let mut results: Vec<(String, Value, Option<DetectionRun>)> = Vec::new();
+    let mut runners = vec![&target];
+    let fp32_runner;
+    if job.compare_fp32 && (target.scheme.is_some() || target.fp16) {
+        fp32_runner = Runner::float("fp32", &fp32);
+        runners.insert(0, &fp32_runner);
+    }
+    if let Some(d) = &job.dump_inputs {
+        std::fs::create_dir_all(d)
+            .map_err(|e| bad(format!("cannot create {}: {e}", d.display())))?;
+    }
+    let external;
+    if job.outputs_from.is_some() {
+        external = Runner::float("external", &fp32);
+        runners = vec![&external];
+    }
+    for r in runners {
+        let mut k = 0usize;
+        let (m, det) = evaluate(
+            &card,
+            &spec,
+            &data,
+            &names,
+            &mut |x| {
+                let idx = k;
+                k += 1;
+                if let (Some(d), Some(t)) = (&job.dump_inputs, x.first())
+                    && std::ptr::eq(r, &target)
+                {
+                    let bytes = crate::npy::write(t).map_err(crate::internal)?;
+                    crate::output::write_one(&d.join(format!("input_{idx:05}.npy")), &bytes)
+                        .map_err(|e| bad(format!("cannot write into {}: {e}", d.display())))?;
+                }
+                match &job.outputs_from {
+                    Some(d) => (0..names.len())
+                        .map(|j| {
+                            let p = d.join(format!("output_{idx:05}_{j}.npy"));
+                            let bytes = std::fs::read(&p)
+                                .map_err(|e| bad(format!("{}: {e}", p.display())))?;
+                            crate::npy::read(&bytes)
+                                .map_err(|e| bad(format!("{}: {e}", p.display())))
+                        })
+                        .collect(),
+                    None => r.infer(x),
+                }
+            },
+            &format!("eval {}", r.label),
+            progress,
+        )?;
+        results.push((r.label.clone(), m, det));
+    }
+    // Detection: headline metrics at the chosen threshold; curves.
+    let mut files: Vec<(String, Vec<u8>)> = Vec::new();
+    let mut report = serde_json::Map::new();
+    let mut f1_series = Vec::new();
+    let mut pr_series = Vec::new();
+    for (label, m, det) in &results {
+        let m = match det {
+            Some(d) => {
+                let (summary, points, rep) = detection_summary(d, threshold);
+                f1_series.push(crate::plot::Series {
+                    label: format!("F1 ({label})"),
+                    points: points.iter().map(|p| (p.threshold, p.f1)).collect(),
+                });
+                for (c, cr) in rep.classes {
+                    if cr.positives > 0 {
+                        pr_series.push(crate::plot::Series {
+                            label: format!("{c} ({label})"),
+                            points: cr.curve.clone(),
+                        });
+                    }
+                }
+                summary
+            }
+            None => m.clone(),
+        };
+        report.insert(label.clone(), m);
+    }
+    let mut doc = json!({
+        "model": job.model.display().to_string(),
+        "images": job.images.display().to_string(),
+        "precision": target.label,
+        "threshold": if job.tune_threshold { json!("tuned") } else { json!(threshold) },
+        "metrics": report,
+    });
+    if results.len() == 2 {
+        doc["drop"] = drops(&doc["metrics"]["fp32"], &doc["metrics"][&target.label]);
+    }
+    files.push(("metrics.json".into(), crate::quantize::pretty(&doc)?));
+    if !pr_series.is_empty() {
+        let plot = |title: &str, x: &str, y: &str, s: &[crate::plot::Series]| {
+            crate::plot::line_plot(title, x, y, s)
+                .map_err(|e| crate::internal(format!("plot: {e}")))
+        };
+        let pr = plot(
+            "Precision–recall (IoU 0.5)",
+            "recall",
+            "precision",
+            &pr_series,
+        )?;
+        let f1 = plot("F1 vs confidence threshold", "threshold", "F1", &f1_series)?;
+        files.push(("pr_curves.svg".into(), pr.into_bytes()));
+        files.push(("f1_threshold.svg".into(), f1.into_bytes()));
+    }
+    let text = render(&doc);
+    Ok(EvalOutcome { doc, files, text })
+}
+
+/// The metrics table: one column per numerics, a drop column when comparing.
+pub fn render(doc: &Value) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let m = doc["metrics"].as_object().cloned().unwrap_or_default();
+    // FP32 first, then the target.
+    let mut cols: Vec<&String> = m.keys().collect();
+    cols.sort_by_key(|c| (c.as_str() != "fp32", c.as_str()));
+    let detector = m.values().any(|v| v.get("map50").is_some());
+    let _ = writeln!(
+        s,
+        "{} on {}{}",
+        doc["model"].as_str().unwrap_or(""),
+        doc["images"].as_str().unwrap_or(""),
+        if detector {
+            format!(" (threshold: {})", doc["threshold"])
+        } else {
+            String::new()
+        }
+    );
+    let mut header = format!("  {:<20}", "metric");
+    for c in &cols {
+        header += &format!(" {c:>10}");
+    }
+    if doc.get("drop").is_some() {
+        header += &format!(" {:>10}", "drop");
+    }
+    let _ = writeln!(s, "{header}");
+    let keys = [
+        "map50",
+        "threshold",
+        "precision",
+        "recall",
+        "f1",
+        "tp",
+        "fp",
+        "fn",
+        "accuracy",
+        "balanced_accuracy",
+        "macro_f1",
+        "images",
+    ];
+    for k in keys {
+        if cols.iter().all(|c| m[*c].get(k).is_none()) {
+            continue;
+        }
+        let mut line = format!("  {k:<20}");
+        for c in &cols {
+            line += &match m[*c].get(k) {
+                Some(v) if v.is_u64() => format!(" {:>10}", v.as_u64().unwrap_or(0)),
+                Some(v) => format!(" {:>10.4}", v.as_f64().unwrap_or(f64::NAN)),
+                None => format!(" {:>10}", "-"),
+            };
+        }
+        if let Some(d) = doc.get("drop").and_then(|d| d.get(k)) {
+            line += &format!(" {:>+10.4}", d.as_f64().unwrap_or(0.0));
+        }
+        let _ = writeln!(s, "{line}");
+    }
+    if let Some(first) = cols.first()
+        && let Some(classes) = m[*first].get("classes").and_then(Value::as_object)
+    {
+        let _ = writeln!(
+            s,
+            "\n  {:<20} {:>10} {:>10}  ({})",
+            "class", "AP@0.5", "11-point", first
+        );
+        for (c, v) in classes {
+            let _ = writeln!(
+                s,
+                "  {:<20} {:>10.4} {:>10.4}",
+                c,
+                v["ap50"].as_f64().unwrap_or(0.0),
+                v["ap50_11pt"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    if let Some(c) = m.values().next().and_then(|v| v.get("confusion")) {
+        let _ = writeln!(s, "\n  confusion (rows truth, columns predicted): {c}");
+    }
+    s
+}

@@ -1,0 +1,655 @@
+//! Calibration and quantisation: the options every calibrating command shares, calibrate
+//! → the scheme's pass, the value-by-value comparison of a scheme's execution with FP32,
+//! and `trellis quantize` as a whole (its artefacts and its report).
+
+use crate::data::{self, Source};
+use crate::dumps::Dumps;
+use crate::model::{self, ModelFiles};
+use crate::progress::Progress;
+use crate::{PipelineError, Result, bad, internal, plot};
+use serde_json::{Value, json};
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use trellis_ir::{Graph, Tensor, ValueId};
+use trellis_passes::calibrate::{self, CalibrateOptions, Calibration, Method};
+use trellis_passes::quantize::{self, QuantizeOptions, QuantizedModel, Scheme};
+use trellis_passes::{PassManager, PassObserver};
+
+/// The calibration and accuracy-report options `quantize` and `compile` share.
+#[derive(Clone, Debug)]
+pub struct CalibrationOptions {
+    /// Range observer (`None`: the scheme's default).
+    pub method: Option<Method>,
+    /// Percentile of |x| for the percentile observer.
+    pub percentile: f64,
+    /// Nodes left in float.
+    pub keep_float: Vec<String>,
+    /// At most this many calibration samples.
+    pub max_samples: usize,
+    /// Data for the accuracy report (`None`: the calibration data).
+    pub test: Option<PathBuf>,
+    /// Samples of the test data the report uses.
+    pub test_samples: usize,
+}
+
+impl Default for CalibrationOptions {
+    fn default() -> Self {
+        CalibrationOptions {
+            method: None,
+            percentile: 99.99,
+            keep_float: Vec::new(),
+            max_samples: 1000,
+            test: None,
+            test_samples: 8,
+        }
+    }
+}
+
+impl CalibrationOptions {
+    /// Checks the numbers and the kept-float node names against `g`; returns the
+    /// quantisation options with `default_method` where none was given.
+    pub fn resolve(&self, g: &Graph, default_method: Method) -> Result<QuantizeOptions> {
+        if !(self.percentile > 0.0 && self.percentile <= 100.0) {
+            return Err(bad(format!(
+                "--percentile must be in (0, 100], got {}",
+                self.percentile
+            )));
+        }
+        if self.max_samples == 0 || self.test_samples == 0 {
+            return Err(bad("--max-samples and --test-samples must be at least 1"));
+        }
+        let keep_float: BTreeSet<String> = self.keep_float.iter().cloned().collect();
+        let unknown = quantize::unknown_nodes(g, &keep_float);
+        if !unknown.is_empty() {
+            return Err(bad(format!(
+                "--keep-float names no node of the model: {} (see `trellis inspect --ir`)",
+                unknown.join(", ")
+            )));
+        }
+        Ok(QuantizeOptions {
+            method: self.method.unwrap_or(default_method),
+            percentile: self.percentile,
+            keep_float,
+        })
+    }
+
+    /// The test data: `--test` opened for `shape`, or `None` to use the calibration data.
+    pub fn test_source(
+        &self,
+        shape: &[usize],
+        spec: Option<&trellis_perception::preprocess::PreprocessSpec>,
+    ) -> Result<Option<Source>> {
+        self.test
+            .as_ref()
+            .map(|p| Source::open(p, shape, spec, "--test"))
+            .transpose()
+    }
+}
+
+/// Per-value error statistics of a simulation against FP32.
+#[derive(Default, Clone)]
+pub struct ErrStats {
+    signal: f64,
+    noise: f64,
+    dot: f64,
+    sim_sq: f64,
+    /// Largest absolute error.
+    pub max_abs: f64,
+    top1_same: usize,
+    top1_total: usize,
+}
+
+impl ErrStats {
+    fn add(&mut self, reference: &[f32], sim: &[f32]) {
+        for (&r, &s) in reference.iter().zip(sim) {
+            let (r, s) = (r as f64, s as f64);
+            self.signal += r * r;
+            self.noise += (r - s) * (r - s);
+            self.dot += r * s;
+            self.sim_sq += s * s;
+            self.max_abs = self.max_abs.max((r - s).abs());
+        }
+    }
+
+    /// SQNR in dB; `None` when the simulation is exact (a value that is zero in FP32 but
+    /// not in the simulation has −∞).
+    pub fn sqnr(&self) -> Option<f64> {
+        (self.noise > 0.0).then(|| 10.0 * libm::log10(self.signal / self.noise))
+    }
+
+    /// Cosine similarity of the simulation with FP32.
+    pub fn cosine(&self) -> f64 {
+        let d = (self.signal * self.sim_sq).sqrt();
+        if d > 0.0 { self.dot / d } else { 1.0 }
+    }
+
+    /// Share of samples whose arg-max agrees (classifier outputs), if counted.
+    pub fn top1(&self) -> Option<f64> {
+        (self.top1_total > 0).then(|| self.top1_same as f64 / self.top1_total as f64)
+    }
+}
+
+fn argmax(x: &[f32]) -> usize {
+    x.iter()
+        .enumerate()
+        .fold(
+            (0, f32::NEG_INFINITY),
+            |b, (i, &v)| if v > b.1 { (i, v) } else { b },
+        )
+        .0
+}
+
+/// Compares the scheme's execution of `qg` with FP32 on `samples`, value by value.
+pub fn compare(
+    fp32: &Graph,
+    qg: &Graph,
+    scheme: Scheme,
+    keep_float: &BTreeSet<String>,
+    samples: &mut dyn Iterator<Item = Result<Vec<Tensor>>>,
+    progress: &dyn Progress,
+) -> Result<(HashMap<ValueId, ErrStats>, usize)> {
+    let prepared = scheme.prepare(qg);
+    let mut stats: HashMap<ValueId, ErrStats> = HashMap::new();
+    let mut n = 0;
+    for s in samples {
+        let inputs = s.map_err(|e| bad(format!("test data: {e}")))?;
+        let mut reference: HashMap<ValueId, Vec<f32>> = HashMap::new();
+        let fp_out = trellis_interp::run_observed(fp32, &inputs, &mut |v, t| {
+            if let Some(x) = t.as_f32() {
+                reference.insert(v, x.to_vec());
+            }
+        })
+        .map_err(|e| bad(format!("FP32 run: {e}")))?;
+        let outputs: BTreeSet<ValueId> = fp32.outputs().iter().copied().collect();
+        let q_out = scheme
+            .execute(
+                &prepared,
+                keep_float,
+                &inputs,
+                Some(&mut |v, t: &Tensor| {
+                    if let (Some(r), Some(x)) = (reference.get(&v), t.as_f32()) {
+                        stats.entry(v).or_default().add(r, x);
+                    }
+                }),
+            )
+            .map_err(|source| PipelineError::Interp {
+                what: format!("{} execution", scheme.name()),
+                source,
+            })?;
+        for ((&o, a), b) in fp32.outputs().iter().zip(&fp_out).zip(&q_out) {
+            if outputs.contains(&o)
+                && a.shape.len() == 2
+                && a.shape[0] == 1
+                && let (Some(x), Some(y)) = (a.as_f32(), b.as_f32())
+            {
+                let e = stats.entry(o).or_default();
+                e.top1_total += 1;
+                e.top1_same += usize::from(argmax(x) == argmax(y));
+            }
+        }
+        n += 1;
+        progress.tick(n);
+    }
+    if n == 0 {
+        return Err(bad("the test data gave no samples"));
+    }
+    Ok((stats, n))
+}
+
+/// A graph quantised for a scheme, with the calibration behind it.
+pub struct Quantized {
+    /// The annotated graph.
+    pub graph: Graph,
+    /// The statistics (ranges precomputed for the method used).
+    pub calibration: Calibration,
+    /// The scheme pass's name.
+    pub pass: &'static str,
+}
+
+/// Calibrates `g` on up to `max` samples of `src` and runs the scheme's pass (shown to
+/// `observer`).
+pub fn calibrate_and_quantize(
+    g: &Graph,
+    src: &Source,
+    max: usize,
+    scheme: Scheme,
+    opts: &QuantizeOptions,
+    progress: &dyn Progress,
+    observer: &mut dyn PassObserver,
+) -> Result<Quantized> {
+    let copts = CalibrateOptions {
+        histograms: opts.method.needs_histogram(),
+        fix_positions: opts.method == Method::Diffs,
+    };
+    progress.start("calibrating", src.count()?.min(max));
+    let mut samples = src.samples(max).map(|r| r.map_err(|e| e.to_string()));
+    let mut cal = calibrate::calibrate(g, &mut samples, &copts, &mut |n| progress.tick(n))
+        .map_err(|e| bad(e.to_string()))?;
+    cal.precompute(opts.method, opts.percentile);
+    let mut qg = g.clone();
+    let pass = scheme.pass(&cal, opts.clone());
+    let name = pass.name();
+    PassManager::new(vec![pass]).run(&mut qg, observer)?;
+    Ok(Quantized {
+        graph: qg,
+        calibration: cal,
+        pass: name,
+    })
+}
+
+/// An SQNR for JSON: a number, null when exact, "-inf" for a zero FP32 signal.
+pub fn db_json(v: Option<f64>) -> Value {
+    match v {
+        Some(d) if d.is_finite() => json!(d),
+        Some(_) => json!("-inf"),
+        None => Value::Null,
+    }
+}
+
+fn fmt_db(v: Option<f64>) -> String {
+    v.map_or("exact".into(), |d| format!("{d:.2}"))
+}
+
+/// What `trellis quantize` is asked.
+pub struct QuantizeJob {
+    /// The ONNX model or model folder.
+    pub model: PathBuf,
+    /// `--input-shape` specifications.
+    pub input_shapes: Vec<String>,
+    /// Calibration data.
+    pub calib: PathBuf,
+    /// The scheme.
+    pub scheme: Scheme,
+    /// Calibration and report options.
+    pub calibration: CalibrationOptions,
+    /// A preprocessing spec file overriding the card's.
+    pub preprocess: Option<PathBuf>,
+    /// Cut images into tiles of this side.
+    pub tile: Option<usize>,
+    /// Tile overlap, as a fraction of the tile.
+    pub overlap: f64,
+    /// A labelled folder to measure the metric drop on.
+    pub eval: Option<PathBuf>,
+}
+
+/// What `trellis quantize` produced: the folder's files and the report.
+pub struct QuantizeOutcome {
+    /// Files of the output folder.
+    pub files: Vec<(String, Vec<u8>)>,
+    /// The report (`report.json`).
+    pub report: Value,
+    /// Its text (`report.txt`).
+    pub text: String,
+    /// Seconds spent calibrating (statistics, ranges, the scheme pass).
+    pub calibration_seconds: f64,
+}
+
+/// The passes `quantize` runs for `scheme`, in order (for `--dump-*` checks).
+pub fn quantize_pipeline(scheme: Scheme) -> Vec<&'static str> {
+    let mut names = trellis_passes::canonicalize().names();
+    names.extend(
+        trellis_passes::legalize(scheme, &BTreeSet::new())
+            .iter()
+            .map(|p| p.name()),
+    );
+    names.push(
+        scheme
+            .pass(&Calibration::default(), Default::default())
+            .name(),
+    );
+    names
+}
+
+/// `trellis quantize`: calibrate, quantise, compare with FP32 and build the folder.
+pub fn quantize(
+    job: &QuantizeJob,
+    progress: &dyn Progress,
+    dumps: &mut Dumps,
+) -> Result<QuantizeOutcome> {
+    dumps.check(&quantize_pipeline(job.scheme))?;
+    let files = model::resolve(&job.model)?;
+    let onnx_model = model::open(&files.onnx)?;
+    let shapes = model::parse_shapes(&job.input_shapes)?;
+    let opts = trellis_frontend::ImportOptions {
+        input_shapes: shapes.clone(),
+        ..Default::default()
+    };
+    let mut g = model::import(&onnx_model, &files.onnx, &opts)?;
+    model::canonicalize(&mut g, dumps)?;
+    let [input] = g.inputs() else {
+        return Err(bad(format!(
+            "quantize needs a model with one input; this one has {}",
+            g.inputs().len()
+        )));
+    };
+    let in_shape = g.value(*input).ty.shape.clone();
+    let scheme = job.scheme;
+    let keep: BTreeSet<String> = job.calibration.keep_float.iter().cloned().collect();
+    model::run_passes(
+        &mut g,
+        PassManager::new(trellis_passes::legalize(scheme, &keep)),
+        dumps,
+    )?;
+    let qopts = job.calibration.resolve(&g, scheme.default_method())?;
+    let (method, keep_float) = (qopts.method, qopts.keep_float.clone());
+    let mut spec = match &job.preprocess {
+        Some(p) => Some(data::read_spec(p)?),
+        None => model::card_spec(files.card.as_ref())?,
+    };
+    if let (Some(t), Some(s)) = (job.tile, spec.as_mut()) {
+        s.tile = Some(trellis_perception::preprocess::Tiling {
+            size: t,
+            overlap: job.overlap,
+        });
+    }
+    let calib = Source::open(&job.calib, &in_shape, spec.as_ref(), "--calib")?;
+
+    // Calibrate and quantise.
+    let t0 = Instant::now();
+    let max = job.calibration.max_samples;
+    let q = calibrate_and_quantize(&g, &calib, max, scheme, &qopts, progress, dumps)?;
+    let (qg, cal, pass_name) = (q.graph, q.calibration, q.pass);
+    let calibration_seconds = t0.elapsed().as_secs_f64();
+
+    // Report.
+    let test_owned = job.calibration.test_source(&in_shape, spec.as_ref())?;
+    let test_src = test_owned.as_ref().unwrap_or(&calib);
+    let test_n = job.calibration.test_samples;
+    progress.start("comparing", test_src.count()?.min(test_n));
+    let (stats, n_test) = compare(
+        &g,
+        &qg,
+        scheme,
+        &keep_float,
+        &mut test_src.samples(test_n),
+        progress,
+    )?;
+    let float_nodes: Vec<String> = match scheme.numerics() {
+        Some(n) => trellis_interp::quant::float_nodes(&qg, n, &keep_float)
+            .into_iter()
+            .map(|id| qg.node(id).name.clone())
+            .collect(),
+        None => Vec::new(),
+    };
+    let mut layers = Vec::new();
+    for n in trellis_passes::order(&g)? {
+        let node = g.node(n);
+        for &o in &node.outputs {
+            // A producer whose activation the target fuses holds the activation's result:
+            // its own FP32 value is not what it stores, so only the activation is reported.
+            let fused = scheme.numerics().is_some()
+                && quantize::absorbs_activation(&node.op)
+                && matches!(&g.uses(o)[..], [(r, _)] if quantize::is_fusable_activation(&g.node(*r).op));
+            if fused {
+                continue;
+            }
+            if let Some(s) = stats.get(&o) {
+                layers.push((node.name.clone(), node.op.kind().to_string(), o, s.sqnr()));
+            }
+        }
+    }
+    let mut worst: Vec<&(String, String, ValueId, Option<f64>)> = layers
+        .iter()
+        .filter(|l| l.3.is_some_and(f64::is_finite))
+        .collect();
+    worst.sort_by(|x, y| x.3.partial_cmp(&y.3).unwrap().then(x.0.cmp(&y.0)));
+    worst.truncate(5);
+    let outputs: Vec<Value> = g
+        .outputs()
+        .iter()
+        .map(|&o| {
+            let s = stats.get(&o).cloned().unwrap_or_default();
+            let mut v = json!({
+                "name": g.value(o).name,
+                "sqnr_db": db_json(s.sqnr()),
+                "cosine": s.cosine(),
+                "max_abs_error": s.max_abs,
+            });
+            if let Some(t) = s.top1() {
+                v["top1_agreement"] = json!(t);
+            }
+            v
+        })
+        .collect();
+    let mut report = json!({
+        "model": files.onnx.display().to_string(),
+        "scheme": scheme.name(),
+        "pass": pass_name,
+        "method": method.name(),
+        "percentile": (method == Method::Percentile).then_some(job.calibration.percentile),
+        "numerics": match scheme.numerics() {
+            Some(trellis_interp::quant::Numerics::Tflite) => "TFLite int8 reference kernels (exact integer simulation)",
+            Some(trellis_interp::quant::Numerics::Dpu) => "DPU power-of-two fixed point (exact integer simulation)",
+            None => "Q/DQ simulation (quantise ties-to-even, clamp, dequantise)",
+        },
+        "calibration": {"samples": cal.samples},
+        "test_samples": n_test,
+        "outputs": outputs,
+        "layers": layers.iter().map(|(node, op, v, db)| json!({
+            "node": node, "op": op, "value": g.value(*v).name, "sqnr_db": db_json(*db),
+        })).collect::<Vec<_>>(),
+        "worst_layers": worst.iter().map(|l| json!({"node": l.0, "sqnr_db": l.3})).collect::<Vec<_>>(),
+        "float_nodes": float_nodes,
+        "keep_float": keep_float,
+    });
+    if let Some(dir) = &job.eval {
+        report["eval"] = eval_drop(
+            &files,
+            spec.as_ref(),
+            dir,
+            &g,
+            &qg,
+            scheme,
+            &keep_float,
+            progress,
+        )?;
+    }
+
+    // Artefacts.
+    let record = QuantizedModel::from_graph(&qg, "model.onnx", scheme, &qopts, shapes);
+    let onnx_bytes =
+        std::fs::read(&files.onnx).map_err(|e| bad(format!("{}: {e}", files.onnx.display())))?;
+    let table = cal.table(method, job.calibration.percentile);
+    let series = vec![plot::Series {
+        label: format!("{} / {}", scheme.name(), method.name()),
+        points: layers
+            .iter()
+            .enumerate()
+            .filter_map(|(i, l)| l.3.map(|d| (i as f64, d)))
+            .collect(),
+    }];
+    let svg = plot::line_plot(
+        &format!("Per-layer SQNR vs FP32: {}", model_label(&files.onnx)),
+        "layer (topological order)",
+        "SQNR (dB)",
+        &series,
+    )
+    .map_err(|e| internal(format!("plot: {e}")))?;
+    let text = render(&report);
+    let mut out: Vec<(String, Vec<u8>)> = vec![
+        ("model.onnx".into(), onnx_bytes),
+        ("quantized.json".into(), pretty(&record)?),
+        ("quantized.txt".into(), trellis_ir::print(&qg).into_bytes()),
+        ("calibration.json".into(), pretty(&table)?),
+        ("report.json".into(), pretty(&report)?),
+        ("report.txt".into(), text.clone().into_bytes()),
+        ("sqnr.svg".into(), svg.into_bytes()),
+    ];
+    if let Some(s) = &spec {
+        out.push(("preprocess.json".into(), pretty(s)?));
+    }
+    if let Some(c) = &files.card {
+        out.push(("card.json".into(), pretty(c)?));
+    }
+    Ok(QuantizeOutcome {
+        files: out,
+        report,
+        text,
+        calibration_seconds,
+    })
+}
+
+/// `--eval`: the card's metrics in FP32 and in the scheme, and the drop.
+#[allow(clippy::too_many_arguments)]
+fn eval_drop(
+    files: &ModelFiles,
+    spec: Option<&trellis_perception::preprocess::PreprocessSpec>,
+    dir: &Path,
+    g: &Graph,
+    qg: &Graph,
+    scheme: Scheme,
+    keep_float: &BTreeSet<String>,
+    progress: &dyn Progress,
+) -> Result<Value> {
+    let card = files.card.as_ref().ok_or_else(|| {
+        bad("--eval needs the model card: pass the model folder (model.onnx + card.json)")
+    })?;
+    let spec =
+        spec.ok_or_else(|| bad("--eval needs a preprocessing spec (card or --preprocess)"))?;
+    let dataset = crate::eval::open_eval_dir(dir, card)?;
+    let names: Vec<String> = g
+        .outputs()
+        .iter()
+        .map(|&o| g.value(o).name.clone())
+        .collect();
+    let (fp, _) = crate::eval::evaluate(
+        card,
+        spec,
+        &dataset,
+        &names,
+        &mut |x| trellis_interp::run(g, &x).map_err(|e| bad(format!("FP32 run: {e}"))),
+        "eval fp32",
+        progress,
+    )?;
+    let prepared = scheme.prepare(qg);
+    let (qm, _) = crate::eval::evaluate(
+        card,
+        spec,
+        &dataset,
+        &names,
+        &mut |x| {
+            scheme
+                .execute(&prepared, keep_float, &x, None)
+                .map_err(|source| PipelineError::Interp {
+                    what: format!("{} execution", scheme.name()),
+                    source,
+                })
+        },
+        &format!("eval {}", scheme.name()),
+        progress,
+    )?;
+    Ok(json!({
+        "data": dir.display().to_string(),
+        "fp32": fp,
+        scheme.name(): qm,
+        "drop": crate::eval::drops(&fp, &qm),
+    }))
+}
+
+/// A value as pretty JSON with a final newline.
+pub fn pretty(v: &impl serde::Serialize) -> Result<Vec<u8>> {
+    serde_json::to_string_pretty(v)
+        .map(|s| (s + "\n").into_bytes())
+        .map_err(internal)
+}
+
+fn model_label(p: &Path) -> String {
+    let dir = p
+        .parent()
+        .and_then(|d| d.file_name())
+        .and_then(|d| d.to_str());
+    match (dir, p.file_name().and_then(|f| f.to_str())) {
+        (Some(d), Some("model.onnx")) => d.to_string(),
+        (_, Some(f)) => f.to_string(),
+        _ => p.display().to_string(),
+    }
+}
+
+/// The human form of a quantisation report.
+pub fn render(r: &Value) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let db = |v: &Value| fmt_db(v.as_f64());
+    let _ = writeln!(
+        s,
+        "{} quantised with scheme {} ({}), observer {}",
+        r["model"].as_str().unwrap_or(""),
+        r["scheme"].as_str().unwrap_or(""),
+        r["numerics"].as_str().unwrap_or(""),
+        r["method"].as_str().unwrap_or("")
+    );
+    let _ = writeln!(
+        s,
+        "calibration: {} samples; report on {} samples",
+        r["calibration"]["samples"], r["test_samples"]
+    );
+    let _ = writeln!(s, "\noutputs:");
+    let _ = writeln!(
+        s,
+        "  {:<28} {:>9} {:>9} {:>12} {:>7}",
+        "name", "SQNR dB", "cosine", "max |err|", "top-1"
+    );
+    for o in r["outputs"].as_array().into_iter().flatten() {
+        let top1 = o
+            .get("top1_agreement")
+            .and_then(Value::as_f64)
+            .map_or("-".to_string(), |t| format!("{:.1}%", 100.0 * t));
+        let _ = writeln!(
+            s,
+            "  {:<28} {:>9} {:>9.5} {:>12.5} {:>7}",
+            o["name"].as_str().unwrap_or(""),
+            db(&o["sqnr_db"]),
+            o["cosine"].as_f64().unwrap_or(0.0),
+            o["max_abs_error"].as_f64().unwrap_or(0.0),
+            top1
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nworst layers (SQNR of each node's output, end to end):"
+    );
+    for l in r["worst_layers"].as_array().into_iter().flatten() {
+        let _ = writeln!(
+            s,
+            "  {:<40} {:>9} dB",
+            l["node"].as_str().unwrap_or(""),
+            db(&l["sqnr_db"])
+        );
+    }
+    if let Some(e) = r.get("eval") {
+        let scheme = r["scheme"].as_str().unwrap_or("");
+        let _ = writeln!(s, "\naccuracy on {}:", e["data"].as_str().unwrap_or(""));
+        let _ = writeln!(
+            s,
+            "  {:<18} {:>9} {:>9} {:>9}",
+            "metric", "fp32", scheme, "drop"
+        );
+        for (k, d) in e["drop"].as_object().into_iter().flatten() {
+            let _ = writeln!(
+                s,
+                "  {:<18} {:>9.4} {:>9.4} {:>+9.4}",
+                k,
+                e["fp32"][k].as_f64().unwrap_or(0.0),
+                e[scheme][k].as_f64().unwrap_or(0.0),
+                d.as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    let floats: Vec<&str> = r["float_nodes"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(Value::as_str)
+        .collect();
+    let _ = writeln!(
+        s,
+        "\nnodes computed in float: {}",
+        if floats.is_empty() {
+            "none".to_string()
+        } else {
+            floats.join(", ")
+        }
+    );
+    s
+}
