@@ -52,8 +52,8 @@ pub struct CompileArgs {
     out: PathBuf,
     /// TensorRT version on the board, e.g. 8.2.1 or 10.16.1 [default: the board's]. The
     /// calibration cache is only read by the exact version it is stamped with.
-    #[arg(long, value_name = "X.Y.Z")]
-    tensorrt: Option<String>,
+    #[arg(long = "tensorrt", value_name = "X.Y.Z")]
+    runtime_version: Option<String>,
     #[command(flatten)]
     dumps: DumpArgs,
     /// Worker threads (default: all cores).
@@ -65,7 +65,7 @@ pub struct CompileArgs {
 }
 
 fn parse_precision(s: &str) -> Result<Precision, String> {
-    Precision::parse(s)
+    Precision::parse(s).map_err(|e| e.to_string())
 }
 
 /// `trellis compile`.
@@ -79,7 +79,7 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
     let request = Request {
         precision: a.precision,
         int8_io: matches!(a.io, IoArg::Int8),
-        tensorrt: a.tensorrt.clone(),
+        runtime_version: a.runtime_version.clone(),
     };
     let pipeline = Pipeline::for_board(board, &request)?;
     let job = CompileJob {

@@ -7,9 +7,6 @@ use std::path::PathBuf;
 use trellis_backends::Numerics;
 use trellis_pipeline::eval::EvalJob;
 
-/// The numerics `--precision` names.
-const NUMERICS: [&str; 6] = ["fp32", "fp16", "tflite", "edgetpu", "tensorrt", "dpu"];
-
 /// Arguments of `trellis eval`.
 #[derive(clap::Args)]
 pub struct EvalArgs {
@@ -27,7 +24,7 @@ pub struct EvalArgs {
     /// rewrites), tensorrt (int8 Q/DQ), dpu (power-of-two int8) [default: fp32, or the
     /// quantised folder's scheme]. The int8 ones calibrate first on --calib unless MODEL
     /// is a quantised folder.
-    #[arg(long, value_parser = PossibleValuesParser::new(NUMERICS))]
+    #[arg(long, value_parser = PossibleValuesParser::new(Numerics::NAMES))]
     precision: Option<String>,
     /// Evaluate in a board's numerics (see `trellis boards`; a name or FILE.toml);
     /// calibrates on --calib unless MODEL is a quantised folder of the same scheme.

@@ -145,8 +145,8 @@ struct InspectArgs {
     #[command(flatten)]
     dumps: DumpArgs,
     /// For a .tflite file: predict the Edge TPU compiler's partition instead of dumping.
-    #[arg(long)]
-    edgetpu: bool,
+    #[arg(long = "edgetpu")]
+    partition: bool,
     /// Edge TPU parameter cache assumed by --edgetpu, in bytes.
     #[arg(long, default_value_t = 8 << 20)]
     cache_bytes: u64,
@@ -336,7 +336,7 @@ fn list_passes(board: Option<&str>, json: bool) -> Result<(), Failure> {
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
     let view = insp::ArtefactView {
-        edgetpu: a.edgetpu,
+        partition: a.partition,
         cache_bytes: a.cache_bytes,
         json: a.json,
         proto: a.proto,
@@ -551,10 +551,10 @@ fn list_ops(json: bool) {
     if json {
         println!(
             "{}",
-            serde_json::to_string_pretty(&trellis_frontend::SUPPORTED_OPS).unwrap_or_default()
+            serde_json::to_string_pretty(&trellis_frontend::supported_ops()).unwrap_or_default()
         );
     } else {
-        for op in trellis_frontend::SUPPORTED_OPS {
+        for op in trellis_frontend::supported_ops() {
             println!("{op}");
         }
     }

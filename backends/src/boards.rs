@@ -177,7 +177,7 @@ pub fn parse(file: &str, text: &str) -> Result<Board, BoardError> {
     let target = crate::target_of_profile(&p.target);
     let mut precisions = Vec::new();
     for s in &p.precisions {
-        let prec = Precision::parse(s).map_err(err)?;
+        let prec = Precision::parse(s).map_err(|e| err(e.to_string()))?;
         if !target.supports(prec) {
             return Err(err(format!(
                 "precision {s:?} is not one the {} target emits ({})",
@@ -189,7 +189,7 @@ pub fn parse(file: &str, text: &str) -> Result<Board, BoardError> {
     }
     crate::target_of_profile(&p.target)
         .validate(&p.target)
-        .map_err(err)?;
+        .map_err(|e| err(e.to_string()))?;
     Ok(Board {
         name: p.name,
         description: p.description,

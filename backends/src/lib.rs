@@ -69,7 +69,7 @@ impl Precision {
     }
 
     /// Parses a precision name.
-    pub fn parse(s: &str) -> Result<Precision, String> {
+    pub fn parse(s: &str) -> Result<Precision, TargetError> {
         Ok(match s {
             "int8" => Precision::Int8,
             "fp16" => Precision::Fp16,
@@ -87,9 +87,9 @@ impl Precision {
                         }
                     }
                     _ => {
-                        return Err(format!(
+                        return Err(TargetError::Request(format!(
                             "precision {s:?} is not int8, fp16, fp32 or wNaM with N, M in 1..=8"
-                        ));
+                        )));
                     }
                 }
             }

@@ -23,8 +23,9 @@ pub struct Request {
     pub precision: Option<Precision>,
     /// Int8 graph inputs and outputs instead of float ones (TFLite int8 models).
     pub int8_io: bool,
-    /// The board's exact TensorRT version, overriding the profile's (TensorRT boards).
-    pub tensorrt: Option<String>,
+    /// The exact version of the board's runtime, overriding the profile's (TensorRT
+    /// boards: `--tensorrt X.Y.Z`).
+    pub runtime_version: Option<String>,
 }
 
 /// How the interpreter computes what a board computes.
@@ -42,6 +43,9 @@ pub enum Numerics {
 }
 
 impl Numerics {
+    /// The names [`Numerics::parse`] takes.
+    pub const NAMES: [&'static str; 6] = ["fp32", "fp16", "tflite", "edgetpu", "tensorrt", "dpu"];
+
     /// The name `eval` reports the numerics under (`fp32`, `fp16`, or the scheme's name).
     pub fn label(self) -> &'static str {
         match self {
@@ -75,7 +79,7 @@ pub trait Target: Sync {
     /// The precisions it emits, for messages (`int8, fp16, fp32`).
     fn precision_forms(&self) -> &'static str;
     /// Checks the target's part of a profile beyond what its types say.
-    fn validate(&self, _profile: &Profile) -> Result<(), String> {
+    fn validate(&self, _profile: &Profile) -> Result<(), TargetError> {
         Ok(())
     }
     /// The quantisation scheme the board computes at `precision` (the scheme its

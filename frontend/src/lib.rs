@@ -24,7 +24,7 @@ use trellis_ir::{Graph, NameSet, Tensor, TensorType, ValueId, VerifyError};
 use trellis_onnx::pb;
 use trellis_onnx::tensor as proto;
 
-pub use ops::SUPPORTED_OPS;
+pub use ops::{SUPPORTED_OPS, supported_ops};
 
 impl From<trellis_onnx::OnnxError> for FrontendError {
     fn from(e: trellis_onnx::OnnxError) -> Self {
@@ -476,7 +476,7 @@ impl Importer {
                 op_type: node.op_type.clone(),
                 domain: node.domain.clone(),
                 opset: self.opsets.get(&node.domain).copied().unwrap_or(0),
-                supported: SUPPORTED_OPS.join(", "),
+                supported: supported_ops().join(", "),
             });
         }
         let mut inputs = Vec::with_capacity(node.input.len());
@@ -507,7 +507,7 @@ impl Importer {
                 op_type: node.op_type.clone(),
                 domain: node.domain.clone(),
                 opset: self.opset,
-                supported: SUPPORTED_OPS.join(", "),
+                supported: supported_ops().join(", "),
             },
             ops::OpError::Feature(feature) => FrontendError::UnsupportedFeature {
                 node: name.clone(),

@@ -14,91 +14,6 @@ use trellis_ir::{
 use trellis_onnx::pb;
 use trellis_onnx::tensor::{dtype_name, dtype_of, tensor_from_proto};
 
-/// Default-domain op types the frontend imports.
-pub const SUPPORTED_OPS: &[&str] = &[
-    "Abs",
-    "Add",
-    "ArgMax",
-    "AveragePool",
-    "BatchNormalization",
-    "Cast",
-    "Ceil",
-    "Clip",
-    "Concat",
-    "Constant",
-    "ConstantOfShape",
-    "Conv",
-    "ConvTranspose",
-    "Cos",
-    "Div",
-    "Dropout",
-    "Elu",
-    "Equal",
-    "Erf",
-    "Exp",
-    "Expand",
-    "Flatten",
-    "Floor",
-    "Gather",
-    "Gemm",
-    "GlobalAveragePool",
-    "GlobalMaxPool",
-    "Greater",
-    "HardSigmoid",
-    "HardSwish",
-    "Identity",
-    "LeakyRelu",
-    "Less",
-    "Log",
-    "LogSoftmax",
-    "MatMul",
-    "Max",
-    "MaxPool",
-    "Mean",
-    "Min",
-    "Mul",
-    "Neg",
-    "Not",
-    "Pad",
-    "Pow",
-    "PRelu",
-    "Range",
-    "Reciprocal",
-    "ReduceL1",
-    "ReduceL2",
-    "ReduceMax",
-    "ReduceMean",
-    "ReduceMin",
-    "ReduceProd",
-    "ReduceSum",
-    "ReduceSumSquare",
-    "Relu",
-    "Reshape",
-    "Resize",
-    "Round",
-    "Selu",
-    "Shape",
-    "Sigmoid",
-    "Sign",
-    "Sin",
-    "Size",
-    "Slice",
-    "Softmax",
-    "Softplus",
-    "Softsign",
-    "Split",
-    "Sqrt",
-    "Squeeze",
-    "Sub",
-    "Sum",
-    "Tanh",
-    "Tile",
-    "Transpose",
-    "Unsqueeze",
-    "Upsample",
-    "Where",
-];
-
 pub(crate) enum OpError {
     Unsupported,
     Feature(String),
@@ -233,7 +148,7 @@ impl NodeCx<'_> {
             .imp
             .g
             .add_node(node_name, op, ids, names)
-            .map_err(OpError::Bad)?;
+            .map_err(|e| OpError::Bad(e.to_string()))?;
         Ok(outs.into_iter().map(Val::Dyn).collect())
     }
 
@@ -285,64 +200,88 @@ fn to_usizes(v: &[i64], what: &str) -> R<Vec<usize>> {
         .collect()
 }
 
-/// Translates the current node; returns its outputs in ONNX order.
-pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
-    let op_type = cx.node.op_type.clone();
-    let opset = cx.imp.opset;
-    let a = cx.attrs();
-    let unary = |u| Some(Op::Unary(u));
-    let simple: Option<Op> = match op_type.as_str() {
-        "Relu" => unary(UnaryOp::Relu),
-        "Sigmoid" => unary(UnaryOp::Sigmoid),
-        "Tanh" => unary(UnaryOp::Tanh),
-        "HardSwish" => unary(UnaryOp::HardSwish),
-        "Exp" => unary(UnaryOp::Exp),
-        "Log" => unary(UnaryOp::Log),
-        "Sqrt" => unary(UnaryOp::Sqrt),
-        "Neg" => unary(UnaryOp::Neg),
-        "Abs" => unary(UnaryOp::Abs),
-        "Reciprocal" => unary(UnaryOp::Reciprocal),
-        "Floor" => unary(UnaryOp::Floor),
-        "Ceil" => unary(UnaryOp::Ceil),
-        "Round" => unary(UnaryOp::Round),
-        "Sign" => unary(UnaryOp::Sign),
-        "Softplus" => unary(UnaryOp::Softplus),
-        "Softsign" => unary(UnaryOp::Softsign),
-        "Sin" => unary(UnaryOp::Sin),
-        "Cos" => unary(UnaryOp::Cos),
-        "Erf" => unary(UnaryOp::Erf),
-        "Not" => unary(UnaryOp::Not),
-        "LeakyRelu" => Some(Op::LeakyRelu {
+/// The importer table: one arm per ONNX op type (families share an arm). The list of
+/// supported ops, [`SUPPORTED_OPS`], is made from these arms' patterns, so the two cannot
+/// disagree.
+macro_rules! import_table {
+    (fn $name:ident($cx:ident, $op_type:ident, $opset:ident, $a:ident) { $($($op:literal)|+ => $body:expr,)* }) => {
+        /// Default-domain op types the frontend imports, in the importer table's order
+        /// ([`supported_ops`] sorts them).
+        pub const SUPPORTED_OPS: &[&str] = &[$($($op,)+)*];
+
+        /// Translates the current node by its op type.
+        fn $name($cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+            let $op_type = $cx.node.op_type.clone();
+            let $opset = $cx.imp.opset;
+            let $a = $cx.attrs();
+            match $op_type.as_str() {
+                $($($op)|+ => $body,)*
+                _ => Err(OpError::Unsupported),
+            }
+        }
+    };
+}
+
+/// [`SUPPORTED_OPS`] in alphabetical order (ignoring case), as `trellis ops` and error
+/// messages list them.
+pub fn supported_ops() -> Vec<&'static str> {
+    let mut v = SUPPORTED_OPS.to_vec();
+    v.sort_by_key(|s| s.to_ascii_lowercase());
+    v
+}
+
+/// An op whose attributes are all it needs: its inputs in order.
+fn simple(cx: &mut NodeCx<'_>, op: Op) -> R<Vec<Val>> {
+    let n = op.arity().0;
+    let ins = (0..n).map(|i| cx.arg(i)).collect::<R<Vec<_>>>()?;
+    if op == Op::PRelu {
+        return prelu(cx, ins);
+    }
+    cx.emit(op, ins)
+}
+
+import_table! {
+    fn dispatch(cx, op_type, opset, a) {
+        "Relu" => simple(cx, Op::Unary(UnaryOp::Relu)),
+        "Sigmoid" => simple(cx, Op::Unary(UnaryOp::Sigmoid)),
+        "Tanh" => simple(cx, Op::Unary(UnaryOp::Tanh)),
+        "HardSwish" => simple(cx, Op::Unary(UnaryOp::HardSwish)),
+        "Exp" => simple(cx, Op::Unary(UnaryOp::Exp)),
+        "Log" => simple(cx, Op::Unary(UnaryOp::Log)),
+        "Sqrt" => simple(cx, Op::Unary(UnaryOp::Sqrt)),
+        "Neg" => simple(cx, Op::Unary(UnaryOp::Neg)),
+        "Abs" => simple(cx, Op::Unary(UnaryOp::Abs)),
+        "Reciprocal" => simple(cx, Op::Unary(UnaryOp::Reciprocal)),
+        "Floor" => simple(cx, Op::Unary(UnaryOp::Floor)),
+        "Ceil" => simple(cx, Op::Unary(UnaryOp::Ceil)),
+        "Round" => simple(cx, Op::Unary(UnaryOp::Round)),
+        "Sign" => simple(cx, Op::Unary(UnaryOp::Sign)),
+        "Softplus" => simple(cx, Op::Unary(UnaryOp::Softplus)),
+        "Softsign" => simple(cx, Op::Unary(UnaryOp::Softsign)),
+        "Sin" => simple(cx, Op::Unary(UnaryOp::Sin)),
+        "Cos" => simple(cx, Op::Unary(UnaryOp::Cos)),
+        "Erf" => simple(cx, Op::Unary(UnaryOp::Erf)),
+        "Not" => simple(cx, Op::Unary(UnaryOp::Not)),
+        "LeakyRelu" => simple(cx, Op::LeakyRelu {
             alpha: a.float_or("alpha", 0.01),
         }),
-        "HardSigmoid" => Some(Op::HardSigmoid {
+        "HardSigmoid" => simple(cx, Op::HardSigmoid {
             alpha: a.float_or("alpha", 0.2),
             beta: a.float_or("beta", 0.5),
         }),
-        "Elu" => Some(Op::Elu {
+        "Elu" => simple(cx, Op::Elu {
             alpha: a.float_or("alpha", 1.0),
         }),
-        "Selu" => Some(Op::Selu {
+        "Selu" => simple(cx, Op::Selu {
             alpha: a.float_or("alpha", 1.673_263_2),
             gamma: a.float_or("gamma", 1.050_701),
         }),
-        "Identity" => Some(Op::Identity),
-        "GlobalAveragePool" => Some(Op::GlobalAveragePool),
-        "GlobalMaxPool" => Some(Op::GlobalMaxPool),
-        "MatMul" => Some(Op::MatMul),
-        "PRelu" => Some(Op::PRelu),
-        "Where" => Some(Op::Where),
-        _ => None,
-    };
-    if let Some(op) = simple {
-        let n = op.arity().0;
-        let ins = (0..n).map(|i| cx.arg(i)).collect::<R<Vec<_>>>()?;
-        if op == Op::PRelu {
-            return prelu(cx, ins);
-        }
-        return cx.emit(op, ins);
-    }
-    match op_type.as_str() {
+        "Identity" => simple(cx, Op::Identity),
+        "GlobalAveragePool" => simple(cx, Op::GlobalAveragePool),
+        "GlobalMaxPool" => simple(cx, Op::GlobalMaxPool),
+        "MatMul" => simple(cx, Op::MatMul),
+        "PRelu" => simple(cx, Op::PRelu),
+        "Where" => simple(cx, Op::Where),
         "Add" | "Sub" | "Mul" | "Div" | "Pow" | "Equal" | "Less" | "Greater" => {
             let b = match op_type.as_str() {
                 "Add" => BinaryOp::Add,
@@ -366,7 +305,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 }
             }
             cx.emit(Op::Binary(b), vec![x, y])
-        }
+        },
         "Sum" | "Max" | "Min" | "Mean" => {
             let b = match op_type.as_str() {
                 "Max" => BinaryOp::Max,
@@ -391,7 +330,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             }
             let div = cx.const_arg("count", Tensor::scalar_f32(n as f32));
             cx.emit(Op::Binary(BinaryOp::Div), vec![acc, div])
-        }
+        },
         "Clip" => {
             let (mut lo, mut hi) = (f32::NEG_INFINITY, f32::INFINITY);
             if opset < 11 {
@@ -407,7 +346,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             }
             let x = cx.arg(0)?;
             cx.emit(Op::Clip { min: lo, max: hi }, vec![x])
-        }
+        },
         "Conv" => conv(cx),
         "ConvTranspose" => conv_transpose(cx),
         "BatchNormalization" => {
@@ -424,7 +363,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 },
                 ins,
             )
-        }
+        },
         "MaxPool" | "AveragePool" => pool(cx),
         "Gemm" => {
             let g = Gemm {
@@ -438,7 +377,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 ins.push(cx.arg(2)?);
             }
             cx.emit(Op::Gemm(g), ins)
-        }
+        },
         "Flatten" => {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
@@ -455,7 +394,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 },
                 vec![x],
             )
-        }
+        },
         "Reshape" => {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
@@ -467,7 +406,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             };
             let shape = reshape_target(&t.shape, &spec, a.int_or("allowzero", 0) != 0)?;
             cx.emit(Op::Reshape { shape }, vec![x])
-        }
+        },
         "Squeeze" | "Unsqueeze" => {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
@@ -518,7 +457,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                     .collect()
             };
             cx.emit(Op::Reshape { shape }, vec![x])
-        }
+        },
         "Transpose" => {
             let x = cx.arg(0)?;
             let r = cx.ty(&x).rank();
@@ -527,7 +466,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 None => (0..r).rev().collect(),
             };
             cx.emit(Op::Transpose { perm }, vec![x])
-        }
+        },
         "Concat" => {
             let ins = (0..cx.inputs.len())
                 .filter(|&i| cx.has(i))
@@ -548,7 +487,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 r,
             )?;
             cx.emit(Op::Concat { axis }, ins)
-        }
+        },
         "Split" => {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
@@ -578,7 +517,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 }
             };
             cx.emit(Op::Split { axis, sizes }, vec![x])
-        }
+        },
         "Slice" => slice(cx),
         "Pad" => pad(cx),
         "Resize" | "Upsample" => resize(cx),
@@ -611,7 +550,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 },
                 vec![s],
             )
-        }
+        },
         "ReduceMean" | "ReduceSum" | "ReduceMax" | "ReduceMin" | "ReduceProd" | "ReduceL2"
         | "ReduceL1" | "ReduceSumSquare" => {
             let op = match op_type.as_str() {
@@ -654,7 +593,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 },
                 vec![x],
             )
-        }
+        },
         "ArgMax" => {
             if a.int_or("select_last_index", 0) != 0 {
                 return unsupported("select_last_index=1");
@@ -669,7 +608,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 },
                 vec![x],
             )
-        }
+        },
         "Dropout" => {
             if cx.node.output.len() > 1 && !cx.node.output[1].is_empty() {
                 // The mask is all true in inference.
@@ -686,7 +625,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             }
             let x = cx.arg(0)?;
             cx.emit(Op::Identity, vec![x])
-        }
+        },
         "Constant" => Ok(vec![Val::Const(Arc::new(constant(cx)?))]),
         "Shape" => {
             let t = cx.in_ty(0)?;
@@ -702,14 +641,14 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 vec![dims.len()],
                 dims,
             )))])
-        }
+        },
         "Size" => {
             let t = cx.in_ty(0)?;
             Ok(vec![Val::Const(Arc::new(Tensor::from_i64(
                 vec![],
                 vec![t.numel() as i64],
             )))])
-        }
+        },
         "ConstantOfShape" => {
             let shape = to_usizes(&cx.const_in(0)?.to_i64_vec(), "dimension")?;
             let value = match a.tensor("value") {
@@ -726,7 +665,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 shape,
                 data: value.data.gather(&idx),
             }))])
-        }
+        },
         "Range" => {
             let (s, l, d) = (cx.const_in(0)?, cx.const_in(1)?, cx.const_in(2)?);
             let (s0, l0, d0) = (s.to_f64_vec()[0], l.to_f64_vec()[0], d.to_f64_vec()[0]);
@@ -740,7 +679,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
             Ok(vec![Val::Const(Arc::new(
                 Tensor::new(s.dtype, vec![n], data).map_err(|e| OpError::Bad(e.to_string()))?,
             ))])
-        }
+        },
         "Gather" => {
             let x = cx.arg(0)?;
             let t = cx.ty(&x);
@@ -769,7 +708,7 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 },
                 vec![x],
             )
-        }
+        },
         "Cast" => {
             let to = a
                 .int("to")
@@ -782,20 +721,24 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
                 return cx.emit(Op::Identity, vec![x]);
             }
             cx.emit(Op::Cast { to: dt }, vec![x])
-        }
+        },
         "Expand" => {
             let x = cx.arg(0)?;
             let shape = to_usizes(&cx.const_in(1)?.to_i64_vec(), "dimension")?;
             guard_size(&shape)?;
             cx.emit(Op::Expand { shape }, vec![x])
-        }
+        },
         "Tile" => {
             let x = cx.arg(0)?;
             let repeats = to_usizes(&cx.const_in(1)?.to_i64_vec(), "repeat")?;
             cx.emit(Op::Tile { repeats }, vec![x])
-        }
-        _ => Err(OpError::Unsupported),
+        },
     }
+}
+
+/// Translates the current node; returns its outputs in ONNX order.
+pub(crate) fn translate(cx: &mut NodeCx<'_>) -> R<Vec<Val>> {
+    dispatch(cx)
 }
 
 fn guard_size(shape: &[usize]) -> R<()> {

@@ -6,6 +6,7 @@
 //! mirror the node-to-node uses so graph algorithms (cycle checks, orderings) come from
 //! petgraph; every mutation goes through [`Graph`]'s methods, which keep both in step.
 
+use crate::IrError;
 use crate::op::Op;
 use crate::quant::Quant;
 use crate::tensor::Tensor;
@@ -20,11 +21,14 @@ use std::sync::Arc;
 pub const MAX_ELEMENTS: usize = 1 << 31;
 
 /// Rejects a type with more than [`MAX_ELEMENTS`] elements (or an overflowing count).
-pub fn check_size(t: &TensorType) -> Result<(), String> {
+pub fn check_size(t: &TensorType) -> Result<(), IrError> {
     let n = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
     match n {
         Some(n) if n <= MAX_ELEMENTS => Ok(()),
-        _ => Err(format!("output shape {:?} is absurdly large", t.shape)),
+        _ => Err(IrError::Size(format!(
+            "output shape {:?} is absurdly large",
+            t.shape
+        ))),
     }
 }
 
@@ -143,22 +147,24 @@ impl Graph {
         op: Op,
         inputs: Vec<ValueId>,
         output_names: Vec<String>,
-    ) -> Result<(NodeId, Vec<ValueId>), String> {
+    ) -> Result<(NodeId, Vec<ValueId>), IrError> {
         let name = name.into();
         let tys: Vec<&TensorType> = inputs.iter().map(|&v| &self.value(v).ty).collect();
-        let out_tys = op
-            .infer(&tys)
-            .map_err(|e| format!("node {name:?} ({}): {e}", op.kind()))?;
+        let node_err = |message: String| IrError::Node {
+            node: name.clone(),
+            op: op.kind().to_string(),
+            message,
+        };
+        let out_tys = op.infer(&tys).map_err(|e| node_err(e.to_string()))?;
         for t in &out_tys {
-            check_size(t).map_err(|e| format!("node {name:?} ({}): {e}", op.kind()))?;
+            check_size(t).map_err(|e| node_err(e.to_string()))?;
         }
         if out_tys.len() != output_names.len() {
-            return Err(format!(
-                "node {name:?} ({}) produces {} outputs, {} names given",
-                op.kind(),
+            return Err(node_err(format!(
+                "produces {} outputs, {} names given",
                 out_tys.len(),
                 output_names.len()
-            ));
+            )));
         }
         let node = self.dag.add_node(Node {
             name,
@@ -325,21 +331,27 @@ impl Graph {
     }
 
     /// Removes a node. Its outputs become dead; they must have no remaining uses.
-    pub fn remove_node(&mut self, n: NodeId) -> Result<(), String> {
+    pub fn remove_node(&mut self, n: NodeId) -> Result<(), IrError> {
         let outs = self.dag[n].outputs.clone();
         for &o in &outs {
             if self.use_count(o) > 0 {
-                return Err(format!(
+                return Err(IrError::Edit(format!(
                     "cannot remove node {:?}: output {:?} is still used",
                     self.dag[n].name, self.values[o.0 as usize].name
-                ));
+                )));
             }
         }
+        self.detach(n);
+        Ok(())
+    }
+
+    /// Removes a node none of whose outputs is used.
+    fn detach(&mut self, n: NodeId) {
+        let outs = self.dag[n].outputs.clone();
         self.dag.remove_node(n);
         for o in outs {
             self.values[o.0 as usize].def = ValueDef::Dead;
         }
-        Ok(())
     }
 
     /// Removes nodes whose outputs reach no graph output. Returns how many were removed.
@@ -355,8 +367,7 @@ impl Graph {
                 return removed;
             }
             for n in dead {
-                // Cannot fail: all outputs are unused.
-                let _ = self.remove_node(n);
+                self.detach(n);
                 removed += 1;
             }
         }

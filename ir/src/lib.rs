@@ -40,6 +40,33 @@ pub use tensor::{Tensor, TensorData, TensorError};
 pub use types::{DType, Shape, TensorType, broadcast_shapes, broadcast_strides, numel, strides};
 pub use verify::{Problem, VerifyError, verify};
 
+/// Why the IR refuses an operation on a graph or a value.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum IrError {
+    /// A node's inputs do not fit its op, or its outputs would be absurdly large.
+    #[error("node {node:?} ({op}): {message}")]
+    Node {
+        /// Node name.
+        node: String,
+        /// Op kind.
+        op: String,
+        /// What does not fit.
+        message: String,
+    },
+    /// An op's inputs do not fit it (shape and type inference).
+    #[error("{0}")]
+    Infer(String),
+    /// A type with more elements than any value may hold.
+    #[error("{0}")]
+    Size(String),
+    /// A graph edit that would break the graph.
+    #[error("{0}")]
+    Edit(String),
+    /// A quantisation annotation that does not fit its value.
+    #[error("{0}")]
+    Quant(String),
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -546,7 +546,11 @@ impl Op {
     }
 
     /// Output types from input types. The error says what is inconsistent.
-    pub fn infer(&self, inputs: &[&TensorType]) -> Result<Vec<TensorType>, String> {
+    pub fn infer(&self, inputs: &[&TensorType]) -> Result<Vec<TensorType>, crate::IrError> {
+        self.infer_types(inputs).map_err(crate::IrError::Infer)
+    }
+
+    fn infer_types(&self, inputs: &[&TensorType]) -> Result<Vec<TensorType>, String> {
         let (lo, hi) = self.arity();
         if inputs.len() < lo || inputs.len() > hi {
             return Err(if lo == hi {
@@ -923,7 +927,7 @@ impl Op {
 }
 
 /// Output length of a convolution or pooling window along one axis.
-pub fn conv_out(
+fn conv_out(
     len: usize,
     kernel: usize,
     stride: usize,

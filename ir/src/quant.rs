@@ -30,11 +30,15 @@ impl Quant {
 
     /// Checks the parameters against the value's shape and the stored type: the type is an
     /// integer type and every zero point lies in its range.
-    pub fn check(&self, shape: &[usize]) -> Result<(), String> {
+    pub fn check(&self, shape: &[usize]) -> Result<(), crate::IrError> {
+        self.check_message(shape).map_err(crate::IrError::Quant)
+    }
+
+    fn check_message(&self, shape: &[usize]) -> Result<(), String> {
         let Some((lo, hi)) = self.dtype.int_range().filter(|_| self.dtype != DType::Bool) else {
             return Err(format!("{} is not an integer storage type", self.dtype));
         };
-        self.params.check(shape)?;
+        self.params.check_message(shape)?;
         let zps: &[i32] = match &self.params {
             QuantParams::PerTensor { zero_point, .. } => std::slice::from_ref(zero_point),
             QuantParams::PerAxis { zero_points, .. } => zero_points,
@@ -84,7 +88,11 @@ pub enum QuantParams {
 
 impl QuantParams {
     /// Checks internal consistency against the annotated value's shape.
-    pub fn check(&self, shape: &[usize]) -> Result<(), String> {
+    pub fn check(&self, shape: &[usize]) -> Result<(), crate::IrError> {
+        self.check_message(shape).map_err(crate::IrError::Quant)
+    }
+
+    fn check_message(&self, shape: &[usize]) -> Result<(), String> {
         match self {
             QuantParams::PerTensor { scale, .. } => {
                 if !(scale.is_finite() && *scale > 0.0) {

@@ -134,7 +134,7 @@ pub fn verify(g: &Graph) -> Result<(), VerifyError> {
         }
         let tys: Vec<_> = node.inputs.iter().map(|&i| &g.value(i).ty).collect();
         match node.op.infer(&tys) {
-            Err(e) => push(here, e),
+            Err(e) => push(here, e.to_string()),
             Ok(out) => {
                 if out.len() != node.outputs.len() {
                     push(

@@ -37,7 +37,7 @@ impl Pass for FoldBatchNorm {
                 Op::ConvTranspose(_) => true,
                 Op::MatMul | Op::Gemm(_) => {
                     if g.use_count(x) == 1 && !g.outputs().contains(&x) {
-                        changed |= fold_into_matmul(g, n, conv, epsilon);
+                        changed |= fold_into_matmul(g, n, conv, epsilon)?;
                     }
                     continue;
                 }
@@ -100,10 +100,19 @@ impl Pass for FoldBatchNorm {
             let bv = g.add_const(bname, Tensor::from_f32(vec![m], nb));
             g.set_inputs(conv, vec![cnode.inputs[0], wv, bv]);
             g.replace_uses(bn.outputs[0], x);
-            let _ = g.remove_node(n);
+            g.remove_node(n).map_err(|e| edit_error(&bn.name, e))?;
             changed = true;
         }
         Ok(changed)
+    }
+}
+
+/// A graph edit the pass made that the IR refused (a bug in the pass).
+fn edit_error(node: &str, e: trellis_ir::IrError) -> PassError {
+    PassError::Node {
+        pass: "fold-batchnorm",
+        node: node.to_string(),
+        message: e.to_string(),
     }
 }
 
@@ -114,37 +123,41 @@ fn fold_into_matmul(
     bn: trellis_ir::NodeId,
     mm: trellis_ir::NodeId,
     eps: f32,
-) -> bool {
+) -> Result<bool, PassError> {
     let bnode = g.node(bn).clone();
     let mnode = g.node(mm).clone();
     let trans_b = match &mnode.op {
         Op::Gemm(gm) if gm.alpha == 1.0 && gm.beta == 1.0 && !gm.trans_a => gm.trans_b,
         Op::MatMul => false,
-        _ => return false,
+        _ => return Ok(false),
     };
     if g.value(mnode.inputs[0]).ty.rank() != 2 {
-        return false;
+        return Ok(false);
     }
     let Some(w) = g.const_of(mnode.inputs[1]).cloned() else {
-        return false;
+        return Ok(false);
     };
-    let Some(wd) = w.as_f32() else { return false };
+    let Some(wd) = w.as_f32() else {
+        return Ok(false);
+    };
     if w.shape.len() != 2 {
-        return false;
+        return Ok(false);
     }
     let m = if trans_b { w.shape[0] } else { w.shape[1] };
     let params: Option<Vec<Vec<f32>>> = bnode.inputs[1..]
         .iter()
         .map(|&i| g.const_of(i).and_then(|t| t.as_f32().map(|v| v.to_vec())))
         .collect();
-    let Some(params) = params else { return false };
+    let Some(params) = params else {
+        return Ok(false);
+    };
     if params.iter().any(|p| p.len() != m) {
-        return false;
+        return Ok(false);
     }
     let bias: Vec<f32> = match mnode.inputs.get(2) {
         Some(&b) => match g.const_of(b) {
             Some(t) if t.numel() == m && t.as_f32().is_some() => t.as_f32().unwrap().to_vec(),
-            _ => return false,
+            _ => return Ok(false),
         },
         None => vec![0.0; m],
     };
@@ -176,18 +189,18 @@ fn fold_into_matmul(
         trans_a: false,
         trans_b: true,
     });
-    let Ok((_, out)) = g.add_node(
-        g.fresh_name(&mnode.name),
-        gemm,
-        vec![mnode.inputs[0], wv, bv],
-        vec![g.fresh_name(&format!("{}.bnfolded", g.value(bnode.outputs[0]).name))],
-    ) else {
-        return false;
-    };
+    let (_, out) = g
+        .add_node(
+            g.fresh_name(&mnode.name),
+            gemm,
+            vec![mnode.inputs[0], wv, bv],
+            vec![g.fresh_name(&format!("{}.bnfolded", g.value(bnode.outputs[0]).name))],
+        )
+        .map_err(|e| edit_error(&bnode.name, e))?;
     g.replace_uses(bnode.outputs[0], out[0]);
-    let _ = g.remove_node(bn);
-    let _ = g.remove_node(mm);
-    true
+    g.remove_node(bn).map_err(|e| edit_error(&bnode.name, e))?;
+    g.remove_node(mm).map_err(|e| edit_error(&mnode.name, e))?;
+    Ok(true)
 }
 
 #[cfg(test)]

@@ -37,7 +37,7 @@ impl Pass for FoldConstants {
                 PassError::Node {
                     pass: "fold-constants",
                     node: node.name.clone(),
-                    message,
+                    message: message.0,
                 }
             })?;
             for (&o, t) in node.outputs.iter().zip(outs) {

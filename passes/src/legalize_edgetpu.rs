@@ -23,7 +23,7 @@ fn node(
     suffix: &str,
     op: Op,
     inputs: Vec<ValueId>,
-) -> Result<ValueId, String> {
+) -> Result<ValueId, trellis_ir::IrError> {
     let name = g.fresh_name(&format!("{base}/{suffix}"));
     let out = g.fresh_name(&format!("{base}.{suffix}"));
     Ok(g.add_node(name, op, inputs, vec![out])?.1[0])
@@ -34,7 +34,7 @@ fn scalar(g: &mut Graph, base: &str, what: &str, rank: usize, v: f32) -> ValueId
     g.add_const(name, Tensor::from_f32(vec![1; rank], vec![v]))
 }
 
-fn rewrite(g: &mut Graph, n: NodeId) -> Result<bool, String> {
+fn rewrite(g: &mut Graph, n: NodeId) -> Result<bool, trellis_ir::IrError> {
     let nd = g.node(n).clone();
     let x = nd.inputs[0];
     let rank = g.value(x).ty.rank();
@@ -86,10 +86,10 @@ impl Pass for LegalizeEdgetpu {
         let mut changed = false;
         for n in crate::order(g)? {
             let name = g.node(n).name.clone();
-            changed |= rewrite(g, n).map_err(|message| PassError::Node {
+            changed |= rewrite(g, n).map_err(|e| PassError::Node {
                 pass: "legalize-edgetpu",
                 node: name,
-                message,
+                message: e.to_string(),
             })?;
         }
         Ok(changed)

@@ -52,7 +52,7 @@ impl Pass for LegalizeTflite {
                             vec![x, c_off],
                             vec![g.fresh_name(&format!("{base}.shifted"))],
                         )
-                        .map_err(err)?;
+                        .map_err(|e| err(e.to_string()))?;
                     let (_, c) = g
                         .add_node(
                             g.fresh_name(&format!("{}/relu6", node.name)),
@@ -60,7 +60,7 @@ impl Pass for LegalizeTflite {
                             vec![a[0]],
                             vec![g.fresh_name(&format!("{base}.relu6"))],
                         )
-                        .map_err(err)?;
+                        .map_err(|e| err(e.to_string()))?;
                     let (_, m) = g
                         .add_node(
                             g.fresh_name(&format!("{}/scale", node.name)),
@@ -68,9 +68,9 @@ impl Pass for LegalizeTflite {
                             vec![c[0], c_scale],
                             vec![g.fresh_name(&format!("{base}.scaled"))],
                         )
-                        .map_err(err)?;
+                        .map_err(|e| err(e.to_string()))?;
                     g.replace_uses(y, m[0]);
-                    g.remove_node(n).map_err(err)?;
+                    g.remove_node(n).map_err(|e| err(e.to_string()))?;
                     changed = true;
                 }
                 Op::Reduce {

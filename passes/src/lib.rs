@@ -46,6 +46,9 @@ pub enum PassError {
     /// The graph has a cycle, so it has no order to rewrite it in.
     #[error("the graph has a cycle through node {0:?}")]
     Cycle(String),
+    /// A quantisation record does not fit the graph it is applied to.
+    #[error("{0}")]
+    Record(String),
 }
 
 /// A graph rewrite.

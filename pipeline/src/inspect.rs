@@ -24,7 +24,7 @@ pub fn is_tflite(p: &Path) -> bool {
 #[derive(Clone, Copy, Debug)]
 pub struct ArtefactView {
     /// For a `.tflite`: predict the Edge TPU compiler's partition instead of dumping.
-    pub edgetpu: bool,
+    pub partition: bool,
     /// The Edge TPU parameter cache the prediction assumes.
     pub cache_bytes: u64,
     /// JSON instead of text (the Edge TPU prediction).
@@ -52,7 +52,7 @@ pub fn artefact_text(path: &Path, view: ArtefactView) -> Result<Option<String>> 
         } else {
             name
         };
-        if view.edgetpu {
+        if view.partition {
             let r = tflite::edgetpu::analyse(&m, bytes.len() as u64, view.cache_bytes);
             if view.json {
                 return Ok(Some(

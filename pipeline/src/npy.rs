@@ -2,8 +2,22 @@
 
 use trellis_ir::{DType, Tensor, TensorData};
 
+/// Why `.npy` bytes cannot be read or a tensor written.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct NpyError(pub String);
+
 /// Reads a `.npy` file's bytes into a tensor. The error names what is wrong.
-pub fn read(bytes: &[u8]) -> Result<Tensor, String> {
+pub fn read(bytes: &[u8]) -> Result<Tensor, NpyError> {
+    read_npy(bytes).map_err(NpyError)
+}
+
+/// Encodes a tensor as `.npy` bytes (f32 for floats, native width for integers).
+pub fn write(t: &Tensor) -> Result<Vec<u8>, NpyError> {
+    write_npy(t).map_err(NpyError)
+}
+
+fn read_npy(bytes: &[u8]) -> Result<Tensor, String> {
     let mut r = bytes;
     let f = npyz::NpyFile::new(&mut r).map_err(|e| format!("not a valid .npy file: {e}"))?;
     if f.order() == npyz::Order::Fortran {
@@ -56,8 +70,7 @@ pub fn read(bytes: &[u8]) -> Result<Tensor, String> {
     Tensor::new(dtype, shape, data).map_err(|e| e.to_string())
 }
 
-/// Encodes a tensor as `.npy` bytes (f32 for floats, native width for integers).
-pub fn write(t: &Tensor) -> Result<Vec<u8>, String> {
+fn write_npy(t: &Tensor) -> Result<Vec<u8>, String> {
     use npyz::WriterBuilder;
     let shape: Vec<u64> = t.shape.iter().map(|&d| d as u64).collect();
     let mut out = Vec::new();

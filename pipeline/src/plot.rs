@@ -20,13 +20,22 @@ const COLOURS: [RGBColor; 6] = [
     RGBColor(23, 190, 207),
 ];
 
+/// Why a plot could not be drawn.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct PlotError(pub String);
+
 /// Renders `series` as an SVG document.
 pub fn line_plot(
     title: &str,
     x_label: &str,
     y_label: &str,
     series: &[Series],
-) -> Result<String, String> {
+) -> Result<String, PlotError> {
+    draw(title, x_label, y_label, series).map_err(PlotError)
+}
+
+fn draw(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<String, String> {
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (720, 440)).into_drawing_area();

@@ -223,7 +223,9 @@ pub fn calibrate_and_quantize(
         fix_positions: opts.method == Method::Diffs,
     };
     progress.start("calibrating", src.count()?.min(max));
-    let mut samples = src.samples(max).map(|r| r.map_err(|e| e.to_string()));
+    let mut samples = src
+        .samples(max)
+        .map(|r| r.map_err(|e| -> calibrate::SampleError { Box::new(e) }));
     let mut cal = calibrate::calibrate(g, &mut samples, &copts, &mut |n| progress.tick(n))
         .map_err(|e| bad(e.to_string()))?;
     cal.precompute(opts.method, opts.percentile);

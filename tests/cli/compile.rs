@@ -826,3 +826,205 @@ fn op_cases_lower_exactly_or_are_refused() {
         }
     }
 }
+
+/// A board added by a profile file (`--board FILE.toml`) or the `TRELLIS_BOARDS` folder is
+/// validated as the built-in ones and its typed limits are used: a Coral with a 1 KiB
+/// parameter cache streams the parameters the built-in Coral keeps on chip.
+#[test]
+fn user_board_profiles_load_from_a_file_and_a_folder() {
+    let dir = out_dir("user_boards");
+    std::fs::create_dir_all(&dir).unwrap();
+    let builtin = std::fs::read_to_string(root().join("backends/boards/coral-usb.toml")).unwrap();
+    let mine = builtin
+        .replace("name = \"coral-usb\"", "name = \"tiny-cache\"")
+        .replace(
+            "parameter_cache_bytes = 8388608",
+            "parameter_cache_bytes = 1024",
+        );
+    let file = dir.join("tiny-cache.toml");
+    std::fs::write(&file, &mine).unwrap();
+    let (m, x) = (
+        "models/fixtures/tiny_resnet.onnx",
+        "models/fixtures/tiny_resnet.input.npy",
+    );
+    let (a, b) = (out_dir("user_board_a"), out_dir("user_board_b"));
+    compile(m, x, s(&file), &a, &[]);
+    compile(m, x, "coral-usb", &b, &[]);
+    let (ra, rb) = (json(&a.join("report.json")), json(&b.join("report.json")));
+    assert_eq!(ra["board"], "tiny-cache");
+    assert_eq!(ra["edgetpu"]["cache_bytes"], 1024);
+    assert_eq!(rb["edgetpu"]["off_chip_bytes"], 0);
+    assert!(
+        ra["edgetpu"]["off_chip_bytes"].as_u64().unwrap() > 0,
+        "{ra}"
+    );
+    assert_same_files(&a, &b, &["model.tflite"]);
+    // The folder TRELLIS_BOARDS names adds the profile to `trellis boards`.
+    let listed = Command::new(env!("CARGO_BIN_EXE_trellis"))
+        .args(["boards", "--json"])
+        .env("TRELLIS_BOARDS", &dir)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let list: serde_json::Value = serde_json::from_str(&ok(&listed)).unwrap();
+    let names: Vec<&str> = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b["name"].as_str().unwrap())
+        .collect();
+    assert!(names.contains(&"tiny-cache") && names.contains(&"coral-usb"));
+    // A profile that breaks the rules is refused with the file and the field named; a
+    // board defined twice is refused too.
+    let bad = dir.join("bad");
+    std::fs::create_dir_all(&bad).unwrap();
+    let f = bad.join("broken.toml");
+    std::fs::write(
+        &f,
+        mine.replace("tiny-cache", "broken")
+            .replace("batch = 1", "batch = 1\ncolour = 3"),
+    )
+    .unwrap();
+    let out = out_dir("user_board_bad");
+    let o = trellis(&[
+        "compile",
+        m,
+        "--board",
+        s(&f),
+        "--calib",
+        x,
+        "--out",
+        s(&out),
+    ]);
+    assert_bad_input(&o, "broken.toml");
+    assert_bad_input(&o, "unknown field `colour`");
+    assert!(!out.exists());
+    std::fs::write(&f, builtin).unwrap();
+    std::fs::rename(&f, bad.join("coral-usb.toml")).unwrap();
+    let twice = Command::new(env!("CARGO_BIN_EXE_trellis"))
+        .args(["boards"])
+        .env("TRELLIS_BOARDS", &bad)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert_bad_input(&twice, "defined twice");
+}
+
+/// `trellis passes` lists the registry and a board's pipeline; a compile's report lists
+/// exactly that pipeline; `--dump-before` and `--dump-after` print the IR around a pass of
+/// compile, quantize and eval and refuse a pass the pipeline does not run.
+#[test]
+fn pass_lists_and_dumps_follow_the_pipeline_that_runs() {
+    let all = ok(&trellis(&["passes"]));
+    for p in ["fold-constants", "legalize-dpu", "quantize-nbit"] {
+        assert!(all.contains(p), "{all}");
+    }
+    assert!(all.contains("(changes numerics)"));
+    let pipeline: Vec<String> = serde_json::from_str::<serde_json::Value>(&ok(&trellis(&[
+        "passes",
+        "--board",
+        "coral-devboard",
+        "--json",
+    ])))
+    .unwrap()
+    .as_array()
+    .unwrap()
+    .iter()
+    .map(|p| p["name"].as_str().unwrap().to_string())
+    .collect();
+    assert_eq!(
+        pipeline,
+        [
+            "fold-constants",
+            "fold-batchnorm",
+            "remove-noops",
+            "dead-code",
+            "legalize-tflite",
+            "legalize-edgetpu",
+            "dead-code",
+            "quantize-tflite"
+        ]
+    );
+    let (m, x) = (
+        "models/fixtures/mobilenet_v3_small.onnx",
+        "models/fixtures/mobilenet_v3_small.input.npy",
+    );
+    let out = out_dir("dumps");
+    let args = [
+        "compile",
+        m,
+        "--board",
+        "coral-devboard",
+        "--calib",
+        x,
+        "--max-samples",
+        "1",
+        "--test-samples",
+        "1",
+        "--dump-after",
+        "legalize-tflite",
+        "--dump-before",
+        "quantize-tflite",
+        "--out",
+        s(&out),
+    ];
+    let text = ok(&trellis(&args));
+    let after = text
+        .find("// IR after legalize-tflite")
+        .expect("dump after");
+    let before = text
+        .find("// IR before quantize-tflite")
+        .expect("dump before");
+    assert!(after < before, "dumps in pipeline order");
+    // legalize-tflite turned MobileNetV3's hard sigmoids into ADD/RELU6/MUL.
+    assert!(
+        !text[after..before].contains("= HardSigmoid"),
+        "{}",
+        &text[after..before]
+    );
+    assert_eq!(
+        json(&out.join("report.json"))["passes"],
+        serde_json::json!(pipeline)
+    );
+    let mut wrong = args.to_vec();
+    wrong[11] = "legalize-dpu";
+    let refused = out_dir("dumps_refused");
+    let last = wrong.len() - 1;
+    wrong[last] = s(&refused);
+    assert_bad_input(
+        &trellis(&wrong),
+        "--dump-after legalize-dpu: no such pass in this pipeline (it is a pass of other boards' pipelines)",
+    );
+    assert!(!refused.exists());
+    let q = out_dir("dumps_quantize");
+    let text = ok(&trellis(&[
+        "quantize",
+        m,
+        "--calib",
+        x,
+        "--scheme",
+        "dpu",
+        "--max-samples",
+        "1",
+        "--test-samples",
+        "1",
+        "--dump-after",
+        "quantize-dpu",
+        "--out",
+        s(&q),
+    ]));
+    assert!(
+        text.contains("// IR after quantize-dpu") && text.contains("i8:q(fix_pos="),
+        "{text}"
+    );
+    let e = ok(&trellis(&[
+        "eval",
+        "models/rg2c_cnv",
+        "--images",
+        "models/data/rg2c/test32",
+        "--dump-after",
+        "fold-batchnorm",
+        "--json",
+    ]));
+    assert!(e.starts_with("// IR after fold-batchnorm"), "{e}");
+}

@@ -73,11 +73,11 @@ impl Target for TensorrtTarget {
         "int8, fp16, fp32"
     }
 
-    fn validate(&self, p: &Profile) -> Result<(), String> {
+    fn validate(&self, p: &Profile) -> Result<(), TargetError> {
         match p {
-            Profile::Tensorrt(t) if t.versions.is_empty() => {
-                Err("a TensorRT board names no TensorRT version".into())
-            }
+            Profile::Tensorrt(t) if t.versions.is_empty() => Err(TargetError::Request(
+                "a TensorRT board names no TensorRT version".into(),
+            )),
             _ => Ok(()),
         }
     }
@@ -105,7 +105,7 @@ impl Target for TensorrtTarget {
                 "--io int8 is for TFLite boards; TensorRT engines take float32 inputs (int8 is inside, between the Q/DQ pairs)".into(),
             ));
         }
-        if let Some(v) = &request.tensorrt {
+        if let Some(v) = &request.runtime_version {
             TrtVersion::parse(v)?;
         }
         Ok(precision)
@@ -116,7 +116,7 @@ impl Target for TensorrtTarget {
         let p = profile(board).ok_or_else(|| {
             TargetError::Request(format!("board {} has no TensorRT profile", board.name))
         })?;
-        let versions = match &input.request.tensorrt {
+        let versions = match &input.request.runtime_version {
             Some(v) => vec![TrtVersion::parse(v)?],
             None => p.versions.clone(),
         };

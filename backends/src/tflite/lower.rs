@@ -666,7 +666,8 @@ impl<'a> Lowering<'a> {
         let (wints, wscales): (Option<Vec<i32>>, Vec<f64>) = match r {
             Repr::Int8 => {
                 let q = wq.ok_or_else(|| self.err(n, "int8 weights need an annotation"))?;
-                let ints = iq::weight_ints(&w, &q, Numerics::Tflite).map_err(|e| self.err(n, e))?;
+                let ints =
+                    iq::weight_ints(&w, &q, Numerics::Tflite).map_err(|e| self.err(n, e.0))?;
                 (Some(ints), iq::channel_scales(&q, m))
             }
             Repr::Float => (None, vec![]),
@@ -935,7 +936,8 @@ impl<'a> Lowering<'a> {
                     .quant
                     .clone()
                     .ok_or_else(|| self.err(n, "int8 weights need an annotation"))?;
-                let ints = iq::weight_ints(&w, &q, Numerics::Tflite).map_err(|e| self.err(n, e))?;
+                let ints =
+                    iq::weight_ints(&w, &q, Numerics::Tflite).map_err(|e| self.err(n, e.0))?;
                 let scales = iq::channel_scales(&q, nout);
                 let per_channel = matches!(q.params, QuantParams::PerAxis { .. });
                 let mut bytes = Vec::with_capacity(nout * k);
@@ -1050,7 +1052,7 @@ impl<'a> Lowering<'a> {
                     self.err(n, "a constant operand needs a quantisation annotation")
                 })?;
                 let qt = iq::quantize_activation(&laid, &q, Rounding::HalfAwayFromZero)
-                    .map_err(|e| self.err(n, e))?;
+                    .map_err(|e| self.err(n, e.0))?;
                 let bytes: Vec<u8> = qt.data.iter().map(|&x| x as i8 as u8).collect();
                 let qp = self.act_qparams(&q);
                 Ok(self.tensor(&name, &laid.shape, TType::I8, Some(qp), Some(bytes)))

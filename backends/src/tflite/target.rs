@@ -92,7 +92,7 @@ impl Target for TfliteTarget {
                 "--io int8 needs --precision int8".into(),
             ));
         }
-        if request.tensorrt.is_some() {
+        if request.runtime_version.is_some() {
             return Err(TargetError::Request(format!(
                 "--tensorrt applies to TensorRT boards; {} is not one",
                 board.name

@@ -203,6 +203,9 @@ pub struct Calibration {
     cache: Option<(Method, u64, BTreeMap<String, Option<Range>>)>,
 }
 
+/// Why a calibration sample could not be produced (the data source's own error).
+pub type SampleError = Box<dyn std::error::Error + Send + Sync>;
+
 /// Why calibration failed.
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationError {
@@ -231,7 +234,7 @@ pub enum CalibrationError {
 /// collects statistics; `progress` is called after each sample.
 pub fn calibrate(
     g: &Graph,
-    samples: &mut dyn Iterator<Item = Result<Vec<Tensor>, String>>,
+    samples: &mut dyn Iterator<Item = Result<Vec<Tensor>, SampleError>>,
     opts: &CalibrateOptions,
     progress: &mut dyn FnMut(usize),
 ) -> Result<Calibration, CalibrationError> {
@@ -254,9 +257,9 @@ pub fn calibrate(
         let take = if count == 0 { 1 } else { round };
         let mut batch = Vec::with_capacity(take);
         for s in (&mut *samples).take(take) {
-            batch.push(s.map_err(|message| CalibrationError::Sample {
+            batch.push(s.map_err(|e| CalibrationError::Sample {
                 index: index + batch.len(),
-                message,
+                message: e.to_string(),
             })?);
         }
         if batch.is_empty() {

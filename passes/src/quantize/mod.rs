@@ -519,12 +519,12 @@ impl QuantizedModel {
     /// Applies the record to the canonicalised and legalised graph of its ONNX model (the
     /// scheme's [`crate::legalize`] passes already run): every annotation. Fails if the format is unknown, a named value is
     /// missing, or the annotated graph does not verify.
-    pub fn apply(&self, g: &mut Graph) -> Result<(), String> {
+    pub fn apply(&self, g: &mut Graph) -> Result<(), PassError> {
         if self.format != QUANTIZED_FORMAT {
-            return Err(format!(
+            return Err(PassError::Record(format!(
                 "format {:?} is not {QUANTIZED_FORMAT:?}",
                 self.format
-            ));
+            )));
         }
         clear(g);
         let by_name: HashMap<String, ValueId> = g
@@ -535,16 +535,16 @@ impl QuantizedModel {
         for (name, q) in &self.values {
             let v = by_name
                 .get(name)
-                .ok_or_else(|| format!("the model has no value {name:?}"))?;
+                .ok_or_else(|| PassError::Record(format!("the model has no value {name:?}")))?;
             g.value_mut(*v).quant = Some(q.clone());
         }
         let unknown = unknown_nodes(g, &self.keep_float);
         if !unknown.is_empty() {
-            return Err(format!(
+            return Err(PassError::Record(format!(
                 "keep_float names unknown nodes: {}",
                 unknown.join(", ")
-            ));
+            )));
         }
-        trellis_ir::verify(g).map_err(|e| e.to_string())
+        trellis_ir::verify(g).map_err(|e| PassError::Record(e.to_string()))
     }
 }

@@ -178,7 +178,7 @@ pub fn unary(u: UnaryOp, x: &Tensor) -> KernelResult {
             UnaryOp::Abs => i64::abs,
             UnaryOp::Relu => |a| a.max(0),
             UnaryOp::Sign => i64::signum,
-            _ => return Err(format!("{u:?} is not defined on i64")),
+            _ => return Err(format!("{u:?} is not defined on i64").into()),
         };
         return Ok(vec![Tensor::from_i64(
             x.shape.clone(),
@@ -191,7 +191,7 @@ pub fn unary(u: UnaryOp, x: &Tensor) -> KernelResult {
 /// Parametric activations: Clip, LeakyRelu, HardSigmoid, Elu, Selu.
 pub fn activation(op: &Op, x: &Tensor) -> KernelResult {
     with_scalar_fn(op, MapInto(x))
-        .unwrap_or_else(|| Err(format!("{} is not an activation", op.kind())))
+        .unwrap_or_else(|| Err(format!("{} is not an activation", op.kind()).into()))
 }
 
 /// Broadcast binary op over f32 operands; comparisons give bool.

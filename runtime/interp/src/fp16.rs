@@ -33,7 +33,7 @@ fn round_values(g: &mut Graph, ids: BTreeSet<ValueId>) {
 /// float16 (TFLite's float16 models).
 pub fn round_weights(g: &mut Graph) {
     let mut ids = BTreeSet::new();
-    for n in g.topo_order().unwrap_or_default() {
+    for n in g.dag().node_indices() {
         let node = g.node(n);
         if matches!(node.op, Op::Conv(_) | Op::Gemm(_) | Op::MatMul) {
             for &i in node.inputs.iter().skip(1) {

@@ -74,8 +74,26 @@ pub enum InterpError {
     Malformed(String),
 }
 
-/// Result of one kernel: output tensors or a message.
-pub type KernelResult = Result<Vec<Tensor>, String>;
+/// Why a kernel cannot compute: its inputs do not fit the op (a verified graph never gets
+/// here; the message names what does not fit).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct KernelError(pub String);
+
+impl From<String> for KernelError {
+    fn from(s: String) -> Self {
+        KernelError(s)
+    }
+}
+
+impl From<&str> for KernelError {
+    fn from(s: &str) -> Self {
+        KernelError(s.to_string())
+    }
+}
+
+/// Result of one kernel: output tensors or why not.
+pub type KernelResult = Result<Vec<Tensor>, KernelError>;
 
 /// Runs the graph on `inputs` (in graph-input order) and returns the graph outputs.
 ///
@@ -213,7 +231,7 @@ fn execute(
         .map(|o| {
             fetch(g, &env, *o)
                 .map(|t| (*t).clone())
-                .map_err(InterpError::Malformed)
+                .map_err(|e| InterpError::Malformed(e.0))
         })
         .collect()
 }
@@ -257,13 +275,12 @@ fn fetch(
     g: &Graph,
     env: &HashMap<ValueId, Arc<Tensor>>,
     v: ValueId,
-) -> Result<Arc<Tensor>, String> {
+) -> Result<Arc<Tensor>, KernelError> {
     match &g.value(v).def {
         ValueDef::Const(t) => Ok(t.clone()),
-        _ => env
-            .get(&v)
-            .cloned()
-            .ok_or_else(|| format!("value {:?} is read before it is computed", g.value(v).name)),
+        _ => env.get(&v).cloned().ok_or_else(|| {
+            format!("value {:?} is read before it is computed", g.value(v).name).into()
+        }),
     }
 }
 
@@ -276,10 +293,10 @@ fn run_node(
     observe: &mut dyn FnMut(ValueId, &mut Tensor),
 ) -> Result<(), InterpError> {
     let node = g.node(n);
-    let err = |message: String| InterpError::Node {
+    let err = |message: KernelError| InterpError::Node {
         node: node.name.clone(),
         op: node.op.kind().to_string(),
-        message,
+        message: message.0,
     };
     let mut args: Vec<Arc<Tensor>> = node
         .inputs
@@ -322,7 +339,9 @@ fn run_node(
             let mut outs = outs;
             let act = g.node(a);
             if !(outs.len() == 1 && elementwise::apply_inplace(&act.op, &mut outs[0])) {
-                return Err(err(format!("cannot fuse {} into this node", act.op.kind())));
+                return Err(err(
+                    format!("cannot fuse {} into this node", act.op.kind()).into()
+                ));
             }
             (act.outputs.clone(), outs)
         }
@@ -335,7 +354,8 @@ fn run_node(
                 t.ty(),
                 g.value(v).name,
                 g.value(v).ty
-            )));
+            )
+            .into()));
         }
         observe(v, &mut t);
         env.insert(v, Arc::new(t));
@@ -400,9 +420,9 @@ pub fn eval(op: &Op, x: &[&Tensor], out: &[&TensorType]) -> KernelResult {
 }
 
 /// The f32 data of a kernel argument, or an error naming the dtype.
-pub(crate) fn f32s(t: &Tensor) -> Result<&[f32], String> {
+pub(crate) fn f32s(t: &Tensor) -> Result<&[f32], KernelError> {
     t.as_f32()
-        .ok_or_else(|| format!("the interpreter computes in f32, got a {} tensor", t.dtype))
+        .ok_or_else(|| format!("the interpreter computes in f32, got a {} tensor", t.dtype).into())
 }
 
 /// `C (m×n) = A (m×k) · B (k×n)`, plus the old `C` when `accumulate`; every operand given

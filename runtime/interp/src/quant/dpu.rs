@@ -11,6 +11,7 @@
 use super::{
     Arg, Numerics, QTensor, accumulate, bias_values, broadcast_pairs, fix_pos, weights, window_sums,
 };
+use crate::KernelError;
 use trellis_ir::{BinaryOp, Op, Quant, QuantParams, Rounding, TensorType};
 
 /// The DPU kernel for `op`, or `None` when the shared kernel applies.
@@ -19,7 +20,7 @@ pub(super) fn kernel(
     args: &[Arg],
     oq: &[&Quant],
     out: &[&TensorType],
-) -> Option<Result<Vec<QTensor>, String>> {
+) -> Option<Result<Vec<QTensor>, KernelError>> {
     Some(match op {
         Op::Conv(_) | Op::Gemm(_) | Op::MatMul => {
             weighted(op, args, oq[0], out[0]).map(|q| vec![q])
@@ -71,7 +72,7 @@ fn map_exact(x: &QTensor, oq: &Quant, f: impl Fn(i32) -> f64) -> QTensor {
     }
 }
 
-fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     let (w, wt, wq) = weights(args, Numerics::Dpu)?;
     if !matches!(wq.params, QuantParams::PowerOfTwo { .. }) {
@@ -106,7 +107,7 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
     })
 }
 
-fn operand(a: &Arg) -> Result<QTensor, String> {
+fn operand(a: &Arg) -> Result<QTensor, KernelError> {
     match a {
         Arg::Q(q) => Ok((*q).clone()),
         Arg::Const(t, Some(q)) => super::quantize_activation(t, q, Numerics::Dpu.weight_rounding()),
@@ -114,7 +115,7 @@ fn operand(a: &Arg) -> Result<QTensor, String> {
     }
 }
 
-fn binary(b: BinaryOp, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+fn binary(b: BinaryOp, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, KernelError> {
     let (x1, x2) = (operand(&args[0])?, operand(&args[1])?);
     let (s1, s2) = (x1.scale_zp().0, x2.scale_zp().0);
     let so = oq.scale_zp(0).0;
@@ -144,7 +145,7 @@ fn avg_pool(
     strides: [usize; 2],
     pads: [usize; 2],
     count_include_pad: bool,
-) -> Result<QTensor, String> {
+) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     let shift = trellis_ir::pow2(fix_pos(oq) - fix_pos(&x.q));
     let data = window_sums(x, (out.shape[2], out.shape[3]), kernel, strides, pads)

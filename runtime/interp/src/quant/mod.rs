@@ -27,6 +27,7 @@ mod tflite;
 
 pub use qdq::run_qdq;
 
+use crate::KernelError;
 use crate::{InterpError, eval};
 use std::collections::{BTreeSet, HashMap};
 use std::sync::Arc;
@@ -145,7 +146,11 @@ pub fn activation_quant(q: Option<&Quant>) -> Option<&Quant> {
 }
 
 /// Quantises a float tensor onto an activation annotation.
-pub fn quantize_activation(t: &Tensor, q: &Quant, rounding: Rounding) -> Result<QTensor, String> {
+pub fn quantize_activation(
+    t: &Tensor,
+    q: &Quant,
+    rounding: Rounding,
+) -> Result<QTensor, KernelError> {
     let x = t
         .as_f32()
         .ok_or_else(|| format!("cannot quantise a {} tensor", t.dtype))?;
@@ -329,7 +334,7 @@ pub fn run_integer(
                 |m| InterpError::Node {
                     node: val.name.clone(),
                     op: "Quantize".into(),
-                    message: m,
+                    message: m.0,
                 },
             )?)),
             None => Slot::F(Arc::new(t.clone())),
@@ -341,10 +346,10 @@ pub fn run_integer(
     }
     for &n in &order {
         let node = g.node(n);
-        let err = |message: String| InterpError::Node {
+        let err = |message: KernelError| InterpError::Node {
             node: node.name.clone(),
             op: node.op.kind().to_string(),
-            message,
+            message: message.0,
         };
         let slots: Vec<Option<Slot>> = node
             .inputs
@@ -352,10 +357,7 @@ pub fn run_integer(
             .map(|&i| match &g.value(i).def {
                 ValueDef::Const(_) => Ok(None),
                 _ => env.get(&i).cloned().map(Some).ok_or_else(|| {
-                    err(format!(
-                        "value {:?} is read before it is computed",
-                        g.value(i).name
-                    ))
+                    err(format!("value {:?} is read before it is computed", g.value(i).name).into())
                 }),
             })
             .collect::<Result<_, _>>()?;
@@ -427,7 +429,8 @@ pub fn run_integer(
                     shape,
                     g.value(v).name,
                     g.value(v).ty
-                )));
+                )
+                .into()));
             }
             if let Some(obs) = observe.as_mut() {
                 obs(v, &real(&slot));
@@ -472,7 +475,7 @@ fn shared_kernel(
     oq: &[&Quant],
     out: &[&TensorType],
     numerics: Numerics,
-) -> Result<Vec<QTensor>, String> {
+) -> Result<Vec<QTensor>, KernelError> {
     let x = args[0].q().ok_or("the first input must be an activation")?;
     let moved = |t: Tensor| requantize(&x.with_f32_ints(&t), oq[0], numerics);
     let ints = x.as_f32_ints();
@@ -484,7 +487,7 @@ fn shared_kernel(
                     let q = a.q().ok_or("concat of a constant")?;
                     Ok(requantize(q, oq[0], numerics).as_f32_ints())
                 })
-                .collect::<Result<_, String>>()?;
+                .collect::<Result<_, KernelError>>()?;
             let refs: Vec<&Tensor> = parts.iter().collect();
             let t = crate::movement::concat(&refs, *axis, out[0])?.remove(0);
             vec![QTensor {
@@ -540,7 +543,7 @@ fn shared_kernel(
             }]
         }
         op if op.is_elementwise_unary() => vec![table(op, x, oq[0], numerics)?],
-        other => return Err(format!("no integer kernel for {}", other.kind())),
+        other => return Err(format!("no integer kernel for {}", other.kind()).into()),
     })
 }
 
@@ -573,13 +576,10 @@ fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTe
 /// An element-wise activation through a table over every input integer: dequantise in
 /// f32, apply the op, quantise onto the output (the way TFLite evaluates LOGISTIC and
 /// TANH on int8, and how a DPU's CPU fallback would).
-fn table(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> Result<QTensor, String> {
+fn table(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> Result<QTensor, KernelError> {
     let (lo, hi) = x.q.range();
     if hi - lo > 1 << 16 {
-        return Err(format!(
-            "a table over {} input levels is too large",
-            hi - lo + 1
-        ));
+        return Err(format!("a table over {} input levels is too large", hi - lo + 1).into());
     }
     let (s, zp) = x.scale_zp();
     let inputs: Vec<f32> = (lo..=hi).map(|q| s as f32 * (q - zp) as f32).collect();
@@ -606,7 +606,7 @@ fn table(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> Result<QTensor
 }
 
 /// Integer weights of a constant: its annotation applied with the weight rounding.
-pub fn weight_ints(t: &Tensor, q: &Quant, numerics: Numerics) -> Result<Vec<i32>, String> {
+pub fn weight_ints(t: &Tensor, q: &Quant, numerics: Numerics) -> Result<Vec<i32>, KernelError> {
     let x = t
         .as_f32()
         .ok_or_else(|| format!("weights must be f32, got {}", t.dtype))?;
@@ -673,10 +673,10 @@ pub(crate) fn broadcast_pairs<'a>(
 }
 
 /// Storage type checks shared by the kernels: 8-bit activations only.
-pub(crate) fn require_8bit(q: &Quant) -> Result<(), String> {
+pub(crate) fn require_8bit(q: &Quant) -> Result<(), KernelError> {
     match q.dtype {
         DType::I8 | DType::U8 => Ok(()),
-        d => Err(format!("8-bit kernels cannot compute {d} activations")),
+        d => Err(format!("8-bit kernels cannot compute {d} activations").into()),
     }
 }
 
@@ -706,7 +706,7 @@ pub(crate) fn accumulate(
     w: &[i32],
     w_shape: &[usize],
     out: &TensorType,
-) -> Result<Accumulated, String> {
+) -> Result<Accumulated, KernelError> {
     let (_, zp) = x.scale_zp();
     let xf: Vec<f64> = x.data.iter().map(|&v| (v as i64 - zp) as f64).collect();
     let wf: Vec<f64> = w.iter().map(|&v| v as f64).collect();
@@ -741,7 +741,7 @@ pub(crate) fn accumulate(
                 inner: 1,
             })
         }
-        other => Err(format!("{} has no weights to accumulate", other.kind())),
+        other => Err(format!("{} has no weights to accumulate", other.kind()).into()),
     }
 }
 
@@ -757,7 +757,7 @@ pub fn channel_scales(q: &Quant, channels: usize) -> Vec<f64> {
 pub(crate) fn weights<'a>(
     args: &'a [Arg],
     numerics: Numerics,
-) -> Result<(Vec<i32>, &'a Tensor, &'a Quant), String> {
+) -> Result<(Vec<i32>, &'a Tensor, &'a Quant), KernelError> {
     match args.get(1) {
         Some(Arg::Const(t, Some(q))) => Ok((weight_ints(t, q, numerics)?, t, q)),
         _ => Err("the weights must be an annotated constant".into()),
@@ -765,16 +765,15 @@ pub(crate) fn weights<'a>(
 }
 
 /// The optional bias of a weighted op as f32 values, one per output channel.
-pub(crate) fn bias_values<'a>(args: &'a [Arg], channels: usize) -> Result<Bias<'a>, String> {
+pub(crate) fn bias_values<'a>(args: &'a [Arg], channels: usize) -> Result<Bias<'a>, KernelError> {
     match args.get(2) {
         None => Ok(None),
         Some(Arg::Const(t, q)) => {
             let b = t.as_f32().ok_or("the bias must be f32")?;
             if b.len() != channels {
-                return Err(format!(
-                    "the bias has {} values for {channels} channels",
-                    b.len()
-                ));
+                return Err(
+                    format!("the bias has {} values for {channels} channels", b.len()).into(),
+                );
             }
             Ok(Some((b, *q)))
         }
@@ -797,9 +796,9 @@ pub fn tflite_bias(b: &[f32], input_scale: f32, weight_scales: &[f64]) -> Vec<i3
 }
 
 /// Checks that an exact sum fits the int32 accumulator.
-pub(crate) fn to_i32(acc: f64) -> Result<i32, String> {
+pub(crate) fn to_i32(acc: f64) -> Result<i32, KernelError> {
     if acc.abs() > i32::MAX as f64 {
-        return Err(format!("an accumulator of {acc} overflows int32"));
+        return Err(format!("an accumulator of {acc} overflows int32").into());
     }
     Ok(acc as i32)
 }

@@ -8,6 +8,7 @@ use super::{
     Arg, Numerics, QTensor, accumulate, bias_values, broadcast_pairs, channel_scales, requantize,
     require_8bit, tflite_bias, to_i32, weights, window_sums,
 };
+use crate::KernelError;
 use trellis_ir::{BinaryOp, CoordTransform, Op, Quant, ResizeMode, TensorType, UnaryOp};
 
 /// The TFLite kernel for `op`, or `None` when the shared kernel applies.
@@ -16,7 +17,7 @@ pub(super) fn kernel(
     args: &[Arg],
     oq: &[&Quant],
     out: &[&TensorType],
-) -> Option<Result<Vec<QTensor>, String>> {
+) -> Option<Result<Vec<QTensor>, KernelError>> {
     Some(match op {
         Op::Conv(_) | Op::Gemm(_) | Op::MatMul => {
             weighted(op, args, oq[0], out[0]).map(|q| vec![q])
@@ -72,7 +73,7 @@ pub(super) fn kernel(
     })
 }
 
-fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     require_8bit(&x.q)?;
     let (w, wt, wq) = weights(args, Numerics::Tflite)?;
@@ -99,7 +100,7 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
             let acc = to_i32(acc)?.wrapping_add(bias[c]);
             Ok((mult[c].apply(acc) as i64 + zp_out).clamp(lo, hi) as i32)
         })
-        .collect::<Result<_, String>>()?;
+        .collect::<Result<_, KernelError>>()?;
     Ok(QTensor {
         shape: out.shape.clone(),
         data,
@@ -109,7 +110,7 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
 
 /// An operand of a binary op: a computed activation or a constant quantised on its own
 /// annotation.
-fn operand(a: &Arg) -> Result<QTensor, String> {
+fn operand(a: &Arg) -> Result<QTensor, KernelError> {
     match a {
         Arg::Q(q) => Ok((*q).clone()),
         Arg::Const(t, Some(q)) => {
@@ -121,7 +122,12 @@ fn operand(a: &Arg) -> Result<QTensor, String> {
 
 /// ADD / SUB int8 (`reference_integer_ops::Add`): both inputs shifted left by 20 bits,
 /// rescaled to twice the larger input scale, summed and rescaled to the output.
-fn add_sub(b: BinaryOp, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+fn add_sub(
+    b: BinaryOp,
+    args: &[Arg],
+    oq: &Quant,
+    out: &TensorType,
+) -> Result<QTensor, KernelError> {
     let (x1, x2) = (operand(&args[0])?, operand(&args[1])?);
     let (s1, z1) = x1.scale_zp();
     let (s2, z2) = x2.scale_zp();
@@ -149,7 +155,7 @@ fn add_sub(b: BinaryOp, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QT
 }
 
 /// MUL int8: `zp_out + (x1 − zp1)(x2 − zp2) · s1·s2/s_out`.
-fn mul(args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, String> {
+fn mul(args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, KernelError> {
     let (x1, x2) = (operand(&args[0])?, operand(&args[1])?);
     let (s1, z1) = x1.scale_zp();
     let (s2, z2) = x2.scale_zp();
@@ -179,7 +185,7 @@ fn avg_pool(
     kernel: [usize; 2],
     strides: [usize; 2],
     pads: [usize; 2],
-) -> Result<QTensor, String> {
+) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     let data = window_sums(x, (out.shape[2], out.shape[3]), kernel, strides, pads)
         .into_iter()
@@ -261,7 +267,7 @@ pub(super) fn resize_bilinear(x: &QTensor, out_shape: &[usize], mode: BilinearMo
 
 /// LEAKY_RELU int8: an identity multiplier `s_in/s_out` for x ≥ zp and `α·s_in/s_out` below,
 /// each formed in f32 as TFLite's Prepare does.
-fn leaky_relu(alpha: f32, args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
+fn leaky_relu(alpha: f32, args: &[Arg], oq: &Quant) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     let (si, zi) = x.scale_zp();
     let (so, zo) = oq.scale_zp(0);
@@ -287,7 +293,7 @@ fn leaky_relu(alpha: f32, args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
 /// LOGISTIC int8 through the 256-entry float table of `LUTPopulateInt8`:
 /// `x = s_in·(q − zp_in)`, `y = 1/(1 + e^−x)`, `q_out = clamp(round(y · (1/s_out)) + zp_out)`,
 /// all in f32.
-fn logistic(args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
+fn logistic(args: &[Arg], oq: &Quant) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     require_8bit(&x.q)?;
     let (si, zi) = x.scale_zp();
@@ -355,7 +361,7 @@ fn q15(m: i32) -> i16 {
 /// rescaled so that 3.0 is 2¹⁵, saturated, mapped from [−1, 1] to [0, 1]); their
 /// truncating doubling product is shifted onto the output. The multipliers come from
 /// f32 ratios (`in_scale/128 / out_scale` and `in_scale/128 / (3/32768)`).
-fn hard_swish(args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
+fn hard_swish(args: &[Arg], oq: &Quant) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     require_8bit(&x.q)?;
     let (si, zi) = x.scale_zp();
@@ -368,7 +374,7 @@ fn hard_swish(args: &[Arg], oq: &Quant) -> Result<QTensor, String> {
     if oexp > 0 {
         return Err(format!(
             "HARD_SWISH needs an output scale of at least the input's / 128 (multiplier exponent {oexp})"
-        ));
+        ).into());
     }
     let (om, rm) = (q15(oq32), q15(rq32));
     let (lo, hi) = oq.range();
