@@ -7,12 +7,10 @@
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use serde_json::json;
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use trellis::npy;
 use trellis_frontend::ImportOptions;
-use trellis_ir::Tensor;
 use trellis_pipeline::dumps::Dumps;
 use trellis_pipeline::{PipelineError, inspect as insp, model};
 
@@ -378,118 +376,27 @@ fn inspect(a: InspectArgs) -> Result<(), Failure> {
     Ok(())
 }
 
-/// Reads the `--input` bindings: `NAME=FILE.npy`, or `FILE.npy` for the first input.
-fn bind_inputs(specs: &[String], names: &[String]) -> Result<BTreeMap<String, Tensor>, Failure> {
-    let mut bound: BTreeMap<String, Tensor> = BTreeMap::new();
-    for spec in specs {
-        let (name, file) = match spec.split_once('=') {
-            Some((n, f)) => (n.to_string(), f.to_string()),
-            None => {
-                let first = names.first().ok_or_else(|| {
-                    bad(anyhow::anyhow!(
-                        "the model has no inputs to bind {spec:?} to"
-                    ))
-                })?;
-                (first.clone(), spec.clone())
-            }
-        };
-        if !names.contains(&name) {
-            return Err(bad(anyhow::anyhow!(
-                "--input {spec}: the model has no input {name:?} (inputs: {})",
-                names.join(", ")
-            )));
-        }
-        let bytes = std::fs::read(&file)
-            .map_err(|e| bad(anyhow::anyhow!("--input {spec}: cannot read {file}: {e}")))?;
-        let t =
-            npy::read(&bytes).map_err(|e| bad(anyhow::anyhow!("--input {spec}: {file}: {e}")))?;
-        if bound.insert(name.clone(), t).is_some() {
-            return Err(bad(anyhow::anyhow!("input {name:?} is given twice")));
-        }
-    }
-    Ok(bound)
-}
-
 fn run(a: RunArgs) -> Result<(), Failure> {
-    let folder = model::quantized_folder(&a.m.model)?;
-    if folder.is_some() && a.profile {
-        return Err(bad(anyhow::anyhow!(
-            "--profile times the FP32 interpreter; give the ONNX model, not a quantised folder"
-        )));
-    }
-    let onnx = folder
-        .as_ref()
-        .map_or(a.m.model.clone(), |f| f.onnx.clone());
-    let names = model::open(&onnx)?.input_names();
-    let mut bound = bind_inputs(&a.input, &names)?;
-    let opts = ImportOptions {
-        input_shapes: model::parse_shapes(&a.m.input_shape)?,
-        shape_hints: bound
-            .iter()
-            .map(|(n, t)| (n.clone(), t.shape.clone()))
-            .collect(),
+    use trellis_pipeline::run::{FloatForm, RunJob};
+    let job = RunJob {
+        model: a.m.model.clone(),
+        inputs: a.input.clone(),
+        input_shapes: a.m.input_shape.clone(),
+        float: if a.fp16 {
+            FloatForm::Fp16Storage
+        } else if a.fp16_weights {
+            FloatForm::Fp16Weights
+        } else {
+            FloatForm::Fp32
+        },
+        profile: a.profile,
     };
-    let loaded = model::load(&a.m.model, opts, false, &mut trellis_passes::NoObserver)?;
-    let mut g = loaded.graph;
-    if a.fp16_weights || a.fp16 {
-        if folder.is_some() {
-            return Err(bad(anyhow::anyhow!(
-                "--fp16 and --fp16-weights apply to a float model, not a quantised folder"
-            )));
-        }
-        if a.fp16 {
-            trellis_interp::fp16::round_constants(&mut g);
-        } else {
-            trellis_interp::fp16::round_weights(&mut g);
-        }
-    }
-    let prepared = folder.as_ref().map(|f| f.record.scheme.prepare(&g));
-    let mut inputs = Vec::new();
-    for &i in g.inputs() {
-        let val = g.value(i);
-        let t = bound.remove(&val.name).ok_or_else(|| {
-            bad(anyhow::anyhow!(
-                "input {:?} ({}) is not given; pass --input {}=FILE.npy",
-                val.name,
-                val.ty,
-                val.name
-            ))
-        })?;
-        let t = if t.dtype != val.ty.dtype && t.dtype.is_float() && val.ty.dtype.is_float() {
-            t.cast(val.ty.dtype)
-        } else {
-            t
-        };
-        if t.ty() != val.ty {
-            return Err(bad(anyhow::anyhow!(
-                "input {:?} must be {} but the .npy holds {}",
-                val.name,
-                val.ty,
-                t.ty()
-            )));
-        }
-        inputs.push(t);
-    }
     let pool = trellis_pipeline::rayon_pool(a.threads)?;
-    let started = std::time::Instant::now();
-    let (outs, times) = pool
-        .install(|| {
-            if let (Some(f), Some(p)) = (&folder, &prepared) {
-                f.record
-                    .scheme
-                    .execute(p, &f.record.keep_float, &inputs, None)
-                    .map(|o| (o, None))
-            } else if a.fp16 {
-                trellis_interp::fp16::run_f16_storage(&g, &inputs).map(|o| (o, None))
-            } else if a.profile {
-                trellis_interp::run_profiled(&g, &inputs).map(|(o, t)| (o, Some(t)))
-            } else {
-                trellis_interp::run(&g, &inputs).map(|o| (o, None))
-            }
-        })
-        .map_err(|e| internal(anyhow::Error::new(e).context("the interpreter failed")))?;
-    let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
-    let files: Vec<(String, Vec<u8>)> = outs
+    let outcome = pool.install(|| trellis_pipeline::run::run(&job))?;
+    let elapsed_ms = outcome.run_ms;
+    let g = &outcome.loaded.graph;
+    let files: Vec<(String, Vec<u8>)> = outcome
+        .outputs
         .iter()
         .enumerate()
         .map(|(k, t)| {
@@ -518,7 +425,7 @@ fn run(a: RunArgs) -> Result<(), Failure> {
     let threads = pool.current_num_threads();
     if a.json {
         let mut doc = json!({"outputs": written, "run_ms": elapsed_ms, "threads": threads});
-        if let Some(times) = &times {
+        if let Some(times) = &outcome.times {
             doc["profile"] = times
                 .iter()
                 .map(|t| {
@@ -539,8 +446,8 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         );
     }
     println!("ran in {elapsed_ms:.1} ms on {threads} threads");
-    if let Some(times) = &times {
-        for line in trellis::profile::render(&g, times, 15) {
+    if let Some(times) = &outcome.times {
+        for line in trellis::profile::render(g, times, 15) {
             println!("{line}");
         }
     }

@@ -15,7 +15,7 @@
 //!   calibrate → quantise → lower → emit, with a [`PassObserver`](trellis_passes::PassObserver)
 //!   seeing every pass;
 //! * [`dumps`]: `--dump-before`/`--dump-after`, checked against the pipeline that runs;
-//! * [`inspect`]: a model's summary and its Graphviz form;
+//! * [`inspect`]: a model's summary and its Graphviz form; [`run`]: a model on `.npy` inputs;
 //! * [`npy`], [`output`] (atomic writes), [`plot`] (SVG), [`progress`].
 //!
 //! Every function returns [`PipelineError`], which says whether the input or Trellis is
@@ -32,6 +32,7 @@ pub mod output;
 pub mod plot;
 pub mod progress;
 pub mod quantize;
+pub mod run;
 
 use trellis_backends::boards::BoardError;
 use trellis_backends::target::TargetError;

@@ -1,0 +1,162 @@
+//! `trellis run`: a model, or a quantised folder in its scheme's arithmetic, on `.npy`
+//! inputs.
+
+use crate::model::{self, Loaded};
+use crate::{Result, bad, npy};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use trellis_frontend::ImportOptions;
+use trellis_interp::NodeTime;
+use trellis_ir::Tensor;
+
+/// How the interpreter computes a float model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FloatForm {
+    /// FP32.
+    Fp32,
+    /// Convolution and matrix weights rounded to float16, FP32 arithmetic.
+    Fp16Weights,
+    /// float16 storage of every tensor.
+    Fp16Storage,
+}
+
+/// What `trellis run` is asked.
+pub struct RunJob {
+    /// An ONNX file or a quantised folder.
+    pub model: PathBuf,
+    /// `NAME=FILE.npy` or `FILE.npy` (the first input).
+    pub inputs: Vec<String>,
+    /// `--input-shape` specifications.
+    pub input_shapes: Vec<String>,
+    /// The float form (a float model only).
+    pub float: FloatForm,
+    /// Time every node (FP32 only).
+    pub profile: bool,
+}
+
+/// What a run computed.
+pub struct RunOutcome {
+    /// The model as run.
+    pub loaded: Loaded,
+    /// The graph outputs, in order.
+    pub outputs: Vec<Tensor>,
+    /// Per-node times, when profiled.
+    pub times: Option<Vec<NodeTime>>,
+    /// Milliseconds the execution took (loading and import not counted).
+    pub run_ms: f64,
+}
+
+/// Reads the `--input` bindings: `NAME=FILE.npy`, or `FILE.npy` for the first input.
+fn bind(specs: &[String], names: &[String]) -> Result<BTreeMap<String, Tensor>> {
+    let mut bound: BTreeMap<String, Tensor> = BTreeMap::new();
+    for spec in specs {
+        let (name, file) = match spec.split_once('=') {
+            Some((n, f)) => (n.to_string(), f.to_string()),
+            None => {
+                let first = names
+                    .first()
+                    .ok_or_else(|| bad(format!("the model has no inputs to bind {spec:?} to")))?;
+                (first.clone(), spec.clone())
+            }
+        };
+        if !names.contains(&name) {
+            return Err(bad(format!(
+                "--input {spec}: the model has no input {name:?} (inputs: {})",
+                names.join(", ")
+            )));
+        }
+        let bytes = std::fs::read(&file)
+            .map_err(|e| bad(format!("--input {spec}: cannot read {file}: {e}")))?;
+        let t = npy::read(&bytes).map_err(|e| bad(format!("--input {spec}: {file}: {e}")))?;
+        if bound.insert(name.clone(), t).is_some() {
+            return Err(bad(format!("input {name:?} is given twice")));
+        }
+    }
+    Ok(bound)
+}
+
+/// Loads, binds and runs (in the current rayon pool).
+pub fn run(job: &RunJob) -> Result<RunOutcome> {
+    let folder = model::quantized_folder(&job.model)?;
+    if folder.is_some() && job.profile {
+        return Err(bad(
+            "--profile times the FP32 interpreter; give the ONNX model, not a quantised folder",
+        ));
+    }
+    if folder.is_some() && job.float != FloatForm::Fp32 {
+        return Err(bad(
+            "--fp16 and --fp16-weights apply to a float model, not a quantised folder",
+        ));
+    }
+    let onnx = folder
+        .as_ref()
+        .map_or(job.model.clone(), |f| f.onnx.clone());
+    let names = model::open(&onnx)?.input_names();
+    let mut bound = bind(&job.inputs, &names)?;
+    let opts = ImportOptions {
+        input_shapes: model::parse_shapes(&job.input_shapes)?,
+        shape_hints: bound
+            .iter()
+            .map(|(n, t)| (n.clone(), t.shape.clone()))
+            .collect(),
+    };
+    let mut loaded = model::load(&job.model, opts, false, &mut trellis_passes::NoObserver)?;
+    match job.float {
+        FloatForm::Fp32 => {}
+        FloatForm::Fp16Weights => trellis_interp::fp16::round_weights(&mut loaded.graph),
+        FloatForm::Fp16Storage => trellis_interp::fp16::round_constants(&mut loaded.graph),
+    }
+    let g = &loaded.graph;
+    let mut inputs = Vec::new();
+    for &i in g.inputs() {
+        let val = g.value(i);
+        let t = bound.remove(&val.name).ok_or_else(|| {
+            bad(format!(
+                "input {:?} ({}) is not given; pass --input {}=FILE.npy",
+                val.name, val.ty, val.name
+            ))
+        })?;
+        let t = if t.dtype != val.ty.dtype && t.dtype.is_float() && val.ty.dtype.is_float() {
+            t.cast(val.ty.dtype)
+        } else {
+            t
+        };
+        if t.ty() != val.ty {
+            return Err(bad(format!(
+                "input {:?} must be {} but the .npy holds {}",
+                val.name,
+                val.ty,
+                t.ty()
+            )));
+        }
+        inputs.push(t);
+    }
+    let interp_err = |source| crate::PipelineError::Interp {
+        what: "the interpreter failed".into(),
+        source,
+    };
+    let started = std::time::Instant::now();
+    let (outputs, times) = if let Some(f) = &loaded.folder {
+        let scheme = f.record.scheme;
+        let prepared = scheme.prepare(g);
+        let o = scheme
+            .execute(&prepared, &f.record.keep_float, &inputs, None)
+            .map_err(interp_err)?;
+        (o, None)
+    } else if job.float == FloatForm::Fp16Storage {
+        let o = trellis_interp::fp16::run_f16_storage(g, &inputs).map_err(interp_err)?;
+        (o, None)
+    } else if job.profile {
+        let (o, t) = trellis_interp::run_profiled(g, &inputs).map_err(interp_err)?;
+        (o, Some(t))
+    } else {
+        (trellis_interp::run(g, &inputs).map_err(interp_err)?, None)
+    };
+    let run_ms = started.elapsed().as_secs_f64() * 1e3;
+    Ok(RunOutcome {
+        loaded,
+        outputs,
+        times,
+        run_ms,
+    })
+}
