@@ -355,14 +355,9 @@ pub fn simulate(a: SimulateArgs) -> Result<(), Failure> {
                 mape.push((e * 100.0, m.mape));
                 rows.push((label.clone(), e, m));
             }
-            series.push(plot::Series {
-                label: label.clone(),
-                points,
-            });
-            mape_series.push(plot::Series {
-                label: label.clone(),
-                points: mape,
-            });
+            let colour = series.len();
+            series.push(plot::Series::new(label.clone(), points, colour));
+            mape_series.push(plot::Series::new(label.clone(), mape, colour));
         }
         if let Some(path) = &a.plot {
             let mape_path = path.with_file_name(format!(
@@ -380,6 +375,7 @@ pub fn simulate(a: SimulateArgs) -> Result<(), Failure> {
                     "initial estimate error (cm)",
                     y,
                     s,
+                    &[],
                 )
                 .map_err(|e| internal(anyhow::anyhow!("plot: {e}")))?;
                 files.push((p, svg));

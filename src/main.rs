@@ -15,6 +15,7 @@ use trellis_pipeline::dumps::Dumps;
 use trellis_pipeline::{PipelineError, inspect as insp, model};
 
 mod compile;
+mod deploy;
 mod eval;
 mod localize;
 mod metrics;
@@ -34,6 +35,18 @@ Exit status: 0 success, 2 bad input, 1 internal error.",
 TRELLIS_BOARDS=DIR  a folder of extra board profiles (*.toml), validated as the built-in ones."
 )]
 struct Cli {
+    /// No progress bars and no log messages but errors.
+    #[arg(
+        short,
+        long,
+        global = true,
+        conflicts_with = "verbose",
+        help_heading = "Global options"
+    )]
+    quiet: bool,
+    /// Log what each step does (-v), and how (-vv); RUST_LOG=target=level overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count, help_heading = "Global options")]
+    verbose: u8,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -64,6 +77,10 @@ enum Cmd {
     /// backend, and write a deployment bundle (artefact, preprocessing, decoding, report;
     /// the predicted Edge TPU partition on Coral boards).
     Compile(Box<compile::CompileArgs>),
+    /// Deploy one model to many boards in one run: import and calibrate once, build every
+    /// board's bundle (each what `compile` writes), and compare the boards' accuracy,
+    /// speed and size in summary.json, summary.md and summary.svg.
+    Deploy(Box<deploy::DeployArgs>),
     /// The HSV ripeness classifier (thesis §3.2.4.2): fit its hue → class map from
     /// labelled boxes, or score it.
     Ripeness {
@@ -91,6 +108,19 @@ enum Cmd {
         /// Print JSON.
         #[arg(long)]
         json: bool,
+    },
+    /// Print a shell completion script, e.g. `trellis completions bash >
+    /// ~/.local/share/bash-completion/completions/trellis`.
+    Completions {
+        /// The shell.
+        shell: clap_complete::Shell,
+    },
+    /// Write the manual pages (trellis.1 and one per command, e.g. trellis-deploy.1), or
+    /// print trellis.1 without --out.
+    Man {
+        /// Folder for the pages (e.g. ~/.local/share/man/man1).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
     },
 }
 
@@ -182,6 +212,11 @@ struct RunArgs {
     /// (`trellis compile --precision fp16` for a TensorRT board) computes.
     #[arg(long)]
     fp16: bool,
+    /// For a quantised folder: run its Q/DQ simulation (float between quantise-dequantise
+    /// pairs: what its model_qdq.onnx computes in onnxruntime) instead of the scheme's
+    /// exact integer execution.
+    #[arg(long)]
+    qdq: bool,
 }
 
 /// A failure with its exit status.
@@ -235,6 +270,7 @@ fn main() -> ExitCode {
         }
     }));
     let cli = Cli::parse();
+    trellis::progress::init(cli.quiet, cli.verbose);
     if let Err(e) = trellis_interp::isa::env_cap() {
         eprintln!("error: {e}");
         return ExitCode::from(2);
@@ -255,6 +291,17 @@ fn main() -> ExitCode {
             Ok(())
         }
         Cmd::Passes { board, json } => list_passes(board.as_deref(), json),
+        Cmd::Deploy(a) => deploy::run(*a),
+        Cmd::Completions { shell } => {
+            clap_complete::generate(
+                shell,
+                &mut <Cli as clap::CommandFactory>::command(),
+                "trellis",
+                &mut std::io::stdout(),
+            );
+            Ok(())
+        }
+        Cmd::Man { out } => man(out.as_deref()),
     });
     match result {
         Ok(Ok(())) => ExitCode::SUCCESS,
@@ -270,6 +317,37 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+/// `trellis man`: the command's pages rendered by clap_mangen from its own definition.
+fn man(out: Option<&std::path::Path>) -> Result<(), Failure> {
+    let mut cmd = <Cli as clap::CommandFactory>::command();
+    // gives each subcommand its full usage name ("trellis deploy")
+    cmd.build();
+    let render = |c: &clap::Command| -> Result<Vec<u8>, Failure> {
+        let mut page = Vec::new();
+        clap_mangen::Man::new(c.clone())
+            .render(&mut page)
+            .map_err(internal)?;
+        Ok(page)
+    };
+    let Some(dir) = out else {
+        use std::io::Write;
+        std::io::stdout()
+            .write_all(&render(&cmd)?)
+            .map_err(internal)?;
+        return Ok(());
+    };
+    let mut files = vec![("trellis.1".to_string(), render(&cmd)?)];
+    for sub in cmd.get_subcommands() {
+        let name = format!("trellis-{}", sub.get_name());
+        let sub = sub.clone().display_name(&name);
+        files.push((format!("{name}.1"), render(&sub)?));
+    }
+    trellis::output::write_all(dir, &files)
+        .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", dir.display())))?;
+    println!("wrote {} pages to {}", files.len(), dir.display());
+    Ok(())
 }
 
 /// Pretty JSON of a value.
@@ -390,6 +468,7 @@ fn run(a: RunArgs) -> Result<(), Failure> {
             FloatForm::Fp32
         },
         profile: a.profile,
+        qdq: a.qdq,
     };
     let pool = trellis_pipeline::rayon_pool(a.threads)?;
     let outcome = pool.install(|| trellis_pipeline::run::run(&job))?;
@@ -464,5 +543,75 @@ fn list_ops(json: bool) {
         for op in trellis_frontend::supported_ops() {
             println!("{op}");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::CommandFactory;
+
+    /// The book's section for `trellis NAME…`: from its heading (`## \`trellis NAME`) to
+    /// the next heading of the same level.
+    fn section<'a>(book: &'a str, path: &str) -> Option<&'a str> {
+        let start = book.match_indices("\n## ").map(|(i, _)| i + 1).find(|&i| {
+            let line = book[i..].lines().next().unwrap_or("");
+            line.contains(&format!("`trellis {path}`"))
+                || line.contains(&format!("`trellis {path} "))
+        })?;
+        let rest = &book[start + 3..];
+        let end = rest.find("\n## ").map_or(rest.len(), |e| e + 1);
+        Some(&rest[..end])
+    }
+
+    /// Every command, sub-command and long option clap defines is in the book's CLI
+    /// reference, each option in its command's section (the global ones in the
+    /// introduction), so the reference cannot fall behind the binary.
+    #[test]
+    fn the_book_documents_every_command_and_option() {
+        let book = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/book/src/cli.md"))
+            .expect("book/src/cli.md");
+        let intro = &book[..book.find("\n## ").unwrap_or(book.len())];
+        let cli = Cli::command();
+        let mut missing = Vec::new();
+        for arg in cli.get_arguments() {
+            if let Some(long) = arg.get_long()
+                && !intro.contains(&format!("`--{long}"))
+            {
+                missing.push(format!("--{long} (global, in the introduction)"));
+            }
+        }
+        let mut commands: Vec<(String, &clap::Command)> = Vec::new();
+        for c in cli.get_subcommands() {
+            let subs: Vec<&clap::Command> = c.get_subcommands().collect();
+            if subs.is_empty() {
+                commands.push((c.get_name().to_string(), c));
+            }
+            for s in subs {
+                commands.push((format!("{} {}", c.get_name(), s.get_name()), s));
+            }
+        }
+        for (path, c) in commands {
+            if path == "help" {
+                continue;
+            }
+            let Some(text) = section(&book, &path) else {
+                missing.push(format!("a section for `trellis {path}`"));
+                continue;
+            };
+            for arg in c.get_arguments().filter(|a| !a.is_global_set()) {
+                if let Some(long) = arg.get_long()
+                    && long != "help"
+                    && !text.contains(&format!("--{long}"))
+                {
+                    missing.push(format!("trellis {path} --{long}"));
+                }
+            }
+        }
+        assert!(
+            missing.is_empty(),
+            "book/src/cli.md lacks:\n  {}",
+            missing.join("\n  ")
+        );
     }
 }

@@ -95,6 +95,12 @@ pub struct QuantizeArgs {
     /// report.json, report.txt, sqnr.svg (and preprocess.json, card.json when known).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
+    /// `trellis`: the folder above, which `eval`, `run` and `inspect` read; `qdq`: also
+    /// model_qdq.onnx (+ its dump model_qdq.onnx.txt), the quantised model as standard
+    /// ONNX QuantizeLinear/DequantizeLinear pairs that onnxruntime runs, computing what
+    /// `trellis run DIR --qdq` computes.
+    #[arg(long, value_parser = ["trellis", "qdq"], default_value = "trellis")]
+    format: String,
     #[command(flatten)]
     dumps: DumpArgs,
     /// Worker threads (default: all cores).
@@ -136,6 +142,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         tile: a.tile,
         overlap: a.overlap,
         eval: a.eval.clone(),
+        qdq: a.format == "qdq",
     };
     let mut dumps = a.dumps.dumps();
     let outcome =

@@ -171,6 +171,14 @@ pub fn parse(file: &str, text: &str) -> Result<Board, BoardError> {
             p.name
         )));
     }
+    // the name also names the board's bundle folder in `trellis deploy --out DIR`
+    let plain = |c: char| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.');
+    if !p.name.chars().all(plain) || !p.name.starts_with(|c: char| c.is_ascii_alphanumeric()) {
+        return Err(err(format!(
+            "name {:?} is not a plain name (a letter or digit, then letters, digits, '-', '_', '.')",
+            p.name
+        )));
+    }
     if p.precisions.is_empty() {
         return Err(err("no precisions".into()));
     }
@@ -348,6 +356,15 @@ mod tests {
     fn invalid_profiles_are_refused() {
         let bad = |text: &str| parse("x.toml", text).unwrap_err().to_string();
         assert!(bad("name = \"x\"\n").contains("missing field"));
+        for name in ["..", ".x", "a b", "-x", ""] {
+            let text = format!(
+                "name = {name:?}\ndescription = \"d\"\nprecisions = [\"int8\"]\n[target]\nkind = \"tflite\"\n"
+            );
+            let e = parse(&format!("{name}.toml"), &text)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("not a plain name"), "{name:?}: {e}");
+        }
         let base = "name = \"x\"\ndescription = \"d\"\nprecisions = [\"int8\"]\n";
         let trt = |extra: &str| format!("{base}[target]\nkind = \"tensorrt\"\n{extra}");
         assert!(bad(&trt("")).contains("missing field `versions`"));

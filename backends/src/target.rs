@@ -160,6 +160,9 @@ pub struct Bundle {
     pub outputs: serde_json::Value,
     /// How those outputs relate to the layout a model card's decoding describes.
     pub outputs_note: &'static str,
+    /// Whether the artefact takes its image input channels-last (NHWC) where the ONNX
+    /// model took it channels-first: the bundle's `preprocess.json` then says NHWC.
+    pub input_channels_last: bool,
 }
 
 /// A target's part of the compile report.
@@ -168,6 +171,15 @@ pub trait TargetReport: Send + Sync {
     fn fields(&self) -> serde_json::Map<String, serde_json::Value>;
     /// `report.txt`, the common part included.
     fn render(&self, common: &CommonReport) -> String;
+    /// Bytes of the model file the board loads.
+    fn model_bytes(&self) -> Option<u64> {
+        None
+    }
+    /// Operators that run off the board's accelerator (on its host CPU); `None` when the
+    /// board has no accelerator to leave.
+    fn off_accelerator_ops(&self) -> Option<usize> {
+        None
+    }
 }
 
 /// Serialises a typed report into `report.json` fields (through `serde_json::Value`, so

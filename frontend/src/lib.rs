@@ -178,6 +178,30 @@ pub struct OnnxModel {
     base: Option<PathBuf>,
 }
 
+/// What a file that is certainly not an ONNX protobuf is, by its first bytes: the files
+/// users hand a model argument by mistake (an image, a bundle's TFLite model, an array, an
+/// archive, a text file); asked only of bytes that do not decode as a protobuf.
+fn sniff(bytes: &[u8]) -> Option<&'static str> {
+    let starts = |magic: &[u8]| bytes.starts_with(magic);
+    if starts(&[0xFF, 0xD8, 0xFF]) {
+        Some("a JPEG image")
+    } else if starts(b"\x89PNG\r\n\x1a\n") {
+        Some("a PNG image")
+    } else if bytes.get(4..8) == Some(b"TFL3") {
+        Some("a TFLite model (`trellis inspect` reads it)")
+    } else if starts(b"\x93NUMPY") {
+        Some("a NumPy .npy array")
+    } else if starts(b"PK\x03\x04") {
+        Some("a zip archive")
+    } else if starts(&[0x1F, 0x8B]) {
+        Some("a gzip archive")
+    } else if starts(b"{") || starts(b"[") || starts(b"<") || starts(b"#") {
+        Some("a text file (JSON, XML or a script)")
+    } else {
+        None
+    }
+}
+
 impl OnnxModel {
     /// Reads and decodes a file; external data will be looked up in its directory.
     pub fn open(path: &Path) -> Result<OnnxModel, FrontendError> {
@@ -192,11 +216,13 @@ impl OnnxModel {
                 p.to_path_buf()
             }
         });
-        Ok(OnnxModel {
-            proto: pb::ModelProto::decode(bytes.as_slice())
-                .map_err(|e| FrontendError::Decode(e.to_string()))?,
-            base,
-        })
+        let proto = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| {
+            FrontendError::Decode(match sniff(&bytes) {
+                Some(kind) => format!("this is {kind}, not an ONNX model"),
+                None => e.to_string(),
+            })
+        })?;
+        Ok(OnnxModel { proto, base })
     }
 
     /// Names of the graph inputs that are not initialisers, in order.

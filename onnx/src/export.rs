@@ -15,7 +15,12 @@
 //!   uint8 initialiser, rounded half to even exactly as the interpreter's Q/DQ simulation
 //!   rounds) behind one `DequantizeLinear`. Zero points are always written (without one
 //!   ONNX would mean uint8), and per-axis pairs always carry `axis` (TensorRT reads a
-//!   missing axis differently from ONNX).
+//!   missing axis differently from ONNX). Every scheme's annotations have a form: a
+//!   fixed-point position is the scale 2^-p with zero point 0; an n-bit grid (2–7 bits)
+//!   is stored in int8 or uint8 by its signedness, with a `Clip` to its range between
+//!   an activation's pair; bipolar weights are int8 ±1 and a bipolar activation, which
+//!   QuantizeLinear cannot express, is `Where(x ≥ 0, s, −s)`; int32 biases are int32
+//!   behind their `DequantizeLinear`.
 //!
 //! Opsets 13 to 17 are written. At 13, `HardSwish` (opset 14) is spelled
 //! `x · HardSigmoid(x; 1/6, 1/2)`.
@@ -471,9 +476,13 @@ impl Writer<'_> {
             && let Some(x) = t.as_f32()
         {
             let ints = q.quantize(x, &t.shape, Rounding::HalfToEven);
-            let stored = int_tensor(&name, q.dtype, t.shape.clone(), &ints)?;
+            let store = storage(q).map_err(|message| ExportError::Value {
+                value: name.clone(),
+                message,
+            })?;
+            let stored = int_tensor(&name, store, t.shape.clone(), &ints)?;
             let qname = self.init(&format!("{name}_quantized"), &stored)?;
-            let (scale, zp, axis) = self.qparams(v, q, t.shape.len())?;
+            let (scale, zp, axis) = self.qparams(v, q, store, t.shape.len())?;
             let mut attrs = Vec::new();
             if let Some(a) = axis {
                 attrs.push(attr_i("axis", a));
@@ -496,24 +505,20 @@ impl Writer<'_> {
         Ok(name)
     }
 
-    /// Scale and zero-point initialisers of annotated value `v`, and the axis of per-axis
-    /// parameters.
+    /// Scale and zero-point initialisers of annotated value `v` (zero points stored as
+    /// `store`), and the axis of per-axis parameters.
     fn qparams(
         &mut self,
         v: ValueId,
         q: &Quant,
+        store: DType,
         rank: usize,
     ) -> Result<(String, String, Option<i64>), ExportError> {
         let name = self.g.value(v).name.clone();
-        if !matches!(q.dtype, DType::I8 | DType::U8) {
-            return Err(ExportError::Value {
-                value: name,
-                message: format!(
-                    "annotation type {} has no QuantizeLinear form (int8 and uint8 only)",
-                    q.dtype
-                ),
-            });
-        }
+        let value_err = |message: String| ExportError::Value {
+            value: name.clone(),
+            message,
+        };
         let (scales, zps, axis): (Vec<f32>, Vec<i32>, Option<i64>) = match &q.params {
             QuantParams::PerTensor { scale, zero_point } => (vec![*scale], vec![*zero_point], None),
             QuantParams::PerAxis {
@@ -522,25 +527,21 @@ impl Writer<'_> {
                 zero_points,
             } => {
                 if *axis >= rank {
-                    return Err(ExportError::Value {
-                        value: name,
-                        message: format!("annotation axis {axis} is outside rank {rank}"),
-                    });
+                    return Err(value_err(format!(
+                        "annotation axis {axis} is outside rank {rank}"
+                    )));
                 }
                 (scales.clone(), zero_points.clone(), Some(*axis as i64))
             }
-            other => {
-                return Err(ExportError::Value {
-                    value: name,
-                    message: format!("annotation {other:?} has no QuantizeLinear form"),
-                });
+            // a fixed-point position is the scale 2^-p with zero point 0
+            QuantParams::PowerOfTwo { fix_pos } => {
+                (vec![trellis_ir::pow2(-*fix_pos) as f32], vec![0], None)
             }
         };
         if let Some(bad) = scales.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
-            return Err(ExportError::Value {
-                value: name,
-                message: format!("scale {bad} is not a positive finite number"),
-            });
+            return Err(value_err(format!(
+                "scale {bad} is not a positive finite float32 number"
+            )));
         }
         let shape = if axis.is_some() {
             vec![scales.len()]
@@ -551,7 +552,7 @@ impl Writer<'_> {
             &format!("{name}_scale"),
             &Tensor::from_f32(shape.clone(), scales),
         )?;
-        let zt = int_tensor(&name, q.dtype, shape, &zps)?;
+        let zt = int_tensor(&name, store, shape, &zps)?;
         let z = self.init(&format!("{name}_zero_point"), &zt)?;
         Ok((s, z, axis))
     }
@@ -562,10 +563,48 @@ impl Writer<'_> {
         let val = self.g.value(v);
         let (name, rank) = (val.name.clone(), val.ty.rank());
         let q = val.quant.clone().expect("annotated");
-        let (s, z, axis) = self.qparams(v, &q, rank)?;
-        let attrs: Vec<pb::AttributeProto> = axis.map(|a| attr_i("axis", a)).into_iter().collect();
-        let qn = self.used.claim(&format!("{name}_quantized"));
+        let value_err = |message: String| ExportError::Value {
+            value: name.clone(),
+            message,
+        };
         let dq = to.unwrap_or_else(|| self.used.claim(&format!("{name}_dequantized")));
+        if q.dtype == DType::Bipolar {
+            // ±scale by sign, zero to +scale: no QuantizeLinear form, so spelled as a
+            // comparison and a selection
+            let QuantParams::PerTensor { scale, .. } = q.params else {
+                return Err(value_err(
+                    "a bipolar activation quantised per channel has no ONNX form here".into(),
+                ));
+            };
+            let zero = self.init(&format!("{name}_zero"), &Tensor::scalar_f32(0.0))?;
+            let pos = self.init(&format!("{name}_positive"), &Tensor::scalar_f32(scale))?;
+            let neg = self.init(&format!("{name}_negative"), &Tensor::scalar_f32(-scale))?;
+            let sign = self.used.claim(&format!("{name}_nonnegative"));
+            self.push_aux(
+                &format!("{name}_GreaterOrEqual"),
+                "GreaterOrEqual",
+                vec![from.into(), zero],
+                vec![sign.clone()],
+                vec![],
+            );
+            self.push_aux(
+                &format!("{name}_Bipolar"),
+                "Where",
+                vec![sign, pos, neg],
+                vec![dq.clone()],
+                vec![],
+            );
+            return Ok(dq);
+        }
+        let store = storage(&q).map_err(value_err)?;
+        if store == DType::I32 {
+            return Err(value_err(
+                "an int32 activation has no QuantizeLinear form before opset 21".into(),
+            ));
+        }
+        let (s, z, axis) = self.qparams(v, &q, store, rank)?;
+        let attrs: Vec<pb::AttributeProto> = axis.map(|a| attr_i("axis", a)).into_iter().collect();
+        let mut qn = self.used.claim(&format!("{name}_quantized"));
         self.push_aux(
             &format!("{name}_QuantizeLinear"),
             "QuantizeLinear",
@@ -573,6 +612,27 @@ impl Writer<'_> {
             vec![qn.clone()],
             attrs.clone(),
         );
+        if q.dtype != store {
+            // an n-bit grid inside the 8-bit container: clamp to its range
+            let (lo, hi) = q.range();
+            let lo = self.init(
+                &format!("{name}_min"),
+                &int_tensor(&name, store, vec![], &[lo as i32])?,
+            )?;
+            let hi = self.init(
+                &format!("{name}_max"),
+                &int_tensor(&name, store, vec![], &[hi as i32])?,
+            )?;
+            let clipped = self.used.claim(&format!("{name}_clipped"));
+            self.push_aux(
+                &format!("{name}_Clip"),
+                "Clip",
+                vec![qn, lo, hi],
+                vec![clipped.clone()],
+                vec![],
+            );
+            qn = clipped;
+        }
         self.push_aux(
             &format!("{name}_DequantizeLinear"),
             "DequantizeLinear",
@@ -891,10 +951,30 @@ impl Writer<'_> {
 }
 
 /// Integers as a tensor of annotation type `d` (int8 or uint8).
+/// The ONNX element type that stores the integers of annotation `q`: int8 and uint8 as
+/// they are, n-bit grids in the 8-bit type of their signedness (a `Clip` keeps
+/// activations on the grid), bipolar values as int8 ±1, int32 (biases) as int32.
+fn storage(q: &Quant) -> Result<DType, String> {
+    match q.dtype {
+        DType::I8 | DType::U8 | DType::I32 => Ok(q.dtype),
+        DType::Bipolar => Ok(DType::I8),
+        DType::Int { bits, signed } if bits <= 8 => Ok(if signed { DType::I8 } else { DType::U8 }),
+        DType::Int { .. } => Err(format!(
+            "annotation type {} does not fit an 8-bit QuantizeLinear",
+            q.dtype
+        )),
+        other => Err(format!(
+            "annotation type {other} has no QuantizeLinear form (integers up to 8 bits, \
+             bipolar, int32 constants)"
+        )),
+    }
+}
+
 fn int_tensor(name: &str, d: DType, shape: Vec<usize>, v: &[i32]) -> Result<Tensor, ExportError> {
     let data = match d {
         DType::I8 => TensorData::I8(v.iter().map(|&x| x as i8).collect()),
         DType::U8 => TensorData::U8(v.iter().map(|&x| x as u8).collect()),
+        DType::I32 => TensorData::I32(v.to_vec()),
         _ => {
             return Err(ExportError::Value {
                 value: name.into(),
@@ -942,6 +1022,81 @@ mod tests {
             .unwrap();
         g.add_output(z[0]);
         g
+    }
+
+    /// Every scheme's annotations have a form: fixed points become power-of-two scales, n-bit
+    /// grids an 8-bit container with a Clip to their range, bipolar values int8 ±1 weights
+    /// and a Where for activations. (That onnxruntime computes with them what the Q/DQ
+    /// simulation does is `tests/cli/quantize.rs`' proof.)
+    #[test]
+    fn qdq_export_writes_fixed_points_nbit_grids_and_bipolar_values() {
+        let annotate = |x: Quant, w: Quant, z: Quant| {
+            let mut g = conv_graph();
+            let id = |g: &Graph, n: &str| g.values().find(|(_, v)| v.name == n).unwrap().0;
+            for (name, q) in [("x", x), ("w", w), ("z", z)] {
+                let v = id(&g, name);
+                g.value_mut(v).quant = Some(q);
+            }
+            let o = ExportOptions {
+                qdq: true,
+                ..Default::default()
+            };
+            dump(&export(&g, &o).unwrap()).unwrap()
+        };
+        let fix = |p| Quant::i8(QuantParams::PowerOfTwo { fix_pos: p });
+        let text = annotate(fix(4), fix(6), fix(5));
+        assert!(text.contains("x_scale: float32 [] = [0.0625]"), "{text}");
+        assert!(
+            text.contains("w_quantized: int8 [3, 2, 1, 1] = [32, -16, 64, 8, -128, 0]"),
+            "{text}"
+        );
+        assert!(!text.contains("Clip \"z_Clip\""), "{text}");
+        let grid = |bits, signed, scale| Quant {
+            dtype: DType::int(bits, signed).unwrap(),
+            params: QuantParams::PerTensor {
+                scale,
+                zero_point: 0,
+            },
+        };
+        let text = annotate(grid(4, true, 0.25), grid(3, true, 0.5), grid(2, false, 2.0));
+        // 0.5/0.5, -0.25/0.5 (a tie, to even), 1/0.5, 0.125/0.5, -2/0.5 clamped to -4, 0
+        assert!(
+            text.contains("w_quantized: int8 [3, 2, 1, 1] = [1, 0, 2, 0, -4, 0]"),
+            "{text}"
+        );
+        assert!(
+            text.contains("z_min: uint8 [] = [0]") && text.contains("z_max: uint8 [] = [3]"),
+            "{text}"
+        );
+        assert!(
+            text.contains("x_min: int8 [] = [-8]") && text.contains("x_max: int8 [] = [7]"),
+            "{text}"
+        );
+        assert!(
+            text.contains("Clip \"z_Clip\" (z_quantized, z_min, z_max) -> (z_clipped)"),
+            "{text}"
+        );
+        let bipolar = |scale| Quant {
+            dtype: DType::Bipolar,
+            params: QuantParams::PerTensor {
+                scale,
+                zero_point: 0,
+            },
+        };
+        let text = annotate(bipolar(1.5), bipolar(0.5), bipolar(3.0));
+        assert!(
+            text.contains("w_quantized: int8 [3, 2, 1, 1] = [1, -1, 1, 1, -1, 1]"),
+            "{text}"
+        );
+        assert!(
+            text.contains("GreaterOrEqual \"x_GreaterOrEqual\" (x, x_zero) -> (x_nonnegative)"),
+            "{text}"
+        );
+        assert!(
+            text.contains("Where \"z_Bipolar\" (z_nonnegative, z_positive, z_negative) -> (z)"),
+            "{text}"
+        );
+        assert!(!text.contains("QuantizeLinear \"x"), "{text}");
     }
 
     /// Attributes the IR resolved from constant inputs are written back as initialisers.

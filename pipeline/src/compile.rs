@@ -1,23 +1,29 @@
 //! One board's pipeline: import → canonicalise → legalise → calibrate → quantise → lower →
 //! emit, for whatever target the board names, and the deployment bundle it writes.
+//!
+//! The stages are separate so that `deploy` can import once and calibrate once for many
+//! boards and still build each bundle exactly as `compile` does: [`import`],
+//! [`Pipeline::legalise`], [`quantize::calibrate`], [`Pipeline::build`].
 
 use crate::data::{self, Source};
 use crate::dumps::Dumps;
-use crate::model;
+use crate::model::{self, ModelFiles};
 use crate::progress::Progress;
 use crate::quantize::{self, CalibrationOptions};
 use crate::{Result, bad};
 use serde_json::{Value, json};
 use std::collections::BTreeSet;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use trellis_backends::target::{
     AccuracyEstimate, CommonReport, Db, EmitInput, Numerics, OutputAccuracy, Request, Target,
+    TargetReport,
 };
 use trellis_backends::{Board, Precision};
 use trellis_ir::Graph;
-use trellis_passes::PassManager;
-use trellis_passes::calibrate::Calibration;
+use trellis_passes::calibrate::{CalibrateOptions, Calibration};
 use trellis_passes::quantize::{QuantizeOptions, Scheme};
+use trellis_passes::{PassManager, PassObserver};
+use trellis_perception::preprocess::PreprocessSpec;
 
 /// What `trellis compile` is asked.
 pub struct CompileJob {
@@ -43,6 +49,77 @@ pub struct CompileOutcome {
     pub report: Value,
     /// `report.txt`.
     pub text: String,
+    /// The graph the bundle was written from (annotated for an integer precision).
+    pub graph: Graph,
+    /// How the interpreter predicts the board.
+    pub numerics: Numerics,
+    /// The target's report.
+    pub target_report: Box<dyn TargetReport>,
+}
+
+/// A model imported and canonicalised once, with its card and preprocessing.
+pub struct Imported {
+    /// The model's files.
+    pub files: ModelFiles,
+    /// The canonical graph.
+    pub graph: Graph,
+    /// The canonicalisation passes that ran.
+    pub passes: Vec<&'static str>,
+    /// The preprocessing (`--preprocess`, else the card's).
+    pub spec: Option<PreprocessSpec>,
+}
+
+/// Imports and canonicalises `model` (a file or a model folder).
+pub fn import(
+    model: &Path,
+    input_shapes: &[String],
+    preprocess: Option<&Path>,
+    observer: &mut dyn PassObserver,
+) -> Result<Imported> {
+    let files = model::resolve(model)?;
+    let onnx = model::open(&files.onnx)?;
+    let opts = trellis_frontend::ImportOptions {
+        input_shapes: model::parse_shapes(input_shapes)?,
+        ..Default::default()
+    };
+    let mut graph = model::import(&onnx, &files.onnx, &opts)?;
+    let passes = model::canonicalize(&mut graph, observer)?;
+    let spec = match preprocess {
+        Some(p) => Some(data::read_spec(p)?),
+        None => model::card_spec(files.card.as_ref())?,
+    };
+    Ok(Imported {
+        files,
+        graph,
+        passes,
+        spec,
+    })
+}
+
+/// A board's legalised graph and the options it quantises with.
+#[derive(Clone)]
+pub struct Legalised {
+    /// The graph after the target's legalisation.
+    pub graph: Graph,
+    /// Every pass so far (canonicalisation and legalisation).
+    pub passes: Vec<&'static str>,
+    /// The quantisation options, checked against the graph.
+    pub options: QuantizeOptions,
+}
+
+/// A board's graph after quantisation, before lowering: what [`Pipeline::emit`] takes.
+#[derive(Clone)]
+pub struct Quantised {
+    /// The quantised graph (the legalised graph for a float precision).
+    pub graph: Graph,
+    /// Every pass so far.
+    pub passes: Vec<&'static str>,
+    /// The quantisation options.
+    pub options: QuantizeOptions,
+    /// The accuracy estimate against FP32.
+    pub accuracy: AccuracyEstimate,
+    /// The calibration behind an integer graph.
+    pub calibration: Option<Calibration>,
 }
 
 /// A board's pipeline: its target and the precision it builds.
@@ -75,7 +152,7 @@ impl Pipeline {
     /// The passes the pipeline runs, in order, for `keep_float`.
     pub fn passes(&self, keep_float: &BTreeSet<String>) -> Vec<&'static str> {
         let mut names = trellis_passes::canonicalize().names();
-        names.extend(self.legalize(keep_float).names());
+        names.extend(self.legalize_passes(keep_float).names());
         if self.precision.is_integer() {
             let cal = Calibration::default();
             names.push(self.scheme().pass(&cal, Default::default()).name());
@@ -84,7 +161,7 @@ impl Pipeline {
         names
     }
 
-    fn legalize(&self, keep_float: &BTreeSet<String>) -> PassManager<'static> {
+    fn legalize_passes(&self, keep_float: &BTreeSet<String>) -> PassManager<'static> {
         PassManager::new(
             self.target
                 .legalize(&self.board, self.precision, keep_float),
@@ -93,6 +170,67 @@ impl Pipeline {
 
     fn lower(&self) -> PassManager<'static> {
         PassManager::new(self.target.lower(&self.board, self.precision))
+    }
+
+    /// The target's legalisation of the imported graph, and the quantisation options
+    /// checked against the result.
+    pub fn legalise(
+        &self,
+        imp: &Imported,
+        calibration: &CalibrationOptions,
+        observer: &mut dyn PassObserver,
+    ) -> Result<Legalised> {
+        let keep: BTreeSet<String> = calibration.keep_float.iter().cloned().collect();
+        let mut graph = imp.graph.clone();
+        let mut passes = imp.passes.clone();
+        passes.extend(model::run_passes(
+            &mut graph,
+            self.legalize_passes(&keep),
+            observer,
+        )?);
+        let default_method = self.target.default_method(&self.board, self.precision);
+        let options = calibration.resolve(&graph, default_method)?;
+        log::debug!(
+            "{}: legalised for {} {} by {}",
+            self.board.name,
+            self.target.name(),
+            self.precision,
+            passes[imp.passes.len()..].join(", ")
+        );
+        Ok(Legalised {
+            graph,
+            passes,
+            options,
+        })
+    }
+
+    /// The calibration data for a legalised graph (integer precisions need it).
+    pub fn calibration_source(
+        &self,
+        legal: &Legalised,
+        imp: &Imported,
+        calib: Option<&Path>,
+    ) -> Result<Source> {
+        let calib_path = calib.ok_or_else(|| {
+            bad(format!(
+                "--precision {} needs calibration data: --calib NPY|DIR",
+                self.precision
+            ))
+        })?;
+        let [input] = legal.graph.inputs() else {
+            return Err(bad(format!(
+                "{} calibration needs a model with one input; this one has {}",
+                self.precision,
+                legal.graph.inputs().len()
+            )));
+        };
+        let in_shape = legal.graph.value(*input).ty.shape.clone();
+        Source::open(calib_path, &in_shape, imp.spec.as_ref(), "--calib")
+    }
+
+    /// What calibration must collect for this board.
+    pub fn collect(&self, legal: &Legalised) -> CalibrateOptions {
+        quantize::collect_for(&legal.options)
     }
 
     /// Runs the pipeline on `job`, showing every pass to `dumps`.
@@ -104,73 +242,153 @@ impl Pipeline {
     ) -> Result<CompileOutcome> {
         let keep: BTreeSet<String> = job.calibration.keep_float.iter().cloned().collect();
         dumps.check(&self.passes(&keep))?;
-        let files = model::resolve(&job.model)?;
-        let onnx = model::open(&files.onnx)?;
-        let opts = trellis_frontend::ImportOptions {
-            input_shapes: model::parse_shapes(&job.input_shapes)?,
-            ..Default::default()
-        };
-        let mut g = model::import(&onnx, &files.onnx, &opts)?;
-        let mut passes: Vec<&str> = model::canonicalize(&mut g, dumps)?;
-        passes.extend(model::run_passes(&mut g, self.legalize(&keep), dumps)?);
-        let scheme = self.scheme();
-        let default_method = self.target.default_method(&self.board, self.precision);
-        let qopts = job.calibration.resolve(&g, default_method)?;
-        let spec = match &job.preprocess {
-            Some(p) => Some(data::read_spec(p)?),
-            None => model::card_spec(files.card.as_ref())?,
-        };
-        // Calibrate and quantise (integer precisions).
-        let (mut graph, accuracy, calibration) = if self.precision.is_integer() {
-            let calib_path = job.calib.as_ref().ok_or_else(|| {
-                bad(format!(
-                    "--precision {} needs calibration data: --calib NPY|DIR",
-                    self.precision
-                ))
-            })?;
-            let [input] = g.inputs() else {
-                return Err(bad(format!(
-                    "{} calibration needs a model with one input; this one has {}",
-                    self.precision,
-                    g.inputs().len()
-                )));
-            };
-            let in_shape = g.value(*input).ty.shape.clone();
-            let calib = Source::open(calib_path, &in_shape, spec.as_ref(), "--calib")?;
+        let imp = import(
+            &job.model,
+            &job.input_shapes,
+            job.preprocess.as_deref(),
+            dumps,
+        )?;
+        let legal = self.legalise(&imp, &job.calibration, dumps)?;
+        let stats = if self.precision.is_integer() {
+            let src = self.calibration_source(&legal, &imp, job.calib.as_deref())?;
             let max = job.calibration.max_samples;
-            let q =
-                quantize::calibrate_and_quantize(&g, &calib, max, scheme, &qopts, progress, dumps)?;
-            passes.push(q.pass);
-            let test = job.calibration.test_source(&in_shape, spec.as_ref())?;
-            let acc = estimate(
-                &g,
-                &q.graph,
-                &qopts,
-                test.as_ref().unwrap_or(&calib),
-                job.calibration.test_samples,
-                scheme,
-                q.calibration.samples,
-                progress,
-            )?;
-            (q.graph, acc, Some(q.calibration))
+            let cal =
+                quantize::calibrate(&legal.graph, &src, max, &self.collect(&legal), progress)?;
+            Some((cal, src))
         } else {
-            let numerics = self.target.numerics(&self.board, self.precision);
-            let note = format!(
-                "{} keeps float arithmetic; compare with the FP32 interpreter{}",
-                self.precision,
-                if numerics == Numerics::Fp16Storage {
-                    " (`trellis run --fp16` computes the float16 model)"
-                } else {
-                    ""
-                }
-            );
-            (g.clone(), AccuracyEstimate::Float { note }, None)
+            None
         };
-        passes.extend(model::run_passes(&mut graph, self.lower(), dumps)?);
+        self.build(&imp, legal, stats, job, progress, dumps)
+    }
+
+    /// Quantises (with `stats`: the statistics and their source, for an integer
+    /// precision), lowers and emits the bundle.
+    pub fn build(
+        &self,
+        imp: &Imported,
+        legal: Legalised,
+        stats: Option<(Calibration, Source)>,
+        job: &CompileJob,
+        progress: &dyn Progress,
+        observer: &mut dyn PassObserver,
+    ) -> Result<CompileOutcome> {
+        let q = self.quantise(imp, legal, stats, job, progress, observer)?;
+        self.emit(imp, q, job, observer)
+    }
+
+    /// Quantises the legalised graph for an integer precision (with `stats`: the
+    /// statistics and their source) and estimates the accuracy against FP32 on the test
+    /// data; a float precision passes through with a note.
+    pub fn quantise(
+        &self,
+        imp: &Imported,
+        legal: Legalised,
+        stats: Option<(Calibration, Source)>,
+        job: &CompileJob,
+        progress: &dyn Progress,
+        observer: &mut dyn PassObserver,
+    ) -> Result<Quantised> {
+        let scheme = self.scheme();
+        let Legalised {
+            graph: g,
+            mut passes,
+            options: qopts,
+        } = legal;
+        let numerics = self.target.numerics(&self.board, self.precision);
+        let (graph, accuracy, calibration) = match stats {
+            Some((cal, calib)) => {
+                let q = quantize::quantize_calibrated(&g, cal, scheme, &qopts, observer)?;
+                passes.push(q.pass);
+                let in_shape = g.value(g.inputs()[0]).ty.shape.clone();
+                let test = job.calibration.test_source(&in_shape, imp.spec.as_ref())?;
+                let acc = estimate(
+                    &g,
+                    &q.graph,
+                    &qopts,
+                    test.as_ref().unwrap_or(&calib),
+                    job.calibration.test_samples,
+                    scheme,
+                    q.calibration.samples,
+                    progress,
+                )?;
+                (q.graph, acc, Some(q.calibration))
+            }
+            None if self.precision.is_integer() => {
+                return Err(crate::internal("an integer precision without statistics"));
+            }
+            None => {
+                let note = format!(
+                    "{} keeps float arithmetic; compare with the FP32 interpreter{}",
+                    self.precision,
+                    if numerics == Numerics::Fp16Storage {
+                        " (`trellis run --fp16` computes the float16 model)"
+                    } else {
+                        ""
+                    }
+                );
+                (g, AccuracyEstimate::Float { note }, None)
+            }
+        };
+        if let AccuracyEstimate::Measured { outputs, .. } = &accuracy {
+            for o in outputs {
+                log::info!(
+                    "{}: {} SQNR {} against FP32 ({} observer)",
+                    self.board.name,
+                    o.name,
+                    o.sqnr_db
+                        .0
+                        .map_or("n/a".to_string(), |d| format!("{d:.1} dB")),
+                    qopts.method.name()
+                );
+            }
+        }
+        Ok(Quantised {
+            graph,
+            passes,
+            options: qopts,
+            accuracy,
+            calibration,
+        })
+    }
+
+    /// What decides [`Pipeline::quantise`]'s result besides the legalised graph and the
+    /// statistics: boards with equal keys (and graphs) get the same quantised graph and
+    /// estimate, so `deploy` computes it once for them.
+    pub fn quantise_key(&self, legal: &Legalised, job: &CompileJob) -> String {
+        format!(
+            "{:?} {:?} {:?} {:?} {:?} {} {}",
+            self.scheme(),
+            self.precision,
+            self.target.numerics(&self.board, self.precision),
+            legal.options,
+            job.calibration.test,
+            job.calibration.test_samples,
+            job.calibration.max_samples
+        )
+    }
+
+    /// Lowers a quantised graph and emits the board's bundle.
+    pub fn emit(
+        &self,
+        imp: &Imported,
+        q: Quantised,
+        job: &CompileJob,
+        observer: &mut dyn PassObserver,
+    ) -> Result<CompileOutcome> {
+        let scheme = self.scheme();
+        let numerics = self.target.numerics(&self.board, self.precision);
+        let Quantised {
+            mut graph,
+            mut passes,
+            options: qopts,
+            accuracy,
+            calibration,
+        } = q;
+        passes.extend(model::run_passes(&mut graph, self.lower(), observer)?);
         let common = CommonReport {
             board: self.board.name.clone(),
             target: self.target.name(),
-            model: files.onnx.display().to_string(),
+            model: imp.files.onnx.display().to_string(),
             precision: self.precision.name(),
             scheme: scheme.name(),
             passes: passes.iter().map(|p| p.to_string()).collect(),
@@ -195,10 +413,15 @@ impl Pipeline {
             .into_iter()
             .map(|a| (a.name, a.bytes))
             .collect();
-        if let Some(s) = &spec {
-            out.push(("preprocess.json".into(), quantize::pretty(s)?));
+        if let Some(s) = &imp.spec {
+            // the layout of the artefact's input, which the application fills
+            let mut s = s.clone();
+            if bundle.input_channels_last {
+                s.layout = trellis_perception::preprocess::Layout::Nhwc;
+            }
+            out.push(("preprocess.json".into(), quantize::pretty(&s)?));
         }
-        if let Some(card) = &files.card
+        if let Some(card) = &imp.files.card
             && let Some(dec) = card.get("decoding")
         {
             let d = json!({
@@ -216,6 +439,9 @@ impl Pipeline {
             files: out,
             report,
             text,
+            graph,
+            numerics,
+            target_report: bundle.report,
         })
     }
 }

@@ -7,6 +7,7 @@ use trellis_ir::Tensor;
 use trellis_perception::preprocess::{self, PreprocessSpec};
 
 /// Where samples come from.
+#[derive(Clone)]
 pub enum Source {
     /// A preprocessed batch, split into samples along axis 0.
     Batch(Vec<Tensor>),

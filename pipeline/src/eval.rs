@@ -165,6 +165,7 @@ pub fn evaluate(
     data: &Dataset,
     output_names: &[String],
     infer: &mut dyn FnMut(Vec<Tensor>) -> Result<Vec<Tensor>>,
+    threshold: Option<f64>,
     label: &str,
     progress: &dyn Progress,
 ) -> Result<(Value, Option<DetectionRun>)> {
@@ -292,34 +293,21 @@ pub fn evaluate(
                 images.push((gts, dets));
                 bar.tick(i + 1);
             }
-            let refs: Vec<(&[GroundTruth], &[Detection])> =
-                images.iter().map(|(g, d)| (&g[..], &d[..])).collect();
-            let rep = metrics::evaluate(&refs, 0.5);
-            let (points, best) = metrics::confidence_sweep(&refs, 0.5);
-            let b = points[best];
-            let ap50: BTreeMap<&String, f64> = rep
-                .classes
-                .iter()
-                .filter(|(_, c)| c.positives > 0)
-                .map(|(n, c)| (n, c.ap))
-                .collect();
-            Ok((
-                json!({
-                    "map50": rep.map,
-                    "ap50": ap50,
-                    "threshold": b.threshold,
-                    "precision": b.precision,
-                    "recall": b.recall,
-                    "f1": b.f1,
-                    "tp": b.tp,
-                    "fp": b.fp,
-                    "fn": b.fn_,
-                    "images": items.len(),
-                }),
-                Some(DetectionRun { images }),
-            ))
+            let run = DetectionRun { images };
+            let (summary, _, _) = detection_summary(&run, threshold);
+            Ok((summary, Some(run)))
         }
     }
+}
+
+/// The confidence threshold detectors' precision, recall and F1 are reported at unless
+/// another is asked: the card's FP32-tuned one (`metrics.fp32.threshold`), else 0.5.
+/// `eval`, `quantize --eval` and `deploy --eval` all use it, so one model on one data set
+/// gives one P/R/F1 whichever command measures it.
+pub fn default_threshold(card: &Value) -> f64 {
+    card.pointer("/metrics/fp32/threshold")
+        .and_then(Value::as_f64)
+        .unwrap_or(0.5)
 }
 
 /// The drop of each headline metric from `base` to `other` (base − other).
@@ -463,6 +451,72 @@ impl Runner {
             }),
         }
     }
+}
+
+/// The headline metric of a card's task: `map50` for a detector, `accuracy` for a
+/// classifier.
+pub fn headline_metric(card: &Value) -> &'static str {
+    if card.get("task").and_then(Value::as_str) == Some("classification") {
+        "accuracy"
+    } else {
+        "map50"
+    }
+}
+
+/// The metrics of `graph` computed in `numerics` on `data`: the FP32 interpreter, float16
+/// weights or storage (the graph float), or a scheme's execution (the graph annotated by
+/// its pass; `keep_float` as quantised).
+#[allow(clippy::too_many_arguments)]
+pub fn score(
+    card: &Value,
+    spec: &PreprocessSpec,
+    data: &Dataset,
+    graph: &trellis_ir::Graph,
+    numerics: Numerics,
+    keep_float: &std::collections::BTreeSet<String>,
+    label: &str,
+    progress: &dyn Progress,
+) -> Result<Value> {
+    let names: Vec<String> = graph
+        .outputs()
+        .iter()
+        .map(|&o| graph.value(o).name.clone())
+        .collect();
+    let runner = match numerics {
+        Numerics::Fp32 => Runner::float(label, graph),
+        Numerics::Fp16Weights => {
+            let mut g = graph.clone();
+            trellis_interp::fp16::round_weights(&mut g);
+            Runner::float(label, &g)
+        }
+        Numerics::Fp16Storage => {
+            let mut g = graph.clone();
+            trellis_interp::fp16::round_constants(&mut g);
+            Runner {
+                label: label.into(),
+                graph: g,
+                fp16: true,
+                scheme: None,
+            }
+        }
+        Numerics::Quantized(s) => Runner {
+            label: label.into(),
+            graph: s.prepare(graph),
+            fp16: false,
+            scheme: Some((s, keep_float.clone())),
+        },
+    };
+    let (metrics, _) = evaluate(
+        card,
+        spec,
+        data,
+        &names,
+        &mut |x| runner.infer(x),
+        Some(default_threshold(card)),
+        &format!("eval {label}"),
+        progress,
+    )?;
+    Ok(metrics)
 }
 
 /// The numerics `eval --board` predicts a board with: its first integer precision's (the
@@ -635,11 +689,7 @@ pub fn eval(
     let threshold = if job.tune_threshold {
         None
     } else {
-        Some(job.threshold.unwrap_or_else(|| {
-            card.pointer("/metrics/fp32/threshold")
-                .and_then(Value::as_f64)
-                .unwrap_or(0.5)
-        }))
+        Some(job.threshold.unwrap_or_else(|| default_threshold(&card)))
     };
     let mut results: Vec<(String, Value, Option<DetectionRun>)> = Vec::new();
     let mut runners = vec![&target];
@@ -687,6 +737,7 @@ pub fn eval(
                     None => r.infer(x),
                 }
             },
+            threshold,
             &format!("eval {}", r.label),
             progress,
         )?;
@@ -697,19 +748,38 @@ pub fn eval(
     let mut report = serde_json::Map::new();
     let mut f1_series = Vec::new();
     let mut pr_series = Vec::new();
-    for (label, m, det) in &results {
+    let mut markers = Vec::new();
+    let class_names = classes(&card).unwrap_or_default();
+    for (k, (label, m, det)) in results.iter().enumerate() {
         let m = match det {
             Some(d) => {
                 let (summary, points, rep) = detection_summary(d, threshold);
-                f1_series.push(crate::plot::Series {
-                    label: format!("F1 ({label})"),
-                    points: points.iter().map(|p| (p.threshold, p.f1)).collect(),
-                });
+                // One colour per numerics on the F1 plot; on the PR plot one colour per
+                // class and one line style per numerics.
+                f1_series.push(crate::plot::Series::new(
+                    format!("F1 ({label})"),
+                    points.iter().map(|p| (p.threshold, p.f1)).collect(),
+                    k,
+                ));
+                let chosen = summary["threshold"].as_f64().unwrap_or(0.5);
+                if threshold.is_none() || k == 0 {
+                    markers.push(crate::plot::Marker {
+                        x: chosen,
+                        label: if threshold.is_some() {
+                            format!("threshold {chosen:.2}")
+                        } else {
+                            format!("{label}: {chosen:.2}")
+                        },
+                    });
+                }
                 for (c, cr) in rep.classes {
                     if cr.positives > 0 {
+                        let colour = class_names.iter().position(|n| *n == c).unwrap_or(0);
                         pr_series.push(crate::plot::Series {
                             label: format!("{c} ({label})"),
                             points: cr.curve.clone(),
+                            colour,
+                            style: crate::plot::LineStyle::nth(k),
                         });
                     }
                 }
@@ -731,8 +801,12 @@ pub fn eval(
     }
     files.push(("metrics.json".into(), crate::quantize::pretty(&doc)?));
     if !pr_series.is_empty() {
-        let plot = |title: &str, x: &str, y: &str, s: &[crate::plot::Series]| {
-            crate::plot::line_plot(title, x, y, s)
+        let plot = |title: &str,
+                    x: &str,
+                    y: &str,
+                    s: &[crate::plot::Series],
+                    m: &[crate::plot::Marker]| {
+            crate::plot::line_plot(title, x, y, s, m)
                 .map_err(|e| crate::internal(format!("plot: {e}")))
         };
         let pr = plot(
@@ -740,8 +814,15 @@ pub fn eval(
             "recall",
             "precision",
             &pr_series,
+            &[],
         )?;
-        let f1 = plot("F1 vs confidence threshold", "threshold", "F1", &f1_series)?;
+        let f1 = plot(
+            "F1 vs confidence threshold",
+            "threshold",
+            "F1",
+            &f1_series,
+            &markers,
+        )?;
         files.push(("pr_curves.svg".into(), pr.into_bytes()));
         files.push(("f1_threshold.svg".into(), f1.into_bytes()));
     }
@@ -808,22 +889,44 @@ pub fn render(doc: &Value) -> String {
         }
         let _ = writeln!(s, "{line}");
     }
+    // Per class: AP@0.5 in every column (and its drop), then the 11-point APs.
     if let Some(first) = cols.first()
         && let Some(classes) = m[*first].get("classes").and_then(Value::as_object)
     {
-        let _ = writeln!(
-            s,
-            "\n  {:<20} {:>10} {:>10}  ({})",
-            "class", "AP@0.5", "11-point", first
-        );
-        for (c, v) in classes {
-            let _ = writeln!(
-                s,
-                "  {:<20} {:>10.4} {:>10.4}",
-                c,
-                v["ap50"].as_f64().unwrap_or(0.0),
-                v["ap50_11pt"].as_f64().unwrap_or(0.0)
-            );
+        let mut header = format!("\n  {:<20}", "class");
+        for c in &cols {
+            header += &format!(" {:>12}", format!("AP {c}"));
+        }
+        if cols.len() == 2 {
+            header += &format!(" {:>10}", "drop");
+        }
+        for c in &cols {
+            header += &format!(" {:>12}", format!("11-pt {c}"));
+        }
+        let _ = writeln!(s, "{header}");
+        let ap = |c: &str, class: &str, key: &str| {
+            m[c].get("classes")
+                .and_then(|v| v.get(class))
+                .and_then(|v| v.get(key))
+                .and_then(Value::as_f64)
+        };
+        for class in classes.keys() {
+            let mut line = format!("  {class:<20}");
+            for c in &cols {
+                line += &ap(c, class, "ap50")
+                    .map_or(format!(" {:>12}", "-"), |v| format!(" {v:>12.4}"));
+            }
+            if let [a, b] = cols[..] {
+                line += &match (ap(a, class, "ap50"), ap(b, class, "ap50")) {
+                    (Some(x), Some(y)) => format!(" {:>+10.4}", x - y),
+                    _ => format!(" {:>10}", "-"),
+                };
+            }
+            for c in &cols {
+                line += &ap(c, class, "ap50_11pt")
+                    .map_or(format!(" {:>12}", "-"), |v| format!(" {v:>12.4}"));
+            }
+            let _ = writeln!(s, "{line}");
         }
     }
     if let Some(c) = m.values().next().and_then(|v| v.get("confusion")) {

@@ -14,6 +14,7 @@
 //! * [`compile`]: [`compile::Pipeline`], one board's import → canonicalise → legalise →
 //!   calibrate → quantise → lower → emit, with a [`PassObserver`](trellis_passes::PassObserver)
 //!   seeing every pass;
+//! * [`deploy`]: one model to many boards, calibrated once, with the boards compared;
 //! * [`dumps`]: `--dump-before`/`--dump-after`, checked against the pipeline that runs;
 //! * [`inspect`]: a model's summary and its Graphviz form; [`run`]: a model on `.npy` inputs;
 //! * [`npy`], [`output`] (atomic writes), [`plot`] (SVG), [`progress`].
@@ -23,6 +24,7 @@
 
 pub mod compile;
 pub mod data;
+pub mod deploy;
 pub mod dumps;
 pub mod eval;
 pub mod inspect;

@@ -106,11 +106,19 @@ pub fn open(path: &Path) -> Result<OnnxModel> {
 
 /// Imports a decoded model.
 pub fn import(model: &OnnxModel, path: &Path, opts: &ImportOptions) -> Result<Graph> {
-    model.import(opts).map_err(|source| PipelineError::Model {
+    let t0 = std::time::Instant::now();
+    let g = model.import(opts).map_err(|source| PipelineError::Model {
         action: "import",
         path: path.display().to_string(),
         source: Box::new(source),
-    })
+    })?;
+    log::info!(
+        "imported {} ({} nodes) in {:.2} s",
+        path.display(),
+        g.node_count(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(g)
 }
 
 /// Runs a pass list over `g`, showing every pass to `observer`.
@@ -126,7 +134,13 @@ pub fn run_passes(
 
 /// Canonicalises `g` (the pipeline every board starts with).
 pub fn canonicalize(g: &mut Graph, observer: &mut dyn PassObserver) -> Result<Vec<&'static str>> {
-    run_passes(g, trellis_passes::canonicalize(), observer)
+    let names = run_passes(g, trellis_passes::canonicalize(), observer)?;
+    log::debug!(
+        "canonicalised by {}: {} nodes",
+        names.join(", "),
+        g.node_count()
+    );
+    Ok(names)
 }
 
 /// `dir/name` for a file name recorded in an artefact, refusing anything that is not a

@@ -207,6 +207,60 @@ pub struct Quantized {
     pub pass: &'static str,
 }
 
+/// What calibration must collect for `opts`' observer.
+pub fn collect_for(opts: &QuantizeOptions) -> CalibrateOptions {
+    CalibrateOptions {
+        histograms: opts.method.needs_histogram(),
+        fix_positions: opts.method == Method::Diffs,
+    }
+}
+
+/// Runs the calibration observers over up to `max` samples of `src` on `g`.
+pub fn calibrate(
+    g: &Graph,
+    src: &Source,
+    max: usize,
+    collect: &CalibrateOptions,
+    progress: &dyn Progress,
+) -> Result<Calibration> {
+    let t0 = std::time::Instant::now();
+    progress.start("calibrating", src.count()?.min(max));
+    let mut samples = src
+        .samples(max)
+        .map(|r| r.map_err(|e| -> calibrate::SampleError { Box::new(e) }));
+    let cal = calibrate::calibrate(g, &mut samples, collect, &mut |n| progress.tick(n))
+        .map_err(|e| bad(e.to_string()))?;
+    log::info!(
+        "calibrated on {} samples in {:.2} s (histograms: {}, fix positions: {})",
+        cal.samples,
+        t0.elapsed().as_secs_f64(),
+        collect.histograms,
+        collect.fix_positions
+    );
+    Ok(cal)
+}
+
+/// Turns statistics into `opts`' ranges and runs the scheme's pass on a copy of `g` (shown
+/// to `observer`).
+pub fn quantize_calibrated(
+    g: &Graph,
+    mut cal: Calibration,
+    scheme: Scheme,
+    opts: &QuantizeOptions,
+    observer: &mut dyn PassObserver,
+) -> Result<Quantized> {
+    cal.precompute(opts.method, opts.percentile);
+    let mut qg = g.clone();
+    let pass = scheme.pass(&cal, opts.clone());
+    let name = pass.name();
+    PassManager::new(vec![pass]).run(&mut qg, observer)?;
+    Ok(Quantized {
+        graph: qg,
+        calibration: cal,
+        pass: name,
+    })
+}
+
 /// Calibrates `g` on up to `max` samples of `src` and runs the scheme's pass (shown to
 /// `observer`).
 pub fn calibrate_and_quantize(
@@ -218,26 +272,8 @@ pub fn calibrate_and_quantize(
     progress: &dyn Progress,
     observer: &mut dyn PassObserver,
 ) -> Result<Quantized> {
-    let copts = CalibrateOptions {
-        histograms: opts.method.needs_histogram(),
-        fix_positions: opts.method == Method::Diffs,
-    };
-    progress.start("calibrating", src.count()?.min(max));
-    let mut samples = src
-        .samples(max)
-        .map(|r| r.map_err(|e| -> calibrate::SampleError { Box::new(e) }));
-    let mut cal = calibrate::calibrate(g, &mut samples, &copts, &mut |n| progress.tick(n))
-        .map_err(|e| bad(e.to_string()))?;
-    cal.precompute(opts.method, opts.percentile);
-    let mut qg = g.clone();
-    let pass = scheme.pass(&cal, opts.clone());
-    let name = pass.name();
-    PassManager::new(vec![pass]).run(&mut qg, observer)?;
-    Ok(Quantized {
-        graph: qg,
-        calibration: cal,
-        pass: name,
-    })
+    let cal = calibrate(g, src, max, &collect_for(opts), progress)?;
+    quantize_calibrated(g, cal, scheme, opts, observer)
 }
 
 /// An SQNR for JSON: a number, null when exact, "-inf" for a zero FP32 signal.
@@ -251,6 +287,21 @@ pub fn db_json(v: Option<f64>) -> Value {
 
 fn fmt_db(v: Option<f64>) -> String {
     v.map_or("exact".into(), |d| format!("{d:.2}"))
+}
+
+/// The Q/DQ ONNX form of a graph quantised for `scheme` (opset 17): what onnxruntime's
+/// `quantize_static` and Vitis AI's `vai_q_onnx` write, computing what the interpreter's
+/// Q/DQ simulation of the scheme computes. For the TFLite and DPU schemes that is their
+/// float-between-the-pairs form, not their exact integer kernels.
+pub fn qdq_model(qg: &Graph, scheme: Scheme) -> Result<Vec<u8>> {
+    let opts = trellis_onnx::ExportOptions {
+        opset: 17,
+        qdq: true,
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        doc: format!("quantised by trellis for the {} scheme", scheme.name()),
+        ..Default::default()
+    };
+    trellis_onnx::export(qg, &opts).map_err(|e| bad(format!("the Q/DQ export failed: {e}")))
 }
 
 /// What `trellis quantize` is asked.
@@ -273,6 +324,9 @@ pub struct QuantizeJob {
     pub overlap: f64,
     /// A labelled folder to measure the metric drop on.
     pub eval: Option<PathBuf>,
+    /// Also write `model_qdq.onnx`: the quantised model in ONNX's explicit
+    /// QuantizeLinear/DequantizeLinear form.
+    pub qdq: bool,
 }
 
 /// What `trellis quantize` produced: the folder's files and the report.
@@ -453,19 +507,21 @@ pub fn quantize(
     let onnx_bytes =
         std::fs::read(&files.onnx).map_err(|e| bad(format!("{}: {e}", files.onnx.display())))?;
     let table = cal.table(method, job.calibration.percentile);
-    let series = vec![plot::Series {
-        label: format!("{} / {}", scheme.name(), method.name()),
-        points: layers
+    let series = vec![plot::Series::new(
+        format!("{} / {}", scheme.name(), method.name()),
+        layers
             .iter()
             .enumerate()
             .filter_map(|(i, l)| l.3.map(|d| (i as f64, d)))
             .collect(),
-    }];
+        0,
+    )];
     let svg = plot::line_plot(
         &format!("Per-layer SQNR vs FP32: {}", model_label(&files.onnx)),
         "layer (topological order)",
         "SQNR (dB)",
         &series,
+        &[],
     )
     .map_err(|e| internal(format!("plot: {e}")))?;
     let text = render(&report);
@@ -478,6 +534,12 @@ pub fn quantize(
         ("report.txt".into(), text.clone().into_bytes()),
         ("sqnr.svg".into(), svg.into_bytes()),
     ];
+    if job.qdq {
+        let bytes = qdq_model(&qg, scheme)?;
+        let dump = trellis_onnx::dump(&bytes).map_err(internal)?;
+        out.push(("model_qdq.onnx".into(), bytes));
+        out.push(("model_qdq.onnx.txt".into(), dump.into_bytes()));
+    }
     if let Some(s) = &spec {
         out.push(("preprocess.json".into(), pretty(s)?));
     }
@@ -510,6 +572,7 @@ fn eval_drop(
     let spec =
         spec.ok_or_else(|| bad("--eval needs a preprocessing spec (card or --preprocess)"))?;
     let dataset = crate::eval::open_eval_dir(dir, card)?;
+    let threshold = crate::eval::default_threshold(card);
     let names: Vec<String> = g
         .outputs()
         .iter()
@@ -521,6 +584,7 @@ fn eval_drop(
         &dataset,
         &names,
         &mut |x| trellis_interp::run(g, &x).map_err(|e| bad(format!("FP32 run: {e}"))),
+        Some(threshold),
         "eval fp32",
         progress,
     )?;
@@ -538,11 +602,14 @@ fn eval_drop(
                     source,
                 })
         },
+        Some(threshold),
         &format!("eval {}", scheme.name()),
         progress,
     )?;
+    let detector = fp.get("map50").is_some();
     Ok(json!({
         "data": dir.display().to_string(),
+        "threshold": if detector { json!(threshold) } else { Value::Null },
         "fp32": fp,
         scheme.name(): qm,
         "drop": crate::eval::drops(&fp, &qm),
@@ -620,23 +687,16 @@ pub fn render(r: &Value) -> String {
         );
     }
     if let Some(e) = r.get("eval") {
+        // the table `eval --compare` prints, at the same threshold
         let scheme = r["scheme"].as_str().unwrap_or("");
-        let _ = writeln!(s, "\naccuracy on {}:", e["data"].as_str().unwrap_or(""));
-        let _ = writeln!(
-            s,
-            "  {:<18} {:>9} {:>9} {:>9}",
-            "metric", "fp32", scheme, "drop"
-        );
-        for (k, d) in e["drop"].as_object().into_iter().flatten() {
-            let _ = writeln!(
-                s,
-                "  {:<18} {:>9.4} {:>9.4} {:>+9.4}",
-                k,
-                e["fp32"][k].as_f64().unwrap_or(0.0),
-                e[scheme][k].as_f64().unwrap_or(0.0),
-                d.as_f64().unwrap_or(0.0)
-            );
-        }
+        let doc = json!({
+            "model": r["model"],
+            "images": e["data"],
+            "threshold": e["threshold"],
+            "metrics": {"fp32": e["fp32"], scheme: e[scheme]},
+            "drop": e["drop"],
+        });
+        let _ = write!(s, "\naccuracy: {}", crate::eval::render(&doc));
     }
     let floats: Vec<&str> = r["float_nodes"]
         .as_array()

@@ -32,6 +32,8 @@ pub struct RunJob {
     pub float: FloatForm,
     /// Time every node (FP32 only).
     pub profile: bool,
+    /// Run a quantised folder as its Q/DQ form computes.
+    pub qdq: bool,
 }
 
 /// What a run computed.
@@ -81,6 +83,11 @@ pub fn run(job: &RunJob) -> Result<RunOutcome> {
     if folder.is_some() && job.profile {
         return Err(bad(
             "--profile times the FP32 interpreter; give the ONNX model, not a quantised folder",
+        ));
+    }
+    if folder.is_none() && job.qdq {
+        return Err(bad(
+            "--qdq runs a quantised folder (written by `trellis quantize`), not a float model",
         ));
     }
     if folder.is_some() && job.float != FloatForm::Fp32 {
@@ -137,11 +144,15 @@ pub fn run(job: &RunJob) -> Result<RunOutcome> {
     };
     let started = std::time::Instant::now();
     let (outputs, times) = if let Some(f) = &loaded.folder {
-        let scheme = f.record.scheme;
-        let prepared = scheme.prepare(g);
-        let o = scheme
-            .execute(&prepared, &f.record.keep_float, &inputs, None)
-            .map_err(interp_err)?;
+        let o = if job.qdq {
+            trellis_interp::quant::qdq::run_qdq(g, &inputs, None).map_err(interp_err)?
+        } else {
+            let scheme = f.record.scheme;
+            let prepared = scheme.prepare(g);
+            scheme
+                .execute(&prepared, &f.record.keep_float, &inputs, None)
+                .map_err(interp_err)?
+        };
         (o, None)
     } else if job.float == FloatForm::Fp16Storage {
         let o = trellis_interp::fp16::run_f16_storage(g, &inputs).map_err(interp_err)?;

@@ -199,7 +199,33 @@ fn error_paths_exit_2_with_a_clear_message() {
     );
     assert_bad_input(
         &trellis(&["inspect", "Cargo.toml"]),
-        "not a valid ONNX model",
+        "not a valid ONNX model: this is a text file",
+    );
+    // the files users pass as a model by mistake are named for what they are
+    let png = "models/data/tomato/calib/s0000_y420_x0980.png";
+    assert_bad_input(
+        &trellis(&["inspect", png]),
+        "this is a PNG image, not an ONNX model",
+    );
+    let jpeg = tmp("sniff").join("photo.jpg");
+    std::fs::create_dir_all(jpeg.parent().unwrap()).unwrap();
+    std::fs::write(
+        &jpeg,
+        [
+            0xFF, 0xD8, 0xFF, 0xE0, 0x00, 0x10, b'J', b'F', b'I', b'F', 0,
+        ],
+    )
+    .unwrap();
+    assert_bad_input(
+        &trellis(&[
+            "compile",
+            jpeg.to_str().unwrap(),
+            "--board",
+            "coral-usb",
+            "--out",
+            "/nonexistent/x",
+        ]),
+        "this is a JPEG image, not an ONNX model",
     );
     let o = trellis(&["inspect", &format!("{e}/unsupported_op.onnx")]);
     assert_bad_input(
@@ -937,4 +963,101 @@ fn metrics_json_and_errors() {
         ]),
         "b.xml",
     );
+}
+
+/// `completions` prints a script that knows every command and option; `man` writes a
+/// page per command, rendered from the same definitions as `--help`.
+#[test]
+fn completions_and_manual_pages_come_from_the_definitions() {
+    for shell in ["bash", "zsh", "fish"] {
+        let o = trellis(&["completions", shell]);
+        assert!(o.status.success(), "{shell}: {}", stderr(&o));
+        let script = String::from_utf8_lossy(&o.stdout);
+        for word in ["deploy", "print-config", "tune-threshold", "ripeness"] {
+            assert!(script.contains(word), "{shell} completion lacks {word}");
+        }
+    }
+    let dir = tmp("man");
+    let o = trellis(&["man", "--out", dir.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let page = std::fs::read_to_string(dir.join("trellis-deploy.1")).unwrap();
+    assert!(
+        page.starts_with(".ie") || page.contains(".TH trellis-deploy"),
+        "{page}"
+    );
+    assert!(page.contains("print\\-config"), "{page}");
+    for cmd in ["inspect", "compile", "quantize", "eval", "completions"] {
+        assert!(dir.join(format!("trellis-{cmd}.1")).is_file(), "{cmd}");
+    }
+    let top = trellis(&["man"]);
+    assert!(String::from_utf8_lossy(&top.stdout).contains(".TH trellis 1"));
+    assert_bad_input(&trellis(&["completions", "tcsh"]), "tcsh");
+}
+
+/// `-v` logs the steps on stderr, `RUST_LOG` picks the level per crate, `-q` silences
+/// everything but errors; stdout carries the same result in each case.
+#[test]
+fn verbosity_flags_and_rust_log_control_stderr() {
+    let model = fixture("tiny_resnet.onnx");
+    let calib = fixture("tiny_resnet.input.npy");
+    let dir = tmp("verbosity");
+    let run = |flags: &[&str], env: Option<&str>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_trellis"));
+        c.args(flags)
+            .args([
+                "quantize",
+                model.to_str().unwrap(),
+                "--scheme",
+                "tflite",
+                "--calib",
+                calib.to_str().unwrap(),
+                "--test-samples",
+                "1",
+                "--out",
+                dir.join("q").to_str().unwrap(),
+                "--json",
+            ])
+            .current_dir(root())
+            .env_remove("RUST_LOG");
+        if let Some(e) = env {
+            c.env("RUST_LOG", e);
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        o
+    };
+    let quiet = run(&["-q"], None);
+    assert_eq!(stderr(&quiet), "");
+    let normal = run(&[], None);
+    assert_eq!(stderr(&normal), "", "warnings only, and there are none");
+    let verbose = run(&["-v"], None);
+    assert!(
+        stderr(&verbose).contains("info: calibrated on 1 samples"),
+        "{}",
+        stderr(&verbose)
+    );
+    assert!(
+        stderr(&verbose).contains("info: imported"),
+        "{}",
+        stderr(&verbose)
+    );
+    let debug = run(&[], Some("trellis_pipeline=debug"));
+    assert!(
+        stderr(&debug).contains("info: calibrated"),
+        "{}",
+        stderr(&debug)
+    );
+    assert!(
+        stderr(&debug).contains("debug [trellis_pipeline::model]: canonicalised by fold-constants"),
+        "{}",
+        stderr(&debug)
+    );
+    // the report is the same whatever is logged (but for the calibration time)
+    let report = |o: &Output| {
+        let mut v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v["calibration"]["seconds"] = serde_json::Value::Null;
+        v
+    };
+    assert_eq!(report(&quiet), report(&verbose));
+    assert_eq!(report(&quiet), report(&debug));
 }

@@ -323,22 +323,64 @@ fn eval_reproduces_the_card_and_reports_the_drop() {
     let card = json(&root().join("models/tomato_ssd_mobilenetv2/card.json"));
     let want = &card["metrics"]["fixture"];
     let got = &r["eval"]["fp32"];
-    // The card's numbers come from onnxruntime and models/zoo/evaluate.py.
-    for k in ["map50", "f1", "precision", "recall", "threshold"] {
-        let (g, w) = (got[k].as_f64().unwrap(), want[k].as_f64().unwrap());
-        assert!((g - w).abs() < 1e-9, "{k}: {g} vs card {w}");
+    // The card's numbers come from onnxruntime and models/zoo/evaluate.py: the APs, which
+    // no threshold changes (its P/R/F1 are at the fixture's own F1-optimal threshold,
+    // which `eval --tune-threshold` reproduces; the report's are at the card's FP32
+    // threshold, as `eval`'s are).
+    let (g, w) = (
+        got["map50"].as_f64().unwrap(),
+        want["map50"].as_f64().unwrap(),
+    );
+    assert!((g - w).abs() < 1e-9, "map50: {g} vs card {w}");
+    for (c, w) in want["ap50"].as_object().unwrap() {
+        let g = got["classes"][c]["ap50"].as_f64().unwrap();
+        assert!(
+            (g - w.as_f64().unwrap()).abs() < 1e-9,
+            "{c}: {g} vs card {w}"
+        );
     }
-    for k in ["tp", "fp", "fn", "images"] {
-        assert_eq!(got[k], want[k], "{k}");
-    }
+    assert_eq!(got["images"], want["images"]);
     let q = &r["eval"]["tflite"];
     let drop = r["eval"]["drop"]["map50"].as_f64().unwrap();
     assert!((drop - (got["map50"].as_f64().unwrap() - q["map50"].as_f64().unwrap())).abs() < 1e-12);
     let text = std::fs::read_to_string(out.join("report.txt")).unwrap();
     assert!(
-        text.contains("accuracy on models/data/tomato/test32"),
+        text.contains("on models/data/tomato/test32 (threshold: 0.32)"),
         "{text}"
     );
+    // `eval --compare` of the folder reports the same figures at the same threshold, in
+    // both columns: one rule for every command.
+    let e: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+        "eval",
+        out.to_str().unwrap(),
+        "--images",
+        "models/data/tomato/test32/images",
+        "--annotations",
+        "models/data/tomato/test32/annotations",
+        "--compare",
+        "fp32",
+        "--json",
+    ])))
+    .unwrap();
+    for col in ["fp32", "tflite"] {
+        for k in [
+            "map50",
+            "threshold",
+            "precision",
+            "recall",
+            "f1",
+            "tp",
+            "fp",
+            "fn",
+        ] {
+            assert_eq!(e["metrics"][col][k], r["eval"][col][k], "{col} {k}");
+        }
+        assert_eq!(
+            e["metrics"][col]["classes"], r["eval"][col]["classes"],
+            "{col}"
+        );
+    }
+    assert_eq!(r["eval"]["threshold"], card["metrics"]["fp32"]["threshold"]);
 }
 
 #[test]
@@ -815,4 +857,148 @@ fn boards_list_and_eval_in_a_boards_numerics() {
         ]),
         "no board \"coral-mini\" (boards: coral-devboard, coral-usb",
     );
+}
+
+fn read_f32(path: &Path) -> Vec<f32> {
+    let t = trellis::npy::read(&std::fs::read(path).unwrap())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    t.as_f32().expect("float32 outputs").to_vec()
+}
+
+/// `quantize --format qdq` writes a standard Q/DQ ONNX for every scheme that onnxruntime
+/// (every graph optimisation off, so the pairs run as written; `tests/python/qdq_run.py`
+/// also checks the file with onnx.checker and ONNX's Q/DQ rules) runs as the
+/// interpreter's Q/DQ simulation of the same folder (`run --qdq`) predicts: per-tensor
+/// and per-channel int8 with zero points (tflite, edgetpu after its rewrites), fixed
+/// points (dpu after its legalisation), n-bit grids with their Clip and bipolar values as
+/// Where (nbit). The TensorRT scheme's Q/DQ file is the TensorRT bundle's, proved in the
+/// tensorrt tests. Every output of every case agrees to the bit on at least 95 % of its
+/// elements and within two steps of its grid everywhere: the float sums between the pairs
+/// run in another order in onnxruntime and now and then flip a rounding (YOLOv4-tiny under
+/// tflite: 98.7 % equal, one step at most, measured; every other case is bit-identical).
+#[test]
+fn qdq_export_runs_in_onnxruntime_as_the_simulation_predicts() {
+    let cases: [(&str, &str, &str, &[&str]); 8] = [
+        ("tomato_ssd_mobilenetv2", "tomato", "tflite", &[]),
+        ("vineyard_yolov4tiny", "vineyard", "tflite", &[]),
+        ("vineyard_yolov4tiny", "vineyard", "edgetpu", &[]),
+        ("tomato_ssd_mobilenetv2", "tomato", "dpu", &[]),
+        ("vineyard_yolov4tiny", "vineyard", "dpu", &[]),
+        (
+            "tomato_ssd_mobilenetv2",
+            "tomato",
+            "nbit",
+            &["--weight-bits", "4", "--act-bits", "4"],
+        ),
+        (
+            "vineyard_yolov4tiny",
+            "vineyard",
+            "nbit",
+            &["--weight-bits", "2", "--act-bits", "3"],
+        ),
+        (
+            "vineyard_yolov4tiny",
+            "vineyard",
+            "nbit",
+            &["--weight-bits", "1", "--act-bits", "1"],
+        ),
+    ];
+    for (model, data, scheme, extra) in cases {
+        let tag = format!("{model}_{scheme}{}", extra.concat());
+        let dir = out_dir(&format!("qdq_{tag}"));
+        let calib = format!("models/data/{data}/calib");
+        let input = format!("models/{model}/sample.input.npy");
+        let model_dir = format!("models/{model}");
+        let mut args = vec![
+            "quantize",
+            &model_dir,
+            "--scheme",
+            scheme,
+            "--calib",
+            &calib,
+            "--max-samples",
+            common::SAMPLES,
+            "--test-samples",
+            "1",
+            "--format",
+            "qdq",
+        ];
+        args.extend_from_slice(extra);
+        let q = dir.join("q");
+        args.extend_from_slice(&["--out", common::s(&q)]);
+        ok(&trellis(&args));
+        assert!(q.join("model_qdq.onnx.txt").is_file(), "{tag}: no dump");
+        let sim = dir.join("sim");
+        ok(&trellis(&[
+            "run",
+            common::s(&q),
+            "--qdq",
+            "--input",
+            &input,
+            "--out",
+            common::s(&sim),
+        ]));
+        let ort = dir.join("ort");
+        let o = Command::new(python())
+            .arg(root().join("tests/python/qdq_run.py"))
+            .arg(q.join("model_qdq.onnx"))
+            .arg(&ort)
+            .arg(&input)
+            .current_dir(root())
+            .output()
+            .expect("python runs");
+        assert!(
+            o.status.success(),
+            "{tag}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let report: serde_json::Value =
+            serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).unwrap();
+        let ops = &report["ops"];
+        match (scheme, extra.get(1).copied()) {
+            ("nbit", Some("1")) => assert!(ops["Where"].as_u64() > Some(0), "{tag}: {ops}"),
+            ("nbit", Some("2")) => assert!(ops["Clip"].as_u64() > Some(0), "{tag}: {ops}"),
+            _ => assert!(ops["QuantizeLinear"].as_u64() > Some(0), "{tag}: {ops}"),
+        }
+        let outputs = report["outputs"].as_array().unwrap().len();
+        assert!(outputs > 0);
+        for k in 0..outputs {
+            let a = read_f32(&sim.join(format!("{k}.npy")));
+            let b = read_f32(&ort.join(format!("{k}.npy")));
+            assert_eq!(a.len(), b.len(), "{tag} output {k}");
+            // every output is annotated, so the simulation's values lie on its grid: the
+            // least gap between them is one grid step (2·scale for bipolar values)
+            let mut grid: Vec<f32> = a.clone();
+            grid.sort_by(f32::total_cmp);
+            grid.dedup();
+            assert!(
+                grid.len() > 1,
+                "{tag} output {k} is constant: nothing is compared"
+            );
+            let step = grid
+                .windows(2)
+                .map(|w| (w[1] - w[0]) as f64)
+                .fold(f64::INFINITY, f64::min);
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs() as f64)
+                .fold(0.0, f64::max);
+            let equal = a.iter().zip(&b).filter(|(x, y)| x == y).count() as f64 / a.len() as f64;
+            eprintln!(
+                "{tag} output {k}: {:.1} % equal, {:.3} step at most",
+                100.0 * equal,
+                worst / step.max(1e-30)
+            );
+            assert!(
+                equal >= 0.95,
+                "{tag} output {k}: only {:.1} % equal",
+                100.0 * equal
+            );
+            assert!(
+                worst <= 2.0 * step * (1.0 + 1e-4),
+                "{tag} output {k}: {worst:e} apart, one step {step:e}"
+            );
+        }
+    }
 }

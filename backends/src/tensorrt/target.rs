@@ -193,6 +193,7 @@ impl Target for TensorrtTarget {
             warnings,
             outputs: serde_json::to_value(&outputs).unwrap_or_default(),
             outputs_note: "outputs are in the ONNX layout the decoding describes",
+            input_channels_last: false,
         })
     }
 }
@@ -300,6 +301,19 @@ pub struct TensorrtReport {
 impl TargetReport for TensorrtReport {
     fn fields(&self) -> serde_json::Map<String, serde_json::Value> {
         fields_of(self)
+    }
+
+    fn model_bytes(&self) -> Option<u64> {
+        let file = match self.build.default.as_str() {
+            "int8" => "model_qdq.onnx",
+            "fp16" => "model_fp16.onnx",
+            _ => "model_fp32.onnx",
+        };
+        self.artefacts.get(file).map(|&b| b as u64)
+    }
+
+    fn off_accelerator_ops(&self) -> Option<usize> {
+        Some(0)
     }
 
     fn render(&self, c: &CommonReport) -> String {

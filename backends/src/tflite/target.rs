@@ -174,7 +174,12 @@ impl Target for TfliteTarget {
             });
         }
         let outputs = serde_json::to_value(&report.outputs).unwrap_or_default();
+        let input_channels_last = report
+            .inputs
+            .first()
+            .is_some_and(|i| i.perm_from_onnx == [0, 2, 3, 1]);
         Ok(Bundle {
+            input_channels_last,
             artefacts,
             report: Box::new(report),
             warnings: Vec::new(),
@@ -359,6 +364,14 @@ fn json_list(v: &[usize]) -> String {
 impl TargetReport for TfliteReport {
     fn fields(&self) -> serde_json::Map<String, serde_json::Value> {
         fields_of(self)
+    }
+
+    fn model_bytes(&self) -> Option<u64> {
+        Some(self.artefact.bytes as u64)
+    }
+
+    fn off_accelerator_ops(&self) -> Option<usize> {
+        self.edgetpu.as_ref().map(|e| e.cpu_operations)
     }
 
     fn render(&self, c: &CommonReport) -> String {
