@@ -161,14 +161,18 @@ fn prepare(pipeline: Pipeline, plan: &BoardPlan, job: &DeployJob, imp: &Imported
 }
 
 /// How many boards build at once: all of them, unless the available memory would not
-/// hold that many copies of the model's working set (about eight times its parameters).
+/// hold that many working sets. One quantisation holds its copies of the weights (about
+/// eight times the parameters) and, while its accuracy estimate compares every layer, the
+/// FP32 and simulated values of every layer at once.
 fn concurrency(boards: usize, imp: &Imported) -> usize {
-    let params: u64 = imp
-        .graph
-        .values()
-        .filter_map(|(_, v)| v.constant().map(|t| (t.numel() * 4) as u64))
-        .sum();
-    let need = 8 * params + (64 << 20);
+    let (mut params, mut values) = (0u64, 0u64);
+    for (_, v) in imp.graph.values() {
+        match v.constant() {
+            Some(t) => params += 4 * t.numel() as u64,
+            None => values += 4 * v.ty.numel() as u64,
+        }
+    }
+    let need = 8 * params + 2 * values + (64 << 20);
     let available = std::fs::read_to_string("/proc/meminfo")
         .ok()
         .and_then(|m| {
