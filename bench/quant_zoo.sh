@@ -24,7 +24,8 @@ key = "map50" if "map50" in e["fp32"] else "balanced_accuracy"
 label = "mAP@0.5" if key == "map50" else "balanced accuracy"
 print(f"| {m} | {s} | {r['method']} | {worst:.1f} | {label} | {e['fp32'][key]:.3f} | {e[s][key]:.3f} | {e['drop'][key]:+.3f} |")
 if key == "map50":
-    print(f"| | | | | F1 (tuned) | {e['fp32']['f1']:.3f} | {e[s]['f1']:.3f} | {e['drop']['f1']:+.3f} |")
+    # at the card's FP32-tuned threshold, the one rule of eval, quantize --eval and deploy
+    print(f"| | | | | F1 @ {e[s]['threshold']:.2f} | {e['fp32']['f1']:.3f} | {e[s]['f1']:.3f} | {e['drop']['f1']:+.3f} |")
 PY
         done
     done
