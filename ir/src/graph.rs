@@ -102,6 +102,11 @@ pub struct Graph {
     pub opset: i64,
     dag: StableDiGraph<Node, ValueId, u32>,
     values: Vec<Value>,
+    /// For each value, the nodes that read it, once per reading slot (any order): the use
+    /// index that makes `uses` cost its answer, not a scan of the graph.
+    readers: Vec<Vec<NodeId>>,
+    /// How many values carry each name (looked up, never iterated): `fresh_name`'s index.
+    names: HashMap<String, u32>,
     inputs: Vec<ValueId>,
     outputs: Vec<ValueId>,
 }
@@ -117,12 +122,14 @@ impl Graph {
 
     fn push_value(&mut self, name: String, ty: TensorType, def: ValueDef) -> ValueId {
         let id = ValueId(self.values.len() as u32);
+        *self.names.entry(name.clone()).or_default() += 1;
         self.values.push(Value {
             name,
             ty,
             quant: None,
             def,
         });
+        self.readers.push(Vec::new());
         id
     }
 
@@ -180,6 +187,7 @@ impl Graph {
             .collect();
         self.dag[node].outputs = outs.clone();
         for v in inputs {
+            self.readers[v.0 as usize].push(node);
             if let ValueDef::Node { node: p, .. } = self.values[v.0 as usize].def {
                 self.dag.add_edge(p, node, v);
             }
@@ -207,7 +215,9 @@ impl Graph {
         &self.values[v.0 as usize]
     }
 
-    /// A value by handle, mutable (for annotations; use the graph's methods to rewire).
+    /// A value by handle, mutable (for annotations and constant data; use the graph's
+    /// methods to rewire, and `rename_value` to rename: a name changed here is not seen by
+    /// `fresh_name`, and the verifier then reports the clash).
     pub fn value_mut(&mut self, v: ValueId) -> &mut Value {
         &mut self.values[v.0 as usize]
     }
@@ -260,8 +270,11 @@ impl Graph {
 
     /// Every (node, input slot) that reads `v`, in node order.
     pub fn uses(&self, v: ValueId) -> Vec<(NodeId, usize)> {
+        let mut nodes = self.readers[v.0 as usize].clone();
+        nodes.sort_unstable();
+        nodes.dedup();
         let mut out = Vec::new();
-        for n in self.dag.node_indices() {
+        for n in nodes {
             for (slot, &i) in self.dag[n].inputs.iter().enumerate() {
                 if i == v {
                     out.push((n, slot));
@@ -271,6 +284,14 @@ impl Graph {
         out
     }
 
+    /// Forgets one reading of `v` by `node` in the use index.
+    fn unread(&mut self, v: ValueId, node: NodeId) {
+        let r = &mut self.readers[v.0 as usize];
+        if let Some(k) = r.iter().position(|&n| n == node) {
+            r.swap_remove(k);
+        }
+    }
+
     /// Number of uses of `v` by nodes plus graph outputs.
     pub fn use_count(&self, v: ValueId) -> usize {
         self.uses(v).len() + self.outputs.iter().filter(|&&o| o == v).count()
@@ -278,13 +299,21 @@ impl Graph {
 
     /// Replaces input `slot` of `node` by `v`, keeping edges in step.
     pub fn set_input(&mut self, node: NodeId, slot: usize, v: ValueId) {
-        self.dag[node].inputs[slot] = v;
+        let old = std::mem::replace(&mut self.dag[node].inputs[slot], v);
+        self.unread(old, node);
+        self.readers[v.0 as usize].push(node);
         self.rebuild_in_edges(node);
     }
 
     /// Replaces all inputs of `node`.
     pub fn set_inputs(&mut self, node: NodeId, inputs: Vec<ValueId>) {
-        self.dag[node].inputs = inputs;
+        let old = std::mem::replace(&mut self.dag[node].inputs, inputs.clone());
+        for v in old {
+            self.unread(v, node);
+        }
+        for v in inputs {
+            self.readers[v.0 as usize].push(node);
+        }
         self.rebuild_in_edges(node);
     }
 
@@ -313,8 +342,7 @@ impl Graph {
             return;
         }
         for (n, slot) in self.uses(old) {
-            self.dag[n].inputs[slot] = new;
-            self.rebuild_in_edges(n);
+            self.set_input(n, slot, new);
         }
         let mut renamed = false;
         for o in self.outputs.iter_mut() {
@@ -324,9 +352,9 @@ impl Graph {
             }
         }
         if renamed && !self.inputs.contains(&new) {
-            let name = std::mem::take(&mut self.values[old.0 as usize].name);
-            self.values[old.0 as usize].name = format!("{name}.replaced");
-            self.values[new.0 as usize].name = name;
+            let name = self.values[old.0 as usize].name.clone();
+            self.rename_value(old, format!("{name}.replaced"));
+            self.rename_value(new, name);
         }
     }
 
@@ -348,6 +376,9 @@ impl Graph {
     /// Removes a node none of whose outputs is used.
     fn detach(&mut self, n: NodeId) {
         let outs = self.dag[n].outputs.clone();
+        for v in self.dag[n].inputs.clone() {
+            self.unread(v, n);
+        }
         self.dag.remove_node(n);
         for o in outs {
             self.values[o.0 as usize].def = ValueDef::Dead;
@@ -356,21 +387,28 @@ impl Graph {
 
     /// Removes nodes whose outputs reach no graph output. Returns how many were removed.
     pub fn remove_dead_nodes(&mut self) -> usize {
+        let is_dead = |g: &Graph, n: NodeId| g.dag[n].outputs.iter().all(|&o| g.use_count(o) == 0);
         let mut removed = 0;
-        loop {
-            let dead: Vec<NodeId> = self
-                .dag
-                .node_indices()
-                .filter(|&n| self.dag[n].outputs.iter().all(|&o| self.use_count(o) == 0))
-                .collect();
-            if dead.is_empty() {
-                return removed;
-            }
+        // In rounds, each in node order: a node dies in round k + 1 only when round k
+        // removed its last reader, so only the producers of round k's inputs are checked.
+        let mut dead: Vec<NodeId> = self
+            .dag
+            .node_indices()
+            .filter(|&n| is_dead(self, n))
+            .collect();
+        while !dead.is_empty() {
+            let mut next = Vec::new();
             for n in dead {
+                next.extend(self.dag[n].inputs.iter().filter_map(|&v| self.producer(v)));
                 self.detach(n);
                 removed += 1;
             }
+            next.sort_unstable();
+            next.dedup();
+            next.retain(|&n| self.dag.contains_node(n) && is_dead(self, n));
+            dead = next;
         }
+        removed
     }
 
     /// Nodes in a deterministic topological order: among ready nodes the one whose name
@@ -410,9 +448,21 @@ impl Graph {
         }
     }
 
-    /// A fresh value or node name built from `base` that no live value uses.
+    /// Renames a value.
+    pub fn rename_value(&mut self, v: ValueId, name: String) {
+        let old = std::mem::replace(&mut self.values[v.0 as usize].name, name.clone());
+        if let Some(c) = self.names.get_mut(&old) {
+            *c -= 1;
+            if *c == 0 {
+                self.names.remove(&old);
+            }
+        }
+        *self.names.entry(name).or_default() += 1;
+    }
+
+    /// A fresh value or node name built from `base` that no value (live or dead) uses.
     pub fn fresh_name(&self, base: &str) -> String {
-        let taken = |n: &str| self.values.iter().any(|v| v.name == n);
+        let taken = |n: &str| self.names.contains_key(n);
         if !taken(base) {
             return base.to_string();
         }
@@ -430,5 +480,96 @@ impl Graph {
             s.extend(self.dag[n].outputs.iter().copied());
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::op::{BinaryOp, UnaryOp};
+
+    /// `uses` read from the index equals a scan of every node's inputs, for every value.
+    fn check_index(g: &Graph) {
+        for (v, _) in g.values() {
+            let mut scan = Vec::new();
+            for n in g.dag.node_indices() {
+                for (slot, &i) in g.dag[n].inputs.iter().enumerate() {
+                    if i == v {
+                        scan.push((n, slot));
+                    }
+                }
+            }
+            assert_eq!(g.uses(v), scan, "value {:?}", g.value(v).name);
+        }
+        for (_, v) in g.values() {
+            assert_ne!(g.fresh_name(&v.name), v.name, "{} is taken", v.name);
+        }
+    }
+
+    /// The use and name indices stay equal to what a scan finds through every kind of
+    /// edit: adding nodes (a value read twice by one node), rewiring one slot, all slots
+    /// and every reader, renaming, removing a node and removing dead chains.
+    #[test]
+    fn the_use_and_name_indices_follow_every_edit() {
+        let t = TensorType::f32(vec![1, 4]);
+        let mut g = Graph::new("g");
+        let x = g.add_input("x", t.clone());
+        let relu = |g: &mut Graph, name: &str, v: ValueId| {
+            let (n, o) = g
+                .add_node(
+                    name,
+                    Op::Unary(UnaryOp::Relu),
+                    vec![v],
+                    vec![format!("{name}.y")],
+                )
+                .unwrap();
+            (n, o[0])
+        };
+        let (_, a) = relu(&mut g, "a", x);
+        let (sq, s) = g
+            .add_node(
+                "sq",
+                Op::Binary(BinaryOp::Mul),
+                vec![a, a],
+                vec!["sq.y".into()],
+            )
+            .map(|(n, o)| (n, o[0]))
+            .unwrap();
+        let (b, bv) = relu(&mut g, "b", s);
+        let (_, c) = relu(&mut g, "c", bv);
+        let (_, d) = relu(&mut g, "d", c);
+        g.add_output(d);
+        check_index(&g);
+        assert_eq!(g.uses(a), vec![(sq, 0), (sq, 1)]);
+
+        g.set_input(sq, 1, x);
+        check_index(&g);
+        g.set_inputs(sq, vec![x, x]);
+        check_index(&g);
+        assert!(g.uses(a).is_empty());
+        g.set_inputs(sq, vec![a, a]);
+        g.replace_uses(c, bv);
+        check_index(&g);
+        assert_eq!(g.uses(bv).len(), 2, "c and d read b");
+
+        // d is the output: its replacement takes its name
+        let (_, e) = relu(&mut g, "e", bv);
+        g.replace_uses(d, e);
+        check_index(&g);
+        assert_eq!(g.value(e).name, "d.y");
+        assert_eq!(g.value(d).name, "d.y.replaced");
+        assert_eq!(g.fresh_name("d.y"), "d.y.1");
+        g.rename_value(e, "out".into());
+        check_index(&g);
+        assert_eq!(g.fresh_name("d.y"), "d.y", "the old name is free again");
+
+        assert_eq!(g.remove_dead_nodes(), 2, "c and d");
+        check_index(&g);
+        // the output moves to a: e, then b, then sq die, one round each
+        g.replace_uses(e, a);
+        assert_eq!(g.remove_dead_nodes(), 3, "e, b and sq");
+        check_index(&g);
+        assert!(!g.contains_node(b) && !g.contains_node(sq));
+        assert_eq!(g.node_count(), 1);
     }
 }
