@@ -82,6 +82,8 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
         runtime_version: a.runtime_version.clone(),
     };
     let pipeline = Pipeline::for_board(board, &request)?;
+    output::check_replaceable(&a.out)
+        .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", a.out.display())))?;
     let job = CompileJob {
         model: a.model.clone(),
         calib: a.calib.clone(),

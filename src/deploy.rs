@@ -154,6 +154,12 @@ fn deploy(a: DeployArgs) -> Result<(), Failure> {
         ))
     })?;
     let job = file.job(&CalibrationOptions::default())?;
+    // boards named by profile file are checked when written (their name is inside)
+    for b in job.boards.iter().filter(|b| !b.board.ends_with(".toml")) {
+        let dir = out.join(&b.board);
+        output::check_replaceable(&dir)
+            .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", dir.display())))?;
+    }
     let started = std::time::Instant::now();
     let bars = trellis::progress::Bars::default();
     let outcome = deploy::deploy(&job, &bars)?;

@@ -132,6 +132,8 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         Some(s) => s,
         None => return Err(bad(anyhow::anyhow!("no scheme {:?}", a.scheme))),
     };
+    output::check_replaceable(&a.out)
+        .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", a.out.display())))?;
     let job = QuantizeJob {
         model: a.model.clone(),
         input_shapes: a.input_shape.clone(),
@@ -149,7 +151,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         trellis_pipeline::quantize::quantize(&job, &trellis::progress::Bars::default(), &mut dumps);
     print!("{}", dumps.take());
     let outcome = outcome?;
-    output::write_all(&a.out, &outcome.files)
+    output::write_bundle(&a.out, &outcome.files)
         .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", a.out.display())))?;
     if a.json {
         let mut r = outcome.report;

@@ -1028,3 +1028,192 @@ fn pass_lists_and_dumps_follow_the_pipeline_that_runs() {
     ]));
     assert!(e.starts_with("// IR after fold-batchnorm"), "{e}");
 }
+
+/// Every file of a folder, by name.
+fn folder(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            let name = e.file_name().to_string_lossy().into_owned();
+            (name, std::fs::read(e.path()).unwrap())
+        })
+        .collect()
+}
+
+/// Copies the files of `from` into a fresh `to`.
+fn reset(from: &Path, to: &Path) {
+    let _ = std::fs::remove_dir_all(to);
+    std::fs::create_dir_all(to).unwrap();
+    for (name, bytes) in folder(from) {
+        std::fs::write(to.join(name), bytes).unwrap();
+    }
+}
+
+/// A `compile` killed (SIGKILL) 50 times, replacing an earlier bundle — 25 times at
+/// moments spread over its run, 25 times aimed at its write (up to 5 ms after its staging
+/// folder appears) — leaves the folder holding the old bundle or the new one, byte for
+/// byte, never a mix; the next run clears a staging folder a killed one left. The bundles
+/// differ in every file name (a Jetson's ONNX pair against a TFLite file), so any mix
+/// shows.
+#[cfg(unix)]
+#[test]
+fn a_killed_compile_leaves_the_old_bundle_or_the_new_one() {
+    let dir = out_dir("killed");
+    let model = "models/tomato_ssd_mobilenetv2";
+    let old_args = ["compile", model, "--board", "jetson-tx2"];
+    let new_args = [
+        "compile",
+        model,
+        "--board",
+        "cpu-tflite",
+        "--precision",
+        "fp32",
+    ];
+    let (old_ref, new_ref) = (dir.join("old_ref"), dir.join("new_ref"));
+    let with_out = |args: &[&str], out: &Path| {
+        let mut v: Vec<String> = args.iter().map(|a| a.to_string()).collect();
+        v.extend(["--quiet".into(), "--out".into(), s(out).into()]);
+        v
+    };
+    let run = |args: &[&str], out: &Path| {
+        let v = with_out(args, out);
+        ok(&trellis(&v.iter().map(String::as_str).collect::<Vec<_>>()));
+    };
+    run(&old_args, &old_ref);
+    run(&new_args, &new_ref);
+    let (old, new) = (folder(&old_ref), folder(&new_ref));
+    let work = dir.join("work");
+    let out = work.join("bundle");
+    let spawn = || {
+        Command::new(env!("CARGO_BIN_EXE_trellis"))
+            .args(with_out(&new_args, &out))
+            .current_dir(root())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    // the kills spread over twice the longest of three whole runs started the same way,
+    // under the same load (other tests run beside this one)
+    let span = 2.0
+        * (0..3)
+            .map(|_| {
+                reset(&old_ref, &out);
+                let t0 = std::time::Instant::now();
+                assert!(spawn().wait().unwrap().success());
+                t0.elapsed().as_secs_f64()
+            })
+            .fold(0.0, f64::max);
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let (mut kept, mut replaced, mut mid_write) = (0, 0, 0);
+    for i in 0..50 {
+        // the old bundle alone (the staging folders of earlier kills go too)
+        let _ = std::fs::remove_dir_all(&work);
+        reset(&old_ref, &out);
+        // xorshift64: a fixed sequence of moments, uniform over the span
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let u = (state >> 11) as f64 / (1u64 << 53) as f64;
+        let mut child = spawn();
+        let delay = if i % 2 == 0 {
+            std::thread::sleep(std::time::Duration::from_secs_f64(span * u));
+            span * u
+        } else {
+            // aimed at the write: wait for the staging folder, then up to 5 ms more
+            let t0 = std::time::Instant::now();
+            while std::fs::read_dir(&work).unwrap().count() < 2
+                && child.try_wait().unwrap().is_none()
+                && t0.elapsed().as_secs_f64() < 4.0 * span
+            {
+                std::thread::sleep(std::time::Duration::from_micros(200));
+            }
+            std::thread::sleep(std::time::Duration::from_secs_f64(0.005 * u));
+            t0.elapsed().as_secs_f64()
+        };
+        let _ = child.kill();
+        child.wait().unwrap();
+        // a staging folder beside the bundle: the kill fell while the new one was written
+        if std::fs::read_dir(&work).unwrap().count() > 1 {
+            mid_write += 1;
+        }
+        let got = folder(&out);
+        if got == old {
+            kept += 1;
+        } else if got == new {
+            replaced += 1;
+        } else {
+            panic!(
+                "kill {i} after {delay:.3} s left a mix: {:?}",
+                got.keys().collect::<Vec<_>>()
+            );
+        }
+    }
+    eprintln!(
+        "50 kills over {span:.2} s: {kept} left the old bundle ({mid_write} of them while \
+         the new one was being written), {replaced} the new one"
+    );
+    assert!(
+        kept > 0 && replaced > 0,
+        "the kills fell on both sides of the swap"
+    );
+    run(&new_args, &out);
+    let left: Vec<_> = std::fs::read_dir(&work)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(
+        left,
+        ["bundle"],
+        "the killed runs' staging folders are cleared"
+    );
+}
+
+/// Two `compile` runs into one `--out` at once (50 times) end with one whole bundle.
+#[test]
+fn concurrent_compiles_into_one_folder_leave_one_whole_bundle() {
+    let dir = out_dir("concurrent");
+    let model = "models/fixtures/tiny_resnet.onnx";
+    let boards: [&[&str]; 2] = [
+        &["--board", "jetson-tx2"],
+        &["--board", "cpu-tflite", "--precision", "fp32"],
+    ];
+    let refs: Vec<BTreeMap<String, Vec<u8>>> = boards
+        .iter()
+        .enumerate()
+        .map(|(k, b)| {
+            let out = dir.join(format!("ref{k}"));
+            let mut args = vec!["compile", model, "--quiet", "--out", s(&out)];
+            args.extend_from_slice(b);
+            ok(&trellis(&args));
+            folder(&out)
+        })
+        .collect();
+    let out = dir.join("work").join("bundle");
+    for i in 0..50 {
+        let children: Vec<_> = boards
+            .iter()
+            .map(|b| {
+                Command::new(env!("CARGO_BIN_EXE_trellis"))
+                    .args(["compile", model, "--quiet", "--out", s(&out)])
+                    .args(*b)
+                    .current_dir(root())
+                    .stdout(std::process::Stdio::null())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        for mut c in children {
+            assert!(c.wait().unwrap().success(), "round {i}");
+        }
+        let got = folder(&out);
+        assert!(
+            refs.contains(&got),
+            "round {i}: a mix: {:?}",
+            got.keys().collect::<Vec<_>>()
+        );
+    }
+    let left = std::fs::read_dir(dir.join("work")).unwrap().count();
+    assert_eq!(left, 1, "no staging folder is left");
+}
