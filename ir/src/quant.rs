@@ -357,3 +357,124 @@ mod tests {
         );
     }
 }
+
+/// Properties of quantisation over random tensors and parameters: the round trip through
+/// the integers lands on the grid, within half a step of the input inside the type's range
+/// and at the nearer bound outside it, with ties broken as each rounding mode says.
+#[cfg(test)]
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn dtypes() -> impl Strategy<Value = DType> {
+        prop_oneof![
+            Just(DType::I8),
+            Just(DType::U8),
+            (2u8..=8, any::<bool>()).prop_map(|(bits, signed)| DType::Int { bits, signed }),
+        ]
+    }
+
+    fn params() -> impl Strategy<Value = QuantParams> {
+        prop_oneof![
+            (1e-4f32..10.0, -20i32..20)
+                .prop_map(|(scale, zero_point)| QuantParams::PerTensor { scale, zero_point }),
+            (-6i32..12).prop_map(|fix_pos| QuantParams::PowerOfTwo { fix_pos }),
+        ]
+    }
+
+    fn roundings() -> impl Strategy<Value = Rounding> {
+        prop_oneof![
+            Just(Rounding::HalfAwayFromZero),
+            Just(Rounding::HalfToEven),
+            Just(Rounding::HalfUp),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(512))]
+
+        #[test]
+        fn the_round_trip_is_the_nearest_grid_point_clamped(
+            dtype in dtypes(),
+            params in params(),
+            rounding in roundings(),
+            x in prop::collection::vec(-3000.0f32..3000.0, 1..64),
+        ) {
+            let q = Quant { dtype, params };
+            let (lo, hi) = q.range();
+            let (s, zp) = q.scale_zp(0);
+            let ints = q.quantize(&x, &[x.len()], rounding);
+            let back = q.dequantize(&ints, &[x.len()]);
+            for ((&v, &i), &b) in x.iter().zip(&ints).zip(&back) {
+                prop_assert!((lo..=hi).contains(&(i as i64)), "{i} outside [{lo}, {hi}]");
+                prop_assert_eq!(b, (s * (i as i64 - zp) as f64) as f32, "on the grid");
+                // the exact quotient (f32 division as the quantiser does), against the
+                // nearest integers below and above
+                let t = (v / s as f32) as f64 + zp as f64;
+                let (below, above) = (t.floor(), t.ceil());
+                let want = if (below as i64) >= hi {
+                    hi
+                } else if (above as i64) <= lo {
+                    lo
+                } else {
+                    let nearest = if t - below < above - t {
+                        below
+                    } else if t - below > above - t {
+                        above
+                    } else {
+                        // a tie, exactly halfway, in the quotient's units
+                        let k = t - zp as f64;
+                        let r = match rounding {
+                            Rounding::HalfAwayFromZero => k.signum() * k.abs().ceil(),
+                            Rounding::HalfToEven => {
+                                if k.floor() % 2.0 == 0.0 { k.floor() } else { k.ceil() }
+                            }
+                            Rounding::HalfUp => k.ceil(),
+                        };
+                        r + zp as f64
+                    };
+                    (nearest as i64).clamp(lo, hi)
+                };
+                prop_assert_eq!(i as i64, want, "x = {}, quotient {}", v, t);
+            }
+        }
+
+        #[test]
+        fn ties_round_as_each_mode_says(k in -300i64..300, fix_pos in -3i32..8) {
+            // (k + 1/2) steps exactly: a tie under every fix position
+            let q = Quant { dtype: DType::I32, params: QuantParams::PowerOfTwo { fix_pos } };
+            let x = (k as f64 + 0.5) * 2f64.powi(-fix_pos);
+            prop_assume!((x as f32) as f64 == x);
+            let even = if k % 2 == 0 { k } else { k + 1 };
+            for (rounding, want) in [
+                (Rounding::HalfAwayFromZero, if k >= 0 { k + 1 } else { k }),
+                (Rounding::HalfToEven, even),
+                (Rounding::HalfUp, k + 1),
+            ] {
+                prop_assert_eq!(q.quantize(&[x as f32], &[1], rounding)[0] as i64, want, "{:?}", rounding);
+            }
+        }
+
+        #[test]
+        fn per_axis_parameters_apply_to_their_channel(
+            scales in prop::collection::vec(1e-3f32..4.0, 1..6),
+            inner in 1usize..5,
+            seed in any::<u64>(),
+        ) {
+            let c = scales.len();
+            let zero_points: Vec<i32> = (0..c).map(|k| (k as i32 * 7) % 11 - 5).collect();
+            let q = Quant::i8(QuantParams::PerAxis { axis: 1, scales: scales.clone(), zero_points: zero_points.clone() });
+            let shape = [2, c, inner];
+            let n = 2 * c * inner;
+            let x: Vec<f32> = (0..n)
+                .map(|i| ((seed.wrapping_mul(i as u64 + 1) >> 40) as f32 / 65536.0) - 128.0)
+                .collect();
+            let ints = q.quantize(&x, &shape, Rounding::HalfToEven);
+            for (i, (&v, &k)) in x.iter().zip(&ints).enumerate() {
+                let ch = (i / inner) % c;
+                let one = Quant::i8(QuantParams::PerTensor { scale: scales[ch], zero_point: zero_points[ch] });
+                prop_assert_eq!(k, one.quantize(&[v], &[1], Rounding::HalfToEven)[0], "element {}", i);
+            }
+        }
+    }
+}

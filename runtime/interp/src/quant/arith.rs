@@ -205,3 +205,89 @@ mod tests {
         assert_eq!(quantize_bound(0.0, 0.05, -3), -3);
     }
 }
+
+/// The fixed-point helpers against exact arithmetic (`i128` and rationals as quotient and
+/// remainder) over their whole input space.
+#[cfg(test)]
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// `n / 2^e` rounded to nearest, ties toward +∞, exactly.
+    fn round_half_up(n: i128, e: u32) -> i128 {
+        let d = 1i128 << e;
+        let (q, r) = (n.div_euclid(d), n.rem_euclid(d));
+        q + i128::from(2 * r >= d)
+    }
+
+    /// `n / 2^e` rounded to nearest, ties away from zero, exactly.
+    fn round_half_away(n: i128, e: u32) -> i128 {
+        let d = 1i128 << e;
+        let (q, r) = (n.abs() / d, n.abs() % d);
+        let m = q + i128::from(2 * r >= d);
+        if n < 0 { -m } else { m }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(4096))]
+
+        #[test]
+        fn doubling_high_mul_is_the_nearest_integer_ties_up(a in any::<i32>(), b in any::<i32>()) {
+            let want = if a == i32::MIN && b == i32::MIN {
+                i32::MAX as i128
+            } else {
+                round_half_up(a as i128 * b as i128, 31)
+            };
+            prop_assert_eq!(srdhm(a, b) as i128, want);
+        }
+
+        #[test]
+        fn divide_by_pot_is_the_nearest_integer_ties_away(x in any::<i32>(), e in 0i32..=31) {
+            prop_assert_eq!(rdbpot(x, e) as i128, round_half_away(x as i128, e as u32));
+        }
+
+        #[test]
+        fn the_multiplier_is_the_nearest_q31_significand(m in 1e-9f64..1e6) {
+            let (q, shift) = quantize_multiplier(m);
+            prop_assert!((1i64 << 30..1i64 << 31).contains(&(q as i64)), "q = {q}");
+            // q · 2^(shift − 31) is within half a unit of q's last place of m
+            let approx = q as f64 * 2f64.powi(shift - 31);
+            let half_ulp = 2f64.powi(shift - 32);
+            prop_assert!((approx - m).abs() <= half_ulp, "{m}: {approx} (q {q}, shift {shift})");
+        }
+
+        #[test]
+        fn requantisation_rounds_twice_as_tflite_specifies(
+            x in -(1i32 << 24)..(1i32 << 24),
+            m in 1e-6f64..0.999,
+        ) {
+            // the accumulators requantisation meets, multipliers below one (a right shift)
+            let (q, shift) = quantize_multiplier(m);
+            let high = round_half_up(x as i128 * q as i128, 31);
+            let want = round_half_away(high, (-shift) as u32);
+            prop_assert_eq!(multiply_by_quantized_multiplier(x, q, shift) as i128, want);
+            // and the result is within one unit of the exact product x · q · 2^(shift − 31)
+            let exact = x as f64 * q as f64 * 2f64.powi(shift - 31);
+            prop_assert!((want as f64 - exact).abs() <= 1.0);
+        }
+
+        #[test]
+        fn the_dpu_shift_rounds_half_up(x in -(1i64 << 40)..(1i64 << 40), shift in -20i32..40) {
+            let want = if shift <= 0 {
+                (x as i128) << (-shift)
+            } else {
+                round_half_up(x as i128, shift as u32)
+            };
+            prop_assert_eq!(shift_round_half_up(x, shift) as i128, want);
+        }
+
+        #[test]
+        fn the_window_average_rounds_half_away(sum in -(1i32 << 24)..(1i32 << 24), count in 1i32..=256) {
+            // the exact quotient sum / count, rounded half away from zero
+            let (n, d) = (sum.abs() as i64, count as i64);
+            let m = n / d + i64::from(2 * (n % d) >= d);
+            let want = if sum < 0 { -m } else { m };
+            prop_assert_eq!(rounded_average(sum, count) as i64, want);
+        }
+    }
+}
