@@ -106,7 +106,16 @@ pub fn safe_external_path(
     Ok(full_c)
 }
 
-fn external_bytes(t: &pb::TensorProto, base: Option<&Path>) -> Result<Vec<u8>, OnnxError> {
+/// The bytes of an external tensor: `need` bytes (what its shape and type take) at its
+/// offset in its file. The declared length and the file's size are checked against `need`
+/// before anything is read, and only those bytes are read, so a hostile length or a huge
+/// shared file costs nothing.
+fn external_bytes(
+    t: &pb::TensorProto,
+    base: Option<&Path>,
+    need: u64,
+) -> Result<Vec<u8>, OnnxError> {
+    use std::io::{Read, Seek, SeekFrom};
     let mut location = None;
     let mut offset = 0u64;
     let mut length = None;
@@ -142,22 +151,40 @@ fn external_bytes(t: &pb::TensorProto, base: Option<&Path>) -> Result<Vec<u8>, O
         ));
     };
     let path = safe_external_path(base, &location, &t.name)?;
-    let data = std::fs::read(&path).map_err(|e| bad(&location, e.to_string()))?;
-    let start = offset as usize;
-    let end = match length {
-        Some(l) => start.checked_add(l as usize),
-        None => Some(data.len()),
+    let mut file = std::fs::File::open(&path).map_err(|e| bad(&location, e.to_string()))?;
+    let size = file
+        .metadata()
+        .map_err(|e| bad(&location, e.to_string()))?
+        .len();
+    let past = || {
+        bad(
+            &location,
+            format!("offset {offset} and length {length:?} run past the file's {size} bytes"),
+        )
     };
-    match end {
-        Some(end) if start <= end && end <= data.len() => Ok(data[start..end].to_vec()),
-        _ => Err(bad(
+    let length_or_rest = match length {
+        Some(l) => l,
+        None => size.checked_sub(offset).ok_or_else(past)?,
+    };
+    if offset
+        .checked_add(length_or_rest)
+        .is_none_or(|end| end > size)
+    {
+        return Err(past());
+    }
+    if length_or_rest != need {
+        return Err(bad(
             &location,
             format!(
-                "offset {offset} and length {length:?} run past the file's {} bytes",
-                data.len()
+                "holds {length_or_rest} bytes at offset {offset}, but the tensor's shape and type need {need}"
             ),
-        )),
+        ));
     }
+    let mut data = vec![0u8; need as usize];
+    file.seek(SeekFrom::Start(offset))
+        .and_then(|_| file.read_exact(&mut data))
+        .map_err(|e| bad(&location, e.to_string()))?;
+    Ok(data)
 }
 
 /// Decodes a `TensorProto` into an IR tensor.
@@ -181,19 +208,19 @@ pub fn tensor_from_proto(t: &pb::TensorProto, base: Option<&Path>) -> Result<Ten
     let code = t.data_type;
     let dtype =
         dtype_of(code).ok_or_else(|| bad(format!("{} is not supported", dtype_name(code))))?;
-    let external = t.data_location == pb::tensor_proto::DataLocation::External as i32;
-    let raw: Option<Vec<u8>> = if external {
-        Some(external_bytes(t, base)?)
-    } else if !t.raw_data.is_empty() || count == 0 {
-        Some(t.raw_data.clone())
-    } else {
-        None
-    };
     let width = match code {
         dt::FLOAT | dt::INT32 | dt::UINT32 => 4,
         dt::DOUBLE | dt::INT64 | dt::UINT64 => 8,
         dt::FLOAT16 | dt::INT16 | dt::UINT16 => 2,
         _ => 1,
+    };
+    let external = t.data_location == pb::tensor_proto::DataLocation::External as i32;
+    let raw: Option<Vec<u8>> = if external {
+        Some(external_bytes(t, base, (count * width) as u64)?)
+    } else if !t.raw_data.is_empty() || count == 0 {
+        Some(t.raw_data.clone())
+    } else {
+        None
     };
     let data = if let Some(raw) = raw {
         if raw.len() != count * width {
@@ -295,4 +322,83 @@ pub fn tensor_from_proto(t: &pb::TensorProto, base: Option<&Path>) -> Result<Ten
 
 fn dtype_name_or(code: i32) -> String {
     dtype_of(code).map_or_else(|| dtype_name(code), |d| d.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn external(dims: &[i64], entries: &[(&str, &str)]) -> pb::TensorProto {
+        pb::TensorProto {
+            name: "w".into(),
+            dims: dims.to_vec(),
+            data_type: dt::FLOAT,
+            data_location: pb::tensor_proto::DataLocation::External as i32,
+            external_data: entries
+                .iter()
+                .map(|(k, v)| pb::StringStringEntryProto {
+                    key: k.to_string(),
+                    value: v.to_string(),
+                })
+                .collect(),
+            ..Default::default()
+        }
+    }
+
+    /// External data is read at its offset for exactly what the shape needs; a declared
+    /// length or offset past the file, or a length other than the shape's, is refused by
+    /// name before any byte is read (a length of 2^64 − 1 included).
+    #[test]
+    fn external_data_is_checked_against_the_file_and_the_shape() {
+        let dir = std::env::temp_dir().join(format!("trellis-external-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let values: Vec<f32> = (0..4).map(|i| i as f32 + 0.5).collect();
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        std::fs::write(dir.join("w.bin"), &bytes).unwrap();
+        let base = Some(dir.as_path());
+        let decode = |t: &pb::TensorProto| tensor_from_proto(t, base);
+
+        let all = decode(&external(&[4], &[("location", "w.bin"), ("length", "16")])).unwrap();
+        assert_eq!(all.as_f32().unwrap(), &values[..]);
+        let tail = decode(&external(&[2], &[("location", "w.bin"), ("offset", "8")])).unwrap();
+        assert_eq!(tail.as_f32().unwrap(), &values[2..]);
+
+        for (dims, entries, says) in [
+            (
+                &[8][..],
+                &[("location", "w.bin"), ("length", "32")][..],
+                "run past the file's 16 bytes",
+            ),
+            (
+                &[4],
+                &[("location", "w.bin"), ("offset", "20")],
+                "run past the file's 16 bytes",
+            ),
+            (
+                &[4],
+                &[("location", "w.bin"), ("length", "18446744073709551615")],
+                "run past",
+            ),
+            (
+                &[4],
+                &[
+                    ("location", "w.bin"),
+                    ("offset", "8"),
+                    ("length", "18446744073709551615"),
+                ],
+                "run past",
+            ),
+            (&[4], &[("location", "w.bin"), ("length", "8")], "need 16"),
+            (
+                &[2],
+                &[("location", "w.bin")],
+                "holds 16 bytes at offset 0, but the tensor's shape and type need 8",
+            ),
+        ] {
+            let e = decode(&external(dims, entries)).unwrap_err().to_string();
+            assert!(e.contains(says), "{entries:?}: {e}");
+            assert!(e.contains("w.bin"), "the file is named: {e}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
