@@ -199,8 +199,8 @@ fn deploy(a: DeployArgs) -> Result<(), Failure> {
             "{} of {} boards built ({} calibration run{}) in {:.1} s; wrote {}",
             outcome.boards.iter().filter(|b| b.outcome.is_ok()).count(),
             outcome.boards.len(),
-            outcome.calibration_runs,
-            if outcome.calibration_runs == 1 {
+            outcome.summary.calibration_runs,
+            if outcome.summary.calibration_runs == 1 {
                 ""
             } else {
                 "s"

@@ -26,26 +26,6 @@ use trellis_onnx::tensor as proto;
 
 pub use ops::{SUPPORTED_OPS, supported_ops};
 
-impl From<trellis_onnx::OnnxError> for FrontendError {
-    fn from(e: trellis_onnx::OnnxError) -> Self {
-        use trellis_onnx::OnnxError as O;
-        match e {
-            O::Decode(m) => FrontendError::Decode(m),
-            O::NoGraph => FrontendError::NoGraph,
-            O::BadTensor { tensor, reason } => FrontendError::BadTensor { tensor, reason },
-            O::ExternalData {
-                tensor,
-                location,
-                reason,
-            } => FrontendError::ExternalData {
-                tensor,
-                location,
-                reason,
-            },
-        }
-    }
-}
-
 /// Lowest and highest default-domain opset accepted.
 pub const OPSET_RANGE: (i64, i64) = (6, 21);
 
@@ -60,12 +40,10 @@ pub enum FrontendError {
         /// OS error.
         reason: String,
     },
-    /// The bytes are not an ONNX protobuf.
-    #[error("the file is not a valid ONNX model: {0}")]
-    Decode(String),
-    /// The model has no graph.
-    #[error("the model has no graph")]
-    NoGraph,
+    /// The format itself: bytes that are not an ONNX protobuf, a model without a graph, a
+    /// tensor or external data that cannot be decoded (`trellis-onnx`'s errors).
+    #[error(transparent)]
+    Onnx(#[from] trellis_onnx::OnnxError),
     /// The default-domain opset is outside the supported range.
     #[error("the model imports default-domain opset {0}; Trellis reads opsets {lo} to {hi}", lo = OPSET_RANGE.0, hi = OPSET_RANGE.1)]
     Opset(i64),
@@ -104,24 +82,6 @@ pub enum FrontendError {
         /// ONNX op type.
         op_type: String,
         /// What is wrong.
-        reason: String,
-    },
-    /// A tensor (initialiser or attribute) cannot be decoded.
-    #[error("tensor {tensor:?}: {reason}")]
-    BadTensor {
-        /// Tensor name.
-        tensor: String,
-        /// What is wrong.
-        reason: String,
-    },
-    /// External data refused or unreadable.
-    #[error("tensor {tensor:?} has external data at {location:?} that cannot be used: {reason}")]
-    ExternalData {
-        /// Tensor name.
-        tensor: String,
-        /// The location the model gives.
-        location: String,
-        /// Why it was refused.
         reason: String,
     },
     /// An input dimension is unknown and no `--input-shape` resolves it.
@@ -217,7 +177,7 @@ impl OnnxModel {
             }
         });
         let proto = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| {
-            FrontendError::Decode(match sniff(&bytes) {
+            trellis_onnx::OnnxError::Decode(match sniff(&bytes) {
                 Some(kind) => format!("this is {kind}, not an ONNX model"),
                 None => e.to_string(),
             })
@@ -265,7 +225,8 @@ pub fn load_bytes(
     base_dir: Option<&Path>,
     opts: &ImportOptions,
 ) -> Result<Graph, FrontendError> {
-    let model = pb::ModelProto::decode(bytes).map_err(|e| FrontendError::Decode(e.to_string()))?;
+    let model = pb::ModelProto::decode(bytes)
+        .map_err(|e| trellis_onnx::OnnxError::Decode(e.to_string()))?;
     import_model(&model, base_dir, opts)
 }
 
@@ -284,7 +245,10 @@ pub fn import_model(
     base_dir: Option<&Path>,
     opts: &ImportOptions,
 ) -> Result<Graph, FrontendError> {
-    let graph = model.graph.as_ref().ok_or(FrontendError::NoGraph)?;
+    let graph = model
+        .graph
+        .as_ref()
+        .ok_or(trellis_onnx::OnnxError::NoGraph)?;
     let opset = default_opset(model);
     if !(OPSET_RANGE.0..=OPSET_RANGE.1).contains(&opset) {
         return Err(FrontendError::Opset(opset));

@@ -116,8 +116,6 @@ pub struct DeployOutcome {
     pub summary: Summary,
     /// `summary.json`, `summary.md`, `summary.svg`.
     pub files: Vec<(String, Vec<u8>)>,
-    /// Calibration runs made (one per distinct legalised graph).
-    pub calibration_runs: usize,
 }
 
 /// A failure shared by several boards, reproduced for each.
@@ -208,21 +206,26 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
         .map(|(p, plan)| prepare(p, plan, job, &imp))
         .collect();
 
+    // Each built board's legalised graph as text: what makes two boards' work the same.
+    let printed: Vec<Option<String>> = ready
+        .iter()
+        .map(|r| r.as_ref().ok().map(|r| trellis_ir::print(&r.legal.graph)))
+        .collect();
+
     // One calibration per distinct legalised graph (and sample budget) of the integer
     // boards, collecting what each of their observers needs.
-    let mut groups: BTreeMap<(String, usize), Vec<usize>> = BTreeMap::new();
+    let mut groups: BTreeMap<(&str, usize), Vec<usize>> = BTreeMap::new();
     for (i, r) in ready.iter().enumerate() {
-        if let Ok(r) = r
+        if let (Ok(r), Some(text)) = (r, &printed[i])
             && r.pipeline.precision.is_integer()
         {
-            let key = (
-                trellis_ir::print(&r.legal.graph),
-                r.job.calibration.max_samples,
-            );
+            let key = (text.as_str(), r.job.calibration.max_samples);
             groups.entry(key).or_default().push(i);
         }
     }
-    let mut stats: BTreeMap<usize, Result<(Calibration, Source)>> = BTreeMap::new();
+    // the statistics of each group, and each integer board's group
+    let mut stats: Vec<Result<(Calibration, Source)>> = Vec::with_capacity(groups.len());
+    let mut group_of: BTreeMap<usize, usize> = BTreeMap::new();
     for ((_, max), members) in &groups {
         let first = ready[members[0]].as_ref().map_err(share)?;
         let collect = members.iter().fold(
@@ -258,14 +261,9 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
                 .join(", ")
         );
         for &i in members {
-            stats.insert(
-                i,
-                match &run {
-                    Ok((cal, src)) => Ok((cal.clone(), src.clone())),
-                    Err(e) => Err(share(e)),
-                },
-            );
+            group_of.insert(i, stats.len());
         }
+        stats.push(run);
     }
 
     // Quantise and estimate once per distinct pipeline (boards that differ only in
@@ -273,12 +271,8 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
     // lower and emit each board's bundle.
     let mut jobs: BTreeMap<String, Vec<usize>> = BTreeMap::new();
     for (i, r) in ready.iter().enumerate() {
-        if let Ok(r) = r {
-            let key = format!(
-                "{}\n{}",
-                r.pipeline.quantise_key(&r.legal, &r.job),
-                trellis_ir::print(&r.legal.graph)
-            );
+        if let (Ok(r), Some(text)) = (r, &printed[i]) {
+            let key = format!("{}\n{text}", r.pipeline.quantise_key(&r.legal, &r.job));
             jobs.entry(key).or_default().push(i);
         }
     }
@@ -289,7 +283,8 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
         ready.len(),
         shared.len()
     );
-    let mut quantised: BTreeMap<usize, (Result<Quantised>, f64)> = BTreeMap::new();
+    let mut quantised: Vec<Option<(Result<Quantised>, f64)>> =
+        (0..ready.len()).map(|_| None).collect();
     for wave in shared.chunks(width) {
         let done: Vec<(&Vec<usize>, Result<Quantised>, f64)> = {
             use rayon::prelude::*;
@@ -306,9 +301,9 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
                         .collect();
                     let part = progress.part(&names.join(", "));
                     let t0 = Instant::now();
-                    let q = stats
+                    let q = group_of
                         .get(&first)
-                        .map(|s| s.as_ref().cloned().map_err(share))
+                        .map(|&g| stats[g].as_ref().cloned().map_err(share))
                         .transpose()
                         .and_then(|s| {
                             r.pipeline.quantise(
@@ -331,12 +326,10 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
                     Ok(q) => Ok(q.clone()),
                     Err(e) => Err(share(e)),
                 };
-                quantised.insert(i, (q, seconds));
+                quantised[i] = Some((q, seconds));
             }
         }
     }
-    let quantised: Vec<Option<(Result<Quantised>, f64)>> =
-        (0..ready.len()).map(|i| quantised.remove(&i)).collect();
     let boards: Vec<BoardResult> = {
         use rayon::prelude::*;
         ready
@@ -393,7 +386,6 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
         boards,
         summary,
         files,
-        calibration_runs: groups.len(),
     })
 }
 

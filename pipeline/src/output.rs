@@ -1,6 +1,7 @@
 //! Atomic output: every file of a command is written under a temporary name and renamed
 //! into place only once all of them are complete, so a failed command leaves nothing
-//! half-written.
+//! half-written; a bundle or quantised folder is staged whole, flushed and swapped in
+//! (`write_bundle`), so a killed or concurrent run never leaves a mix.
 
 use std::path::{Path, PathBuf};
 

@@ -13,8 +13,8 @@ use std::process::Command;
 #[path = "common.rs"]
 mod common;
 use common::{
-    Case, assert_bad_input, assert_same_files, calibrated, json, models, ok, python, root, s,
-    trellis,
+    Case, assert_bad_input, assert_same_files, calibrated, folder, json, models, ok, python, root,
+    s, trellis,
 };
 
 fn out_dir(name: &str) -> PathBuf {
@@ -1027,18 +1027,6 @@ fn pass_lists_and_dumps_follow_the_pipeline_that_runs() {
         "--json",
     ]));
     assert!(e.starts_with("// IR after fold-batchnorm"), "{e}");
-}
-
-/// Every file of a folder, by name.
-fn folder(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| {
-            let e = e.unwrap();
-            let name = e.file_name().to_string_lossy().into_owned();
-            (name, std::fs::read(e.path()).unwrap())
-        })
-        .collect()
 }
 
 /// Copies the files of `from` into a fresh `to`.

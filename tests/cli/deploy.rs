@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 #[path = "common.rs"]
 mod common;
-use common::{assert_bad_input, json, ok, root, s, trellis};
+use common::{assert_bad_input, folder, json, ok, root, s, trellis};
 
 fn out_dir(name: &str) -> PathBuf {
     common::scratch("deploy", name)
@@ -22,26 +22,19 @@ fn abs(p: &str) -> String {
     root().join(p).display().to_string()
 }
 
-fn files_of(dir: &Path) -> BTreeSet<String> {
-    std::fs::read_dir(dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect()
-}
-
 /// Asserts two bundle folders hold the same files with the same bytes.
 fn assert_same_bundle(a: &Path, b: &Path) {
-    let (fa, fb) = (files_of(a), files_of(b));
+    let (fa, fb) = (folder(a), folder(b));
     assert_eq!(
-        fa,
-        fb,
+        fa.keys().collect::<Vec<_>>(),
+        fb.keys().collect::<Vec<_>>(),
         "{} and {} hold different files",
         a.display(),
         b.display()
     );
-    for f in &fa {
+    for (f, bytes) in &fa {
         assert!(
-            std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(),
+            *bytes == fb[f],
             "{f} differs between {} and {}",
             a.display(),
             b.display()
