@@ -23,10 +23,8 @@ pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
     let np = oh * ow;
     let pointwise =
         kh == 1 && kw == 1 && c.strides == [1, 1] && c.pads == [0, 0, 0, 0] && oh == h && ow == w;
-    SCRATCH.with_borrow_mut(|col| {
-        if !pointwise && col.len() < k * np {
-            col.resize(k * np, 0.0);
-        }
+    let cols = if pointwise { 0 } else { k * np };
+    crate::gemm::with(&SCRATCH, 0.0, cols, |col| {
         conv_groups(
             c,
             xd,
@@ -259,9 +257,8 @@ fn im2col_strided(
 ) {
     let sp = StridePhases::new(c, (h, w), (oh, ow));
     let per_channel = sp.len();
-    PHASES.with_borrow_mut(|phases| {
-        phases.clear();
-        phases.resize(cg * per_channel, 0.0);
+    crate::gemm::with(&PHASES, 0.0, cg * per_channel, |phases| {
+        phases.fill(0.0);
         phases
             .par_chunks_mut(per_channel)
             .zip(x.par_chunks(h * w))

@@ -447,18 +447,31 @@ thread_local! {
     static SCRATCH_F64: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
 }
 
-fn with<T: Copy, R>(
+/// Runs `f` on `len` elements of this thread's scratch buffer in `key` (grown as needed and
+/// kept for the next call; its contents are whatever the last user left).
+///
+/// The buffer is taken out of the thread-local for the call rather than borrowed: while `f`
+/// waits inside a parallel loop, rayon may run another task on this thread (work
+/// stealing) — another convolution of a calibration batch — and that task must find the
+/// slot empty and use a fresh buffer, not a second borrow of this one. The larger buffer is
+/// the one kept.
+pub(crate) fn with<T: Copy, R>(
     key: &'static std::thread::LocalKey<RefCell<Vec<T>>>,
     zero: T,
     len: usize,
     f: impl FnOnce(&mut [T]) -> R,
 ) -> R {
-    key.with_borrow_mut(|v| {
-        if v.len() < len {
-            v.resize(len, zero);
+    let mut v = key.with_borrow_mut(std::mem::take);
+    if v.len() < len {
+        v.resize(len, zero);
+    }
+    let r = f(&mut v[..len]);
+    key.with_borrow_mut(|slot| {
+        if slot.capacity() < v.capacity() {
+            *slot = v;
         }
-        f(&mut v[..len])
-    })
+    });
+    r
 }
 
 impl Elem for f32 {
@@ -516,6 +529,31 @@ impl Elem for f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A kernel that waits inside a parallel loop can find rayon running another kernel
+    /// on its thread (work stealing during a calibration batch); that inner kernel asks for
+    /// the same thread's scratch while the outer one still uses it. It gets its own buffer
+    /// (the outer one's values untouched), not a second borrow — which panicked with
+    /// "RefCell already borrowed" in `compile` at four threads.
+    #[test]
+    fn scratch_is_reentrant_on_one_thread() {
+        let outer = with(&SCRATCH_F32, 0.0, 8, |a| {
+            a.fill(1.0);
+            let inner = with(&SCRATCH_F32, 0.0, 16, |b| {
+                b.fill(2.0);
+                b.iter().sum::<f32>()
+            });
+            assert!(
+                a.iter().all(|&v| v == 1.0),
+                "the inner call wrote the outer buffer"
+            );
+            inner + a.iter().sum::<f32>()
+        });
+        assert_eq!(outer, 32.0 + 8.0);
+        // the larger buffer is the one kept
+        with(&SCRATCH_F32, 0.0, 0, |_| ());
+        assert!(SCRATCH_F32.with_borrow(|v| v.len()) >= 16);
+    }
 
     /// The defining sequence, one element at a time.
     fn naive(
