@@ -13,6 +13,10 @@ Writes into models/fixtures/errors/:
   absurd_*.onnx          hostile attributes and shapes: zero stride, zero group, a kernel
                          larger than the padded input, a huge Resize scale, a huge Expand,
                          a huge input dimension, a negative reshape target, a huge Pad
+  budget_*.onnx          small files that need much memory: an initialiser declaring 1 GiB of
+                         external data, a ConstantOfShape and an Expand of
+                         constants folding to 256 MiB, a run whose
+                         activations reach 1 GiB (and the .input.npy of the last two)
 """
 import os
 
@@ -93,6 +97,31 @@ def main():
     single("absurd_reshape.onnx", helper.make_node("Reshape", ["x", "shape"], ["y"]), [target])
     pads = numpy_helper.from_array(np.array([0, 0, 1 << 40, 0, 0, 0, 0, 0], np.int64), "pads")
     single("absurd_pad.onnx", helper.make_node("Pad", ["x", "pads"], ["y"]), [pads])
+
+    # Budgets: each file is a few hundred bytes.
+    big = TensorProto(name="big", data_type=TensorProto.FLOAT, dims=[16384, 16384])
+    big.data_location = TensorProto.EXTERNAL
+    for k, v in (("location", "budget_missing.bin"), ("offset", "0"), ("length", str(4 << 28))):
+        e = big.external_data.add()
+        e.key, e.value = k, v
+    xi = helper.make_tensor_value_info("x", TensorProto.FLOAT, [16384, 16384])
+    yo = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    onnx.save(model([helper.make_node("Add", ["x", "big"], ["y"])], [xi], [yo], [big]),
+              os.path.join(OUT, "budget_initialiser.onnx"))
+    dims = numpy_helper.from_array(np.array([8192, 8192], np.int64), "dims")
+    xs = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
+    fold = [helper.make_node("ConstantOfShape", ["dims"], ["c"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [1.0])),
+            helper.make_node("Add", ["x", "c"], ["y"])]
+    onnx.save(model(fold, [xs], [yo], [dims]), os.path.join(OUT, "budget_fold.onnx"))
+    xr = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 1])
+    shape = numpy_helper.from_array(np.array([16384, 16384], np.int64), "shape")
+    run = [helper.make_node("Expand", ["x", "shape"], ["e"]), helper.make_node("Relu", ["e"], ["y"])]
+    onnx.save(model(run, [xr], [yo], [shape]), os.path.join(OUT, "budget_run.onnx"))
+    one = numpy_helper.from_array(np.ones((1,), np.float32), "one")
+    expand = [helper.make_node("Expand", ["one", "dims"], ["c"]), helper.make_node("Add", ["x", "c"], ["y"])]
+    onnx.save(model(expand, [xs], [yo], [one, dims]), os.path.join(OUT, "budget_expand.onnx"))
+    np.save(os.path.join(OUT, "budget_fold.input.npy"), np.ones((1,), np.float32))
+    np.save(os.path.join(OUT, "budget_run.input.npy"), np.ones((1, 1), np.float32))
 
 
 if __name__ == "__main__":

@@ -47,6 +47,13 @@ struct Cli {
     /// Log what each step does (-v), and how (-vv); RUST_LOG=target=level overrides.
     #[arg(short, long, global = true, action = clap::ArgAction::Count, help_heading = "Global options")]
     verbose: u8,
+    /// Memory budget for models and runs: SIZE (`512M`, `8G`, binary units), a share of
+    /// physical memory (`50%`) or `none`. A model whose initialisers, constants or run
+    /// (constants + peak activations + kernel scratch) would exceed it is refused with
+    /// exit 2 and the figure it needs, before the memory is taken [default: 75% of
+    /// physical memory].
+    #[arg(long, global = true, value_name = "SIZE", value_parser = trellis::parse_memory, help_heading = "Global options")]
+    max_memory: Option<trellis::MemoryLimit>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -271,6 +278,8 @@ fn main() -> ExitCode {
     }));
     let cli = Cli::parse();
     trellis::progress::init(cli.quiet, cli.verbose);
+    let limit = cli.max_memory.unwrap_or(trellis::MemoryLimit::Share(75));
+    trellis_ir::budget::set_memory_budget(limit.bytes(trellis_pipeline::meminfo("MemTotal")));
     if let Err(e) = trellis_interp::isa::env_cap() {
         eprintln!("error: {e}");
         return ExitCode::from(2);

@@ -20,6 +20,7 @@ use prost::Message;
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use trellis_ir::budget::human_bytes;
 use trellis_ir::{Graph, NameSet, Tensor, TensorType, ValueId, VerifyError};
 use trellis_onnx::pb;
 use trellis_onnx::tensor as proto;
@@ -44,6 +45,16 @@ pub enum FrontendError {
     /// tensor or external data that cannot be decoded (`trellis-onnx`'s errors).
     #[error(transparent)]
     Onnx(#[from] trellis_onnx::OnnxError),
+    /// The model needs more memory than the budget ([`trellis_ir::budget`]) allows.
+    #[error("{what} {need}, more than the memory budget of {budget} (--max-memory)")]
+    Memory {
+        /// What needs it.
+        what: String,
+        /// The figure, in words.
+        need: String,
+        /// The budget, in words.
+        budget: String,
+    },
     /// The default-domain opset is outside the supported range.
     #[error("the model imports default-domain opset {0}; Trellis reads opsets {lo} to {hi}", lo = OPSET_RANGE.0, hi = OPSET_RANGE.1)]
     Opset(i64),
@@ -165,6 +176,17 @@ fn sniff(bytes: &[u8]) -> Option<&'static str> {
 impl OnnxModel {
     /// Reads and decodes a file; external data will be looked up in its directory.
     pub fn open(path: &Path) -> Result<OnnxModel, FrontendError> {
+        if let (Some(budget), Ok(meta)) = (trellis_ir::budget::memory_budget(), path.metadata()) {
+            // the file's bytes and their decoded copy are held together while decoding
+            let need = meta.len().saturating_mul(2);
+            if need > budget {
+                return Err(FrontendError::Memory {
+                    what: format!("decoding {} needs about", path.display()),
+                    need: human_bytes(need),
+                    budget: human_bytes(budget),
+                });
+            }
+        }
         let bytes = std::fs::read(path).map_err(|e| FrontendError::Io {
             path: path.display().to_string(),
             reason: e.to_string(),
@@ -230,6 +252,16 @@ pub fn load_bytes(
     import_model(&model, base_dir, opts)
 }
 
+/// Bytes an initialiser will occupy once decoded, from its declared dims and type alone
+/// (before any of its data is read).
+fn declared_bytes(t: &pb::TensorProto) -> u64 {
+    let width = trellis_onnx::tensor::dtype_of(t.data_type).map_or(4, |d| d.storage_bytes() as u64);
+    t.dims
+        .iter()
+        .map(|&d| d.max(0) as u64)
+        .fold(width, u64::saturating_mul)
+}
+
 /// The default-domain opset a model imports.
 pub fn default_opset(model: &pb::ModelProto) -> i64 {
     model
@@ -271,6 +303,23 @@ pub fn import_model(
             .collect(),
     };
     imp.g.opset = opset;
+    if let Some(budget) = trellis_ir::budget::memory_budget() {
+        let need = graph
+            .initializer
+            .iter()
+            .map(declared_bytes)
+            .fold(0u64, u64::saturating_add);
+        if need > budget {
+            return Err(FrontendError::Memory {
+                what: match graph.initializer.len() {
+                    1 => "its initialiser declares".to_string(),
+                    n => format!("its {n} initialisers declare"),
+                },
+                need: human_bytes(need),
+                budget: human_bytes(budget),
+            });
+        }
+    }
     for t in &graph.initializer {
         let tensor = proto::tensor_from_proto(t, base_dir)?;
         imp.vals

@@ -131,6 +131,9 @@ impl NodeCx<'_> {
                     Val::Dyn(_) => unreachable!("all constant"),
                 })
                 .collect();
+            for t in &out_tys {
+                guard_constant(&t.shape, t.dtype)?;
+            }
             let orefs: Vec<&TensorType> = out_tys.iter().collect();
             let outs = trellis_interp::eval(&op, &ts, &orefs)
                 .map_err(|e| OpError::Bad(format!("folding constant {}: {e}", op.kind())))?;
@@ -659,11 +662,12 @@ import_table! {
                 return bad("value must hold one element");
             }
             guard_size(&shape)?;
-            let idx = vec![0usize; numel(&shape)];
+            guard_constant(&shape, value.dtype)?;
+            let data = value.data.repeated(numel(&shape));
             Ok(vec![Val::Const(Arc::new(Tensor {
                 dtype: value.dtype,
                 shape,
-                data: value.data.gather(&idx),
+                data,
             }))])
         },
         "Range" => {
@@ -674,6 +678,7 @@ import_table! {
             }
             let n = ((l0 - s0) / d0).ceil().max(0.0) as usize;
             guard_size(&[n])?;
+            guard_constant(&[n], s.dtype)?;
             let v: Vec<f64> = (0..n).map(|i| s0 + i as f64 * d0).collect();
             let data = trellis_ir::TensorData::from_f64(s.dtype, &v);
             Ok(vec![Val::Const(Arc::new(
@@ -747,6 +752,22 @@ fn guard_size(shape: &[usize]) -> R<()> {
         Some(n) if n <= 1 << 28 => Ok(()),
         _ => bad(format!("shape {shape:?} is absurdly large")),
     }
+}
+
+/// Refuses a constant the importer would materialise beyond the memory budget.
+fn guard_constant(shape: &[usize], dtype: trellis_ir::DType) -> R<()> {
+    let Some(budget) = trellis_ir::budget::memory_budget() else {
+        return Ok(());
+    };
+    let bytes = (numel(shape) as u64).saturating_mul(dtype.storage_bytes() as u64);
+    if bytes > budget {
+        return Err(OpError::Frontend(FrontendError::Memory {
+            what: format!("a constant of shape {shape:?} needs"),
+            need: trellis_ir::budget::human_bytes(bytes),
+            budget: trellis_ir::budget::human_bytes(budget),
+        }));
+    }
+    Ok(())
 }
 
 fn scalar_f32(t: &Tensor, what: &str) -> R<f32> {

@@ -16,6 +16,7 @@
 //!   breaks ties by node name.
 //! * **Costed.** [`cost`] counts parameters, MACs and FLOPs per node.
 
+pub mod budget;
 pub mod cost;
 pub mod graph;
 pub mod index;

@@ -61,6 +61,22 @@ impl TensorData {
         }
     }
 
+    /// A new storage of the same variant holding the whole of `self` `n` times over.
+    pub fn repeated(&self, n: usize) -> TensorData {
+        fn r<T: Copy>(v: &[T], n: usize) -> Vec<T> {
+            v.iter().copied().cycle().take(v.len() * n).collect()
+        }
+        match self {
+            TensorData::F32(v) => TensorData::F32(r(v, n)),
+            TensorData::F16(v) => TensorData::F16(r(v, n)),
+            TensorData::I64(v) => TensorData::I64(r(v, n)),
+            TensorData::I32(v) => TensorData::I32(r(v, n)),
+            TensorData::I8(v) => TensorData::I8(r(v, n)),
+            TensorData::U8(v) => TensorData::U8(r(v, n)),
+            TensorData::Bool(v) => TensorData::Bool(r(v, n)),
+        }
+    }
+
     /// Concatenation of several storages of the same variant; `None` when variants differ.
     pub fn concat(parts: &[&TensorData]) -> Option<TensorData> {
         let first = parts.first()?;

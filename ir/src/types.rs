@@ -62,6 +62,17 @@ impl DType {
         !self.is_float()
     }
 
+    /// Bytes per element as a [`crate::Tensor`] stores it (n-bit and bipolar values in
+    /// 32-bit integers, booleans one per byte).
+    pub fn storage_bytes(self) -> usize {
+        match self {
+            DType::F32 | DType::I32 | DType::Int { .. } | DType::Bipolar => 4,
+            DType::F16 => 2,
+            DType::I64 => 8,
+            DType::I8 | DType::U8 | DType::Bool => 1,
+        }
+    }
+
     /// Bits per element in a packed representation.
     pub fn bits(self) -> u32 {
         match self {

@@ -1,6 +1,10 @@
 //! `fold-constants`: evaluates every node whose inputs are all constants with the reference
 //! interpreter and replaces its outputs by constants. Numerics: exactly the interpreter's
 //! FP32 result, which is what the node would have computed at run time.
+//!
+//! Folded constants stay in memory with the graph, so under a memory budget
+//! ([`trellis_ir::budget`]) the pass refuses, before evaluating a node, a fold that would
+//! take the graph's constants beyond it.
 
 use crate::{Pass, PassError};
 use trellis_ir::{Graph, TensorType};
@@ -16,6 +20,17 @@ impl Pass for FoldConstants {
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         let mut changed = false;
         let order = crate::order(g)?;
+        let budget = trellis_ir::budget::memory_budget();
+        let bytes =
+            |ty: &TensorType| (ty.numel() as u64).saturating_mul(ty.dtype.storage_bytes() as u64);
+        let mut held: u64 = match budget {
+            Some(_) => g
+                .values()
+                .filter(|(_, v)| v.constant().is_some())
+                .map(|(_, v)| bytes(&v.ty))
+                .sum(),
+            None => 0,
+        };
         for n in order {
             let node = g.node(n).clone();
             if node.inputs.is_empty() || !node.inputs.iter().all(|&i| g.const_of(i).is_some()) {
@@ -33,6 +48,18 @@ impl Pass for FoldConstants {
                 .map(|&o| g.value(o).ty.clone())
                 .collect();
             let trefs: Vec<_> = tys.iter().collect();
+            if let Some(budget) = budget {
+                held = held.saturating_add(tys.iter().map(bytes).sum());
+                if held > budget {
+                    return Err(PassError::Memory(format!(
+                        "folding node {:?} ({}) would hold {} of constants, more than the memory budget of {} (--max-memory)",
+                        node.name,
+                        node.op.kind(),
+                        trellis_ir::budget::human_bytes(held),
+                        trellis_ir::budget::human_bytes(budget)
+                    )));
+                }
+            }
             let outs = trellis_interp::eval(&node.op, &refs, &trefs).map_err(|message| {
                 PassError::Node {
                     pass: "fold-constants",

@@ -49,6 +49,9 @@ pub enum PassError {
     /// A quantisation record does not fit the graph it is applied to.
     #[error("{0}")]
     Record(String),
+    /// A rewrite would take the graph beyond the memory budget.
+    #[error("{0}")]
+    Memory(String),
 }
 
 /// A graph rewrite.

@@ -171,14 +171,7 @@ fn concurrency(boards: usize, imp: &Imported) -> usize {
         }
     }
     let need = 8 * params + 2 * values + (64 << 20);
-    let available = std::fs::read_to_string("/proc/meminfo")
-        .ok()
-        .and_then(|m| {
-            m.lines()
-                .find(|l| l.starts_with("MemAvailable:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
-        })
-        .map_or(4 << 30, |kib| kib * 1024);
+    let available = crate::meminfo("MemAvailable").unwrap_or(4 << 30);
     ((available / need) as usize).clamp(1, boards.max(1))
 }
 
@@ -737,8 +730,14 @@ impl DeployFile {
     pub fn read(path: &std::path::Path) -> Result<DeployFile> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| bad(format!("cannot read {}: {e}", path.display())))?;
-        let de = toml::Deserializer::parse(&text)
-            .map_err(|e| bad(format!("{}: {e}", path.display())))?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses the text of the deployment file at `path` (which names it in errors and
+    /// anchors its relative paths).
+    pub fn parse(text: &str, path: &std::path::Path) -> Result<DeployFile> {
+        let de =
+            toml::Deserializer::parse(text).map_err(|e| bad(format!("{}: {e}", path.display())))?;
         let mut f: DeployFile = serde_path_to_error::deserialize(de)
             .map_err(|e| bad(format!("{}: {e}", path.display())))?;
         let base = path.parent().unwrap_or(std::path::Path::new("."));

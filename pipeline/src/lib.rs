@@ -97,14 +97,27 @@ impl PipelineError {
             | PipelineError::Model { .. }
             | PipelineError::Board(_)
             | PipelineError::Target(_)
-            | PipelineError::Write { .. } => true,
+            | PipelineError::Write { .. }
+            | PipelineError::Pass(PassError::Memory(_)) => true,
             PipelineError::Interp { source, .. } => matches!(
                 source,
-                InterpError::InputCount { .. } | InterpError::InputType { .. }
+                InterpError::InputCount { .. }
+                    | InterpError::InputType { .. }
+                    | InterpError::Memory { .. }
             ),
             PipelineError::Pass(_) | PipelineError::Internal(_) => false,
         }
     }
+}
+
+/// A field of `/proc/meminfo` (`MemTotal`, `MemAvailable`, …) in bytes; `None` where the
+/// file or the field is missing (not Linux).
+pub fn meminfo(field: &str) -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))
+        .and_then(|rest| rest.split_whitespace().next()?.parse::<u64>().ok())
+        .map(|kib| kib.saturating_mul(1024))
 }
 
 /// A bad-input error with a message.

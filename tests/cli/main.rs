@@ -315,6 +315,61 @@ fn absurd_attributes_and_shapes_exit_2() {
     }
 }
 
+/// Small files that need much memory are refused with the figure they need, before the
+/// memory is taken, at every stage that would take it: the file's own bytes, declared
+/// initialiser sizes (the data file does not even exist), constants folded at import, and
+/// a run's activations. Without the budget the same run gets past the check (and fails on
+/// the missing data file instead).
+#[test]
+fn memory_budget_refuses_before_allocating() {
+    let e = "models/fixtures/errors";
+    let run = |budget: &str, model: &str, input: &str| {
+        trellis(&[
+            "--max-memory",
+            budget,
+            "run",
+            &format!("{e}/{model}.onnx"),
+            "--input",
+            &format!("{e}/{input}.input.npy"),
+            "--out",
+            tmp(&format!("budget-{}", model.trim_start_matches("../")))
+                .to_str()
+                .unwrap(),
+        ])
+    };
+    assert_bad_input(
+        &run("2M", "../mobilenet_v2_050", "../mobilenet_v2_050"),
+        "needs about 5.3 MiB, more than the memory budget of 2.0 MiB (--max-memory)",
+    );
+    assert_bad_input(
+        &run("128M", "budget_initialiser", "budget_run"),
+        "its initialiser declares 1.0 GiB, more than the memory budget of 128.0 MiB",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "--max-memory",
+            "none",
+            "inspect",
+            &format!("{e}/budget_initialiser.onnx"),
+        ]),
+        "budget_missing.bin",
+    );
+    for model in ["budget_fold", "budget_expand"] {
+        assert_bad_input(
+            &run("128M", model, "budget_fold"),
+            "a constant of shape [8192, 8192] needs 256.0 MiB, more than the memory budget of 128.0 MiB",
+        );
+    }
+    assert_bad_input(
+        &run("128M", "budget_run", "budget_run"),
+        "running the model needs about 3.0 GiB (0 B of constants, 2.0 GiB of activations at the peak, 1.0 GiB of kernel scratch), more than the memory budget of 128.0 MiB",
+    );
+    assert_bad_input(
+        &trellis(&["--max-memory", "lots", "boards"]),
+        "\"lots\" is not a size",
+    );
+}
+
 #[test]
 fn external_data_symlink_leaving_the_directory_is_refused() {
     let dir = tmp("symlink");

@@ -29,6 +29,7 @@ mod gemm;
 pub mod isa;
 pub mod linalg;
 mod mac;
+pub mod memory;
 pub mod movement;
 pub mod pool;
 pub mod quant;
@@ -72,6 +73,16 @@ pub enum InterpError {
     /// The graph is cyclic or references a removed value.
     #[error("the graph cannot be scheduled: {0}")]
     Malformed(String),
+    /// Running the graph would need more memory than the budget allows.
+    #[error(
+        "running the model needs about {need}, more than the memory budget of {budget} (--max-memory)"
+    )]
+    Memory {
+        /// The estimate, in words ([`memory::MemoryNeed`]'s display).
+        need: String,
+        /// The budget, in words.
+        budget: String,
+    },
 }
 
 /// Why a kernel cannot compute: its inputs do not fit the op (a verified graph never gets
@@ -147,6 +158,7 @@ pub(crate) fn schedule(
             });
         }
     }
+    memory::check_budget(g)?;
     let order = g.topo_order().map_err(|n| {
         InterpError::Malformed(format!("node {:?} lies on a cycle", g.node(n).name))
     })?;
