@@ -622,11 +622,17 @@ impl Op {
                 }
                 let mut out = [0usize; 2];
                 for i in 0..2 {
-                    let full = c.strides[i] * (x.shape[2 + i].max(1) - 1)
-                        + c.output_padding[i]
-                        + (c.kernel[i] - 1) * c.dilations[i]
-                        + 1;
-                    let cut = c.pads[i] + c.pads[i + 2];
+                    let full = c.strides[i]
+                        .checked_mul(x.shape[2 + i].max(1) - 1)
+                        .and_then(|v| v.checked_add(c.output_padding[i]))
+                        .and_then(|v| {
+                            v.checked_add(
+                                c.kernel[i].saturating_sub(1).checked_mul(c.dilations[i])?,
+                            )
+                        })
+                        .and_then(|v| v.checked_add(1))
+                        .ok_or("strides, kernel or dilations are absurdly large")?;
+                    let cut = c.pads[i].saturating_add(c.pads[i + 2]);
                     if full <= cut {
                         return Err("padding removes the whole output".into());
                     }
@@ -842,7 +848,10 @@ impl Op {
                 }
                 let mut s = Vec::with_capacity(r);
                 for i in 0..r {
-                    let n = x.shape[i] as i64 + pads[i] + pads[i + r];
+                    let n = (x.shape[i] as i64)
+                        .checked_add(pads[i])
+                        .and_then(|n| n.checked_add(pads[i + r]))
+                        .ok_or_else(|| format!("pads {pads:?} overflow axis {i} of {x}"))?;
                     if n < 0 {
                         return Err(format!("pads {pads:?} crop axis {i} of {x} below zero"));
                     }
@@ -938,8 +947,14 @@ fn conv_out(
     if kernel == 0 || stride == 0 || dilation == 0 {
         return Err("kernel, stride and dilation must be positive".into());
     }
-    let eff = (kernel - 1) * dilation + 1;
-    let padded = len + pad_total;
+    let too_large = || {
+        format!("kernel {kernel} × dilation {dilation} with padding {pad_total} is absurdly large")
+    };
+    let eff = (kernel - 1)
+        .checked_mul(dilation)
+        .and_then(|e| e.checked_add(1))
+        .ok_or_else(too_large)?;
+    let padded = len.checked_add(pad_total).ok_or_else(too_large)?;
     if padded < eff {
         return Err(format!(
             "window of {eff} does not fit an axis of {len} with {pad_total} padding"
@@ -969,7 +984,7 @@ fn window_out(
             x[2 + i],
             kernel[i],
             strides[i],
-            pads[i] + pads[i + 2],
+            pads[i].saturating_add(pads[i + 2]),
             dilations[i],
             ceil,
         )?;

@@ -35,6 +35,14 @@ impl Quant {
     }
 
     fn check_message(&self, shape: &[usize]) -> Result<(), String> {
+        // an n-bit type read from a file may name any width; only 1 to 32 bits exist
+        if let DType::Int { bits, signed } = self.dtype
+            && DType::int(bits, signed) != Some(self.dtype)
+        {
+            return Err(format!(
+                "an integer of {bits} bits is not a storage type (n-bit types have 1 to 32 bits, apart from 8 and 32 which are i8/u8/i32)"
+            ));
+        }
         let Some((lo, hi)) = self.dtype.int_range().filter(|_| self.dtype != DType::Bool) else {
             return Err(format!("{} is not an integer storage type", self.dtype));
         };

@@ -168,6 +168,12 @@ pub struct QuantizedFolder {
     pub record: QuantizedModel,
 }
 
+/// Parses the text of a `quantized.json` record, naming the JSON path of any error.
+pub fn parse_record(text: &str) -> std::result::Result<QuantizedModel, String> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    serde_path_to_error::deserialize(&mut de).map_err(|e| e.to_string())
+}
+
 /// The quantised folder at `path`, if it is one (a folder holding `quantized.json`).
 pub fn quantized_folder(path: &Path) -> Result<Option<QuantizedFolder>> {
     let rec_path = path.join("quantized.json");
@@ -176,9 +182,7 @@ pub fn quantized_folder(path: &Path) -> Result<Option<QuantizedFolder>> {
     }
     let text = std::fs::read_to_string(&rec_path)
         .map_err(|e| bad(format!("{}: {e}", rec_path.display())))?;
-    let mut de = serde_json::Deserializer::from_str(&text);
-    let record: QuantizedModel = serde_path_to_error::deserialize(&mut de)
-        .map_err(|e| bad(format!("{}: {e}", rec_path.display())))?;
+    let record = parse_record(&text).map_err(|e| bad(format!("{}: {e}", rec_path.display())))?;
     let onnx = confined(path, &record.model)?;
     Ok(Some(QuantizedFolder {
         dir: path.to_path_buf(),

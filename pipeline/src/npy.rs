@@ -17,17 +17,73 @@ pub fn write(t: &Tensor) -> Result<Vec<u8>, NpyError> {
     write_npy(t).map_err(NpyError)
 }
 
+/// Longest header read: numpy's own `max_header_size` (a plain array's header is under
+/// 200 bytes).
+const MAX_HEADER: usize = 10_000;
+
+/// Checks the header's framing before its Python literal is parsed: the magic, a length
+/// inside the file and under [`MAX_HEADER`], and brackets nested at most four deep (a
+/// plain array's header nests two; the literal parser's time grows steeply with depth).
+fn check_header(bytes: &[u8]) -> Result<(), String> {
+    if !bytes.starts_with(b"\x93NUMPY") || bytes.len() < 10 {
+        return Err("not a valid .npy file: no \\x93NUMPY magic".into());
+    }
+    let (len, start) = match bytes[6] {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 if bytes.len() >= 12 => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
+        v => return Err(format!("not a valid .npy file: format version {v}")),
+    };
+    if len > MAX_HEADER || start + len > bytes.len() {
+        return Err(format!(
+            "not a valid .npy file: a header of {len} bytes (at most {MAX_HEADER}, inside the file)"
+        ));
+    }
+    let mut depth = 0usize;
+    for &b in &bytes[start..start + len] {
+        match b {
+            b'{' | b'[' | b'(' => depth += 1,
+            b'}' | b']' | b')' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+        if depth > 4 {
+            return Err("not a valid .npy file: the header nests brackets too deep".into());
+        }
+    }
+    Ok(())
+}
+
 fn read_npy(bytes: &[u8]) -> Result<Tensor, String> {
+    check_header(bytes)?;
     let mut r = bytes;
-    let f = npyz::NpyFile::new(&mut r).map_err(|e| format!("not a valid .npy file: {e}"))?;
+    let header =
+        npyz::NpyHeader::from_reader(&mut r).map_err(|e| format!("not a valid .npy file: {e}"))?;
+    let present = r.len() as u64;
+    let f = npyz::NpyFile::with_header(header, r);
     if f.order() == npyz::Order::Fortran {
         return Err(
             "Fortran-ordered arrays are not supported; save with np.ascontiguousarray".into(),
         );
     }
     let shape: Vec<usize> = f.shape().iter().map(|&d| d as usize).collect();
-    let n: usize = shape.iter().product();
     let ty = f.dtype().descr();
+    // the header's promise is checked against the bytes that follow it before any element
+    // is read, so a header cannot make the reader allocate what the file does not hold
+    let width: u64 = match ty.as_str() {
+        "'<f8'" | "'<i8'" => 8,
+        "'<f4'" | "'<i4'" => 4,
+        "'<f2'" => 2,
+        _ => 1,
+    };
+    let n = shape
+        .iter()
+        .try_fold(1u64, |acc, &d| acc.checked_mul(d as u64))
+        .filter(|&n| n.checked_mul(width).is_some_and(|b| b <= present))
+        .ok_or_else(|| {
+            format!("the header promises shape {shape:?} but the file holds only {present} bytes of data")
+        })? as usize;
     let io = |e: std::io::Error| format!("cannot read the array data: {e}");
     let data = match ty.as_str() {
         "'<f4'" => TensorData::F32(f.into_vec::<f32>().map_err(io)?),

@@ -926,6 +926,26 @@ pub fn check(m: &Model) -> Result<(), TfliteError> {
                 t.name, t.shape
             ));
         }
+        // a constant's declared size must be what its buffer holds (the verifier already
+        // keeps every buffer inside the file)
+        let data = &m.buffers[t.buffer as usize];
+        if !data.is_empty() && t.ty.size() > 0 {
+            let declared = t
+                .shape
+                .iter()
+                .try_fold(t.ty.size() as u64, |acc, &d| acc.checked_mul(d as u64));
+            if declared != Some(data.len() as u64) {
+                return bad(format!(
+                    "tensor {i} ({:?}) declares shape {:?} of {} ({} bytes) but its buffer {} holds {} bytes",
+                    t.name,
+                    t.shape,
+                    t.ty.name(),
+                    declared.map_or("too many".to_string(), |b| b.to_string()),
+                    t.buffer,
+                    data.len()
+                ));
+            }
+        }
     }
     for (i, o) in m.operators.iter().enumerate() {
         if o.opcode as usize >= m.opcodes.len() {

@@ -91,8 +91,12 @@ fn check_box(b: [f64; 4], path: &Path, line: Option<usize>) -> Result<[f64; 4], 
 
 /// Reads a Pascal VOC annotation file.
 pub fn read_voc(path: &Path) -> Result<Vec<GroundTruth>, MetricsError> {
-    let text = read(path)?;
-    let doc = roxmltree::Document::parse(&text)
+    parse_voc(&read(path)?, path)
+}
+
+/// Parses the text of a Pascal VOC annotation file; `path` names it in errors.
+pub fn parse_voc(text: &str, path: &Path) -> Result<Vec<GroundTruth>, MetricsError> {
+    let doc = roxmltree::Document::parse(text)
         .map_err(|e| malformed(path, Some(e.pos().row as usize), e.to_string()))?;
     let root = doc.root_element();
     if root.tag_name().name() != "annotation" {
