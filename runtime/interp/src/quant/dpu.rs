@@ -249,4 +249,100 @@ mod tests {
         .unwrap();
         assert_eq!(y[0].data, vec![-2, -2, 0]);
     }
+
+    /// `n / 2^d` rounded half up (toward +∞ on a tie) and clamped to int8, in exact integer
+    /// arithmetic: the reference for every DPU shift.
+    fn half_up(n: i128, d: u32) -> i32 {
+        let r = if d == 0 {
+            n
+        } else {
+            (n + (1i128 << (d - 1))).div_euclid(1i128 << d)
+        };
+        r.clamp(-128, 127) as i32
+    }
+
+    /// `Σ terms[k].0 · 2^terms[k].1` as `n / 2^d` with integer `n` (exponents may be
+    /// negative).
+    fn exact(terms: &[(i128, i32)]) -> (i128, u32) {
+        let d = terms.iter().map(|t| -t.1).max().unwrap_or(0).max(0);
+        let n = terms.iter().map(|&(v, e)| v << (e + d)).sum();
+        (n, d as u32)
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(512))]
+
+        /// A convolution's accumulate, bias alignment and output shift against exact
+        /// rational arithmetic, over every fix-position combination the DPU meets.
+        #[test]
+        fn conv_shifts_are_exact(
+            cin in 1usize..12,
+            len in 1usize..4,
+            px in -2i32..8, pw in 0i32..10, pb in -2i32..10, po in -4i32..10,
+            seed in proptest::prelude::any::<u64>(),
+        ) {
+            let mut state = seed | 1;
+            let mut next = || {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state % 256) as i32 - 128
+            };
+            let xs: Vec<i32> = (0..cin * len).map(|_| next()).collect();
+            let ws: Vec<i32> = (0..cin).map(|_| next()).collect();
+            let b = next();
+            let x = QTensor { shape: vec![1, cin, 1, len], data: xs.clone(), q: p2(px) };
+            let w = Tensor::from_f32(
+                vec![1, cin, 1, 1],
+                ws.iter().map(|&v| v as f32 * trellis_ir::pow2(-pw) as f32).collect(),
+            );
+            let bias = Tensor::from_f32(vec![1], vec![b as f32 * trellis_ir::pow2(-pb) as f32]);
+            let op = Op::Conv(Conv {
+                kernel: [1, 1], strides: [1, 1], pads: [0; 4], dilations: [1, 1], group: 1,
+            });
+            let out = TensorType::f32(vec![1, 1, 1, len]);
+            let (wq, bq) = (p2(pw), p2(pb));
+            let args = [Arg::Q(&x), Arg::Const(&w, Some(&wq)), Arg::Const(&bias, Some(&bq))];
+            let y = kernel(&op, &args, &[&p2(po)], &[&out]).unwrap().unwrap();
+            for j in 0..len {
+                let acc: i128 = (0..cin).map(|c| ws[c] as i128 * xs[c * len + j] as i128).sum();
+                // acc in units 2^-(pw+px), the bias in 2^-pb; the output in 2^-po
+                let (n, d) = exact(&[(acc, po - pw - px), (b as i128, po - pb)]);
+                proptest::prop_assert_eq!(y[0].data[j], half_up(n, d), "column {}", j);
+            }
+        }
+
+        /// Element-wise add and multiply of operands at any two positions, and the
+        /// LeakyReLU of 26/256, against exact rational arithmetic.
+        #[test]
+        fn eltwise_and_leaky_shifts_are_exact(
+            a in -128i32..128, c in -128i32..128,
+            p1 in -4i32..10, p2_ in -4i32..10, po in -4i32..10,
+        ) {
+            let (qa, qc) = (
+                QTensor { shape: vec![1], data: vec![a], q: p2(p1) },
+                QTensor { shape: vec![1], data: vec![c], q: p2(p2_) },
+            );
+            let out = TensorType::f32(vec![1]);
+            let run = |b: BinaryOp| {
+                kernel(&Op::Binary(b), &[Arg::Q(&qa), Arg::Q(&qc)], &[&p2(po)], &[&out])
+                    .unwrap().unwrap()[0].data[0]
+            };
+            let (n, d) = exact(&[(a as i128, po - p1), (c as i128, po - p2_)]);
+            proptest::prop_assert_eq!(run(BinaryOp::Add), half_up(n, d));
+            let (n, d) = exact(&[(a as i128, po - p1), (-(c as i128), po - p2_)]);
+            proptest::prop_assert_eq!(run(BinaryOp::Sub), half_up(n, d));
+            let (n, d) = exact(&[(a as i128 * c as i128, po - p1 - p2_)]);
+            proptest::prop_assert_eq!(run(BinaryOp::Mul), half_up(n, d));
+            let leaky = kernel(
+                &Op::LeakyRelu { alpha: 26.0 / 256.0 }, &[Arg::Q(&qa)], &[&p2(po)], &[&out],
+            ).unwrap().unwrap()[0].data[0];
+            let (n, d) = if a >= 0 {
+                exact(&[(a as i128, po - p1)])
+            } else {
+                exact(&[(a as i128 * 26, po - p1 - 8)])
+            };
+            proptest::prop_assert_eq!(leaky, half_up(n, d));
+        }
+    }
 }
