@@ -139,7 +139,11 @@ pub fn run(job: &RunJob) -> Result<RunOutcome> {
         inputs.push(t);
     }
     let interp_err = |source| crate::PipelineError::Interp {
-        what: "the interpreter failed".into(),
+        what: match source {
+            trellis_interp::InterpError::Memory { .. } => "cannot run the model",
+            _ => "the interpreter failed",
+        }
+        .into(),
         source,
     };
     let started = std::time::Instant::now();

@@ -362,7 +362,7 @@ fn memory_budget_refuses_before_allocating() {
     }
     assert_bad_input(
         &run("128M", "budget_run", "budget_run"),
-        "running the model needs about 3.0 GiB (0 B of constants, 2.0 GiB of activations at the peak, 1.0 GiB of kernel scratch), more than the memory budget of 128.0 MiB",
+        "cannot run the model: the run needs about 3.0 GiB (0 B of constants, 2.0 GiB of activations at the peak, 1.0 GiB of kernel scratch), more than the memory budget of 128.0 MiB",
     );
     assert_bad_input(
         &trellis(&["--max-memory", "lots", "boards"]),

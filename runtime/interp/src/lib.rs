@@ -74,9 +74,7 @@ pub enum InterpError {
     #[error("the graph cannot be scheduled: {0}")]
     Malformed(String),
     /// Running the graph would need more memory than the budget allows.
-    #[error(
-        "running the model needs about {need}, more than the memory budget of {budget} (--max-memory)"
-    )]
+    #[error("the run needs about {need}, more than the memory budget of {budget} (--max-memory)")]
     Memory {
         /// The estimate, in words ([`memory::MemoryNeed`]'s display).
         need: String,
