@@ -132,7 +132,7 @@ impl NodeCx<'_> {
                 })
                 .collect();
             for t in &out_tys {
-                guard_constant(&t.shape, t.dtype)?;
+                guard_constant(t)?;
             }
             let orefs: Vec<&TensorType> = out_tys.iter().collect();
             let outs = trellis_interp::eval(&op, &ts, &orefs)
@@ -662,7 +662,7 @@ import_table! {
                 return bad("value must hold one element");
             }
             guard_size(&shape)?;
-            guard_constant(&shape, value.dtype)?;
+            guard_constant(&TensorType::new(value.dtype, shape.clone()))?;
             let data = value.data.repeated(numel(&shape));
             Ok(vec![Val::Const(Arc::new(Tensor {
                 dtype: value.dtype,
@@ -678,7 +678,7 @@ import_table! {
             }
             let n = ((l0 - s0) / d0).ceil().max(0.0) as usize;
             guard_size(&[n])?;
-            guard_constant(&[n], s.dtype)?;
+            guard_constant(&TensorType::new(s.dtype, vec![n]))?;
             let v: Vec<f64> = (0..n).map(|i| s0 + i as f64 * d0).collect();
             let data = trellis_ir::TensorData::from_f64(s.dtype, &v);
             Ok(vec![Val::Const(Arc::new(
@@ -755,14 +755,14 @@ fn guard_size(shape: &[usize]) -> R<()> {
 }
 
 /// Refuses a constant the importer would materialise beyond the memory budget.
-fn guard_constant(shape: &[usize], dtype: trellis_ir::DType) -> R<()> {
+fn guard_constant(ty: &TensorType) -> R<()> {
     let Some(budget) = trellis_ir::budget::memory_budget() else {
         return Ok(());
     };
-    let bytes = (numel(shape) as u64).saturating_mul(dtype.storage_bytes() as u64);
+    let bytes = ty.storage_bytes();
     if bytes > budget {
         return Err(OpError::Frontend(FrontendError::Memory {
-            what: format!("a constant of shape {shape:?} needs"),
+            what: format!("a constant of shape {:?} needs", ty.shape),
             need: trellis_ir::budget::human_bytes(bytes),
             budget: trellis_ir::budget::human_bytes(budget),
         }));

@@ -109,7 +109,44 @@ struct Builder<'a, 'b> {
     count: usize,
 }
 
-impl Builder<'_, '_> {
+impl<'a, 'b> Builder<'a, 'b> {
+    fn new(u: &'a mut Unstructured<'b>) -> Self {
+        Builder {
+            u,
+            nodes: vec![],
+            inits: vec![],
+            vals: vec![],
+            shapes: BTreeMap::new(),
+            count: 0,
+        }
+    }
+
+    /// The model of the nodes and initialisers made, at [`OPSET`].
+    fn finish(
+        self,
+        name: &str,
+        input: Vec<pb::ValueInfoProto>,
+        output: Vec<pb::ValueInfoProto>,
+    ) -> pb::ModelProto {
+        pb::ModelProto {
+            ir_version: 8,
+            producer_name: "trellis-fuzz".into(),
+            opset_import: vec![pb::OperatorSetIdProto {
+                domain: String::new(),
+                version: OPSET,
+            }],
+            graph: Some(pb::GraphProto {
+                name: name.into(),
+                node: self.nodes,
+                initializer: self.inits,
+                input,
+                output,
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
+    }
+
     fn fresh(&mut self, base: &str) -> String {
         self.count += 1;
         format!("{base}{}", self.count)
@@ -527,14 +564,7 @@ impl RandomGraph {
     /// Builds a graph from `u`'s bytes (an exhausted `u` reads as zeros, so every byte
     /// string gives a graph).
     pub fn generate(u: &mut Unstructured<'_>) -> Result<RandomGraph> {
-        let mut b = Builder {
-            u,
-            nodes: vec![],
-            inits: vec![],
-            vals: vec![],
-            shapes: BTreeMap::new(),
-            count: 0,
-        };
+        let mut b = Builder::new(u);
         let mut inputs = vec![];
         for i in 0..b.small(1, 2)? {
             let shape = if b.u.arbitrary::<u8>()? < 200 {
@@ -573,26 +603,10 @@ impl RandomGraph {
             let o = b.u.choose(&made_vals)?;
             outputs.push(value_info(&o.name, &o.shape));
         }
-        let model = pb::ModelProto {
-            ir_version: 8,
-            producer_name: "trellis-fuzz".into(),
-            opset_import: vec![pb::OperatorSetIdProto {
-                domain: String::new(),
-                version: OPSET,
-            }],
-            graph: Some(pb::GraphProto {
-                name: "random".into(),
-                node: b.nodes,
-                initializer: b.inits,
-                input: inputs,
-                output: outputs,
-                ..Default::default()
-            }),
-            ..Default::default()
-        };
+        let shapes = std::mem::take(&mut b.shapes);
         Ok(RandomGraph {
-            model,
-            shapes: b.shapes,
+            model: b.finish("random", inputs, outputs),
+            shapes,
         })
     }
 
@@ -662,14 +676,7 @@ impl RandomGraph {
 pub fn small_cnn() -> Vec<u8> {
     // A fixed byte stream is not needed: the network is written out directly.
     let mut u = Unstructured::new(&[]);
-    let mut b = Builder {
-        u: &mut u,
-        nodes: vec![],
-        inits: vec![],
-        vals: vec![],
-        shapes: BTreeMap::new(),
-        count: 0,
-    };
+    let mut b = Builder::new(&mut u);
     let weights = |n: usize, seed: usize| -> Vec<f32> {
         (0..n)
             .map(|i| (((i * 7 + seed * 13) % 17) as f32 - 8.0) / 16.0)
@@ -727,22 +734,10 @@ pub fn small_cnn() -> Vec<u8> {
         vec![attr_int("transB", 1)],
         vec![1, 5],
     );
-    pb::ModelProto {
-        ir_version: 8,
-        producer_name: "trellis-fuzz".into(),
-        opset_import: vec![pb::OperatorSetIdProto {
-            domain: String::new(),
-            version: OPSET,
-        }],
-        graph: Some(pb::GraphProto {
-            name: "small_cnn".into(),
-            node: b.nodes,
-            initializer: b.inits,
-            input: vec![value_info("x", &[1, 3, 8, 8])],
-            output: vec![value_info(&y.name, &y.shape)],
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
+    b.finish(
+        "small_cnn",
+        vec![value_info("x", &[1, 3, 8, 8])],
+        vec![value_info(&y.name, &y.shape)],
+    )
     .encode_to_vec()
 }

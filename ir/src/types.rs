@@ -181,6 +181,16 @@ impl TensorType {
     pub fn numel(&self) -> usize {
         numel(&self.shape)
     }
+
+    /// Bytes a tensor of this type occupies as Trellis stores it (saturating, so an
+    /// absurd declared shape reads as too large rather than wrapping).
+    pub fn storage_bytes(&self) -> u64 {
+        self.shape
+            .iter()
+            .fold(self.dtype.storage_bytes() as u64, |acc, &d| {
+                acc.saturating_mul(d as u64)
+            })
+    }
 }
 
 impl fmt::Display for TensorType {

@@ -21,13 +21,11 @@ impl Pass for FoldConstants {
         let mut changed = false;
         let order = crate::order(g)?;
         let budget = trellis_ir::budget::memory_budget();
-        let bytes =
-            |ty: &TensorType| (ty.numel() as u64).saturating_mul(ty.dtype.storage_bytes() as u64);
         let mut held: u64 = match budget {
             Some(_) => g
                 .values()
                 .filter(|(_, v)| v.constant().is_some())
-                .map(|(_, v)| bytes(&v.ty))
+                .map(|(_, v)| v.ty.storage_bytes())
                 .sum(),
             None => 0,
         };
@@ -49,7 +47,7 @@ impl Pass for FoldConstants {
                 .collect();
             let trefs: Vec<_> = tys.iter().collect();
             if let Some(budget) = budget {
-                held = held.saturating_add(tys.iter().map(bytes).sum());
+                held = held.saturating_add(tys.iter().map(TensorType::storage_bytes).sum());
                 if held > budget {
                     return Err(PassError::Memory(format!(
                         "folding node {:?} ({}) would hold {} of constants, more than the memory budget of {} (--max-memory)",

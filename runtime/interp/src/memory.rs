@@ -19,7 +19,7 @@
 use crate::InterpError;
 use std::collections::HashMap;
 use trellis_ir::budget::human_bytes;
-use trellis_ir::{Graph, Op, TensorType, ValueDef};
+use trellis_ir::{Graph, Op, ValueDef};
 
 /// Bytes a run needs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -54,10 +54,6 @@ impl std::fmt::Display for MemoryNeed {
     }
 }
 
-fn bytes(ty: &TensorType) -> u64 {
-    (ty.numel() as u64).saturating_mul(ty.dtype.storage_bytes() as u64)
-}
-
 /// The working buffer of one node's kernel, bytes.
 fn node_scratch(g: &Graph, n: trellis_ir::NodeId) -> u64 {
     let node = g.node(n);
@@ -85,7 +81,7 @@ pub fn estimate(g: &Graph, threads: usize) -> Result<MemoryNeed, InterpError> {
     let mut need = MemoryNeed::default();
     for (_, v) in g.values() {
         if let ValueDef::Const(_) = v.def {
-            need.constants = need.constants.saturating_add(bytes(&v.ty));
+            need.constants = need.constants.saturating_add(v.ty.storage_bytes());
         }
     }
     let mut remaining: HashMap<trellis_ir::ValueId, usize> = HashMap::new();
@@ -95,12 +91,20 @@ pub fn estimate(g: &Graph, threads: usize) -> Result<MemoryNeed, InterpError> {
         }
     }
     let outputs: std::collections::HashSet<_> = g.outputs().iter().copied().collect();
-    let mut live: u64 = g.inputs().iter().map(|&v| bytes(&g.value(v).ty)).sum();
+    let mut live: u64 = g
+        .inputs()
+        .iter()
+        .map(|&v| g.value(v).ty.storage_bytes())
+        .sum();
     let mut peak = live;
     let (mut scratch, mut widest) = (0u64, 0u64);
     for &n in &order {
         let node = g.node(n);
-        let made: u64 = node.outputs.iter().map(|&o| bytes(&g.value(o).ty)).sum();
+        let made: u64 = node
+            .outputs
+            .iter()
+            .map(|&o| g.value(o).ty.storage_bytes())
+            .sum();
         live = live.saturating_add(made);
         peak = peak.max(live);
         scratch = scratch.max(node_scratch(g, n));
@@ -112,12 +116,12 @@ pub fn estimate(g: &Graph, threads: usize) -> Result<MemoryNeed, InterpError> {
             let r = remaining.get_mut(&i).expect("counted above");
             *r -= 1;
             if *r == 0 && !outputs.contains(&i) {
-                live = live.saturating_sub(bytes(&g.value(i).ty));
+                live = live.saturating_sub(g.value(i).ty.storage_bytes());
             }
         }
         for &o in &node.outputs {
             if !remaining.contains_key(&o) && !outputs.contains(&o) {
-                live = live.saturating_sub(bytes(&g.value(o).ty));
+                live = live.saturating_sub(g.value(o).ty.storage_bytes());
             }
         }
     }
@@ -152,7 +156,7 @@ pub fn check_budget(g: &Graph) -> Result<(), InterpError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use trellis_ir::{DType, Tensor, UnaryOp};
+    use trellis_ir::{DType, Tensor, TensorType, UnaryOp};
 
     fn f32s(shape: &[usize]) -> TensorType {
         TensorType::new(DType::F32, shape.to_vec())
