@@ -39,6 +39,8 @@ pub enum CentreArg {
     Weighted,
     /// k-means centre (eq. 4.9).
     Geometric,
+    /// Centre of the sphere fitted to the boxes the fruit explains.
+    Fit,
 }
 
 /// `trellis localize`.
@@ -56,8 +58,9 @@ pub struct LocalizeArgs {
     /// Gaussian σ as a fraction of the box size (thesis: 0.5 noise-free, 0.33 with noise).
     #[arg(long, default_value_t = 0.5)]
     sigma: f64,
-    /// Which centre of each cluster to report.
-    #[arg(long, value_enum, default_value = "weighted")]
+    /// Which centre of each fruit to report: the sphere fitted to its boxes (default), or
+    /// the thesis' weighted (eq. 4.10) or k-means (eq. 4.9) centre of its grid cells.
+    #[arg(long, value_enum, default_value = "fit")]
     centre: CentreArg,
     /// Grid resolution in metres (default: the file's, else 0.01).
     #[arg(long)]
@@ -68,6 +71,9 @@ pub struct LocalizeArgs {
     /// Mean fruit diameter in metres, for the EKF's range from box size.
     #[arg(long, default_value_t = 0.07)]
     fruit_diameter: f64,
+    /// Views in which a fruit must explain a box (capped at the views with detections).
+    #[arg(long, default_value_t = 3)]
+    min_views: usize,
     /// Print `{"objects": [{"position": [x, y, z], "confidence": c}, …], "elapsed_ms": t}`.
     #[arg(long)]
     json: bool,
@@ -120,6 +126,10 @@ pub struct SimulateArgs {
     /// observation file for `trellis localize`.
     #[arg(long, value_name = "FILE.json")]
     emit_observation: Option<PathBuf>,
+    /// Also write the fruits and leaves of that pass (for a world with a scene generator,
+    /// the scene drawn for run 0 of `--seed`), in the world file's `fruits`/`leaves` form.
+    #[arg(long, value_name = "FILE.json")]
+    emit_scene: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -146,15 +156,21 @@ fn centre(c: CentreArg) -> Centre {
     match c {
         CentreArg::Weighted => Centre::Weighted,
         CentreArg::Geometric => Centre::Geometric,
+        CentreArg::Fit => Centre::Fit,
     }
 }
 
 /// `trellis localize`.
 pub fn localize(a: LocalizeArgs) -> Result<(), Failure> {
+    let t_parse = std::time::Instant::now();
     let text = read(&a.obs)?;
     let obs = Observation::parse(&text).map_err(|e| {
         bad(anyhow::Error::new(e).context(format!("invalid observation file {}", a.obs.display())))
     })?;
+    let parse_ms = t_parse.elapsed().as_secs_f64() * 1e3;
+    if a.min_views < 2 {
+        return Err(bad(anyhow::anyhow!("--min-views must be at least 2")));
+    }
     if let Some(r) = a.resolution
         && !(r.is_finite() && r > 0.0)
     {
@@ -176,18 +192,42 @@ pub fn localize(a: LocalizeArgs) -> Result<(), Failure> {
         resolution: a.resolution,
         reject_ghosts: !a.keep_ghosts,
         fruit_diameter: a.fruit_diameter,
+        min_views: a.min_views,
         ..Default::default()
     };
     let t0 = std::time::Instant::now();
     let out = observation::localize(&obs, &opts).map_err(|e| bad(anyhow::Error::new(e)))?;
-    let elapsed_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let elapsed_ms = parse_ms + t0.elapsed().as_secs_f64() * 1e3;
+    let rejected: Vec<&trellis_perception::localise::objects::Hypothesis> = out
+        .hypotheses
+        .iter()
+        .filter(|h| h.reason.is_some())
+        .collect();
     if a.json {
         let objects: Vec<Value> = out
             .objects
             .iter()
-            .map(|o| json!({"position": [o.position.x, o.position.y, o.position.z], "confidence": o.confidence}))
+            .map(|o| {
+                let mut j = json!({"position": [o.position.x, o.position.y, o.position.z], "confidence": o.confidence});
+                if o.radius > 0.0 {
+                    j["radius"] = json!(o.radius);
+                }
+                j
+            })
             .collect();
-        println!("{}", json!({"objects": objects, "elapsed_ms": elapsed_ms}));
+        let mut stages = serde_json::Map::new();
+        stages.insert("parse".into(), json!(parse_ms));
+        for (name, ms) in &out.stages {
+            stages.insert((*name).into(), json!(ms));
+        }
+        let rejected: Vec<Value> = rejected
+            .iter()
+            .map(|h| json!({"position": [h.centre.x, h.centre.y, h.centre.z], "radius": h.radius, "views": h.views, "reason": h.reason}))
+            .collect();
+        println!(
+            "{}",
+            json!({"objects": objects, "rejected": rejected, "stages_ms": stages, "elapsed_ms": elapsed_ms})
+        );
         return Ok(());
     }
     println!(
@@ -214,7 +254,25 @@ pub fn localize(a: LocalizeArgs) -> Result<(), Failure> {
             i, o.position.x, o.position.y, o.position.z, o.confidence, sd
         );
     }
-    println!("elapsed {elapsed_ms:.1} ms");
+    if !rejected.is_empty() {
+        println!("rejected hypotheses:");
+        for h in &rejected {
+            println!(
+                "     {:>9.4} {:>9.4} {:>9.4}  r {:.1} mm, {} view(s): {}",
+                h.centre.x,
+                h.centre.y,
+                h.centre.z,
+                h.radius * 1e3,
+                h.views,
+                h.reason.as_deref().unwrap_or("")
+            );
+        }
+    }
+    let stages: Vec<String> = std::iter::once(("parse", parse_ms))
+        .chain(out.stages.iter().copied())
+        .map(|(n, ms)| format!("{n} {ms:.2}"))
+        .collect();
+    println!("elapsed {elapsed_ms:.1} ms ({} ms)", stages.join(", "));
     Ok(())
 }
 
@@ -223,6 +281,7 @@ fn metrics_json(m: &Metrics) -> Value {
         "mae": m.mae, "mse": m.mse, "rmse": m.rmse, "mape": m.mape,
         "euclidean": m.euclidean, "max_euclidean": m.max_euclidean,
         "matched": m.matched, "lost": m.lost, "spurious": m.spurious,
+        "findable": m.findable, "recall": m.recall,
     })
 }
 
@@ -324,6 +383,13 @@ pub fn simulate(a: SimulateArgs) -> Result<(), Failure> {
         }
         let obs = sim::observation_json(world, a.seed);
         let text = serde_json::to_string_pretty(&obs).map_err(internal)? + "\n";
+        output::write_one(path, text.as_bytes())
+            .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", path.display())))?;
+    }
+    if let Some(path) = &a.emit_scene {
+        let (_, world) = &configs[0];
+        let scene = sim::scene_json(world, a.seed);
+        let text = serde_json::to_string_pretty(&scene).map_err(internal)? + "\n";
         output::write_one(path, text.as_bytes())
             .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", path.display())))?;
     }

@@ -294,3 +294,272 @@ fn default_domain_follows_the_first_camera() {
         "{local:?}"
     );
 }
+
+#[test]
+fn occluded_boxes_match_an_independent_whole_image_renderer() {
+    // NumPy casts every pixel's ray against every fruit and leaf and keeps the nearest; the
+    // simulator rasterises each fruit in its own box with analytic edges where nothing hides
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("occlusion_reference");
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut truncated, mut hidden, mut compared) = (0, 0, 0);
+    for (name, seed) in [
+        ("truss.json", 1u64),
+        ("truss.json", 2),
+        ("bunch.json", 1),
+        ("wall.json", 1),
+    ] {
+        let w = world(name);
+        let spec = w.scene.unwrap();
+        let mut rng = sim::run_rng(seed, 0);
+        let scene = sim::draw_scene(&w, &spec, &mut rng);
+        let (dets, _) = sim::observe_scene(&w, &scene, &mut rng);
+        let obs_file = dir.join(format!("{name}_{seed}_obs.json"));
+        let scene_file = dir.join(format!("{name}_{seed}_scene.json"));
+        std::fs::write(&obs_file, sim::observation_json(&w, seed).to_string()).unwrap();
+        std::fs::write(&scene_file, sim::scene_json(&w, seed).to_string()).unwrap();
+        let out = std::process::Command::new(python())
+            .arg(repo_root().join("tests/python/occlusion_reference.py"))
+            .args([&obs_file, &scene_file])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let reference: Vec<std::collections::BTreeMap<String, serde_json::Value>> =
+            serde_json::from_slice(&out.stdout).unwrap();
+        for (v, (mine, theirs)) in dets.iter().zip(&reference).enumerate() {
+            for (key, r) in theirs {
+                let fruit: usize = key.parse().unwrap();
+                let vis = r["visible"].as_f64().unwrap();
+                let got = mine.iter().find(|d| d.fruit == fruit);
+                // the detector's threshold: at its edge either answer is right
+                if (vis - w.render.min_visible).abs() < 0.02 {
+                    continue;
+                }
+                match got {
+                    None => {
+                        assert!(
+                            vis < w.render.min_visible,
+                            "{name} view {v} fruit {fruit}: missed, {vis} visible"
+                        );
+                        hidden += 1;
+                    }
+                    Some(d) => {
+                        compared += 1;
+                        assert!(
+                            (d.visible - vis).abs() < 0.02,
+                            "{name} view {v} fruit {fruit}: visible {} vs {vis}",
+                            d.visible
+                        );
+                        let rb: Vec<f64> = r["bbox"]
+                            .as_array()
+                            .unwrap()
+                            .iter()
+                            .map(|x| x.as_f64().unwrap())
+                            .collect();
+                        for s in 0..4 {
+                            assert!(
+                                (d.bbox[s] - rb[s]).abs() <= 1.5,
+                                "{name} view {v} fruit {fruit}: {:?} vs {rb:?}",
+                                d.bbox
+                            );
+                        }
+                        truncated += d.truncated as usize;
+                    }
+                }
+            }
+            // nothing detected that the reference does not see
+            for d in mine {
+                assert!(
+                    theirs.contains_key(&d.fruit.to_string()),
+                    "{name} view {v}: fruit {} is invisible",
+                    d.fruit
+                );
+            }
+        }
+    }
+    assert!(
+        compared > 100 && truncated > 20 && hidden > 0,
+        "{compared} boxes, {truncated} truncated, {hidden} hidden"
+    );
+}
+
+/// A world of fixed fruits seen from views on an arc around `centre`, noise-free.
+fn arc_world(fruits: &[([f64; 3], f64)], centre: [f64; 3], distance: f64, views: usize) -> World {
+    let views: Vec<serde_json::Value> = (0..views)
+        .map(|i| {
+            let az = (-40.0 + 80.0 * i as f64 / (views - 1) as f64).to_radians();
+            let el = if i % 2 == 0 { 0.15 } else { -0.1 };
+            let p = [
+                centre[0] - distance * az.cos(),
+                centre[1] + distance * az.sin(),
+                centre[2] + distance * el,
+            ];
+            serde_json::json!({"position": p, "look_at": centre})
+        })
+        .collect();
+    let fruits: Vec<serde_json::Value> = fruits
+        .iter()
+        .map(|(c, r)| serde_json::json!({"centre": c, "radius": r}))
+        .collect();
+    let half = 0.25;
+    let text = serde_json::json!({
+        "camera": {"width": 640, "height": 480, "hfov_deg": 69.0},
+        "fruits": fruits,
+        "views": views,
+        "grid": {"min": [centre[0] - half, centre[1] - half, centre[2] - half],
+                 "max": [centre[0] + half, centre[1] + half, centre[2] + half], "resolution": 0.01},
+        "noise": {"min_visible": 0.15},
+        "filter": {"centre": "fit"}
+    });
+    World::parse(&text.to_string()).unwrap()
+}
+
+#[test]
+fn mixed_sizes_and_tight_groups_keep_every_fruit() {
+    // the two scenes a new user reported: a short arc of 2.5 cm and 5 cm fruits (one of
+    // three lost to the implied-diameter test), and six equal spheres touching (five lost)
+    let arc = arc_world(
+        &[
+            ([0.70, -0.09, 0.50], 0.025),
+            ([0.72, 0.0, 0.52], 0.05),
+            ([0.70, 0.09, 0.50], 0.025),
+        ],
+        [0.7, 0.0, 0.5],
+        0.5,
+        4,
+    );
+    let mut group = Vec::new();
+    for i in 0..3 {
+        for j in 0..2 {
+            group.push((
+                [
+                    0.7 + 0.01 * j as f64,
+                    -0.06 + 0.06 * i as f64,
+                    0.47 + 0.06 * j as f64,
+                ],
+                0.03,
+            ));
+        }
+    }
+    let group = arc_world(&group, [0.7, 0.0, 0.5], 0.5, 6);
+    for (name, w) in [("arc", &arc), ("group", &group)] {
+        let r = sim::simulate(w, &opts(SimMethod::Histogram, 1, true), &mut |_| {}).unwrap();
+        let m = r.histogram.unwrap();
+        assert_eq!((m.lost, m.spurious), (0, 0), "{name}: {m:?}");
+        assert!(m.max_euclidean < 0.003, "{name}: {m:?}");
+        // and the thesis' k-means does lose some, so the scenes test what they claim to
+        let plain = sim::simulate(w, &opts(SimMethod::Histogram, 1, false), &mut |_| {}).unwrap();
+        let p = plain.histogram.unwrap();
+        assert!(
+            p.lost + p.spurious > 0 || p.max_euclidean > 0.01,
+            "{name}: {p:?}"
+        );
+    }
+}
+
+#[test]
+fn presets_find_the_fruits_of_generated_scenes() {
+    // regression floors at the measured figures (book: localisation, generated scenes);
+    // the thesis' k-means on the same scenes for contrast
+    for (name, floor) in [
+        ("truss.json", 0.97),
+        ("wall.json", 1.0),
+        ("bunch.json", 0.88),
+    ] {
+        let w = world(name);
+        let runs = if name == "bunch.json" { 6 } else { 15 };
+        let r = sim::simulate(&w, &opts(SimMethod::Histogram, runs, true), &mut |_| {}).unwrap();
+        let m = r.histogram.unwrap();
+        assert!(m.findable > 50, "{name}: {m:?}");
+        assert!(
+            m.recall >= floor,
+            "{name}: recall {} < {floor}: {m:?}",
+            m.recall
+        );
+        assert!(m.euclidean < 0.002, "{name}: {m:?}");
+        assert!((m.spurious as f64) <= 2.0 * runs as f64, "{name}: {m:?}");
+        let plain =
+            sim::simulate(&w, &opts(SimMethod::Histogram, runs, false), &mut |_| {}).unwrap();
+        let p = plain.histogram.unwrap();
+        assert!(
+            p.recall < m.recall - 0.15,
+            "{name}: k-means {} vs {}",
+            p.recall,
+            m.recall
+        );
+    }
+}
+
+#[test]
+fn a_truncated_box_bounds_only_the_visible_side() {
+    // one fruit, four views; a leaf hides its right half in two of them. Read as whole,
+    // those boxes pull the fit off; marked truncated they only bound it
+    use trellis_perception::localise::scene::{Fruit, Leaf, RenderOptions, render};
+    let w = arc_world(&[([0.7, 0.0, 0.5], 0.04)], [0.7, 0.0, 0.5], 0.5, 4);
+    let fruit = Fruit {
+        centre: Vec3::new(0.7, 0.0, 0.5),
+        radius: 0.04,
+    };
+    let ropts = RenderOptions {
+        occlusion: true,
+        min_visible: 0.1,
+    };
+    let mut views = Vec::new();
+    for (i, pose) in w.views.iter().enumerate() {
+        let leaves: Vec<Leaf> = if i % 2 == 1 {
+            // between camera and fruit, offset to the camera's right
+            let (m, _) = pose.world_to_optical();
+            let right = m.transpose() * Vec3::x();
+            let toward = (pose.position - fruit.centre).normalize();
+            vec![Leaf {
+                centre: fruit.centre + toward * 0.1 + right * 0.045,
+                normal: toward,
+                radius: 0.04,
+            }]
+        } else {
+            vec![]
+        };
+        let d = render(&w.intrinsics, pose, &[fruit], &leaves, &ropts);
+        assert_eq!(d.len(), 1);
+        assert_eq!(d[0].truncated, i % 2 == 1);
+        views.push(observation::View {
+            pose: *pose,
+            boxes: vec![d[0].bbox],
+            truncated: vec![d[0].truncated],
+        });
+    }
+    let mut obs = Observation {
+        intrinsics: w.intrinsics,
+        views,
+        grid: None,
+        objects: None,
+    };
+    let run = |obs: &Observation| {
+        let out = observation::localize_on(
+            obs,
+            Some(w.grid.clone()),
+            &LocalizeOptions {
+                min_views: 2,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        out.objects
+            .iter()
+            .map(|o| (o.position - fruit.centre).norm())
+            .fold(f64::INFINITY, f64::min)
+    };
+    let marked = run(&obs);
+    for v in &mut obs.views {
+        v.truncated = vec![false];
+    }
+    let unmarked = run(&obs);
+    assert!(marked < 0.001, "marked truncated: {marked}");
+    assert!(
+        unmarked > 3.0 * marked.max(0.0005),
+        "unmarked {unmarked} vs marked {marked}"
+    );
+}

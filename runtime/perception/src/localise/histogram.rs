@@ -296,6 +296,12 @@ impl HistogramFilter {
     pub fn hits(&self) -> &[u16] {
         &self.hits
     }
+
+    /// The probabilities as they stand (call [`HistogramFilter::normalise`] first for a
+    /// maximum of one) and the hit counts.
+    pub fn state(&self) -> (&[f32], &[u16]) {
+        (&self.prob, &self.hits)
+    }
 }
 
 /// One z-slice of the grid in one view.

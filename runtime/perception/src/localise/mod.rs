@@ -5,21 +5,25 @@
 //!   (eqs. 4.1–4.6, Algorithm 1).
 //! - [`objects`]: turning the filtered grid into fruits: connected support, ghost rejection,
 //!   k-means and geometric or weighted centres (eqs. 4.9–4.10).
+//! - [`fit`]: fitting a sphere to the boxes it explains (the hypothesis test of ghost handling).
 //! - [`optim`]: a small augmented-Lagrangian optimiser for smooth constrained problems.
 //! - [`bve`]: the best-viewpoint estimator (eqs. 4.15–4.43).
 //! - [`ekf`]: the extended Kalman filter with the range measurement (eqs. 4.44–4.54).
 //! - [`ensemble`]: fusing estimates by their covariances.
 //! - [`observation`]: the observation file (`trellis localize`) and the three methods on it.
+//! - [`scene`]: plant scenes (trusses, bunches, walls, leaves) and the occlusion-aware camera.
 //! - [`sim`]: the bounding-box-camera simulator and the error metrics (eqs. 4.11–4.14).
 
 pub mod bve;
 pub mod camera;
 pub mod ekf;
 pub mod ensemble;
+pub mod fit;
 pub mod histogram;
 pub mod objects;
 pub mod observation;
 pub mod optim;
+pub mod scene;
 pub mod sim;
 
 use thiserror::Error;

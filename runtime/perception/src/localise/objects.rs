@@ -1,34 +1,44 @@
-//! From a filtered grid to fruits (§4.2.1.4): support, connected blobs, ghost rejection,
-//! k-means (eq. 4.9) and the geometric or weighted centre (eq. 4.10).
+//! From a filtered grid to fruits (§4.2.1.4): support, candidates, ghost handling by box
+//! assignment, and the fitted, geometric or weighted centre (eqs. 4.9–4.10).
 //!
 //! **Support.** A cell can hold a fruit only if it projected inside a detection box in every
-//! view: the intersection of the back-projected cones, the visual hull.
+//! view: the intersection of the back-projected cones, the visual hull. Its connected blobs
+//! (26-neighbourhood) and the local maxima of the filter's probability inside it are the
+//! *seeds*.
+//!
+//! **Hypotheses.** Each seed is grown into a sphere hypothesis by [`super::fit::fit`]: the
+//! sphere whose predicted boxes best agree with the observed ones, and the box it explains in
+//! each view. Seeds that converge to one sphere are one hypothesis.
 //!
 //! **Ghosts.** With several fruits and few views, cones of *different* fruits cross and the
-//! crossing is inside a box in every view too: a ghost blob that the thesis' k-means would
-//! take for a fruit. Two facts single ghosts out:
+//! crossing is inside a box in every view too: a ghost that the thesis' k-means takes for a
+//! fruit. A ghost explains no box of its own: every box it claims was made by a real fruit.
+//! So fruits are chosen as a cover of the boxes: repeatedly the hypothesis that explains the
+//! most boxes no chosen fruit explains yet (ties: the better fit), while it explains at least
+//! two; then a chosen fruit whose every box is also explained by other chosen fruits is
+//! dropped, because the views explain its boxes as well without it. A hypothesis must explain
+//! boxes in [`ExtractOptions::min_views`] views. Nothing compares the sizes of fruits: a
+//! small fruit beside a large one is as good a fruit as any. Every rejected hypothesis keeps
+//! its reason ([`Hypothesis::reason`]).
 //!
-//! 1. *Size consistency.* Seen from view v at depth z_v, a box of w × h pixels implies a fruit
-//!    diameter D_v = z_v · (w/f_x + h/f_y)/2. For a real fruit every view implies the same
-//!    diameter; a ghost borrows the boxes of fruits at other depths, so its implied diameters
-//!    disagree. The ratio max D_v / min D_v is the blob's inconsistency.
-//! 2. *Explaining away.* Each box was produced by one fruit. Blobs are accepted from the most
-//!    consistent down; a blob all of whose boxes (one per view) are already claimed by
-//!    accepted blobs adds no evidence of its own and is a ghost.
+//! Boxes no fruit explains after the first cover (a fruit outside the hull because a leaf or a
+//! dropped detection hid it in some view, or truncated boxes) seed a second round: the
+//! crossings of the rays through box centres of two views, fitted and covered again with
+//! every hypothesis.
 //!
-//! A blob whose inconsistency exceeds [`ExtractOptions::ghost_ratio`] or that is explained
-//! away is discarded. Blobs lighter than [`ExtractOptions::min_mass`] of the heaviest are
-//! discarded too (slivers at box corners). k-means then runs over the cells of the kept
-//! blobs, started at the blob centres, and the centres follow eq. 4.10 with the weights
-//! normalised by their sum (the thesis' printed 1/N is a typo for the weight sum).
+//! **Centres.** [`Centre::Fit`] reports the fitted sphere's centre. [`Centre::Weighted`] and
+//! [`Centre::Geometric`] follow the thesis: k-means (eq. 4.9) over the support cells of the
+//! blobs that hold a fruit, seeded at the fruits, and the weighted centre of eq. 4.10 (the
+//! weights divided by their sum — the printed 1/N is a typo) or the k-means centre. A fruit
+//! with no support cell (hidden in some view) keeps its fitted centre.
 //!
-//! **Never invent a fruit.** When fewer consistent blobs than fruits are left — a fruit was
-//! missed in some view, so no cell is inside a box in every view — fewer fruits are
-//! reported. The thesis' k-means would split a real fruit or take a ghost to make up the
-//! count; with ghost rejection off ([`ExtractOptions::reject_ghosts`]) that is what
-//! happens, seeded at the farthest points.
+//! **Never invent a fruit.** When a fruit was missed in so many views that it explains boxes
+//! in fewer than `min_views`, fewer fruits are reported. With ghost handling off
+//! ([`ExtractOptions::reject_ghosts`]) the thesis' plain k-means runs over every blob, seeded
+//! at the farthest points, with as many clusters as fruits.
 
 use super::camera::{Intrinsics, Pose};
+use super::fit::{self, FitOptions, FitView, SphereFit};
 use super::histogram::{BBox, HistogramFilter};
 use super::{Mat3, Vec3};
 
@@ -39,6 +49,8 @@ pub enum Centre {
     Geometric,
     /// The probability-weighted centre (eq. 4.10).
     Weighted,
+    /// The centre of the sphere fitted to the boxes the fruit explains.
+    Fit,
 }
 
 /// Options for [`extract`].
@@ -50,12 +62,16 @@ pub struct ExtractOptions {
     pub centre: Centre,
     /// Reject ghosts (on by default); off reproduces the thesis' plain k-means.
     pub reject_ghosts: bool,
-    /// Largest accepted ratio of implied fruit diameters between views.
-    pub ghost_ratio: f64,
-    /// Blobs lighter than this fraction of the heaviest blob's mass are dropped.
+    /// Seeds lighter than this fraction of the most probable cell are not tried, and with
+    /// ghosts kept, blobs lighter than this fraction of the heaviest are dropped.
     pub min_mass: f64,
-    /// σ of a box centre as a fraction of the box size, for the covariance of each centre.
+    /// σ of a box centre as a fraction of the box size, for the covariance of each centre
+    /// and the fit.
     pub box_noise: f64,
+    /// Views in which a fruit must explain a box (capped at the views with detections).
+    pub min_views: usize,
+    /// Matching and fitting.
+    pub fit: FitOptions,
 }
 
 impl Default for ExtractOptions {
@@ -64,9 +80,10 @@ impl Default for ExtractOptions {
             objects: None,
             centre: Centre::Weighted,
             reject_ghosts: true,
-            ghost_ratio: 1.5,
             min_mass: 0.01,
             box_noise: 0.05,
+            min_views: 3,
+            fit: FitOptions::default(),
         }
     }
 }
@@ -80,6 +97,8 @@ pub struct ViewRef<'a> {
     pub pose: &'a Pose,
     /// The view's detection boxes.
     pub boxes: &'a [BBox],
+    /// Per box, whether it is marked truncated (may be empty: none are).
+    pub truncated: &'a [bool],
 }
 
 /// A located fruit.
@@ -97,6 +116,8 @@ pub struct Object {
     pub spread: Mat3,
     /// Cells in the cluster.
     pub cells: usize,
+    /// Fitted radius, metres (0 when no sphere was fitted).
+    pub radius: f64,
 }
 
 /// A connected blob of support cells.
@@ -108,10 +129,23 @@ pub struct Blob {
     pub mass: f64,
     /// Weighted centre.
     pub centre: Vec3,
-    /// max/min implied diameter across views (∞ if some view has no box at the centre).
-    pub inconsistency: f64,
-    /// Whether it was kept.
+    /// Whether its cells went into a fruit.
     pub kept: bool,
+}
+
+/// A fruit hypothesis and its verdict.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Hypothesis {
+    /// Fitted centre.
+    pub centre: Vec3,
+    /// Fitted radius.
+    pub radius: f64,
+    /// Views in which it explains a box.
+    pub views: usize,
+    /// Mean squared edge residual per explained box, in σ².
+    pub cost: f64,
+    /// `None` for a fruit; otherwise why it was rejected.
+    pub reason: Option<String>,
 }
 
 /// What [`extract`] found.
@@ -119,14 +153,25 @@ pub struct Blob {
 pub struct Extraction {
     /// The fruits, sorted by x, then y, then z of their position.
     pub objects: Vec<Object>,
-    /// Every blob of the support with its verdict.
+    /// Every blob of the support, and whether it went into a fruit.
     pub blobs: Vec<Blob>,
+    /// Every distinct hypothesis with its verdict (empty with ghosts kept).
+    pub hypotheses: Vec<Hypothesis>,
+    /// Milliseconds per stage: `clustering` (support and blobs), `hypotheses` (seeds and
+    /// fits), `cover` (ghost handling, with the second round), `centres`.
+    pub stages: Vec<(&'static str, f64)>,
 }
 
 impl Extraction {
-    /// Blobs rejected as ghosts or slivers.
+    /// Rejected: blobs of the support that hold no fruit, plus hypotheses rejected as
+    /// ghosts (with ghosts kept: blobs dropped as slivers).
     pub fn rejected(&self) -> usize {
         self.blobs.iter().filter(|b| !b.kept).count()
+            + self
+                .hypotheses
+                .iter()
+                .filter(|h| h.reason.is_some())
+                .count()
     }
 }
 
@@ -138,22 +183,19 @@ pub fn extract(
 ) -> Extraction {
     let n_views = filter.views() as u16;
     let grid = filter.grid().clone();
-    let k_target = opts
-        .objects
-        .unwrap_or_else(|| views.iter().map(|v| v.boxes.len()).max().unwrap_or(0));
-    let prob = filter.probabilities().to_vec();
-    let hits = filter.hits();
-    if n_views == 0 || k_target == 0 {
-        return Extraction {
-            objects: vec![],
-            blobs: vec![],
-        };
+    let empty = Extraction {
+        objects: vec![],
+        blobs: vec![],
+        hypotheses: vec![],
+        stages: vec![],
+    };
+    let mut clock = Clock::new();
+    if n_views == 0 || views.iter().all(|v| v.boxes.is_empty()) {
+        return empty;
     }
-    let support: Vec<bool> = hits
-        .iter()
-        .zip(&prob)
-        .map(|(&h, &p)| h == n_views && p > 0.0)
-        .collect();
+    filter.normalise();
+    let (prob, hits) = filter.state();
+    let support = |c: usize| hits[c] == n_views && prob[c] > 0.0;
 
     // connected blobs (26-neighbourhood), labelled in scan order
     let [nx, ny, nz] = grid.dims;
@@ -161,7 +203,7 @@ pub fn extract(
     let mut blob_cells: Vec<Vec<usize>> = Vec::new();
     let mut stack = Vec::new();
     for start in 0..grid.len() {
-        if !support[start] || label[start] != u32::MAX {
+        if label[start] != u32::MAX || !support(start) {
             continue;
         }
         let id = blob_cells.len() as u32;
@@ -170,32 +212,15 @@ pub fn extract(
         stack.push(start);
         while let Some(c) = stack.pop() {
             cells.push(c);
-            let [i, j, k] = grid.coords(c);
-            for dk in -1i64..=1 {
-                for dj in -1i64..=1 {
-                    for di in -1i64..=1 {
-                        let (a, b, cc) = (i as i64 + di, j as i64 + dj, k as i64 + dk);
-                        if a < 0
-                            || b < 0
-                            || cc < 0
-                            || a >= nx as i64
-                            || b >= ny as i64
-                            || cc >= nz as i64
-                        {
-                            continue;
-                        }
-                        let nb = grid.index(a as usize, b as usize, cc as usize);
-                        if support[nb] && label[nb] == u32::MAX {
-                            label[nb] = id;
-                            stack.push(nb);
-                        }
-                    }
+            for nb in neighbours(c, [nx, ny, nz]) {
+                if label[nb] == u32::MAX && support(nb) {
+                    label[nb] = id;
+                    stack.push(nb);
                 }
             }
         }
         blob_cells.push(cells);
     }
-
     let centre_of = |c: usize| {
         let [i, j, k] = grid.coords(c);
         grid.centre(i, j, k)
@@ -212,93 +237,573 @@ pub fn extract(
                 cells: cells.len(),
                 mass,
                 centre,
-                inconsistency: inconsistency(&centre, views).0,
                 kept: false,
             }
         })
         .collect();
 
-    // decide which blobs are fruits
-    let heaviest = blobs.iter().map(|b| b.mass).fold(0.0, f64::max);
-    let mut order: Vec<usize> = (0..blobs.len()).collect();
-    if opts.reject_ghosts {
-        order.retain(|&b| {
-            blobs[b].mass >= opts.min_mass * heaviest && blobs[b].inconsistency <= opts.ghost_ratio
-        });
-        order.sort_by(|&a, &b| {
-            blobs[a]
-                .inconsistency
-                .total_cmp(&blobs[b].inconsistency)
-                .then(a.cmp(&b))
-        });
-        let mut claimed: Vec<Vec<bool>> =
-            views.iter().map(|v| vec![false; v.boxes.len()]).collect();
-        let mut kept = Vec::new();
-        for b in order {
-            if kept.len() == k_target {
-                break;
-            }
-            let owners = inconsistency(&blobs[b].centre, views).1;
-            let new_evidence = owners
-                .iter()
-                .enumerate()
-                .any(|(v, o)| o.is_some_and(|o| !claimed[v][o]));
-            if !new_evidence {
+    clock.lap("clustering");
+    if !opts.reject_ghosts {
+        let mut ex = thesis_kmeans(&grid, prob, views, opts, blobs, &blob_cells);
+        clock.lap("centres");
+        ex.stages = clock.stages;
+        return ex;
+    }
+
+    // seeds: blob centres, then the local maxima of the probability inside the support
+    let fviews: Vec<FitView<'_>> = views.iter().map(FitView::new).collect();
+    let top = blob_cells
+        .iter()
+        .flatten()
+        .map(|&c| prob[c])
+        .fold(0f32, f32::max);
+    let mut seeds: Vec<(f32, Vec3)> = Vec::new();
+    for cells in &blob_cells {
+        for &c in cells {
+            let p = prob[c];
+            if p < opts.min_mass as f32 * top {
                 continue;
             }
-            for (v, o) in owners.iter().enumerate() {
-                if let Some(o) = o {
-                    claimed[v][*o] = true;
-                }
+            let is_max = neighbours(c, [nx, ny, nz]).all(|nb| {
+                let q = if label[nb] == u32::MAX { 0.0 } else { prob[nb] };
+                p > q || (p == q && c < nb)
+            });
+            if is_max {
+                seeds.push((p, centre_of(c)));
             }
-            kept.push(b);
         }
-        for &b in &kept {
-            blobs[b].kept = true;
-        }
-    } else {
-        for b in &mut blobs {
-            b.kept = true;
+    }
+    seeds.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let total_boxes: usize = views.iter().map(|v| v.boxes.len()).sum();
+    seeds.truncate(8 * total_boxes + 8);
+    let mut starts: Vec<Vec3> = blobs.iter().map(|b| b.centre).collect();
+    starts.extend(seeds.iter().map(|s| s.1));
+
+    let min_views = opts.min_views.clamp(
+        2,
+        2.max(views.iter().filter(|v| !v.boxes.is_empty()).count()),
+    );
+    let fopts = FitOptions {
+        box_noise: opts.box_noise,
+        ..opts.fit
+    };
+    let mut hyps: Vec<SphereFit> = Vec::new();
+    grow(&fviews, &starts, &fopts, &mut hyps);
+    clock.lap("hypotheses");
+    let mut cover = select(&hyps, &fviews, min_views);
+
+    // second round: boxes no fruit explains well seed ray crossings
+    let unexplained: Vec<(usize, usize)> = fviews
+        .iter()
+        .enumerate()
+        .flat_map(|(v, fv)| (0..fv.boxes.len()).map(move |b| (v, b)))
+        .filter(|&(v, b)| cover.quality[v][b] < 0.5)
+        .collect();
+    if !unexplained.is_empty() {
+        let crossings = ray_crossings(&fviews, &unexplained);
+        let before = hyps.len();
+        grow(&fviews, &crossings, &fopts, &mut hyps);
+        if hyps.len() > before {
+            cover = select(&hyps, &fviews, min_views);
         }
     }
 
-    // k-means over the kept cells, seeded at the kept blobs' centres
-    let kept: Vec<usize> = (0..blobs.len()).filter(|&b| blobs[b].kept).collect();
-    let cells: Vec<usize> = kept
+    clock.lap("cover");
+    // fruits, capped at the number the caller gave, in the order they were chosen
+    let mut chosen = cover.chosen.clone();
+    if let Some(k) = opts.objects {
+        chosen.truncate(k);
+    }
+    let mut objects: Vec<(usize, Object)> = chosen
         .iter()
-        .flat_map(|&b| blob_cells[b].iter().copied())
+        .map(|&h| {
+            let f = &hyps[h];
+            let confidence = f.views() as f64 / fviews.len() as f64;
+            (
+                h,
+                Object {
+                    position: f.centre,
+                    confidence,
+                    covariance: Mat3::identity(),
+                    spread: Mat3::identity() * (f.radius * f.radius / 5.0),
+                    cells: 0,
+                    radius: f.radius,
+                },
+            )
+        })
         .collect();
+    let kept_cells = mark_blobs(&grid, &blob_cells, &mut blobs, &objects);
+    if opts.centre != Centre::Fit && !objects.is_empty() {
+        thesis_centres(&grid, prob, &kept_cells, &mut objects, opts.centre);
+    }
+    let cell = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
+    for (h, o) in &mut objects {
+        let owners = hyps[*h]
+            .matches
+            .iter()
+            .map(|m| m.map(|x| x.0))
+            .collect::<Vec<_>>();
+        let extra = if opts.centre == Centre::Fit {
+            Mat3::zeros()
+        } else {
+            cell
+        };
+        o.covariance = triangulation_cov_from(&o.position, views, &owners, opts.box_noise)
+            .map_or(o.spread, |t| t + extra);
+    }
+    objects.sort_by(|a, b| cmp_position(&a.1.position, &b.1.position));
+    clock.lap("centres");
+    let index_of: Vec<Option<usize>> = {
+        let mut m = vec![None; hyps.len()];
+        for (i, (h, _)) in objects.iter().enumerate() {
+            m[*h] = Some(i);
+        }
+        m
+    };
+    let hypotheses = hyps
+        .iter()
+        .enumerate()
+        .map(|(h, f)| Hypothesis {
+            centre: f.centre,
+            radius: f.radius,
+            views: f.views(),
+            cost: f.cost,
+            reason: match (index_of[h], &cover.reason[h]) {
+                (Some(_), _) => None,
+                (None, Some(r)) => Some(r.describe(&index_of)),
+                (None, None) => Some(format!(
+                    "beyond the {} fruit(s) the observation asks for",
+                    chosen.len()
+                )),
+            },
+        })
+        .collect();
+    Extraction {
+        objects: objects.into_iter().map(|(_, o)| o).collect(),
+        blobs,
+        hypotheses,
+        stages: clock.stages,
+    }
+}
+
+/// Stage timings.
+struct Clock {
+    last: std::time::Instant,
+    stages: Vec<(&'static str, f64)>,
+}
+
+impl Clock {
+    fn new() -> Self {
+        Clock {
+            last: std::time::Instant::now(),
+            stages: Vec::new(),
+        }
+    }
+
+    fn lap(&mut self, name: &'static str) {
+        let now = std::time::Instant::now();
+        self.stages
+            .push((name, (now - self.last).as_secs_f64() * 1e3));
+        self.last = now;
+    }
+}
+
+/// The 26 neighbours of cell `c` inside a grid of `dims`.
+fn neighbours(c: usize, dims: [usize; 3]) -> impl Iterator<Item = usize> {
+    let [nx, ny, nz] = dims;
+    let (i, j, k) = (c % nx, (c / nx) % ny, c / (nx * ny));
+    (0..27usize).filter_map(move |d| {
+        if d == 13 {
+            return None;
+        }
+        let (di, dj, dk) = (d % 3, (d / 3) % 3, d / 9);
+        let (a, b, cc) = (
+            (i + di).checked_sub(1)?,
+            (j + dj).checked_sub(1)?,
+            (k + dk).checked_sub(1)?,
+        );
+        (a < nx && b < ny && cc < nz).then(|| (cc * ny + b) * nx + a)
+    })
+}
+
+fn cmp_position(a: &Vec3, b: &Vec3) -> std::cmp::Ordering {
+    a.x.total_cmp(&b.x)
+        .then(a.y.total_cmp(&b.y))
+        .then(a.z.total_cmp(&b.z))
+}
+
+/// Fits a hypothesis from every start not already inside a known one, and keeps the fits
+/// that are new spheres (a fit whose centre lies within half the smaller radius of a known
+/// hypothesis with the same boxes is the same hypothesis).
+fn grow(views: &[FitView<'_>], starts: &[Vec3], opts: &FitOptions, hyps: &mut Vec<SphereFit>) {
+    // starts already tried (a start near one tried before converges the same way)
+    let mut tried: Vec<(Vec3, f64)> = Vec::new();
+    for p in starts {
+        if hyps.iter().any(|h| (h.centre - p).norm() < 0.3 * h.radius) {
+            continue;
+        }
+        let Some(r0) = start_radius(views, p) else {
+            continue;
+        };
+        if tried.iter().any(|(q, r)| (q - p).norm() < 0.4 * r.min(r0)) {
+            continue;
+        }
+        tried.push((*p, r0));
+        let Some(f) = fit::fit(views, *p, r0, opts) else {
+            continue;
+        };
+        let same = hyps.iter().any(|h| {
+            (h.centre - f.centre).norm() < 0.5 * h.radius.min(f.radius)
+                && h.matches
+                    .iter()
+                    .zip(&f.matches)
+                    .all(|(a, b)| a.map(|x| x.0) == b.map(|x| x.0))
+        });
+        if !same {
+            hyps.push(f);
+        }
+    }
+}
+
+/// The median over views of the radius implied by the box (nearest centre) holding `p`.
+fn start_radius(views: &[FitView<'_>], p: &Vec3) -> Option<f64> {
+    let mut r: Vec<f64> = views
+        .iter()
+        .filter_map(|v| {
+            let q = v.m * p + v.t;
+            if q.z <= 1e-6 {
+                return None;
+            }
+            let (u, vv) = (v.k.fx * q.x / q.z + v.k.cx, v.k.fy * q.y / q.z + v.k.cy);
+            let i = nearest_box_holding(v.boxes, u, vv)?;
+            fit::implied_radius(v, p, i)
+        })
+        .collect();
+    if r.is_empty() {
+        return None;
+    }
+    r.sort_by(f64::total_cmp);
+    Some(r[r.len() / 2])
+}
+
+/// Seeds from pairs of rays through box centres: for each pair of poorly explained boxes in
+/// two views, the midpoint of the rays' closest approach, when they pass within the implied
+/// fruit radius of each other.
+fn ray_crossings(views: &[FitView<'_>], unexplained: &[(usize, usize)]) -> Vec<Vec3> {
+    let mut out: Vec<(f64, Vec3)> = Vec::new();
+    let ray = |v: &FitView<'_>, b: &BBox| {
+        let (u, vv) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
+        let d_opt = Vec3::new((u - v.k.cx) / v.k.fx, (vv - v.k.cy) / v.k.fy, 1.0);
+        let mt = v.m.transpose();
+        (-(mt * v.t), (mt * d_opt).normalize())
+    };
+    for (n, &(va, ba)) in unexplained.iter().enumerate() {
+        let (oa, da) = ray(&views[va], &views[va].boxes[ba]);
+        for &(vb, bb) in &unexplained[n + 1..] {
+            if vb == va {
+                continue;
+            }
+            let view_b = &views[vb];
+            {
+                let boxb = &view_b.boxes[bb];
+                let (ob, db) = ray(view_b, boxb);
+                let w = oa - ob;
+                let (a, b, c, d, e) = (1.0, da.dot(&db), 1.0, da.dot(&w), db.dot(&w));
+                let den = a * c - b * b;
+                if den < 1e-6 {
+                    continue;
+                }
+                let (s, t) = ((b * e - c * d) / den, (a * e - b * d) / den);
+                if s <= 0.0 || t <= 0.0 {
+                    continue;
+                }
+                let (pa, pb) = (oa + da * s, ob + db * t);
+                let mid = 0.5 * (pa + pb);
+                let (Some(ra), Some(rb)) = (
+                    fit::implied_radius(&views[va], &mid, ba),
+                    fit::implied_radius(view_b, &mid, bb),
+                ) else {
+                    continue;
+                };
+                let gap = (pa - pb).norm() / ra.min(rb);
+                if gap <= 1.0 {
+                    out.push((gap, mid));
+                }
+            }
+        }
+    }
+    // the closest crossings first, a few per box
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    out.truncate(4 * unexplained.len());
+    out.into_iter().map(|x| x.1).collect()
+}
+
+/// Why a hypothesis is not a fruit.
+#[derive(Debug, Clone)]
+enum Rejection {
+    TooFewViews { views: usize, need: usize },
+    ExplainedBy(Vec<usize>),
+}
+
+impl Rejection {
+    fn describe(&self, index_of: &[Option<usize>]) -> String {
+        match self {
+            Rejection::TooFewViews { views, need } => {
+                format!("explains boxes in {views} view(s); a fruit needs {need}")
+            }
+            Rejection::ExplainedBy(hs) => {
+                let mut names: Vec<usize> = hs.iter().filter_map(|&h| index_of[h]).collect();
+                names.sort();
+                names.dedup();
+                let list = names
+                    .iter()
+                    .map(|i| format!("#{i}"))
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                format!("a ghost: every box it explains is explained by fruit(s) {list}")
+            }
+        }
+    }
+}
+
+struct Cover {
+    chosen: Vec<usize>,
+    /// per view and box, how well the chosen fruits explain it
+    quality: Vec<Vec<f64>>,
+    reason: Vec<Option<Rejection>>,
+}
+
+/// Smallest gain in explained quality for a hypothesis to become a fruit: about two boxes
+/// explained well, or several explained fairly.
+pub const MIN_GAIN: f64 = 1.0;
+
+/// The greedy cover of the boxes by hypotheses, then the removal of redundant fruits.
+///
+/// Each box counts as explained by the chosen fruit that explains it best, with that fruit's
+/// quality ([`SphereFit::quality`], 1 for a perfect fit). Repeatedly the hypothesis that
+/// raises the total quality of the boxes most is chosen, while it raises it by at least
+/// [`MIN_GAIN`]; then, last chosen first, a fruit whose removal would lower the total by less
+/// than half of that is dropped: the views explain its boxes as well without it.
+fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover {
+    let mut reason: Vec<Option<Rejection>> = vec![None; hyps.len()];
+    let mut open: Vec<usize> = Vec::new();
+    for (h, f) in hyps.iter().enumerate() {
+        if f.views() < min_views {
+            reason[h] = Some(Rejection::TooFewViews {
+                views: f.views(),
+                need: min_views,
+            });
+        } else {
+            open.push(h);
+        }
+    }
+    // best quality per box among the chosen, and who gives it
+    let explain = |chosen: &[usize]| {
+        let mut best: Vec<Vec<(f64, Option<usize>)>> = views
+            .iter()
+            .map(|v| vec![(0.0, None); v.boxes.len()])
+            .collect();
+        for &h in chosen {
+            for (v, m) in hyps[h].matches.iter().enumerate() {
+                if let Some((b, _)) = m {
+                    let q = hyps[h].quality(v);
+                    if q > best[v][*b].0 {
+                        best[v][*b] = (q, Some(h));
+                    }
+                }
+            }
+        }
+        best
+    };
+    let gain_of = |h: usize, best: &[Vec<(f64, Option<usize>)>]| {
+        hyps[h]
+            .matches
+            .iter()
+            .enumerate()
+            .filter_map(|(v, m)| m.map(|(b, _)| (hyps[h].quality(v) - best[v][b].0).max(0.0)))
+            .sum::<f64>()
+    };
+    let mut chosen = Vec::new();
+    let mut best = explain(&chosen);
+    loop {
+        let pick = open
+            .iter()
+            .map(|&h| (h, gain_of(h, &best)))
+            .filter(|(_, g)| *g >= MIN_GAIN)
+            .max_by(|a, b| {
+                a.1.total_cmp(&b.1)
+                    .then(hyps[b.0].cost.total_cmp(&hyps[a.0].cost))
+                    .then(b.0.cmp(&a.0))
+            });
+        let Some((h, _)) = pick else { break };
+        open.retain(|&x| x != h);
+        chosen.push(h);
+        best = explain(&chosen);
+    }
+    let total =
+        |best: &[Vec<(f64, Option<usize>)>]| best.iter().flatten().map(|x| x.0).sum::<f64>();
+    let mut i = chosen.len();
+    while i > 0 {
+        i -= 1;
+        let h = chosen[i];
+        let without: Vec<usize> = chosen.iter().copied().filter(|&x| x != h).collect();
+        let after = explain(&without);
+        if total(&best) - total(&after) < 0.5 * MIN_GAIN {
+            let by = hyps[h]
+                .matches
+                .iter()
+                .enumerate()
+                .filter_map(|(v, m)| m.and_then(|(b, _)| after[v][b].1))
+                .collect();
+            reason[h] = Some(Rejection::ExplainedBy(by));
+            chosen.remove(i);
+            best = after;
+        }
+    }
+    for &h in &open {
+        let by = hyps[h]
+            .matches
+            .iter()
+            .enumerate()
+            .filter_map(|(v, m)| m.and_then(|(b, _)| best[v][b].1))
+            .collect();
+        reason[h] = Some(Rejection::ExplainedBy(by));
+    }
+    let quality = best
+        .iter()
+        .map(|v| v.iter().map(|x| x.0).collect())
+        .collect();
+    Cover {
+        chosen,
+        quality,
+        reason,
+    }
+}
+
+/// Marks the blobs that hold a fruit (a cell within its radius) and returns their cells.
+fn mark_blobs(
+    grid: &super::histogram::Grid,
+    blob_cells: &[Vec<usize>],
+    blobs: &mut [Blob],
+    objects: &[(usize, Object)],
+) -> Vec<usize> {
+    let mut cells = Vec::new();
+    for (b, bc) in blob_cells.iter().enumerate() {
+        let near = bc.iter().any(|&c| {
+            let [i, j, k] = grid.coords(c);
+            let p = grid.centre(i, j, k);
+            objects
+                .iter()
+                .any(|(_, o)| (p - o.position).norm() <= o.radius.max(grid.resolution))
+        });
+        if near {
+            blobs[b].kept = true;
+            cells.extend_from_slice(bc);
+        }
+    }
+    cells
+}
+
+/// The thesis' centres for the chosen fruits: k-means over the cells of the blobs that hold
+/// a fruit, seeded at the fruits, then eq. 4.10 or the k-means centre.
+fn thesis_centres(
+    grid: &super::histogram::Grid,
+    prob: &[f32],
+    cells: &[usize],
+    objects: &mut [(usize, Object)],
+    centre: Centre,
+) {
+    let centre_of = |c: usize| {
+        let [i, j, k] = grid.coords(c);
+        grid.centre(i, j, k)
+    };
     if cells.is_empty() {
+        return;
+    }
+    let points: Vec<Vec3> = cells.iter().map(|&c| centre_of(c)).collect();
+    let mut seeds: Vec<Vec3> = objects.iter().map(|(_, o)| o.position).collect();
+    let assign = kmeans(&points, &mut seeds, 100);
+    let mut members = vec![Vec::new(); seeds.len()];
+    for (i, &a) in assign.iter().enumerate() {
+        members[a].push(i);
+    }
+    for (j, (_, o)) in objects.iter_mut().enumerate() {
+        let m = &members[j];
+        if m.is_empty() {
+            continue;
+        }
+        let w: Vec<f64> = m.iter().map(|&i| prob[cells[i]] as f64).collect();
+        let wsum: f64 = w.iter().sum();
+        if wsum <= 0.0 {
+            continue;
+        }
+        let wc = m
+            .iter()
+            .zip(&w)
+            .fold(Vec3::zeros(), |acc, (&i, &wi)| acc + points[i] * wi)
+            / wsum;
+        o.position = match centre {
+            Centre::Geometric => seeds[j],
+            _ => wc,
+        };
+        let mut spread = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
+        for (&i, &wi) in m.iter().zip(&w) {
+            let d = points[i] - wc;
+            spread += d * d.transpose() * (wi / wsum);
+        }
+        o.spread = spread;
+        o.cells = m.len();
+    }
+}
+
+/// The thesis' plain k-means (ghosts kept): every blob but slivers, as many clusters as
+/// fruits, seeded at the farthest points.
+fn thesis_kmeans(
+    grid: &super::histogram::Grid,
+    prob: &[f32],
+    views: &[ViewRef<'_>],
+    opts: &ExtractOptions,
+    mut blobs: Vec<Blob>,
+    blob_cells: &[Vec<usize>],
+) -> Extraction {
+    let k_target = opts
+        .objects
+        .unwrap_or_else(|| views.iter().map(|v| v.boxes.len()).max().unwrap_or(0));
+    for b in &mut blobs {
+        b.kept = true;
+    }
+    let centre_of = |c: usize| {
+        let [i, j, k] = grid.coords(c);
+        grid.centre(i, j, k)
+    };
+    let cells: Vec<usize> = blob_cells.iter().flatten().copied().collect();
+    if cells.is_empty() || k_target == 0 {
         return Extraction {
             objects: vec![],
             blobs,
+            hypotheses: vec![],
+            stages: vec![],
         };
     }
     let points: Vec<Vec3> = cells.iter().map(|&c| centre_of(c)).collect();
-    let mut seeds: Vec<Vec3> = kept.iter().map(|&b| blobs[b].centre).collect();
-    seeds.truncate(k_target);
-    if !opts.reject_ghosts {
-        // the thesis' k-means: as many clusters as fruits, seeded at the farthest points
-        seeds.truncate(1);
-        while seeds.len() < k_target.min(points.len()) {
-            let far = points
-                .iter()
-                .enumerate()
-                .map(|(i, p)| {
-                    (
-                        i,
-                        seeds
-                            .iter()
-                            .map(|s| (p - s).norm_squared())
-                            .fold(f64::INFINITY, f64::min),
-                    )
-                })
-                .fold((0, -1.0), |best, x| if x.1 > best.1 { x } else { best });
-            seeds.push(points[far.0]);
-        }
+    let mut seeds: Vec<Vec3> = blobs.iter().take(1).map(|b| b.centre).collect();
+    while seeds.len() < k_target.min(points.len()) {
+        let far = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                (
+                    i,
+                    seeds
+                        .iter()
+                        .map(|s| (p - s).norm_squared())
+                        .fold(f64::INFINITY, f64::min),
+                )
+            })
+            .fold((0, -1.0), |best, x| if x.1 > best.1 { x } else { best });
+        seeds.push(points[far.0]);
     }
     let assign = kmeans(&points, &mut seeds, 100);
-
     let mut objects = Vec::new();
     for (j, mu) in seeds.iter().enumerate() {
         let members: Vec<usize> = (0..points.len()).filter(|&i| assign[i] == j).collect();
@@ -314,7 +819,7 @@ pub fn extract(
             / wsum;
         let position = match opts.centre {
             Centre::Geometric => *mu,
-            Centre::Weighted => wc,
+            _ => wc,
         };
         let cell = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
         let mut spread = cell;
@@ -330,65 +835,38 @@ pub fn extract(
             covariance: cov,
             spread,
             cells: members.len(),
+            radius: 0.0,
         });
     }
-    objects.sort_by(|a, b| {
-        a.position
-            .x
-            .total_cmp(&b.position.x)
-            .then(a.position.y.total_cmp(&b.position.y))
-            .then(a.position.z.total_cmp(&b.position.z))
-    });
-    Extraction { objects, blobs }
+    objects.sort_by(|a, b| cmp_position(&a.position, &b.position));
+    Extraction {
+        objects,
+        blobs,
+        hypotheses: vec![],
+        stages: vec![],
+    }
 }
 
-/// The implied-diameter ratio of a point across the views, and per view the box it falls in
-/// (the one whose centre is nearest, if several hold it).
-pub fn inconsistency(p: &Vec3, views: &[ViewRef<'_>]) -> (f64, Vec<Option<usize>>) {
-    let mut dmin = f64::INFINITY;
-    let mut dmax: f64 = 0.0;
-    let mut owners = Vec::with_capacity(views.len());
-    let mut missing = false;
-    for v in views {
-        if v.boxes.is_empty() {
-            owners.push(None);
-            continue;
-        }
-        let (m, t) = v.pose.world_to_optical();
-        let q = m * p + t;
-        let k = v.intrinsics;
-        let mut best: Option<(usize, f64)> = None;
-        if q.z > 1e-9 {
-            let (u, vv) = (k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy);
-            for (i, b) in v.boxes.iter().enumerate() {
-                if u >= b[0] && u <= b[2] && vv >= b[1] && vv <= b[3] {
-                    let d = (u - 0.5 * (b[0] + b[2])).powi(2) + (vv - 0.5 * (b[1] + b[3])).powi(2);
-                    if best.is_none_or(|(_, bd)| d < bd) {
-                        best = Some((i, d));
-                    }
-                }
-            }
-        }
-        match best {
-            Some((i, _)) => {
-                let b = v.boxes[i];
-                let d = q.z * 0.5 * ((b[2] - b[0]) / k.fx + (b[3] - b[1]) / k.fy);
-                dmin = dmin.min(d);
-                dmax = dmax.max(d);
-                owners.push(Some(i));
-            }
-            None => {
-                missing = true;
-                owners.push(None);
-            }
-        }
-    }
-    let ratio = if missing || dmin <= 0.0 || !dmin.is_finite() {
-        f64::INFINITY
-    } else {
-        dmax / dmin
-    };
-    (ratio, owners)
+/// The box holding pixel (u, v) whose centre is nearest to it, if any holds it.
+fn nearest_box_holding(boxes: &[BBox], u: f64, v: f64) -> Option<usize> {
+    let d = |b: &BBox| (u - 0.5 * (b[0] + b[2])).powi(2) + (v - 0.5 * (b[1] + b[3])).powi(2);
+    boxes
+        .iter()
+        .enumerate()
+        .filter(|(_, b)| u >= b[0] && u <= b[2] && v >= b[1] && v <= b[3])
+        .min_by(|a, b| d(a.1).total_cmp(&d(b.1)))
+        .map(|x| x.0)
+}
+
+/// Per view, the box a point falls in (the one whose centre is nearest, if several hold it).
+pub fn owners(p: &Vec3, views: &[ViewRef<'_>]) -> Vec<Option<usize>> {
+    views
+        .iter()
+        .map(|v| {
+            let (u, vv) = super::camera::project(v.intrinsics, v.pose, p)?;
+            nearest_box_holding(v.boxes, u, vv)
+        })
+        .collect()
 }
 
 /// The covariance of a point triangulated from the centres of the boxes that hold it:
@@ -397,10 +875,19 @@ pub fn inconsistency(p: &Vec3, views: &[ViewRef<'_>]) -> (f64, Vec<Option<usize>
 /// or a degenerate geometry. This is what the position of a fruit is uncertain by; the
 /// ensemble weighs the histogram filter with it.
 pub fn triangulation_cov(p: &Vec3, views: &[ViewRef<'_>], box_noise: f64) -> Option<Mat3> {
-    let owners = inconsistency(p, views).1;
+    triangulation_cov_from(p, views, &owners(p, views), box_noise)
+}
+
+/// [`triangulation_cov`] with the box of each view given (`owners[v]`).
+pub fn triangulation_cov_from(
+    p: &Vec3,
+    views: &[ViewRef<'_>],
+    owners: &[Option<usize>],
+    box_noise: f64,
+) -> Option<Mat3> {
     let mut info = Mat3::zeros();
     let mut used = 0;
-    for (v, o) in views.iter().zip(&owners) {
+    for (v, o) in views.iter().zip(owners) {
         let Some(o) = o else { continue };
         let b = v.boxes[*o];
         let Some((j, _)) = super::camera::projection_jacobian(v.intrinsics, v.pose, p) else {

@@ -90,6 +90,10 @@ pub struct DetectionSpec {
     pub score: Option<f64>,
     /// Class label (carried, not used by the estimators).
     pub label: Option<String>,
+    /// The box covers only the visible part of the fruit (occluded or cut by the image
+    /// border): it bounds the fruit's silhouette from inside instead of fixing it.
+    #[serde(default)]
+    pub truncated: bool,
 }
 
 /// One view.
@@ -126,6 +130,8 @@ pub struct View {
     pub pose: Pose,
     /// Detection boxes.
     pub boxes: Vec<BBox>,
+    /// Per box, whether it is marked truncated.
+    pub truncated: Vec<bool>,
 }
 
 /// A validated observation.
@@ -189,6 +195,7 @@ impl Observation {
         for (i, v) in f.views.iter().enumerate() {
             let pose = Pose::from_xyzw(v.position, v.orientation, &format!("views[{i}]"))?;
             let mut boxes = Vec::with_capacity(v.detections.len());
+            let truncated = v.detections.iter().map(|d| d.truncated).collect();
             for (j, d) in v.detections.iter().enumerate() {
                 check_box(&d.bbox, &format!("views[{i}].detections[{j}].bbox"))?;
                 if let Some(s) = d.score
@@ -201,7 +208,11 @@ impl Observation {
                 }
                 boxes.push(d.bbox);
             }
-            views.push(View { pose, boxes });
+            views.push(View {
+                pose,
+                boxes,
+                truncated,
+            });
         }
         if !views.iter().any(|v| !v.boxes.is_empty()) {
             return Err(LocaliseError::invalid("views", "no view has a detection"));
@@ -255,6 +266,8 @@ pub struct LocalizeOptions {
     pub fruit_diameter: f64,
     /// Relative standard deviation of a box's size (and so of the range from size).
     pub size_noise: f64,
+    /// Views in which a fruit must explain a box (capped at the views with detections).
+    pub min_views: usize,
 }
 
 impl Default for LocalizeOptions {
@@ -262,11 +275,12 @@ impl Default for LocalizeOptions {
         LocalizeOptions {
             method: Method::Histogram,
             kernel: Kernel::Gaussian { sigma: 0.5 },
-            centre: Centre::Weighted,
+            centre: Centre::Fit,
             resolution: None,
             reject_ghosts: true,
             fruit_diameter: 0.07,
             size_noise: 0.05,
+            min_views: 3,
         }
     }
 }
@@ -280,30 +294,51 @@ pub struct Localized {
     pub cells: usize,
     /// Blobs rejected as ghosts or slivers.
     pub rejected_blobs: usize,
+    /// Every fruit hypothesis of the histogram filter with its verdict.
+    pub hypotheses: Vec<objects::Hypothesis>,
+    /// Milliseconds spent in each stage, in order.
+    pub stages: Vec<(&'static str, f64)>,
 }
 
-/// Runs the histogram filter over every view and extracts the fruits.
-pub fn run_histogram(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
+/// The grid the histogram filter runs on: the file's box at the chosen resolution, or the
+/// default domain around the first view with detections.
+pub fn grid_for(obs: &Observation, opts: &LocalizeOptions) -> Result<Grid> {
     let res = opts
         .resolution
         .or(obs.grid.map(|g| g.resolution))
         .unwrap_or(0.01);
-    let grid = match obs.grid {
-        Some(g) => Grid::axis_aligned(g.min, g.max, res)?,
+    match obs.grid {
+        Some(g) => Grid::axis_aligned(g.min, g.max, res),
         None => {
             let first = obs
                 .views
                 .iter()
                 .find(|v| !v.boxes.is_empty())
-                .expect("checked at parse");
-            Grid::default_domain(&first.pose, DEFAULT_REACH, res)?
+                .ok_or_else(|| LocaliseError::invalid("views", "no view has a detection"))?;
+            Grid::default_domain(&first.pose, DEFAULT_REACH, res)
         }
-    };
+    }
+}
+
+/// Runs the histogram filter over every view and extracts the fruits.
+pub fn run_histogram(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
+    let grid = grid_for(obs, opts)?;
+    run_histogram_on(obs, grid, opts)
+}
+
+/// [`run_histogram`] on a given grid.
+pub fn run_histogram_on(
+    obs: &Observation,
+    grid: Grid,
+    opts: &LocalizeOptions,
+) -> Result<Localized> {
+    let t0 = std::time::Instant::now();
     let cells = grid.len();
     let mut filter = HistogramFilter::new(grid, opts.kernel)?;
     for v in &obs.views {
         filter.update(&obs.intrinsics, &v.pose, &v.boxes);
     }
+    let filter_ms = t0.elapsed().as_secs_f64() * 1e3;
     let refs: Vec<ViewRef<'_>> = obs
         .views
         .iter()
@@ -312,6 +347,7 @@ pub fn run_histogram(obs: &Observation, opts: &LocalizeOptions) -> Result<Locali
             intrinsics: &obs.intrinsics,
             pose: &v.pose,
             boxes: &v.boxes,
+            truncated: &v.truncated,
         })
         .collect();
     let ex = objects::extract(
@@ -321,13 +357,19 @@ pub fn run_histogram(obs: &Observation, opts: &LocalizeOptions) -> Result<Locali
             objects: obs.objects,
             centre: opts.centre,
             reject_ghosts: opts.reject_ghosts,
+            min_views: opts.min_views,
+            box_noise: opts.size_noise,
             ..Default::default()
         },
     );
+    let mut stages = vec![("filter", filter_ms)];
+    stages.extend(ex.stages.iter().copied());
     Ok(Localized {
         rejected_blobs: ex.rejected(),
         objects: ex.objects,
+        hypotheses: ex.hypotheses,
         cells,
+        stages,
     })
 }
 
@@ -397,6 +439,7 @@ pub fn run_ekf(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
             covariance: t.p,
             spread: t.p,
             cells: 0,
+            radius: 0.0,
         })
         .collect();
     if let Some(want) = obs.objects {
@@ -408,6 +451,8 @@ pub fn run_ekf(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
         objects,
         cells: 0,
         rejected_blobs: 0,
+        hypotheses: vec![],
+        stages: vec![],
     })
 }
 
@@ -525,19 +570,47 @@ pub fn fuse_estimates(hist: &[Object], ekf: &[Object], want: usize) -> Vec<Objec
 
 /// Runs the chosen method.
 pub fn localize(obs: &Observation, opts: &LocalizeOptions) -> Result<Localized> {
+    let grid = match opts.method {
+        Method::Ekf => None,
+        _ => Some(grid_for(obs, opts)?),
+    };
+    localize_on(obs, grid, opts)
+}
+
+/// [`localize`] with the histogram filter's grid given (`None` only for the EKF).
+pub fn localize_on(
+    obs: &Observation,
+    grid: Option<Grid>,
+    opts: &LocalizeOptions,
+) -> Result<Localized> {
+    let timed_ekf = || {
+        let t0 = std::time::Instant::now();
+        let e = run_ekf(obs, opts)?;
+        Ok::<_, LocaliseError>((e, t0.elapsed().as_secs_f64() * 1e3))
+    };
+    let grid = || {
+        grid.clone()
+            .ok_or_else(|| LocaliseError::invalid("grid", "the histogram filter needs a grid"))
+    };
     match opts.method {
-        Method::Histogram => run_histogram(obs, opts),
-        Method::Ekf => run_ekf(obs, opts),
+        Method::Histogram => run_histogram_on(obs, grid()?, opts),
+        Method::Ekf => {
+            let (mut e, ms) = timed_ekf()?;
+            e.stages = vec![("ekf", ms)];
+            Ok(e)
+        }
         Method::Ensemble => {
-            let h = run_histogram(obs, opts)?;
-            let e = run_ekf(obs, opts)?;
+            let mut h = run_histogram_on(obs, grid()?, opts)?;
+            let (e, ms) = timed_ekf()?;
+            let t0 = std::time::Instant::now();
             let want = obs
                 .objects
-                .unwrap_or_else(|| obs.views.iter().map(|v| v.boxes.len()).max().unwrap_or(0));
-            Ok(Localized {
-                objects: fuse_estimates(&h.objects, &e.objects, want),
-                ..h
-            })
+                .unwrap_or_else(|| obs.views.iter().map(|v| v.boxes.len()).max().unwrap_or(0))
+                .max(h.objects.len());
+            h.objects = fuse_estimates(&h.objects, &e.objects, want);
+            h.stages.push(("ekf", ms));
+            h.stages.push(("fusion", t0.elapsed().as_secs_f64() * 1e3));
+            Ok(h)
         }
     }
 }

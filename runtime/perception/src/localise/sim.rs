@@ -19,6 +19,8 @@ use super::ekf::Ekf;
 use super::histogram::{BBox, DEFAULT_REACH, Grid, HistogramFilter, Kernel};
 use super::objects::{self, Centre, ExtractOptions, ViewRef};
 use super::observation::{CameraSpec, GridSpec, parse_json};
+pub use super::scene::Fruit;
+use super::scene::{Detection, Leaf, LeafSpec, RenderOptions, SceneSpec};
 use super::{LocaliseError, Mat3, Result, Vec3};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -57,6 +59,9 @@ pub struct NoiseSpec {
     /// Probability that a detection is dropped.
     #[serde(default)]
     pub drop: f64,
+    /// A fruit whose visible fraction is below this gives no box (with occlusion).
+    #[serde(default)]
+    pub min_visible: f64,
     /// σ of the EKF's range measurement, metres (default: √Σ_c,xx).
     pub range: Option<f64>,
 }
@@ -79,6 +84,9 @@ pub struct FilterSpec {
     pub resolution: f64,
 }
 
+fn default_true() -> bool {
+    true
+}
 fn default_kernel() -> String {
     "gaussian".into()
 }
@@ -200,8 +208,17 @@ fn default_camera_sigma() -> [f64; 3] {
 pub struct WorldFile {
     /// Camera.
     pub camera: CameraSpec,
-    /// Fruits.
+    /// Fruits (may be empty when a `scene` generator draws them).
+    #[serde(default)]
     pub fruits: Vec<FruitSpec>,
+    /// Leaves: discs that hide what is behind them.
+    #[serde(default)]
+    pub leaves: Vec<LeafSpec>,
+    /// A scene generator: a fresh truss, bunch or wall each run, instead of `fruits`.
+    pub scene: Option<SceneSpec>,
+    /// Fruits and leaves hide what is behind them (default on).
+    #[serde(default = "default_true")]
+    pub occlusion: bool,
     /// Fixed viewpoints for the histogram filter.
     #[serde(default)]
     pub views: Vec<ViewpointSpec>,
@@ -217,15 +234,6 @@ pub struct WorldFile {
     pub filter: FilterSpec,
     /// BVE + EKF settings.
     pub bve: Option<BveSpec>,
-}
-
-/// A fruit.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Fruit {
-    /// Centre.
-    pub centre: Vec3,
-    /// Radius.
-    pub radius: f64,
 }
 
 /// BVE + EKF scenario.
@@ -248,8 +256,14 @@ pub struct BveScenario {
 pub struct World {
     /// Camera.
     pub intrinsics: Intrinsics,
-    /// Fruits.
+    /// Fruits (fixed; empty when `scene` draws them).
     pub fruits: Vec<Fruit>,
+    /// Fixed leaves.
+    pub leaves: Vec<Leaf>,
+    /// The scene generator, if the world draws a new scene each run.
+    pub scene: Option<SceneSpec>,
+    /// Occlusion and the detector's visibility threshold.
+    pub render: RenderOptions,
     /// Fixed views.
     pub views: Vec<Pose>,
     /// Grid.
@@ -283,9 +297,10 @@ pub fn parse_centre(name: &str, field: &str) -> Result<Centre> {
     match name {
         "weighted" => Ok(Centre::Weighted),
         "geometric" => Ok(Centre::Geometric),
+        "fit" => Ok(Centre::Fit),
         other => Err(LocaliseError::invalid(
             field,
-            format!("unknown centre {other:?} (weighted, geometric)"),
+            format!("unknown centre {other:?} (weighted, geometric, fit)"),
         )),
     }
 }
@@ -354,9 +369,28 @@ impl World {
     pub fn parse(text: &str) -> Result<Self> {
         let f: WorldFile = parse_json(text)?;
         let intrinsics = f.camera.intrinsics()?;
-        if f.fruits.is_empty() {
-            return Err(LocaliseError::invalid("fruits", "needs at least one fruit"));
+        match (&f.scene, f.fruits.is_empty()) {
+            (None, true) => {
+                return Err(LocaliseError::invalid(
+                    "fruits",
+                    "needs at least one fruit, or a scene generator",
+                ));
+            }
+            (Some(_), false) => {
+                return Err(LocaliseError::invalid(
+                    "scene",
+                    "give either fruits or a scene generator, not both",
+                ));
+            }
+            (Some(sc), true) => sc.validate("scene")?,
+            _ => {}
         }
+        let leaves = f
+            .leaves
+            .iter()
+            .enumerate()
+            .map(|(i, l)| l.leaf(&format!("leaves[{i}]")))
+            .collect::<Result<Vec<_>>>()?;
         let mut fruits = Vec::new();
         for (i, fr) in f.fruits.iter().enumerate() {
             if !(fr.radius.is_finite() && fr.radius > 0.0) {
@@ -395,7 +429,11 @@ impl World {
             };
             views.push(pose);
         }
-        for (name, v) in [("noise.bbox", f.noise.bbox), ("noise.drop", f.noise.drop)] {
+        for (name, v) in [
+            ("noise.bbox", f.noise.bbox),
+            ("noise.drop", f.noise.drop),
+            ("noise.min_visible", f.noise.min_visible),
+        ] {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
                 return Err(LocaliseError::invalid(
                     name,
@@ -425,9 +463,15 @@ impl World {
         if f.objects == Some(0) {
             return Err(LocaliseError::invalid("objects", "must be at least 1"));
         }
-        let bve = match &f.bve {
-            None => None,
-            Some(b) => Some(parse_bve(b, &intrinsics, &fruits, f.noise.range)?),
+        let bve = match (&f.bve, f.scene.is_some()) {
+            (None, _) => None,
+            (Some(_), true) => {
+                return Err(LocaliseError::invalid(
+                    "bve",
+                    "a world with a scene generator has no single fruit to plan for",
+                ));
+            }
+            (Some(b), false) => Some(parse_bve(b, &intrinsics, &fruits, f.noise.range)?),
         };
         if views.is_empty() && bve.is_none() {
             return Err(LocaliseError::invalid(
@@ -438,6 +482,12 @@ impl World {
         Ok(World {
             intrinsics,
             fruits,
+            leaves,
+            scene: f.scene,
+            render: RenderOptions {
+                occlusion: f.occlusion,
+                min_visible: f.noise.min_visible,
+            },
             views,
             grid,
             objects: f.objects,
@@ -552,43 +602,34 @@ fn parse_bve(
 /// The exact bounding box of a sphere's silhouette, clipped to the image; `None` when the
 /// sphere is behind the camera, contains it, or falls wholly outside the image.
 pub fn sphere_box(k: &Intrinsics, pose: &Pose, centre: &Vec3, radius: f64) -> Option<BBox> {
-    let (m, t) = pose.world_to_optical();
-    let q = m * centre + t;
-    let (x, y, z, r) = (q.x, q.y, q.z, radius);
-    if z <= r * 1.000001 {
-        return None;
-    }
-    let roots = |a: f64| {
-        let den = z * z - r * r;
-        let disc = (r * r * (a * a + z * z - r * r)).sqrt();
-        ((a * z - disc) / den, (a * z + disc) / den)
-    };
-    let (tu0, tu1) = roots(x);
-    let (tv0, tv1) = roots(y);
-    let b = [
-        k.fx * tu0 + k.cx,
-        k.fy * tv0 + k.cy,
-        k.fx * tu1 + k.cx,
-        k.fy * tv1 + k.cy,
-    ];
-    let (w, h) = (k.width as f64, k.height as f64);
-    let c = [b[0].max(0.0), b[1].max(0.0), b[2].min(w), b[3].min(h)];
-    if c[0] >= c[2] || c[1] >= c[3] {
-        return None;
-    }
-    Some(c)
+    let b = super::scene::sphere_box_unclipped(k, pose, centre, radius)?;
+    super::scene::clip_to_image(k, &b)
 }
 
-/// Simulated detections of every fruit from `pose`, with noise.
+/// Simulated detections of the world's fixed fruits from `pose`, with noise.
 pub fn detect(world: &World, pose: &Pose, rng: &mut ChaCha8Rng) -> Vec<BBox> {
+    detect_in(world, &world.fruits, &world.leaves, pose, rng)
+        .into_iter()
+        .map(|d| d.bbox)
+        .collect()
+}
+
+/// Simulated detections of `fruits` among `leaves` from `pose`: the occlusion-aware boxes of
+/// [`super::scene::render`], then the noise model (drops, then centre and size noise), in
+/// fruit order.
+pub fn detect_in(
+    world: &World,
+    fruits: &[Fruit],
+    leaves: &[Leaf],
+    pose: &Pose,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Detection> {
     let mut out = Vec::new();
-    for f in &world.fruits {
-        let Some(b) = sphere_box(&world.intrinsics, pose, &f.centre, f.radius) else {
-            continue;
-        };
+    for mut d in super::scene::render(&world.intrinsics, pose, fruits, leaves, &world.render) {
         if world.noise.drop > 0.0 && rng.random::<f64>() < world.noise.drop {
             continue;
         }
+        let b = d.bbox;
         let s = world.noise.bbox;
         let (mut cu, mut cv) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
         let (mut w, mut h) = (b[2] - b[0], b[3] - b[1]);
@@ -599,7 +640,8 @@ pub fn detect(world: &World, pose: &Pose, rng: &mut ChaCha8Rng) -> Vec<BBox> {
             w = (w * (1.0 + n[2] * s)).max(1.0);
             h = (h * (1.0 + n[3] * s)).max(1.0);
         }
-        out.push([cu - 0.5 * w, cv - 0.5 * h, cu + 0.5 * w, cv + 0.5 * h]);
+        d.bbox = [cu - 0.5 * w, cv - 0.5 * h, cu + 0.5 * w, cv + 0.5 * h];
+        out.push(d);
     }
     out
 }
@@ -625,9 +667,58 @@ pub struct Errors {
     pub lost: usize,
     /// Estimates without a fruit.
     pub spurious: usize,
+    /// Fruits that could be found (seen in enough views; scenes only, else matched + lost).
+    pub findable: usize,
 }
 
 impl Errors {
+    /// Adds one matched pair.
+    fn add_pair(&mut self, truth: &Vec3, estimate: &Vec3) {
+        let diff = truth - estimate;
+        for a in 0..3 {
+            self.abs += diff[a].abs();
+            self.sq += diff[a] * diff[a];
+            if truth[a].abs() > 1e-12 {
+                self.rel += (diff[a] / truth[a]).abs();
+                self.rel_n += 1;
+            }
+        }
+        let d = diff.norm();
+        self.euclid += d;
+        self.max_euclid = self.max_euclid.max(d);
+        self.matched += 1;
+    }
+
+    /// Adds the errors of a scene: an estimate matches a fruit only when it lies inside it
+    /// (nearest pairs first, each used once); errors and recall count the findable fruits,
+    /// and an estimate inside no fruit is spurious.
+    pub fn add_scene(&mut self, fruits: &[Fruit], findable: &[bool], estimates: &[Vec3]) {
+        let mut pairs = Vec::new();
+        for (i, f) in fruits.iter().enumerate() {
+            for (j, e) in estimates.iter().enumerate() {
+                let d = (f.centre - e).norm();
+                if d <= f.radius {
+                    pairs.push((d, i, j));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let (mut ut, mut ue) = (vec![false; fruits.len()], vec![false; estimates.len()]);
+        for (_, i, j) in pairs {
+            if ut[i] || ue[j] {
+                continue;
+            }
+            ut[i] = true;
+            ue[j] = true;
+            if findable[i] {
+                self.add_pair(&fruits[i].centre, &estimates[j]);
+            }
+        }
+        self.findable += findable.iter().filter(|f| **f).count();
+        self.lost += (0..fruits.len()).filter(|&i| findable[i] && !ut[i]).count();
+        self.spurious += ue.iter().filter(|u| !**u).count();
+    }
+
     /// Adds the errors of `estimates` against `truth`, matching nearest pairs first (each
     /// used once).
     pub fn add(&mut self, truth: &[Vec3], estimates: &[Vec3]) -> Vec<bool> {
@@ -651,27 +742,15 @@ impl Errors {
         }
         pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
         let (mut ut, mut ue) = (vec![false; truth.len()], vec![false; estimates.len()]);
-        for (d, i, j) in pairs {
+        for (_, i, j) in pairs {
             if ut[i] || ue[j] {
                 continue;
             }
             ut[i] = true;
             ue[j] = true;
-            if !counts(i) {
-                continue;
+            if counts(i) {
+                self.add_pair(&truth[i], &estimates[j]);
             }
-            let diff = truth[i] - estimates[j];
-            for a in 0..3 {
-                self.abs += diff[a].abs();
-                self.sq += diff[a] * diff[a];
-                if truth[i][a].abs() > 1e-12 {
-                    self.rel += (diff[a] / truth[i][a]).abs();
-                    self.rel_n += 1;
-                }
-            }
-            self.euclid += d;
-            self.max_euclid = self.max_euclid.max(d);
-            self.matched += 1;
         }
         self.lost += (0..truth.len()).filter(|&i| !ut[i] && counts(i)).count();
         if only.is_none() {
@@ -689,6 +768,23 @@ impl Errors {
             rmse: (self.sq / n).sqrt(),
             mape: 100.0 * self.rel / self.rel_n.max(1) as f64,
             euclidean: self.euclid / self.matched.max(1) as f64,
+            findable: if self.findable > 0 {
+                self.findable
+            } else {
+                self.matched + self.lost
+            },
+            recall: {
+                let f = if self.findable > 0 {
+                    self.findable
+                } else {
+                    self.matched + self.lost
+                };
+                if f == 0 {
+                    1.0
+                } else {
+                    self.matched as f64 / f as f64
+                }
+            },
             max_euclidean: self.max_euclid,
             matched: self.matched,
             lost: self.lost,
@@ -719,6 +815,10 @@ pub struct Metrics {
     pub lost: usize,
     /// Estimates matching no fruit.
     pub spurious: usize,
+    /// Fruits that could be found.
+    pub findable: usize,
+    /// Matched / findable.
+    pub recall: f64,
 }
 
 /// What the histogram filter did in one run.
@@ -750,6 +850,7 @@ pub fn run_histogram(
             intrinsics: &world.intrinsics,
             pose: p,
             boxes: b,
+            truncated: &[],
         })
         .collect();
     let ex = objects::extract(
@@ -895,7 +996,7 @@ pub fn simulate(
             "this method needs fixed views",
         ));
     }
-    let bve = if need_bve {
+    let bve = if need_bve && world.scene.is_none() {
         Some(
             world
                 .bve
@@ -905,7 +1006,139 @@ pub fn simulate(
     } else {
         None
     };
-    simulate_inner(world, opts, bve, progress)
+    match &world.scene {
+        Some(spec) => simulate_scenes(world, spec, opts, progress),
+        None => simulate_inner(world, opts, bve, progress),
+    }
+}
+
+/// One pass over a scene from the fixed views: each view's detections (noise applied) and,
+/// per fruit, in how many views it gave a box.
+pub fn observe_scene(
+    world: &World,
+    scene: &super::scene::Scene,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<Vec<Detection>>, Vec<usize>) {
+    let mut seen = vec![0usize; scene.fruits.len()];
+    let dets: Vec<Vec<Detection>> = world
+        .views
+        .iter()
+        .map(|p| detect_in(world, &scene.fruits, &scene.leaves, p, rng))
+        .collect();
+    for d in dets.iter().flatten() {
+        seen[d.fruit] += 1;
+    }
+    (dets, seen)
+}
+
+/// The observation of one pass, as `trellis localize` would read it.
+pub fn scene_observation(
+    world: &World,
+    dets: &[Vec<Detection>],
+) -> super::observation::Observation {
+    super::observation::Observation {
+        intrinsics: world.intrinsics,
+        views: world
+            .views
+            .iter()
+            .zip(dets)
+            .map(|(pose, d)| super::observation::View {
+                pose: *pose,
+                boxes: d.iter().map(|x| x.bbox).collect(),
+                truncated: d.iter().map(|x| x.truncated).collect(),
+            })
+            .collect(),
+        grid: None,
+        objects: world.objects,
+    }
+}
+
+/// The scene drawn for run `run` of a world with a generator, with the world's fixed
+/// leaves added, and the generator left where the detections start.
+pub fn draw_scene(world: &World, spec: &SceneSpec, rng: &mut ChaCha8Rng) -> super::scene::Scene {
+    let mut scene = spec.generate(rng);
+    scene.leaves.extend(world.leaves.iter().copied());
+    scene
+}
+
+/// The random generator of run `run` of `seed`: every run of a simulation starts from its
+/// own, so runs are reproducible alone.
+pub fn run_rng(seed: u64, run: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(
+        seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(run as u64),
+    )
+}
+
+/// Fruits seen in at least this many views count as findable.
+pub const FINDABLE_VIEWS: usize = 3;
+
+/// Simulation over freshly drawn scenes: each run draws a scene, observes it from the fixed
+/// views and runs `trellis localize`'s methods on the observation (the histogram filter with
+/// its ghost handling, the EKF from boxes, and their ensemble), scored against the scene's
+/// fruits that gave boxes in at least [`FINDABLE_VIEWS`] views (all views when fewer).
+fn simulate_scenes(
+    world: &World,
+    spec: &SceneSpec,
+    opts: &SimOptions,
+    progress: &mut dyn FnMut(usize),
+) -> Result<SimReport> {
+    use super::observation::{LocalizeOptions, Method, localize_on};
+    let methods: &[Method] = match opts.method {
+        SimMethod::Histogram => &[Method::Histogram],
+        SimMethod::Ekf => &[Method::Ekf],
+        SimMethod::Ensemble => &[Method::Histogram, Method::Ekf, Method::Ensemble],
+    };
+    let mut errs = vec![Errors::default(); methods.len()];
+    let mut rejected = 0;
+    let need = FINDABLE_VIEWS.min(world.views.len());
+    for run in 0..opts.runs {
+        let mut rng = run_rng(opts.seed, run);
+        let scene = draw_scene(world, spec, &mut rng);
+        let (dets, seen) = observe_scene(world, &scene, &mut rng);
+        let findable: Vec<bool> = seen.iter().map(|&n| n >= need).collect();
+        let obs = scene_observation(world, &dets);
+        if obs.views.iter().all(|v| v.boxes.is_empty()) {
+            for e in &mut errs {
+                e.add_scene(&scene.fruits, &findable, &[]);
+            }
+            progress(run + 1);
+            continue;
+        }
+        for (m, e) in methods.iter().zip(&mut errs) {
+            let lopts = LocalizeOptions {
+                method: *m,
+                kernel: world.kernel,
+                centre: world.centre,
+                reject_ghosts: opts.reject_ghosts,
+                size_noise: world.noise.bbox.max(0.01),
+                ..Default::default()
+            };
+            let grid = (*m != Method::Ekf).then(|| world.grid.clone());
+            let out = localize_on(&obs, grid, &lopts)?;
+            if *m == Method::Histogram {
+                rejected += out.rejected_blobs;
+            }
+            let est: Vec<Vec3> = out.objects.iter().map(|o| o.position).collect();
+            e.add_scene(&scene.fruits, &findable, &est);
+        }
+        progress(run + 1);
+    }
+    let metric = |m: Method| {
+        methods
+            .iter()
+            .position(|x| *x == m)
+            .map(|i| errs[i].metrics())
+    };
+    Ok(SimReport {
+        histogram: metric(Method::Histogram),
+        ekf: metric(Method::Ekf),
+        ensemble: metric(Method::Ensemble),
+        ensemble_common: None,
+        rejected_blobs: rejected,
+        bve_step_seconds: None,
+        runs: opts.runs,
+    })
 }
 
 fn simulate_inner(
@@ -920,11 +1153,7 @@ fn simulate_inner(
     let mut rejected = 0;
     let (mut bve_secs, mut bve_steps) = (0.0, 0usize);
     for run in 0..opts.runs {
-        let mut rng = ChaCha8Rng::seed_from_u64(
-            opts.seed
-                .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-                .wrapping_add(run as u64),
-        );
+        let mut rng = run_rng(opts.seed, run);
         let hist = if opts.method != SimMethod::Ekf {
             let h = run_histogram(world, opts.reject_ghosts, &mut rng)?;
             rejected += h.rejected;
@@ -956,6 +1185,7 @@ fn simulate_inner(
                         covariance: r.covariance,
                         spread: r.covariance,
                         cells: 0,
+                        radius: 0.0,
                     })
                     .collect();
                 let fused = super::observation::fuse_estimates(
@@ -982,25 +1212,74 @@ fn simulate_inner(
 }
 
 /// The detections of one simulated pass over the fixed views, written as an observation
-/// file (the `trellis localize` contract), with `objects` set to the number of fruits.
+/// file (the `trellis localize` contract), with `objects` set to the number of fruits. A
+/// world with a scene generator draws the scene of run 0 of `seed` (the scene `simulate
+/// --seed` scores first); truncated boxes carry `"truncated": true`.
 pub fn observation_json(world: &World, seed: u64) -> serde_json::Value {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut rng = run_rng(seed, 0);
+    let scene = match &world.scene {
+        Some(spec) => draw_scene(world, spec, &mut rng),
+        None => super::scene::Scene {
+            fruits: world.fruits.clone(),
+            leaves: world.leaves.clone(),
+        },
+    };
+    let (dets, _) = observe_scene(world, &scene, &mut rng);
     let k = &world.intrinsics;
     let views: Vec<serde_json::Value> = world
         .views
         .iter()
-        .map(|pose| {
+        .zip(&dets)
+        .map(|(pose, d)| {
             let (position, orientation) = pose.to_arrays();
-            let detections: Vec<serde_json::Value> = detect(world, pose, &mut rng)
+            let detections: Vec<serde_json::Value> = d
                 .iter()
-                .map(|b| serde_json::json!({"bbox": b, "score": 1.0, "label": "tomato"}))
+                .map(|x| {
+                    let mut j = serde_json::json!({"bbox": x.bbox, "score": 1.0, "label": "tomato"});
+                    if x.truncated {
+                        j["truncated"] = serde_json::Value::Bool(true);
+                    }
+                    j
+                })
                 .collect();
             serde_json::json!({"position": position, "orientation": orientation, "detections": detections})
         })
         .collect();
-    serde_json::json!({
+    let mut out = serde_json::json!({
         "camera": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
         "views": views,
-        "objects": world.objects.unwrap_or(world.fruits.len()),
+        "objects": world.objects.unwrap_or(scene.fruits.len()),
+    });
+    if world.scene.is_some() {
+        // a scene is small: give its grid rather than the default 2-million-cell domain,
+        // and leave the count to the filter (some fruits may be hidden in every view)
+        let g = &world.grid;
+        let max = g.origin
+            + g.axes
+                * Vec3::new(
+                    g.dims[0] as f64 * g.resolution,
+                    g.dims[1] as f64 * g.resolution,
+                    g.dims[2] as f64 * g.resolution,
+                );
+        out["grid"] = serde_json::json!({"min": [g.origin.x, g.origin.y, g.origin.z], "max": [max.x, max.y, max.z], "resolution": g.resolution});
+        out.as_object_mut().map(|o| o.remove("objects"));
+    }
+    out
+}
+
+/// The fruits and leaves of run 0 of `seed` (drawn, for a world with a scene generator), in
+/// the world file's form.
+pub fn scene_json(world: &World, seed: u64) -> serde_json::Value {
+    let scene = match &world.scene {
+        Some(spec) => draw_scene(world, spec, &mut run_rng(seed, 0)),
+        None => super::scene::Scene {
+            fruits: world.fruits.clone(),
+            leaves: world.leaves.clone(),
+        },
+    };
+    let v = |p: &Vec3| [p.x, p.y, p.z];
+    serde_json::json!({
+        "fruits": scene.fruits.iter().map(|f| serde_json::json!({"centre": v(&f.centre), "radius": f.radius})).collect::<Vec<_>>(),
+        "leaves": scene.leaves.iter().map(|l| serde_json::json!({"centre": v(&l.centre), "normal": v(&l.normal), "radius": l.radius})).collect::<Vec<_>>(),
     })
 }
