@@ -624,16 +624,35 @@ fn localize_json_is_the_documented_contract() {
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let top: Vec<&String> = v.as_object().unwrap().keys().collect();
-    assert_eq!(top, ["elapsed_ms", "objects"]);
-    assert!(v["elapsed_ms"].as_f64().unwrap() >= 0.0);
+    assert_eq!(top, ["elapsed_ms", "objects", "rejected", "stages_ms"]);
+    let elapsed = v["elapsed_ms"].as_f64().unwrap();
+    let stages = v["stages_ms"].as_object().unwrap();
+    let names: Vec<&String> = stages.keys().collect();
+    assert_eq!(
+        names,
+        [
+            "centres",
+            "clustering",
+            "cover",
+            "filter",
+            "hypotheses",
+            "parse"
+        ]
+    );
+    let sum: f64 = stages.values().map(|x| x.as_f64().unwrap()).sum();
+    assert!(sum > 0.0 && sum <= elapsed + 1e-6, "{sum} vs {elapsed}");
+    assert!(v["rejected"].as_array().is_some());
     let objects = v["objects"].as_array().unwrap();
     assert_eq!(objects.len(), 6);
     for obj in objects {
         let keys: Vec<&String> = obj.as_object().unwrap().keys().collect();
-        assert_eq!(keys, ["confidence", "position"]);
+        assert_eq!(keys, ["confidence", "position", "radius"]);
         assert_eq!(obj["position"].as_array().unwrap().len(), 3);
         let c = obj["confidence"].as_f64().unwrap();
         assert!(c > 0.0 && c <= 1.0);
+        // the scene's fruits are 2.5 and 5 cm in radius
+        let r = obj["radius"].as_f64().unwrap();
+        assert!((r - 0.025).abs() < 0.002 || (r - 0.05).abs() < 0.002, "{r}");
     }
     // deterministic: the same positions again, whatever the method
     let again = trellis(&["localize", OBS, "--json"]);
