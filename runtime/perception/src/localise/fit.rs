@@ -417,10 +417,12 @@ fn refine(
     let mut cur = cost(&theta, res);
     let mut lambda = 1e-3;
     let (mut plus, mut minus) = (Vec::new(), Vec::new());
+    let mut jac: Vec<[f64; 4]> = Vec::new();
     for _ in 0..30 {
         residuals(views, matches, &theta, opts, res);
         let n = res.len();
-        let mut jac = vec![[0.0f64; 4]; n];
+        jac.clear();
+        jac.resize(n, [0.0; 4]);
         for a in 0..4 {
             let h = 1e-6 * theta[a].abs().max(0.01);
             let mut tp = theta;

@@ -156,6 +156,12 @@ impl Grid {
         [i, j, idx / (self.dims[0] * self.dims[1])]
     }
 
+    /// Centre of the cell with flat index `idx`, base frame.
+    pub fn cell_centre(&self, idx: usize) -> Vec3 {
+        let [i, j, k] = self.coords(idx);
+        self.centre(i, j, k)
+    }
+
     /// Centre of cell (i, j, k) in the base frame.
     pub fn centre(&self, i: usize, j: usize, k: usize) -> Vec3 {
         let r = self.resolution;

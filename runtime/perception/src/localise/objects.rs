@@ -12,19 +12,20 @@
 //!
 //! **Ghosts.** With several fruits and few views, cones of *different* fruits cross and the
 //! crossing is inside a box in every view too: a ghost that the thesis' k-means takes for a
-//! fruit. A ghost explains no box of its own: every box it claims was made by a real fruit.
-//! So fruits are chosen as a cover of the boxes: repeatedly the hypothesis that explains the
-//! most boxes no chosen fruit explains yet (ties: the better fit), while it explains at least
-//! two; then a chosen fruit whose every box is also explained by other chosen fruits is
-//! dropped, because the views explain its boxes as well without it. A hypothesis must explain
-//! boxes in [`ExtractOptions::min_views`] views. Nothing compares the sizes of fruits: a
-//! small fruit beside a large one is as good a fruit as any. Every rejected hypothesis keeps
-//! its reason ([`Hypothesis::reason`]).
+//! fruit. A ghost explains no box of its own: every box it claims was made by a real fruit,
+//! which explains it better. So fruits are chosen as a cover of the boxes (see [`select`]):
+//! each box counts as explained by the chosen fruit that explains it best; repeatedly the
+//! hypothesis that raises the total explanation quality most is chosen, while it raises it
+//! by at least [`MIN_GAIN`]; then a chosen fruit whose removal costs less than half of that is
+//! dropped, because the views explain its boxes as well without it. A hypothesis must
+//! explain boxes in [`ExtractOptions::min_views`] views. Nothing compares the sizes of
+//! fruits: a small fruit beside a large one is as good a fruit as any. Every rejected
+//! hypothesis keeps its reason ([`Hypothesis::reason`]).
 //!
-//! Boxes no fruit explains after the first cover (a fruit outside the hull because a leaf or a
-//! dropped detection hid it in some view, or truncated boxes) seed a second round: the
-//! crossings of the rays through box centres of two views, fitted and covered again with
-//! every hypothesis.
+//! Boxes the first cover explains poorly (a fruit outside the hull because a leaf or a
+//! dropped detection hid it in some view, or heavily truncated boxes) seed a second round: the
+//! crossings of the rays through the centres of two such boxes in different views, fitted and
+//! covered again with every hypothesis.
 //!
 //! **Centres.** [`Centre::Fit`] reports the fitted sphere's centre. [`Centre::Weighted`] and
 //! [`Centre::Geometric`] follow the thesis: k-means (eq. 4.9) over the support cells of the
@@ -62,16 +63,14 @@ pub struct ExtractOptions {
     pub centre: Centre,
     /// Reject ghosts (on by default); off reproduces the thesis' plain k-means.
     pub reject_ghosts: bool,
-    /// Seeds lighter than this fraction of the most probable cell are not tried, and with
-    /// ghosts kept, blobs lighter than this fraction of the heaviest are dropped.
+    /// Probability maxima below this fraction of the most probable cell are not tried as
+    /// seeds.
     pub min_mass: f64,
-    /// σ of a box centre as a fraction of the box size, for the covariance of each centre
-    /// and the fit.
+    /// σ of a box edge or centre as a fraction of the box size: for the sphere fit and the
+    /// covariance of each centre.
     pub box_noise: f64,
     /// Views in which a fruit must explain a box (capped at the views with detections).
     pub min_views: usize,
-    /// Matching and fitting.
-    pub fit: FitOptions,
 }
 
 impl Default for ExtractOptions {
@@ -83,7 +82,6 @@ impl Default for ExtractOptions {
             min_mass: 0.01,
             box_noise: 0.05,
             min_views: 3,
-            fit: FitOptions::default(),
         }
     }
 }
@@ -142,7 +140,7 @@ pub struct Hypothesis {
     pub radius: f64,
     /// Views in which it explains a box.
     pub views: usize,
-    /// Mean squared edge residual per explained box, in σ².
+    /// Sum of squared edge residuals per explained box, in σ².
     pub cost: f64,
     /// `None` for a fruit; otherwise why it was rejected.
     pub reason: Option<String>,
@@ -221,18 +219,13 @@ pub fn extract(
         }
         blob_cells.push(cells);
     }
-    let centre_of = |c: usize| {
-        let [i, j, k] = grid.coords(c);
-        grid.centre(i, j, k)
-    };
     let mut blobs: Vec<Blob> = blob_cells
         .iter()
         .map(|cells| {
             let mass: f64 = cells.iter().map(|&c| prob[c] as f64).sum();
-            let centre = cells
-                .iter()
-                .fold(Vec3::zeros(), |acc, &c| acc + centre_of(c) * prob[c] as f64)
-                / mass;
+            let centre = cells.iter().fold(Vec3::zeros(), |acc, &c| {
+                acc + grid.cell_centre(c) * prob[c] as f64
+            }) / mass;
             Blob {
                 cells: cells.len(),
                 mass,
@@ -269,7 +262,7 @@ pub fn extract(
                 p > q || (p == q && c < nb)
             });
             if is_max {
-                seeds.push((p, centre_of(c)));
+                seeds.push((p, grid.cell_centre(c)));
             }
         }
     }
@@ -285,7 +278,7 @@ pub fn extract(
     );
     let fopts = FitOptions {
         box_noise: opts.box_noise,
-        ..opts.fit
+        ..FitOptions::default()
     };
     let mut hyps: Vec<SphereFit> = Vec::new();
     grow(&fviews, &starts, &fopts, &mut hyps);
@@ -336,18 +329,18 @@ pub fn extract(
     if opts.centre != Centre::Fit && !objects.is_empty() {
         thesis_centres(&grid, prob, &kept_cells, &mut objects, opts.centre);
     }
-    let cell = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
+    // a grid centre is uncertain by its cell too
+    let extra = if opts.centre == Centre::Fit {
+        Mat3::zeros()
+    } else {
+        Mat3::identity() * (grid.resolution * grid.resolution / 12.0)
+    };
     for (h, o) in &mut objects {
         let owners = hyps[*h]
             .matches
             .iter()
             .map(|m| m.map(|x| x.0))
             .collect::<Vec<_>>();
-        let extra = if opts.centre == Centre::Fit {
-            Mat3::zeros()
-        } else {
-            cell
-        };
         o.covariance = triangulation_cov_from(&o.position, views, &owners, opts.box_noise)
             .map_or(o.spread, |t| t + extra);
     }
@@ -490,45 +483,51 @@ fn start_radius(views: &[FitView<'_>], p: &Vec3) -> Option<f64> {
 /// two views, the midpoint of the rays' closest approach, when they pass within the implied
 /// fruit radius of each other.
 fn ray_crossings(views: &[FitView<'_>], unexplained: &[(usize, usize)]) -> Vec<Vec3> {
+    // each box's ray: origin and unit direction, base frame
+    let rays: Vec<(Vec3, Vec3)> = unexplained
+        .iter()
+        .map(|&(v, b)| {
+            let (view, bb) = (&views[v], &views[v].boxes[b]);
+            let (u, vv) = (0.5 * (bb[0] + bb[2]), 0.5 * (bb[1] + bb[3]));
+            let d = Vec3::new(
+                (u - view.k.cx) / view.k.fx,
+                (vv - view.k.cy) / view.k.fy,
+                1.0,
+            );
+            let mt = view.m.transpose();
+            (-(mt * view.t), (mt * d).normalize())
+        })
+        .collect();
     let mut out: Vec<(f64, Vec3)> = Vec::new();
-    let ray = |v: &FitView<'_>, b: &BBox| {
-        let (u, vv) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
-        let d_opt = Vec3::new((u - v.k.cx) / v.k.fx, (vv - v.k.cy) / v.k.fy, 1.0);
-        let mt = v.m.transpose();
-        (-(mt * v.t), (mt * d_opt).normalize())
-    };
     for (n, &(va, ba)) in unexplained.iter().enumerate() {
-        let (oa, da) = ray(&views[va], &views[va].boxes[ba]);
-        for &(vb, bb) in &unexplained[n + 1..] {
+        let (oa, da) = rays[n];
+        for (m, &(vb, bb)) in unexplained.iter().enumerate().skip(n + 1) {
             if vb == va {
                 continue;
             }
-            let view_b = &views[vb];
-            {
-                let boxb = &view_b.boxes[bb];
-                let (ob, db) = ray(view_b, boxb);
-                let w = oa - ob;
-                let (a, b, c, d, e) = (1.0, da.dot(&db), 1.0, da.dot(&w), db.dot(&w));
-                let den = a * c - b * b;
-                if den < 1e-6 {
-                    continue;
-                }
-                let (s, t) = ((b * e - c * d) / den, (a * e - b * d) / den);
-                if s <= 0.0 || t <= 0.0 {
-                    continue;
-                }
-                let (pa, pb) = (oa + da * s, ob + db * t);
-                let mid = 0.5 * (pa + pb);
-                let (Some(ra), Some(rb)) = (
-                    fit::implied_radius(&views[va], &mid, ba),
-                    fit::implied_radius(view_b, &mid, bb),
-                ) else {
-                    continue;
-                };
-                let gap = (pa - pb).norm() / ra.min(rb);
-                if gap <= 1.0 {
-                    out.push((gap, mid));
-                }
+            // closest points oa + s·da, ob + t·db of two unit-direction lines
+            let (ob, db) = rays[m];
+            let w = oa - ob;
+            let (b, d, e) = (da.dot(&db), da.dot(&w), db.dot(&w));
+            let den = 1.0 - b * b;
+            if den < 1e-6 {
+                continue;
+            }
+            let (s, t) = ((b * e - d) / den, (e - b * d) / den);
+            if s <= 0.0 || t <= 0.0 {
+                continue;
+            }
+            let (pa, pb) = (oa + da * s, ob + db * t);
+            let mid = 0.5 * (pa + pb);
+            let (Some(ra), Some(rb)) = (
+                fit::implied_radius(&views[va], &mid, ba),
+                fit::implied_radius(&views[vb], &mid, bb),
+            ) else {
+                continue;
+            };
+            let gap = (pa - pb).norm() / ra.min(rb);
+            if gap <= 1.0 {
+                out.push((gap, mid));
             }
         }
     }
@@ -623,6 +622,15 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
             .filter_map(|(v, m)| m.map(|(b, _)| (hyps[h].quality(v) - best[v][b].0).max(0.0)))
             .sum::<f64>()
     };
+    // the fruits that explain best the boxes `h` explains
+    let explainers = |h: usize, best: &[Vec<(f64, Option<usize>)>]| -> Vec<usize> {
+        hyps[h]
+            .matches
+            .iter()
+            .enumerate()
+            .filter_map(|(v, m)| m.and_then(|(b, _)| best[v][b].1))
+            .collect()
+    };
     let mut chosen = Vec::new();
     let mut best = explain(&chosen);
     loop {
@@ -649,25 +657,13 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
         let without: Vec<usize> = chosen.iter().copied().filter(|&x| x != h).collect();
         let after = explain(&without);
         if total(&best) - total(&after) < 0.5 * MIN_GAIN {
-            let by = hyps[h]
-                .matches
-                .iter()
-                .enumerate()
-                .filter_map(|(v, m)| m.and_then(|(b, _)| after[v][b].1))
-                .collect();
-            reason[h] = Some(Rejection::ExplainedBy(by));
+            reason[h] = Some(Rejection::ExplainedBy(explainers(h, &after)));
             chosen.remove(i);
             best = after;
         }
     }
     for &h in &open {
-        let by = hyps[h]
-            .matches
-            .iter()
-            .enumerate()
-            .filter_map(|(v, m)| m.and_then(|(b, _)| best[v][b].1))
-            .collect();
-        reason[h] = Some(Rejection::ExplainedBy(by));
+        reason[h] = Some(Rejection::ExplainedBy(explainers(h, &best)));
     }
     let quality = best
         .iter()
@@ -690,8 +686,7 @@ fn mark_blobs(
     let mut cells = Vec::new();
     for (b, bc) in blob_cells.iter().enumerate() {
         let near = bc.iter().any(|&c| {
-            let [i, j, k] = grid.coords(c);
-            let p = grid.centre(i, j, k);
+            let p = grid.cell_centre(c);
             objects
                 .iter()
                 .any(|(_, o)| (p - o.position).norm() <= o.radius.max(grid.resolution))
@@ -713,51 +708,78 @@ fn thesis_centres(
     objects: &mut [(usize, Object)],
     centre: Centre,
 ) {
-    let centre_of = |c: usize| {
-        let [i, j, k] = grid.coords(c);
-        grid.centre(i, j, k)
-    };
     if cells.is_empty() {
         return;
     }
-    let points: Vec<Vec3> = cells.iter().map(|&c| centre_of(c)).collect();
+    let points: Vec<Vec3> = cells.iter().map(|&c| grid.cell_centre(c)).collect();
     let mut seeds: Vec<Vec3> = objects.iter().map(|(_, o)| o.position).collect();
     let assign = kmeans(&points, &mut seeds, 100);
-    let mut members = vec![Vec::new(); seeds.len()];
-    for (i, &a) in assign.iter().enumerate() {
-        members[a].push(i);
-    }
-    for (j, (_, o)) in objects.iter_mut().enumerate() {
-        let m = &members[j];
-        if m.is_empty() {
+    for (j, members) in members_of(&assign, seeds.len()).iter().enumerate() {
+        let Some(c) = weigh(&points, cells, prob, members, grid.resolution) else {
             continue;
-        }
-        let w: Vec<f64> = m.iter().map(|&i| prob[cells[i]] as f64).collect();
-        let wsum: f64 = w.iter().sum();
-        if wsum <= 0.0 {
-            continue;
-        }
-        let wc = m
-            .iter()
-            .zip(&w)
-            .fold(Vec3::zeros(), |acc, (&i, &wi)| acc + points[i] * wi)
-            / wsum;
+        };
+        let o = &mut objects[j].1;
         o.position = match centre {
             Centre::Geometric => seeds[j],
-            _ => wc,
+            _ => c.centre,
         };
-        let mut spread = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
-        for (&i, &wi) in m.iter().zip(&w) {
-            let d = points[i] - wc;
-            spread += d * d.transpose() * (wi / wsum);
-        }
-        o.spread = spread;
-        o.cells = m.len();
+        o.spread = c.spread;
+        o.cells = members.len();
     }
 }
 
-/// The thesis' plain k-means (ghosts kept): every blob but slivers, as many clusters as
-/// fruits, seeded at the farthest points.
+/// The members of each of `k` clusters.
+fn members_of(assign: &[usize], k: usize) -> Vec<Vec<usize>> {
+    let mut members = vec![Vec::new(); k];
+    for (i, &a) in assign.iter().enumerate() {
+        members[a].push(i);
+    }
+    members
+}
+
+/// A cluster of cells weighed by their probabilities.
+struct Weighed {
+    /// The weighted centre (eq. 4.10, weights divided by their sum).
+    centre: Vec3,
+    /// The weighted spatial covariance plus the cell's r²/12.
+    spread: Mat3,
+    /// The largest probability.
+    peak: f64,
+}
+
+/// Weighs the cluster `members` (indices into `points` and `cells`); `None` when its
+/// probabilities sum to zero.
+fn weigh(
+    points: &[Vec3],
+    cells: &[usize],
+    prob: &[f32],
+    members: &[usize],
+    resolution: f64,
+) -> Option<Weighed> {
+    let w: Vec<f64> = members.iter().map(|&i| prob[cells[i]] as f64).collect();
+    let wsum: f64 = w.iter().sum();
+    if members.is_empty() || wsum <= 0.0 {
+        return None;
+    }
+    let centre = members
+        .iter()
+        .zip(&w)
+        .fold(Vec3::zeros(), |acc, (&i, &wi)| acc + points[i] * wi)
+        / wsum;
+    let mut spread = Mat3::identity() * (resolution * resolution / 12.0);
+    for (&i, &wi) in members.iter().zip(&w) {
+        let d = points[i] - centre;
+        spread += d * d.transpose() * (wi / wsum);
+    }
+    Some(Weighed {
+        centre,
+        spread,
+        peak: w.iter().copied().fold(0.0, f64::max),
+    })
+}
+
+/// The thesis' plain k-means (ghosts kept): every blob, as many clusters as fruits, seeded
+/// at the farthest points.
 fn thesis_kmeans(
     grid: &super::histogram::Grid,
     prob: &[f32],
@@ -772,10 +794,6 @@ fn thesis_kmeans(
     for b in &mut blobs {
         b.kept = true;
     }
-    let centre_of = |c: usize| {
-        let [i, j, k] = grid.coords(c);
-        grid.centre(i, j, k)
-    };
     let cells: Vec<usize> = blob_cells.iter().flatten().copied().collect();
     if cells.is_empty() || k_target == 0 {
         return Extraction {
@@ -785,7 +803,7 @@ fn thesis_kmeans(
             stages: vec![],
         };
     }
-    let points: Vec<Vec3> = cells.iter().map(|&c| centre_of(c)).collect();
+    let points: Vec<Vec3> = cells.iter().map(|&c| grid.cell_centre(c)).collect();
     let mut seeds: Vec<Vec3> = blobs.iter().take(1).map(|b| b.centre).collect();
     while seeds.len() < k_target.min(points.len()) {
         let far = points
@@ -804,36 +822,23 @@ fn thesis_kmeans(
         seeds.push(points[far.0]);
     }
     let assign = kmeans(&points, &mut seeds, 100);
+    let cell = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
     let mut objects = Vec::new();
-    for (j, mu) in seeds.iter().enumerate() {
-        let members: Vec<usize> = (0..points.len()).filter(|&i| assign[i] == j).collect();
-        if members.is_empty() {
+    for (j, members) in members_of(&assign, seeds.len()).iter().enumerate() {
+        let Some(c) = weigh(&points, &cells, prob, members, grid.resolution) else {
             continue;
-        }
-        let w: Vec<f64> = members.iter().map(|&i| prob[cells[i]] as f64).collect();
-        let wsum: f64 = w.iter().sum();
-        let wc = members
-            .iter()
-            .zip(&w)
-            .fold(Vec3::zeros(), |acc, (&i, &wi)| acc + points[i] * wi)
-            / wsum;
-        let position = match opts.centre {
-            Centre::Geometric => *mu,
-            _ => wc,
         };
-        let cell = Mat3::identity() * (grid.resolution * grid.resolution / 12.0);
-        let mut spread = cell;
-        for (&i, &wi) in members.iter().zip(&w) {
-            let d = points[i] - wc;
-            spread += d * d.transpose() * (wi / wsum);
-        }
-        let cov = triangulation_cov(&position, views, opts.box_noise).map_or(spread, |t| t + cell);
-        let confidence = w.iter().copied().fold(0.0, f64::max);
+        let position = match opts.centre {
+            Centre::Geometric => seeds[j],
+            _ => c.centre,
+        };
+        let cov =
+            triangulation_cov(&position, views, opts.box_noise).map_or(c.spread, |t| t + cell);
         objects.push(Object {
             position,
-            confidence,
+            confidence: c.peak,
             covariance: cov,
-            spread,
+            spread: c.spread,
             cells: members.len(),
             radius: 0.0,
         });

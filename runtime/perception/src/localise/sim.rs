@@ -702,18 +702,11 @@ impl Errors {
                 }
             }
         }
-        pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-        let (mut ut, mut ue) = (vec![false; fruits.len()], vec![false; estimates.len()]);
-        for (_, i, j) in pairs {
-            if ut[i] || ue[j] {
-                continue;
-            }
-            ut[i] = true;
-            ue[j] = true;
+        let (ut, ue) = nearest_pairs(pairs, fruits.len(), estimates.len(), |i, j| {
             if findable[i] {
                 self.add_pair(&fruits[i].centre, &estimates[j]);
             }
-        }
+        });
         self.findable += findable.iter().filter(|f| **f).count();
         self.lost += (0..fruits.len()).filter(|&i| findable[i] && !ut[i]).count();
         self.spurious += ue.iter().filter(|u| !**u).count();
@@ -740,18 +733,11 @@ impl Errors {
                 pairs.push(((t - e).norm(), i, j));
             }
         }
-        pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-        let (mut ut, mut ue) = (vec![false; truth.len()], vec![false; estimates.len()]);
-        for (_, i, j) in pairs {
-            if ut[i] || ue[j] {
-                continue;
-            }
-            ut[i] = true;
-            ue[j] = true;
+        let (ut, ue) = nearest_pairs(pairs, truth.len(), estimates.len(), |i, j| {
             if counts(i) {
                 self.add_pair(&truth[i], &estimates[j]);
             }
-        }
+        });
         self.lost += (0..truth.len()).filter(|&i| !ut[i] && counts(i)).count();
         if only.is_none() {
             self.spurious += ue.iter().filter(|u| !**u).count();
@@ -791,6 +777,28 @@ impl Errors {
             spurious: self.spurious,
         }
     }
+}
+
+/// Matches candidate pairs `(distance, truth, estimate)` nearest first, each side used once,
+/// calling `matched` on each match (ties broken by index, so the result is deterministic);
+/// returns which truths and which estimates were used.
+fn nearest_pairs(
+    mut pairs: Vec<(f64, usize, usize)>,
+    n_truth: usize,
+    n_est: usize,
+    mut matched: impl FnMut(usize, usize),
+) -> (Vec<bool>, Vec<bool>) {
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let (mut ut, mut ue) = (vec![false; n_truth], vec![false; n_est]);
+    for (_, i, j) in pairs {
+        if ut[i] || ue[j] {
+            continue;
+        }
+        ut[i] = true;
+        ue[j] = true;
+        matched(i, j);
+    }
+    (ut, ue)
 }
 
 /// MAE (4.11), MSE (4.12), RMSE (4.13), MAPE (4.14) and the mean Euclidean error, over
@@ -1053,8 +1061,8 @@ pub fn scene_observation(
     }
 }
 
-/// The scene drawn for run `run` of a world with a generator, with the world's fixed
-/// leaves added, and the generator left where the detections start.
+/// A scene drawn from `rng` by the world's generator, with the world's fixed leaves added;
+/// `rng` is left where the run's detections start.
 pub fn draw_scene(world: &World, spec: &SceneSpec, rng: &mut ChaCha8Rng) -> super::scene::Scene {
     let mut scene = spec.generate(rng);
     scene.leaves.extend(world.leaves.iter().copied());
@@ -1248,11 +1256,14 @@ pub fn observation_json(world: &World, seed: u64) -> serde_json::Value {
     let mut out = serde_json::json!({
         "camera": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
         "views": views,
-        "objects": world.objects.unwrap_or(scene.fruits.len()),
     });
-    if world.scene.is_some() {
-        // a scene is small: give its grid rather than the default 2-million-cell domain,
-        // and leave the count to the filter (some fruits may be hidden in every view)
+    if world.scene.is_none() {
+        out["objects"] = serde_json::json!(world.objects.unwrap_or(scene.fruits.len()));
+    }
+    // a scene is small: give its grid rather than the default 2-million-cell domain, and
+    // leave the count to the filter (some fruits may be hidden in every view). Only an
+    // axis-aligned grid can be written in the file's min/max form.
+    if world.scene.is_some() && world.grid.axes == Mat3::identity() {
         let g = &world.grid;
         let max = g.origin
             + g.axes
@@ -1262,7 +1273,6 @@ pub fn observation_json(world: &World, seed: u64) -> serde_json::Value {
                     g.dims[2] as f64 * g.resolution,
                 );
         out["grid"] = serde_json::json!({"min": [g.origin.x, g.origin.y, g.origin.z], "max": [max.x, max.y, max.z], "resolution": g.resolution});
-        out.as_object_mut().map(|o| o.remove("objects"));
     }
     out
 }
