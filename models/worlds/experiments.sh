@@ -51,14 +51,14 @@ echo "### Recoverability (10 runs per level; book/src/img/recoverability.svg)"
 
 echo
 echo "### Generated scenes (100 per preset, seed 0): recall, lost / findable, spurious per scene, Euclidean (mm)"
-for w in truss bunch wall truss_noisy bunch_noisy wall_noisy; do
-    $t simulate $w/$w.json --runs 100 --method ensemble --json | "$py" -c "
+for p in truss bunch wall truss_noisy bunch_noisy wall_noisy; do
+    $t simulate $w/$p.json --runs 100 --method ensemble --json | "$py" -c "
 import json, sys
 d = json.load(sys.stdin)
 for k, name in [('histogram', 'histogram filter'), ('ekf', 'EKF (boxes)'), ('ensemble', 'ensemble')]:
-    h = d[k]; print('| $w | %s | %.1f %% | %d / %d | %.2f | %.2f |' % (name, 100 * h['recall'], h['lost'], h['findable'], h['spurious'] / 100, 1e3 * h['euclidean']))"
-    $t simulate $w/$w.json --runs 100 --keep-ghosts --json | "$py" -c "
+    h = d[k]; print('| $p | %s | %.1f %% | %d / %d | %.2f | %.2f |' % (name, 100 * h['recall'], h['lost'], h['findable'], h['spurious'] / 100, 1e3 * h['euclidean']))"
+    $t simulate $w/$p.json --runs 100 --keep-ghosts --json | "$py" -c "
 import json, sys
 h = json.load(sys.stdin)['histogram']
-print('| $w | thesis k-means | %.1f %% | %d / %d | %.2f | %.2f |' % (100 * h['recall'], h['lost'], h['findable'], h['spurious'] / 100, 1e3 * h['euclidean']))"
+print('| $p | thesis k-means | %.1f %% | %d / %d | %.2f | %.2f |' % (100 * h['recall'], h['lost'], h['findable'], h['spurious'] / 100, 1e3 * h['euclidean']))"
 done

@@ -463,11 +463,12 @@ fn mixed_sizes_and_tight_groups_keep_every_fruit() {
 #[test]
 fn presets_find_the_fruits_of_generated_scenes() {
     // regression floors at the measured figures (book: localisation, generated scenes);
-    // the thesis' k-means on the same scenes for contrast
-    for (name, floor) in [
-        ("truss.json", 0.97),
-        ("wall.json", 1.0),
-        ("bunch.json", 0.88),
+    // the thesis' k-means on the same scenes for contrast. Spurious fruits per scene: the
+    // bunch trades some (pair seeds find more real berries, and a few ghosts) for recall
+    for (name, floor, spurious_per_run) in [
+        ("truss.json", 0.98, 1.0),
+        ("wall.json", 1.0, 0.5),
+        ("bunch.json", 0.92, 4.0),
     ] {
         let w = world(name);
         let runs = if name == "bunch.json" { 6 } else { 15 };
@@ -480,7 +481,10 @@ fn presets_find_the_fruits_of_generated_scenes() {
             m.recall
         );
         assert!(m.euclidean < 0.002, "{name}: {m:?}");
-        assert!((m.spurious as f64) <= 2.0 * runs as f64, "{name}: {m:?}");
+        assert!(
+            (m.spurious as f64) <= spurious_per_run * runs as f64,
+            "{name}: {m:?}"
+        );
         let plain =
             sim::simulate(&w, &opts(SimMethod::Histogram, runs, false), &mut |_| {}).unwrap();
         let p = plain.histogram.unwrap();

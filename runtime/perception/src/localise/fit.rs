@@ -13,7 +13,12 @@
 //! at the image border, or on the side of a truncated box where another detection meets it —
 //! is a one-sided bound: the predicted silhouette must reach at least that far. When a
 //! truncated box meets no other box (a leaf hid the rest), all four edges are bounds. This is
-//! how a truncated box constrains only the visible side of a fruit.
+//! how a truncated box constrains only the visible side of a fruit. Where a detected
+//! neighbour bounds an open edge, the edge also pulls weakly ([`OPEN_PULL`]) towards the
+//! observed one: of the spheres the bounds allow, the one whose silhouette reaches least
+//! beyond what was seen, which keeps small half-hidden fruits small. A matched box the fit
+//! cannot explain is dropped by leave-one-out (the view whose removal leaves the best fit),
+//! not by its residual under a fit it has dragged.
 
 use super::camera::Intrinsics;
 use super::histogram::BBox;
@@ -30,6 +35,11 @@ pub struct FitOptions {
     pub box_noise: f64,
     /// Plausible fruit radii, metres: a broad prior, not a size class.
     pub radius_range: (f64, f64),
+    /// The scene's size distribution, when known: mean and standard deviation of ln r. It
+    /// enters the fit as one residual (ln r − mean) / sd, so it decides the radius only where
+    /// the boxes leave it free (a fruit seen only truncated) and barely moves a fruit whose
+    /// whole boxes fix its size.
+    pub radius_prior: Option<(f64, f64)>,
 }
 
 impl Default for FitOptions {
@@ -38,6 +48,7 @@ impl Default for FitOptions {
             min_score: 0.5,
             box_noise: 0.05,
             radius_range: (0.003, 0.2),
+            radius_prior: None,
         }
     }
 }
@@ -73,7 +84,6 @@ impl<'a> FitView<'a> {
         let mut truncated = vec![false; n];
         let mut open = vec![[false; 4]; n];
         let mut allowed: Vec<BBox> = v.boxes.to_vec();
-        const FAR: f64 = 1e9;
         for (i, b) in v.boxes.iter().enumerate() {
             let border = [b[0] <= 0.5, b[1] <= 0.5, b[2] >= w - 0.5, b[3] >= h - 0.5];
             let flagged = v.truncated.get(i).copied().unwrap_or(false);
@@ -151,6 +161,47 @@ impl<'a> FitView<'a> {
         ])
     }
 
+    /// [`FitView::predict`] and the derivatives of its four edges with respect to
+    /// (c_x, c_y, c_z, r).
+    pub fn predict_jac(&self, c: &Vec3, r: f64) -> Option<(BBox, [[f64; 4]; 4])> {
+        let q = self.m * c + self.t;
+        let z = q.z;
+        if z <= r * 1.000001 || r <= 0.0 {
+            return None;
+        }
+        let den = z * z - r * r;
+        let mut b = [0.0; 4];
+        let mut jac = [[0.0; 4]; 4];
+        // image axis 0 from optical x, axis 1 from optical y
+        for (axis, a) in [q.x, q.y].into_iter().enumerate() {
+            let (f, cc) = if axis == 0 {
+                (self.k.fx, self.k.cx)
+            } else {
+                (self.k.fy, self.k.cy)
+            };
+            let root = (a * a + den).sqrt();
+            let d = r * root;
+            // derivatives of d and den with respect to (a, z, r)
+            let dd = [r * a / root, r * z / root, root - r * r / root];
+            let dden = [0.0, 2.0 * z, -2.0 * r];
+            for (side, sign) in [(axis, -1.0), (axis + 2, 1.0)] {
+                let n = a * z + sign * d;
+                let dn = [z + sign * dd[0], a + sign * dd[1], sign * dd[2]];
+                b[side] = f * n / den + cc;
+                // ∂(n/den)/∂(a, z, r), then the chain to the centre through the rotation
+                let g: [f64; 3] =
+                    std::array::from_fn(|k| f * (dn[k] * den - n * dden[k]) / (den * den));
+                let row_a = self.m.row(axis);
+                let row_z = self.m.row(2);
+                for k in 0..3 {
+                    jac[side][k] = g[0] * row_a[k] + g[1] * row_z[k];
+                }
+                jac[side][3] = g[2];
+            }
+        }
+        Some((b, jac))
+    }
+
     /// The predicted box clipped to the image.
     pub fn predict_clipped(&self, c: &Vec3, r: f64) -> Option<BBox> {
         self.predict(c, r)
@@ -224,6 +275,143 @@ impl SphereFit {
     }
 }
 
+/// The spheres box `i` fixes up to their depth, when it has at least three exact edges: in
+/// the view's optical frame the centre is z·(x, y, 1) and the radius z·k for every depth z.
+/// Each exact edge is a plane through the camera tangent to the sphere (n·q = r), linear in
+/// (x, y, k) once z = 1; three edges determine them, four are solved by least squares.
+fn box_family(v: &FitView<'_>, i: usize) -> Option<(f64, f64, f64)> {
+    let b = v.boxes[i];
+    let k = v.k;
+    let open = v.open[i];
+    if open.iter().filter(|&&o| o).count() > 1 {
+        return None;
+    }
+    // rows (coefficients of x, y, k; right-hand side)
+    let mut ata = Mat3::zeros();
+    let mut atb = Vec3::zeros();
+    for s in (0..4).filter(|&s| !open[s]) {
+        let (row, rhs) = match s {
+            0 => {
+                let a = (b[0] - k.cx) / k.fx;
+                let n = (1.0 + a * a).sqrt();
+                (Vec3::new(1.0 / n, 0.0, -1.0), a / n)
+            }
+            1 => {
+                let a = (b[1] - k.cy) / k.fy;
+                let n = (1.0 + a * a).sqrt();
+                (Vec3::new(0.0, 1.0 / n, -1.0), a / n)
+            }
+            2 => {
+                let a = (b[2] - k.cx) / k.fx;
+                let n = (1.0 + a * a).sqrt();
+                (Vec3::new(-1.0 / n, 0.0, -1.0), -a / n)
+            }
+            _ => {
+                let a = (b[3] - k.cy) / k.fy;
+                let n = (1.0 + a * a).sqrt();
+                (Vec3::new(0.0, -1.0 / n, -1.0), -a / n)
+            }
+        };
+        ata += row * row.transpose();
+        atb += row * rhs;
+    }
+    let x = ata.lu().solve(&atb)?;
+    (x.z > 0.0 && x.iter().all(|v| v.is_finite())).then_some((x.x, x.y, x.z))
+}
+
+/// Seeds from pairs of boxes in different views. A box with at least three exact edges
+/// fixes its fruit up to depth (`box_family`); along that family, the depth at which the
+/// sphere best explains a box of another view (sampled over the radii `radii` allows, where
+/// the family's centre projects into that box) gives a seed when the sphere explains both
+/// boxes. Only pairs with a `wanted` box (per view and box) are tried. Noise-free, a whole box and any box of the same fruit in another view give its
+/// sphere to the sampling step, which the fit then removes.
+pub fn pair_seeds(
+    views: &[FitView<'_>],
+    radii: (f64, f64),
+    wanted: &[Vec<bool>],
+) -> Vec<(Vec3, Option<f64>)> {
+    const SAMPLES: usize = 24;
+    let mut out: Vec<(f64, Vec3, f64, (usize, usize))> = Vec::new();
+    for (va, a) in views.iter().enumerate() {
+        let mt = a.m.transpose();
+        for ia in 0..a.boxes.len() {
+            let Some((x, y, k)) = box_family(a, ia) else {
+                continue;
+            };
+            // the centre at depth z is o + z·d (world), the radius z·k
+            let d = mt * Vec3::new(x, y, 1.0);
+            let o = -(mt * a.t);
+            let (z0, z1) = (radii.0 / k, radii.1 / k);
+            for (vb, b) in views.iter().enumerate() {
+                if vb == va {
+                    continue;
+                }
+                // the family's centres seen from view b: a segment, clipped to each box
+                let proj = |z: f64| {
+                    let q = b.m * (o + d * z) + b.t;
+                    (q.z > 1e-6).then(|| [b.k.fx * q.x / q.z + b.k.cx, b.k.fy * q.y / q.z + b.k.cy])
+                };
+                let (Some(p0), Some(p1)) = (proj(z0), proj(z1)) else {
+                    continue;
+                };
+                for (ib, bb) in b.boxes.iter().enumerate() {
+                    if !(wanted[va][ia] && wanted[vb][ib]) {
+                        continue;
+                    }
+                    let (lo, hi) = (p0[0].min(p1[0]), p0[0].max(p1[0]));
+                    let (lv, hv) = (p0[1].min(p1[1]), p0[1].max(p1[1]));
+                    if hi < bb[0] || lo > bb[2] || hv < bb[1] || lv > bb[3] {
+                        continue;
+                    }
+                    let mut best: Option<(f64, f64)> = None;
+                    for n in 0..SAMPLES {
+                        // geometric steps in depth (radius and depth are proportional)
+                        let z = z0 * (z1 / z0).powf(n as f64 / (SAMPLES - 1) as f64);
+                        let c = o + d * z;
+                        let Some(p) = b.predict_clipped(&c, z * k) else {
+                            continue;
+                        };
+                        let sc = b.score(&p, ib);
+                        if sc > best.map_or(0.0, |x| x.0) {
+                            best = Some((sc, z));
+                        }
+                    }
+                    let Some((sc, z)) = best else { continue };
+                    let c = o + d * z;
+                    let own = a
+                        .predict_clipped(&c, z * k)
+                        .map_or(0.0, |p| a.score(&p, ia));
+                    let q = sc.min(own);
+                    if q >= 0.5 {
+                        out.push((q, c, z * k, (va, vb)));
+                    }
+                }
+            }
+        }
+    }
+    // the best-agreeing first; seeds of one sphere (centres within a quarter of the radius,
+    // radii within 15 %) are one, and it is kept when its pairs span three views or more:
+    // a fruit seen in three views gives pairs from all of them, while the crossing of two
+    // fruits' boxes in two views rarely agrees with a third
+    out.sort_by(|x, y| y.0.total_cmp(&x.0));
+    let mut groups: Vec<(Vec3, f64, u64)> = Vec::new();
+    for (_, c, r, (va, vb)) in out {
+        let bits = (1u64 << va.min(63)) | (1u64 << vb.min(63));
+        match groups
+            .iter_mut()
+            .find(|g| (g.0 - c).norm() < 0.25 * g.1 && (g.1 - r).abs() < 0.15 * g.1)
+        {
+            Some(g) => g.2 |= bits,
+            None => groups.push((c, r, bits)),
+        }
+    }
+    groups
+        .into_iter()
+        .filter(|g| g.2.count_ones() >= 3)
+        .map(|(c, r, _)| (c, Some(r)))
+        .collect()
+}
+
 /// The implied radius of a fruit at `p` whose box in view `v` is box `i`.
 pub fn implied_radius(v: &FitView<'_>, p: &Vec3, i: usize) -> Option<f64> {
     let q = v.m * p + v.t;
@@ -257,9 +445,12 @@ pub fn fit(views: &[FitView<'_>], c0: Vec3, r0: f64, opts: &FitOptions) -> Optio
         if matches.iter().filter(|m| m.is_some()).count() < 2 {
             return None;
         }
-        theta = refine(views, &matches, theta, opts, &mut res);
+        let start = theta;
+        theta = refine(views, &matches, start, opts, &mut res);
         // a box the sphere cannot fit (another fruit's, matched by mistake) is dropped and
-        // the rest refitted, worst first, while three views remain
+        // the rest refitted, while three views remain: the view whose removal leaves the best
+        // fit, refitted from the round's start (a wrong box drags the joint fit, so the
+        // worst-fitting box of the joint fit may well be a right one)
         loop {
             let worst = (0..views.len())
                 .filter_map(|v| {
@@ -268,10 +459,21 @@ pub fn fit(views: &[FitView<'_>], c0: Vec3, r0: f64, opts: &FitOptions) -> Optio
                 .max_by(|a, b| a.1.total_cmp(&b.1));
             let n = matches.iter().filter(|m| m.is_some()).count();
             match worst {
-                Some((v, e)) if e > OUTLIER && n > 3 => {
+                Some((_, e)) if e > OUTLIER && n > 3 => {
+                    let mut best: Option<(f64, usize, Vector4<f64>)> = None;
+                    for v in (0..views.len()).filter(|&v| matches[v].is_some()) {
+                        let mut without = matches.clone();
+                        without[v] = None;
+                        let th = refine(views, &without, start, opts, &mut res);
+                        let c = total_cost(views, &without, &th, opts, &mut res);
+                        if best.as_ref().is_none_or(|b| c < b.0) {
+                            best = Some((c, v, th));
+                        }
+                    }
+                    let (_, v, th) = best.expect("a matched view");
                     matches[v] = None;
                     excluded[v] = true;
-                    theta = refine(views, &matches, theta, opts, &mut res);
+                    theta = th;
                 }
                 _ => break,
             }
@@ -344,6 +546,15 @@ fn match_views(
         .collect()
 }
 
+/// An `allowed` edge this far out is no bound (the image border, or nothing detected
+/// beside a truncated box).
+const FAR: f64 = 1e9;
+
+/// Weight of an open edge's pull towards the observed edge: of the spheres the bounds allow,
+/// the fit prefers the one whose silhouette reaches least beyond what was seen
+/// (not at the image border, beyond which nothing is known).
+pub const OPEN_PULL: f64 = 0.2;
+
 /// A matched box whose mean squared edge residual exceeds this (σ²) is an outlier.
 const OUTLIER: f64 = 4.0;
 
@@ -366,7 +577,23 @@ fn residuals(
     opts: &FitOptions,
     out: &mut Vec<f64>,
 ) {
+    residuals_jac(views, matches, theta, opts, out, None);
+}
+
+/// The residuals of `theta` (edges of the matched boxes in σ, the radius range, the size
+/// prior) and, when `jac` is given, their derivatives with respect to (c, r).
+fn residuals_jac(
+    views: &[FitView<'_>],
+    matches: &[Option<(usize, f64)>],
+    theta: &Vector4<f64>,
+    opts: &FitOptions,
+    out: &mut Vec<f64>,
+    mut jac: Option<&mut Vec<[f64; 4]>>,
+) {
     out.clear();
+    if let Some(j) = jac.as_deref_mut() {
+        j.clear();
+    }
     let c = Vec3::new(theta[0], theta[1], theta[2]);
     let r = theta[3];
     for (v, m) in views.iter().zip(matches) {
@@ -374,35 +601,87 @@ fn residuals(
         let o = v.boxes[*i];
         let sigma = (opts.box_noise * 0.5 * ((o[2] - o[0]) + (o[3] - o[1]))).max(1.0);
         let a = v.allowed[*i];
-        match v.predict(&c, r) {
-            None => out.extend([1e3; 4]),
-            Some(p) => {
+        let predicted = if jac.is_some() {
+            v.predict_jac(&c, r)
+        } else {
+            v.predict(&c, r).map(|p| (p, [[0.0; 4]; 4]))
+        };
+        match predicted {
+            None => {
+                out.extend([1e3; 4]);
+                if let Some(j) = jac.as_deref_mut() {
+                    j.extend([[0.0; 4]; 4]);
+                }
+            }
+            Some((p, dp)) => {
                 for s in 0..4 {
-                    let d = if !v.open[*i][s] {
-                        p[s] - o[s]
-                    } else if s < 2 {
-                        // allowed[s] ≤ p ≤ observed
-                        (p[s] - o[s]).max(0.0) - (a[s] - p[s]).max(0.0)
+                    // the residual and its slope with respect to the predicted edge
+                    let (d, slope) = if !v.open[*i][s] {
+                        (p[s] - o[s], 1.0)
                     } else {
-                        (p[s] - o[s]).min(0.0) + (p[s] - a[s]).max(0.0)
+                        // allowed ≤ p ≤ observed (mirrored on the far sides), and where a
+                        // detected neighbour may hide the rest, weakly no farther than needed
+                        let pull = if a[s].abs() < FAR { OPEN_PULL } else { 0.0 };
+                        let (beyond, short, reach) = if s < 2 {
+                            (p[s] > o[s], a[s] > p[s], p[s] < o[s])
+                        } else {
+                            (p[s] < o[s], p[s] > a[s], p[s] > o[s])
+                        };
+                        let d = if s < 2 {
+                            (p[s] - o[s]).max(0.0) - (a[s] - p[s]).max(0.0)
+                                + pull * (p[s] - o[s]).min(0.0)
+                        } else {
+                            (p[s] - o[s]).min(0.0)
+                                + (p[s] - a[s]).max(0.0)
+                                + pull * (p[s] - o[s]).max(0.0)
+                        };
+                        let slope = f64::from(u8::from(beyond))
+                            + f64::from(u8::from(short))
+                            + pull * f64::from(u8::from(reach));
+                        (d, slope)
                     };
                     out.push(d / sigma);
+                    if let Some(j) = jac.as_deref_mut() {
+                        j.push(dp[s].map(|x| x * slope / sigma));
+                    }
                 }
             }
         }
     }
     // keep the radius inside the plausible range
     let (lo, hi) = opts.radius_range;
-    out.push(if r < lo {
-        (lo - r) * 1e3
+    let (range, drange) = if r < lo {
+        ((lo - r) * 1e3, -1e3)
     } else if r > hi {
-        (r - hi) * 1e3
+        ((r - hi) * 1e3, 1e3)
     } else {
-        0.0
-    });
+        (0.0, 0.0)
+    };
+    out.push(range);
+    if let Some(j) = jac.as_deref_mut() {
+        j.push([0.0, 0.0, 0.0, drange]);
+    }
+    if let Some((mean, sd)) = opts.radius_prior {
+        out.push((r.max(lo).ln() - mean) / sd);
+        if let Some(j) = jac {
+            j.push([0.0, 0.0, 0.0, if r > lo { 1.0 / (r * sd) } else { 0.0 }]);
+        }
+    }
 }
 
-/// Levenberg–Marquardt on the edge residuals with a central-difference Jacobian.
+/// Sum of squared residuals of `theta` over the matched boxes.
+fn total_cost(
+    views: &[FitView<'_>],
+    matches: &[Option<(usize, f64)>],
+    theta: &Vector4<f64>,
+    opts: &FitOptions,
+    buf: &mut Vec<f64>,
+) -> f64 {
+    residuals(views, matches, theta, opts, buf);
+    buf.iter().map(|x| x * x).sum()
+}
+
+/// Levenberg–Marquardt on the edge residuals with their analytic Jacobian.
 fn refine(
     views: &[FitView<'_>],
     matches: &[Option<(usize, f64)>],
@@ -410,31 +689,14 @@ fn refine(
     opts: &FitOptions,
     res: &mut Vec<f64>,
 ) -> Vector4<f64> {
-    let cost = |th: &Vector4<f64>, buf: &mut Vec<f64>| {
-        residuals(views, matches, th, opts, buf);
-        buf.iter().map(|x| x * x).sum::<f64>()
-    };
+    let cost = |th: &Vector4<f64>, buf: &mut Vec<f64>| total_cost(views, matches, th, opts, buf);
     let mut cur = cost(&theta, res);
     let mut lambda = 1e-3;
-    let (mut plus, mut minus) = (Vec::new(), Vec::new());
+    let mut trial = Vec::new();
     let mut jac: Vec<[f64; 4]> = Vec::new();
     for _ in 0..30 {
-        residuals(views, matches, &theta, opts, res);
+        residuals_jac(views, matches, &theta, opts, res, Some(&mut jac));
         let n = res.len();
-        jac.clear();
-        jac.resize(n, [0.0; 4]);
-        for a in 0..4 {
-            let h = 1e-6 * theta[a].abs().max(0.01);
-            let mut tp = theta;
-            tp[a] += h;
-            let mut tm = theta;
-            tm[a] -= h;
-            residuals(views, matches, &tp, opts, &mut plus);
-            residuals(views, matches, &tm, opts, &mut minus);
-            for i in 0..n {
-                jac[i][a] = (plus[i] - minus[i]) / (2.0 * h);
-            }
-        }
         let mut jtj = Matrix4::zeros();
         let mut jtr = Vector4::zeros();
         for i in 0..n {
@@ -453,7 +715,7 @@ fn refine(
                 continue;
             };
             let cand = theta + step;
-            let c = cost(&cand, &mut plus);
+            let c = cost(&cand, &mut trial);
             if c.is_finite() && c < cur {
                 let small = step.norm() < 1e-9 * (1.0 + theta.norm());
                 theta = cand;
@@ -469,4 +731,68 @@ fn refine(
         }
     }
     theta
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::localise::camera::Pose;
+
+    /// The analytic Jacobian of the residuals against central differences, on closed and
+    /// open edges, with the size prior.
+    #[test]
+    fn analytic_jacobian_matches_finite_differences() {
+        let k = Intrinsics::new(640, 480, 466.0, 466.0, 320.0, 240.0).unwrap();
+        let poses = [
+            Pose::look_at(Vec3::new(0.2, -0.3, 0.45), Vec3::new(0.65, 0.0, 0.45)),
+            Pose::look_at(Vec3::new(0.15, 0.1, 0.7), Vec3::new(0.65, 0.0, 0.45)),
+        ];
+        let boxes = [[300.0, 200.0, 340.0, 245.0], [330.0, 210.0, 372.0, 250.0]];
+        let trunc = [true, false];
+        let views: Vec<FitView<'_>> = poses
+            .iter()
+            .map(|p| {
+                FitView::new(&ViewRef {
+                    intrinsics: &k,
+                    pose: p,
+                    boxes: &boxes,
+                    truncated: &trunc,
+                })
+            })
+            .collect();
+        assert!(
+            views[0].open[0].iter().any(|&o| o),
+            "the truncated box has an open edge"
+        );
+        let matches = vec![Some((0, 1.0)), Some((1, 1.0))];
+        let opts = FitOptions {
+            radius_prior: Some((0.028f64.ln(), 0.2)),
+            ..FitOptions::default()
+        };
+        for theta in [
+            Vector4::new(0.66, 0.01, 0.46, 0.03),
+            Vector4::new(0.64, -0.02, 0.44, 0.02),
+        ] {
+            let (mut res, mut jac) = (Vec::new(), Vec::new());
+            residuals_jac(&views, &matches, &theta, &opts, &mut res, Some(&mut jac));
+            assert_eq!(res.len(), jac.len());
+            for a in 0..4 {
+                let h = 1e-7;
+                let (mut tp, mut tm) = (theta, theta);
+                tp[a] += h;
+                tm[a] -= h;
+                let (mut rp, mut rm) = (Vec::new(), Vec::new());
+                residuals(&views, &matches, &tp, &opts, &mut rp);
+                residuals(&views, &matches, &tm, &opts, &mut rm);
+                for i in 0..res.len() {
+                    let fd = (rp[i] - rm[i]) / (2.0 * h);
+                    let an = jac[i][a];
+                    assert!(
+                        (fd - an).abs() <= 1e-4 * (1.0 + fd.abs()),
+                        "residual {i}, parameter {a}: analytic {an}, numeric {fd}"
+                    );
+                }
+            }
+        }
+    }
 }

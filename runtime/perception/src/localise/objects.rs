@@ -10,10 +10,17 @@
 //! sphere whose predicted boxes best agree with the observed ones, and the box it explains in
 //! each view. Seeds that converge to one sphere are one hypothesis.
 //!
+//! **Sizes.** Nothing fixes one diameter. After a first cover, the radii of the chosen
+//! fruits that a whole box sizes give the scene's size distribution (log-normal, at least
+//! [`PRIOR_FRUITS`] fruits): a prior that decides the size only where the boxes leave it free
+//! (a fruit seen only truncated), and the radii at which boxes the first cover explains less
+//! than [`WELL_EXPLAINED`] seed pairs ([`super::fit::pair_seeds`]: a box with three exact
+//! edges fixes its fruit up to depth, a box of another view fixes the depth).
+//!
 //! **Ghosts.** With several fruits and few views, cones of *different* fruits cross and the
 //! crossing is inside a box in every view too: a ghost that the thesis' k-means takes for a
 //! fruit. A ghost explains no box of its own: every box it claims was made by a real fruit,
-//! which explains it better. So fruits are chosen as a cover of the boxes (see [`select`]):
+//! which explains it better. So fruits are chosen as a cover of the boxes (see `select`):
 //! each box counts as explained by the chosen fruit that explains it best; repeatedly the
 //! hypothesis that raises the total explanation quality most is chosen, while it raises it
 //! by at least [`MIN_GAIN`]; then a chosen fruit whose removal costs less than half of that is
@@ -269,8 +276,8 @@ pub fn extract(
     seeds.sort_by(|a, b| b.0.total_cmp(&a.0));
     let total_boxes: usize = views.iter().map(|v| v.boxes.len()).sum();
     seeds.truncate(8 * total_boxes + 8);
-    let mut starts: Vec<Vec3> = blobs.iter().map(|b| b.centre).collect();
-    starts.extend(seeds.iter().map(|s| s.1));
+    let mut starts: Vec<(Vec3, Option<f64>)> = blobs.iter().map(|b| (b.centre, None)).collect();
+    starts.extend(seeds.iter().map(|s| (s.1, None)));
 
     let min_views = opts.min_views.clamp(
         2,
@@ -282,8 +289,33 @@ pub fn extract(
     };
     let mut hyps: Vec<SphereFit> = Vec::new();
     grow(&fviews, &starts, &fopts, &mut hyps);
-    clock.lap("hypotheses");
     let mut cover = select(&hyps, &fviews, min_views);
+    // the scene's sizes, from the fruits whose whole boxes fix them, become the prior of a
+    // second growth (fruits seen only truncated take a typical size instead of any size)
+    let fopts = FitOptions {
+        radius_prior: size_prior(&hyps, &cover.chosen, &fviews),
+        ..fopts
+    };
+    clock.lap("hypotheses");
+    if let Some((mean, sd)) = fopts.radius_prior {
+        // boxes the cover explains less than well seed spheres, at the scene's sizes, that
+        // explain them and a box of another view
+        let wanted: Vec<Vec<bool>> = cover
+            .quality
+            .iter()
+            .map(|v| v.iter().map(|&q| q < WELL_EXPLAINED).collect())
+            .collect();
+        if wanted.iter().flatten().any(|&w| w) {
+            let spread = (3.0 * sd).exp();
+            let radii = (mean.exp() / spread, mean.exp() * spread);
+            let seeds = fit::pair_seeds(&fviews, radii, &wanted);
+            let before = hyps.len();
+            grow(&fviews, &seeds, &fopts, &mut hyps);
+            if hyps.len() > before {
+                cover = select(&hyps, &fviews, min_views);
+            }
+        }
+    }
 
     // second round: boxes no fruit explains well seed ray crossings
     let unexplained: Vec<(usize, usize)> = fviews
@@ -293,7 +325,10 @@ pub fn extract(
         .filter(|&(v, b)| cover.quality[v][b] < 0.5)
         .collect();
     if !unexplained.is_empty() {
-        let crossings = ray_crossings(&fviews, &unexplained);
+        let crossings: Vec<(Vec3, Option<f64>)> = ray_crossings(&fviews, &unexplained)
+            .into_iter()
+            .map(|p| (p, None))
+            .collect();
         let before = hyps.len();
         grow(&fviews, &crossings, &fopts, &mut hyps);
         if hyps.len() > before {
@@ -428,17 +463,30 @@ fn cmp_position(a: &Vec3, b: &Vec3) -> std::cmp::Ordering {
 /// Fits a hypothesis from every start not already inside a known one, and keeps the fits
 /// that are new spheres (a fit whose centre lies within half the smaller radius of a known
 /// hypothesis with the same boxes is the same hypothesis).
-fn grow(views: &[FitView<'_>], starts: &[Vec3], opts: &FitOptions, hyps: &mut Vec<SphereFit>) {
+fn grow(
+    views: &[FitView<'_>],
+    starts: &[(Vec3, Option<f64>)],
+    opts: &FitOptions,
+    hyps: &mut Vec<SphereFit>,
+) {
     // starts already tried (a start near one tried before converges the same way)
     let mut tried: Vec<(Vec3, f64)> = Vec::new();
-    for p in starts {
-        if hyps.iter().any(|h| (h.centre - p).norm() < 0.3 * h.radius) {
+    for (p, r) in starts {
+        // a start inside a known hypothesis (of about its size, when the start has one)
+        let known = |h: &SphereFit| {
+            (h.centre - p).norm() < 0.3 * h.radius
+                && r.is_none_or(|r| (h.radius - r).abs() < 0.15 * r)
+        };
+        if hyps.iter().any(known) {
             continue;
         }
-        let Some(r0) = start_radius(views, p) else {
+        let Some(r0) = r.or_else(|| start_radius(views, p)) else {
             continue;
         };
-        if tried.iter().any(|(q, r)| (q - p).norm() < 0.4 * r.min(r0)) {
+        if tried
+            .iter()
+            .any(|(q, rq)| (q - p).norm() < 0.4 * rq.min(r0) && (rq - r0).abs() < 0.15 * r0)
+        {
             continue;
         }
         tried.push((*p, r0));
@@ -456,6 +504,37 @@ fn grow(views: &[FitView<'_>], starts: &[Vec3], opts: &FitOptions, hyps: &mut Ve
             hyps.push(f);
         }
     }
+}
+
+/// A box explained at least this well by the first cover seeds no pair of boxes.
+pub const WELL_EXPLAINED: f64 = 0.9;
+
+/// Fewest fruits with sizes fixed by whole boxes for a size prior.
+pub const PRIOR_FRUITS: usize = 3;
+
+/// The size distribution of the chosen fruits whose size a whole box fixes (an untruncated
+/// box in some view fixes the ratio of radius to depth, the other views the depth): mean and
+/// standard deviation of ln r, the deviation at least 0.05 (a 5 % spread). `None` with fewer
+/// than [`PRIOR_FRUITS`] such fruits.
+fn size_prior(hyps: &[SphereFit], chosen: &[usize], views: &[FitView<'_>]) -> Option<(f64, f64)> {
+    let logs: Vec<f64> = chosen
+        .iter()
+        .map(|&h| &hyps[h])
+        .filter(|f| {
+            f.matches
+                .iter()
+                .zip(views)
+                .any(|(m, v)| m.is_some_and(|(b, _)| !v.truncated[b]))
+        })
+        .map(|f| f.radius.ln())
+        .collect();
+    if logs.len() < PRIOR_FRUITS {
+        return None;
+    }
+    let n = logs.len() as f64;
+    let mean = logs.iter().sum::<f64>() / n;
+    let var = logs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    Some((mean, var.sqrt().max(0.05)))
 }
 
 /// The median over views of the radius implied by the box (nearest centre) holding `p`.
