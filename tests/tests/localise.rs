@@ -295,6 +295,64 @@ fn default_domain_follows_the_first_camera() {
     );
 }
 
+/// Runs a Python script of the repository on `args` and parses its JSON output.
+fn run_script(script: &str, args: &[&PathBuf]) -> serde_json::Value {
+    let out = std::process::Command::new(python())
+        .arg(repo_root().join(script))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{script}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn ghost_handling_matches_the_numpy_peer() {
+    // bench/localize_numpy.py does the whole call the NumPy/SciPy way (MINPACK's
+    // Levenberg-Marquardt, scipy.ndimage blobs): same fruits, to a tenth of a millimetre
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("localize_numpy");
+    std::fs::create_dir_all(&dir).unwrap();
+    for name in ["wall.json", "truss.json"] {
+        let w = world(name);
+        let text = sim::observation_json(&w, 0).to_string();
+        let file = dir.join(name);
+        std::fs::write(&file, &text).unwrap();
+        let obs = Observation::parse(&text).unwrap();
+        let mine = observation::localize(&obs, &LocalizeOptions::default()).unwrap();
+        let peer = run_script("bench/localize_numpy.py", &[&file]);
+        let theirs: Vec<Vec3> = peer["objects"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|o| {
+                let v: Vec<f64> = serde_json::from_value(o.clone()).unwrap();
+                Vec3::new(v[0], v[1], v[2])
+            })
+            .collect();
+        assert!(
+            mine.objects.len() >= 8,
+            "{name}: {} fruits",
+            mine.objects.len()
+        );
+        assert_eq!(mine.objects.len(), theirs.len(), "{name}");
+        for o in &mine.objects {
+            let d = theirs
+                .iter()
+                .map(|t| (t - o.position).norm())
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                d < 1e-4,
+                "{name}: fruit at {:?} is {d} m from the peer's",
+                o.position
+            );
+        }
+    }
+}
+
 #[test]
 fn occluded_boxes_match_an_independent_whole_image_renderer() {
     // NumPy casts every pixel's ray against every fruit and leaf and keeps the nearest; the
@@ -317,18 +375,12 @@ fn occluded_boxes_match_an_independent_whole_image_renderer() {
         let scene_file = dir.join(format!("{name}_{seed}_scene.json"));
         std::fs::write(&obs_file, sim::observation_json(&w, seed).to_string()).unwrap();
         std::fs::write(&scene_file, sim::scene_json(&w, seed).to_string()).unwrap();
-        let out = std::process::Command::new(python())
-            .arg(repo_root().join("tests/python/occlusion_reference.py"))
-            .args([&obs_file, &scene_file])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
         let reference: Vec<std::collections::BTreeMap<String, serde_json::Value>> =
-            serde_json::from_slice(&out.stdout).unwrap();
+            serde_json::from_value(run_script(
+                "tests/python/occlusion_reference.py",
+                &[&obs_file, &scene_file],
+            ))
+            .unwrap();
         for (v, (mine, theirs)) in dets.iter().zip(&reference).enumerate() {
             for (key, r) in theirs {
                 let fruit: usize = key.parse().unwrap();

@@ -1,0 +1,503 @@
+"""The whole `trellis localize` call (histogram filter, clustering, ghost handling by sphere
+fits and box cover) written the straightforward NumPy/SciPy way: the speed peer of
+bench/localize.sh.
+
+Written from the steps the book's localisation chapter describes, not translated from the
+Rust: the filter is bench/mv3d_numpy.py (thesis Algorithm 1) plus the per-cell view count;
+blobs are scipy.ndimage.label with 26-connectivity; probability maxima a 3x3x3 maximum
+filter; each seed grows into a sphere by scipy.optimize.least_squares (MINPACK
+Levenberg-Marquardt) on the box-edge residuals (open edges of truncated boxes one-sided,
+pulled weakly where a neighbour bounds them, a log-normal size prior once the scene's sizes
+are known), matching and leave-one-out outlier removal alternating; fruits are the greedy
+quality cover of the boxes with its removal pass; pair seeds and ray crossings as the second
+and third rounds.
+
+usage: localize_numpy.py OBS.json [--time N]
+  prints {"objects": [[x, y, z, r], ...], "stages_ms": {...}, "elapsed_ms": ...} (the last of
+  N timed runs with --time, plus "median_ms" over them)
+"""
+import json
+import sys
+import time
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import least_squares
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+import mv3d_numpy as mv  # noqa: E402
+
+FAR = 1e9
+MIN_SCORE, BOX_NOISE, RADII = 0.5, 0.05, (0.003, 0.2)
+OUTLIER, OPEN_PULL, MIN_GAIN, WELL = 4.0, 0.2, 1.0, 0.9
+
+
+def optical(view):
+    r = mv.quat_to_matrix(np.asarray(view["orientation"], dtype=float))
+    m = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], dtype=float) @ r.T
+    return m, -m @ np.asarray(view["position"], dtype=float)
+
+
+def inter(a, b):
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    return w * h if w > 0 and h > 0 else 0.0
+
+
+def area(b):
+    return max(b[2] - b[0], 0.0) * max(b[3] - b[1], 0.0)
+
+
+class View:
+    def __init__(self, view, cam):
+        self.fx, self.fy, self.cx, self.cy = mv.intrinsics(cam)
+        self.w, self.h = cam["width"], cam["height"]
+        self.m, self.t = optical(view)
+        dets = view["detections"]
+        self.boxes = np.array([d["bbox"] for d in dets], dtype=float).reshape(-1, 4)
+        flagged = [bool(d.get("truncated", False)) for d in dets]
+        n = len(dets)
+        self.open = np.zeros((n, 4), dtype=bool)
+        self.allowed = self.boxes.copy()
+        self.trunc = np.zeros(n, dtype=bool)
+        for i, b in enumerate(self.boxes):
+            border = [b[0] <= 0.5, b[1] <= 0.5, b[2] >= self.w - 0.5, b[3] >= self.h - 0.5]
+            o = list(border)
+            a = self.allowed[i]
+            for s in range(4):
+                if border[s]:
+                    a[s] = -FAR if s < 2 else FAR
+            if flagged[i]:
+                strips = [[b[0] - 3, b[1], b[0] + 1, b[3]], [b[0], b[1] - 3, b[2], b[1] + 1],
+                          [b[2] - 1, b[1], b[2] + 3, b[3]], [b[0], b[3] - 1, b[2], b[3] + 3]]
+                met = False
+                for s, strip in enumerate(strips):
+                    for j, other in enumerate(self.boxes):
+                        if j != i and inter(strip, other) > 0:
+                            o[s] = met = True
+                            if not border[s]:
+                                a[s] = min(a[s], other[s]) if s < 2 else max(a[s], other[s])
+                if not met:
+                    o = [True] * 4
+                    a[:] = [-FAR, -FAR, FAR, FAR]
+            self.open[i] = o
+            self.trunc[i] = flagged[i] or any(border)
+
+    def predict(self, c, r):
+        """Silhouette boxes of spheres c (N, 3), r (N,); NaN rows behind the camera."""
+        q = c @ self.m.T + self.t
+        x, y, z = q[:, 0], q[:, 1], q[:, 2]
+        ok = (z > r * 1.000001) & (r > 0)
+        den = np.where(ok, z * z - r * r, 1.0)
+        out = np.full((len(r), 4), np.nan)
+        for axis, a, f, cc in [(0, x, self.fx, self.cx), (1, y, self.fy, self.cy)]:
+            d = np.sqrt(np.maximum(r * r * (a * a + den), 0.0))
+            out[:, axis] = np.where(ok, f * (a * z - d) / den + cc, np.nan)
+            out[:, axis + 2] = np.where(ok, f * (a * z + d) / den + cc, np.nan)
+        return out
+
+    def clip(self, p):
+        c = np.stack([np.maximum(p[:, 0], 0), np.maximum(p[:, 1], 0),
+                      np.minimum(p[:, 2], self.w), np.minimum(p[:, 3], self.h)], axis=1)
+        bad = ~((c[:, 0] < c[:, 2]) & (c[:, 1] < c[:, 3]))
+        c[bad] = np.nan
+        return c
+
+    def scores(self, p, only=None):
+        """Agreement of predicted (clipped) boxes p (..., 4) with every box (or box `only`);
+        NaN predictions agree with nothing."""
+        sel = slice(None) if only is None else slice(only, only + 1)
+        b, al, tr = self.boxes[sel], self.allowed[sel], self.trunc[sel]
+        p = np.asarray(p)[..., None, :]
+        w = np.minimum(p[..., 2], b[:, 2]) - np.maximum(p[..., 0], b[:, 0])
+        h = np.minimum(p[..., 3], b[:, 3]) - np.maximum(p[..., 1], b[:, 1])
+        it = np.where((w > 0) & (h > 0), w * h, 0.0)
+        ab = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+        ap = (p[..., 2] - p[..., 0]) * (p[..., 3] - p[..., 1])
+        iou = it / np.maximum(ap + ab - it, 1e-12)
+        wa = np.minimum(p[..., 2], al[:, 2]) - np.maximum(p[..., 0], al[:, 0])
+        ha = np.minimum(p[..., 3], al[:, 3]) - np.maximum(p[..., 1], al[:, 1])
+        inside = np.where((wa > 0) & (ha > 0), wa * ha, 0.0) / np.maximum(ap, 1e-12)
+        s = np.where(it > 0, np.where(tr, it / ab * inside, iou), 0.0)
+        s = np.nan_to_num(s, nan=0.0)
+        return s[..., 0] if only is not None else s
+
+    def best(self, p, mn):
+        if np.isnan(p[0]) or len(self.boxes) == 0:
+            return None
+        s = self.scores(p)
+        i = int(np.argmax(s))
+        return (i, s[i]) if s[i] >= mn else None
+
+
+def match(views, excluded, th, mn):
+    c, r = th[None, :3], th[3:4]
+    return [None if x else v.best(v.clip(v.predict(c, r))[0], mn) for v, x in zip(views, excluded)]
+
+
+def residuals(th, views, matches, prior, only=None):
+    c, r = th[None, :3], th[3:4]
+    out = []
+    for k, (v, m) in enumerate(zip(views, matches)):
+        if m is None or (only is not None and k != only):
+            continue
+        i = m[0]
+        o, a, op = v.boxes[i], v.allowed[i], v.open[i]
+        sigma = max(BOX_NOISE * 0.5 * ((o[2] - o[0]) + (o[3] - o[1])), 1.0)
+        p = v.predict(c, r)[0]
+        if np.isnan(p[0]):
+            out.extend([1e3] * 4)
+            continue
+        for s in range(4):
+            if not op[s]:
+                d = p[s] - o[s]
+            else:
+                pull = OPEN_PULL if abs(a[s]) < FAR else 0.0
+                if s < 2:
+                    d = max(p[s] - o[s], 0) - max(a[s] - p[s], 0) + pull * min(p[s] - o[s], 0)
+                else:
+                    d = min(p[s] - o[s], 0) + max(p[s] - a[s], 0) + pull * max(p[s] - o[s], 0)
+            out.append(d / sigma)
+    if only is not None:
+        return np.array(out)
+    rr = th[3]
+    out.append((RADII[0] - rr) * 1e3 if rr < RADII[0] else (rr - RADII[1]) * 1e3 if rr > RADII[1] else 0.0)
+    if prior is not None:
+        out.append((np.log(max(rr, RADII[0])) - prior[0]) / prior[1])
+    return np.array(out)
+
+
+def refine(views, matches, th, prior):
+    try:
+        return least_squares(residuals, th, args=(views, matches, prior), method="lm").x
+    except ValueError:  # fewer residuals than parameters
+        return th
+
+
+def view_error(views, k, m, th):
+    return float(np.mean(residuals(th, views, [m if j == k else None for j in range(len(views))], None, k) ** 2))
+
+
+def fit(views, c0, r0, prior):
+    th = np.array([*c0, np.clip(r0, *RADII)], dtype=float)
+    matches, excluded = [None] * len(views), [False] * len(views)
+    for rnd in range(4):
+        new = match(views, excluded, th, 0.5 * MIN_SCORE if rnd == 0 else MIN_SCORE)
+        same = all((a and a[0]) == (b and b[0]) for a, b in zip(new, matches))
+        matches = new
+        if rnd > 0 and same:
+            break
+        if sum(m is not None for m in matches) < 2:
+            return None
+        start = th
+        th = refine(views, matches, start, prior)
+        while True:
+            errs = [view_error(views, k, m, th) for k, m in enumerate(matches) if m is not None]
+            n = len(errs)
+            if not errs or max(errs) <= OUTLIER or n <= 3:
+                break
+            best = None
+            for k in [k for k, m in enumerate(matches) if m is not None]:
+                wo = list(matches)
+                wo[k] = None
+                t2 = refine(views, wo, start, prior)
+                cst = float(np.sum(residuals(t2, views, wo, prior) ** 2))
+                if best is None or cst < best[0]:
+                    best = (cst, k, t2)
+            matches[best[1]], excluded[best[1]], th = None, True, best[2]
+    matches = match(views, excluded, th, MIN_SCORE)
+    n = sum(m is not None for m in matches)
+    if n < 2 or not (RADII[0] <= th[3] <= RADII[1]) or not np.all(np.isfinite(th)):
+        return None
+    errors = [view_error(views, k, m, th) if m is not None else np.inf for k, m in enumerate(matches)]
+    partial = []
+    for v, m in zip(views, matches):
+        if m is not None and v.trunc[m[0]]:
+            p = v.clip(v.predict(th[None, :3], th[3:4]))[0]
+            partial.append(0.0 if np.isnan(p[0]) else min(inter(p, v.boxes[m[0]]) / max(area(p), 1e-12), 1.0))
+        else:
+            partial.append(1.0)
+    quality = [np.exp(-0.5 * e) * p if m is not None else 0.0 for e, p, m in zip(errors, partial, matches)]
+    cost = sum(e for e in errors if np.isfinite(e)) * 4 / n
+    return {"c": th[:3], "r": th[3], "matches": matches, "quality": quality, "cost": cost}
+
+
+def implied_radius(v, p, i):
+    q = v.m @ p + v.t
+    b = v.boxes[i]
+    return 0.25 * q[2] * ((b[2] - b[0]) / v.fx + (b[3] - b[1]) / v.fy) if q[2] > 1e-6 else None
+
+
+def start_radius(views, p):
+    rs = []
+    for v in views:
+        q = v.m @ p + v.t
+        if q[2] <= 1e-6 or len(v.boxes) == 0:
+            continue
+        u, w = v.fx * q[0] / q[2] + v.cx, v.fy * q[1] / q[2] + v.cy
+        b = v.boxes
+        inside = (u >= b[:, 0]) & (u <= b[:, 2]) & (w >= b[:, 1]) & (w <= b[:, 3])
+        if inside.any():
+            d = (u - 0.5 * (b[:, 0] + b[:, 2])) ** 2 + (w - 0.5 * (b[:, 1] + b[:, 3])) ** 2
+            rs.append(implied_radius(v, p, int(np.argmin(np.where(inside, d, np.inf)))))
+    return sorted(rs)[len(rs) // 2] if rs else None
+
+
+def grow(views, starts, prior, hyps):
+    tried = []
+    for p, r in starts:
+        p = np.asarray(p, dtype=float)
+        if any(np.linalg.norm(h["c"] - p) < 0.3 * h["r"] and (r is None or abs(h["r"] - r) < 0.15 * r) for h in hyps):
+            continue
+        r0 = r if r is not None else start_radius(views, p)
+        if r0 is None:
+            continue
+        if any(np.linalg.norm(q - p) < 0.4 * min(rq, r0) and abs(rq - r0) < 0.15 * r0 for q, rq in tried):
+            continue
+        tried.append((p, r0))
+        f = fit(views, p, r0, prior)
+        if f is None:
+            continue
+        ids = [m and m[0] for m in f["matches"]]
+        if not any(np.linalg.norm(h["c"] - f["c"]) < 0.5 * min(h["r"], f["r"]) and [m and m[0] for m in h["matches"]] == ids for h in hyps):
+            hyps.append(f)
+
+
+def select(hyps, views, min_views):
+    nv = lambda h: sum(m is not None for m in h["matches"])  # noqa: E731
+    open_ = [k for k, h in enumerate(hyps) if nv(h) >= min_views]
+
+    def explain(chosen):
+        best = [np.zeros(len(v.boxes)) for v in views]
+        for k in chosen:
+            for vi, m in enumerate(hyps[k]["matches"]):
+                if m is not None:
+                    best[vi][m[0]] = max(best[vi][m[0]], hyps[k]["quality"][vi])
+        return best
+
+    def gain(k, best):
+        return sum(max(hyps[k]["quality"][vi] - best[vi][m[0]], 0.0) for vi, m in enumerate(hyps[k]["matches"]) if m is not None)
+
+    chosen, best = [], explain([])
+    while True:
+        cands = [(gain(k, best), -hyps[k]["cost"], -k) for k in open_]
+        cands = [c for c in cands if c[0] >= MIN_GAIN]
+        if not cands:
+            break
+        k = -max(cands)[2]
+        open_.remove(k)
+        chosen.append(k)
+        best = explain(chosen)
+    total = lambda b: sum(x.sum() for x in b)  # noqa: E731
+    i = len(chosen)
+    while i > 0:
+        i -= 1
+        after = explain([x for x in chosen if x != chosen[i]])
+        if total(best) - total(after) < 0.5 * MIN_GAIN:
+            chosen.pop(i)
+            best = after
+    return chosen, best
+
+
+def box_family(v, i):
+    b, op = v.boxes[i], v.open[i]
+    if op.sum() > 1:
+        return None
+    rows, rhs = [], []
+    for s in range(4):
+        if op[s]:
+            continue
+        a = (b[s] - (v.cx if s % 2 == 0 else v.cy)) / (v.fx if s % 2 == 0 else v.fy)
+        n = np.sqrt(1 + a * a)
+        sign = 1.0 if s < 2 else -1.0
+        row = [sign / n, 0.0, -1.0] if s % 2 == 0 else [0.0, sign / n, -1.0]
+        rows.append(row)
+        rhs.append(sign * a / n)
+    x, *_ = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)
+    return x if x[2] > 0 and np.all(np.isfinite(x)) else None
+
+
+def pair_seeds(views, radii, wanted):
+    z_steps = np.linspace(0, 1, 24)
+    out = []
+    for va, a in enumerate(views):
+        mt = a.m.T
+        o = -(mt @ a.t)
+        for ia in range(len(a.boxes)):
+            fam = box_family(a, ia)
+            if fam is None:
+                continue
+            d = mt @ np.array([fam[0], fam[1], 1.0])
+            k = fam[2]
+            z0, z1 = radii[0] / k, radii[1] / k
+            zs = z0 * (z1 / z0) ** z_steps
+            cs, rs = o + zs[:, None] * d, zs * k
+            for vb, b in enumerate(views):
+                if vb == va or len(b.boxes) == 0:
+                    continue
+                ends = cs[[0, -1]] @ b.m.T + b.t
+                if np.any(ends[:, 2] <= 1e-6):
+                    continue
+                pu = b.fx * ends[:, 0] / ends[:, 2] + b.cx
+                pv = b.fy * ends[:, 1] / ends[:, 2] + b.cy
+                pred = b.clip(b.predict(cs, rs))
+                for ib, bb in enumerate(b.boxes):
+                    if not (wanted[va][ia] and wanted[vb][ib]):
+                        continue
+                    if pu.max() < bb[0] or pu.min() > bb[2] or pv.max() < bb[1] or pv.min() > bb[3]:
+                        continue
+                    sc = b.scores(pred, ib)
+                    n = int(np.argmax(sc))
+                    if sc[n] <= 0:
+                        continue
+                    pa = a.clip(a.predict(cs[n:n + 1], rs[n:n + 1]))[0]
+                    own = a.scores(pa, ia)
+                    if min(sc[n], own) >= 0.5:
+                        out.append((min(sc[n], own), cs[n], rs[n], va, vb))
+    out.sort(key=lambda x: -x[0])
+    groups = []
+    for _, c, r, va, vb in out:
+        for g in groups:
+            if np.linalg.norm(g[0] - c) < 0.25 * g[1] and abs(g[1] - r) < 0.15 * g[1]:
+                g[2].update((va, vb))
+                break
+        else:
+            groups.append([c, r, {va, vb}])
+    return [(g[0], g[1]) for g in groups if len(g[2]) >= 3]
+
+
+def ray_crossings(views, unexplained):
+    rays = []
+    for vi, bi in unexplained:
+        v, b = views[vi], views[vi].boxes[bi]
+        d = np.array([(0.5 * (b[0] + b[2]) - v.cx) / v.fx, (0.5 * (b[1] + b[3]) - v.cy) / v.fy, 1.0])
+        rays.append((-(v.m.T @ v.t), v.m.T @ d / np.linalg.norm(d)))
+    out = []
+    for n, (va, ba) in enumerate(unexplained):
+        oa, da = rays[n]
+        for m in range(n + 1, len(unexplained)):
+            vb, bb = unexplained[m]
+            if vb == va:
+                continue
+            ob, db = rays[m]
+            w = oa - ob
+            b, d, e = da @ db, da @ w, db @ w
+            den = 1 - b * b
+            if den < 1e-6:
+                continue
+            s, t = (b * e - d) / den, (e - b * d) / den
+            if s <= 0 or t <= 0:
+                continue
+            pa, pb = oa + da * s, ob + db * t
+            mid = 0.5 * (pa + pb)
+            ra, rb = implied_radius(views[va], mid, ba), implied_radius(views[vb], mid, bb)
+            if ra is None or rb is None:
+                continue
+            gap = np.linalg.norm(pa - pb) / min(ra, rb)
+            if gap <= 1:
+                out.append((gap, mid))
+    out.sort(key=lambda x: x[0])
+    return [(m, None) for _, m in out[: 4 * len(unexplained)]]
+
+
+def localize(obs):
+    t = [time.perf_counter()]
+    lap = lambda: t.append(time.perf_counter())  # noqa: E731
+    cam = obs["camera"]
+    used = [v for v in obs["views"] if v["detections"]]
+    if "grid" in obs:
+        g = obs["grid"]
+        cells, dims = mv.grid_cells(g["min"], g["max"], g["resolution"])
+    else:
+        # the default domain: the first camera's body axes, out to twice the reach (0.645 m)
+        # along its optical axis and ±reach across, at 1 cm
+        reach = 0.645
+        axes = mv.quat_to_matrix(np.asarray(used[0]["orientation"], dtype=float))
+        origin = np.asarray(used[0]["position"], dtype=float) + axes @ np.array([0.0, -reach, -reach])
+        local, dims = mv.grid_cells([0.0] * 3, [2 * reach] * 3, 0.01)
+        cells = origin + local @ axes.T
+    state, hits = np.ones(len(cells)), np.zeros(len(cells), dtype=np.int32)
+    for v in used:
+        state = state * mv.view_likelihood(cells, v, cam, "gaussian", 0.5)
+        state = state / max(state.max(), 1e-300)
+        state[state < 1e-30] = 0.0  # as the Rust filter flushes (no subnormal floats)
+        # the square kernel's support: inside some box of the view
+        fx, fy, cx, cy = mv.intrinsics(cam)
+        m, tt = optical(v)
+        q = cells @ m.T + tt
+        zs = np.where(q[:, 2] > 1e-6, q[:, 2], 1.0)
+        u, w = fx * q[:, 0] / zs + cx, fy * q[:, 1] / zs + cy
+        inside = np.zeros(len(cells), dtype=bool)
+        for d in v["detections"]:
+            b = d["bbox"]
+            inside |= (u >= b[0]) & (u <= b[2]) & (w >= b[1]) & (w <= b[3])
+        hits += inside & (q[:, 2] > 1e-6)
+    lap()
+    prob = state.reshape(dims[2], dims[1], dims[0])
+    support = (hits.reshape(prob.shape) == len(used)) & (prob > 0)
+    labels, nblobs = ndimage.label(support, structure=np.ones((3, 3, 3)))
+    pts = cells.reshape(dims[2], dims[1], dims[0], 3)
+    idx = np.arange(1, nblobs + 1)
+    mass = ndimage.sum(prob, labels, idx)
+    centres = np.stack([ndimage.sum(prob * pts[..., a], labels, idx) for a in range(3)], axis=1) / mass[:, None]
+    lap()
+    top = prob[support].max() if nblobs else 0.0
+    masked = np.where(support, prob, 0.0)
+    peak = (masked == ndimage.maximum_filter(masked, size=3, mode="constant")) & support & (prob >= 0.01 * top)
+    order = np.argsort(-masked[peak], kind="stable")
+    views = [View(v, cam) for v in used]
+    total = sum(len(v.boxes) for v in views)
+    seeds = pts[peak][order][: 8 * total + 8]
+    starts = [(c, None) for c in centres] + [(c, None) for c in seeds]
+    min_views = min(max(3, 2), max(2, len(views)))
+    hyps = []
+    grow(views, starts, None, hyps)
+    chosen, best = select(hyps, views, min_views)
+    lap()
+    logs = [np.log(hyps[k]["r"]) for k in chosen
+            if any(m is not None and not views[vi].trunc[m[0]] for vi, m in enumerate(hyps[k]["matches"]))]
+    prior = None
+    if len(logs) >= 3:
+        prior = (float(np.mean(logs)), max(float(np.std(logs, ddof=1)), 0.05))
+        wanted = [q < WELL for q in best]
+        if any(w.any() for w in wanted):
+            spread = np.exp(3 * prior[1])
+            seeds = pair_seeds(views, (np.exp(prior[0]) / spread, np.exp(prior[0]) * spread), wanted)
+            n0 = len(hyps)
+            grow(views, seeds, prior, hyps)
+            if len(hyps) > n0:
+                chosen, best = select(hyps, views, min_views)
+    unexplained = [(vi, bi) for vi, q in enumerate(best) for bi in range(len(q)) if q[bi] < 0.5]
+    if unexplained:
+        n0 = len(hyps)
+        grow(views, ray_crossings(views, unexplained), prior, hyps)
+        if len(hyps) > n0:
+            chosen, best = select(hyps, views, min_views)
+    lap()
+    if obs.get("objects") is not None:
+        chosen = chosen[: obs["objects"]]
+    objects = sorted([[*hyps[k]["c"], hyps[k]["r"]] for k in chosen])
+    names = ["filter", "clustering", "hypotheses", "cover"]
+    stages = {n: (t[i + 1] - t[i]) * 1e3 for i, n in enumerate(names)}
+    return {"objects": [[float(x) for x in o] for o in objects], "stages_ms": stages,
+            "elapsed_ms": (t[-1] - t[0]) * 1e3}
+
+
+def main():
+    args = sys.argv[1:]
+    runs = 1
+    if "--time" in args:
+        i = args.index("--time")
+        runs = int(args[i + 1])
+        del args[i : i + 2]
+    obs = json.load(open(args[0]))
+    times = []
+    for _ in range(runs):
+        out = localize(obs)
+        times.append(out["elapsed_ms"])
+    out["median_ms"] = float(np.median(times))
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
