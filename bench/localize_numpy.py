@@ -1,6 +1,6 @@
 """The whole `trellis localize` call (histogram filter, clustering, ghost handling by sphere
 fits and box cover) written the straightforward NumPy/SciPy way: the speed peer of
-bench/localize.sh.
+bench/localize_call.sh, and a cross-check of the fruits it finds (tests/tests/localise.rs).
 
 Written from the steps the book's localisation chapter describes, not translated from the
 Rust: the filter is bench/mv3d_numpy.py (thesis Algorithm 1) plus the per-cell view count;
@@ -449,7 +449,7 @@ def localize(obs):
     total = sum(len(v.boxes) for v in views)
     seeds = pts[peak][order][: 8 * total + 8]
     starts = [(c, None) for c in centres] + [(c, None) for c in seeds]
-    min_views = min(max(3, 2), max(2, len(views)))
+    min_views = min(3, max(2, len(views)))  # localize's default, capped at the views
     hyps = []
     grow(views, starts, None, hyps)
     chosen, best = select(hyps, views, min_views)

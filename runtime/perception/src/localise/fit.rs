@@ -286,34 +286,25 @@ fn box_family(v: &FitView<'_>, i: usize) -> Option<(f64, f64, f64)> {
     if open.iter().filter(|&&o| o).count() > 1 {
         return None;
     }
-    // rows (coefficients of x, y, k; right-hand side)
+    // per exact edge s, with a = the edge's normalised image coordinate on its axis and
+    // σ = +1 on the near sides (u_min, v_min), −1 on the far ones: σ(coordinate − a)/√(1 + a²)
+    // = k, the row (σ/√(1 + a²) on the axis, −1 on k) with right-hand side σa/√(1 + a²)
     let mut ata = Mat3::zeros();
     let mut atb = Vec3::zeros();
     for s in (0..4).filter(|&s| !open[s]) {
-        let (row, rhs) = match s {
-            0 => {
-                let a = (b[0] - k.cx) / k.fx;
-                let n = (1.0 + a * a).sqrt();
-                (Vec3::new(1.0 / n, 0.0, -1.0), a / n)
-            }
-            1 => {
-                let a = (b[1] - k.cy) / k.fy;
-                let n = (1.0 + a * a).sqrt();
-                (Vec3::new(0.0, 1.0 / n, -1.0), a / n)
-            }
-            2 => {
-                let a = (b[2] - k.cx) / k.fx;
-                let n = (1.0 + a * a).sqrt();
-                (Vec3::new(-1.0 / n, 0.0, -1.0), -a / n)
-            }
-            _ => {
-                let a = (b[3] - k.cy) / k.fy;
-                let n = (1.0 + a * a).sqrt();
-                (Vec3::new(0.0, -1.0 / n, -1.0), -a / n)
-            }
+        let axis = s % 2;
+        let (f, c) = if axis == 0 {
+            (k.fx, k.cx)
+        } else {
+            (k.fy, k.cy)
         };
+        let sign = if s < 2 { 1.0 } else { -1.0 };
+        let a = (b[s] - c) / f;
+        let n = (1.0 + a * a).sqrt();
+        let mut row = Vec3::new(0.0, 0.0, -1.0);
+        row[axis] = sign / n;
         ata += row * row.transpose();
-        atb += row * rhs;
+        atb += row * (sign * a / n);
     }
     let x = ata.lu().solve(&atb)?;
     (x.z > 0.0 && x.iter().all(|v| v.is_finite())).then_some((x.x, x.y, x.z))
@@ -323,8 +314,9 @@ fn box_family(v: &FitView<'_>, i: usize) -> Option<(f64, f64, f64)> {
 /// fixes its fruit up to depth (`box_family`); along that family, the depth at which the
 /// sphere best explains a box of another view (sampled over the radii `radii` allows, where
 /// the family's centre projects into that box) gives a seed when the sphere explains both
-/// boxes. Only pairs with a `wanted` box (per view and box) are tried. Noise-free, a whole box and any box of the same fruit in another view give its
-/// sphere to the sampling step, which the fit then removes.
+/// boxes. Only pairs of two `wanted` boxes (per view and box) are tried. Noise-free, a whole
+/// box and any box of the same fruit in another view give its sphere up to the sampling
+/// step, which the fit then removes.
 pub fn pair_seeds(
     views: &[FitView<'_>],
     radii: (f64, f64),
@@ -334,7 +326,7 @@ pub fn pair_seeds(
     let mut out: Vec<(f64, Vec3, f64, (usize, usize))> = Vec::new();
     for (va, a) in views.iter().enumerate() {
         let mt = a.m.transpose();
-        for ia in 0..a.boxes.len() {
+        for ia in (0..a.boxes.len()).filter(|&i| wanted[va][i]) {
             let Some((x, y, k)) = box_family(a, ia) else {
                 continue;
             };
@@ -355,7 +347,7 @@ pub fn pair_seeds(
                     continue;
                 };
                 for (ib, bb) in b.boxes.iter().enumerate() {
-                    if !(wanted[va][ia] && wanted[vb][ib]) {
+                    if !wanted[vb][ib] {
                         continue;
                     }
                     let (lo, hi) = (p0[0].min(p1[0]), p0[0].max(p1[0]));
@@ -739,7 +731,8 @@ mod tests {
     use crate::localise::camera::Pose;
 
     /// The analytic Jacobian of the residuals against central differences, on closed and
-    /// open edges, with the size prior.
+    /// open edges, with the size prior; and the residuals of `predict_jac` against those of
+    /// `predict`.
     #[test]
     fn analytic_jacobian_matches_finite_differences() {
         let k = Intrinsics::new(640, 480, 466.0, 466.0, 320.0, 240.0).unwrap();
@@ -776,6 +769,12 @@ mod tests {
             let (mut res, mut jac) = (Vec::new(), Vec::new());
             residuals_jac(&views, &matches, &theta, &opts, &mut res, Some(&mut jac));
             assert_eq!(res.len(), jac.len());
+            // the residuals themselves agree with the ones from the plain prediction
+            let mut plain = Vec::new();
+            residuals(&views, &matches, &theta, &opts, &mut plain);
+            for (x, y) in res.iter().zip(&plain) {
+                assert!((x - y).abs() <= 1e-9 * (1.0 + y.abs()), "{x} vs {y}");
+            }
             for a in 0..4 {
                 let h = 1e-7;
                 let (mut tp, mut tm) = (theta, theta);

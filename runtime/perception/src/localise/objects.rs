@@ -290,8 +290,8 @@ pub fn extract(
     let mut hyps: Vec<SphereFit> = Vec::new();
     grow(&fviews, &starts, &fopts, &mut hyps);
     let mut cover = select(&hyps, &fviews, min_views);
-    // the scene's sizes, from the fruits whose whole boxes fix them, become the prior of a
-    // second growth (fruits seen only truncated take a typical size instead of any size)
+    // the scene's sizes, from the fruits whose whole boxes fix them, become the prior of the
+    // later rounds (fruits seen only truncated take a typical size instead of any size)
     let fopts = FitOptions {
         radius_prior: size_prior(&hyps, &cover.chosen, &fviews),
         ..fopts
