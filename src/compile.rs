@@ -46,7 +46,8 @@ pub struct CompileArgs {
     /// Bundle folder. TFLite boards: model.tflite, model.tflite.txt (on Edge TPU boards
     /// also edgetpu_report.txt, edgetpu.log, compile_edgetpu.sh). TensorRT boards:
     /// model_fp32.onnx, model_fp16.onnx (fp16), model_qdq.onnx + .txt and
-    /// calibration.cache (int8; the cache for TensorRT ≤ 10), build_engine.sh. Always
+    /// calibration.cache (int8; the cache for TensorRT ≤ 10), build_engine.sh. DPU boards:
+    /// model_int.xmodel (+ .txt dump), arch.json, compile_dpu.sh. Always
     /// report.json, report.txt, preprocess.json and decoding.json (when the card has them).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -54,6 +55,11 @@ pub struct CompileArgs {
     /// calibration cache is only read by the exact version it is stamped with.
     #[arg(long = "tensorrt", value_name = "X.Y.Z")]
     runtime_version: Option<String>,
+    /// DPU boards: leave a ReLU whose producer's raw output is also read elsewhere on the
+    /// CPU, instead of duplicating the producer so the ReLU fuses into the copy (the FPN's
+    /// P6 on a RetinaNet); the partition then shows the CPU split.
+    #[arg(long)]
+    no_duplicate: bool,
     #[command(flatten)]
     dumps: DumpArgs,
     /// Worker threads (default: all cores).
@@ -80,6 +86,7 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
         precision: a.precision,
         int8_io: matches!(a.io, IoArg::Int8),
         runtime_version: a.runtime_version.clone(),
+        no_duplicate: a.no_duplicate,
     };
     let pipeline = Pipeline::for_board(board, &request)?;
     output::check_replaceable(&a.out)

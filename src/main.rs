@@ -480,11 +480,15 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         qdq: a.qdq,
     };
     let pool = trellis_pipeline::rayon_pool(a.threads)?;
-    let outcome = pool.install(|| trellis_pipeline::run::run(&job))?;
-    let elapsed_ms = outcome.run_ms;
-    let g = &outcome.loaded.graph;
-    let files: Vec<(String, Vec<u8>)> = outcome
-        .outputs
+    let (graph, outputs, elapsed_ms, times) = if trellis_pipeline::run::is_xmodel(&a.m.model) {
+        let (g, o, ms) = pool.install(|| trellis_pipeline::run::run_xmodel(&job))?;
+        (g, o, ms, None)
+    } else {
+        let o = pool.install(|| trellis_pipeline::run::run(&job))?;
+        (o.loaded.graph, o.outputs, o.run_ms, o.times)
+    };
+    let g = &graph;
+    let files: Vec<(String, Vec<u8>)> = outputs
         .iter()
         .enumerate()
         .map(|(k, t)| {
@@ -513,7 +517,7 @@ fn run(a: RunArgs) -> Result<(), Failure> {
     let threads = pool.current_num_threads();
     if a.json {
         let mut doc = json!({"outputs": written, "run_ms": elapsed_ms, "threads": threads});
-        if let Some(times) = &outcome.times {
+        if let Some(times) = &times {
             doc["profile"] = times
                 .iter()
                 .map(|t| {
@@ -534,7 +538,7 @@ fn run(a: RunArgs) -> Result<(), Failure> {
         );
     }
     println!("ran in {elapsed_ms:.1} ms on {threads} threads");
-    if let Some(times) = &outcome.times {
+    if let Some(times) = &times {
         for line in trellis::profile::render(g, times, 15) {
             println!("{line}");
         }

@@ -112,7 +112,7 @@ impl Drop for Progress {
     }
 }
 
-/// The pipeline's progress reports, one bar per step; [`Bars::part`] gives each board of
+/// The pipeline's progress reports, one bar per step; its `part` gives each board of
 /// a deployment its own line, prefixed with its name.
 #[derive(Default)]
 pub struct Bars {

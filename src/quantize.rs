@@ -34,6 +34,10 @@ pub(crate) struct CalibrationArgs {
     /// Samples of the test data the report uses.
     #[arg(long, default_value_t = 8)]
     pub test_samples: usize,
+    /// Calibration samples per batch of Vitis AI's "diffs" search: a fix position is
+    /// chosen per batch, then the most frequent across batches (the dpu scheme).
+    #[arg(long, default_value_t = trellis_passes::calibrate::DEFAULT_CALIB_BATCH, value_name = "N")]
+    pub calib_batch: usize,
 }
 
 impl CalibrationArgs {
@@ -46,6 +50,7 @@ impl CalibrationArgs {
             max_samples: self.max_samples,
             test: self.test.clone(),
             test_samples: self.test_samples,
+            calib_batch: self.calib_batch,
         }
     }
 }

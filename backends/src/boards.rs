@@ -149,6 +149,11 @@ const PROFILES: &[(&str, &str)] = &[
     ("zcu104.toml", include_str!("../boards/zcu104.toml")),
     ("kv260.toml", include_str!("../boards/kv260.toml")),
     (
+        "kv260-b3136.toml",
+        include_str!("../boards/kv260-b3136.toml"),
+    ),
+    ("zcu102.toml", include_str!("../boards/zcu102.toml")),
+    (
         "zcu104-finn.toml",
         include_str!("../boards/zcu104-finn.toml"),
     ),
@@ -309,7 +314,7 @@ mod tests {
     #[test]
     fn every_profile_loads_and_names_its_scheme() {
         let boards = builtin().unwrap();
-        assert_eq!(boards.len(), 11);
+        assert_eq!(boards.len(), 13);
         let scheme = |n: &str| {
             let b = find(n).unwrap();
             crate::target_of(&b).scheme(&b, b.default_precision())

@@ -26,6 +26,9 @@ pub struct Request {
     /// The exact version of the board's runtime, overriding the profile's (TensorRT
     /// boards: `--tensorrt X.Y.Z`).
     pub runtime_version: Option<String>,
+    /// DPU boards: leave an activation whose producer's raw output is read elsewhere on the
+    /// CPU instead of duplicating the producer (`--no-duplicate`).
+    pub no_duplicate: bool,
 }
 
 /// How the interpreter computes what a board computes.
@@ -95,6 +98,7 @@ pub trait Target: Sync {
         &self,
         board: &Board,
         precision: Precision,
+        _request: &Request,
         keep_float: &BTreeSet<String>,
     ) -> Vec<Box<dyn Pass>> {
         trellis_passes::legalize(self.scheme(board, precision), keep_float)
@@ -175,6 +179,10 @@ pub trait TargetReport: Send + Sync {
     fn model_bytes(&self) -> Option<u64> {
         None
     }
+    /// The predicted frame rate, where the target has a performance model.
+    fn fps(&self) -> Option<f64> {
+        None
+    }
     /// Operators that run off the board's accelerator (on its host CPU); `None` when the
     /// board has no accelerator to leave.
     fn off_accelerator_ops(&self) -> Option<usize> {
@@ -210,6 +218,22 @@ pub struct CommonReport {
     pub accuracy_estimate: AccuracyEstimate,
     /// Nodes kept in float.
     pub keep_float: BTreeSet<String>,
+    /// What the target's legalisation changed in the FP32 function (a LeakyReLU's slope
+    /// snapped to what the accelerator computes) and what that alone costs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub legalisation: Option<LegalisationCost>,
+}
+
+/// The FP32 cost of a legalisation that changes numerics: the parameters it changed and
+/// the legalised FP32 model's outputs against the original's.
+#[derive(Clone, Debug, Serialize)]
+pub struct LegalisationCost {
+    /// `node: before -> after`, for every node whose parameters changed.
+    pub changed: Vec<String>,
+    /// Test samples compared.
+    pub samples: usize,
+    /// Per graph output, the legalised FP32 model against the original FP32 model.
+    pub outputs: Vec<OutputAccuracy>,
 }
 
 /// The int8 simulation against FP32 on the test data, or a note for float precisions.
@@ -275,8 +299,43 @@ impl Serialize for Db {
 }
 
 impl CommonReport {
-    /// The accuracy section of `report.txt` (nothing for float precisions).
+    /// The accuracy section of `report.txt`: the legalisation's own cost, if any, and the
+    /// integer simulation against FP32 (nothing for float precisions).
     pub fn render_accuracy(&self) -> String {
+        let mut s = String::new();
+        if let Some(l) = &self.legalisation {
+            // the changes grouped (19 LeakyReLUs with one slope make one line)
+            let mut groups: Vec<(&str, usize)> = vec![];
+            for c in &l.changed {
+                let change = c.split_once(": ").map_or(c.as_str(), |(_, ch)| ch);
+                match groups.iter_mut().find(|(g, _)| *g == change) {
+                    Some((_, k)) => *k += 1,
+                    None => groups.push((change, 1)),
+                }
+            }
+            let text: Vec<String> = groups.iter().map(|(g, k)| format!("{k} x {g}")).collect();
+            s += &format!(
+                "legalisation changed {} node(s) of the FP32 model: {}\n",
+                l.changed.len(),
+                text.join("; ")
+            );
+            s += &format!(
+                "  its cost alone (legalised FP32 vs FP32 on {} samples):\n",
+                l.samples
+            );
+            for o in &l.outputs {
+                s += &format!(
+                    "  {:<24} SQNR {}, cosine {:.5}\n",
+                    o.name,
+                    db_text(o.sqnr_db),
+                    o.cosine
+                );
+            }
+        }
+        s + &self.render_simulation()
+    }
+
+    fn render_simulation(&self) -> String {
         let AccuracyEstimate::Measured {
             samples, outputs, ..
         } = &self.accuracy_estimate
@@ -285,14 +344,22 @@ impl CommonReport {
         };
         let mut s = format!("accuracy estimate (int8 vs FP32 on {samples} samples):\n");
         for o in outputs {
-            let db = match o.sqnr_db.0 {
-                Some(d) if d.is_finite() => format!("{d:.2} dB"),
-                Some(_) => "\"-inf\"".into(),
-                None => "exact".into(),
-            };
-            s += &format!("  {:<24} SQNR {db}, cosine {:.5}\n", o.name, o.cosine);
+            s += &format!(
+                "  {:<24} SQNR {}, cosine {:.5}\n",
+                o.name,
+                db_text(o.sqnr_db),
+                o.cosine
+            );
         }
         s
+    }
+}
+
+fn db_text(d: Db) -> String {
+    match d.0 {
+        Some(d) if d.is_finite() => format!("{d:.2} dB"),
+        Some(_) => "\"-inf\"".into(),
+        None => "exact".into(),
     }
 }
 

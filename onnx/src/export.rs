@@ -25,7 +25,7 @@
 //! Opsets 13 to 17 are written. At 13, `HardSwish` (opset 14) is spelled
 //! `x · HardSigmoid(x; 1/6, 1/2)`.
 //!
-//! [`crate::dump`] gives the canonical text of any ONNX file: the form snapshot tests review.
+//! [`crate::dump()`] gives the canonical text of any ONNX file: the form snapshot tests review.
 
 use crate::pb;
 use crate::tensor::dt;

@@ -8,8 +8,8 @@
 //!   ONNX's own proto3 form; never edited by hand;
 //! * [`tensor`]: `TensorProto` ↔ IR tensors (inline and external data, every data type
 //!   Trellis reads) and the data-type codes;
-//! * [`export`]: the IR back to ONNX (float32, float16, Q/DQ);
-//! * [`dump`]: the canonical text of any ONNX file.
+//! * [`export`](mod@export): the IR back to ONNX (float32, float16, Q/DQ);
+//! * [`dump`](mod@dump): the canonical text of any ONNX file.
 
 /// The ONNX protobuf types (`onnx.in.proto` of onnx 1.23.2, proto3 form).
 #[allow(missing_docs, clippy::all, clippy::pedantic)]

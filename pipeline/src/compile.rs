@@ -120,6 +120,8 @@ pub struct Quantised {
     pub accuracy: AccuracyEstimate,
     /// The calibration behind an integer graph.
     pub calibration: Option<Calibration>,
+    /// What the legalisation alone changed in the FP32 function, and its cost.
+    pub legalisation: Option<trellis_backends::target::LegalisationCost>,
 }
 
 /// A board's pipeline: its target and the precision it builds.
@@ -130,6 +132,8 @@ pub struct Pipeline {
     pub target: &'static dyn Target,
     /// The precision built (checked against the board and the request).
     pub precision: Precision,
+    /// The request.
+    pub request: Request,
 }
 
 impl Pipeline {
@@ -141,6 +145,7 @@ impl Pipeline {
             board,
             target,
             precision,
+            request: request.clone(),
         })
     }
 
@@ -162,10 +167,12 @@ impl Pipeline {
     }
 
     fn legalize_passes(&self, keep_float: &BTreeSet<String>) -> PassManager<'static> {
-        PassManager::new(
-            self.target
-                .legalize(&self.board, self.precision, keep_float),
-        )
+        PassManager::new(self.target.legalize(
+            &self.board,
+            self.precision,
+            &self.request,
+            keep_float,
+        ))
     }
 
     fn lower(&self) -> PassManager<'static> {
@@ -295,12 +302,18 @@ impl Pipeline {
             options: qopts,
         } = legal;
         let numerics = self.target.numerics(&self.board, self.precision);
-        let (graph, accuracy, calibration) = match stats {
+        let (graph, accuracy, calibration, legalisation) = match stats {
             Some((cal, calib)) => {
                 let q = quantize::quantize_calibrated(&g, cal, scheme, &qopts, observer)?;
                 passes.push(q.pass);
                 let in_shape = g.value(g.inputs()[0]).ty.shape.clone();
                 let test = job.calibration.test_source(&in_shape, imp.spec.as_ref())?;
+                let legalisation = legalisation_cost(
+                    &imp.graph,
+                    &g,
+                    test.as_ref().unwrap_or(&calib),
+                    job.calibration.test_samples,
+                )?;
                 let acc = estimate(
                     &g,
                     &q.graph,
@@ -311,7 +324,7 @@ impl Pipeline {
                     q.calibration.samples,
                     progress,
                 )?;
-                (q.graph, acc, Some(q.calibration))
+                (q.graph, acc, Some(q.calibration), legalisation)
             }
             None if self.precision.is_integer() => {
                 return Err(crate::internal("an integer precision without statistics"));
@@ -326,7 +339,7 @@ impl Pipeline {
                         ""
                     }
                 );
-                (g, AccuracyEstimate::Float { note }, None)
+                (g, AccuracyEstimate::Float { note }, None, None)
             }
         };
         if let AccuracyEstimate::Measured { outputs, .. } = &accuracy {
@@ -348,6 +361,7 @@ impl Pipeline {
             options: qopts,
             accuracy,
             calibration,
+            legalisation,
         })
     }
 
@@ -383,6 +397,7 @@ impl Pipeline {
             options: qopts,
             accuracy,
             calibration,
+            legalisation,
         } = q;
         passes.extend(model::run_passes(&mut graph, self.lower(), observer)?);
         let common = CommonReport {
@@ -394,6 +409,7 @@ impl Pipeline {
             passes: passes.iter().map(|p| p.to_string()).collect(),
             accuracy_estimate: accuracy,
             keep_float: qopts.keep_float.clone(),
+            legalisation,
         };
         let bundle = self.target.emit(&EmitInput {
             board: &self.board,
@@ -444,6 +460,69 @@ impl Pipeline {
             target_report: bundle.report,
         })
     }
+}
+
+/// When the legalisation changed a node's parameters (same op, other attributes: a
+/// LeakyReLU slope snapped to the accelerator's), the legalised FP32 model against the
+/// imported one on the test data; `None` when nothing changed.
+fn legalisation_cost(
+    imported: &Graph,
+    legal: &Graph,
+    src: &Source,
+    samples: usize,
+) -> Result<Option<trellis_backends::target::LegalisationCost>> {
+    let before: std::collections::HashMap<&str, &trellis_ir::Op> = imported
+        .dag()
+        .node_weights()
+        .map(|n| (n.name.as_str(), &n.op))
+        .collect();
+    let mut changed = vec![];
+    for n in trellis_passes::order(legal)? {
+        let node = legal.node(n);
+        if let Some(&op) = before.get(node.name.as_str())
+            && op.kind() == node.op.kind()
+            && *op != node.op
+        {
+            changed.push(format!("{}: {op} -> {}", node.name, node.op));
+        }
+    }
+    if changed.is_empty() {
+        return Ok(None);
+    }
+    let mut stats: Vec<quantize::ErrStats> = vec![Default::default(); imported.outputs().len()];
+    let mut n = 0;
+    for s in src.samples(samples) {
+        let inputs = s?;
+        let run = |g: &Graph| {
+            trellis_interp::run(g, &inputs).map_err(|source| crate::PipelineError::Interp {
+                what: "the FP32 interpreter".into(),
+                source,
+            })
+        };
+        let (a, b) = (run(imported)?, run(legal)?);
+        for ((st, x), y) in stats.iter_mut().zip(&a).zip(&b) {
+            if let (Some(x), Some(y)) = (x.as_f32(), y.as_f32()) {
+                st.add(x, y);
+            }
+        }
+        n += 1;
+    }
+    let outputs = imported
+        .outputs()
+        .iter()
+        .zip(&stats)
+        .map(|(&o, st)| OutputAccuracy {
+            name: imported.value(o).name.clone(),
+            sqnr_db: Db(st.sqnr()),
+            cosine: st.cosine(),
+            max_abs_error: st.max_abs,
+        })
+        .collect();
+    Ok(Some(trellis_backends::target::LegalisationCost {
+        changed,
+        samples: n,
+        outputs,
+    }))
 }
 
 /// The accuracy estimate of the integer simulation against FP32 on the test data.

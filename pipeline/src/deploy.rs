@@ -225,6 +225,7 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
             CalibrateOptions {
                 histograms: false,
                 fix_positions: false,
+                batch: 1,
             },
             |acc, &i| match &ready[i] {
                 Ok(r) => {
@@ -232,6 +233,7 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
                     CalibrateOptions {
                         histograms: acc.histograms || c.histograms,
                         fix_positions: acc.fix_positions || c.fix_positions,
+                        batch: acc.batch.max(c.batch),
                     }
                 }
                 Err(_) => acc,
@@ -468,7 +470,7 @@ fn row(b: &BoardResult, scores: Option<(&Scores, usize)>) -> SummaryRow {
             value,
             fp32_value,
             drop: value.zip(fp32_value).map(|(v, f)| f - v),
-            fps: None,
+            fps: o.target_report.fps(),
             size_bytes: o.target_report.model_bytes(),
             off_accelerator_ops: o.target_report.off_accelerator_ops(),
             error: None,
@@ -530,7 +532,9 @@ pub fn render_markdown(s: &Summary) -> String {
         );
     }
     if s.boards.iter().all(|r| r.fps.is_none()) {
-        out += "\nFPS: no target has a performance model yet, so frame rates are not predicted.\n";
+        out += "\nFPS: none of these boards' targets has a performance model yet, so frame rates are not predicted.\n";
+    } else if s.boards.iter().any(|r| r.fps.is_none()) {
+        out += "\nFPS: predicted by the targets that have a performance model (the DPU boards); — where a target has none yet.\n";
     }
     out
 }
@@ -890,6 +894,7 @@ impl DeployFile {
                     precision,
                     int8_io,
                     runtime_version: keys.tensorrt.clone(),
+                    no_duplicate: false,
                 },
                 calibration: cal,
             });

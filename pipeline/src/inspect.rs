@@ -35,7 +35,8 @@ pub struct ArtefactView {
 
 /// The canonical text of an artefact file, or `None` when `path` is a model to import: a
 /// `.tflite` (its dump, or the Edge TPU prediction), a TensorRT calibration cache
-/// (`.cache`, decoded), or with `proto` any ONNX file's protobuf dump.
+/// (`.cache`, decoded), an `.xmodel` (its canonical dump), or with `proto` any ONNX file's
+/// protobuf dump.
 pub fn artefact_text(path: &Path, view: ArtefactView) -> Result<Option<String>> {
     use trellis_backends::{tensorrt, tflite};
     let name = path
@@ -67,6 +68,15 @@ pub fn artefact_text(path: &Path, view: ArtefactView) -> Result<Option<String>> 
             ));
         }
         return Ok(Some(tflite::model::dump(&m)));
+    }
+    if crate::run::is_xmodel(path) {
+        if view.json {
+            return Err(bad("--json does not apply to an xmodel: its dump is text"));
+        }
+        let bytes = read()?;
+        let x = trellis_backends::dpu::xmodel::decode(&bytes)
+            .map_err(|e| bad(format!("cannot read {}: {e}", path.display())))?;
+        return Ok(Some(trellis_backends::dpu::xmodel::dump(&x)));
     }
     let is_cache = path.extension().is_some_and(|e| e == "cache");
     if view.proto || is_cache {

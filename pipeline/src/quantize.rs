@@ -31,6 +31,8 @@ pub struct CalibrationOptions {
     pub test: Option<PathBuf>,
     /// Samples of the test data the report uses.
     pub test_samples: usize,
+    /// Calibration samples per "diffs" batch (the DPU's per-batch fix positions).
+    pub calib_batch: usize,
 }
 
 impl Default for CalibrationOptions {
@@ -42,6 +44,7 @@ impl Default for CalibrationOptions {
             max_samples: 1000,
             test: None,
             test_samples: 8,
+            calib_batch: trellis_passes::calibrate::DEFAULT_CALIB_BATCH,
         }
     }
 }
@@ -56,8 +59,10 @@ impl CalibrationOptions {
                 self.percentile
             )));
         }
-        if self.max_samples == 0 || self.test_samples == 0 {
-            return Err(bad("--max-samples and --test-samples must be at least 1"));
+        if self.max_samples == 0 || self.test_samples == 0 || self.calib_batch == 0 {
+            return Err(bad(
+                "--max-samples, --test-samples and --calib-batch must be at least 1",
+            ));
         }
         let keep_float: BTreeSet<String> = self.keep_float.iter().cloned().collect();
         let unknown = quantize::unknown_nodes(g, &keep_float);
@@ -71,6 +76,7 @@ impl CalibrationOptions {
             method: self.method.unwrap_or(default_method),
             percentile: self.percentile,
             keep_float,
+            calib_batch: self.calib_batch,
         })
     }
 
@@ -101,7 +107,7 @@ pub struct ErrStats {
 }
 
 impl ErrStats {
-    fn add(&mut self, reference: &[f32], sim: &[f32]) {
+    pub(crate) fn add(&mut self, reference: &[f32], sim: &[f32]) {
         for (&r, &s) in reference.iter().zip(sim) {
             let (r, s) = (r as f64, s as f64);
             self.signal += r * r;
@@ -212,6 +218,7 @@ pub fn collect_for(opts: &QuantizeOptions) -> CalibrateOptions {
     CalibrateOptions {
         histograms: opts.method.needs_histogram(),
         fix_positions: opts.method == Method::Diffs,
+        batch: opts.calib_batch,
     }
 }
 

@@ -77,6 +77,87 @@ fn bind(specs: &[String], names: &[String]) -> Result<BTreeMap<String, Tensor>> 
     Ok(bound)
 }
 
+/// Whether a path is an xmodel (by extension).
+pub fn is_xmodel(p: &std::path::Path) -> bool {
+    p.extension().is_some_and(|e| e == "xmodel")
+}
+
+/// Largest xmodel read (a quantised xmodel is its weights in float32 plus a little).
+const MAX_XMODEL_BYTES: u64 = 1 << 31;
+
+/// Reads a quantised xmodel into the IR (its inputs and outputs in the xmodel's layout).
+pub fn load_xmodel(path: &std::path::Path) -> Result<trellis_ir::Graph> {
+    let len = std::fs::metadata(path)
+        .map_err(|e| bad(format!("cannot read {}: {e}", path.display())))?
+        .len();
+    if len > MAX_XMODEL_BYTES {
+        return Err(bad(format!(
+            "{} is {len} bytes, more than the {MAX_XMODEL_BYTES} an xmodel Trellis reads may have",
+            path.display()
+        )));
+    }
+    let bytes =
+        std::fs::read(path).map_err(|e| bad(format!("cannot read {}: {e}", path.display())))?;
+    let x = trellis_backends::dpu::xmodel::decode(&bytes)
+        .map_err(|e| bad(format!("{}: {e}", path.display())))?;
+    trellis_backends::dpu::read::read(&x).map_err(|e| bad(format!("{}: {e}", path.display())))
+}
+
+/// Runs a quantised xmodel in the DPU's fixed point, as VART would on the board: inputs
+/// and outputs in the xmodel's own layout (NHWC feature maps). Returns the graph, its
+/// outputs and the milliseconds the execution took.
+pub fn run_xmodel(job: &RunJob) -> Result<(trellis_ir::Graph, Vec<Tensor>, f64)> {
+    if job.profile || job.qdq || job.float != FloatForm::Fp32 {
+        return Err(bad(
+            "--profile, --qdq, --fp16 and --fp16-weights do not apply to an xmodel: it runs in the DPU's fixed point",
+        ));
+    }
+    let g = load_xmodel(&job.model)?;
+    let names: Vec<String> = g
+        .inputs()
+        .iter()
+        .map(|&i| g.value(i).name.clone())
+        .collect();
+    let mut bound = bind(&job.inputs, &names)?;
+    let mut inputs = vec![];
+    for &i in g.inputs() {
+        let val = g.value(i);
+        let t = bound.remove(&val.name).ok_or_else(|| {
+            bad(format!(
+                "input {:?} ({}, the xmodel's NHWC layout) is not given; pass --input {}=FILE.npy",
+                val.name, val.ty, val.name
+            ))
+        })?;
+        let t = if t.dtype != val.ty.dtype && t.dtype.is_float() {
+            t.cast(val.ty.dtype)
+        } else {
+            t
+        };
+        if t.ty() != val.ty {
+            return Err(bad(format!(
+                "input {:?} must be {} (the xmodel's layout) but the .npy holds {}",
+                val.name,
+                val.ty,
+                t.ty()
+            )));
+        }
+        inputs.push(t);
+    }
+    let started = std::time::Instant::now();
+    let outputs = trellis_interp::quant::run_integer(
+        &g,
+        trellis_interp::quant::Numerics::Dpu,
+        &Default::default(),
+        &inputs,
+        None,
+    )
+    .map_err(|source| crate::PipelineError::Interp {
+        what: "the interpreter failed".into(),
+        source,
+    })?;
+    Ok((g, outputs, started.elapsed().as_secs_f64() * 1e3))
+}
+
 /// Loads, binds and runs (in the current rayon pool).
 pub fn run(job: &RunJob) -> Result<RunOutcome> {
     let folder = model::quantized_folder(&job.model)?;

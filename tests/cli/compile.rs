@@ -546,7 +546,7 @@ fn bad_input_is_refused_with_exit_2() {
         "runs int8",
     );
     assert_bad_input(
-        &trellis(&["compile", m, "--board", "zcu104", "--out", o]),
+        &trellis(&["compile", m, "--board", "zcu104-finn", "--out", o]),
         "backend",
     );
     assert_bad_input(

@@ -822,7 +822,9 @@ fn boards_list_and_eval_in_a_boards_numerics() {
         "rtx3090",
         "h100",
         "zcu104",
+        "zcu102",
         "kv260",
+        "kv260-b3136",
         "zcu104-finn",
     ] {
         assert!(names.contains(&n), "{n} in {names:?}");

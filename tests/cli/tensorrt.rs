@@ -614,7 +614,7 @@ fn bad_input_is_refused_with_exit_2() {
         ),
         (vec!["--board", "h100"], "needs calibration data"),
         (
-            vec!["--board", "zcu104", "--calib", x],
+            vec!["--board", "zcu104-finn", "--calib", x],
             "backend is not built yet",
         ),
     ];

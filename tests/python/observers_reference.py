@@ -121,6 +121,9 @@ def main():
         "mse": mse_amax(hist, edges),
         "diffs": [diffs(b, 5) for b in batches],
         "diffs_scope1": [diffs(b, 1) for b in batches],
+        # every given batch as one calibration batch of several samples
+        "diffs_together": diffs(np.concatenate([b.ravel() for b in batches]), 5),
+        "diffs_together_scope1": diffs(np.concatenate([b.ravel() for b in batches]), 1),
     }
     print(json.dumps(out))
 

@@ -7,7 +7,8 @@ use rand_chacha::ChaCha8Rng;
 use std::process::Command;
 use trellis_ir::{Rounding, Tensor};
 use trellis_passes::calibrate::observers::{
-    Histogram, diffs_fix_pos, entropy_amax, mse_amax, percentile_amax,
+    DIFFS_BELOW, Histogram, diffs_batch, diffs_fix_pos, diffs_part, entropy_amax, mse_amax,
+    percentile_amax,
 };
 use trellis_tests::{python, repo_root};
 
@@ -134,6 +135,36 @@ fn observers_match_the_published_algorithms() {
                 "{kind}: diffs scope 1, batch {k}"
             );
         }
+        // the samples as one batch: the position searched over all of them at once
+        for (scope, key) in [(5, "diffs_together"), (1, "diffs_together_scope1")] {
+            let parts: Vec<_> = bs
+                .iter()
+                .map(|b| diffs_part(b, scope, Rounding::HalfUp, DIFFS_BELOW))
+                .collect();
+            assert_eq!(
+                diffs_batch(&parts, scope) as i64,
+                want[key].as_i64().unwrap(),
+                "{kind}: {key}"
+            );
+        }
+        // a sample whose range is far below the batch's: its error at the batch's coarse
+        // positions is Σx², outside the window it keeps
+        let mut with_tiny = bs.clone();
+        with_tiny.push(bs[0].iter().map(|v| v * 1e-4).collect());
+        let want_tiny = reference(&with_tiny, &format!("{kind}_tiny"));
+        let parts: Vec<_> = with_tiny
+            .iter()
+            .map(|b| diffs_part(b, 5, Rounding::HalfUp, DIFFS_BELOW))
+            .collect();
+        assert!(
+            parts[3].lo > parts[0].lo + 5 + DIFFS_BELOW,
+            "the tiny sample's window lies above the batch's positions"
+        );
+        assert_eq!(
+            diffs_batch(&parts, 5) as i64,
+            want_tiny["diffs_together"].as_i64().unwrap(),
+            "{kind}: with a tiny sample"
+        );
         // The outlier set must actually exercise the growing histogram.
         if *kind == "outliers" {
             assert!(h.counts.len() > 2048, "{}", h.counts.len());

@@ -2,7 +2,7 @@
 //! tiles and Pascal VOC metrics over them, next to the FP32 interpreter's time for one
 //! tile of the same model, measured in the same process.
 //!
-//! Usage: post-bench MODEL_DIR IMAGE ANNOTATION [TILES] [THREADS]
+//! Usage: `post-bench MODEL_DIR IMAGE ANNOTATION [TILES] [THREADS]`
 //! Prints one JSON object.
 
 use std::path::Path;

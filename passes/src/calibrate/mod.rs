@@ -21,7 +21,7 @@ pub enum Method {
     /// The extremes seen.
     #[serde(rename = "minmax")]
     MinMax,
-    /// A percentile of |x| (see [`CalibrateOptions::percentile`]).
+    /// A percentile of |x| (`QuantizeOptions::percentile` says which).
     Percentile,
     /// TensorRT's EntropyCalibration2.
     Entropy,
@@ -70,7 +70,14 @@ pub struct CalibrateOptions {
     pub histograms: bool,
     /// Collect per-batch "diffs" fix positions.
     pub fix_positions: bool,
+    /// Samples per "diffs" batch (Vitis AI chooses a position per batch, then the modal
+    /// one across batches); at least 1.
+    pub batch: usize,
 }
+
+/// Samples per "diffs" batch unless asked otherwise: the `calib_batch_size` of Vitis AI's
+/// TensorFlow 2 quantiser.
+pub const DEFAULT_CALIB_BATCH: usize = 32;
 
 /// Everything calibration kept about one value.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -88,6 +95,9 @@ pub struct ValueStats {
     pub fix_votes: BTreeMap<i32, usize>,
     /// Whether the value is a graph input (the diffs search uses scope 1 there).
     pub is_input: bool,
+    /// The samples of the "diffs" batch being filled.
+    #[serde(skip)]
+    pending: Vec<observers::DiffsPart>,
 }
 
 /// One sample's contribution to a value, computed independently of the other samples so
@@ -96,7 +106,7 @@ pub struct ValueStats {
 struct Partial {
     min: f32,
     max: f32,
-    fix: Option<i32>,
+    fix: Option<observers::DiffsPart>,
     hist: Option<PartialHist>,
 }
 
@@ -131,8 +141,13 @@ impl Partial {
             None => PartialHist::Raw(x.to_vec()),
         });
         let fix = opts.fix_positions.then(|| {
-            let scope = if is_input { 1 } else { 5 };
-            observers::diffs_fix_pos(x, scope, Rounding::HalfUp)
+            // one sample per batch needs only its own window
+            let below = if opts.batch > 1 {
+                observers::DIFFS_BELOW
+            } else {
+                0
+            };
+            observers::diffs_part(x, scope(is_input), Rounding::HalfUp, below)
         });
         Partial {
             min,
@@ -143,13 +158,27 @@ impl Partial {
     }
 }
 
+/// The "diffs" scope: graph inputs search one position, everything else five.
+fn scope(is_input: bool) -> i32 {
+    if is_input { 1 } else { 5 }
+}
+
 impl ValueStats {
     /// The histogram's bin width once known.
     fn width(&self) -> Option<f64> {
         (self.histogram.width > 0.0).then_some(self.histogram.width)
     }
 
-    fn merge(&mut self, p: Partial) {
+    /// Votes for the position of the batch filled so far.
+    fn close_batch(&mut self) {
+        if !self.pending.is_empty() {
+            let fp = observers::diffs_batch(&self.pending, scope(self.is_input));
+            *self.fix_votes.entry(fp).or_default() += 1;
+            self.pending.clear();
+        }
+    }
+
+    fn merge(&mut self, p: Partial, batch: usize) {
         if self.batches == 0 {
             (self.min, self.max) = (p.min, p.max);
         } else {
@@ -162,8 +191,11 @@ impl ValueStats {
             Some(PartialHist::Raw(x)) => self.histogram.add(&x),
             None => {}
         }
-        if let Some(fp) = p.fix {
-            *self.fix_votes.entry(fp).or_default() += 1;
+        if let Some(part) = p.fix {
+            self.pending.push(part);
+            if self.pending.len() >= batch.max(1) {
+                self.close_batch();
+            }
         }
     }
 }
@@ -295,7 +327,7 @@ pub fn calibrate(
                 source,
             })?;
             for (v, p) in parts {
-                stats.entry(v).or_default().merge(p);
+                stats.entry(v).or_default().merge(p, opts.batch);
             }
             count += 1;
             progress(count);
@@ -304,6 +336,10 @@ pub fn calibrate(
     }
     if count == 0 {
         return Err(CalibrationError::Empty);
+    }
+    // the last, partial batch votes too
+    for st in stats.values_mut() {
+        st.close_batch();
     }
     Ok(Calibration {
         values: stats

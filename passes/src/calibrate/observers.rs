@@ -308,30 +308,108 @@ pub const MAX_FIX_POS: i32 = 12;
 /// inputs search with `scope` 1, everything else with 5. The result is capped at
 /// [`MAX_FIX_POS`].
 pub fn diffs_fix_pos(xs: &[f32], scope: i32, rounding: Rounding) -> i32 {
-    use rayon::prelude::*;
-    let (mn, mx) = extremes(xs);
+    diffs_batch(&[diffs_part(xs, scope, rounding, 0)], scope)
+}
+
+/// How far below its own first position a sample's squared errors are kept, so that a
+/// batch whose range is larger finds them: at `fp0 − 8` and below every value of the
+/// sample rounds to 0 (`|x · 2^fp| ≤ 127.5 / 256 < 0.5`) and the error is `Σ x²`.
+pub const DIFFS_BELOW: i32 = 7;
+
+/// One sample's share of a batch's "diffs" search: its extremes, its squared errors at
+/// positions `lo .. lo + errs.len()` (its first position minus the margin asked for,
+/// through the last the scope can reach) and `Σ x²`, the error at every coarser position.
+#[derive(Clone, Debug, Default)]
+pub struct DiffsPart {
+    /// Smallest value.
+    pub min: f32,
+    /// Largest value.
+    pub max: f32,
+    /// First position of `errs`.
+    pub lo: i32,
+    /// Squared error at `lo`, `lo + 1`, ….
+    pub errs: Vec<f64>,
+    /// Σ x² (the error where everything rounds to 0).
+    pub sumsq: f64,
+}
+
+/// The first position that cannot overflow a range: `⌊log2(1/step)⌋` with `step =
+/// max(min / −128.5, max / 127.5)`, 18 for an all-zero range.
+fn diffs_fp0(mn: f32, mx: f32) -> i32 {
     let step = (mn as f64 / -128.5).max(mx as f64 / 127.5);
-    let fp0 = if step > f32::MIN_POSITIVE as f64 {
+    if step > f32::MIN_POSITIVE as f64 {
         trellis_ir::floor_log2(1.0 / step).unwrap_or(18)
     } else {
         18
-    };
-    let mut best = (f64::INFINITY, fp0);
-    for fp in fp0..fp0 + scope.max(1) {
-        let s = trellis_ir::pow2(fp);
-        let err: f64 = xs
-            .par_chunks(CHUNK)
-            .map(|c| {
-                c.iter()
-                    .map(|&v| {
-                        let v = v as f64;
-                        let q = rounding.round(v * s).clamp(-128.0, 127.0) / s;
-                        (v - q) * (v - q)
-                    })
-                    .sum::<f64>()
-            })
+    }
+}
+
+/// The squared errors of one sample for a batch search with `scope`, kept `below`
+/// positions under the sample's own first position.
+pub fn diffs_part(xs: &[f32], scope: i32, rounding: Rounding, below: i32) -> DiffsPart {
+    use rayon::prelude::*;
+    let (mn, mx) = extremes(xs);
+    let fp0 = diffs_fp0(mn, mx);
+    let lo = fp0 - below.max(0);
+    let errs = (lo..fp0 + scope.max(1))
+        .map(|fp| {
+            let s = trellis_ir::pow2(fp);
+            xs.par_chunks(CHUNK)
+                .map(|c| {
+                    c.iter()
+                        .map(|&v| {
+                            let v = v as f64;
+                            let q = rounding.round(v * s).clamp(-128.0, 127.0) / s;
+                            (v - q) * (v - q)
+                        })
+                        .sum::<f64>()
+                })
+                .collect::<Vec<f64>>()
+                .into_iter()
+                .sum()
+        })
+        .collect();
+    let sumsq = if below > 0 {
+        xs.par_chunks(CHUNK)
+            .map(|c| c.iter().map(|&v| (v as f64) * (v as f64)).sum::<f64>())
             .collect::<Vec<f64>>()
             .into_iter()
+            .sum()
+    } else {
+        0.0
+    };
+    DiffsPart {
+        min: mn,
+        max: mx,
+        lo,
+        errs,
+        sumsq,
+    }
+}
+
+/// A batch's "diffs" position from its samples' parts, as the search over the batch's
+/// values at once finds it: the first position from the batch's extremes, the least summed
+/// error over the scope (the first on ties), capped at [`MAX_FIX_POS`].
+pub fn diffs_batch(parts: &[DiffsPart], scope: i32) -> i32 {
+    let mn = parts.iter().map(|p| p.min).fold(f32::INFINITY, f32::min);
+    let mx = parts
+        .iter()
+        .map(|p| p.max)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let fp0 = diffs_fp0(mn, mx);
+    let mut best = (f64::INFINITY, fp0);
+    for fp in fp0..fp0 + scope.max(1) {
+        let err: f64 = parts
+            .iter()
+            .map(|p| {
+                let k = fp - p.lo;
+                if k < 0 {
+                    // coarser than the sample's window: all of it rounds to 0
+                    p.sumsq
+                } else {
+                    p.errs.get(k as usize).copied().unwrap_or(f64::INFINITY)
+                }
+            })
             .sum();
         if err < best.0 {
             best = (err, fp);

@@ -14,7 +14,7 @@
 //!
 //! Values that a target requires to share parameters (the input and output of pools,
 //! reshapes, resizes and pads, every input of a concatenation, a producer and the ReLU
-//! fused into it) are grouped ([`Groups`]) and the group takes the union of its members'
+//! fused into it) are grouped (`Groups`) and the group takes the union of its members'
 //! ranges.
 
 pub mod dpu;
@@ -36,6 +36,8 @@ pub struct QuantizeOptions {
     pub percentile: f64,
     /// Nodes left in float (by name).
     pub keep_float: BTreeSet<String>,
+    /// Calibration samples per "diffs" batch.
+    pub calib_batch: usize,
 }
 
 impl Default for QuantizeOptions {
@@ -44,6 +46,7 @@ impl Default for QuantizeOptions {
             method: Method::MinMax,
             percentile: 99.99,
             keep_float: BTreeSet::new(),
+            calib_batch: crate::calibrate::DEFAULT_CALIB_BATCH,
         }
     }
 }

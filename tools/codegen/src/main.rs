@@ -1,5 +1,6 @@
-//! `trellis-codegen PROTO OUT.rs`: compiles one `.proto` file with protox (a protobuf
-//! compiler in pure Rust) and writes the prost types of its package to `OUT.rs`.
+//! `trellis-codegen PROTO OUT.rs [--btree]`: compiles one `.proto` file with protox (a
+//! protobuf compiler in pure Rust) and writes the prost types of its package to `OUT.rs`;
+//! `--btree` makes every map field a `BTreeMap`, so messages encode in one order.
 //! Run through `scripts/codegen.sh`, which prepares the inputs; never by hand.
 
 use std::path::Path;
@@ -7,11 +8,15 @@ use std::process::ExitCode;
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let [proto, out] = &args[..] else {
-        eprintln!("usage: trellis-codegen PROTO OUT.rs");
-        return ExitCode::from(2);
+    let (proto, out, btree) = match &args[..] {
+        [p, o] => (p, o, false),
+        [p, o, flag] if flag == "--btree" => (p, o, true),
+        _ => {
+            eprintln!("usage: trellis-codegen PROTO OUT.rs [--btree]");
+            return ExitCode::from(2);
+        }
     };
-    match generate(Path::new(proto), Path::new(out)) {
+    match generate(Path::new(proto), Path::new(out), btree) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
@@ -20,14 +25,17 @@ fn main() -> ExitCode {
     }
 }
 
-fn generate(proto: &Path, out: &Path) -> Result<(), Box<dyn std::error::Error>> {
+fn generate(proto: &Path, out: &Path, btree: bool) -> Result<(), Box<dyn std::error::Error>> {
     let dir = proto.parent().ok_or("the .proto path has no folder")?;
     let fds = protox::compile([proto], [dir])?;
     let tmp = std::env::temp_dir().join(format!("trellis-codegen-{}", std::process::id()));
     std::fs::create_dir_all(&tmp)?;
-    prost_build::Config::new()
-        .out_dir(&tmp)
-        .compile_fds(fds)?;
+    let mut config = prost_build::Config::new();
+    config.out_dir(&tmp);
+    if btree {
+        config.btree_map(["."]);
+    }
+    config.compile_fds(fds)?;
     let mut files: Vec<_> = std::fs::read_dir(&tmp)?.collect::<Result<_, _>>()?;
     let [file] = &mut files[..] else {
         return Err(format!("expected one generated file, got {}", files.len()).into());
