@@ -9,7 +9,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 secs=${1:-360}; shift || true
-all=(onnx_import tflite_read calibration_cache npy_read observation_json voc_xml board_toml deploy_toml quantized_json random_graph)
+all=(onnx_import tflite_read xmodel_read calibration_cache npy_read observation_json voc_xml board_toml deploy_toml quantized_json random_graph)
 targets=("${@:-${all[@]}}")
 [ ${#targets[@]} -eq 0 ] && targets=("${all[@]}")
 fd=fuzz/libfuzzer
@@ -33,6 +33,9 @@ if [ ! -d "$corpus/onnx_import" ]; then
   done
   ./target/debug/trellis -q compile "$tmp/small.onnx" --calib "$tmp/calib.npy" --board cpu-tflite --out "$tmp/b-tflite" >/dev/null
   ./target/debug/trellis -q compile "$tmp/small.onnx" --calib "$tmp/calib.npy" --board jetson-nano-4gb --precision int8 --out "$tmp/b-trt" >/dev/null
+  ./target/debug/trellis -q compile "$tmp/small.onnx" --calib "$tmp/calib.npy" --board zcu104 --out "$tmp/b-dpu" >/dev/null
+  "$py" tests/python/xmodel_build.py "$tmp/hand-vai_q.xmodel" "$tmp/hand.npy" vai_q >/dev/null
+  "$py" tests/python/xmodel_build.py "$tmp/hand-gelu.xmodel" "$tmp/hand.npy" gelu >/dev/null
   "$py" - "$tmp" <<'PY'
 import sys, numpy as np
 d = sys.argv[1]
@@ -49,6 +52,7 @@ for loc, off in (("weights.bin", "0"), ("sub/more.bin", "16"), ("weights.bin", "
 PY
   seed onnx_import models/fixtures/ops/*/model.onnx models/fixtures/errors/*.onnx "$tmp/small.onnx" "$tmp"/ext-*.onnx
   seed tflite_read $(find "$tmp" -name '*.tflite')
+  seed xmodel_read $(find "$tmp" -name '*.xmodel')
   seed calibration_cache $(find "$tmp" -name '*.cache')
   seed npy_read "$tmp"/*.npy models/fixtures/errors/*.npy
   seed observation_json models/worlds/*obs*.json

@@ -25,6 +25,7 @@ pub type Entry = fn(&[u8]);
 pub const TARGETS: &[(&str, Entry)] = &[
     ("onnx_import", onnx_import),
     ("tflite_read", tflite_read),
+    ("xmodel_read", xmodel_read),
     ("calibration_cache", calibration_cache),
     ("npy_read", npy_read),
     ("observation_json", observation_json),
@@ -93,6 +94,11 @@ pub fn run_on(
     inputs: &[Tensor],
     threads: usize,
 ) -> Result<Vec<Tensor>, trellis_interp::InterpError> {
+    pool(threads).install(|| trellis_interp::run(g, inputs))
+}
+
+/// The shared pool of 1 or 2 threads.
+fn pool(threads: usize) -> &'static rayon::ThreadPool {
     static POOLS: OnceLock<[rayon::ThreadPool; 2]> = OnceLock::new();
     let pools = POOLS.get_or_init(|| {
         [1, 2].map(|n| {
@@ -103,7 +109,7 @@ pub fn run_on(
         })
     });
     assert!(matches!(threads, 1 | 2), "pools of 1 and 2 threads");
-    pools[threads - 1].install(|| trellis_interp::run(g, inputs))
+    &pools[threads - 1]
 }
 
 /// Whether two runs gave the same bits (NaN payloads included).
@@ -164,6 +170,46 @@ pub fn tflite_read(data: &[u8]) {
         && trellis_backends::tflite::model::check(&m).is_ok()
     {
         let _ = trellis_backends::tflite::model::dump(&m);
+    }
+}
+
+/// A quantised xmodel (`trellis inspect` / `trellis run X.xmodel`): decoded and dumped,
+/// read into the IR and, when small, run in the DPU's fixed point at one and two threads,
+/// which must agree bit for bit.
+pub fn xmodel_read(data: &[u8]) {
+    budget();
+    let Ok(x) = trellis_backends::dpu::xmodel::decode(data) else {
+        return;
+    };
+    let _ = trellis_backends::dpu::xmodel::dump(&x);
+    let Ok(g) = trellis_backends::dpu::read::read(&x) else {
+        return;
+    };
+    if trellis_ir::graph_cost(&g).flops > FUZZ_FLOPS
+        || trellis_interp::memory::check(&g, FUZZ_RUN_BYTES).is_err()
+    {
+        return;
+    }
+    let inputs = inputs_for(&g, 11);
+    let run = |threads: usize| {
+        pool(threads).install(|| {
+            trellis_interp::quant::run_integer(
+                &g,
+                trellis_interp::quant::Numerics::Dpu,
+                &Default::default(),
+                &inputs,
+                None,
+            )
+        })
+    };
+    match (run(1), run(2)) {
+        (Ok(a), Ok(b)) => assert!(same_bits(&a, &b), "1 and 2 threads differ"),
+        (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
+        (a, b) => panic!(
+            "1 and 2 threads disagree: {:?} vs {:?}",
+            a.is_ok(),
+            b.is_ok()
+        ),
     }
 }
 

@@ -118,6 +118,25 @@ fn dims(op: &pb::OpNode) -> Vec<usize> {
         .unwrap_or_default()
 }
 
+/// Largest tensor an xmodel may declare, in elements (a 2^31-element feature map is far
+/// beyond any DPU's).
+const MAX_ELEMENTS: usize = 1 << 31;
+
+/// The elements of a shape, refused when absurd (zero, overflowing or beyond
+/// [`MAX_ELEMENTS`]).
+fn elements(op: &pb::OpNode, shape: &[usize]) -> Result<usize, DpuError> {
+    shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .filter(|&n| n > 0 && n <= MAX_ELEMENTS)
+        .ok_or_else(|| {
+            err(
+                op,
+                format!("shape {shape:?} is empty or has more than 2^31 elements"),
+            )
+        })
+}
+
 fn nchw(s: &[usize]) -> Vec<usize> {
     if s.len() == 4 {
         vec![s[0], s[3], s[1], s[2]]
@@ -244,9 +263,10 @@ impl Reader<'_> {
         match ty {
             "data" | "data-fix" => {
                 let shape = dims(op);
-                if shape.is_empty() || shape.iter().any(|&d| d == 0 || d > 1 << 20) {
-                    return Err(err(op, format!("input shape {shape:?}")));
+                if shape.is_empty() {
+                    return Err(err(op, "an input without a shape"));
                 }
+                elements(op, &shape)?;
                 let v = self.g.add_input(op.op_name.clone(), TensorType::f32(shape));
                 self.slots
                     .insert(op.op_name.clone(), Slot::Value { v, nchw: false });
@@ -268,8 +288,8 @@ impl Reader<'_> {
                     Some(V::BytesValue(b)) => &b.value,
                     _ => return Err(err(op, "no data bytes")),
                 };
-                let n: usize = shape.iter().product();
-                if bytes.len() != 4 * n {
+                let n = elements(op, &shape)?;
+                if bytes.len() / 4 != n || bytes.len() % 4 != 0 {
                     return Err(err(
                         op,
                         format!("{} data bytes for {n} float32 values", bytes.len()),
@@ -384,6 +404,7 @@ impl Reader<'_> {
             "reshape" | "flatten" | "squeeze" => {
                 let x = self.arg(op, "input", 0, false)?;
                 let shape = dims(op);
+                elements(op, &shape)?;
                 let y = self.node(op, Op::Reshape { shape }, vec![x])?;
                 self.set(op, y, false)?;
             }
@@ -708,6 +729,12 @@ impl Reader<'_> {
                 out[3] as f32 / s[3] as f32,
             ],
         };
+        if scales.iter().any(|&x| !(x.is_finite() && x > 0.0)) {
+            return Err(err(
+                op,
+                format!("scale {:?} is not positive and finite", &scales[2..]),
+            ));
+        }
         let ir = Op::Resize(Resize {
             mode,
             coord,
