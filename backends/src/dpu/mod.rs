@@ -499,8 +499,10 @@ impl TargetReport for DpuReport {
         fields_of(self)
     }
 
+    /// `None`: the board loads the compiled xmodel, which only `vai_c_xir` makes (the
+    /// quantised one in the bundle holds float32 weights and is not what the DPU loads).
     fn model_bytes(&self) -> Option<u64> {
-        self.artefacts.get("model_int.xmodel").map(|&b| b as u64)
+        None
     }
 
     fn off_accelerator_ops(&self) -> Option<usize> {
