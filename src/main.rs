@@ -189,6 +189,11 @@ struct InspectArgs {
     /// without importing it: reads any ONNX, e.g. a bundle's model_qdq.onnx.
     #[arg(long, conflicts_with_all = ["json", "dot", "ir"])]
     proto: bool,
+    /// For a bundle folder written by `compile` (or a board's folder of `deploy`): print
+    /// its performance prediction (latency, FPS, what bounds it, the costliest ops; all
+    /// ops with --json).
+    #[arg(long, conflicts_with_all = ["dot", "ir", "proto", "partition"])]
+    perf: bool,
 }
 
 #[derive(Args)]
@@ -420,6 +425,15 @@ fn list_passes(board: Option<&str>, json: bool) -> Result<(), Failure> {
 }
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
+    if a.perf {
+        let p = insp::bundle_performance(&a.m.model)?;
+        if a.json {
+            println!("{}", pretty(&serde_json::to_value(&p).map_err(internal)?)?);
+        } else {
+            print!("{}", p.render(15));
+        }
+        return Ok(());
+    }
     let view = insp::ArtefactView {
         partition: a.partition,
         cache_bytes: a.cache_bytes,

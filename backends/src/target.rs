@@ -179,14 +179,66 @@ pub trait TargetReport: Send + Sync {
     fn model_bytes(&self) -> Option<u64> {
         None
     }
-    /// The predicted frame rate, where the target has a performance model.
-    fn fps(&self) -> Option<f64> {
+    /// The performance prediction, where the target has a performance model.
+    fn performance(&self) -> Option<&Performance> {
         None
     }
     /// Operators that run off the board's accelerator (on its host CPU); `None` when the
     /// board has no accelerator to leave.
     fn off_accelerator_ops(&self) -> Option<usize> {
         None
+    }
+}
+
+/// One op's predicted time (`report.json`'s `performance.per_op`).
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct OpTime {
+    /// The IR node (or a runtime step the target adds, such as `<output>_fix2float`).
+    pub name: String,
+    /// Where it runs, in the target's words (`dpu-conv`, `fused`, `cpu`, …).
+    pub engine: String,
+    /// Milliseconds per frame.
+    pub ms: f64,
+    /// `compute`, `memory` or `overhead`.
+    pub bound_by: String,
+}
+
+/// A target's performance prediction, in the keys every target's report uses
+/// (`report.json`'s `performance`).
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct Performance {
+    /// One frame, milliseconds.
+    pub latency_ms: f64,
+    /// Frames per second with the board fully busy.
+    pub fps: f64,
+    /// What limits the frame rate (the target's words: `dpu-compute`, `cpu`, …).
+    pub bound_by: String,
+    /// Every op, in graph order.
+    pub per_op: Vec<OpTime>,
+    /// Parts of the frame time by where they run (`dpu_ms`, `cpu_ms`, …).
+    #[serde(default)]
+    pub split_ms: std::collections::BTreeMap<String, f64>,
+    /// The model's assumptions, in one line.
+    #[serde(default)]
+    pub assumptions: String,
+}
+
+impl Performance {
+    /// The prediction and its `top` costliest ops as text (`report.txt`, `inspect --perf`).
+    pub fn render(&self, top: usize) -> String {
+        let mut s = format!(
+            "performance (predicted): {:.2} ms per frame, {:.1} FPS, bound by {}\n",
+            self.latency_ms, self.fps, self.bound_by
+        );
+        let mut ops: Vec<&OpTime> = self.per_op.iter().filter(|o| o.ms > 0.0).collect();
+        ops.sort_by(|a, b| b.ms.total_cmp(&a.ms).then(a.name.cmp(&b.name)));
+        for o in ops.iter().take(top) {
+            s += &format!(
+                "  {:<48} {:<16} {:>8.3} ms ({})\n",
+                o.name, o.engine, o.ms, o.bound_by
+            );
+        }
+        s
     }
 }
 

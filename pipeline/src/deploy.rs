@@ -470,7 +470,7 @@ fn row(b: &BoardResult, scores: Option<(&Scores, usize)>) -> SummaryRow {
             value,
             fp32_value,
             drop: value.zip(fp32_value).map(|(v, f)| f - v),
-            fps: o.target_report.fps(),
+            fps: o.target_report.performance().map(|p| p.fps),
             size_bytes: o.target_report.model_bytes(),
             off_accelerator_ops: o.target_report.off_accelerator_ops(),
             error: None,

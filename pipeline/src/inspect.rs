@@ -93,6 +93,32 @@ pub fn artefact_text(path: &Path, view: ArtefactView) -> Result<Option<String>> 
     Ok(None)
 }
 
+/// The performance prediction of a bundle folder (`report.json`'s `performance`), for
+/// `inspect --perf`.
+pub fn bundle_performance(dir: &Path) -> Result<trellis_backends::target::Performance> {
+    let report = dir.join("report.json");
+    if !report.is_file() {
+        return Err(bad(format!(
+            "{} is not a bundle folder (no report.json): --perf reads what `trellis compile` wrote",
+            dir.display()
+        )));
+    }
+    let text = std::fs::read_to_string(&report)
+        .map_err(|e| bad(format!("cannot read {}: {e}", report.display())))?;
+    let doc: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| bad(format!("{} is not JSON: {e}", report.display())))?;
+    let Some(perf) = doc.get("performance") else {
+        return Err(bad(format!(
+            "{}: board {} (target {}) has no performance model yet, so the bundle predicts no frame rate",
+            dir.display(),
+            doc["board"].as_str().unwrap_or("?"),
+            doc["target"].as_str().unwrap_or("?")
+        )));
+    };
+    serde_json::from_value(perf.clone())
+        .map_err(|e| bad(format!("{}: performance: {e}", report.display())))
+}
+
 fn shape_str(s: &[usize]) -> String {
     s.iter()
         .map(|d| d.to_string())

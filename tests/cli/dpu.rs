@@ -192,6 +192,19 @@ fn every_model_on_every_dpu_board_agrees_with_the_numpy_executor() {
         );
 
         let bundle = dep.join("zcu104");
+        // `inspect --perf` reprints the bundle's prediction
+        let perf_text = ok(&trellis(&["inspect", "--perf", s(&bundle)]));
+        assert!(
+            perf_text.starts_with("performance (predicted): "),
+            "{perf_text}"
+        );
+        let perf_json: serde_json::Value =
+            serde_json::from_str(&ok(&trellis(&["inspect", "--perf", "--json", s(&bundle)])))
+                .unwrap();
+        assert_eq!(
+            perf_json["fps"],
+            json(&bundle.join("report.json"))["performance"]["fps"]
+        );
         let dump = ok(&trellis(&["inspect", s(&bundle.join("model_int.xmodel"))]));
         assert_eq!(
             dump,
@@ -389,6 +402,22 @@ fn hand_built_xmodels_in_the_quantiser_form() {
         "not a valid xmodel",
     );
     assert_bad_input(&trellis(&["inspect", s(&cut)]), "not a valid xmodel");
+    // --perf on what is not a bundle, and on a bundle whose target predicts nothing
+    assert_bad_input(
+        &trellis(&["inspect", "--perf", s(&dir)]),
+        "not a bundle folder",
+    );
+    let other = dir.join("tensorrt_bundle");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::write(
+        other.join("report.json"),
+        r#"{"board": "h100", "target": "tensorrt"}"#,
+    )
+    .unwrap();
+    assert_bad_input(
+        &trellis(&["inspect", "--perf", s(&other)]),
+        "has no performance model yet",
+    );
     // an NCHW input where the xmodel takes NHWC
     let nchw = dir.join("nchw.npy");
     let t = trellis_ir::Tensor::from_f32(vec![1, 3, 9, 9], vec![0.5; 243]);

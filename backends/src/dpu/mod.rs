@@ -509,8 +509,8 @@ impl TargetReport for DpuReport {
         Some(self.partition.cpu_ops.len())
     }
 
-    fn fps(&self) -> Option<f64> {
-        Some(self.performance.fps)
+    fn performance(&self) -> Option<&perf::Performance> {
+        Some(&self.performance)
     }
 
     fn render(&self, c: &CommonReport) -> String {
@@ -537,23 +537,7 @@ impl TargetReport for DpuReport {
             );
         }
         s += &c.render_accuracy();
-        let pf = &self.performance;
-        s += &format!(
-            "performance (predicted): {:.2} ms per frame on one core, {:.1} FPS on {} core{}, bound by {}\n",
-            pf.latency_ms,
-            pf.fps,
-            d.cores,
-            if d.cores == 1 { "" } else { "s" },
-            pf.bound_by
-        );
-        let mut top: Vec<&perf::OpTime> = pf.per_op.iter().filter(|o| o.ms > 0.0).collect();
-        top.sort_by(|a, b| b.ms.total_cmp(&a.ms).then(a.name.cmp(&b.name)));
-        for o in top.iter().take(5) {
-            s += &format!(
-                "  {:<48} {:<16} {:>8.3} ms ({})\n",
-                o.name, o.engine, o.ms, o.bound_by
-            );
-        }
+        s += &self.performance.render(5);
         for w in &self.warnings {
             s += &format!("warning: {w}\n");
         }

@@ -24,7 +24,7 @@
 
 use super::DpuProfile;
 use super::partition::Partition;
-use serde::Serialize;
+pub use crate::target::{OpTime, Performance};
 use trellis_ir::{Graph, NodeId, Op};
 use trellis_passes::legalize_dpu::{Engine, Placement};
 
@@ -36,38 +36,6 @@ pub const OP_OVERHEAD_US: f64 = 3.0;
 pub const CPU_EFFICIENCY: f64 = 0.1;
 /// Cost of one DPU↔CPU hand-over, in microseconds.
 pub const TRANSITION_US: f64 = 150.0;
-
-/// One op's predicted time.
-#[derive(Clone, Debug, Serialize)]
-pub struct OpTime {
-    /// IR node (or `<output>_fix2float`).
-    pub name: String,
-    /// `dpu-conv`, `dpu-alu`, `dpu-eltwise`, `dpu-load/save`, `fused` or `cpu`.
-    pub engine: String,
-    /// Milliseconds on one core with the whole DDR bandwidth.
-    pub ms: f64,
-    /// `compute`, `memory` or `overhead`.
-    pub bound_by: &'static str,
-}
-
-/// The prediction, in the keys every target's report uses.
-#[derive(Clone, Debug, Serialize)]
-pub struct Performance {
-    /// One frame on one core, milliseconds.
-    pub latency_ms: f64,
-    /// Frames per second with every DPU core busy.
-    pub fps: f64,
-    /// What limits the frame rate: `dpu-compute`, `dpu-memory` or `cpu`.
-    pub bound_by: &'static str,
-    /// Every op, in graph order.
-    pub per_op: Vec<OpTime>,
-    /// DPU time of one frame, milliseconds.
-    pub dpu_ms: f64,
-    /// CPU time of one frame (ops and hand-overs), milliseconds.
-    pub cpu_ms: f64,
-    /// The model's assumptions, for the report.
-    pub assumptions: String,
-}
 
 /// Compute cycles and bytes moved of one DPU op.
 fn dpu_cost(g: &Graph, n: NodeId, engine: Engine, p: &DpuProfile) -> (f64, f64) {
@@ -149,7 +117,7 @@ pub fn predict(
                 name: node.name.clone(),
                 engine: "fused".into(),
                 ms: 0.0,
-                bound_by: "compute",
+                bound_by: "compute".into(),
             }),
             Placement::Dpu { engine, .. } => {
                 let (cycles, bytes) = dpu_cost(g, n, *engine, p);
@@ -172,7 +140,8 @@ pub fn predict(
                         "compute"
                     } else {
                         "memory"
-                    },
+                    }
+                    .into(),
                 });
             }
             Placement::Cpu { .. } => {
@@ -188,7 +157,7 @@ pub fn predict(
                     name: node.name.clone(),
                     engine: "cpu".into(),
                     ms,
-                    bound_by: "compute",
+                    bound_by: "compute".into(),
                 });
             }
         }
@@ -213,10 +182,13 @@ pub fn predict(
     Ok(Performance {
         latency_ms,
         fps,
-        bound_by,
+        bound_by: bound_by.into(),
         per_op,
-        dpu_ms: dpu_one,
-        cpu_ms,
+        split_ms: [
+            ("dpu_ms".to_string(), dpu_one),
+            ("cpu_ms".to_string(), cpu_ms),
+        ]
+        .into(),
         assumptions: format!(
             "{} x {} at {} MHz (PP {}, ICP = OCP {}, ALU PP {}), DDR {:.1} GB/s at {:.0} % shared by the cores, {OP_OVERHEAD_US} us per DPU op, CPU ops at {:.0} % of {} ({} GFLOP/s per core), {TRANSITION_US} us per DPU/CPU hand-over",
             p.cores,
