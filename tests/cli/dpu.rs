@@ -354,7 +354,8 @@ fn build(case: &str, dir: &Path) -> (PathBuf, PathBuf) {
 /// xmodels in the form Vitis AI's quantiser writes, built by hand with ops and forms
 /// Trellis never emits (flatten, unrounded STD_ROUND weights, CEIL pooling, average
 /// pooling without padded counts, max): `trellis run` agrees with the NumPy executor;
-/// an op Trellis cannot run, a truncated file and a missing input are exit 2.
+/// an op Trellis cannot run, a compiled xmodel, a truncated file and an input in the wrong
+/// layout are exit 2.
 #[test]
 fn hand_built_xmodels_in_the_quantiser_form() {
     let dir = out_dir("hand_built");
@@ -393,6 +394,19 @@ fn hand_built_xmodels_in_the_quantiser_form() {
     assert!(
         !dir.join("g").exists(),
         "no output folder after a refused run"
+    );
+    // a compiled xmodel (DPU micro-code) is AMD's compiler's, not something to run here
+    let (compiled, cx) = build("compiled", &dir);
+    assert_bad_input(
+        &trellis(&[
+            "run",
+            s(&compiled),
+            "--input",
+            s(&cx),
+            "--out",
+            s(&dir.join("c")),
+        ]),
+        "this is a compiled xmodel",
     );
     let bytes = std::fs::read(&xm).unwrap();
     let cut = dir.join("truncated.xmodel");

@@ -7,6 +7,7 @@ counts, max, a `_pre_fix` input name).
 Usage: xmodel_build.py OUT.xmodel INPUT.npy CASE, CASE one of
   vai_q   the model above; writes a random NHWC input to INPUT.npy
   gelu    the same with a gelu, which Trellis does not run
+  compiled the same with a DPU subgraph holding micro-code (what vai_c_xir writes)
 """
 
 import sys
@@ -76,6 +77,11 @@ def main():
         last = fix(gl, [1, 5, 5, 4], 5)
     f = op("flat", "flatten", [1, 100], {"start_axis": 1, "end_axis": 3}, {"input": [last]})
     ff = fix(f, [1, 100], 5)
+    if case == "compiled":
+        dpu = g.subg_root.subg_child.add(subgraph_name="subgraph_conv1")
+        dpu.op_name.extend(["conv1", "relu1"])
+        dpu.subg_attr["device"].string_value = "DPU"
+        dpu.subg_attr["mc_code"].bytes_value.value = bytes(range(64))
     with open(out, "wb") as fh:
         fh.write(g.SerializeToString())
     np.save(input_path, rng.uniform(-1.5, 1.5, (1, 9, 9, 3)).astype(np.float32))
