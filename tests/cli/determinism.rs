@@ -98,6 +98,12 @@ fn every_target_writes_the_same_bytes_at_any_thread_count() {
     );
     let h100 = compile("h100", &[]);
     assert!(h100.contains(&"model_qdq.onnx".to_string()), "{h100:?}");
+    // the DPU: the xmodel (protobuf with maps) and the partition and performance reports
+    let zcu104 = compile("zcu104", &[]);
+    assert!(
+        zcu104.contains(&"model_int.xmodel".to_string()),
+        "{zcu104:?}"
+    );
     for scheme in ["tflite", "edgetpu", "tensorrt", "dpu", "nbit"] {
         let mut a = vec![
             "-q", "quantize", MODEL, "--scheme", scheme, "--format", "qdq",

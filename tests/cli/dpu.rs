@@ -452,7 +452,7 @@ fn hand_built_xmodels_in_the_quantiser_form() {
 /// `legalize-dpu` before and after on the RetinaNet fixture (its P6 duplicated) and the
 /// canonical dump of the fixture's xmodel, under review as snapshots.
 #[test]
-fn snapshots_of_the_legalisation_and_the_xmodel() {
+fn snapshots_of_fixture_artefacts() {
     let out = out_dir("snap_retinanet_core");
     let printed = ok(&trellis(&[
         "compile",
