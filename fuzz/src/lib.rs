@@ -124,6 +124,22 @@ pub fn same_bits(a: &[Tensor], b: &[Tensor]) -> bool {
         })
 }
 
+/// The finding check of a run at one and at two threads: equal bits, or the same refusal.
+fn agree(
+    one: Result<Vec<Tensor>, trellis_interp::InterpError>,
+    two: Result<Vec<Tensor>, trellis_interp::InterpError>,
+) {
+    match (one, two) {
+        (Ok(a), Ok(b)) => assert!(same_bits(&a, &b), "1 and 2 threads differ"),
+        (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
+        (a, b) => panic!(
+            "1 and 2 threads disagree: {:?} vs {:?}",
+            a.is_ok(),
+            b.is_ok()
+        ),
+    }
+}
+
 /// Canonicalises an imported graph and, when it is small enough to run quickly, runs it
 /// at one and at two threads and insists on identical bits. Errors from canonicalisation
 /// or the interpreter are refusals (fine); differing bits are a finding.
@@ -141,17 +157,7 @@ fn canonicalise_and_run(mut g: Graph) {
         return;
     }
     let inputs = inputs_for(&g, 7);
-    let one = run_on(&g, &inputs, 1);
-    let two = run_on(&g, &inputs, 2);
-    match (one, two) {
-        (Ok(a), Ok(b)) => assert!(same_bits(&a, &b), "1 and 2 threads differ"),
-        (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
-        (a, b) => panic!(
-            "1 and 2 threads disagree: {:?} vs {:?}",
-            a.is_ok(),
-            b.is_ok()
-        ),
-    }
+    agree(run_on(&g, &inputs, 1), run_on(&g, &inputs, 2));
 }
 
 /// ONNX (and QONNX) bytes, imported with external data looked up in a scratch folder,
@@ -202,15 +208,7 @@ pub fn xmodel_read(data: &[u8]) {
             )
         })
     };
-    match (run(1), run(2)) {
-        (Ok(a), Ok(b)) => assert!(same_bits(&a, &b), "1 and 2 threads differ"),
-        (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
-        (a, b) => panic!(
-            "1 and 2 threads disagree: {:?} vs {:?}",
-            a.is_ok(),
-            b.is_ok()
-        ),
-    }
+    agree(run(1), run(2));
 }
 
 /// A TensorRT calibration cache.

@@ -36,6 +36,8 @@ pub struct LegalizeDpu {
     pub keep_float: BTreeSet<String>,
     /// Duplicate producers whose raw output has other readers (the default).
     pub duplicate: bool,
+    /// The board DPU's limits (which producers can fuse an activation).
+    pub rules: DpuRules,
 }
 
 impl Pass for LegalizeDpu {
@@ -62,7 +64,7 @@ impl Pass for LegalizeDpu {
             }
         }
         if self.duplicate {
-            changed |= duplicate_producers(g, &self.keep_float)?;
+            changed |= duplicate_producers(g, &self.keep_float, &self.rules)?;
         }
         Ok(changed)
     }
@@ -70,7 +72,11 @@ impl Pass for LegalizeDpu {
 
 /// Gives each fusable activation whose producer's raw output is read elsewhere a copy of
 /// the producer of its own.
-fn duplicate_producers(g: &mut Graph, keep: &BTreeSet<String>) -> Result<bool, PassError> {
+fn duplicate_producers(
+    g: &mut Graph,
+    keep: &BTreeSet<String>,
+    rules: &DpuRules,
+) -> Result<bool, PassError> {
     let mut changed = false;
     for n in crate::order(g)? {
         let node = g.node(n).clone();
@@ -85,7 +91,7 @@ fn duplicate_producers(g: &mut Graph, keep: &BTreeSet<String>) -> Result<bool, P
         let producer = g.node(p).clone();
         if keep.contains(&producer.name)
             || producer.outputs.len() != 1
-            || fusing_engine(g, p, &DpuRules::default()).is_none_or(|e| !e.fuses(act))
+            || fusing_engine(g, p, rules).is_none_or(|e| !e.fuses(act))
         {
             continue;
         }
@@ -364,9 +370,18 @@ fn window_err(
     ]
 }
 
-/// An ALU op's padding (top, left, bottom, right) against the ALU's limits.
-fn alu_pad_err(pads: [usize; 4], rules: &DpuRules) -> [Option<String>; 2] {
+/// An ALU op's (depthwise convolution, pool) kernel side, stride and padding (top,
+/// left, bottom, right) against the ALU's limits.
+fn alu_window_err(
+    kernel: [usize; 2],
+    strides: [usize; 2],
+    pads: [usize; 4],
+    rules: &DpuRules,
+) -> [Option<String>; 4] {
+    let [k, st] = window_err(kernel, strides, rules.alu_kernel_max, rules.alu_kernel_max);
     [
+        k,
+        st,
         range_err(
             "left/top padding",
             pads[0].max(pads[1]),
@@ -425,13 +440,7 @@ fn compute_placement(g: &Graph, n: NodeId, rules: &DpuRules) -> Placement {
                     None => dpu(Engine::Conv),
                 }
             } else if c.group == cin && cout == cin {
-                let [k, st] = window_err(
-                    c.kernel,
-                    c.strides,
-                    rules.alu_kernel_max,
-                    rules.alu_kernel_max,
-                );
-                let [pl, pr] = alu_pad_err(c.pads, rules);
+                let [k, st, pl, pr] = alu_window_err(c.kernel, c.strides, c.pads, rules);
                 let checks = [
                     k,
                     st,
@@ -488,13 +497,7 @@ fn compute_placement(g: &Graph, n: NodeId, rules: &DpuRules) -> Placement {
             }
         }
         Op::MaxPool(p) | Op::AveragePool { pool: p, .. } => {
-            let [k, st] = window_err(
-                p.kernel,
-                p.strides,
-                rules.alu_kernel_max,
-                rules.alu_kernel_max,
-            );
-            let [pl, pr] = alu_pad_err(p.pads, rules);
+            let [k, st, pl, pr] = alu_window_err(p.kernel, p.strides, p.pads, rules);
             let checks = [
                 k,
                 st,
@@ -659,6 +662,7 @@ mod tests {
         let pass = LegalizeDpu {
             keep_float: ["b".to_string()].into(),
             duplicate: true,
+            rules: DpuRules::default(),
         };
         assert!(pass.run(&mut g).unwrap());
         let alphas: Vec<f32> = g
@@ -709,6 +713,7 @@ mod tests {
         let pass = LegalizeDpu {
             keep_float: BTreeSet::new(),
             duplicate: true,
+            rules: DpuRules::default(),
         };
         assert!(pass.run(&mut g).unwrap());
         let after = placements(&g);
@@ -737,6 +742,7 @@ mod tests {
         let pass = LegalizeDpu {
             keep_float: BTreeSet::new(),
             duplicate: false,
+            rules: DpuRules::default(),
         };
         assert!(!pass.run(&mut g).unwrap());
         assert!(!placements(&g)["relu"].on_dpu());

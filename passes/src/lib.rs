@@ -232,6 +232,7 @@ pub fn legalize(scheme: quantize::Scheme, keep_float: &BTreeSet<String>) -> Vec<
         quantize::Scheme::Dpu => vec![Box::new(legalize_dpu::LegalizeDpu {
             keep_float: keep_float.clone(),
             duplicate: true,
+            rules: legalize_dpu::DpuRules::default(),
         })],
         _ => vec![],
     }

@@ -207,3 +207,32 @@ pub fn folder(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
         })
         .collect()
 }
+
+/// Runs a Python script of `tests/python/` (in the repository root) with `args`; asserts it
+/// succeeded and returns the JSON line it printed.
+pub fn python_json<S: AsRef<std::ffi::OsStr>>(script: &str, args: &[S]) -> serde_json::Value {
+    let o = Command::new(python())
+        .arg(root().join("tests/python").join(script))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("python runs");
+    assert!(
+        o.status.success(),
+        "{script} failed: {}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).unwrap()
+}
+
+/// An f32 (or integer) `.npy` as its shape and float values.
+pub fn read_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let t = trellis::npy::read(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let v: Vec<f32> = match t.as_f32() {
+        Some(x) => x.to_vec(),
+        None => t.to_f64_vec().iter().map(|&x| x as f32).collect(),
+    };
+    (t.shape.clone(), v)
+}

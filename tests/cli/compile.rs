@@ -13,8 +13,8 @@ use std::process::Command;
 #[path = "common.rs"]
 mod common;
 use common::{
-    Case, assert_bad_input, assert_same_files, calibrated, folder, json, models, ok, python, root,
-    s, trellis,
+    Case, assert_bad_input, assert_same_files, calibrated, folder, json, models, ok, python,
+    read_npy, root, s, trellis,
 };
 
 fn out_dir(name: &str) -> PathBuf {
@@ -30,40 +30,11 @@ fn quantize(model: &str, calib: &str, scheme: &str, out: &Path) {
     calibrated("quantize", model, ("--scheme", scheme), calib, out, &[]);
 }
 
-/// Runs a bundle in LiteRT on ONNX-layout inputs; returns the output folder and what the
-/// script printed.
+/// Runs a bundle in LiteRT on ONNX-layout inputs; returns what the script printed.
 fn litert(bundle: &Path, inputs: &[&str], out: &Path) -> serde_json::Value {
-    let mut cmd = Command::new(python());
-    cmd.arg(root().join("tests/python/litert_run.py"))
-        .arg(bundle)
-        .arg(out)
-        .args(inputs)
-        .current_dir(root());
-    let o = cmd.output().expect("python runs");
-    assert!(
-        o.status.success(),
-        "LiteRT failed on {}: {}",
-        bundle.display(),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let line = String::from_utf8_lossy(&o.stdout);
-    serde_json::from_str(line.trim()).unwrap()
-}
-
-fn read_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
-    let t = trellis_npy(path);
-    (t.0, t.1)
-}
-
-/// f32 or int8 .npy as floats.
-fn trellis_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
-    let bytes = std::fs::read(path).unwrap();
-    let t = trellis::npy::read(&bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let v: Vec<f32> = match t.as_f32() {
-        Some(x) => x.to_vec(),
-        None => t.to_f64_vec().iter().map(|&x| x as f32).collect(),
-    };
-    (t.shape.clone(), v)
+    let mut args = vec![s(bundle), s(out)];
+    args.extend(inputs);
+    common::python_json("litert_run.py", &args)
 }
 
 /// Every model on every TFLite board: LiteRT's reference kernels give exactly the

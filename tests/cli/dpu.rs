@@ -13,7 +13,9 @@ use std::process::Command;
 
 #[path = "common.rs"]
 mod common;
-use common::{Case, SAMPLES, assert_bad_input, json, models, ok, python, root, s, trellis};
+use common::{
+    Case, SAMPLES, assert_bad_input, json, models, ok, python, read_npy, root, s, trellis,
+};
 
 const BOARDS: [&str; 4] = ["zcu104", "kv260", "zcu102", "kv260-b3136"];
 
@@ -52,34 +54,16 @@ fn first(input: &str, out: &Path) {
 
 /// Runs the NumPy executor; returns what it printed.
 fn numpy_run(xmodel: &Path, out: &Path, feeds: &[String]) -> serde_json::Value {
-    let o = Command::new(python())
-        .arg(root().join("tests/python/xmodel_run.py"))
-        .arg(xmodel)
-        .arg(out)
-        .args(feeds)
-        .current_dir(root())
-        .output()
-        .expect("python runs");
-    assert!(
-        o.status.success(),
-        "the NumPy executor failed on {}: {}",
-        xmodel.display(),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).unwrap()
-}
-
-fn npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
-    let t = trellis::npy::read(&std::fs::read(path).unwrap())
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    (t.shape.clone(), t.as_f32().unwrap().to_vec())
+    let mut args = vec![s(xmodel).to_string(), s(out).to_string()];
+    args.extend(feeds.iter().cloned());
+    common::python_json("xmodel_run.py", &args)
 }
 
 fn assert_same_outputs(a: &Path, b: &Path, n: usize, what: &str) {
     assert!(n > 0, "{what}: no outputs");
     for k in 0..n {
-        let (sa, va) = npy(&a.join(format!("{k}.npy")));
-        let (sb, vb) = npy(&b.join(format!("{k}.npy")));
+        let (sa, va) = read_npy(&a.join(format!("{k}.npy")));
+        let (sb, vb) = read_npy(&b.join(format!("{k}.npy")));
         assert_eq!(sa, sb, "{what}: output {k} shape");
         let diff = va.iter().zip(&vb).filter(|(x, y)| x != y).count();
         assert_eq!(

@@ -32,22 +32,9 @@ fn out_dir_keep(name: &str) -> PathBuf {
 
 /// The bundle checker (rules, cache readers, onnxruntime); returns what it printed.
 fn check(bundle: &Path, inputs: &[&str], out: &Path) -> serde_json::Value {
-    let o = Command::new(python())
-        .arg(root().join("tests/python/tensorrt_check.py"))
-        .arg(bundle)
-        .arg(out)
-        .args(inputs)
-        .current_dir(root())
-        .output()
-        .expect("python runs");
-    assert!(
-        o.status.success(),
-        "tensorrt_check failed on {}: {}{}",
-        bundle.display(),
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).unwrap()
+    let mut args = vec![s(bundle), s(out)];
+    args.extend(inputs);
+    common::python_json("tensorrt_check.py", &args)
 }
 
 fn read(path: &Path) -> Vec<f32> {

@@ -353,6 +353,7 @@ fn retinanet_r50(size: usize, classes: usize) -> Graph {
     let dup = trellis_passes::legalize_dpu::LegalizeDpu {
         keep_float: Default::default(),
         duplicate: true,
+        rules: Default::default(),
     };
     assert!(dup.run(&mut g).unwrap(), "P6 is duplicated");
     g

@@ -199,7 +199,7 @@ impl Target for DpuTarget {
 
     fn legalize(
         &self,
-        _board: &Board,
+        board: &Board,
         _precision: Precision,
         request: &Request,
         keep_float: &BTreeSet<String>,
@@ -207,6 +207,7 @@ impl Target for DpuTarget {
         vec![Box::new(LegalizeDpu {
             keep_float: keep_float.clone(),
             duplicate: !request.no_duplicate,
+            rules: profile(board).map(DpuProfile::rules).unwrap_or_default(),
         })]
     }
 
@@ -237,7 +238,8 @@ impl Target for DpuTarget {
         // what runs on the CPU by decision: nodes kept in float, and the float tail after
         // the last quantised layer
         let mut cpu: BTreeMap<String, String> = BTreeMap::new();
-        for n in trellis_passes::order(g)? {
+        let order = trellis_passes::order(g)?;
+        for &n in &order {
             let node = g.node(n);
             if input.quantize.keep_float.contains(&node.name) {
                 cpu.insert(node.name.clone(), "kept in float (--keep-float)".into());
@@ -256,8 +258,9 @@ impl Target for DpuTarget {
         let perf = perf::predict(g, &part, p)?;
         let arch = serde_json::json!({ "fingerprint": p.fingerprint });
         let script = compile_script(p, &board.name, &name);
-        let duplicated: Vec<Duplicate> = trellis_passes::order(g)?
-            .into_iter()
+        let duplicated: Vec<Duplicate> = order
+            .iter()
+            .copied()
             .filter(|&n| g.node(n).name.ends_with(COPY_SUFFIX))
             .map(|n| Duplicate {
                 copy: g.node(n).name.clone(),
@@ -265,8 +268,9 @@ impl Target for DpuTarget {
                 extra_macs: trellis_ir::node_cost(g, n).macs,
             })
             .collect();
-        let leaky: Vec<String> = trellis_passes::order(g)?
-            .into_iter()
+        let leaky: Vec<String> = order
+            .iter()
+            .copied()
             .filter(|&n| {
                 matches!(g.node(n).op, trellis_ir::Op::LeakyRelu { alpha } if alpha == trellis_passes::legalize_dpu::DPU_LEAKY_ALPHA)
             })
