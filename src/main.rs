@@ -561,14 +561,19 @@ fn run(a: RunArgs) -> Result<(), Failure> {
 }
 
 fn list_ops(json: bool) {
+    let qonnx = trellis_frontend::qonnx::SUPPORTED;
     if json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&trellis_frontend::supported_ops()).unwrap_or_default()
-        );
+        let v = serde_json::json!({
+            "ai.onnx": trellis_frontend::supported_ops(),
+            trellis_frontend::qonnx::DOMAINS[0]: qonnx,
+        });
+        println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
     } else {
         for op in trellis_frontend::supported_ops() {
             println!("{op}");
+        }
+        for op in qonnx {
+            println!("{op} ({})", trellis_frontend::qonnx::DOMAINS.join(", "));
         }
     }
 }

@@ -77,6 +77,12 @@ pub trait Target: Sync {
     fn emits(&self) -> bool {
         true
     }
+    /// Whether the target takes the quantisers and thresholds of QONNX and FINN-ONNX
+    /// models on activations (a dataflow target streamlines them into its thresholds);
+    /// the pipeline refuses a graph that still holds one after legalisation elsewhere.
+    fn reads_qonnx(&self) -> bool {
+        false
+    }
     /// Whether the target can emit `precision`.
     fn supports(&self, precision: Precision) -> bool;
     /// The precisions it emits, for messages (`int8, fp16, fp32`).

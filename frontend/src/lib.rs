@@ -15,6 +15,7 @@
 
 mod attrs;
 mod ops;
+pub mod qonnx;
 
 use prost::Message;
 use std::collections::{BTreeMap, HashMap, HashSet};
@@ -60,7 +61,7 @@ pub enum FrontendError {
     Opset(i64),
     /// An op Trellis does not implement.
     #[error(
-        "node {node:?} uses op {op_type:?} (domain {domain:?}, opset {opset}), which Trellis does not support. Supported ops of the default domain: {supported}"
+        "node {node:?} uses op {op_type:?} (domain {domain:?}, opset {opset}), which Trellis does not support. {supported}"
     )]
     UnsupportedOp {
         /// Node name.
@@ -71,7 +72,7 @@ pub enum FrontendError {
         domain: String,
         /// Opset of that domain in the model.
         opset: i64,
-        /// Comma-separated list of supported ops.
+        /// What Trellis supports instead: the ops of that domain, or the domains it reads.
         supported: String,
     },
     /// A supported op used in a form Trellis does not implement (3-D convolution, dynamic
@@ -369,9 +370,39 @@ pub fn import_model(
         let v = imp.materialise(&o.name, &val);
         imp.g.add_output(v);
     }
+    annotate(&mut imp, graph)?;
     imp.g.remove_dead_nodes();
     trellis_ir::verify(&imp.g)?;
     Ok(imp.g)
+}
+
+/// FINN-ONNX's data-type annotations on the values they name: an integer type with scale 1
+/// (the value holds integers of that type in a float container). Names of values the
+/// import folded away are ignored.
+fn annotate(imp: &mut Importer, graph: &pb::GraphProto) -> Result<(), FrontendError> {
+    let found = qonnx::annotations(graph).map_err(|reason| FrontendError::BadNode {
+        node: "quantization_annotation".into(),
+        op_type: "annotation".into(),
+        reason,
+    })?;
+    for (name, dtype) in found {
+        let v = match imp.vals.get(&name) {
+            Some(Val::Dyn(v)) => *v,
+            Some(Val::Const(_)) => match imp.materialised.get(&name) {
+                Some(&v) => v,
+                None => continue,
+            },
+            None => continue,
+        };
+        imp.g.value_mut(v).quant = Some(trellis_ir::Quant {
+            dtype,
+            params: trellis_ir::QuantParams::PerTensor {
+                scale: 1.0,
+                zero_point: 0,
+            },
+        });
+    }
+    Ok(())
 }
 
 fn input_type(vi: &pb::ValueInfoProto, opts: &ImportOptions) -> Result<TensorType, FrontendError> {
@@ -509,13 +540,34 @@ impl Importer {
             node.name.clone()
         };
         let name = self.node_names.claim(&base);
-        if !(node.domain.is_empty() || node.domain == "ai.onnx") {
+        let default_domain = node.domain.is_empty() || node.domain == "ai.onnx";
+        let domain_opset = self.opsets.get(&node.domain).copied().unwrap_or(0);
+        let custom = qonnx::is_qonnx_domain(&node.domain);
+        let supported = || {
+            if custom {
+                format!(
+                    "Supported ops of that domain: {}",
+                    qonnx::SUPPORTED.join(", ")
+                )
+            } else if default_domain {
+                format!(
+                    "Supported ops of the default domain: {}",
+                    supported_ops().join(", ")
+                )
+            } else {
+                format!(
+                    "Trellis reads the default domain and the QONNX/FINN domains ({})",
+                    qonnx::DOMAINS.join(", ")
+                )
+            }
+        };
+        if !default_domain && !custom {
             return Err(FrontendError::UnsupportedOp {
                 node: name,
                 op_type: node.op_type.clone(),
                 domain: node.domain.clone(),
-                opset: self.opsets.get(&node.domain).copied().unwrap_or(0),
-                supported: supported_ops().join(", "),
+                opset: domain_opset,
+                supported: supported(),
             });
         }
         let mut inputs = Vec::with_capacity(node.input.len());
@@ -540,13 +592,18 @@ impl Importer {
             name: name.clone(),
             inputs,
         };
-        let outs = ops::translate(&mut cx).map_err(|e| match e {
+        let translated = if custom {
+            qonnx::translate(&mut cx, domain_opset)
+        } else {
+            ops::translate(&mut cx)
+        };
+        let outs = translated.map_err(|e| match e {
             ops::OpError::Unsupported => FrontendError::UnsupportedOp {
                 node: name.clone(),
                 op_type: node.op_type.clone(),
                 domain: node.domain.clone(),
-                opset: self.opset,
-                supported: supported_ops().join(", "),
+                opset: if custom { domain_opset } else { self.opset },
+                supported: supported(),
             },
             ops::OpError::Feature(feature) => FrontendError::UnsupportedFeature {
                 node: name.clone(),

@@ -61,11 +61,11 @@ pub(crate) struct NodeCx<'a> {
 type Arg = (String, Val);
 
 impl NodeCx<'_> {
-    fn attrs(&self) -> Attrs<'_> {
+    pub(crate) fn attrs(&self) -> Attrs<'_> {
         Attrs::new(self.node)
     }
 
-    fn arg(&self, i: usize) -> R<Arg> {
+    pub(crate) fn arg(&self, i: usize) -> R<Arg> {
         match self.inputs.get(i) {
             Some(Some(a)) => Ok(a.clone()),
             _ => bad(format!("input {i} is required")),
@@ -80,7 +80,7 @@ impl NodeCx<'_> {
         self.imp.ty(&a.1)
     }
 
-    fn in_ty(&self, i: usize) -> R<TensorType> {
+    pub(crate) fn in_ty(&self, i: usize) -> R<TensorType> {
         Ok(self.ty(&self.arg(i)?))
     }
 
@@ -123,7 +123,9 @@ impl NodeCx<'_> {
             trellis_ir::graph::check_size(t)
                 .map_err(|e| OpError::Bad(format!("{}: {e}", op.kind())))?;
         }
-        if ins.iter().all(|a| matches!(a.1, Val::Const(_))) {
+        // a quantiser of constants stays a node: streamlining reads its weights as integers
+        let quantiser = matches!(op, Op::Quant(_) | Op::BipolarQuant);
+        if !quantiser && ins.iter().all(|a| matches!(a.1, Val::Const(_))) {
             let ts: Vec<&Tensor> = ins
                 .iter()
                 .map(|a| match &a.1 {
@@ -156,7 +158,7 @@ impl NodeCx<'_> {
     }
 
     /// Emits the node's final op, whose outputs carry the ONNX output names.
-    fn emit(&mut self, op: Op, ins: Vec<Arg>) -> R<Vec<Val>> {
+    pub(crate) fn emit(&mut self, op: Op, ins: Vec<Arg>) -> R<Vec<Val>> {
         let n = op.num_outputs();
         let names = (0..n)
             .map(|k| match self.node.output.get(k) {

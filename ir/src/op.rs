@@ -7,6 +7,7 @@
 //! sizes, Slice bounds, Pad amounts) are resolved by the frontend into attributes here,
 //! so every op's output type follows from its input types and attributes alone.
 
+use crate::qonnx::{IntQuant, MultiThreshold, Trunc, TruncVersion};
 use crate::types::{DType, Shape, TensorType, broadcast_shapes, numel};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -425,6 +426,15 @@ pub enum Op {
     },
     /// Output equals input.
     Identity,
+    /// QONNX integer quantiser: inputs `x`, `scale`, `zeropt`, `bitwidth`.
+    Quant(IntQuant),
+    /// QONNX bipolar quantiser: inputs `x`, `scale`; `+scale` where `x ≥ 0`, else `−scale`.
+    BipolarQuant,
+    /// QONNX truncation: inputs `x`, `scale`, `zeropt`, `in_bitwidth`, then
+    /// `out_bitwidth` (v1) or `out_scale`, `out_bitwidth` (v2).
+    Trunc(Trunc),
+    /// FINN multi-threshold activation: inputs `x`, `thresholds`.
+    MultiThreshold(MultiThreshold),
 }
 
 /// The kind of an op: its name without attributes. Used in op tables and counts.
@@ -509,6 +519,10 @@ impl Op {
             Op::Tile { .. } => "Tile",
             Op::Cast { .. } => "Cast",
             Op::Identity => "Identity",
+            Op::Quant(_) => "Quant",
+            Op::BipolarQuant => "BipolarQuant",
+            Op::Trunc(_) => "Trunc",
+            Op::MultiThreshold(_) => "MultiThreshold",
         }
     }
 
@@ -517,7 +531,14 @@ impl Op {
         match self {
             Op::Conv(_) | Op::ConvTranspose(_) | Op::Gemm(_) => (2, 3),
             Op::BatchNorm { .. } => (5, 5),
-            Op::PRelu | Op::Binary(_) | Op::MatMul => (2, 2),
+            Op::PRelu | Op::Binary(_) | Op::MatMul | Op::BipolarQuant | Op::MultiThreshold(_) => {
+                (2, 2)
+            }
+            Op::Quant(_) => (4, 4),
+            Op::Trunc(t) => match t.version {
+                TruncVersion::V1 => (5, 5),
+                TruncVersion::V2 { .. } => (6, 6),
+            },
             Op::Where => (3, 3),
             Op::Concat { .. } => (1, usize::MAX),
             _ => (1, 1),
@@ -931,6 +952,56 @@ impl Op {
             }
             Op::Cast { to } => Ok(vec![TensorType::new(*to, x.shape.clone())]),
             Op::Identity => same(x),
+            Op::Quant(_) | Op::BipolarQuant | Op::Trunc(_) => {
+                float_in()?;
+                // parameters broadcast onto x; bit widths are one number each
+                let widths: &[usize] = match self {
+                    Op::Quant(_) => &[3],
+                    Op::Trunc(t) => match t.version {
+                        TruncVersion::V1 => &[3, 4],
+                        TruncVersion::V2 { .. } => &[3, 5],
+                    },
+                    _ => &[],
+                };
+                for (i, p) in inputs.iter().enumerate().skip(1) {
+                    if !p.dtype.is_float() {
+                        return Err(format!("input {i} must be float, got {}", p.dtype));
+                    }
+                    if widths.contains(&i) {
+                        if numel(&p.shape) != 1 {
+                            return Err(format!(
+                                "bit width (input {i}) must be one number, got {p}"
+                            ));
+                        }
+                    } else if broadcast_shapes(&x.shape, &p.shape).as_ref() != Some(&x.shape) {
+                        return Err(format!("input {i} ({p}) does not broadcast onto {x}"));
+                    }
+                }
+                same(x)
+            }
+            Op::MultiThreshold(m) => {
+                float_in()?;
+                let t = inputs[1];
+                if m.channel_axis >= x.rank() {
+                    return Err(format!("channel axis {} is outside {x}", m.channel_axis));
+                }
+                if t.rank() != 2 || !t.dtype.is_float() {
+                    return Err(format!(
+                        "thresholds must be a 2-D float [C, N] tensor, got {t}"
+                    ));
+                }
+                let c = x.shape[m.channel_axis];
+                if t.shape[0] != c && t.shape[0] != 1 {
+                    return Err(format!(
+                        "thresholds {t} give {} channels, the input {x} has {c} on axis {}",
+                        t.shape[0], m.channel_axis
+                    ));
+                }
+                if m.out_dtype.int_range().is_none() || m.out_dtype == DType::Bool {
+                    return Err(format!("out_dtype {} is not an integer type", m.out_dtype));
+                }
+                same(x)
+            }
         }
     }
 }
@@ -1150,6 +1221,24 @@ impl fmt::Display for Op {
             }
             Op::Tile { repeats } => write!(f, "{k} {{repeats={repeats:?}}}"),
             Op::Cast { to } => write!(f, "{k} {{to={to}}}"),
+            Op::Quant(q) => write!(
+                f,
+                "{k} {{signed={} narrow={} rounding={}}}",
+                q.signed, q.narrow, q.rounding
+            ),
+            Op::Trunc(t) => match t.version {
+                TruncVersion::V1 => write!(f, "{k} {{v1 rounding={}}}", t.rounding),
+                TruncVersion::V2 { signed, narrow } => write!(
+                    f,
+                    "{k} {{v2 signed={signed} narrow={narrow} rounding={}}}",
+                    t.rounding
+                ),
+            },
+            Op::MultiThreshold(m) => write!(
+                f,
+                "{k} {{out={} scale={:?} bias={:?} axis={}}}",
+                m.out_dtype, m.out_scale, m.out_bias, m.channel_axis
+            ),
             Op::Unary(_)
             | Op::PRelu
             | Op::Binary(_)
@@ -1157,7 +1246,8 @@ impl fmt::Display for Op {
             | Op::GlobalAveragePool
             | Op::GlobalMaxPool
             | Op::MatMul
-            | Op::Identity => f.write_str(k),
+            | Op::Identity
+            | Op::BipolarQuant => f.write_str(k),
         }
     }
 }

@@ -22,6 +22,11 @@
 //!   QuantizeLinear cannot express, is `Where(x ≥ 0, s, −s)`; int32 biases are int32
 //!   behind their `DequantizeLinear`.
 //!
+//! The QONNX and FINN ops (`Quant`, `BipolarQuant`, `Trunc`, `MultiThreshold`) are written
+//! in the `qonnx.custom_op.general` domain, which both qonnx and FINN execute, at that
+//! domain's opset 1, or 2 when the graph holds a version-2 `Trunc`; `MultiThreshold`
+//! always carries an explicit `data_layout`.
+//!
 //! Opsets 13 to 17 are written. At 13, `HardSwish` (opset 14) is spelled
 //! `x · HardSigmoid(x; 1/6, 1/2)`.
 //!
@@ -31,10 +36,14 @@ use crate::pb;
 use crate::tensor::dt;
 use prost::Message;
 use std::collections::{HashMap, HashSet};
+use trellis_ir::qonnx::finn_dtype_name;
 use trellis_ir::{
     CoordTransform, DType, Graph, NameSet, NearestMode, NodeId, Op, PadMode, Quant, QuantParams,
-    ResizeMode, Rounding, Tensor, TensorData, UnaryOp, ValueId,
+    ResizeMode, Rounding, Tensor, TensorData, TruncVersion, UnaryOp, ValueId,
 };
+
+/// The domain Trellis writes QONNX and FINN ops in.
+pub const QONNX_DOMAIN: &str = "qonnx.custom_op.general";
 
 /// Lowest and highest opset the exporter writes.
 pub const EXPORT_OPSETS: (i64, i64) = (13, 17);
@@ -150,6 +159,7 @@ pub fn export(g: &Graph, o: &ExportOptions) -> Result<Vec<u8>, ExportError> {
         inits: Vec::new(),
         consts: HashMap::new(),
         read: HashMap::new(),
+        qonnx_opset: qonnx_opset(g, &order, o.opset)?,
     };
     for id in g.live_values() {
         w.used.reserve(g.value(id).name.clone());
@@ -255,10 +265,15 @@ pub fn export(g: &Graph, o: &ExportOptions) -> Result<Vec<u8>, ExportError> {
     }
     let model = pb::ModelProto {
         ir_version: ir_version(o.opset),
-        opset_import: vec![pb::OperatorSetIdProto {
+        opset_import: std::iter::once(pb::OperatorSetIdProto {
             domain: String::new(),
             version: o.opset,
-        }],
+        })
+        .chain(w.qonnx_opset.map(|version| pb::OperatorSetIdProto {
+            domain: QONNX_DOMAIN.into(),
+            version,
+        }))
+        .collect(),
         producer_name: "trellis".into(),
         producer_version: o.producer_version.clone(),
         doc_string: o.doc.clone(),
@@ -292,6 +307,59 @@ struct Writer<'g> {
     consts: HashMap<ValueId, String>,
     /// Activation → the name its readers use.
     read: HashMap<ValueId, String>,
+    /// The QONNX domain's opset, when the graph has QONNX or FINN ops.
+    qonnx_opset: Option<i64>,
+}
+
+/// The QONNX domain opset the graph's ops need (`None` without any): 2 when a `Trunc` is
+/// version 2, else 1. Both versions of `Trunc` in one graph cannot be written, since the
+/// domain's opset picks the version.
+fn qonnx_opset(g: &Graph, order: &[NodeId], opset: i64) -> Result<Option<i64>, ExportError> {
+    let mut need = None;
+    let mut v1 = None;
+    for &n in order {
+        let node = g.node(n);
+        let v = match &node.op {
+            Op::Quant(_) | Op::BipolarQuant | Op::MultiThreshold(_) => 1,
+            Op::Trunc(t) => match t.version {
+                TruncVersion::V1 => {
+                    v1.get_or_insert(n);
+                    1
+                }
+                TruncVersion::V2 { .. } => 2,
+            },
+            _ => continue,
+        };
+        need = need.max(Some(v));
+    }
+    if let (Some(2), Some(n)) = (need, v1) {
+        return Err(ExportError::Unsupported {
+            node: g.node(n).name.clone(),
+            op: "Trunc".into(),
+            opset,
+            message: "a version-1 Trunc cannot share a model with a version-2 Trunc (the QONNX domain's opset picks the version)".into(),
+        });
+    }
+    Ok(need)
+}
+
+/// FINN's `data_layout` spelling for a tensor of `rank` with channels on `axis`: `NC`,
+/// `NCW`/`NWC`, `NCHW`/`NHWC`, `NCDHW`/`NDHWC`.
+fn data_layout(rank: usize, axis: usize) -> Option<String> {
+    let spatial = match rank {
+        2 => "",
+        3 => "W",
+        4 => "HW",
+        5 => "DHW",
+        _ => return None,
+    };
+    if axis == 1 {
+        Some(format!("NC{spatial}"))
+    } else if axis + 1 == rank {
+        Some(format!("N{spatial}C"))
+    } else {
+        None
+    }
 }
 
 fn attr_i(name: &str, i: i64) -> pb::AttributeProto {
@@ -669,6 +737,7 @@ impl Writer<'_> {
             .unwrap_or(DType::F32);
         let outs = outs.to_vec();
         let opset = self.o.opset;
+        let mut domain = "";
         let (op, attrs): (&str, Vec<pb::AttributeProto>) = match &node.op {
             Op::Conv(c) => (
                 "Conv",
@@ -944,8 +1013,60 @@ impl Writer<'_> {
                 })?;
                 ("Cast", vec![attr_i("to", code as i64)])
             }
+            Op::Quant(q) => {
+                domain = QONNX_DOMAIN;
+                (
+                    "Quant",
+                    vec![
+                        attr_i("signed", i64::from(q.signed)),
+                        attr_i("narrow", i64::from(q.narrow)),
+                        attr_s("rounding_mode", q.rounding.name()),
+                    ],
+                )
+            }
+            Op::BipolarQuant => {
+                domain = QONNX_DOMAIN;
+                ("BipolarQuant", vec![])
+            }
+            Op::Trunc(t) => {
+                domain = QONNX_DOMAIN;
+                let mut attrs = vec![attr_s("rounding_mode", t.rounding.name())];
+                if let TruncVersion::V2 { signed, narrow } = t.version {
+                    attrs.push(attr_i("signed", i64::from(signed)));
+                    attrs.push(attr_i("narrow", i64::from(narrow)));
+                }
+                ("Trunc", attrs)
+            }
+            Op::MultiThreshold(m) => {
+                domain = QONNX_DOMAIN;
+                let rank = g.value(node.inputs[0]).ty.rank();
+                let layout = data_layout(rank, m.channel_axis).ok_or_else(|| {
+                    self.unsupported(
+                        n,
+                        &format!(
+                            "channels on axis {} of a rank-{rank} tensor have no FINN data_layout",
+                            m.channel_axis
+                        ),
+                    )
+                })?;
+                let dt = finn_dtype_name(m.out_dtype).ok_or_else(|| {
+                    self.unsupported(n, &format!("out_dtype {} has no FINN name", m.out_dtype))
+                })?;
+                (
+                    "MultiThreshold",
+                    vec![
+                        attr_s("out_dtype", &dt),
+                        attr_f("out_scale", m.out_scale),
+                        attr_f("out_bias", m.out_bias),
+                        attr_s("data_layout", &layout),
+                    ],
+                )
+            }
         };
         self.push(name, op, ins, outs, attrs);
+        if !domain.is_empty() {
+            self.nodes.last_mut().expect("just pushed").domain = domain.into();
+        }
         Ok(())
     }
 }

@@ -10,7 +10,7 @@ use crate::dumps::Dumps;
 use crate::model::{self, ModelFiles};
 use crate::progress::Progress;
 use crate::quantize::{self, CalibrationOptions};
-use crate::{Result, bad};
+use crate::{Result, bad, internal};
 use serde_json::{Value, json};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -19,7 +19,7 @@ use trellis_backends::target::{
     TargetReport,
 };
 use trellis_backends::{Board, Precision};
-use trellis_ir::Graph;
+use trellis_ir::{Graph, Op};
 use trellis_passes::calibrate::{CalibrateOptions, Calibration};
 use trellis_passes::quantize::{QuantizeOptions, Scheme};
 use trellis_passes::{PassManager, PassObserver};
@@ -195,6 +195,9 @@ impl Pipeline {
             self.legalize_passes(&keep),
             observer,
         )?);
+        if !self.target.reads_qonnx() {
+            self.refuse_qonnx(&graph)?;
+        }
         let default_method = self.target.default_method(&self.board, self.precision);
         let options = calibration.resolve(&graph, default_method)?;
         log::debug!(
@@ -209,6 +212,27 @@ impl Pipeline {
             passes,
             options,
         })
+    }
+
+    /// A QONNX or FINN quantiser left on an activation (canonicalisation folds those of
+    /// weights) has no form on a target that does not stream thresholds: named, refused.
+    fn refuse_qonnx(&self, graph: &Graph) -> Result<()> {
+        let order = graph.topo_order().map_err(|_| internal("cyclic graph"))?;
+        let Some(node) = order.into_iter().map(|n| graph.node(n)).find(|node| {
+            matches!(
+                node.op,
+                Op::Quant(_) | Op::BipolarQuant | Op::Trunc(_) | Op::MultiThreshold(_)
+            )
+        }) else {
+            return Ok(());
+        };
+        Err(bad(format!(
+            "node {:?} ({}) quantises an activation the QONNX way; the {} target of {} has no form for it (QONNX quantisers and thresholds on activations compile only for a target that streamlines them, and weight quantisers are folded into the weights). Compile the model's float export for this board, or run it with `trellis run`",
+            node.name,
+            node.op.kind(),
+            self.target.name(),
+            self.board.name
+        )))
     }
 
     /// The calibration data for a legalised graph (integer precisions need it).

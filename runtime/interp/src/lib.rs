@@ -32,6 +32,7 @@ mod mac;
 pub mod memory;
 pub mod movement;
 pub mod pool;
+pub mod qonnx;
 pub mod quant;
 pub mod reduce;
 
@@ -426,6 +427,10 @@ pub fn eval(op: &Op, x: &[&Tensor], out: &[&TensorType]) -> KernelResult {
         Op::LogSoftmax { axis } => reduce::softmax(x[0], *axis, true),
         Op::Reduce { op, axes, .. } => reduce::reduce(*op, x[0], axes, out[0]),
         Op::ArgMax { axis, .. } => reduce::argmax(x[0], *axis, out[0]),
+        Op::Quant(q) => qonnx::int_quant(q, x),
+        Op::BipolarQuant => qonnx::bipolar_quant(x),
+        Op::Trunc(t) => qonnx::trunc(t, x),
+        Op::MultiThreshold(m) => qonnx::multithreshold(m, x),
     }
 }
 

@@ -1,0 +1,265 @@
+"""QONNX conformance cases for Trellis, executed by qonnx's own executor.
+
+Usage:
+  qonnx_cases.py make OUT     writes OUT/<case>.onnx, OUT/<case>.in.npy, OUT/<case>.out.npy
+                              and OUT/cases.json (the case names)
+  qonnx_cases.py run DIR     executes every DIR/<case>.trellis.onnx (a model Trellis wrote)
+                              on DIR/<case>.in.npy, writing DIR/<case>.trellis.out.npy
+
+`make` also writes models Trellis must refuse (OUT/refused.json: case → a phrase of the
+error). It builds every QONNX node form Trellis imports (Quant/IntQuant with each rounding mode,
+signedness, narrow range, 1-, 2-, 4- and 8-bit widths, per-channel scales and a zero point;
+BipolarQuant; Trunc v1 and v2; MultiThreshold in NCHW, NHWC, NC and rank-3 without a layout,
+per-channel and global thresholds, scale and bias) plus a small Brevitas-style network, with
+inputs chosen to land on rounding ties, and records what
+`qonnx.core.onnx_exec.execute_onnx` (qonnx 1.0.0) returns. `run` lets the test execute a
+model Trellis wrote (its QONNX export) with the same executor.
+
+"""
+
+import json
+import os
+import sys
+
+import numpy as np
+from onnx import TensorProto as TP
+from onnx import helper as oh
+from onnx import numpy_helper
+from qonnx.core.modelwrapper import ModelWrapper
+from qonnx.core.onnx_exec import execute_onnx
+from qonnx.transformation.infer_shapes import InferShapes
+
+import qonnx.core.onnx_exec as _exec
+
+# qonnx runs each standard node in onnxruntime inside a model from onnx.helper.make_model,
+# which onnx 1.23 stamps with IR version 14; onnxruntime 1.31 reads up to 13. The node
+# models get IR version 8 (onnx 1.13's, enough for every opset used here); nothing else
+# about the execution changes.
+_make = _exec.qonnx_make_model
+_exec.qonnx_make_model = lambda graph, **kw: _make(graph, ir_version=8, **kw)
+
+QONNX = "qonnx.custom_op.general"
+ROUNDINGS = ["ROUND", "HALF_EVEN", "CEIL", "FLOOR", "UP", "DOWN", "HALF_UP", "HALF_DOWN"]
+
+
+def execute(model, x):
+    m = ModelWrapper(model).transform(InferShapes())
+    name = m.graph.input[0].name
+    out = execute_onnx(m, {name: x})
+    return np.asarray(out[m.graph.output[0].name], dtype=np.float32)
+
+
+def model(nodes, x_shape, y_shape, inits, domain=QONNX, domain_opset=1):
+    x = oh.make_tensor_value_info("x", TP.FLOAT, list(x_shape))
+    y = oh.make_tensor_value_info("y", TP.FLOAT, list(y_shape))
+    tensors = [numpy_helper.from_array(np.asarray(v, dtype=np.float32), k) for k, v in inits.items()]
+    g = oh.make_graph(nodes, "case", [x], [y], initializer=tensors)
+    return oh.make_model(
+        g,
+        ir_version=8,
+        opset_imports=[oh.make_opsetid("", 13), oh.make_opsetid(domain, domain_opset)],
+    )
+
+
+def ties(rng, shape, step):
+    """Values on a half-step grid (every rounding tie) plus a few random reals and extremes."""
+    n = int(np.prod(shape))
+    v = rng.integers(-40, 41, size=n).astype(np.float32) * np.float32(step / 2)
+    v[: n // 4] = rng.normal(0, 8 * step, size=n // 4).astype(np.float32)
+    v[0], v[1], v[2] = 1e6, -1e6, 0.0
+    return v.reshape(shape)
+
+
+def quant_cases(rng):
+    cases = {}
+    shape = (1, 3, 4, 5)
+    for bits in (1, 2, 4, 8):
+        for signed in (0, 1):
+            for narrow in (0, 1):
+                for mode in ROUNDINGS:
+                    if bits == 1 and narrow:
+                        continue
+                    name = f"quant_b{bits}_s{signed}_n{narrow}_{mode.lower()}"
+                    node = oh.make_node(
+                        "Quant", ["x", "s", "z", "b"], ["y"], domain=QONNX,
+                        signed=signed, narrow=narrow, rounding_mode=mode,
+                    )
+                    inits = {"s": 0.25, "z": 0.0, "b": float(bits)}
+                    cases[name] = (model([node], shape, shape, inits), ties(rng, shape, 0.25))
+    # per-channel scale, a zero point, IntQuant spelling, Brevitas' old domain name
+    s = np.array([0.5, 0.125, 0.3], dtype=np.float32).reshape(1, 3, 1, 1)
+    node = oh.make_node("IntQuant", ["x", "s", "z", "b"], ["y"], domain=QONNX,
+                        signed=0, narrow=0, rounding_mode="ROUND")
+    cases["intquant_per_channel_zero_point"] = (
+        model([node], shape, shape, {"s": s, "z": 3.0, "b": 4.0}), ties(rng, shape, 0.125))
+    node = oh.make_node("Quant", ["x", "s", "z", "b"], ["y"], domain="onnx.brevitas",
+                        signed=1, narrow=1, rounding_mode="ROUND")
+    cases["quant_brevitas_domain"] = (
+        model([node], shape, shape, {"s": 0.1, "z": 0.0, "b": 3.0}, domain="onnx.brevitas"),
+        ties(rng, shape, 0.1))
+    node = oh.make_node("BipolarQuant", ["x", "s"], ["y"], domain=QONNX)
+    cases["bipolar_quant"] = (model([node], shape, shape, {"s": s}), ties(rng, shape, 0.5))
+    return cases
+
+
+def trunc_cases(rng):
+    cases = {}
+    shape = (1, 2, 3, 3)
+    for mode in ROUNDINGS:
+        node = oh.make_node("Trunc", ["x", "s", "z", "ib", "ob"], ["y"], domain=QONNX,
+                            rounding_mode=mode)
+        inits = {"s": 0.0625, "z": 0.0, "ib": 8.0, "ob": 4.0}
+        cases[f"trunc_v1_{mode.lower()}"] = (model([node], shape, shape, inits),
+                                             ties(rng, shape, 0.0625))
+        node = oh.make_node("Trunc", ["x", "s", "z", "ib", "os", "ob"], ["y"], domain=QONNX,
+                            rounding_mode=mode, signed=1, narrow=0)
+        inits = {"s": 0.0625, "z": 0.0, "ib": 8.0, "os": 0.5, "ob": 4.0}
+        cases[f"trunc_v2_{mode.lower()}"] = (
+            model([node], shape, shape, inits, domain_opset=2), ties(rng, shape, 0.0625))
+    node = oh.make_node("Trunc", ["x", "s", "z", "ib", "os", "ob"], ["y"], domain=QONNX,
+                        rounding_mode="FLOOR", signed=0, narrow=1)
+    inits = {"s": 0.25, "z": 2.0, "ib": 8.0, "os": 1.0, "ob": 3.0}
+    cases["trunc_v2_unsigned_narrow_zero_point"] = (
+        model([node], shape, shape, inits, domain_opset=2), ties(rng, shape, 0.25))
+    return cases
+
+
+def thresholds(rng, c, n):
+    t = np.sort(rng.integers(-12, 13, size=(c, n)).astype(np.float32) / 2, axis=1)
+    return t
+
+
+def multithreshold_cases(rng):
+    cases = {}
+    forms = [
+        ("nchw", (1, 3, 4, 4), 3, {"data_layout": "NCHW"}),
+        ("nhwc", (1, 4, 4, 3), 3, {"data_layout": "NHWC"}),
+        ("nc", (2, 6), 6, {"data_layout": "NC"}),
+        ("rank3_guess", (1, 5, 3), 3, {}),
+        ("global", (1, 3, 4, 4), 1, {"data_layout": "NCHW"}),
+    ]
+    for tag, shape, c, layout in forms:
+        for out, scale, bias in (("UINT3", 1.0, 0.0), ("INT4", 0.5, -3.5), ("BIPOLAR", 2.0, -1.0)):
+            n = {"UINT3": 7, "INT4": 15, "BIPOLAR": 1}[out]
+            node = oh.make_node("MultiThreshold", ["x", "t"], ["y"], domain=QONNX,
+                                out_dtype=out, out_scale=scale, out_bias=bias, **layout)
+            x = rng.integers(-14, 15, size=shape).astype(np.float32) / 2
+            cases[f"multithreshold_{tag}_{out.lower()}"] = (
+                model([node], shape, shape, {"t": thresholds(rng, c, n)}), x)
+    return cases
+
+
+def network_case(rng):
+    """A Brevitas-style export: 8-bit input quantiser, Quant weights per output channel,
+    BatchNorm, ReLU and a 4-bit unsigned activation quantiser, max pool, a bipolar layer and
+    a quantised fully connected layer."""
+    nodes = [
+        oh.make_node("Quant", ["x", "in_s", "zero", "b8"], ["xq"], domain=QONNX,
+                     signed=0, narrow=0, rounding_mode="ROUND"),
+        oh.make_node("Quant", ["w1", "w1_s", "zero", "b4"], ["w1q"], domain=QONNX,
+                     signed=1, narrow=1, rounding_mode="ROUND"),
+        oh.make_node("Conv", ["xq", "w1q"], ["c1"], kernel_shape=[3, 3], pads=[0, 0, 0, 0]),
+        oh.make_node("BatchNormalization", ["c1", "g", "beta", "mu", "var"], ["bn1"]),
+        oh.make_node("Relu", ["bn1"], ["r1"]),
+        oh.make_node("Quant", ["r1", "a_s", "zero", "b4"], ["a1"], domain=QONNX,
+                     signed=0, narrow=0, rounding_mode="ROUND"),
+        oh.make_node("MaxPool", ["a1"], ["p1"], kernel_shape=[2, 2], strides=[2, 2]),
+        oh.make_node("BipolarQuant", ["w2", "one"], ["w2q"], domain=QONNX),
+        oh.make_node("Conv", ["p1", "w2q"], ["c2"], kernel_shape=[1, 1]),
+        oh.make_node("BipolarQuant", ["c2", "one"], ["a2"], domain=QONNX),
+        oh.make_node("Flatten", ["a2"], ["f"]),
+        oh.make_node("Quant", ["w3", "w3_s", "zero", "b2"], ["w3q"], domain=QONNX,
+                     signed=1, narrow=0, rounding_mode="ROUND"),
+        oh.make_node("MatMul", ["f", "w3q"], ["y"]),
+    ]
+    c1, c2 = 6, 8
+    inits = {
+        "in_s": 1.0 / 255, "zero": 0.0, "b8": 8.0, "b4": 4.0, "b2": 2.0, "one": 1.0,
+        "w1": rng.normal(0, 0.3, (c1, 3, 3, 3)),
+        "w1_s": rng.uniform(0.05, 0.1, (c1, 1, 1, 1)),
+        "g": rng.uniform(0.5, 1.5, c1), "beta": rng.normal(0, 0.2, c1),
+        "mu": rng.normal(0, 0.2, c1), "var": rng.uniform(0.5, 2.0, c1),
+        "a_s": 0.125,
+        "w2": rng.normal(0, 1, (c2, c1, 1, 1)),
+        "w3": rng.normal(0, 1, (c2 * 3 * 3, 5)),
+        "w3_s": 0.5,
+    }
+    x = rng.uniform(0, 1, (1, 3, 8, 8)).astype(np.float32)
+    return {"network_cnv_style": (model(nodes, (1, 3, 8, 8), (1, 5), inits), x)}
+
+
+def bad_cases():
+    """Models Trellis must refuse, each with a phrase its error must contain."""
+    shape = (1, 2, 2, 2)
+    q = lambda **a: oh.make_node("Quant", ["x", "s", "z", "b"], ["y"], domain=QONNX, **a)
+    inits = {"s": 0.5, "z": 0.0, "b": 4.0}
+    mt = lambda **a: oh.make_node("MultiThreshold", ["x", "t"], ["y"], domain=QONNX, **a)
+    t = {"t": np.zeros((2, 3))}
+    return {
+        "bad_rounding": (model([q(signed=1, narrow=0, rounding_mode="STOCHASTIC")], shape, shape, inits),
+                         "rounding_mode \"STOCHASTIC\""),
+        "bad_missing_narrow": (model([q(signed=1)], shape, shape, inits), "attribute narrow is required"),
+        "bad_signed_value": (model([q(signed=3, narrow=0)], shape, shape, inits), "signed is 3"),
+        "bad_width": (model([q(signed=1, narrow=0)], shape, shape, {"s": 0.5, "z": 0.0, "b": [4.0, 2.0]}),
+                      "bit width (input 3) must be one number"),
+        "bad_width_value": (model([q(signed=1, narrow=0)], shape, shape, {"s": 0.5, "z": 0.0, "b": 40.0}),
+                            "bit width 40 (input 3) is not a whole number of bits"),
+        "bad_out_dtype": (model([mt(out_dtype="TERNARY", data_layout="NCHW")], shape, shape, t),
+                          "out_dtype \"TERNARY\""),
+        "bad_layout": (model([mt(out_dtype="UINT2", data_layout="NC")], shape, shape, t),
+                       "data_layout \"NC\" has 2 letters"),
+        "bad_threshold_channels": (model([mt(out_dtype="UINT2", data_layout="NCHW")], shape, shape,
+                                         {"t": np.zeros((3, 3))}), "thresholds f32[3,3] give 3 channels"),
+        "bad_op": (model([oh.make_node("XnorPopcountMatMul", ["x", "t"], ["y"], domain=QONNX)],
+                         shape, shape, t), "Supported ops of that domain: BipolarQuant"),
+        "bad_domain": (model([oh.make_node("Quant", ["x", "s", "z", "b"], ["y"], domain="acme.ops",
+                                           signed=1, narrow=0)], shape, shape, inits, domain="acme.ops"),
+                       "Trellis reads the default domain and the QONNX/FINN domains"),
+    }
+
+
+def make(out):
+    os.makedirs(out, exist_ok=True)
+    rng = np.random.default_rng(0)
+    cases = {}
+    for part in (quant_cases, trunc_cases, multithreshold_cases, network_case):
+        cases.update(part(rng))
+    for name, (m, x) in cases.items():
+        with open(os.path.join(out, f"{name}.onnx"), "wb") as f:
+            f.write(m.SerializeToString())
+        np.save(os.path.join(out, f"{name}.in.npy"), x)
+        np.save(os.path.join(out, f"{name}.out.npy"), execute(m, x))
+    with open(os.path.join(out, "cases.json"), "w") as f:
+        json.dump(sorted(cases), f)
+    refused = {}
+    for name, (m, phrase) in bad_cases().items():
+        with open(os.path.join(out, f"{name}.onnx"), "wb") as f:
+            f.write(m.SerializeToString())
+        refused[name] = phrase
+    with open(os.path.join(out, "refused.json"), "w") as f:
+        json.dump(refused, f, indent=1, sort_keys=True)
+    print(len(cases))
+
+
+def run(folder):
+    import onnx
+
+    done = 0
+    for f in sorted(os.listdir(folder)):
+        if not f.endswith(".trellis.onnx"):
+            continue
+        case = f[: -len(".trellis.onnx")]
+        x = np.load(os.path.join(folder, f"{case}.in.npy"))
+        y = execute(onnx.load(os.path.join(folder, f)), x)
+        np.save(os.path.join(folder, f"{case}.trellis.out.npy"), y)
+        done += 1
+    print(done)
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "make":
+        make(sys.argv[2])
+    elif sys.argv[1] == "run":
+        run(sys.argv[2])
+    else:
+        raise SystemExit(__doc__)
