@@ -353,7 +353,8 @@ impl Graph {
         }
         if renamed && !self.inputs.contains(&new) {
             let name = self.values[old.0 as usize].name.clone();
-            self.rename_value(old, format!("{name}.replaced"));
+            let spare = self.fresh_name(&format!("{name}.replaced"));
+            self.rename_value(old, spare);
             self.rename_value(new, name);
         }
     }

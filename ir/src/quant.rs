@@ -20,6 +20,18 @@ pub struct Quant {
 }
 
 impl Quant {
+    /// Whether the annotation only names an integer type: scale 1 and zero point 0 for the
+    /// whole tensor (FINN-ONNX data types; the integers a streamlined graph holds).
+    pub fn is_unit(&self) -> bool {
+        matches!(
+            self.params,
+            QuantParams::PerTensor {
+                scale,
+                zero_point: 0
+            } if scale.to_bits() == 1f32.to_bits()
+        )
+    }
+
     /// An int8 annotation.
     pub fn i8(params: QuantParams) -> Quant {
         Quant {

@@ -70,6 +70,10 @@ pub struct ExportOptions {
     pub producer_version: String,
     /// Model documentation string.
     pub doc: String,
+    /// Write FINN-ONNX's `quantization_annotation`: each value annotated with an integer
+    /// type at scale 1 (a streamlined graph's weights and thresholds' outputs) gets its
+    /// `finn_datatype` (`INT4`, `UINT8`, `BIPOLAR`, …), as FINN's flow reads them.
+    pub finn_datatypes: bool,
 }
 
 impl Default for ExportOptions {
@@ -80,6 +84,7 @@ impl Default for ExportOptions {
             qdq: false,
             producer_version: String::new(),
             doc: String::new(),
+            finn_datatypes: false,
         }
     }
 }
@@ -287,6 +292,11 @@ pub fn export(g: &Graph, o: &ExportOptions) -> Result<Vec<u8>, ExportError> {
             initializer: w.inits,
             input: inputs,
             output: graph_outputs,
+            quantization_annotation: if o.finn_datatypes {
+                finn_annotations(g, &w.read, &w.consts)
+            } else {
+                Vec::new()
+            },
             ..Default::default()
         }),
         ..Default::default()
@@ -341,6 +351,33 @@ fn qonnx_opset(g: &Graph, order: &[NodeId], opset: i64) -> Result<Option<i64>, E
         });
     }
     Ok(need)
+}
+
+/// `quantization_annotation` entries for every written value that holds integers of a
+/// FINN type (annotated with scale 1 and zero point 0), sorted by tensor name.
+fn finn_annotations(
+    g: &Graph,
+    read: &HashMap<ValueId, String>,
+    consts: &HashMap<ValueId, String>,
+) -> Vec<pb::TensorAnnotation> {
+    let mut out: Vec<pb::TensorAnnotation> = read
+        .iter()
+        .chain(consts.iter())
+        .filter_map(|(&v, name)| {
+            let q = g.value(v).quant.as_ref().filter(|q| q.is_unit())?;
+            let dt = finn_dtype_name(q.dtype)?;
+            Some(pb::TensorAnnotation {
+                tensor_name: name.clone(),
+                quant_parameter_tensor_names: vec![pb::StringStringEntryProto {
+                    key: "finn_datatype".into(),
+                    value: dt,
+                }],
+            })
+        })
+        .collect();
+    out.sort_by(|a, b| a.tensor_name.cmp(&b.tensor_name));
+    out.dedup_by(|a, b| a.tensor_name == b.tensor_name);
+    out
 }
 
 /// FINN's `data_layout` spelling for a tensor of `rank` with channels on `axis`: `NC`,

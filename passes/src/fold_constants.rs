@@ -1,5 +1,6 @@
 //! `fold-constants`: evaluates every node whose inputs are all constants with the reference
-//! interpreter and replaces its outputs by constants. Numerics: exactly the interpreter's
+//! interpreter and replaces its outputs by constants — except QONNX quantisers of weights,
+//! which stay for streamlining (`dequantize-weights` folds them for the other targets). Numerics: exactly the interpreter's
 //! FP32 result, which is what the node would have computed at run time.
 //!
 //! Folded constants stay in memory with the graph, so under a memory budget
@@ -7,7 +8,7 @@
 //! take the graph's constants beyond it.
 
 use crate::{Pass, PassError};
-use trellis_ir::{Graph, TensorType};
+use trellis_ir::{Graph, Op, TensorType};
 
 /// Folds constant sub-graphs.
 pub struct FoldConstants;
@@ -33,6 +34,9 @@ impl Pass for FoldConstants {
             let node = g.node(n).clone();
             if node.inputs.is_empty() || !node.inputs.iter().all(|&i| g.const_of(i).is_some()) {
                 continue;
+            }
+            if matches!(node.op, Op::Quant(_) | Op::BipolarQuant) {
+                continue; // a weight quantiser: streamlining reads it (`dequantize-weights` folds it elsewhere)
             }
             let ins: Vec<_> = node
                 .inputs

@@ -11,6 +11,7 @@
 
 pub mod calibrate;
 pub mod dead_code;
+pub mod dequantize_weights;
 pub mod fold_batchnorm;
 pub mod fold_constants;
 pub mod legalize_dpu;
@@ -18,6 +19,7 @@ pub mod legalize_edgetpu;
 pub mod legalize_tflite;
 pub mod quantize;
 pub mod remove_noops;
+pub mod streamline;
 
 use std::collections::BTreeSet;
 use trellis_ir::{Graph, NodeId, VerifyError, verify};
@@ -135,6 +137,12 @@ pub const PASSES: &[PassInfo] = &[
         summary: "remove nodes that reach no graph output",
     },
     PassInfo {
+        name: "dequantize-weights",
+        stage: Stage::Legalize,
+        changes_numerics: false,
+        summary: "evaluate QONNX weight quantisers into float weights (targets that quantise themselves)",
+    },
+    PassInfo {
         name: "legalize-tflite",
         stage: Stage::Legalize,
         changes_numerics: false,
@@ -176,6 +184,60 @@ pub const PASSES: &[PassInfo] = &[
         changes_numerics: true,
         summary: "FINN n-bit: symmetric n-bit weights and activations, bipolar at one bit",
     },
+    PassInfo {
+        name: "quant-from-annotations",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "turn n-bit annotations into QONNX Quant/BipolarQuant nodes",
+    },
+    PassInfo {
+        name: "fold-quant-weights",
+        stage: Stage::Lower,
+        changes_numerics: true,
+        summary: "weight quantisers into integer weights and a Mul by their scale after the product",
+    },
+    PassInfo {
+        name: "batchnorm-to-affine",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "BatchNorm into a per-channel Mul and Add",
+    },
+    PassInfo {
+        name: "quant-act-to-multithreshold",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "activation quantisers into exact MultiThresholds and a Mul by their scale",
+    },
+    PassInfo {
+        name: "move-mul-past-linear",
+        stage: Stage::Lower,
+        changes_numerics: true,
+        summary: "scalar Muls behind Conv, MatMul, MaxPool and reshapes",
+    },
+    PassInfo {
+        name: "absorb-into-multithreshold",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "per-channel Mul/Add/ReLU chains into integer thresholds (exact on the integers)",
+    },
+    PassInfo {
+        name: "collapse-multithresholds",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "compose a MultiThreshold reading another's integers into one (past a max pool)",
+    },
+    PassInfo {
+        name: "collapse-mul-add",
+        stage: Stage::Lower,
+        changes_numerics: true,
+        summary: "repeated constant Muls and Adds into one Mul and one Add",
+    },
+    PassInfo {
+        name: "check-streamlined",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "refuse float work streamlining could not absorb, by node",
+    },
 ];
 
 /// The registry entry of a pass name.
@@ -214,11 +276,18 @@ impl<'a> PassManager<'a> {
     }
 }
 
-/// The passes a scheme runs after canonicalisation and before calibration: for TFLite
+/// The passes a scheme runs after canonicalisation and before calibration: first
+/// `dequantize-weights` (QONNX weight quantisers into float weights); then for TFLite
 /// `legalize-tflite` then `dead-code`; for the Edge TPU `legalize-tflite`,
 /// `legalize-edgetpu`, `dead-code`; for the DPU `legalize-dpu` (LeakyReLUs outside
 /// `keep_float`); nothing for the others.
 pub fn legalize(scheme: quantize::Scheme, keep_float: &BTreeSet<String>) -> Vec<Box<dyn Pass>> {
+    let mut passes: Vec<Box<dyn Pass>> = vec![Box::new(dequantize_weights::DequantizeWeights)];
+    passes.extend(scheme_legalize(scheme, keep_float));
+    passes
+}
+
+fn scheme_legalize(scheme: quantize::Scheme, keep_float: &BTreeSet<String>) -> Vec<Box<dyn Pass>> {
     match scheme {
         quantize::Scheme::Tflite => vec![
             Box::new(legalize_tflite::LegalizeTflite),
@@ -292,6 +361,10 @@ mod tests {
                 Stage::Quantize,
             );
         }
+        at(
+            streamline::streamline().iter().map(|p| p.name()).collect(),
+            Stage::Lower,
+        );
         let names: BTreeSet<&str> = PASSES.iter().map(|p| p.name).collect();
         assert_eq!(names.len(), PASSES.len(), "a name registered twice");
     }

@@ -214,6 +214,26 @@ impl Pipeline {
         })
     }
 
+    /// Whether the legalised graph already carries its quantisation: QONNX quantisers or
+    /// thresholds, on a target that reads them (it streamlines them; nothing to calibrate).
+    pub fn prequantised(&self, graph: &Graph) -> bool {
+        self.target.reads_qonnx()
+            && graph.topo_order().is_ok_and(|o| {
+                o.into_iter().any(|n| {
+                    matches!(
+                        graph.node(n).op,
+                        Op::Quant(_) | Op::BipolarQuant | Op::MultiThreshold(_)
+                    )
+                })
+            })
+    }
+
+    /// Whether the board's build calibrates: an integer precision on a graph that does not
+    /// carry its own quantisation.
+    pub fn calibrates(&self, legal: &Legalised) -> bool {
+        self.precision.is_integer() && !self.prequantised(&legal.graph)
+    }
+
     /// A QONNX or FINN quantiser left on an activation (canonicalisation folds those of
     /// weights) has no form on a target that does not stream thresholds: named, refused.
     fn refuse_qonnx(&self, graph: &Graph) -> Result<()> {
@@ -280,7 +300,7 @@ impl Pipeline {
             dumps,
         )?;
         let legal = self.legalise(&imp, &job.calibration, dumps)?;
-        let stats = if self.precision.is_integer() {
+        let stats = if self.calibrates(&legal) {
             let src = self.calibration_source(&legal, &imp, job.calib.as_deref())?;
             let max = job.calibration.max_samples;
             let cal =
@@ -350,8 +370,12 @@ impl Pipeline {
                 )?;
                 (q.graph, acc, Some(q.calibration), legalisation)
             }
-            None if self.precision.is_integer() => {
+            None if self.precision.is_integer() && !self.prequantised(&g) => {
                 return Err(crate::internal("an integer precision without statistics"));
+            }
+            None if self.precision.is_integer() => {
+                let note = "quantised by the model's own QONNX quantisers, which the interpreter runs exactly (`trellis run` on the model gives the board's integers); no calibration".to_string();
+                (g, AccuracyEstimate::Float { note }, None, None)
             }
             None => {
                 let note = format!(
@@ -423,12 +447,18 @@ impl Pipeline {
             calibration,
             legalisation,
         } = q;
+        // a model quantised by its own QONNX quantisers has the bit widths it has
+        let precision = if self.precision.is_integer() && calibration.is_none() {
+            "qonnx".to_string()
+        } else {
+            self.precision.name()
+        };
         passes.extend(model::run_passes(&mut graph, self.lower(), observer)?);
         let common = CommonReport {
             board: self.board.name.clone(),
             target: self.target.name(),
             model: imp.files.onnx.display().to_string(),
-            precision: self.precision.name(),
+            precision,
             scheme: scheme.name(),
             passes: passes.iter().map(|p| p.to_string()).collect(),
             accuracy_estimate: accuracy,

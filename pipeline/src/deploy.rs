@@ -210,7 +210,7 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
     let mut groups: BTreeMap<(&str, usize), Vec<usize>> = BTreeMap::new();
     for (i, r) in ready.iter().enumerate() {
         if let (Ok(r), Some(text)) = (r, &printed[i])
-            && r.pipeline.precision.is_integer()
+            && r.pipeline.calibrates(&r.legal)
         {
             let key = (text.as_str(), r.job.calibration.max_samples);
             groups.entry(key).or_default().push(i);

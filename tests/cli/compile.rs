@@ -528,7 +528,7 @@ fn bad_input_is_refused_with_exit_2() {
     );
     assert_bad_input(
         &trellis(&["compile", m, "--board", "zcu104-finn", "--out", o]),
-        "backend",
+        "--precision w4a4 needs calibration data",
     );
     assert_bad_input(
         &trellis(&[
@@ -920,6 +920,7 @@ fn pass_lists_and_dumps_follow_the_pipeline_that_runs() {
             "fold-batchnorm",
             "remove-noops",
             "dead-code",
+            "dequantize-weights",
             "legalize-tflite",
             "legalize-edgetpu",
             "dead-code",

@@ -612,8 +612,8 @@ fn bad_input_is_refused_with_exit_2() {
         ),
         (vec!["--board", "h100"], "needs calibration data"),
         (
-            vec!["--board", "zcu104-finn", "--calib", x],
-            "backend is not built yet",
+            vec!["--board", "zcu104-finn", "--io", "int8", "--calib", x],
+            "a FINN accelerator streams the integers",
         ),
     ];
     for (extra, needle) in cases {

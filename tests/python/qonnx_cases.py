@@ -3,8 +3,15 @@
 Usage:
   qonnx_cases.py make OUT     writes OUT/<case>.onnx, OUT/<case>.in.npy, OUT/<case>.out.npy
                               and OUT/cases.json (the case names)
-  qonnx_cases.py run DIR     executes every DIR/<case>.trellis.onnx (a model Trellis wrote)
-                              on DIR/<case>.in.npy, writing DIR/<case>.trellis.out.npy
+  qonnx_cases.py networks OUT
+                              writes the streamlining networks: OUT/<net>.onnx, .in.npy,
+                              .out.npy and OUT/networks.json
+  qonnx_cases.py run DIR [TAG]
+                              executes every DIR/<case>.<TAG>.onnx (a model Trellis wrote;
+                              TAG defaults to "trellis") on DIR/<case>.in.npy, writing
+                              DIR/<case>.<TAG>.out.npy
+  qonnx_cases.py exec MODEL.onnx OUT IN.npy...
+                              executes MODEL on each input, writing OUT/<k>.npy
 
 `make` also writes models Trellis must refuse (OUT/refused.json: case → a phrase of the
 error). It builds every QONNX node form Trellis imports (Quant/IntQuant with each rounding mode,
@@ -241,25 +248,158 @@ def make(out):
     print(len(cases))
 
 
-def run(folder):
+def run(folder, tag="trellis"):
     import onnx
 
     done = 0
+    suffix = f".{tag}.onnx"
     for f in sorted(os.listdir(folder)):
-        if not f.endswith(".trellis.onnx"):
+        if not f.endswith(suffix):
             continue
-        case = f[: -len(".trellis.onnx")]
+        case = f[: -len(suffix)]
         x = np.load(os.path.join(folder, f"{case}.in.npy"))
         y = execute(onnx.load(os.path.join(folder, f)), x)
-        np.save(os.path.join(folder, f"{case}.trellis.out.npy"), y)
+        np.save(os.path.join(folder, f"{case}.{tag}.out.npy"), y)
         done += 1
     print(done)
+
+
+def q(x, s, b, signed, narrow, out=None):
+    """A Quant node on x with initialisers named after it."""
+    out = out or f"{x}_q"
+    return oh.make_node("Quant", [x, s, "zero", b], [out], domain=QONNX,
+                        signed=signed, narrow=narrow, rounding_mode="ROUND"), out
+
+
+def bn(x, c, rng, inits, name, negative=False):
+    g = rng.uniform(0.5, 1.5, c)
+    if negative:
+        g[::3] *= -1  # some channels flip sign (streamlining moves the sign into the weights)
+    inits.update({f"{name}_g": g, f"{name}_b": rng.normal(0, 0.3, c),
+                  f"{name}_m": rng.normal(0, 0.3, c), f"{name}_v": rng.uniform(0.5, 2.0, c)})
+    return oh.make_node("BatchNormalization", [x, f"{name}_g", f"{name}_b", f"{name}_m", f"{name}_v"],
+                        [f"{name}_out"]), f"{name}_out"
+
+
+def cnv_net(rng, wbits, abits, size=12, batch=16):
+    """FINN's CNV conventions at toy size: 8-bit unsigned input quantiser, no padding, max
+    pool after the second convolution, BatchNorm after every layer, signed narrow (or
+    bipolar) activations, a Gemm head with transB and a BatchNorm, float logits."""
+    inits = {"zero": 0.0, "in_s": 1.0 / 255, "b8": 8.0, "bw": float(wbits), "ba": float(abits),
+             "one": 1.0}
+    nodes = []
+    n, x = q("x", "in_s", "b8", 0, 0)
+    nodes.append(n)
+    chans = [3, 8, 8, 16]
+    for i in range(3):
+        cin, cout = chans[i], chans[i + 1]
+        inits[f"w{i}"] = rng.normal(0, 0.5, (cout, cin, 3, 3))
+        inits[f"w{i}_s"] = rng.uniform(0.05, 0.2, (cout, 1, 1, 1))
+        n, w = q(f"w{i}", f"w{i}_s", "bw", 1, 1)
+        nodes.append(n)
+        nodes.append(oh.make_node("Conv", [x, w], [f"c{i}"], kernel_shape=[3, 3]))
+        n, y = bn(f"c{i}", cout, rng, inits, f"bn{i}", negative=(i == 1))
+        nodes.append(n)
+        inits[f"a{i}_s"] = 0.5 if abits > 1 else 1.0
+        n, x = q(y, f"a{i}_s", "ba", 1, 1 if abits > 1 else 0)
+        nodes.append(n)
+        if i == 1:
+            nodes.append(oh.make_node("MaxPool", [x], [f"p{i}"], kernel_shape=[2, 2], strides=[2, 2]))
+            x = f"p{i}"
+    nodes.append(oh.make_node("Flatten", [x], ["flat"]))
+    side = ((size - 4) // 2) - 2
+    k = 16 * side * side
+    inits["fc0"] = rng.normal(0, 0.5, (10, k))
+    inits["fc0_s"] = rng.uniform(0.05, 0.2, (10, 1))
+    n, w = q("fc0", "fc0_s", "bw", 1, 1)
+    nodes.append(n)
+    nodes.append(oh.make_node("Gemm", ["flat", w], ["g0"], transB=1))
+    n, y = bn("g0", 10, rng, inits, "bnf")
+    nodes.append(n)
+    inits["af_s"] = 0.5 if abits > 1 else 1.0
+    n, x = q(y, "af_s", "ba", 1, 1 if abits > 1 else 0)
+    nodes.append(n)
+    inits["fc1"] = rng.normal(0, 0.5, (4, 10))
+    inits["fc1_s"] = 0.25
+    n, w = q("fc1", "fc1_s", "bw", 1, 1)
+    nodes.append(n)
+    inits["fc1_b"] = rng.normal(0, 0.1, 4)
+    nodes.append(oh.make_node("Gemm", [x, w, "fc1_b"], ["y"], transB=1))
+    x_in = rng.uniform(0, 1, (batch, 3, size, size)).astype(np.float32)
+    return model(nodes, (batch, 3, size, size), (batch, 4), inits), x_in
+
+
+def relu_net(rng, batch=16):
+    """ReLU + unsigned 4-bit activations after padded convolutions with biases and per
+    channel weight scales, a MatMul head with a float bias."""
+    inits = {"zero": 0.0, "in_s": 1.0 / 255, "b8": 8.0, "b4": 4.0, "a_s": 0.25}
+    nodes = []
+    n, x = q("x", "in_s", "b8", 0, 0)
+    nodes.append(n)
+    chans = [3, 6, 8]
+    for i in range(2):
+        cin, cout = chans[i], chans[i + 1]
+        inits[f"w{i}"] = rng.normal(0, 0.4, (cout, cin, 3, 3))
+        inits[f"w{i}_s"] = rng.uniform(0.05, 0.15, (cout, 1, 1, 1))
+        inits[f"b{i}"] = rng.normal(0, 0.2, cout)
+        n, w = q(f"w{i}", f"w{i}_s", "b4", 1, 0)
+        nodes.append(n)
+        nodes.append(oh.make_node("Conv", [x, w, f"b{i}"], [f"c{i}"], kernel_shape=[3, 3], pads=[1, 1, 1, 1]))
+        n, y = bn(f"c{i}", cout, rng, inits, f"bn{i}", negative=(i == 0))
+        nodes.append(n)
+        nodes.append(oh.make_node("Relu", [y], [f"r{i}"]))
+        n, x = q(f"r{i}", "a_s", "b4", 0, 0)
+        nodes.append(n)
+        nodes.append(oh.make_node("MaxPool", [x], [f"p{i}"], kernel_shape=[2, 2], strides=[2, 2]))
+        x = f"p{i}"
+    nodes.append(oh.make_node("Reshape", [x, "shape"], ["flat"]))
+    inits["shape"] = None
+    k = 8 * 2 * 2
+    inits["fc"] = rng.normal(0, 0.5, (k, 3))
+    inits["fc_s"] = rng.uniform(0.1, 0.3, (1, 3))
+    n, w = q("fc", "fc_s", "b4", 1, 0)
+    nodes.append(n)
+    nodes.append(oh.make_node("MatMul", ["flat", w], ["mm"]))
+    inits["fc_b"] = rng.normal(0, 0.1, 3)
+    nodes.append(oh.make_node("Add", ["mm", "fc_b"], ["y"]))
+    x_in = rng.uniform(0, 1, (batch, 3, 8, 8)).astype(np.float32)
+    m = model(nodes, (batch, 3, 8, 8), (batch, 3), {k: v for k, v in inits.items() if v is not None})
+    m.graph.initializer.append(numpy_helper.from_array(np.array([batch, k], dtype=np.int64), "shape"))
+    return m, x_in
+
+
+def networks(out):
+    os.makedirs(out, exist_ok=True)
+    rng = np.random.default_rng(1)
+    nets = {
+        "cnv_w1a1": cnv_net(rng, 1, 1),
+        "cnv_w2a2": cnv_net(rng, 2, 2),
+        "cnv_w4a3": cnv_net(rng, 4, 3),
+        "relu_w4a4": relu_net(rng),
+    }
+    for name, (m, x) in nets.items():
+        with open(os.path.join(out, f"{name}.onnx"), "wb") as f:
+            f.write(m.SerializeToString())
+        np.save(os.path.join(out, f"{name}.in.npy"), x)
+        np.save(os.path.join(out, f"{name}.out.npy"), execute(m, x))
+    with open(os.path.join(out, "networks.json"), "w") as f:
+        json.dump(sorted(nets), f)
+    print(len(nets))
 
 
 if __name__ == "__main__":
     if sys.argv[1] == "make":
         make(sys.argv[2])
+    elif sys.argv[1] == "networks":
+        networks(sys.argv[2])
+    elif sys.argv[1] == "exec":
+        import onnx
+
+        m, out = onnx.load(sys.argv[2]), sys.argv[3]
+        os.makedirs(out, exist_ok=True)
+        for k, f in enumerate(sys.argv[4:]):
+            np.save(os.path.join(out, f"{k}.npy"), execute(m, np.load(f)))
     elif sys.argv[1] == "run":
-        run(sys.argv[2])
+        run(*sys.argv[2:4])
     else:
         raise SystemExit(__doc__)

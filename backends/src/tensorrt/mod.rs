@@ -232,6 +232,7 @@ pub fn emit(g: &Graph, o: &TensorrtOptions) -> Result<(Vec<Artefact>, Emitted), 
         qdq,
         producer_version: o.producer_version.clone(),
         doc: o.doc.clone(),
+        finn_datatypes: false,
     };
     let mut out = vec![Artefact {
         name: "model_fp32.onnx".into(),

@@ -1,0 +1,342 @@
+//! Streamlining: a quantised network rewritten until only integer matrix products and
+//! multi-threshold activations remain (Umuroglu & Jahre, arXiv:1709.04060; FINN's
+//! `Streamline`), one pass per file. [`streamline`] lists them in the order they run,
+//! after [`quant_from_annotations`] has turned a Trellis n-bit quantisation into QONNX
+//! quantisers (a QONNX model has them already):
+//!
+//! 1. [`fold_quant_weights`] — weight quantisers become integer initialisers and a `Mul`
+//!    by their scale after the product (a Gemm becomes a MatMul, a bias an `Add`);
+//! 2. [`batchnorm_to_affine`] — BatchNorm becomes `Mul` + `Add` per channel;
+//! 3. [`quant_act_to_multithreshold`] — activation quantisers become a `MultiThreshold`
+//!    that reproduces them exactly on every f32 input, then a `Mul` by their scale;
+//! 4. [`move_mul_past_linear`] — scalar `Mul`s move past MatMul, Conv, MaxPool and the
+//!    reshapes, so every product reads integers;
+//! 5. [`absorb_into_multithreshold`] — the chain of per-channel `Mul`/`Add`/ReLU between an
+//!    integer product and its `MultiThreshold` folds into integer thresholds, found by
+//!    evaluating the chain exactly at every candidate integer (rounding and clipping are
+//!    part of that search), with negative slopes moved into the weights;
+//! 6. [`collapse_multithresholds`] — a threshold reading only another's integers (a
+//!    quantised convolution output, then its quantised ReLU) composes with it into one,
+//!    moving a max pool between them out of the way;
+//! 7. [`collapse_mul_add`] — the float tail after the last product collapses to one `Mul`
+//!    and one `Add`;
+//! 8. [`check_streamlined`] — refuses, by node, any float work left that is not that tail.
+//!
+//! Numerics: passes 1–3, 5 and 6 are exact (the same f32 results on every input); 4 and 7
+//! re-associate float products, which the book measures against qonnx's execution of the
+//! original model.
+
+pub mod absorb_into_multithreshold;
+pub mod batchnorm_to_affine;
+pub mod check_streamlined;
+pub mod collapse_mul_add;
+pub mod collapse_multithresholds;
+pub mod fold_quant_weights;
+pub mod move_mul_past_linear;
+pub mod quant_act_to_multithreshold;
+pub mod quant_from_annotations;
+
+use crate::{Pass, PassError};
+use trellis_ir::{DType, Graph, NodeId, Op, Quant, QuantParams, Tensor, ValueId};
+
+/// The streamlining passes, in order, `quant-from-annotations` first.
+pub fn streamline() -> Vec<Box<dyn Pass>> {
+    vec![
+        Box::new(quant_from_annotations::QuantFromAnnotations),
+        Box::new(fold_quant_weights::FoldQuantWeights),
+        Box::new(batchnorm_to_affine::BatchnormToAffine),
+        Box::new(quant_act_to_multithreshold::QuantActToMultithreshold),
+        Box::new(move_mul_past_linear::MoveMulPastLinear),
+        Box::new(absorb_into_multithreshold::AbsorbIntoMultithreshold),
+        Box::new(collapse_multithresholds::CollapseMultithresholds),
+        Box::new(collapse_mul_add::CollapseMulAdd),
+        Box::new(crate::dead_code::DeadCode),
+        Box::new(check_streamlined::CheckStreamlined),
+    ]
+}
+
+/// A pass error on a node.
+pub(crate) fn node_error(pass: &'static str, node: &str, message: impl Into<String>) -> PassError {
+    PassError::Node {
+        pass,
+        node: node.to_string(),
+        message: message.into(),
+    }
+}
+
+/// An edit the IR refused (a bug in the pass).
+pub(crate) fn edit_error(pass: &'static str, node: &str, e: trellis_ir::IrError) -> PassError {
+    node_error(pass, node, e.to_string())
+}
+
+/// The one node reading `v` (and the slot), when `v` has exactly one reader and is not a
+/// graph output.
+pub(crate) fn only_reader(g: &Graph, v: ValueId) -> Option<(NodeId, usize)> {
+    match g.uses(v)[..] {
+        [one] if !g.outputs().contains(&v) => Some(one),
+        _ => None,
+    }
+}
+
+/// The values of a constant broadcast onto `shape` when it varies along `axis` at most:
+/// one number per index of that axis (a scalar repeats). `None` when it varies elsewhere
+/// or does not broadcast.
+pub(crate) fn per_axis(t: &Tensor, shape: &[usize], axis: usize) -> Option<Vec<f32>> {
+    let v = t.as_f32()?;
+    if t.shape.len() > shape.len() {
+        return None;
+    }
+    let off = shape.len() - t.shape.len();
+    let mut along = None;
+    for (i, &d) in t.shape.iter().enumerate() {
+        let p = off + i;
+        if d == 1 {
+            continue;
+        }
+        if p != axis || d != shape[p] {
+            return None;
+        }
+        along = Some(i);
+    }
+    let n = shape[axis];
+    Some(match along {
+        None => vec![v[0]; n],
+        Some(_) => v.to_vec(),
+    })
+}
+
+/// `v` as a constant shaped to broadcast along `axis` of a rank-`rank` tensor
+/// (`[C, 1, 1]` for axis 1 of rank 4; `[C]` for the last axis), or a scalar when every
+/// entry is the same.
+pub(crate) fn along(v: Vec<f32>, rank: usize, axis: usize) -> Tensor {
+    if v.iter().all(|x| x.to_bits() == v[0].to_bits()) {
+        return Tensor::from_f32(vec![], vec![v[0]]);
+    }
+    let mut shape = vec![1; rank - axis];
+    shape[0] = v.len();
+    Tensor::from_f32(shape, v)
+}
+
+/// Inserts `op` after value `v` (its first input `v`, then `extra`): every reader of `v`
+/// and the graph outputs read the new node's output instead. Returns that output.
+pub(crate) fn insert_after(
+    g: &mut Graph,
+    pass: &'static str,
+    v: ValueId,
+    name: &str,
+    op: Op,
+    extra: Vec<ValueId>,
+) -> Result<ValueId, PassError> {
+    let out_name = g.fresh_name(name);
+    let node_name = format!("{out_name}/op");
+    let mut inputs = vec![v];
+    inputs.extend(extra);
+    let (n, outs) = g
+        .add_node(node_name.clone(), op, inputs, vec![out_name])
+        .map_err(|e| edit_error(pass, &node_name, e))?;
+    g.replace_uses(v, outs[0]);
+    g.set_input(n, 0, v);
+    Ok(outs[0])
+}
+
+/// Adds `op` reading `inputs` under a fresh name built from `name`; returns its output.
+pub(crate) fn append(
+    g: &mut Graph,
+    pass: &'static str,
+    name: &str,
+    op: Op,
+    inputs: Vec<ValueId>,
+) -> Result<ValueId, PassError> {
+    let out_name = g.fresh_name(name);
+    let node_name = format!("{out_name}/op");
+    let (_, outs) = g
+        .add_node(node_name.clone(), op, inputs, vec![out_name])
+        .map_err(|e| edit_error(pass, &node_name, e))?;
+    Ok(outs[0])
+}
+
+/// The annotation of a value that holds integers of type `dtype` (scale 1).
+pub(crate) fn integer(dtype: DType) -> Quant {
+    Quant {
+        dtype,
+        params: QuantParams::PerTensor {
+            scale: 1.0,
+            zero_point: 0,
+        },
+    }
+}
+
+/// A fresh constant named after `base`.
+pub(crate) fn constant(g: &mut Graph, base: &str, t: Tensor) -> ValueId {
+    let name = g.fresh_name(base);
+    g.add_const(name, t)
+}
+
+/// Largest magnitude an f32 sum of integers stays exact up to.
+pub(crate) const EXACT: i64 = 1 << 24;
+
+/// The range of integers value `v` holds, when it provably holds integers that f32
+/// represents exactly: an input or constant annotated with an integer type, a
+/// `MultiThreshold` with integer scale and bias, a convolution or matrix product of such
+/// a value with annotated integer weights (every partial sum within ±2^24), and pools,
+/// reshapes and transposes of one.
+pub fn integer_range(g: &Graph, v: ValueId) -> Option<(i64, i64)> {
+    let val = g.value(v);
+    let annotated = || {
+        val.quant
+            .as_ref()
+            .filter(|q| q.is_unit())?
+            .dtype
+            .int_range()
+    };
+    let Some(p) = g.producer(v) else {
+        return annotated();
+    };
+    let node = g.node(p);
+    match &node.op {
+        Op::MultiThreshold(m) => {
+            let n = g.value(node.inputs[1]).ty.shape[1] as f32;
+            let (a, b) = (m.out_bias, m.out_bias + m.out_scale * n);
+            let int = |x: f32| x.fract() == 0.0 && x.abs() < EXACT as f32;
+            (int(a) && int(b) && int(m.out_scale)).then(|| (a.min(b) as i64, a.max(b) as i64))
+        }
+        Op::MaxPool(_) | Op::Reshape { .. } | Op::Transpose { .. } => {
+            integer_range(g, node.inputs[0])
+        }
+        Op::Conv(c) if node.inputs.len() == 2 => {
+            let (a, b) = integer_range(g, node.inputs[0])?;
+            let padded = c.pads.iter().any(|&p| p > 0);
+            let (a, b) = if padded { (a.min(0), b.max(0)) } else { (a, b) };
+            let w = g.const_of(node.inputs[1])?;
+            g.value(node.inputs[1]).quant.as_ref()?;
+            let m = w.shape[0];
+            product_range(w.as_f32()?, m, w.numel() / m, 1, (a, b))
+        }
+        Op::MatMul => {
+            let (a, b) = integer_range(g, node.inputs[0])?;
+            let w = g.const_of(node.inputs[1])?;
+            g.value(node.inputs[1]).quant.as_ref()?;
+            if w.shape.len() != 2 {
+                return None;
+            }
+            let (k, n) = (w.shape[0], w.shape[1]);
+            product_range(w.as_f32()?, n, k, n, (a, b))
+        }
+        _ => None,
+    }
+}
+
+/// The range of `Σ w·x` over the `outputs` weight rows (row `o`'s `k` weights at
+/// `o·(stride == 1 ? k : 1) + i·stride`) for `x` in `a..=b`, when every partial sum is
+/// within ±2^24.
+fn product_range(
+    w: &[f32],
+    outputs: usize,
+    k: usize,
+    stride: usize,
+    (a, b): (i64, i64),
+) -> Option<(i64, i64)> {
+    let (mut lo, mut hi) = (i64::MAX, i64::MIN);
+    for o in 0..outputs {
+        let (mut l, mut h, mut mag) = (0i64, 0i64, 0i64);
+        for i in 0..k {
+            let wv = w[if stride == 1 {
+                o * k + i
+            } else {
+                i * stride + o
+            }];
+            if wv.fract() != 0.0 {
+                return None;
+            }
+            let wv = wv as i64;
+            let (p, q) = (wv * a, wv * b);
+            l += p.min(q);
+            h += p.max(q);
+            mag += p.abs().max(q.abs());
+        }
+        if mag > EXACT {
+            return None;
+        }
+        lo = lo.min(l);
+        hi = hi.max(h);
+    }
+    (outputs > 0).then_some((lo, hi))
+}
+
+/// An f32 as a key that orders like the number (−∞ first, +∞ last; NaN excluded).
+fn key(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b >> 31 == 1 { !b } else { b | 0x8000_0000 }
+}
+
+/// The f32 of a [`key`].
+fn unkey(k: u32) -> f32 {
+    f32::from_bits(if k >> 31 == 1 { k & 0x7fff_ffff } else { !k })
+}
+
+/// The least f32 `x` (−∞ and +∞ included) for which the monotone predicate holds; `None`
+/// when it holds nowhere.
+pub(crate) fn least_f32(pred: impl Fn(f32) -> bool) -> Option<f32> {
+    let (mut lo, mut hi) = (key(f32::NEG_INFINITY), key(f32::INFINITY));
+    if !pred(unkey(hi)) {
+        return None;
+    }
+    if pred(unkey(lo)) {
+        return Some(f32::NEG_INFINITY);
+    }
+    // pred(lo) false, pred(hi) true
+    while hi - lo > 1 {
+        let mid = lo + (hi - lo) / 2;
+        if pred(unkey(mid)) {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    Some(unkey(hi))
+}
+
+/// The least integer of `lo..=hi` for which the monotone predicate holds, `hi + 1` when
+/// none does.
+pub(crate) fn least_int(lo: i64, hi: i64, pred: impl Fn(i64) -> bool) -> i64 {
+    if pred(lo) {
+        return lo;
+    }
+    let (mut a, mut b) = (lo, hi + 1); // pred(a) false; b is the answer if pred holds nowhere below
+    while b - a > 1 {
+        let mid = a + (b - a) / 2;
+        if pred(mid) {
+            b = mid;
+        } else {
+            a = mid;
+        }
+    }
+    b
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn searches_find_the_least_point() {
+        assert_eq!(least_f32(|x| x >= 0.25), Some(0.25));
+        assert_eq!(
+            least_f32(|x| x > 0.25),
+            Some(f32::from_bits(0.25f32.to_bits() + 1))
+        );
+        assert_eq!(least_f32(|x| x >= -3.0), Some(-3.0));
+        assert_eq!(least_f32(|_| true), Some(f32::NEG_INFINITY));
+        assert_eq!(least_f32(|_| false), None);
+        assert_eq!(least_f32(|x| x > 0.0), Some(f32::from_bits(1)));
+        assert_eq!(least_int(-10, 10, |v| v >= 3), 3);
+        assert_eq!(least_int(-10, 10, |v| v >= 30), 11);
+        assert_eq!(least_int(-10, 10, |_| true), -10);
+        let keys: Vec<f32> = [-1.5f32, -0.0, 0.0, 1e-30, 2.0]
+            .iter()
+            .map(|&x| unkey(key(x)))
+            .collect();
+        assert_eq!(keys, [-1.5, -0.0, 0.0, 1e-30, 2.0]);
+        assert!(key(-1.5) < key(-0.0) && key(-0.0) < key(0.0) && key(0.0) < key(1e-30));
+    }
+}

@@ -1,0 +1,141 @@
+//! `move-mul-past-linear`: a `Mul` by a constant moves behind the linear operation that
+//! reads it, so that the operation reads the integers before the scale: a scalar past
+//! `Conv` and `MatMul` (`(x·a)·W = (x·W)·a`; a convolution's bias becomes an `Add` after
+//! it), past `Reshape` and `Transpose`; a scalar or per-channel positive factor past
+//! `MaxPool` (`max(a·x) = a·max(x)` for `a > 0`). Repeats until nothing moves, so a scale
+//! travels past a pool and then a convolution. FINN's `MoveScalarMulPastMatMul`,
+//! `MoveScalarMulPastConv`, `MoveMulPastMaxPool` and `MoveScalarLinearPastInvariants`.
+//!
+//! Numerics: exact past the pool and the reshapes; past a product it re-associates float
+//! multiplications (the product of integers is then exact, the scale rounds once).
+
+use super::{along, constant, edit_error, insert_after, only_reader, per_axis};
+use crate::{Pass, PassError};
+use trellis_ir::{BinaryOp, Graph, NodeId, Op, Tensor, ValueId};
+
+const PASS: &str = "move-mul-past-linear";
+
+/// Moves constant multiplications behind linear operations.
+pub struct MoveMulPastLinear;
+
+impl Pass for MoveMulPastLinear {
+    fn name(&self) -> &'static str {
+        PASS
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        let mut changed = false;
+        loop {
+            let mut moved = false;
+            for n in crate::order(g)? {
+                if g.contains_node(n) && try_move(g, n)? {
+                    moved = true;
+                }
+            }
+            if !moved {
+                return Ok(changed);
+            }
+            changed = true;
+        }
+    }
+}
+
+/// The data input and the constant of a `Mul` by a constant.
+pub(crate) fn mul_by_const(g: &Graph, n: NodeId) -> Option<(ValueId, Tensor)> {
+    let node = g.node(n);
+    if node.op != Op::Binary(BinaryOp::Mul) {
+        return None;
+    }
+    let (a, b) = (node.inputs[0], node.inputs[1]);
+    match (g.const_of(a), g.const_of(b)) {
+        (None, Some(c)) => Some((a, (**c).clone())),
+        (Some(c), None) => Some((b, (**c).clone())),
+        _ => None,
+    }
+}
+
+fn try_move(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let Some((x, c)) = mul_by_const(g, n) else {
+        return Ok(false);
+    };
+    let node = g.node(n).clone();
+    let y = node.outputs[0];
+    // the product must keep x's shape (the constant only scales it)
+    if g.value(y).ty.shape != g.value(x).ty.shape {
+        return Ok(false);
+    }
+    let Some((r, slot)) = only_reader(g, y) else {
+        return Ok(false);
+    };
+    let reader = g.node(r).clone();
+    let scalar = c.numel() == 1
+        || per_axis(&c, &g.value(x).ty.shape, 1.min(g.value(x).ty.rank() - 1))
+            .is_some_and(|v| v.iter().all(|a| a.to_bits() == v[0].to_bits()));
+    let c = if scalar && c.numel() > 1 {
+        let first = c.as_f32().map_or(1.0, |v| v[0]);
+        Tensor::from_f32(vec![], vec![first])
+    } else {
+        c
+    };
+    let shape = g.value(x).ty.shape.clone();
+    let factor: Tensor = match &reader.op {
+        Op::Conv(_) | Op::MatMul if slot == 0 && scalar => c.clone(),
+        Op::Reshape { .. } | Op::Transpose { .. } if scalar => c.clone(),
+        Op::MaxPool(_) if shape.len() == 4 => match per_axis(&c, &shape, 1) {
+            Some(v) if v.iter().all(|&a| a > 0.0) => {
+                if scalar {
+                    c.clone()
+                } else {
+                    along(v, 4, 1)
+                }
+            }
+            _ => return Ok(false),
+        },
+        _ => return Ok(false),
+    };
+    // the reader reads x; its output gets the factor (and a convolution's bias after it)
+    let bias = match reader.op {
+        Op::Conv(_) => reader.inputs.get(2).copied(),
+        _ => None,
+    };
+    if let Some(b) = bias {
+        if g.const_of(b).is_none() {
+            return Ok(false);
+        }
+        g.set_inputs(r, vec![x, reader.inputs[1]]);
+    } else {
+        g.set_input(r, slot, x);
+    }
+    let out = reader.outputs[0];
+    let base = g.value(out).name.clone();
+    let fc = constant(g, &format!("{}.moved_scale", node.name), factor);
+    let scaled = insert_after(
+        g,
+        PASS,
+        out,
+        &format!("{base}.scaled"),
+        Op::Binary(BinaryOp::Mul),
+        vec![fc],
+    )?;
+    if let Some(b) = bias {
+        let bt = g
+            .const_of(b)
+            .expect("checked")
+            .as_f32()
+            .unwrap_or_default()
+            .to_vec();
+        let rank = g.value(out).ty.rank();
+        let bc = constant(g, &format!("{}.bias", reader.name), along(bt, rank, 1));
+        insert_after(
+            g,
+            PASS,
+            scaled,
+            &format!("{base}.biased"),
+            Op::Binary(BinaryOp::Add),
+            vec![bc],
+        )?;
+    }
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    Ok(true)
+}

@@ -1,0 +1,186 @@
+//! `quant-act-to-multithreshold`: a QONNX quantiser of an activation (`Quant` or
+//! `BipolarQuant` whose data input is computed) becomes a `MultiThreshold` giving the
+//! integer it selects, then a `Mul` by its scale.
+//!
+//! Each threshold is the least f32 at which the quantiser reaches the next integer,
+//! found by searching the f32 numbers with the quantiser itself (qonnx's steps: divide by
+//! the scale, add the zero point, clamp, round), so the thresholds reproduce it exactly on
+//! every f32 input, whatever its rounding mode — FINN's `scale · (t + ½)` formula rounds
+//! ties up, which a `ROUND` (ties to even) quantiser does not. The `MultiThreshold` counts
+//! from the range's low end (`out_bias = min − zero point`); a 1-bit signed quantiser and
+//! `BipolarQuant` give FINN's bipolar form (one threshold, `out_scale` 2, `out_bias` −1).
+//!
+//! Refused, by node: a scale that is not positive and finite, scales or zero points that
+//! vary along other axes than the channels (axis 1), a zero point that is not one integer.
+
+use super::{along, constant, edit_error, insert_after, least_f32, node_error, per_axis};
+use crate::{Pass, PassError};
+use trellis_interp::qonnx::round;
+use trellis_ir::{BinaryOp, DType, Graph, IntQuant, MultiThreshold, Op, Tensor};
+
+const PASS: &str = "quant-act-to-multithreshold";
+
+/// Replaces activation quantisers by thresholds and a scale.
+pub struct QuantActToMultithreshold;
+
+impl Pass for QuantActToMultithreshold {
+    fn name(&self) -> &'static str {
+        PASS
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        let mut changed = false;
+        for n in crate::order(g)? {
+            let node = g.node(n).clone();
+            let quant = match node.op {
+                Op::Quant(q) => Some(q),
+                Op::BipolarQuant => None,
+                _ => continue,
+            };
+            let x = node.inputs[0];
+            if g.const_of(x).is_some() {
+                continue; // a weight: fold-quant-weights' work
+            }
+            let fail = |m: String| node_error(PASS, &node.name, m);
+            let shape = g.value(x).ty.shape.clone();
+            let axis = usize::from(shape.len() > 1);
+            let param = |i: usize, what: &str| -> Result<Vec<f32>, PassError> {
+                let t = g
+                    .const_of(node.inputs[i])
+                    .ok_or_else(|| fail(format!("its {what} is computed, not a constant")))?;
+                per_axis(t, &shape, axis).ok_or_else(|| {
+                    fail(format!(
+                        "its {what} varies along an axis other than the channels (axis {axis})"
+                    ))
+                })
+            };
+            let scale = param(1, "scale")?;
+            if let Some(s) = scale.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+                return Err(fail(format!("its scale {s} is not positive and finite")));
+            }
+            let (zero, bits) = match quant {
+                Some(_) => {
+                    let z = param(2, "zero point")?;
+                    let b = g
+                        .const_of(node.inputs[3])
+                        .ok_or_else(|| fail("its bit width is computed".into()))?
+                        .to_f64_vec()[0] as u32;
+                    if z.iter().any(|&v| v != z[0] || v.fract() != 0.0) {
+                        return Err(fail(
+                            "its zero point is not one integer for all channels".into(),
+                        ));
+                    }
+                    (z[0], b)
+                }
+                None => (0.0, 1),
+            };
+            let bipolar = bits == 1 && quant.is_none_or(|q| q.signed);
+            let (mt, rows) = if bipolar {
+                let rows = scale
+                    .iter()
+                    .map(|&s| vec![least_f32(|v| v / s + zero >= 0.0).unwrap_or(f32::INFINITY)])
+                    .collect();
+                let mt = MultiThreshold {
+                    out_dtype: DType::Bipolar,
+                    out_scale: 2.0,
+                    out_bias: -1.0,
+                    channel_axis: axis,
+                };
+                (mt, rows)
+            } else {
+                let q = quant.expect("not bipolar: a Quant");
+                let (lo, hi) = q.range(bits);
+                let rows = scale
+                    .iter()
+                    .map(|&s| levels(&q, s, zero, lo as f32, hi as f32))
+                    .collect();
+                let (blo, bhi) = (lo - zero as f64, hi - zero as f64);
+                let out_dtype = int_type(blo, bhi)
+                    .ok_or_else(|| fail(format!("its range {blo}..={bhi} has no integer type")))?;
+                let mt = MultiThreshold {
+                    out_dtype,
+                    out_scale: 1.0,
+                    out_bias: blo as f32,
+                    channel_axis: axis,
+                };
+                (mt, rows)
+            };
+            let thresholds = threshold_tensor(rows);
+            let t = constant(g, &format!("{}.thresholds", node.name), thresholds);
+            let y = node.outputs[0];
+            let base = g.value(y).name.clone();
+            let out_name = g.fresh_name(&format!("{base}.int"));
+            let (_, outs) = g
+                .add_node(
+                    node.name.clone() + "/thresholds",
+                    Op::MultiThreshold(mt),
+                    vec![x, t],
+                    vec![out_name],
+                )
+                .map_err(|e| edit_error(PASS, &node.name, e))?;
+            g.value_mut(outs[0]).quant = Some(super::integer(mt.out_dtype));
+            g.replace_uses(y, outs[0]);
+            if scale.iter().any(|&s| s != 1.0) {
+                let sc = constant(
+                    g,
+                    &format!("{}.scale", node.name),
+                    along(scale, shape.len(), axis),
+                );
+                insert_after(
+                    g,
+                    PASS,
+                    outs[0],
+                    &format!("{base}.scaled"),
+                    Op::Binary(BinaryOp::Mul),
+                    vec![sc],
+                )?;
+            }
+            g.remove_node(n)
+                .map_err(|e| edit_error(PASS, &node.name, e))?;
+            changed = true;
+        }
+        Ok(changed)
+    }
+}
+
+/// The thresholds of one channel: for each integer above the range's low end, the least
+/// f32 the quantiser maps to it or higher.
+fn levels(q: &IntQuant, s: f32, z: f32, lo: f32, hi: f32) -> Vec<f32> {
+    let level = |v: f32| {
+        let mut y = v / s + z;
+        if y > hi {
+            y = hi;
+        }
+        if y < lo {
+            y = lo;
+        }
+        round(q.rounding, y)
+    };
+    let n = (hi - lo) as usize;
+    (1..=n)
+        .map(|k| {
+            let target = lo + k as f32;
+            least_f32(|v| level(v) >= target).unwrap_or(f32::INFINITY)
+        })
+        .collect()
+}
+
+/// `[C, N]` thresholds, or `[1, N]` when every channel has the same.
+fn threshold_tensor(rows: Vec<Vec<f32>>) -> Tensor {
+    let n = rows[0].len();
+    if rows.iter().all(|r| r == &rows[0]) {
+        return Tensor::from_f32(vec![1, n], rows[0].clone());
+    }
+    let c = rows.len();
+    Tensor::from_f32(vec![c, n], rows.concat())
+}
+
+/// The narrowest integer type holding `lo..=hi`.
+pub(crate) fn int_type(lo: f64, hi: f64) -> Option<DType> {
+    let signed = lo < 0.0;
+    (1..=32u8).find_map(|b| {
+        let d = DType::int(b, signed)?;
+        let (a, z) = d.int_range()?;
+        (a as f64 <= lo && hi <= z as f64).then_some(d)
+    })
+}

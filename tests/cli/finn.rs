@@ -1,0 +1,252 @@
+//! `trellis compile --board zcu104-finn`: the streamlined FINN-ONNX bundle.
+//!
+//! * Post-training path: the RG2C CNV quantised by Trellis' n-bit scheme at w4a4, w2a2 and
+//!   w1a1, streamlined; `model_streamlined.onnx` executed by qonnx 1.0.0
+//!   (`tests/python/qonnx_cases.py exec`) and by `trellis run` gives, on eight inputs, the
+//!   bits of the n-bit Q/DQ simulation (`quantize --scheme nbit` + `run`): quantisers
+//!   become exact thresholds, consecutive ones compose, and every product reads integers.
+//! * QONNX path: a Brevitas-style QONNX CNV compiles without calibration (its quantisers
+//!   are its own; the report says `qonnx`), `--dump-after` shows each streamlining pass,
+//!   and the bundle is byte-identical at 1 and 2 threads.
+//! * Refusals: a QONNX activation quantiser on a board whose target cannot stream it
+//!   (exit 2, naming the node, nothing written); `--io int8` on the FINN board.
+
+mod common;
+
+use common::{assert_bad_input, ok, python, root, scratch, trellis};
+use std::path::Path;
+
+fn report(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
+}
+
+fn npy_f32(path: &Path) -> Vec<u32> {
+    let bytes = std::fs::read(path).unwrap();
+    let t = trellis::npy::read(&bytes).unwrap();
+    t.as_f32().unwrap().iter().map(|v| v.to_bits()).collect()
+}
+
+fn script(args: &[&str]) {
+    let o = std::process::Command::new(python())
+        .arg(root().join("tests/python/qonnx_cases.py"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("python runs");
+    assert!(
+        o.status.success(),
+        "qonnx_cases.py {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// Eight inputs for the RG2C CNV: its sample and seven seeded normal images.
+fn inputs(dir: &Path) -> Vec<String> {
+    std::fs::create_dir_all(dir).unwrap();
+    let code = format!(
+        "import numpy as np, shutil\nrng=np.random.default_rng(3)\nshutil.copy('models/rg2c_cnv/sample.input.npy', '{d}/0.npy')\nfor k in range(1, 8): np.save('{d}/%d.npy' % k, rng.normal(0, 1, (1, 3, 32, 32)).astype(np.float32))",
+        d = dir.display()
+    );
+    let o = std::process::Command::new(python())
+        .args(["-c", &code])
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    (0..8)
+        .map(|k| dir.join(format!("{k}.npy")).display().to_string())
+        .collect()
+}
+
+#[test]
+fn post_training_nbit_streamlines_to_the_bits_of_its_simulation() {
+    let base = scratch("finn", "ptq");
+    let ins = inputs(&base.join("inputs"));
+    for (precision, w, a) in [("w4a4", "4", "4"), ("w2a2", "2", "2"), ("w1a1", "1", "1")] {
+        let bundle = base.join(precision);
+        let b = bundle.to_str().unwrap();
+        ok(&trellis(&[
+            "compile",
+            "models/rg2c_cnv",
+            "--board",
+            "zcu104-finn",
+            "--precision",
+            precision,
+            "--calib",
+            "models/data/rg2c/calib",
+            "--out",
+            b,
+        ]));
+        let r = report(&bundle);
+        assert_eq!(r["quantised_by"], "nbit");
+        assert_eq!(r["precision"], precision);
+        let ops: Vec<&str> = r["streamlined_ops"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        for op in &ops {
+            assert!(
+                [
+                    "Conv",
+                    "MatMul",
+                    "MaxPool",
+                    "Mul",
+                    "Add",
+                    "MultiThreshold",
+                    "Reshape"
+                ]
+                .contains(op),
+                "{precision}: {op} left after streamlining"
+            );
+        }
+        // every threshold after the first reads integers
+        let th = r["thresholds"].as_object().unwrap();
+        let float_inputs = th.values().filter(|t| t["input_range"].is_null()).count();
+        assert_eq!(float_inputs, 1, "{precision}: {th:?}");
+        let q = base.join(format!("{precision}_quantised"));
+        ok(&trellis(&[
+            "quantize",
+            "models/rg2c_cnv",
+            "--scheme",
+            "nbit",
+            "--weight-bits",
+            w,
+            "--act-bits",
+            a,
+            "--calib",
+            "models/data/rg2c/calib",
+            "--out",
+            q.to_str().unwrap(),
+        ]));
+        let model = bundle.join("model_streamlined.onnx");
+        let theirs = base.join(format!("{precision}_qonnx"));
+        let mut args = vec!["exec", model.to_str().unwrap(), theirs.to_str().unwrap()];
+        args.extend(ins.iter().map(String::as_str));
+        script(&args);
+        for (k, x) in ins.iter().enumerate() {
+            let sim = base.join(format!("{precision}_sim_{k}"));
+            let ours = base.join(format!("{precision}_ours_{k}"));
+            ok(&trellis(&[
+                "run",
+                q.to_str().unwrap(),
+                "--input",
+                x,
+                "--out",
+                sim.to_str().unwrap(),
+            ]));
+            ok(&trellis(&[
+                "run",
+                model.to_str().unwrap(),
+                "--input",
+                x,
+                "--out",
+                ours.to_str().unwrap(),
+            ]));
+            let want = npy_f32(&sim.join("0.npy"));
+            assert_eq!(
+                npy_f32(&theirs.join(format!("{k}.npy"))),
+                want,
+                "{precision}: qonnx, input {k}"
+            );
+            assert_eq!(
+                npy_f32(&ours.join("0.npy")),
+                want,
+                "{precision}: trellis run, input {k}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_qonnx_model_compiles_as_it_is_quantised() {
+    let base = scratch("finn", "qonnx");
+    script(&["networks", base.to_str().unwrap()]);
+    let m = base.join("cnv_w2a2.onnx");
+    let m = m.to_str().unwrap();
+    let mut bundles = Vec::new();
+    for threads in ["1", "2"] {
+        let out = base.join(format!("bundle_{threads}"));
+        let o = trellis(&[
+            "compile",
+            m,
+            "--board",
+            "zcu104-finn",
+            "--threads",
+            threads,
+            "--dump-after",
+            "absorb-into-multithreshold",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let dump = ok(&o);
+        assert!(
+            dump.contains("// IR after absorb-into-multithreshold")
+                && dump.contains("MultiThreshold"),
+            "{dump}"
+        );
+        let r = report(&out);
+        assert_eq!(r["precision"], "qonnx");
+        assert_eq!(r["quantised_by"], "qonnx");
+        assert_eq!(r["thresholds"].as_object().unwrap().len(), 5);
+        bundles.push(std::fs::read(out.join("model_streamlined.onnx")).unwrap());
+    }
+    assert_eq!(bundles[0], bundles[1], "thread count changed the bundle");
+    // --precision does not apply to a model with its own quantisers: said, not silent
+    let out = base.join("bundle_precision");
+    let o = trellis(&[
+        "compile",
+        m,
+        "--board",
+        "zcu104-finn",
+        "--precision",
+        "w8a8",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    ok(&o);
+    assert!(
+        report(&out)["warnings"][0]
+            .as_str()
+            .unwrap()
+            .contains("--precision w8a8 is not applied"),
+        "{}",
+        report(&out)
+    );
+    // a board whose target has no form for an activation quantiser refuses, by node
+    for board in ["cpu-tflite", "jetson-nano-4gb", "zcu104"] {
+        let out = base.join(format!("refused_{board}"));
+        let o = trellis(&[
+            "compile",
+            m,
+            "--board",
+            board,
+            "--precision",
+            if board == "zcu104" { "int8" } else { "fp32" },
+            "--calib",
+            "models/data/rg2c/calib",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_bad_input(&o, "quantises an activation the QONNX way");
+        assert!(
+            !out.exists(),
+            "{board}: a refused compile wrote {}",
+            out.display()
+        );
+    }
+    assert_bad_input(
+        &trellis(&[
+            "compile",
+            m,
+            "--board",
+            "zcu104-finn",
+            "--io",
+            "int8",
+            "--out",
+            base.join("io").to_str().unwrap(),
+        ]),
+        "a FINN accelerator streams",
+    );
+}

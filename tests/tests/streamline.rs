@@ -1,0 +1,155 @@
+//! Streamlining against qonnx's executor.
+//!
+//! `tests/python/qonnx_cases.py networks` builds QONNX networks in the shapes Brevitas
+//! exports for FINN — CNV-style stacks at 1/1, 2/2 and 4/3 bits (8-bit unsigned input
+//! quantiser, quantised weights per output channel, BatchNorm with negative scales on
+//! some channels, signed narrow or bipolar activations, a max pool, Gemm heads with
+//! `transB`) and a ReLU stack (padded convolutions with biases, unsigned 4-bit
+//! activations, a MatMul head with a float bias) — and records qonnx's outputs on 16
+//! random images each. For every network:
+//!
+//! * Trellis' import runs to qonnx's bits;
+//! * the streamlining passes leave only multi-thresholds, products of integers with
+//!   integer weights, pools, reshapes and the float tail of the logits;
+//! * the streamlined graph gives qonnx's logits of the original model to within the
+//!   re-association of the tail's one float product (4 ulps of the peak) and the same
+//!   class for every image — a single quantised value that differed inside would move a
+//!   logit by a whole activation step times a weight, far beyond that;
+//! * written as FINN-ONNX and executed by qonnx, the streamlined graph gives Trellis'
+//!   streamlined outputs bit for bit (integer products are exact in any summation order).
+//!
+//! The IR before and after each pass on the 2/2-bit CNV is an insta snapshot (the book's
+//! Streamlining chapter shows it).
+
+use std::path::Path;
+use std::process::Command;
+use trellis_frontend::{ImportOptions, load_file};
+use trellis_ir::{Graph, Op};
+use trellis_onnx::export::{ExportOptions, export};
+use trellis_passes::{NoObserver, PassManager, PassObserver};
+use trellis_tests::{python, read_npy, repo_root, same_bits};
+
+fn script(args: &[&str]) -> String {
+    let out = Command::new(python())
+        .arg(repo_root().join("tests/python/qonnx_cases.py"))
+        .args(args)
+        .output()
+        .expect("python runs");
+    assert!(
+        out.status.success(),
+        "qonnx_cases.py {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).trim().to_string()
+}
+
+fn argmax(row: &[f32]) -> usize {
+    (0..row.len())
+        .max_by(|&a, &b| row[a].total_cmp(&row[b]).then(b.cmp(&a)))
+        .unwrap()
+}
+
+/// Records the printed IR after every pass.
+struct Record(String);
+
+impl PassObserver for Record {
+    fn after(&mut self, pass: &str, g: &Graph) {
+        self.0 += &format!("// after {pass}\n{}\n", trellis_ir::print(g));
+    }
+}
+
+fn import(dir: &Path, name: &str) -> Graph {
+    let mut g = load_file(&dir.join(format!("{name}.onnx")), &ImportOptions::default())
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+    trellis_passes::canonicalize()
+        .run(&mut g, &mut NoObserver)
+        .unwrap();
+    g
+}
+
+#[test]
+fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("qonnx_networks");
+    let _ = std::fs::remove_dir_all(&dir);
+    script(&["networks", dir.to_str().unwrap()]);
+    let names: Vec<String> =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("networks.json")).unwrap()).unwrap();
+    assert_eq!(names.len(), 4);
+    let mut streamlined = Vec::new();
+    for name in &names {
+        let mut g = import(&dir, name);
+        let x = read_npy(&dir.join(format!("{name}.in.npy")));
+        let want = read_npy(&dir.join(format!("{name}.out.npy")));
+        let before = trellis_interp::run(&g, std::slice::from_ref(&x)).unwrap();
+        assert!(
+            same_bits(&before[0], &want),
+            "{name}: import differs from qonnx"
+        );
+        let mut record = Record(String::new());
+        PassManager::new(trellis_passes::streamline::streamline())
+            .run(&mut g, &mut record)
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        if name == "cnv_w2a2" {
+            insta::assert_snapshot!("streamline_cnv_w2a2", record.0);
+        }
+        let mut products = 0;
+        for n in g.topo_order().unwrap() {
+            let node = g.node(n);
+            match &node.op {
+                Op::Conv(_) | Op::MatMul => {
+                    products += 1;
+                    let w = g.value(node.inputs[1]);
+                    assert!(
+                        w.quant.is_some(),
+                        "{name}: {} reads float weights",
+                        node.name
+                    );
+                }
+                Op::MultiThreshold(_) | Op::MaxPool(_) | Op::Reshape { .. } => {}
+                Op::Binary(_) => {}
+                other => panic!(
+                    "{name}: {} ({}) left after streamlining",
+                    node.name,
+                    other.kind()
+                ),
+            }
+        }
+        assert!(products >= 3, "{name}: {products} products");
+        let got = trellis_interp::run(&g, std::slice::from_ref(&x)).unwrap();
+        let (gv, wv) = (got[0].as_f32().unwrap(), want.as_f32().unwrap());
+        let peak = wv.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let tol = 4.0 * f32::EPSILON * peak;
+        for (i, (a, b)) in gv.iter().zip(wv).enumerate() {
+            assert!(
+                (a - b).abs() <= tol,
+                "{name}: logit {i}: {a} vs qonnx {b} (tolerance {tol:e})"
+            );
+        }
+        let classes = want.shape[1];
+        for (r, (a, b)) in gv.chunks(classes).zip(wv.chunks(classes)).enumerate() {
+            assert_eq!(argmax(a), argmax(b), "{name}: image {r} changes class");
+        }
+        let bytes = export(
+            &g,
+            &ExportOptions {
+                opset: 13,
+                finn_datatypes: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        std::fs::write(dir.join(format!("{name}.streamlined.onnx")), bytes).unwrap();
+        streamlined.push((name.clone(), got.into_iter().next().unwrap()));
+    }
+    let ran: usize = script(&["run", dir.to_str().unwrap(), "streamlined"])
+        .parse()
+        .unwrap();
+    assert_eq!(ran, names.len());
+    for (name, ours) in streamlined {
+        let theirs = read_npy(&dir.join(format!("{name}.streamlined.out.npy")));
+        assert!(
+            same_bits(&ours, &theirs),
+            "{name}: qonnx executes the streamlined FINN-ONNX differently"
+        );
+    }
+}
