@@ -103,8 +103,10 @@ pub struct QuantizeArgs {
     /// `trellis`: the folder above, which `eval`, `run` and `inspect` read; `qdq`: also
     /// model_qdq.onnx (+ its dump model_qdq.onnx.txt), the quantised model as standard
     /// ONNX QuantizeLinear/DequantizeLinear pairs that onnxruntime runs, computing what
-    /// `trellis run DIR --qdq` computes.
-    #[arg(long, value_parser = ["trellis", "qdq"], default_value = "trellis")]
+    /// `trellis run DIR --qdq` computes; `qonnx` (the nbit scheme): also model_qonnx.onnx
+    /// (+ model_qonnx.onnx.txt), the quantised model as standard QONNX `Quant` /
+    /// `BipolarQuant` nodes that qonnx's executor and FINN's flow read, computing the same.
+    #[arg(long, value_parser = ["trellis", "qdq", "qonnx"], default_value = "trellis")]
     format: String,
     #[command(flatten)]
     dumps: DumpArgs,
@@ -137,6 +139,12 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         Some(s) => s,
         None => return Err(bad(anyhow::anyhow!("no scheme {:?}", a.scheme))),
     };
+    if a.format == "qonnx" && !matches!(scheme, Scheme::Nbit { .. }) {
+        return Err(bad(anyhow::anyhow!(
+            "--format qonnx writes the nbit scheme's n-bit grids as QONNX quantisers; the {} scheme's integer kernels have no QONNX form (use --format qdq)",
+            scheme.name()
+        )));
+    }
     output::check_replaceable(&a.out)
         .map_err(|e| bad(anyhow::anyhow!("cannot write {}: {e}", a.out.display())))?;
     let job = QuantizeJob {
@@ -150,6 +158,7 @@ fn quantize(a: QuantizeArgs) -> Result<(), Failure> {
         overlap: a.overlap,
         eval: a.eval.clone(),
         qdq: a.format == "qdq",
+        qonnx: a.format == "qonnx",
     };
     let mut dumps = a.dumps.dumps();
     let outcome =

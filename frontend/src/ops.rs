@@ -614,6 +614,31 @@ import_table! {
                 vec![x],
             )
         },
+        "TopK" => {
+            let x = cx.arg(0)?;
+            let r = cx.ty(&x).rank();
+            let axis = norm_axis(a.int_or("axis", -1), r)?;
+            let k = if opset < 10 {
+                a.int("k").ok_or_else(|| OpError::Bad("attribute k is required".into()))?
+            } else {
+                match cx.const_in(1)?.to_i64_vec()[..] {
+                    [k] => k,
+                    _ => return bad("k must be one number"),
+                }
+            };
+            if k < 1 {
+                return bad(format!("k {k} must be positive"));
+            }
+            cx.emit(
+                Op::TopK {
+                    k: k as usize,
+                    axis,
+                    largest: a.int_or("largest", 1) != 0,
+                    sorted: a.int_or("sorted", 1) != 0,
+                },
+                vec![x],
+            )
+        },
         "Dropout" => {
             if cx.node.output.len() > 1 && !cx.node.output[1].is_empty() {
                 // The mask is all true in inference.

@@ -3,7 +3,8 @@
 //! write them, plus FINN-ONNX's `quantization_annotation` data types.
 //!
 //! Attributes are read as qonnx reads them: `signed` and `narrow` of `Quant`,
-//! `rounding_mode` of `Trunc` and `out_dtype` of `MultiThreshold` are required; the
+//! `rounding_mode` of `Trunc` and `out_dtype` of `MultiThreshold` are required (and
+//! `kernel_size`/`stride` of `Im2Col`, the window of `MaxPoolNHWC`); the
 //! `Trunc` version follows the domain's opset in the model (1, or 2 from opset 2 on);
 //! a `MultiThreshold` without `data_layout` takes qonnx 1.0.0's guess by rank (2: `NC`,
 //! 3: `NWC`, 4: `NCHW`). Quantisers of constants are kept as nodes, not folded, so that
@@ -25,12 +26,15 @@ pub const DOMAINS: [&str; 4] = [
 ];
 
 /// Op types of those domains that Trellis imports.
-pub const SUPPORTED: [&str; 5] = [
+pub const SUPPORTED: [&str; 8] = [
     "BipolarQuant",
+    "Im2Col",
     "IntQuant",
+    "MaxPoolNHWC",
     "MultiThreshold",
     "Quant",
     "Trunc",
+    "XnorPopcountMatMul",
 ];
 
 /// True for a domain of [`DOMAINS`].
@@ -128,6 +132,62 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>, opset: i64) -> R<Vec<Val>> {
                 channel_axis,
             })
         }
+        "Im2Col" => {
+            let a = cx.attrs();
+            let pair = |name: &str, default: Option<[usize; 2]>| -> R<[usize; 2]> {
+                match a.ints(name) {
+                    Some(v) if v.len() == 2 && v.iter().all(|&x| (1..1 << 20).contains(&x)) => {
+                        Ok([v[0] as usize, v[1] as usize])
+                    }
+                    Some(v) => bad(format!("{name} {v:?} must be two positive numbers")),
+                    None => {
+                        default.ok_or_else(|| OpError::Bad(format!("attribute {name} is required")))
+                    }
+                }
+            };
+            let pads = match a.ints("pad_amount") {
+                None => [0; 4],
+                Some(v) if v.len() == 4 && v.iter().all(|&x| (0..1 << 20).contains(&x)) => {
+                    [v[0] as usize, v[1] as usize, v[2] as usize, v[3] as usize]
+                }
+                Some(v) => {
+                    return bad(format!(
+                        "pad_amount {v:?} must be four non-negative numbers"
+                    ));
+                }
+            };
+            Op::Im2Col(trellis_ir::Im2Col {
+                kernel: pair("kernel_size", None)?,
+                strides: pair("stride", None)?,
+                pads,
+                dilations: pair("dilations", Some([1, 1]))?,
+                pad_value: a.int_or("pad_value", 0),
+                depthwise: a.int_or("depthwise", 0) != 0,
+            })
+        }
+        "MaxPoolNHWC" => {
+            let a = cx.attrs();
+            let get = |name: &str, n: usize| -> R<Vec<usize>> {
+                match a.ints(name) {
+                    Some(v) if v.len() == n && v.iter().all(|&x| (0..1 << 20).contains(&x)) => {
+                        Ok(v.iter().map(|&x| x as usize).collect())
+                    }
+                    other => bad(format!("{name} {other:?} must be {n} non-negative numbers")),
+                }
+            };
+            let (k, s, p) = (get("kernel_shape", 2)?, get("strides", 2)?, get("pads", 4)?);
+            if k.contains(&0) || s.contains(&0) {
+                return bad("kernel_shape and strides must be positive");
+            }
+            Op::MaxPoolNhwc(trellis_ir::Pool {
+                kernel: [k[0], k[1]],
+                strides: [s[0], s[1]],
+                pads: [p[0], p[1], p[2], p[3]],
+                dilations: [1, 1],
+                ceil_mode: a.int_or("ceil_mode", 0) != 0,
+            })
+        }
+        "XnorPopcountMatMul" => Op::XnorPopcountMatMul,
         _ => return Err(OpError::Unsupported),
     };
     let (lo, hi) = op.arity();

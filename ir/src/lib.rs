@@ -37,7 +37,7 @@ pub use op::{
     Resize, ResizeMode, SliceAxis, UnaryOp,
 };
 pub use print::print;
-pub use qonnx::{IntQuant, MultiThreshold, RoundingMode, Trunc, TruncVersion};
+pub use qonnx::{Im2Col, IntQuant, MultiThreshold, RoundingMode, Trunc, TruncVersion};
 pub use quant::{Quant, QuantParams, Rounding, floor_log2, pow2};
 pub use tensor::{Tensor, TensorData, TensorError};
 pub use types::{DType, Shape, TensorType, broadcast_shapes, broadcast_strides, numel, strides};

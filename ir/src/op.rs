@@ -7,7 +7,7 @@
 //! sizes, Slice bounds, Pad amounts) are resolved by the frontend into attributes here,
 //! so every op's output type follows from its input types and attributes alone.
 
-use crate::qonnx::{IntQuant, MultiThreshold, Trunc, TruncVersion};
+use crate::qonnx::{Im2Col, IntQuant, MultiThreshold, Trunc, TruncVersion};
 use crate::types::{DType, Shape, TensorType, broadcast_shapes, numel};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -435,6 +435,25 @@ pub enum Op {
     Trunc(Trunc),
     /// FINN multi-threshold activation: inputs `x`, `thresholds`.
     MultiThreshold(MultiThreshold),
+    /// qonnx's sliding-window unfolding of an NHWC input (convolution lowering).
+    Im2Col(Im2Col),
+    /// 2-D max pooling of an NHWC input (qonnx's `MaxPoolNHWC`).
+    MaxPoolNhwc(Pool),
+    /// Binary × binary product counting agreements: inputs in {0, 1} stand for ±1, the
+    /// output is the number of +1s of the XNOR (qonnx's `XnorPopcountMatMul`), `(a'·b' + K)/2`
+    /// for `a' = 2a − 1`, `b' = 2b − 1`.
+    XnorPopcountMatMul,
+    /// The `k` largest (or smallest) entries along an axis: values, then i64 indices.
+    TopK {
+        /// How many.
+        k: usize,
+        /// Axis.
+        axis: usize,
+        /// Largest (true) or smallest.
+        largest: bool,
+        /// Outputs sorted (always true in Trellis' kernel; kept for export).
+        sorted: bool,
+    },
 }
 
 /// The kind of an op: its name without attributes. Used in op tables and counts.
@@ -523,6 +542,10 @@ impl Op {
             Op::BipolarQuant => "BipolarQuant",
             Op::Trunc(_) => "Trunc",
             Op::MultiThreshold(_) => "MultiThreshold",
+            Op::Im2Col(_) => "Im2Col",
+            Op::MaxPoolNhwc(_) => "MaxPoolNHWC",
+            Op::XnorPopcountMatMul => "XnorPopcountMatMul",
+            Op::TopK { .. } => "TopK",
         }
     }
 
@@ -531,9 +554,12 @@ impl Op {
         match self {
             Op::Conv(_) | Op::ConvTranspose(_) | Op::Gemm(_) => (2, 3),
             Op::BatchNorm { .. } => (5, 5),
-            Op::PRelu | Op::Binary(_) | Op::MatMul | Op::BipolarQuant | Op::MultiThreshold(_) => {
-                (2, 2)
-            }
+            Op::PRelu
+            | Op::Binary(_)
+            | Op::MatMul
+            | Op::BipolarQuant
+            | Op::MultiThreshold(_)
+            | Op::XnorPopcountMatMul => (2, 2),
             Op::Quant(_) => (4, 4),
             Op::Trunc(t) => match t.version {
                 TruncVersion::V1 => (5, 5),
@@ -549,6 +575,7 @@ impl Op {
     pub fn num_outputs(&self) -> usize {
         match self {
             Op::Split { sizes, .. } => sizes.len(),
+            Op::TopK { .. } => 2,
             _ => 1,
         }
     }
@@ -979,6 +1006,53 @@ impl Op {
                 }
                 same(x)
             }
+            Op::Im2Col(c) => {
+                if x.rank() != 4 {
+                    return Err(format!("expects a 4-D NHWC input, got {x}"));
+                }
+                let nchw = [x.shape[0], x.shape[3], x.shape[1], x.shape[2]];
+                let [oh, ow] = window_out(&nchw, c.kernel, c.strides, c.pads, c.dilations, false)?;
+                let k = c.kernel[0]
+                    .checked_mul(c.kernel[1])
+                    .and_then(|k| k.checked_mul(x.shape[3]))
+                    .ok_or("the kernel is absurdly large")?;
+                Ok(vec![TensorType::new(x.dtype, vec![x.shape[0], oh, ow, k])])
+            }
+            Op::MaxPoolNhwc(p) => {
+                float_in()?;
+                if x.rank() != 4 {
+                    return Err(format!("expects a 4-D NHWC input, got {x}"));
+                }
+                let nchw = [x.shape[0], x.shape[3], x.shape[1], x.shape[2]];
+                let [oh, ow] =
+                    window_out(&nchw, p.kernel, p.strides, p.pads, p.dilations, p.ceil_mode)?;
+                Ok(vec![TensorType::new(
+                    x.dtype,
+                    vec![x.shape[0], oh, ow, x.shape[3]],
+                )])
+            }
+            Op::XnorPopcountMatMul => {
+                float_in()?;
+                let w = inputs[1];
+                if w.rank() != 2 || x.rank() < 1 || x.shape[x.rank() - 1] != w.shape[0] {
+                    return Err(format!("expects [.., K] x [K, N], got {x} and {w}"));
+                }
+                let mut s = x.shape.clone();
+                *s.last_mut().expect("rank ≥ 1") = w.shape[1];
+                Ok(vec![TensorType::new(x.dtype, s)])
+            }
+            Op::TopK { k, axis, .. } => {
+                float_in()?;
+                if *axis >= x.rank() || *k > x.shape[*axis] || *k == 0 {
+                    return Err(format!("k {k} on axis {axis} does not fit {x}"));
+                }
+                let mut s = x.shape.clone();
+                s[*axis] = *k;
+                Ok(vec![
+                    TensorType::new(x.dtype, s.clone()),
+                    TensorType::new(DType::I64, s),
+                ])
+            }
             Op::MultiThreshold(m) => {
                 float_in()?;
                 let t = inputs[1];
@@ -1239,6 +1313,33 @@ impl fmt::Display for Op {
                 "{k} {{out={} scale={:?} bias={:?} axis={}}}",
                 m.out_dtype, m.out_scale, m.out_bias, m.channel_axis
             ),
+            Op::Im2Col(c) => write!(
+                f,
+                "{k} {{kernel={} stride={} pads={} dilation={} pad_value={} depthwise={}}}",
+                hw(c.kernel),
+                hw(c.strides),
+                p4(c.pads),
+                hw(c.dilations),
+                c.pad_value,
+                c.depthwise
+            ),
+            Op::MaxPoolNhwc(p) => write!(
+                f,
+                "{k} {{kernel={} stride={} pads={} ceil={}}}",
+                hw(p.kernel),
+                hw(p.strides),
+                p4(p.pads),
+                p.ceil_mode
+            ),
+            Op::TopK {
+                k: n,
+                axis,
+                largest,
+                sorted,
+            } => write!(
+                f,
+                "{k} {{k={n} axis={axis} largest={largest} sorted={sorted}}}"
+            ),
             Op::Unary(_)
             | Op::PRelu
             | Op::Binary(_)
@@ -1247,7 +1348,8 @@ impl fmt::Display for Op {
             | Op::GlobalMaxPool
             | Op::MatMul
             | Op::Identity
-            | Op::BipolarQuant => f.write_str(k),
+            | Op::BipolarQuant
+            | Op::XnorPopcountMatMul => f.write_str(k),
         }
     }
 }

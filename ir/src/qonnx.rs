@@ -150,6 +150,24 @@ pub struct MultiThreshold {
     pub channel_axis: usize,
 }
 
+/// qonnx's `Im2Col` on an NHWC input: every output pixel's receptive field as one row,
+/// `[N, OH, OW, kh·kw·C]`, ordered kernel row, kernel column, channel (channel fastest).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Im2Col {
+    /// Kernel height and width.
+    pub kernel: [usize; 2],
+    /// Strides along H and W.
+    pub strides: [usize; 2],
+    /// Padding: top, left, bottom, right.
+    pub pads: [usize; 4],
+    /// Dilations along H and W.
+    pub dilations: [usize; 2],
+    /// Value of padded pixels.
+    pub pad_value: i64,
+    /// Marks a depthwise convolution's generator (FINN's `depthwise`).
+    pub depthwise: bool,
+}
+
 /// The FINN `DataType` name of an integer type (`INT4`, `UINT8`, `BIPOLAR`, `BINARY`), as
 /// FINN-ONNX writes it in `out_dtype` and in `quantization_annotation`.
 pub fn finn_dtype_name(d: DType) -> Option<String> {

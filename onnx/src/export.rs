@@ -72,7 +72,9 @@ pub struct ExportOptions {
     pub doc: String,
     /// Write FINN-ONNX's `quantization_annotation`: each value annotated with an integer
     /// type at scale 1 (a streamlined graph's weights and thresholds' outputs) gets its
-    /// `finn_datatype` (`INT4`, `UINT8`, `BIPOLAR`, …), as FINN's flow reads them.
+    /// `finn_datatype` (`INT4`, `UINT8`, `BIPOLAR`, …), as FINN's flow reads them; and every
+    /// intermediate value's shape in `value_info` (qonnx's shape inference of `Im2Col` and
+    /// `MaxPoolNHWC` reads their inputs' shapes).
     pub finn_datatypes: bool,
 }
 
@@ -268,6 +270,14 @@ pub fn export(g: &Graph, o: &ExportOptions) -> Result<Vec<u8>, ExportError> {
         };
         graph_outputs.push(w.value_info(&name, val.ty.dtype, &val.ty.shape, v)?);
     }
+    let (annotations, shapes) = if o.finn_datatypes {
+        (
+            finn_annotations(g, &w.read, &w.consts),
+            intermediate_shapes(&w, &outputs)?,
+        )
+    } else {
+        (Vec::new(), Vec::new())
+    };
     let model = pb::ModelProto {
         ir_version: ir_version(o.opset),
         opset_import: std::iter::once(pb::OperatorSetIdProto {
@@ -292,11 +302,8 @@ pub fn export(g: &Graph, o: &ExportOptions) -> Result<Vec<u8>, ExportError> {
             initializer: w.inits,
             input: inputs,
             output: graph_outputs,
-            quantization_annotation: if o.finn_datatypes {
-                finn_annotations(g, &w.read, &w.consts)
-            } else {
-                Vec::new()
-            },
+            quantization_annotation: annotations,
+            value_info: shapes,
             ..Default::default()
         }),
         ..Default::default()
@@ -330,7 +337,12 @@ fn qonnx_opset(g: &Graph, order: &[NodeId], opset: i64) -> Result<Option<i64>, E
     for &n in order {
         let node = g.node(n);
         let v = match &node.op {
-            Op::Quant(_) | Op::BipolarQuant | Op::MultiThreshold(_) => 1,
+            Op::Quant(_)
+            | Op::BipolarQuant
+            | Op::MultiThreshold(_)
+            | Op::Im2Col(_)
+            | Op::MaxPoolNhwc(_)
+            | Op::XnorPopcountMatMul => 1,
             Op::Trunc(t) => match t.version {
                 TruncVersion::V1 => {
                     v1.get_or_insert(n);
@@ -351,6 +363,28 @@ fn qonnx_opset(g: &Graph, order: &[NodeId], opset: i64) -> Result<Option<i64>, E
         });
     }
     Ok(need)
+}
+
+/// `value_info` for every value a node writes that is not a graph output, sorted by name:
+/// qonnx's shape inference of its custom ops (`MaxPoolNHWC`, `Im2Col`) reads their input
+/// shapes from the model.
+fn intermediate_shapes(
+    w: &Writer<'_>,
+    outputs: &HashSet<ValueId>,
+) -> Result<Vec<pb::ValueInfoProto>, ExportError> {
+    let mut v: Vec<(&String, ValueId)> = w
+        .read
+        .iter()
+        .filter(|(id, _)| !outputs.contains(id) && w.g.producer(**id).is_some())
+        .map(|(&id, name)| (name, id))
+        .collect();
+    v.sort();
+    v.into_iter()
+        .map(|(name, id)| {
+            let ty = &w.g.value(id).ty;
+            w.value_info(name, w.inner(ty.dtype), &ty.shape, id)
+        })
+        .collect()
 }
 
 /// `quantization_annotation` entries for every written value that holds integers of a
@@ -1096,6 +1130,55 @@ impl Writer<'_> {
                         attr_f("out_scale", m.out_scale),
                         attr_f("out_bias", m.out_bias),
                         attr_s("data_layout", &layout),
+                    ],
+                )
+            }
+            Op::Im2Col(c) => {
+                domain = QONNX_DOMAIN;
+                let s = &g.value(node.inputs[0]).ty.shape;
+                let shape = format!("({},{},{},{})", s[0], s[1], s[2], s[3]);
+                (
+                    "Im2Col",
+                    vec![
+                        attr_ints("stride", &ints(&c.strides)),
+                        attr_ints("kernel_size", &ints(&c.kernel)),
+                        attr_s("input_shape", &shape),
+                        attr_ints("pad_amount", &ints(&c.pads)),
+                        attr_i("pad_value", c.pad_value),
+                        attr_i("depthwise", i64::from(c.depthwise)),
+                        attr_ints("dilations", &ints(&c.dilations)),
+                    ],
+                )
+            }
+            Op::MaxPoolNhwc(p) => {
+                domain = QONNX_DOMAIN;
+                (
+                    "MaxPoolNHWC",
+                    vec![
+                        attr_ints("kernel_shape", &ints(&p.kernel)),
+                        attr_ints("pads", &ints(&p.pads)),
+                        attr_ints("strides", &ints(&p.strides)),
+                        attr_i("ceil_mode", i64::from(p.ceil_mode)),
+                    ],
+                )
+            }
+            Op::XnorPopcountMatMul => {
+                domain = QONNX_DOMAIN;
+                ("XnorPopcountMatMul", vec![])
+            }
+            Op::TopK {
+                k,
+                axis,
+                largest,
+                sorted,
+            } => {
+                ins.push(self.init_i64(&format!("{name}_k"), &[*k as i64])?);
+                (
+                    "TopK",
+                    vec![
+                        attr_i("axis", *axis as i64),
+                        attr_i("largest", i64::from(*largest)),
+                        attr_i("sorted", i64::from(*sorted)),
                     ],
                 )
             }

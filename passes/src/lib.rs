@@ -238,6 +238,30 @@ pub const PASSES: &[PassInfo] = &[
         changes_numerics: false,
         summary: "refuse float work streamlining could not absorb, by node",
     },
+    PassInfo {
+        name: "lower-conv-to-matmul",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "integer convolutions into NHWC Im2Col + MatMul, max pools into MaxPoolNHWC",
+    },
+    PassInfo {
+        name: "absorb-transposes",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "layout transposes past thresholds, cancelled, or folded into the first FC weights",
+    },
+    PassInfo {
+        name: "bipolar-to-xnor",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "bipolar x bipolar products into XnorPopcountMatMul and 2P - K",
+    },
+    PassInfo {
+        name: "annotate-datatypes",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "give every integer value its FINN data type",
+    },
 ];
 
 /// The registry entry of a pass name.

@@ -311,6 +311,24 @@ pub fn qdq_model(qg: &Graph, scheme: Scheme) -> Result<Vec<u8>> {
     trellis_onnx::export(qg, &opts).map_err(|e| bad(format!("the Q/DQ export failed: {e}")))
 }
 
+/// The QONNX form of a graph quantised by the n-bit scheme (opset 13): every annotation a
+/// `Quant` or `BipolarQuant` node (`quant-from-annotations`), computing what the Q/DQ
+/// simulation computes, in the domain qonnx's executor and FINN read.
+pub fn qonnx_model(qg: &Graph) -> Result<Vec<u8>> {
+    let mut g = qg.clone();
+    trellis_passes::PassManager::new(vec![Box::new(
+        trellis_passes::streamline::quant_from_annotations::QuantFromAnnotations,
+    )])
+    .run(&mut g, &mut trellis_passes::NoObserver)?;
+    let opts = trellis_onnx::ExportOptions {
+        opset: 13,
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        doc: "quantised by trellis for the nbit scheme (QONNX)".into(),
+        ..Default::default()
+    };
+    trellis_onnx::export(&g, &opts).map_err(|e| bad(format!("the QONNX export failed: {e}")))
+}
+
 /// What `trellis quantize` is asked.
 pub struct QuantizeJob {
     /// The ONNX model or model folder.
@@ -334,6 +352,8 @@ pub struct QuantizeJob {
     /// Also write `model_qdq.onnx`: the quantised model in ONNX's explicit
     /// QuantizeLinear/DequantizeLinear form.
     pub qdq: bool,
+    /// Also write `model_qonnx.onnx`: the n-bit quantisation as QONNX quantisers.
+    pub qonnx: bool,
 }
 
 /// What `trellis quantize` produced: the folder's files and the report.
@@ -546,6 +566,12 @@ pub fn quantize(
         let dump = trellis_onnx::dump(&bytes).map_err(internal)?;
         out.push(("model_qdq.onnx".into(), bytes));
         out.push(("model_qdq.onnx.txt".into(), dump.into_bytes()));
+    }
+    if job.qonnx {
+        let bytes = qonnx_model(&qg)?;
+        let dump = trellis_onnx::dump(&bytes).map_err(internal)?;
+        out.push(("model_qonnx.onnx".into(), bytes));
+        out.push(("model_qonnx.onnx.txt".into(), dump.into_bytes()));
     }
     if let Some(s) = &spec {
         out.push(("preprocess.json".into(), pretty(s)?));

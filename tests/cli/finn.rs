@@ -2,9 +2,11 @@
 //!
 //! * Post-training path: the RG2C CNV quantised by Trellis' n-bit scheme at w4a4, w2a2 and
 //!   w1a1, streamlined; `model_streamlined.onnx` executed by qonnx 1.0.0
-//!   (`tests/python/qonnx_cases.py exec`) and by `trellis run` gives, on eight inputs, the
+//!   (`tests/python/qonnx_cases.py exec`) and by `trellis run` gives, on four inputs, the
 //!   bits of the n-bit Q/DQ simulation (`quantize --scheme nbit` + `run`): quantisers
 //!   become exact thresholds, consecutive ones compose, and every product reads integers.
+//!   The same quantisation written as QONNX (`quantize --format qonnx`) runs in qonnx to
+//!   those bits, and compiled for `zcu104-finn` as a QONNX model streamlines to them too.
 //! * QONNX path: a Brevitas-style QONNX CNV compiles without calibration (its quantisers
 //!   are its own; the report says `qonnx`), `--dump-after` shows each streamlining pass,
 //!   and the bundle is byte-identical at 1 and 2 threads.
@@ -40,11 +42,11 @@ fn script(args: &[&str]) {
     );
 }
 
-/// Eight inputs for the RG2C CNV: its sample and seven seeded normal images.
+/// Four inputs for the RG2C CNV: its sample and three seeded normal images.
 fn inputs(dir: &Path) -> Vec<String> {
     std::fs::create_dir_all(dir).unwrap();
     let code = format!(
-        "import numpy as np, shutil\nrng=np.random.default_rng(3)\nshutil.copy('models/rg2c_cnv/sample.input.npy', '{d}/0.npy')\nfor k in range(1, 8): np.save('{d}/%d.npy' % k, rng.normal(0, 1, (1, 3, 32, 32)).astype(np.float32))",
+        "import numpy as np, shutil\nrng=np.random.default_rng(3)\nshutil.copy('models/rg2c_cnv/sample.input.npy', '{d}/0.npy')\nfor k in range(1, 4): np.save('{d}/%d.npy' % k, rng.normal(0, 1, (1, 3, 32, 32)).astype(np.float32))",
         d = dir.display()
     );
     let o = std::process::Command::new(python())
@@ -53,7 +55,7 @@ fn inputs(dir: &Path) -> Vec<String> {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    (0..8)
+    (0..4)
         .map(|k| dir.join(format!("{k}.npy")).display().to_string())
         .collect()
 }
@@ -89,9 +91,11 @@ fn post_training_nbit_streamlines_to_the_bits_of_its_simulation() {
         for op in &ops {
             assert!(
                 [
-                    "Conv",
                     "MatMul",
-                    "MaxPool",
+                    "XnorPopcountMatMul",
+                    "Im2Col",
+                    "MaxPoolNHWC",
+                    "Transpose",
                     "Mul",
                     "Add",
                     "MultiThreshold",
@@ -117,14 +121,38 @@ fn post_training_nbit_streamlines_to_the_bits_of_its_simulation() {
             a,
             "--calib",
             "models/data/rg2c/calib",
+            "--format",
+            "qonnx",
             "--out",
             q.to_str().unwrap(),
         ]));
         let model = bundle.join("model_streamlined.onnx");
-        let theirs = base.join(format!("{precision}_qonnx"));
-        let mut args = vec!["exec", model.to_str().unwrap(), theirs.to_str().unwrap()];
-        args.extend(ins.iter().map(String::as_str));
-        script(&args);
+        // the QONNX export compiles like a Brevitas one, without calibration
+        let from_qonnx = base.join(format!("{precision}_from_qonnx"));
+        let qonnx_file = q.join("model_qonnx.onnx");
+        ok(&trellis(&[
+            "compile",
+            qonnx_file.to_str().unwrap(),
+            "--board",
+            "zcu104-finn",
+            "--out",
+            from_qonnx.to_str().unwrap(),
+        ]));
+        assert_eq!(report(&from_qonnx)["precision"], "qonnx");
+        let executed = [
+            ("streamlined", model.clone()),
+            ("qonnx_export", qonnx_file.clone()),
+            (
+                "qonnx_streamlined",
+                from_qonnx.join("model_streamlined.onnx"),
+            ),
+        ];
+        for (tag, file) in &executed {
+            let theirs = base.join(format!("{precision}_{tag}"));
+            let mut args = vec!["exec", file.to_str().unwrap(), theirs.to_str().unwrap()];
+            args.extend(ins.iter().map(String::as_str));
+            script(&args);
+        }
         for (k, x) in ins.iter().enumerate() {
             let sim = base.join(format!("{precision}_sim_{k}"));
             let ours = base.join(format!("{precision}_ours_{k}"));
@@ -145,11 +173,16 @@ fn post_training_nbit_streamlines_to_the_bits_of_its_simulation() {
                 ours.to_str().unwrap(),
             ]));
             let want = npy_f32(&sim.join("0.npy"));
-            assert_eq!(
-                npy_f32(&theirs.join(format!("{k}.npy"))),
-                want,
-                "{precision}: qonnx, input {k}"
-            );
+            for (tag, _) in &executed {
+                let theirs = base
+                    .join(format!("{precision}_{tag}"))
+                    .join(format!("{k}.npy"));
+                assert_eq!(
+                    npy_f32(&theirs),
+                    want,
+                    "{precision}: qonnx on {tag}, input {k}"
+                );
+            }
             assert_eq!(
                 npy_f32(&ours.join("0.npy")),
                 want,

@@ -50,8 +50,14 @@ ROUNDINGS = ["ROUND", "HALF_EVEN", "CEIL", "FLOOR", "UP", "DOWN", "HALF_UP", "HA
 
 
 def execute(model, x):
+    """qonnx's output for input x; for x of one rank more than the model's input, the
+    outputs of each x[k], stacked (the streamlining networks run one image at a time, as a
+    FINN accelerator does: qonnx's Im2Col assumes a batch of one)."""
     m = ModelWrapper(model).transform(InferShapes())
     name = m.graph.input[0].name
+    rank = len(m.get_tensor_shape(name))
+    if x.ndim == rank + 1:
+        return np.stack([execute(model, xk) for xk in x])
     out = execute_onnx(m, {name: x})
     return np.asarray(out[m.graph.output[0].name], dtype=np.float32)
 
@@ -156,6 +162,57 @@ def multithreshold_cases(rng):
     return cases
 
 
+def annotate(m, name, dtype):
+    """Annotates tensor `name` with a FINN data type (qonnx's Im2Col reads its input's)."""
+    ta = m.graph.quantization_annotation.add()
+    ta.tensor_name = name
+    kv = ta.quant_parameter_tensor_names.add()
+    kv.key, kv.value = "finn_datatype", dtype
+    return m
+
+
+def lowering_cases(rng):
+    """The ops FINN's convolution lowering writes: Im2Col (NHWC; strides, pads, dilations,
+    a pad value), MaxPoolNHWC, XnorPopcountMatMul, and the standard TopK."""
+    cases = {}
+    forms = [
+        ("k3", [3, 3], [1, 1], [0, 0, 0, 0], [1, 1], 0),
+        ("k3_s2_pad", [3, 3], [2, 2], [1, 1, 1, 1], [1, 1], 0),
+        ("k2x3_asym_pad_value", [2, 3], [1, 2], [0, 1, 2, 0], [1, 1], -1),
+        ("k3_dilated", [3, 3], [1, 1], [2, 2, 2, 2], [2, 2], 0),
+        ("k1", [1, 1], [1, 1], [0, 0, 0, 0], [1, 1], 0),
+    ]
+    for tag, k, st, pad, dil, pv in forms:
+        shape = (1, 7, 6, 3)  # qonnx's Im2Col handles a batch of one (FINN's form)
+        x = rng.integers(-8, 8, size=shape).astype(np.float32)
+        node = oh.make_node("Im2Col", ["x"], ["y"], domain=QONNX, kernel_size=k, stride=st,
+                            pad_amount=pad, dilations=dil, pad_value=pv,
+                            input_shape="(%d,%d,%d,%d)" % shape)
+        oh_ = (shape[1] + pad[0] + pad[2] - dil[0] * (k[0] - 1) - 1) // st[0] + 1
+        ow_ = (shape[2] + pad[1] + pad[3] - dil[1] * (k[1] - 1) - 1) // st[1] + 1
+        out = (shape[0], oh_, ow_, k[0] * k[1] * shape[3])
+        cases[f"im2col_{tag}"] = (annotate(model([node], shape, out, {}), "x", "INT4"), x)
+    shape = (1, 6, 7, 4)
+    for tag, k, st, pad in [("k2", [2, 2], [2, 2], [0, 0, 0, 0]), ("k3_pad", [3, 3], [2, 2], [1, 1, 1, 1])]:
+        node = oh.make_node("MaxPoolNHWC", ["x"], ["y"], domain=QONNX, kernel_shape=k,
+                            strides=st, pads=pad)
+        oh_ = (shape[1] + pad[0] + pad[2] - k[0]) // st[0] + 1
+        ow_ = (shape[2] + pad[1] + pad[3] - k[1]) // st[1] + 1
+        cases[f"maxpool_nhwc_{tag}"] = (
+            model([node], shape, (1, oh_, ow_, 4), {}), rng.normal(0, 3, shape).astype(np.float32))
+    node = oh.make_node("XnorPopcountMatMul", ["x", "w"], ["y"], domain=QONNX)
+    w = rng.integers(0, 2, size=(12, 5)).astype(np.float32)
+    cases["xnor_popcount"] = (
+        model([node], (3, 12), (3, 5), {"w": w}), rng.integers(0, 2, size=(3, 12)).astype(np.float32))
+    for tag, k, largest in (("top1", 1, 1), ("top3_smallest", 3, 0)):
+        node = oh.make_node("TopK", ["x", "k"], ["y", "i"], axis=-1, largest=largest)
+        m = model([node], (4, 9), (4, k), {})
+        m.graph.initializer.append(numpy_helper.from_array(np.array([k], dtype=np.int64), "k"))
+        # ties: integer values repeat
+        cases[f"topk_{tag}"] = (m, rng.integers(-3, 4, size=(4, 9)).astype(np.float32))
+    return cases
+
+
 def network_case(rng):
     """A Brevitas-style export: 8-bit input quantiser, Quant weights per output channel,
     BatchNorm, ReLU and a 4-bit unsigned activation quantiser, max pool, a bipolar layer and
@@ -217,7 +274,7 @@ def bad_cases():
                        "data_layout \"NC\" has 2 letters"),
         "bad_threshold_channels": (model([mt(out_dtype="UINT2", data_layout="NCHW")], shape, shape,
                                          {"t": np.zeros((3, 3))}), "thresholds f32[3,3] give 3 channels"),
-        "bad_op": (model([oh.make_node("XnorPopcountMatMul", ["x", "t"], ["y"], domain=QONNX)],
+        "bad_op": (model([oh.make_node("FloatQuant", ["x", "t"], ["y"], domain=QONNX)],
                          shape, shape, t), "Supported ops of that domain: BipolarQuant"),
         "bad_domain": (model([oh.make_node("Quant", ["x", "s", "z", "b"], ["y"], domain="acme.ops",
                                            signed=1, narrow=0)], shape, shape, inits, domain="acme.ops"),
@@ -229,7 +286,7 @@ def make(out):
     os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(0)
     cases = {}
-    for part in (quant_cases, trunc_cases, multithreshold_cases, network_case):
+    for part in (quant_cases, trunc_cases, multithreshold_cases, lowering_cases, network_case):
         cases.update(part(rng))
     for name, (m, x) in cases.items():
         with open(os.path.join(out, f"{name}.onnx"), "wb") as f:
@@ -281,7 +338,7 @@ def bn(x, c, rng, inits, name, negative=False):
                         [f"{name}_out"]), f"{name}_out"
 
 
-def cnv_net(rng, wbits, abits, size=12, batch=16):
+def cnv_net(rng, wbits, abits, size=12, batch=1, images=16):
     """FINN's CNV conventions at toy size: 8-bit unsigned input quantiser, no padding, max
     pool after the second convolution, BatchNorm after every layer, signed narrow (or
     bipolar) activations, a Gemm head with transB and a BatchNorm, float logits."""
@@ -325,11 +382,11 @@ def cnv_net(rng, wbits, abits, size=12, batch=16):
     nodes.append(n)
     inits["fc1_b"] = rng.normal(0, 0.1, 4)
     nodes.append(oh.make_node("Gemm", [x, w, "fc1_b"], ["y"], transB=1))
-    x_in = rng.uniform(0, 1, (batch, 3, size, size)).astype(np.float32)
+    x_in = rng.uniform(0, 1, (images, batch, 3, size, size)).astype(np.float32)
     return model(nodes, (batch, 3, size, size), (batch, 4), inits), x_in
 
 
-def relu_net(rng, batch=16):
+def relu_net(rng, batch=1, images=16):
     """ReLU + unsigned 4-bit activations after padded convolutions with biases and per
     channel weight scales, a MatMul head with a float bias."""
     inits = {"zero": 0.0, "in_s": 1.0 / 255, "b8": 8.0, "b4": 4.0, "a_s": 0.25}
@@ -362,7 +419,7 @@ def relu_net(rng, batch=16):
     nodes.append(oh.make_node("MatMul", ["flat", w], ["mm"]))
     inits["fc_b"] = rng.normal(0, 0.1, 3)
     nodes.append(oh.make_node("Add", ["mm", "fc_b"], ["y"]))
-    x_in = rng.uniform(0, 1, (batch, 3, 8, 8)).astype(np.float32)
+    x_in = rng.uniform(0, 1, (images, batch, 3, 8, 8)).astype(np.float32)
     m = model(nodes, (batch, 3, 8, 8), (batch, 3), {k: v for k, v in inits.items() if v is not None})
     m.graph.initializer.append(numpy_helper.from_array(np.array([batch, k], dtype=np.int64), "shape"))
     return m, x_in

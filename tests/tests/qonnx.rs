@@ -58,7 +58,7 @@ fn trellis_and_qonnx_execute_every_qonnx_form_alike_before_and_after_export() {
     let made: usize = script(&["make", dir.to_str().unwrap()]).parse().unwrap();
     let names = cases(&dir);
     assert_eq!(made, names.len());
-    assert!(names.len() > 140, "cases missing: {}", names.len());
+    assert!(names.len() > 150, "cases missing: {}", names.len());
     let mut kinds = std::collections::BTreeSet::new();
     let mut failures = Vec::new();
     for name in &names {
@@ -103,6 +103,7 @@ fn trellis_and_qonnx_execute_every_qonnx_form_alike_before_and_after_export() {
             &g,
             &ExportOptions {
                 opset: 13,
+                finn_datatypes: true,
                 ..Default::default()
             },
         )
@@ -115,6 +116,10 @@ fn trellis_and_qonnx_execute_every_qonnx_form_alike_before_and_after_export() {
         "BipolarQuant",
         "Trunc",
         "MultiThreshold",
+        "Im2Col",
+        "MaxPoolNHWC",
+        "XnorPopcountMatMul",
+        "TopK",
         "Conv",
         "MatMul",
     ] {

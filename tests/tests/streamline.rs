@@ -6,9 +6,11 @@
 //! some channels, signed narrow or bipolar activations, a max pool, Gemm heads with
 //! `transB`) and a ReLU stack (padded convolutions with biases, unsigned 4-bit
 //! activations, a MatMul head with a float bias) — and records qonnx's outputs on 16
-//! random images each. For every network:
+//! random images each, one at a time (batch 1, as a FINN accelerator streams them). For
+//! every network:
 //!
-//! * Trellis' import runs to qonnx's bits;
+//! * Trellis' import runs to qonnx's logits (to 4 ulps of the peak: onnxruntime sums the
+//!   float head in its own order) with the same class for every image;
 //! * the streamlining passes leave only multi-thresholds, products of integers with
 //!   integer weights, pools, reshapes and the float tail of the logits;
 //! * the streamlined graph gives qonnx's logits of the original model to within the
@@ -24,7 +26,7 @@
 use std::path::Path;
 use std::process::Command;
 use trellis_frontend::{ImportOptions, load_file};
-use trellis_ir::{Graph, Op};
+use trellis_ir::{Graph, Op, Tensor};
 use trellis_onnx::export::{ExportOptions, export};
 use trellis_passes::{NoObserver, PassManager, PassObserver};
 use trellis_tests::{python, read_npy, repo_root, same_bits};
@@ -58,6 +60,51 @@ impl PassObserver for Record {
     }
 }
 
+/// The images of a `[images, 1, …]` array, each `[1, …]`.
+fn images(x: &Tensor) -> Vec<Tensor> {
+    let per = x.numel() / x.shape[0];
+    let v = x.as_f32().unwrap();
+    v.chunks(per)
+        .map(|c| Tensor::from_f32(x.shape[1..].to_vec(), c.to_vec()))
+        .collect()
+}
+
+/// The graph run on every image, the outputs stacked as qonnx_cases.py stacks them.
+fn run_images(g: &Graph, x: &Tensor) -> Tensor {
+    let mut v = Vec::new();
+    let mut shape = vec![x.shape[0]];
+    for xi in images(x) {
+        let y = trellis_interp::run(g, &[xi]).unwrap().remove(0);
+        if shape.len() == 1 {
+            shape.extend(y.shape.iter().copied());
+        }
+        v.extend_from_slice(y.as_f32().unwrap());
+    }
+    Tensor::from_f32(shape, v)
+}
+
+/// `got` equals qonnx's logits `want` to 4 ulps of the peak (the float tail's one product
+/// rounds in another order) and gives every image the same class.
+fn close(name: &str, what: &str, got: &Tensor, want: &Tensor) {
+    let (gv, wv) = (got.as_f32().unwrap(), want.as_f32().unwrap());
+    let peak = wv.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let tol = 4.0 * f32::EPSILON * peak;
+    for (i, (a, b)) in gv.iter().zip(wv).enumerate() {
+        assert!(
+            (a - b).abs() <= tol,
+            "{name}: {what}'s logit {i}: {a} vs qonnx {b} (tolerance {tol:e})"
+        );
+    }
+    let classes = *want.shape.last().unwrap();
+    for (r, (a, b)) in gv.chunks(classes).zip(wv.chunks(classes)).enumerate() {
+        assert_eq!(
+            argmax(a),
+            argmax(b),
+            "{name}: {what} changes image {r}'s class"
+        );
+    }
+}
+
 fn import(dir: &Path, name: &str) -> Graph {
     let mut g = load_file(&dir.join(format!("{name}.onnx")), &ImportOptions::default())
         .unwrap_or_else(|e| panic!("{name}: {e}"));
@@ -80,11 +127,8 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
         let mut g = import(&dir, name);
         let x = read_npy(&dir.join(format!("{name}.in.npy")));
         let want = read_npy(&dir.join(format!("{name}.out.npy")));
-        let before = trellis_interp::run(&g, std::slice::from_ref(&x)).unwrap();
-        assert!(
-            same_bits(&before[0], &want),
-            "{name}: import differs from qonnx"
-        );
+        let before = run_images(&g, &x);
+        close(name, "the import", &before, &want);
         let mut record = Record(String::new());
         PassManager::new(trellis_passes::streamline::streamline())
             .run(&mut g, &mut record)
@@ -92,12 +136,12 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
         if name == "cnv_w2a2" {
             insta::assert_snapshot!("streamline_cnv_w2a2", record.0);
         }
-        let mut products = 0;
+        let mut kinds = std::collections::BTreeMap::new();
         for n in g.topo_order().unwrap() {
             let node = g.node(n);
+            *kinds.entry(node.op.kind()).or_insert(0) += 1;
             match &node.op {
-                Op::Conv(_) | Op::MatMul => {
-                    products += 1;
+                Op::MatMul | Op::XnorPopcountMatMul => {
                     let w = g.value(node.inputs[1]);
                     assert!(
                         w.quant.is_some(),
@@ -105,30 +149,33 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
                         node.name
                     );
                 }
-                Op::MultiThreshold(_) | Op::MaxPool(_) | Op::Reshape { .. } => {}
-                Op::Binary(_) => {}
+                Op::MultiThreshold(_)
+                | Op::MaxPoolNhwc(_)
+                | Op::Im2Col(_)
+                | Op::Reshape { .. }
+                | Op::Transpose { .. }
+                | Op::Binary(_) => {}
                 other => panic!(
-                    "{name}: {} ({}) left after streamlining",
+                    "{name}: {} ({}) left after lowering",
                     node.name,
                     other.kind()
                 ),
             }
         }
-        assert!(products >= 3, "{name}: {products} products");
-        let got = trellis_interp::run(&g, std::slice::from_ref(&x)).unwrap();
-        let (gv, wv) = (got[0].as_f32().unwrap(), want.as_f32().unwrap());
-        let peak = wv.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let tol = 4.0 * f32::EPSILON * peak;
-        for (i, (a, b)) in gv.iter().zip(wv).enumerate() {
-            assert!(
-                (a - b).abs() <= tol,
-                "{name}: logit {i}: {a} vs qonnx {b} (tolerance {tol:e})"
-            );
-        }
-        let classes = want.shape[1];
-        for (r, (a, b)) in gv.chunks(classes).zip(wv.chunks(classes)).enumerate() {
-            assert_eq!(argmax(a), argmax(b), "{name}: image {r} changes class");
-        }
+        let count = |k: &str| kinds.get(k).copied().unwrap_or(0);
+        assert_eq!(
+            count("Im2Col"),
+            3 - usize::from(name == "relu_w4a4"),
+            "{name}: {kinds:?}"
+        );
+        // the layout transposes cancel but for the one after the input's threshold
+        assert_eq!(count("Transpose"), 1, "{name}: {kinds:?}");
+        // bipolar × bipolar products become XNOR-popcount (the first layer reads the 8-bit
+        // input, so it stays a MatMul)
+        let xnor = if name == "cnv_w1a1" { 4 } else { 0 };
+        assert_eq!(count("XnorPopcountMatMul"), xnor, "{name}: {kinds:?}");
+        let got = run_images(&g, &x);
+        close(name, "the streamlined graph", &got, &want);
         let bytes = export(
             &g,
             &ExportOptions {
@@ -139,7 +186,7 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
         )
         .unwrap();
         std::fs::write(dir.join(format!("{name}.streamlined.onnx")), bytes).unwrap();
-        streamlined.push((name.clone(), got.into_iter().next().unwrap()));
+        streamlined.push((name.clone(), got));
     }
     let ran: usize = script(&["run", dir.to_str().unwrap(), "streamlined"])
         .parse()

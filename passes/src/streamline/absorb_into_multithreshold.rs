@@ -214,7 +214,9 @@ fn negate_channels(g: &mut Graph, src: ValueId, chans: &[usize]) -> Result<bool,
         Op::Conv(_) if node.inputs.len() == 2 => {
             let per = nw.len() / w.shape[0];
             for &c in chans {
-                nw[c * per..(c + 1) * per].iter_mut().for_each(|x| *x = 0.0 - *x);
+                nw[c * per..(c + 1) * per]
+                    .iter_mut()
+                    .for_each(|x| *x = 0.0 - *x);
             }
         }
         Op::MatMul if w.shape.len() == 2 => {

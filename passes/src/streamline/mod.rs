@@ -20,18 +20,30 @@
 //!    moving a max pool between them out of the way;
 //! 7. [`collapse_mul_add`] — the float tail after the last product collapses to one `Mul`
 //!    and one `Add`;
-//! 8. [`check_streamlined`] — refuses, by node, any float work left that is not that tail.
+//! 8. [`check_streamlined`] — refuses, by node, any float work left that is not that tail;
+//! 9. [`lower_conv_to_matmul`] — convolutions become NHWC `Im2Col` + `MatMul` between
+//!    transposes, max pools `MaxPoolNHWC`;
+//! 10. [`absorb_transposes`] — the transposes between layers move past thresholds, cancel,
+//!     or fold into the first fully connected layer's weights;
+//! 11. [`bipolar_to_xnor`] — bipolar × bipolar products become XNOR-popcount, whose
+//!     `2P − K` the next threshold absorbs (a second [`absorb_into_multithreshold`] and
+//!     [`collapse_mul_add`] follow);
+//! 12. [`annotate_datatypes`] — every integer value gets its FINN data type.
 //!
-//! Numerics: passes 1–3, 5 and 6 are exact (the same f32 results on every input); 4 and 7
+//! Numerics: passes 1–3, 5, 6 and 9–12 are exact (the same f32 results on every input); 4 and 7
 //! re-associate float products, which the book measures against qonnx's execution of the
 //! original model.
 
 pub mod absorb_into_multithreshold;
+pub mod absorb_transposes;
+pub mod annotate_datatypes;
 pub mod batchnorm_to_affine;
+pub mod bipolar_to_xnor;
 pub mod check_streamlined;
 pub mod collapse_mul_add;
 pub mod collapse_multithresholds;
 pub mod fold_quant_weights;
+pub mod lower_conv_to_matmul;
 pub mod move_mul_past_linear;
 pub mod quant_act_to_multithreshold;
 pub mod quant_from_annotations;
@@ -52,6 +64,12 @@ pub fn streamline() -> Vec<Box<dyn Pass>> {
         Box::new(collapse_mul_add::CollapseMulAdd),
         Box::new(crate::dead_code::DeadCode),
         Box::new(check_streamlined::CheckStreamlined),
+        Box::new(lower_conv_to_matmul::LowerConvToMatmul),
+        Box::new(absorb_transposes::AbsorbTransposes),
+        Box::new(bipolar_to_xnor::BipolarToXnor),
+        Box::new(absorb_into_multithreshold::AbsorbIntoMultithreshold),
+        Box::new(collapse_mul_add::CollapseMulAdd),
+        Box::new(annotate_datatypes::AnnotateDatatypes),
     ]
 }
 
@@ -200,9 +218,18 @@ pub fn integer_range(g: &Graph, v: ValueId) -> Option<(i64, i64)> {
             let int = |x: f32| x.fract() == 0.0 && x.abs() < EXACT as f32;
             (int(a) && int(b) && int(m.out_scale)).then(|| (a.min(b) as i64, a.max(b) as i64))
         }
-        Op::MaxPool(_) | Op::Reshape { .. } | Op::Transpose { .. } => {
+        Op::MaxPool(_) | Op::MaxPoolNhwc(_) | Op::Reshape { .. } | Op::Transpose { .. } => {
             integer_range(g, node.inputs[0])
         }
+        Op::Im2Col(c) => {
+            let (a, b) = integer_range(g, node.inputs[0])?;
+            if c.pads.iter().any(|&p| p > 0) {
+                Some((a.min(c.pad_value), b.max(c.pad_value)))
+            } else {
+                Some((a, b))
+            }
+        }
+        Op::XnorPopcountMatMul => Some((0, g.value(node.inputs[1]).ty.shape[0] as i64)),
         Op::Conv(c) if node.inputs.len() == 2 => {
             let (a, b) = integer_range(g, node.inputs[0])?;
             let padded = c.pads.iter().any(|&p| p > 0);

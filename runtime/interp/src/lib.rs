@@ -431,6 +431,12 @@ pub fn eval(op: &Op, x: &[&Tensor], out: &[&TensorType]) -> KernelResult {
         Op::BipolarQuant => qonnx::bipolar_quant(x),
         Op::Trunc(t) => qonnx::trunc(t, x),
         Op::MultiThreshold(m) => qonnx::multithreshold(m, x),
+        Op::Im2Col(c) => qonnx::im2col(c, x[0], out[0]),
+        Op::MaxPoolNhwc(p) => qonnx::max_pool_nhwc(p, x[0], out[0]),
+        Op::XnorPopcountMatMul => qonnx::xnor_popcount(x[0], x[1]),
+        Op::TopK {
+            k, axis, largest, ..
+        } => qonnx::top_k(x[0], *k, *axis, *largest),
     }
 }
 

@@ -6,7 +6,9 @@
 
 use crate::{KernelError, KernelResult, f32s, movement};
 use trellis_ir::qonnx::int_range;
-use trellis_ir::{IntQuant, MultiThreshold, RoundingMode, Tensor, Trunc, TruncVersion};
+use trellis_ir::{
+    Im2Col, IntQuant, MultiThreshold, Pool, RoundingMode, Tensor, TensorType, Trunc, TruncVersion,
+};
 
 /// NumPy's `sign` on f32: −1, +1, or the zero/NaN itself.
 fn sign(x: f32) -> f32 {
@@ -149,6 +151,98 @@ pub fn multithreshold(m: &MultiThreshold, x: &[&Tensor]) -> KernelResult {
         })
         .collect();
     Ok(vec![Tensor::from_f32(shape.clone(), out)])
+}
+
+/// `Im2Col` on an NHWC input: row `(n, oh, ow)` holds the receptive field in kernel row,
+/// kernel column, channel order; padded pixels are `pad_value`.
+pub fn im2col(c: &Im2Col, x: &Tensor, out: &TensorType) -> KernelResult {
+    let xs = f32s(x)?;
+    let [n, h, w, ch] = [x.shape[0], x.shape[1], x.shape[2], x.shape[3]];
+    let [oh, ow] = [out.shape[1], out.shape[2]];
+    let pad = c.pad_value as f32;
+    let mut v = Vec::with_capacity(out.shape.iter().product());
+    for b in 0..n {
+        for oy in 0..oh {
+            for ox in 0..ow {
+                for ky in 0..c.kernel[0] {
+                    let y = (oy * c.strides[0] + ky * c.dilations[0]) as isize - c.pads[0] as isize;
+                    for kx in 0..c.kernel[1] {
+                        let xx =
+                            (ox * c.strides[1] + kx * c.dilations[1]) as isize - c.pads[1] as isize;
+                        if y < 0 || xx < 0 || y as usize >= h || xx as usize >= w {
+                            v.extend(std::iter::repeat_n(pad, ch));
+                        } else {
+                            let at = ((b * h + y as usize) * w + xx as usize) * ch;
+                            v.extend_from_slice(&xs[at..at + ch]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Ok(vec![Tensor::from_f32(out.shape.clone(), v)])
+}
+
+/// `MaxPoolNHWC`: the NCHW max pool of the input transposed to NCHW, transposed back (as
+/// qonnx executes it).
+pub fn max_pool_nhwc(p: &Pool, x: &Tensor, out: &TensorType) -> KernelResult {
+    let nchw = movement::transpose(x, &[0, 3, 1, 2]);
+    let s = &out.shape;
+    let ty = TensorType::new(out.dtype, vec![s[0], s[3], s[1], s[2]]);
+    let y = crate::pool::max_pool(p, &nchw, &ty)?;
+    Ok(vec![movement::transpose(&y[0], &[0, 2, 3, 1])])
+}
+
+/// `XnorPopcountMatMul`: inputs of {0, 1} standing for ±1; the product of the ±1 values
+/// plus `K`, halved — the count of agreeing positions. Every step is exact in f32.
+pub fn xnor_popcount(a: &Tensor, b: &Tensor) -> KernelResult {
+    let (av, bv) = (f32s(a)?, f32s(b)?);
+    let (k, n) = (b.shape[0], b.shape[1]);
+    let rows = av.len() / k;
+    let mut out = Vec::with_capacity(rows * n);
+    for r in 0..rows {
+        let row = &av[r * k..(r + 1) * k];
+        for j in 0..n {
+            let dot: f32 = (0..k)
+                .map(|i| (2.0 * row[i] - 1.0) * (2.0 * bv[i * n + j] - 1.0))
+                .sum();
+            out.push((dot + k as f32) * 0.5);
+        }
+    }
+    let mut shape = a.shape.clone();
+    *shape.last_mut().expect("rank ≥ 1") = n;
+    Ok(vec![Tensor::from_f32(shape, out)])
+}
+
+/// `TopK`: the `k` largest (or smallest) values along `axis`, sorted, and their indices
+/// (i64); equal values keep the lower index first, as onnxruntime does.
+pub fn top_k(x: &Tensor, k: usize, axis: usize, largest: bool) -> KernelResult {
+    let xs = f32s(x)?;
+    let shape = &x.shape;
+    let len = shape[axis];
+    let inner: usize = shape[axis + 1..].iter().product();
+    let outer: usize = shape[..axis].iter().product();
+    let mut out_shape = shape.clone();
+    out_shape[axis] = k;
+    let (mut vals, mut idx) = (vec![0f32; outer * k * inner], vec![0i64; outer * k * inner]);
+    for o in 0..outer {
+        for i in 0..inner {
+            let at = |j: usize| xs[(o * len + j) * inner + i];
+            let mut order: Vec<usize> = (0..len).collect();
+            order.sort_by(|&p, &q| {
+                let c = at(p).total_cmp(&at(q));
+                (if largest { c.reverse() } else { c }).then(p.cmp(&q))
+            });
+            for (r, &j) in order.iter().take(k).enumerate() {
+                vals[(o * k + r) * inner + i] = at(j);
+                idx[(o * k + r) * inner + i] = j as i64;
+            }
+        }
+    }
+    Ok(vec![
+        Tensor::from_f32(out_shape.clone(), vals),
+        Tensor::from_i64(out_shape, idx),
+    ])
 }
 
 #[cfg(test)]

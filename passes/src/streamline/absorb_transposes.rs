@@ -1,0 +1,183 @@
+//! `absorb-transposes`: the layout transposes the lowering left between layers go away.
+//! A transpose in front of a `MultiThreshold` moves behind it (the threshold counts per
+//! element, so it only needs its channel axis renamed); two transposes in a row become
+//! one, or none when they undo each other; a transpose to NCHW in front of a flatten read
+//! by a `MatMul` with constant weights is absorbed by reordering the weights' rows to the
+//! NHWC order (FINN's `AbsorbTransposeIntoMultiThreshold`, `AbsorbConsecutiveTransposes`
+//! and the CNV-to-FC flatten). Runs until nothing changes. Numerics: exact.
+
+use super::{append, constant, edit_error, only_reader};
+use crate::{Pass, PassError};
+use trellis_ir::{Graph, NodeId, Op, Tensor};
+
+const PASS: &str = "absorb-transposes";
+
+/// Removes the transposes between NHWC layers.
+pub struct AbsorbTransposes;
+
+impl Pass for AbsorbTransposes {
+    fn name(&self) -> &'static str {
+        PASS
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        let mut changed = false;
+        loop {
+            let mut step = false;
+            for n in crate::order(g)? {
+                if g.contains_node(n)
+                    && (past_threshold(g, n)? || consecutive(g, n)? || into_flatten(g, n)?)
+                {
+                    step = true;
+                }
+            }
+            if !step {
+                return Ok(changed);
+            }
+            changed = true;
+        }
+    }
+}
+
+fn perm_of(g: &Graph, n: NodeId) -> Option<Vec<usize>> {
+    match &g.node(n).op {
+        Op::Transpose { perm } => Some(perm.clone()),
+        _ => None,
+    }
+}
+
+/// `MT(T(x))` → `T(MT'(x))`, the channel axis carried back through the permutation.
+fn past_threshold(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let Some(perm) = perm_of(g, n) else {
+        return Ok(false);
+    };
+    let node = g.node(n).clone();
+    let Some((r, 0)) = only_reader(g, node.outputs[0]) else {
+        return Ok(false);
+    };
+    let Op::MultiThreshold(mut mt) = g.node(r).op.clone() else {
+        return Ok(false);
+    };
+    let rnode = g.node(r).clone();
+    mt.channel_axis = perm[mt.channel_axis];
+    let base = g.value(rnode.outputs[0]).name.clone();
+    let quant = g.value(rnode.outputs[0]).quant.clone();
+    let t = append(
+        g,
+        PASS,
+        &format!("{base}.before_transpose"),
+        Op::MultiThreshold(mt),
+        vec![node.inputs[0], rnode.inputs[1]],
+    )?;
+    g.value_mut(t).quant = quant.clone();
+    let y = append(
+        g,
+        PASS,
+        &format!("{base}.transposed"),
+        Op::Transpose { perm },
+        vec![t],
+    )?;
+    g.value_mut(y).quant = quant;
+    g.replace_uses(rnode.outputs[0], y);
+    for k in [r, n] {
+        let name = g.node(k).name.clone();
+        g.remove_node(k).map_err(|e| edit_error(PASS, &name, e))?;
+    }
+    Ok(true)
+}
+
+/// `T₂(T₁(x))` → `x` when they cancel, else one transpose.
+fn consecutive(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let Some(p2) = perm_of(g, n) else {
+        return Ok(false);
+    };
+    let node = g.node(n).clone();
+    let Some(first) = g.producer(node.inputs[0]) else {
+        return Ok(false);
+    };
+    let Some(p1) = perm_of(g, first) else {
+        return Ok(false);
+    };
+    let x = g.node(first).inputs[0];
+    // out[i] = mid[p2[i]] = x[p1[p2[i]]]
+    let composed: Vec<usize> = p2.iter().map(|&i| p1[i]).collect();
+    let y = if composed.iter().enumerate().all(|(i, &p)| i == p) {
+        x
+    } else {
+        let quant = g.value(node.outputs[0]).quant.clone();
+        let base = g.value(node.outputs[0]).name.clone();
+        let t = append(
+            g,
+            PASS,
+            &format!("{base}.composed"),
+            Op::Transpose { perm: composed },
+            vec![x],
+        )?;
+        g.value_mut(t).quant = quant;
+        t
+    };
+    g.replace_uses(node.outputs[0], y);
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    if g.use_count(g.node(first).outputs[0]) == 0 {
+        let name = g.node(first).name.clone();
+        g.remove_node(first)
+            .map_err(|e| edit_error(PASS, &name, e))?;
+    }
+    Ok(true)
+}
+
+/// `MatMul(Flatten(T_nchw(x)), W)` → `MatMul(Flatten(x), W')`, `W'` the rows of `W` in
+/// NHWC order.
+fn into_flatten(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    if perm_of(g, n).as_deref() != Some(&[0, 3, 1, 2]) {
+        return Ok(false);
+    }
+    let node = g.node(n).clone();
+    let Some((r, 0)) = only_reader(g, node.outputs[0]) else {
+        return Ok(false);
+    };
+    let rnode = g.node(r).clone();
+    let Op::Reshape { shape } = &rnode.op else {
+        return Ok(false);
+    };
+    let nchw = g.value(node.outputs[0]).ty.shape.clone();
+    let (batch, c, h, w) = (nchw[0], nchw[1], nchw[2], nchw[3]);
+    if shape != &vec![batch, c * h * w] {
+        return Ok(false);
+    }
+    let Some((mm, 0)) = only_reader(g, rnode.outputs[0]) else {
+        return Ok(false);
+    };
+    if g.node(mm).op != Op::MatMul {
+        return Ok(false);
+    }
+    let mnode = g.node(mm).clone();
+    let Some(wt) = g.const_of(mnode.inputs[1]).cloned() else {
+        return Ok(false);
+    };
+    if wt.shape.len() != 2 || wt.shape[0] != c * h * w {
+        return Ok(false);
+    }
+    let cols = wt.shape[1];
+    let wv = wt.as_f32().unwrap_or_default();
+    let mut w2 = vec![0f32; wv.len()];
+    for ci in 0..c {
+        for y in 0..h {
+            for x in 0..w {
+                let from = (ci * h + y) * w + x;
+                let to = (y * w + x) * c + ci;
+                w2[to * cols..(to + 1) * cols].copy_from_slice(&wv[from * cols..(from + 1) * cols]);
+            }
+        }
+    }
+    let quant = g.value(mnode.inputs[1]).quant.clone();
+    let name = format!("{}.nhwc_rows", g.value(mnode.inputs[1]).name);
+    let wc = constant(g, &name, Tensor::from_f32(wt.shape.clone(), w2));
+    g.value_mut(wc).quant = quant;
+    g.set_input(mm, 1, wc);
+    g.set_input(r, 0, node.inputs[0]);
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    Ok(true)
+}

@@ -1,0 +1,139 @@
+//! `lower-conv-to-matmul`: a convolution of integers becomes FINN's form — the input
+//! transposed to NHWC, unfolded by `Im2Col` into one row per output pixel (kernel row,
+//! kernel column, channel), a `MatMul` by the weights reordered to `[kh·kw·C, M]`, and the
+//! result transposed back to NCHW (qonnx's `LowerConvsToMatMul`). The transposes between
+//! layers cancel later (`absorb-transposes`). Only convolutions whose output
+//! `integer_range` knows (streamlined ones: no bias, integer weights, integer input),
+//! without groups and on a batch of one (a FINN accelerator streams one image at a time;
+//! qonnx's `Im2Col` assumes it) are lowered, so the sum stays exact whatever its order; a
+//! max pool becomes `MaxPoolNHWC` between the same transposes. Numerics: exact.
+
+use super::{append, constant, edit_error, integer_range};
+use crate::{Pass, PassError};
+use trellis_ir::{Graph, Im2Col, NodeId, Op, Tensor};
+
+const PASS: &str = "lower-conv-to-matmul";
+
+/// Lowers integer convolutions and max pools to NHWC.
+pub struct LowerConvToMatmul;
+
+impl Pass for LowerConvToMatmul {
+    fn name(&self) -> &'static str {
+        PASS
+    }
+
+    fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
+        let mut changed = false;
+        for n in crate::order(g)? {
+            changed |= match g.node(n).op {
+                Op::Conv(_) => lower_conv(g, n)?,
+                Op::MaxPool(_) => lower_pool(g, n)?,
+                _ => false,
+            };
+        }
+        Ok(changed)
+    }
+}
+
+const TO_NHWC: [usize; 4] = [0, 2, 3, 1];
+const TO_NCHW: [usize; 4] = [0, 3, 1, 2];
+
+fn transpose(
+    g: &mut Graph,
+    name: &str,
+    x: trellis_ir::ValueId,
+    perm: [usize; 4],
+) -> Result<trellis_ir::ValueId, PassError> {
+    let quant = g.value(x).quant.clone();
+    let t = append(
+        g,
+        PASS,
+        name,
+        Op::Transpose {
+            perm: perm.to_vec(),
+        },
+        vec![x],
+    )?;
+    g.value_mut(t).quant = quant;
+    Ok(t)
+}
+
+fn lower_conv(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let node = g.node(n).clone();
+    let Op::Conv(c) = &node.op else {
+        return Ok(false);
+    };
+    let batch = g.value(node.inputs[0]).ty.shape[0];
+    if batch != 1
+        || c.group != 1
+        || node.inputs.len() != 2
+        || integer_range(g, node.outputs[0]).is_none()
+    {
+        return Ok(false);
+    }
+    let Some(w) = g.const_of(node.inputs[1]).cloned() else {
+        return Ok(false);
+    };
+    let wq = g.value(node.inputs[1]).quant.clone();
+    let (m, ch, kh, kw) = (w.shape[0], w.shape[1], w.shape[2], w.shape[3]);
+    let wv = w.as_f32().unwrap_or_default();
+    let mut w2 = vec![0f32; kh * kw * ch * m];
+    for o in 0..m {
+        for ci in 0..ch {
+            for y in 0..kh {
+                for x in 0..kw {
+                    w2[((y * kw + x) * ch + ci) * m + o] = wv[((o * ch + ci) * kh + y) * kw + x];
+                }
+            }
+        }
+    }
+    let base = g.value(node.outputs[0]).name.clone();
+    let x = transpose(g, &format!("{base}.input_nhwc"), node.inputs[0], TO_NHWC)?;
+    let im2col = Op::Im2Col(Im2Col {
+        kernel: c.kernel,
+        strides: c.strides,
+        pads: c.pads,
+        dilations: c.dilations,
+        pad_value: 0,
+        depthwise: false,
+    });
+    let cols = append(g, PASS, &format!("{base}.im2col"), im2col, vec![x])?;
+    g.value_mut(cols).quant = g.value(node.inputs[0]).quant.clone();
+    let wname = format!("{}.matmul", g.value(node.inputs[1]).name);
+    let wc = constant(g, &wname, Tensor::from_f32(vec![kh * kw * ch, m], w2));
+    g.value_mut(wc).quant = wq;
+    let mm = append(g, PASS, &format!("{base}.nhwc"), Op::MatMul, vec![cols, wc])?;
+    let y = transpose(g, &format!("{base}.nchw"), mm, TO_NCHW)?;
+    g.replace_uses(node.outputs[0], y);
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    Ok(true)
+}
+
+fn lower_pool(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let node = g.node(n).clone();
+    let Op::MaxPool(p) = &node.op else {
+        return Ok(false);
+    };
+    if g.value(node.inputs[0]).ty.shape[0] != 1
+        || p.dilations != [1, 1]
+        || integer_range(g, node.inputs[0]).is_none()
+    {
+        return Ok(false);
+    }
+    let base = g.value(node.outputs[0]).name.clone();
+    let x = transpose(g, &format!("{base}.input_nhwc"), node.inputs[0], TO_NHWC)?;
+    let pooled = append(
+        g,
+        PASS,
+        &format!("{base}.nhwc"),
+        Op::MaxPoolNhwc(p.clone()),
+        vec![x],
+    )?;
+    g.value_mut(pooled).quant = g.value(node.inputs[0]).quant.clone();
+    let y = transpose(g, &format!("{base}.nchw"), pooled, TO_NCHW)?;
+    g.replace_uses(node.outputs[0], y);
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    Ok(true)
+}
