@@ -339,7 +339,8 @@ def bn(x, c, rng, inits, name, negative=False):
 
 
 def cnv_net(rng, wbits, abits, size=12, batch=1, images=16):
-    """FINN's CNV conventions at toy size: 8-bit unsigned input quantiser, no padding, max
+    """FINN's CNV conventions at toy size (every attribute written out, as torch's
+    exporter does; FINN's transforms read them): 8-bit unsigned input quantiser, no padding, max
     pool after the second convolution, BatchNorm after every layer, signed narrow (or
     bipolar) activations, a Gemm head with transB and a BatchNorm, float logits."""
     inits = {"zero": 0.0, "in_s": 1.0 / 255, "b8": 8.0, "bw": float(wbits), "ba": float(abits),
@@ -354,14 +355,16 @@ def cnv_net(rng, wbits, abits, size=12, batch=1, images=16):
         inits[f"w{i}_s"] = rng.uniform(0.05, 0.2, (cout, 1, 1, 1))
         n, w = q(f"w{i}", f"w{i}_s", "bw", 1, 1)
         nodes.append(n)
-        nodes.append(oh.make_node("Conv", [x, w], [f"c{i}"], kernel_shape=[3, 3]))
+        nodes.append(oh.make_node("Conv", [x, w], [f"c{i}"], kernel_shape=[3, 3], pads=[0, 0, 0, 0],
+                                  strides=[1, 1], dilations=[1, 1], group=1))
         n, y = bn(f"c{i}", cout, rng, inits, f"bn{i}", negative=(i == 1))
         nodes.append(n)
         inits[f"a{i}_s"] = 0.5 if abits > 1 else 1.0
         n, x = q(y, f"a{i}_s", "ba", 1, 1 if abits > 1 else 0)
         nodes.append(n)
         if i == 1:
-            nodes.append(oh.make_node("MaxPool", [x], [f"p{i}"], kernel_shape=[2, 2], strides=[2, 2]))
+            nodes.append(oh.make_node("MaxPool", [x], [f"p{i}"], kernel_shape=[2, 2], strides=[2, 2],
+                                      pads=[0, 0, 0, 0]))
             x = f"p{i}"
     nodes.append(oh.make_node("Flatten", [x], ["flat"]))
     side = ((size - 4) // 2) - 2
@@ -401,13 +404,15 @@ def relu_net(rng, batch=1, images=16):
         inits[f"b{i}"] = rng.normal(0, 0.2, cout)
         n, w = q(f"w{i}", f"w{i}_s", "b4", 1, 0)
         nodes.append(n)
-        nodes.append(oh.make_node("Conv", [x, w, f"b{i}"], [f"c{i}"], kernel_shape=[3, 3], pads=[1, 1, 1, 1]))
+        nodes.append(oh.make_node("Conv", [x, w, f"b{i}"], [f"c{i}"], kernel_shape=[3, 3], pads=[1, 1, 1, 1],
+                                  strides=[1, 1], dilations=[1, 1], group=1))
         n, y = bn(f"c{i}", cout, rng, inits, f"bn{i}", negative=(i == 0))
         nodes.append(n)
         nodes.append(oh.make_node("Relu", [y], [f"r{i}"]))
         n, x = q(f"r{i}", "a_s", "b4", 0, 0)
         nodes.append(n)
-        nodes.append(oh.make_node("MaxPool", [x], [f"p{i}"], kernel_shape=[2, 2], strides=[2, 2]))
+        nodes.append(oh.make_node("MaxPool", [x], [f"p{i}"], kernel_shape=[2, 2], strides=[2, 2],
+                                  pads=[0, 0, 0, 0]))
         x = f"p{i}"
     nodes.append(oh.make_node("Reshape", [x, "shape"], ["flat"]))
     inits["shape"] = None

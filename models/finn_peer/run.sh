@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# FINN's streamlining beside Trellis' (developer-side; results committed in
+# models/finn_peer/streamline_counts.json and the book's Streamlining chapter).
+#
+#   python3 -m venv /tmp/finnvenv && /tmp/finnvenv/bin/pip install -r requirements.txt \
+#     && /tmp/finnvenv/bin/pip install --no-deps -r models/finn_peer/requirements.txt
+#   FINN_PYTHON=/tmp/finnvenv/bin/python models/finn_peer/run.sh
+#
+# Models: the four streamlining networks of tests/python/qonnx_cases.py and the RG2C CNV
+# quantised by `trellis quantize --scheme nbit --format qonnx` at w4a4, w2a2 and w1a1.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+py=${FINN_PYTHON:?set FINN_PYTHON to the venv with finn-plus}
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+cargo build -q --release
+trellis=target/release/trellis
+"$py" tests/python/qonnx_cases.py networks "$work" > /dev/null
+"$py" - "$work" <<'PY'
+import numpy as np, shutil, sys
+work = sys.argv[1]
+rng = np.random.default_rng(3)
+x = [np.load("models/rg2c_cnv/sample.input.npy")] + [rng.normal(0, 1, (1, 3, 32, 32)).astype(np.float32) for _ in range(15)]
+np.save(f"{work}/rg2c_inputs.npy", np.stack(x))
+PY
+for p in "4 4" "2 2" "1 1"; do
+  set -- $p
+  name=rg2c_cnv_w$1a$2
+  $trellis quantize models/rg2c_cnv --scheme nbit --weight-bits "$1" --act-bits "$2" \
+    --calib models/data/rg2c/calib --format qonnx --out "$work/q_$name" > /dev/null
+  cp "$work/q_$name/model_qonnx.onnx" "$work/$name.onnx"
+  cp "$work/rg2c_inputs.npy" "$work/$name.in.npy"
+done
+for f in "$work"/*.in.npy; do
+  name=$(basename "$f" .in.npy)
+  [ -f "$work/$name.out.npy" ] || "$py" - "$work" "$name" <<'PY'
+import sys, numpy as np, onnx
+sys.path.insert(0, "tests/python")
+import qonnx_cases as qc
+work, name = sys.argv[1:3]
+np.save(f"{work}/{name}.out.npy", qc.execute(onnx.load(f"{work}/{name}.onnx"), np.load(f"{work}/{name}.in.npy")))
+PY
+  $trellis compile "$work/$name.onnx" --board zcu104-finn --out "$work/b_$name" > /dev/null
+  cp "$work/b_$name/report.json" "$work/$name.trellis.json"
+  "$py" - "$work" "$name" <<'PY'
+import sys, numpy as np, onnx
+sys.path.insert(0, "tests/python")
+import qonnx_cases as qc
+work, name = sys.argv[1:3]
+m = onnx.load(f"{work}/b_{name}/model_streamlined.onnx")
+np.save(f"{work}/{name}.trellis_out.npy", qc.execute(m, np.load(f"{work}/{name}.in.npy")))
+PY
+done
+"$py" models/finn_peer/streamline_peer.py "$work" models/finn_peer/streamline_counts.json
