@@ -235,19 +235,26 @@ impl Pipeline {
     }
 
     /// A QONNX or FINN quantiser left on an activation (canonicalisation folds those of
-    /// weights) has no form on a target that does not stream thresholds: named, refused.
+    /// weights), or one of FINN-ONNX's layout ops, has no form on a target that does not
+    /// stream thresholds: named, refused.
     fn refuse_qonnx(&self, graph: &Graph) -> Result<()> {
         let order = graph.topo_order().map_err(|_| internal("cyclic graph"))?;
         let Some(node) = order.into_iter().map(|n| graph.node(n)).find(|node| {
             matches!(
                 node.op,
-                Op::Quant(_) | Op::BipolarQuant | Op::Trunc(_) | Op::MultiThreshold(_)
+                Op::Quant(_)
+                    | Op::BipolarQuant
+                    | Op::Trunc(_)
+                    | Op::MultiThreshold(_)
+                    | Op::Im2Col(_)
+                    | Op::MaxPoolNhwc(_)
+                    | Op::XnorPopcountMatMul
             )
         }) else {
             return Ok(());
         };
         Err(bad(format!(
-            "node {:?} ({}) quantises an activation the QONNX way; the {} target of {} has no form for it (QONNX quantisers and thresholds on activations compile only for a target that streamlines them, and weight quantisers are folded into the weights). Compile the model's float export for this board, or run it with `trellis run`",
+            "node {:?} ({}) quantises an activation the QONNX way (or lays it out for FINN); the {} target of {} has no form for it (QONNX quantisers, thresholds and FINN's layout ops compile only for a target that streamlines them, and weight quantisers are folded into the weights). Compile the model's float export for this board, or run it with `trellis run`",
             node.name,
             node.op.kind(),
             self.target.name(),
