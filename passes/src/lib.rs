@@ -257,6 +257,12 @@ pub const PASSES: &[PassInfo] = &[
         summary: "bipolar x bipolar products into XnorPopcountMatMul and 2P - K",
     },
     PassInfo {
+        name: "insert-topk",
+        stage: Stage::Lower,
+        changes_numerics: true,
+        summary: "a classifier's logits into its top-1 class (TopK), dropping an order-keeping scalar tail",
+    },
+    PassInfo {
         name: "annotate-datatypes",
         stage: Stage::Lower,
         changes_numerics: false,

@@ -226,6 +226,27 @@ fn a_qonnx_model_compiles_as_it_is_quantised() {
         bundles.push(std::fs::read(out.join("model_streamlined.onnx")).unwrap());
     }
     assert_eq!(bundles[0], bundles[1], "thread count changed the bundle");
+    // a classifier's bundle outputs its class: qonnx on the bundle gives the index of the
+    // original model's largest logit for every image
+    let classes = base.join("classes");
+    let bundle = base.join("bundle_1").join("model_streamlined.onnx");
+    let x = base.join("cnv_w2a2.in.npy");
+    script(&[
+        "exec",
+        bundle.to_str().unwrap(),
+        classes.to_str().unwrap(),
+        x.to_str().unwrap(),
+    ]);
+    let got = trellis::npy::read(&std::fs::read(classes.join("0.npy")).unwrap()).unwrap();
+    let logits =
+        trellis::npy::read(&std::fs::read(base.join("cnv_w2a2.out.npy")).unwrap()).unwrap();
+    let l = logits.as_f32().unwrap();
+    let c = *logits.shape.last().unwrap();
+    let want: Vec<i64> = l
+        .chunks(c)
+        .map(|row| (0..c).fold(0, |best, j| if row[j] > row[best] { j } else { best }) as i64)
+        .collect();
+    assert_eq!(got.to_i64_vec(), want, "the bundle's classes");
     // --precision does not apply to a model with its own quantisers: said, not silent
     let out = base.join("bundle_precision");
     let o = trellis(&[

@@ -47,6 +47,8 @@ pub struct FinnReport {
     pub quantised_by: &'static str,
     /// Artefact sizes in bytes.
     pub artefacts: BTreeMap<String, usize>,
+    /// What the graph outputs: logits as the model gives them, or its top-1 class.
+    pub output: &'static str,
     /// What the bundle is for.
     pub next: &'static str,
     /// Warnings.
@@ -103,6 +105,7 @@ impl TargetReport for FinnReport {
                 }
             );
         }
+        s += &format!("  {}\n", self.output);
         s += &c.render_accuracy();
         for w in &self.warnings {
             s += &format!("warning: {w}\n");
@@ -154,8 +157,17 @@ impl Target for FinnTarget {
         Vec::new()
     }
 
+    /// Streamlining, then a classifier's top-1 class as the output (the accelerator's
+    /// `LabelSelect`), then the data types of what the class reads.
     fn lower(&self, _board: &Board, _precision: Precision) -> Vec<Box<dyn Pass>> {
-        trellis_passes::streamline::streamline()
+        let mut passes = trellis_passes::streamline::streamline();
+        passes.push(Box::new(
+            trellis_passes::streamline::insert_topk::InsertTopk,
+        ));
+        passes.push(Box::new(
+            trellis_passes::streamline::annotate_datatypes::AnnotateDatatypes,
+        ));
+        passes
     }
 
     fn numerics(&self, board: &Board, precision: Precision) -> Numerics {
@@ -195,6 +207,15 @@ impl Target for FinnTarget {
         .map_err(|e| {
             TargetError::Request(format!("the streamlined graph has no FINN-ONNX form: {e}"))
         })?;
+        let classifies = g.outputs().iter().any(|&o| {
+            g.producer(o)
+                .is_some_and(|p| matches!(g.node(p).op, Op::TopK { .. }))
+        });
+        let output = if classifies {
+            "the output is the top-1 class index (a TopK of the logits, the accelerator's LabelSelect), int64 [N, 1]"
+        } else {
+            "outputs as the ONNX model gives them (the streamlined graph keeps the model's layout)"
+        };
         let quantised_by = if input.calibration.is_some() {
             "nbit"
         } else {
@@ -213,6 +234,7 @@ impl Target for FinnTarget {
             weights: weights(g),
             quantised_by,
             artefacts: BTreeMap::from([("model_streamlined.onnx".to_string(), onnx.len())]),
+            output,
             next: "the dataflow layers, folding and the HLS project are not built yet; FINN's flow takes model_streamlined.onnx from its hardware-layer conversion (step_convert_to_hw) on, and qonnx.core.onnx_exec runs it",
             warnings: warnings.clone(),
         };
@@ -230,11 +252,12 @@ impl Target for FinnTarget {
                         serde_json::json!({
                             "name": g.value(o).name,
                             "shape": g.value(o).ty.shape,
+                            "dtype": g.value(o).ty.dtype.to_string(),
                         })
                     })
                     .collect(),
             ),
-            outputs_note: "outputs as the ONNX model gives them (the streamlined graph keeps the model's layout)",
+            outputs_note: output,
             input_channels_last: false,
         })
     }

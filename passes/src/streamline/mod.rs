@@ -43,6 +43,7 @@ pub mod check_streamlined;
 pub mod collapse_mul_add;
 pub mod collapse_multithresholds;
 pub mod fold_quant_weights;
+pub mod insert_topk;
 pub mod lower_conv_to_matmul;
 pub mod move_mul_past_linear;
 pub mod quant_act_to_multithreshold;
