@@ -24,22 +24,7 @@ impl Pass for DequantizeWeights {
             {
                 continue;
             }
-            let ins: Vec<_> = node
-                .inputs
-                .iter()
-                .map(|&i| g.const_of(i).expect("constant").clone())
-                .collect();
-            let refs: Vec<_> = ins.iter().map(|t| t.as_ref()).collect();
-            let ty = g.value(node.outputs[0]).ty.clone();
-            let out =
-                trellis_interp::eval(&node.op, &refs, &[&ty]).map_err(|e| PassError::Node {
-                    pass: "dequantize-weights",
-                    node: node.name.clone(),
-                    message: e.0,
-                })?;
-            let name = g.fresh_name(&format!("{}.dequantized", g.value(node.outputs[0]).name));
-            let c = g.add_const(name, out.into_iter().next().expect("one output"));
-            g.replace_uses(node.outputs[0], c);
+            crate::fold_constants::replace_by_value(g, n, "dequantize-weights", "dequantized")?;
             changed = true;
         }
         if changed {

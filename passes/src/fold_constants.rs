@@ -8,7 +8,7 @@
 //! take the graph's constants beyond it.
 
 use crate::{Pass, PassError};
-use trellis_ir::{Graph, Op, TensorType};
+use trellis_ir::{Graph, NodeId, Op, TensorType};
 
 /// Folds constant sub-graphs.
 pub struct FoldConstants;
@@ -38,20 +38,13 @@ impl Pass for FoldConstants {
             if matches!(node.op, Op::Quant(_) | Op::BipolarQuant) {
                 continue; // a weight quantiser: streamlining reads it (`dequantize-weights` folds it elsewhere)
             }
-            let ins: Vec<_> = node
-                .inputs
-                .iter()
-                .map(|&i| g.const_of(i).expect("constant").clone())
-                .collect();
-            let refs: Vec<_> = ins.iter().map(|t| t.as_ref()).collect();
-            let tys: Vec<TensorType> = node
-                .outputs
-                .iter()
-                .map(|&o| g.value(o).ty.clone())
-                .collect();
-            let trefs: Vec<_> = tys.iter().collect();
             if let Some(budget) = budget {
-                held = held.saturating_add(tys.iter().map(TensorType::storage_bytes).sum());
+                let bytes: u64 = node
+                    .outputs
+                    .iter()
+                    .map(|&o| g.value(o).ty.storage_bytes())
+                    .sum();
+                held = held.saturating_add(bytes);
                 if held > budget {
                     return Err(PassError::Memory(format!(
                         "folding node {:?} ({}) would hold {} of constants, more than the memory budget of {} (--max-memory)",
@@ -62,21 +55,45 @@ impl Pass for FoldConstants {
                     )));
                 }
             }
-            let outs = trellis_interp::eval(&node.op, &refs, &trefs).map_err(|message| {
-                PassError::Node {
-                    pass: "fold-constants",
-                    node: node.name.clone(),
-                    message: message.0,
-                }
-            })?;
-            for (&o, t) in node.outputs.iter().zip(outs) {
-                let name = g.fresh_name(&format!("{}.folded", g.value(o).name));
-                let c = g.add_const(name, t);
-                g.replace_uses(o, c);
-            }
+            replace_by_value(g, n, "fold-constants", "folded")?;
             changed = true;
         }
         g.remove_dead_nodes();
         Ok(changed)
     }
+}
+
+/// Evaluates node `n`, whose inputs are all constants, with the interpreter and makes its
+/// readers read the results as constants (named `<output>.<suffix>`). The node is left dead.
+pub(crate) fn replace_by_value(
+    g: &mut Graph,
+    n: NodeId,
+    pass: &'static str,
+    suffix: &str,
+) -> Result<(), PassError> {
+    let node = g.node(n).clone();
+    let ins: Vec<_> = node
+        .inputs
+        .iter()
+        .map(|&i| g.const_of(i).expect("constant inputs").clone())
+        .collect();
+    let refs: Vec<_> = ins.iter().map(|t| t.as_ref()).collect();
+    let tys: Vec<TensorType> = node
+        .outputs
+        .iter()
+        .map(|&o| g.value(o).ty.clone())
+        .collect();
+    let trefs: Vec<_> = tys.iter().collect();
+    let outs =
+        trellis_interp::eval(&node.op, &refs, &trefs).map_err(|message| PassError::Node {
+            pass,
+            node: node.name.clone(),
+            message: message.0,
+        })?;
+    for (&o, t) in node.outputs.iter().zip(outs) {
+        let name = g.fresh_name(&format!("{}.{suffix}", g.value(o).name));
+        let c = g.add_const(name, t);
+        g.replace_uses(o, c);
+    }
+    Ok(())
 }

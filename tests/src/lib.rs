@@ -48,6 +48,22 @@ pub fn python_eval(code: &str) -> String {
         .to_string()
 }
 
+/// Runs `tests/python/qonnx_cases.py` (the qonnx-executed conformance cases) with `args`
+/// and returns its stdout, failing the test with its stderr if it fails.
+pub fn qonnx_cases(args: &[&str]) -> String {
+    let out = Command::new(python())
+        .arg(repo_root().join("tests/python/qonnx_cases.py"))
+        .args(args)
+        .output()
+        .expect("python runs");
+    assert!(
+        out.status.success(),
+        "qonnx_cases.py {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).trim().to_string()
+}
+
 /// The ONNX backend test data shipped in the `onnx` wheel.
 pub fn onnx_backend_data() -> PathBuf {
     if let Ok(p) = std::env::var("ONNX_BACKEND_DATA") {

@@ -14,25 +14,10 @@
 //! unsupported QONNX nodes are refused with an error naming what is wrong.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use trellis_frontend::{ImportOptions, load_file};
 use trellis_ir::Op;
 use trellis_onnx::export::{ExportOptions, export};
-use trellis_tests::{python, read_npy, repo_root, same_bits};
-
-fn script(args: &[&str]) -> String {
-    let out = Command::new(python())
-        .arg(repo_root().join("tests/python/qonnx_cases.py"))
-        .args(args)
-        .output()
-        .expect("python runs");
-    assert!(
-        out.status.success(),
-        "qonnx_cases.py {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).trim().to_string()
-}
+use trellis_tests::{qonnx_cases, read_npy, same_bits};
 
 fn cases(dir: &Path) -> Vec<String> {
     let list = std::fs::read_to_string(dir.join("cases.json")).unwrap();
@@ -55,7 +40,9 @@ fn mismatches(got: &trellis_ir::Tensor, want: &trellis_ir::Tensor) -> Vec<(usize
 fn trellis_and_qonnx_execute_every_qonnx_form_alike_before_and_after_export() {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("qonnx_cases");
     let _ = std::fs::remove_dir_all(&dir);
-    let made: usize = script(&["make", dir.to_str().unwrap()]).parse().unwrap();
+    let made: usize = qonnx_cases(&["make", dir.to_str().unwrap()])
+        .parse()
+        .unwrap();
     let names = cases(&dir);
     assert_eq!(made, names.len());
     assert!(names.len() > 150, "cases missing: {}", names.len());
@@ -125,7 +112,9 @@ fn trellis_and_qonnx_execute_every_qonnx_form_alike_before_and_after_export() {
     ] {
         assert!(kinds.contains(k), "no case imports a {k}");
     }
-    let ran: usize = script(&["run", dir.to_str().unwrap()]).parse().unwrap();
+    let ran: usize = qonnx_cases(&["run", dir.to_str().unwrap()])
+        .parse()
+        .unwrap();
     assert_eq!(ran, names.len());
     for name in &names {
         let before = read_npy(&dir.join(format!("{name}.out.npy")));

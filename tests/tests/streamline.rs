@@ -24,26 +24,11 @@
 //! Streamlining chapter shows it).
 
 use std::path::Path;
-use std::process::Command;
 use trellis_frontend::{ImportOptions, load_file};
 use trellis_ir::{Graph, Op, Tensor};
 use trellis_onnx::export::{ExportOptions, export};
 use trellis_passes::{NoObserver, PassManager, PassObserver};
-use trellis_tests::{python, read_npy, repo_root, same_bits};
-
-fn script(args: &[&str]) -> String {
-    let out = Command::new(python())
-        .arg(repo_root().join("tests/python/qonnx_cases.py"))
-        .args(args)
-        .output()
-        .expect("python runs");
-    assert!(
-        out.status.success(),
-        "qonnx_cases.py {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).trim().to_string()
-}
+use trellis_tests::{qonnx_cases, read_npy, same_bits};
 
 fn argmax(row: &[f32]) -> usize {
     (0..row.len())
@@ -118,7 +103,7 @@ fn import(dir: &Path, name: &str) -> Graph {
 fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
     let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("qonnx_networks");
     let _ = std::fs::remove_dir_all(&dir);
-    script(&["networks", dir.to_str().unwrap()]);
+    qonnx_cases(&["networks", dir.to_str().unwrap()]);
     let names: Vec<String> =
         serde_json::from_str(&std::fs::read_to_string(dir.join("networks.json")).unwrap()).unwrap();
     assert_eq!(names.len(), 4);
@@ -188,7 +173,7 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
         std::fs::write(dir.join(format!("{name}.streamlined.onnx")), bytes).unwrap();
         streamlined.push((name.clone(), got));
     }
-    let ran: usize = script(&["run", dir.to_str().unwrap(), "streamlined"])
+    let ran: usize = qonnx_cases(&["run", dir.to_str().unwrap(), "streamlined"])
         .parse()
         .unwrap();
     assert_eq!(ran, names.len());

@@ -235,7 +235,7 @@ fn negate_channels(g: &mut Graph, src: ValueId, chans: &[usize]) -> Result<bool,
         Some(_) => {
             let lo = nw.iter().copied().fold(f32::INFINITY, f32::min) as f64;
             let hi = nw.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
-            super::quant_act_to_multithreshold::int_type(lo, hi)
+            super::int_type(lo, hi)
         }
         None => None,
     };

@@ -6,7 +6,7 @@
 //! NHWC order (FINN's `AbsorbTransposeIntoMultiThreshold`, `AbsorbConsecutiveTransposes`
 //! and the CNV-to-FC flatten). Runs until nothing changes. Numerics: exact.
 
-use super::{append, constant, edit_error, only_reader};
+use super::{append, constant, edit_error, only_reader, rewrite_until_fixed};
 use crate::{Pass, PassError};
 use trellis_ir::{Graph, NodeId, Op, Tensor};
 
@@ -21,21 +21,9 @@ impl Pass for AbsorbTransposes {
     }
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
-        let mut changed = false;
-        loop {
-            let mut step = false;
-            for n in crate::order(g)? {
-                if g.contains_node(n)
-                    && (past_threshold(g, n)? || consecutive(g, n)? || into_flatten(g, n)?)
-                {
-                    step = true;
-                }
-            }
-            if !step {
-                return Ok(changed);
-            }
-            changed = true;
-        }
+        rewrite_until_fixed(g, |g, n| {
+            Ok(past_threshold(g, n)? || consecutive(g, n)? || into_flatten(g, n)?)
+        })
     }
 }
 

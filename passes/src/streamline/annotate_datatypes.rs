@@ -4,7 +4,7 @@
 //! reads its input's type; FINN's hardware layers size their streams by them). Values
 //! already annotated keep theirs. Numerics: none (annotations only).
 
-use super::{integer, integer_range};
+use super::{integer, integer_ranges};
 use crate::{Pass, PassError};
 use trellis_ir::Graph;
 
@@ -18,14 +18,15 @@ impl Pass for AnnotateDatatypes {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         let mut changed = false;
+        let ranges = integer_ranges(g);
         for v in g.live_values() {
             if g.value(v).quant.is_some() || g.producer(v).is_none() {
                 continue;
             }
-            let Some((lo, hi)) = integer_range(g, v) else {
+            let Some(&(lo, hi)) = ranges.get(&v) else {
                 continue;
             };
-            if let Some(d) = super::quant_act_to_multithreshold::int_type(lo as f64, hi as f64) {
+            if let Some(d) = super::int_type(lo as f64, hi as f64) {
                 g.value_mut(v).quant = Some(integer(d));
                 changed = true;
             }

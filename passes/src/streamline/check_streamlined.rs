@@ -5,7 +5,7 @@
 //! the pass fails naming the first, its op, and why, so that the model can be changed (a
 //! missing activation quantiser, a float operation between two quantised layers).
 
-use super::{integer_range, node_error};
+use super::{integer_ranges, node_error};
 use crate::{Pass, PassError};
 use std::collections::BTreeSet;
 use trellis_ir::{BinaryOp, Graph, NodeId, Op};
@@ -44,6 +44,7 @@ impl Pass for CheckStreamlined {
                 tail.insert(n);
             }
         }
+        let ranges = integer_ranges(g);
         for n in order {
             let node = g.node(n);
             let why = match &node.op {
@@ -51,7 +52,7 @@ impl Pass for CheckStreamlined {
                 | Op::MaxPool(_)
                 | Op::Reshape { .. }
                 | Op::Transpose { .. } => None,
-                Op::Conv(_) | Op::MatMul => integer_range(g, node.outputs[0]).is_none().then_some(
+                Op::Conv(_) | Op::MatMul => (!ranges.contains_key(&node.outputs[0])).then_some(
                     "multiplies values that are not integers (a missing activation or weight quantiser in front of it, or partial sums beyond 2^24)",
                 ),
                 _ if tail.contains(&n) => None,

@@ -6,7 +6,7 @@
 //! only where the constants do not widen the value's shape. Numerics: the constants are
 //! combined in f32 first, which rounds differently from applying them one by one.
 
-use super::{append, constant, edit_error, only_reader};
+use super::{append, constant, edit_error, only_reader, rewrite_until_fixed};
 use crate::{Pass, PassError};
 use trellis_ir::{BinaryOp, Graph, NodeId, Op, Tensor, ValueId};
 
@@ -21,19 +21,7 @@ impl Pass for CollapseMulAdd {
     }
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
-        let mut changed = false;
-        loop {
-            let mut step = false;
-            for n in crate::order(g)? {
-                if g.contains_node(n) && collapse(g, n)? {
-                    step = true;
-                }
-            }
-            if !step {
-                return Ok(changed);
-            }
-            changed = true;
-        }
+        rewrite_until_fixed(g, collapse)
     }
 }
 

@@ -8,7 +8,7 @@
 //! annotates both a convolution's output and the ReLU after it leaves — two rounding steps
 //! where FINN's layer has one. Numerics: exact.
 
-use super::{append, constant, edit_error, only_reader};
+use super::{append, constant, edit_error, only_reader, rewrite_until_fixed};
 use crate::{Pass, PassError};
 use trellis_ir::{Graph, NodeId, Op, Tensor};
 
@@ -23,19 +23,7 @@ impl Pass for CollapseMultithresholds {
     }
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
-        let mut changed = false;
-        loop {
-            let mut step = false;
-            for n in crate::order(g)? {
-                if g.contains_node(n) && (swap_pool(g, n)? || compose(g, n)?) {
-                    step = true;
-                }
-            }
-            if !step {
-                return Ok(changed);
-            }
-            changed = true;
-        }
+        rewrite_until_fixed(g, |g, n| Ok(swap_pool(g, n)? || compose(g, n)?))
     }
 }
 

@@ -11,11 +11,11 @@
 //! moving the scale behind the sum re-associates float products (the sum of integers is
 //! exact).
 
-use super::{along, constant, edit_error, insert_after, integer, node_error, per_axis};
+use super::{along, constant, edit_error, integer, node_error, per_axis, scale_then_bias};
 use crate::{Pass, PassError};
 use trellis_interp::movement::transpose;
 use trellis_interp::qonnx::round;
-use trellis_ir::{BinaryOp, DType, Graph, NodeId, Op, Tensor};
+use trellis_ir::{DType, Graph, NodeId, Op, Tensor};
 
 const PASS: &str = "fold-quant-weights";
 
@@ -206,45 +206,33 @@ fn rescale_reader(
     } else {
         rank - 1
     };
-    let sc = constant(
-        g,
-        &format!("{}.weight_scale", node.name),
-        along(s, rank, channel_axis),
+    let bias = match bias {
+        Some(b) => {
+            let bt = g
+                .const_of(b)
+                .ok_or_else(|| refuse("with a computed bias"))?
+                .clone();
+            let out_shape = g.value(out).ty.shape.clone();
+            let bv = if matches!(node.op, Op::Conv(_)) {
+                bt.as_f32().map(|v| v.to_vec())
+            } else {
+                per_axis(&bt, &out_shape, rank - 1)
+            }
+            .ok_or_else(|| refuse("with a bias that is not one number per output"))?;
+            Some(along(bv, rank, channel_axis))
+        }
+        None => None,
+    };
+    let (scale_name, bias_name) = (
+        format!("{}.weight_scale", node.name),
+        format!("{}.bias", node.name),
     );
-    let base = g.value(out).name.clone();
-    let scaled = insert_after(
+    scale_then_bias(
         g,
         PASS,
         out,
-        &format!("{base}.scaled"),
-        Op::Binary(BinaryOp::Mul),
-        vec![sc],
+        (&scale_name, along(s, rank, channel_axis)),
+        bias.map(|b| (bias_name.as_str(), b)),
     )?;
-    if let Some(b) = bias {
-        let bt = g
-            .const_of(b)
-            .ok_or_else(|| refuse("with a computed bias"))?
-            .clone();
-        let out_shape = g.value(out).ty.shape.clone();
-        let bv = if matches!(node.op, Op::Conv(_)) {
-            bt.as_f32().map(|v| v.to_vec())
-        } else {
-            per_axis(&bt, &out_shape, rank - 1)
-        }
-        .ok_or_else(|| refuse("with a bias that is not one number per output"))?;
-        let bc = constant(
-            g,
-            &format!("{}.bias", node.name),
-            along(bv, rank, channel_axis),
-        );
-        insert_after(
-            g,
-            PASS,
-            scaled,
-            &format!("{base}.biased"),
-            Op::Binary(BinaryOp::Add),
-            vec![bc],
-        )?;
-    }
     Ok(())
 }

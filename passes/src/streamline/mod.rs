@@ -50,7 +50,8 @@ pub mod quant_act_to_multithreshold;
 pub mod quant_from_annotations;
 
 use crate::{Pass, PassError};
-use trellis_ir::{DType, Graph, NodeId, Op, Quant, QuantParams, Tensor, ValueId};
+use std::collections::HashMap;
+use trellis_ir::{BinaryOp, DType, Graph, NodeId, Op, Quant, QuantParams, Tensor, ValueId};
 
 /// The streamlining passes, in order, `quant-from-annotations` first.
 pub fn streamline() -> Vec<Box<dyn Pass>> {
@@ -72,6 +73,28 @@ pub fn streamline() -> Vec<Box<dyn Pass>> {
         Box::new(collapse_mul_add::CollapseMulAdd),
         Box::new(annotate_datatypes::AnnotateDatatypes),
     ]
+}
+
+/// Applies `rewrite` to every node in topological order, again and again until a whole
+/// sweep changes nothing; returns whether anything changed. `rewrite` returns whether it
+/// rewrote its node (which may remove it: removed nodes are skipped).
+pub(crate) fn rewrite_until_fixed(
+    g: &mut Graph,
+    mut rewrite: impl FnMut(&mut Graph, NodeId) -> Result<bool, PassError>,
+) -> Result<bool, PassError> {
+    let mut changed = false;
+    loop {
+        let mut step = false;
+        for n in crate::order(g)? {
+            if g.contains_node(n) && rewrite(g, n)? {
+                step = true;
+            }
+        }
+        if !step {
+            return Ok(changed);
+        }
+        changed = true;
+    }
 }
 
 /// A pass error on a node.
@@ -158,6 +181,39 @@ pub(crate) fn insert_after(
     Ok(outs[0])
 }
 
+/// Puts a `Mul` by the constant `scale` (named `scale_name`) behind value `out`, then, if
+/// given, an `Add` of `bias` (named `bias_name`): every reader of `out` reads the result.
+pub(crate) fn scale_then_bias(
+    g: &mut Graph,
+    pass: &'static str,
+    out: ValueId,
+    (scale_name, scale): (&str, Tensor),
+    bias: Option<(&str, Tensor)>,
+) -> Result<(), PassError> {
+    let base = g.value(out).name.clone();
+    let sc = constant(g, scale_name, scale);
+    let scaled = insert_after(
+        g,
+        pass,
+        out,
+        &format!("{base}.scaled"),
+        Op::Binary(BinaryOp::Mul),
+        vec![sc],
+    )?;
+    if let Some((bias_name, b)) = bias {
+        let bc = constant(g, bias_name, b);
+        insert_after(
+            g,
+            pass,
+            scaled,
+            &format!("{base}.biased"),
+            Op::Binary(BinaryOp::Add),
+            vec![bc],
+        )?;
+    }
+    Ok(())
+}
+
 /// Adds `op` reading `inputs` under a fresh name built from `name`; returns its output.
 pub(crate) fn append(
     g: &mut Graph,
@@ -185,6 +241,16 @@ pub(crate) fn integer(dtype: DType) -> Quant {
     }
 }
 
+/// The narrowest integer type holding `lo..=hi`.
+pub(crate) fn int_type(lo: f64, hi: f64) -> Option<DType> {
+    let signed = lo < 0.0;
+    (1..=32u8).find_map(|b| {
+        let d = DType::int(b, signed)?;
+        let (a, z) = d.int_range()?;
+        (a as f64 <= lo && hi <= z as f64).then_some(d)
+    })
+}
+
 /// A fresh constant named after `base`.
 pub(crate) fn constant(g: &mut Graph, base: &str, t: Tensor) -> ValueId {
     let name = g.fresh_name(base);
@@ -199,7 +265,43 @@ pub(crate) const EXACT: i64 = 1 << 24;
 /// `MultiThreshold` with integer scale and bias, a convolution or matrix product of such
 /// a value with annotated integer weights (every partial sum within ±2^24), and pools,
 /// reshapes and transposes of one.
+///
+/// Each call walks back to the graph's inputs; [`integer_ranges`] gives every value's
+/// range in one pass.
 pub fn integer_range(g: &Graph, v: ValueId) -> Option<(i64, i64)> {
+    range_from(g, v, &mut |u| integer_range(g, u))
+}
+
+/// [`integer_range`] of every live value, computed once in topological order.
+pub fn integer_ranges(g: &Graph) -> HashMap<ValueId, (i64, i64)> {
+    let mut known: HashMap<ValueId, (i64, i64)> = HashMap::new();
+    let order = g.topo_order().unwrap_or_default();
+    let sources = g.inputs().iter().copied().chain(
+        g.live_values()
+            .into_iter()
+            .filter(|&v| g.value(v).constant().is_some()),
+    );
+    for v in sources {
+        if let Some(r) = range_from(g, v, &mut |_| None) {
+            known.insert(v, r);
+        }
+    }
+    for n in order {
+        for &o in &g.node(n).outputs {
+            if let Some(r) = range_from(g, o, &mut |u| known.get(&u).copied()) {
+                known.insert(o, r);
+            }
+        }
+    }
+    known
+}
+
+/// The rule of [`integer_range`] for one value, its inputs' ranges given by `input`.
+fn range_from(
+    g: &Graph,
+    v: ValueId,
+    input: &mut dyn FnMut(ValueId) -> Option<(i64, i64)>,
+) -> Option<(i64, i64)> {
     let val = g.value(v);
     let annotated = || {
         val.quant
@@ -220,10 +322,10 @@ pub fn integer_range(g: &Graph, v: ValueId) -> Option<(i64, i64)> {
             (int(a) && int(b) && int(m.out_scale)).then(|| (a.min(b) as i64, a.max(b) as i64))
         }
         Op::MaxPool(_) | Op::MaxPoolNhwc(_) | Op::Reshape { .. } | Op::Transpose { .. } => {
-            integer_range(g, node.inputs[0])
+            input(node.inputs[0])
         }
         Op::Im2Col(c) => {
-            let (a, b) = integer_range(g, node.inputs[0])?;
+            let (a, b) = input(node.inputs[0])?;
             if c.pads.iter().any(|&p| p > 0) {
                 Some((a.min(c.pad_value), b.max(c.pad_value)))
             } else {
@@ -232,7 +334,7 @@ pub fn integer_range(g: &Graph, v: ValueId) -> Option<(i64, i64)> {
         }
         Op::XnorPopcountMatMul => Some((0, g.value(node.inputs[1]).ty.shape[0] as i64)),
         Op::Conv(c) if node.inputs.len() == 2 => {
-            let (a, b) = integer_range(g, node.inputs[0])?;
+            let (a, b) = input(node.inputs[0])?;
             let padded = c.pads.iter().any(|&p| p > 0);
             let (a, b) = if padded { (a.min(0), b.max(0)) } else { (a, b) };
             let w = g.const_of(node.inputs[1])?;
@@ -241,7 +343,7 @@ pub fn integer_range(g: &Graph, v: ValueId) -> Option<(i64, i64)> {
             product_range(w.as_f32()?, m, w.numel() / m, 1, (a, b))
         }
         Op::MatMul => {
-            let (a, b) = integer_range(g, node.inputs[0])?;
+            let (a, b) = input(node.inputs[0])?;
             let w = g.const_of(node.inputs[1])?;
             g.value(node.inputs[1]).quant.as_ref()?;
             if w.shape.len() != 2 {

@@ -9,7 +9,7 @@
 //! Numerics: exact past the pool and the reshapes; past a product it re-associates float
 //! multiplications (the product of integers is then exact, the scale rounds once).
 
-use super::{along, constant, edit_error, insert_after, only_reader, per_axis};
+use super::{along, edit_error, only_reader, per_axis, rewrite_until_fixed, scale_then_bias};
 use crate::{Pass, PassError};
 use trellis_ir::{BinaryOp, Graph, NodeId, Op, Tensor, ValueId};
 
@@ -24,19 +24,7 @@ impl Pass for MoveMulPastLinear {
     }
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
-        let mut changed = false;
-        loop {
-            let mut moved = false;
-            for n in crate::order(g)? {
-                if g.contains_node(n) && try_move(g, n)? {
-                    moved = true;
-                }
-            }
-            if !moved {
-                return Ok(changed);
-            }
-            changed = true;
-        }
+        rewrite_until_fixed(g, try_move)
     }
 }
 
@@ -107,34 +95,27 @@ fn try_move(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
         g.set_input(r, slot, x);
     }
     let out = reader.outputs[0];
-    let base = g.value(out).name.clone();
-    let fc = constant(g, &format!("{}.moved_scale", node.name), factor);
-    let scaled = insert_after(
-        g,
-        PASS,
-        out,
-        &format!("{base}.scaled"),
-        Op::Binary(BinaryOp::Mul),
-        vec![fc],
-    )?;
-    if let Some(b) = bias {
+    let rank = g.value(out).ty.rank();
+    let bias = bias.map(|b| {
         let bt = g
             .const_of(b)
             .expect("checked")
             .as_f32()
             .unwrap_or_default()
             .to_vec();
-        let rank = g.value(out).ty.rank();
-        let bc = constant(g, &format!("{}.bias", reader.name), along(bt, rank, 1));
-        insert_after(
-            g,
-            PASS,
-            scaled,
-            &format!("{base}.biased"),
-            Op::Binary(BinaryOp::Add),
-            vec![bc],
-        )?;
-    }
+        along(bt, rank, 1)
+    });
+    let (scale_name, bias_name) = (
+        format!("{}.moved_scale", node.name),
+        format!("{}.bias", reader.name),
+    );
+    scale_then_bias(
+        g,
+        PASS,
+        out,
+        (&scale_name, factor),
+        bias.map(|b| (bias_name.as_str(), b)),
+    )?;
     g.remove_node(n)
         .map_err(|e| edit_error(PASS, &node.name, e))?;
     Ok(true)

@@ -13,7 +13,7 @@
 //! Refused, by node: a scale that is not positive and finite, scales or zero points that
 //! vary along other axes than the channels (axis 1), a zero point that is not one integer.
 
-use super::{along, constant, edit_error, insert_after, least_f32, node_error, per_axis};
+use super::{along, constant, edit_error, insert_after, int_type, least_f32, node_error, per_axis};
 use crate::{Pass, PassError};
 use trellis_interp::qonnx::round;
 use trellis_ir::{BinaryOp, DType, Graph, IntQuant, MultiThreshold, Op, Tensor};
@@ -173,14 +173,4 @@ fn threshold_tensor(rows: Vec<Vec<f32>>) -> Tensor {
     }
     let c = rows.len();
     Tensor::from_f32(vec![c, n], rows.concat())
-}
-
-/// The narrowest integer type holding `lo..=hi`.
-pub(crate) fn int_type(lo: f64, hi: f64) -> Option<DType> {
-    let signed = lo < 0.0;
-    (1..=32u8).find_map(|b| {
-        let d = DType::int(b, signed)?;
-        let (a, z) = d.int_range()?;
-        (a as f64 <= lo && hi <= z as f64).then_some(d)
-    })
 }
