@@ -215,6 +215,12 @@ pub const PASSES: &[PassInfo] = &[
         summary: "scalar Muls behind Conv, MatMul, MaxPool and reshapes",
     },
     PassInfo {
+        name: "avgpool-to-sum",
+        stage: Stage::Lower,
+        changes_numerics: true,
+        summary: "average pools of integers to a depthwise sum by ones and a scale",
+    },
+    PassInfo {
         name: "absorb-into-multithreshold",
         stage: Stage::Lower,
         changes_numerics: false,

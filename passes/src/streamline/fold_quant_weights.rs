@@ -3,7 +3,9 @@
 //! scale moves behind the product that reads it: `conv(x, q·s) = conv(x, q)·s` for a
 //! scale per output channel, `x·(q·s) = (x·q)·s` for one per column. A `Gemm` reading it
 //! becomes a `MatMul` (its weight transposed when `transB`), and a bias of the product an
-//! `Add` after the scale. A scale of one needs no `Mul`.
+//! `Add` after the scale. A scale of one needs no `Mul`. A `Transpose` of a quantised
+//! constant (PyTorch's export of a linear layer) folds into the constant first, with the
+//! quantiser's scale and zero point transposed alike (FINN's `FoldTransposeIntoQuantInit`).
 //!
 //! Refused, by node: a zero point other than 0 (FINN's weights are symmetric), a scale
 //! that varies along the input axis, a reader other than Conv, MatMul or a Gemm with
@@ -28,12 +30,10 @@ impl Pass for FoldQuantWeights {
     }
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
-        let mut changed = false;
+        let mut changed = fold_transposes(g)?;
         for n in crate::order(g)? {
             let node = g.node(n).clone();
-            if !matches!(node.op, Op::Quant(_) | Op::BipolarQuant)
-                || !node.inputs.iter().all(|&i| g.const_of(i).is_some())
-            {
+            if !matches!(node.op, Op::Quant(_) | Op::BipolarQuant) || !constant_inputs(g, n) {
                 continue;
             }
             let (ints, dtype, scale) = integers(g, n)?;
@@ -60,6 +60,71 @@ impl Pass for FoldQuantWeights {
         }
         Ok(changed)
     }
+}
+
+/// Whether every input of `n` is a constant.
+fn constant_inputs(g: &Graph, n: NodeId) -> bool {
+    g.node(n).inputs.iter().all(|&i| g.const_of(i).is_some())
+}
+
+/// Folds each `Transpose` whose input is the only use of a constant quantiser's output
+/// into that quantiser: a new quantiser of the transposed constant, its scale and zero
+/// point transposed too when they have the weight's rank (a scalar stays).
+fn fold_transposes(g: &mut Graph) -> Result<bool, PassError> {
+    let mut changed = false;
+    for t in crate::order(g)? {
+        let node = g.node(t).clone();
+        let Op::Transpose { perm } = &node.op else {
+            continue;
+        };
+        let Some(q) = g.producer(node.inputs[0]) else {
+            continue;
+        };
+        let quant = g.node(q).clone();
+        if !matches!(quant.op, Op::Quant(_) | Op::BipolarQuant)
+            || !constant_inputs(g, q)
+            || g.uses(quant.outputs[0]).len() != 1
+            || g.outputs().contains(&quant.outputs[0])
+        {
+            continue;
+        }
+        let rank = perm.len();
+        let mut inputs = Vec::with_capacity(quant.inputs.len());
+        for (i, &v) in quant.inputs.iter().enumerate() {
+            let c = g.const_of(v).expect("constant").clone();
+            let moved = if i == 0 || (c.shape.len() == rank && i < 3) {
+                transpose(&c, perm)
+            } else if c.numel() == 1 || i >= 3 {
+                inputs.push(v);
+                continue;
+            } else {
+                return Err(node_error(
+                    PASS,
+                    &quant.name,
+                    format!(
+                        "its parameter input {i} (shape {:?}) neither is a scalar nor has the weight's rank, so the Transpose after it cannot fold into it",
+                        c.shape
+                    ),
+                ));
+            };
+            let name = format!("{}.transposed", g.value(v).name);
+            inputs.push(constant(g, &name, moved));
+        }
+        let out = super::append(
+            g,
+            PASS,
+            &format!("{}.transposed", g.value(quant.outputs[0]).name),
+            quant.op.clone(),
+            inputs,
+        )?;
+        g.replace_uses(node.outputs[0], out);
+        g.remove_node(t)
+            .map_err(|e| edit_error(PASS, &node.name, e))?;
+        g.remove_node(q)
+            .map_err(|e| edit_error(PASS, &quant.name, e))?;
+        changed = true;
+    }
+    Ok(changed)
 }
 
 /// The integers a constant quantiser selects (qonnx's steps without the final rescale),

@@ -4,9 +4,13 @@
 //! result transposed back to NCHW (qonnx's `LowerConvsToMatMul`). The transposes between
 //! layers cancel later (`absorb-transposes`). Only convolutions whose output
 //! `integer_range` knows (streamlined ones: no bias, integer weights, integer input),
-//! without groups and on a batch of one (a FINN accelerator streams one image at a time;
-//! qonnx's `Im2Col` assumes it) are lowered, so the sum stays exact whatever its order; a
-//! max pool becomes `MaxPoolNHWC` between the same transposes. Numerics: exact.
+//! without groups or depthwise (one group per channel, one output per group), and on a
+//! batch of one (a FINN accelerator streams one image at a time; qonnx's `Im2Col` assumes
+//! it) are lowered, so the sum stays exact whatever its order. A depthwise convolution's
+//! `Im2Col` is marked `depthwise` and its weights become the block-diagonal `[kh·kw·C, C]`
+//! matrix (zero where the input channel is not the output's), as qonnx lowers it and FINN's
+//! vector-vector unit reads it. A max pool becomes `MaxPoolNHWC` between the same
+//! transposes. Numerics: exact.
 
 use super::{append, constant, edit_error, integer_range};
 use crate::{Pass, PassError};
@@ -64,25 +68,30 @@ fn lower_conv(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
         return Ok(false);
     };
     let batch = g.value(node.inputs[0]).ty.shape[0];
-    if batch != 1
-        || c.group != 1
-        || node.inputs.len() != 2
-        || integer_range(g, node.outputs[0]).is_none()
-    {
+    if batch != 1 || node.inputs.len() != 2 || integer_range(g, node.outputs[0]).is_none() {
         return Ok(false);
     }
     let Some(w) = g.const_of(node.inputs[1]).cloned() else {
         return Ok(false);
     };
     let wq = g.value(node.inputs[1]).quant.clone();
-    let (m, ch, kh, kw) = (w.shape[0], w.shape[1], w.shape[2], w.shape[3]);
+    let (m, per_group, kh, kw) = (w.shape[0], w.shape[1], w.shape[2], w.shape[3]);
+    let depthwise = c.group > 1 && per_group == 1 && m == c.group;
+    if c.group != 1 && !depthwise {
+        return Ok(false);
+    }
+    // the input channels the matrix reads, and the input channel of output o's k-th weight
+    let ch = per_group * c.group;
+    let input_channel = |o: usize, k: usize| if depthwise { o } else { k };
     let wv = w.as_f32().unwrap_or_default();
     let mut w2 = vec![0f32; kh * kw * ch * m];
     for o in 0..m {
-        for ci in 0..ch {
+        for k in 0..per_group {
+            let ci = input_channel(o, k);
             for y in 0..kh {
                 for x in 0..kw {
-                    w2[((y * kw + x) * ch + ci) * m + o] = wv[((o * ch + ci) * kh + y) * kw + x];
+                    w2[((y * kw + x) * ch + ci) * m + o] =
+                        wv[((o * per_group + k) * kh + y) * kw + x];
                 }
             }
         }
@@ -95,7 +104,7 @@ fn lower_conv(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
         pads: c.pads,
         dilations: c.dilations,
         pad_value: 0,
-        depthwise: false,
+        depthwise,
     });
     let cols = append(g, PASS, &format!("{base}.im2col"), im2col, vec![x])?;
     g.value_mut(cols).quant = g.value(node.inputs[0]).quant.clone();

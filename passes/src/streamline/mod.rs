@@ -37,6 +37,7 @@
 pub mod absorb_into_multithreshold;
 pub mod absorb_transposes;
 pub mod annotate_datatypes;
+pub mod avgpool_to_sum;
 pub mod batchnorm_to_affine;
 pub mod bipolar_to_xnor;
 pub mod check_streamlined;
@@ -61,6 +62,7 @@ pub fn streamline() -> Vec<Box<dyn Pass>> {
         Box::new(batchnorm_to_affine::BatchnormToAffine),
         Box::new(quant_act_to_multithreshold::QuantActToMultithreshold),
         Box::new(move_mul_past_linear::MoveMulPastLinear),
+        Box::new(avgpool_to_sum::AvgpoolToSum),
         Box::new(absorb_into_multithreshold::AbsorbIntoMultithreshold),
         Box::new(collapse_multithresholds::CollapseMultithresholds),
         Box::new(collapse_mul_add::CollapseMulAdd),

@@ -2,7 +2,9 @@
 //! reads it, so that the operation reads the integers before the scale: a scalar past
 //! `Conv` and `MatMul` (`(x·a)·W = (x·W)·a`; a convolution's bias becomes an `Add` after
 //! it), past `Reshape` and `Transpose`; a scalar or per-channel positive factor past
-//! `MaxPool` (`max(a·x) = a·max(x)` for `a > 0`). Repeats until nothing moves, so a scale
+//! `MaxPool` (`max(a·x) = a·max(x)` for `a > 0`); a scalar or per-channel factor of any
+//! sign past `AveragePool` and `GlobalAveragePool` (a channel's mean of `a·x` is `a` times
+//! its mean; padding adds zeros, which scale to zeros). Repeats until nothing moves, so a scale
 //! travels past a pool and then a convolution. FINN's `MoveScalarMulPastMatMul`,
 //! `MoveScalarMulPastConv`, `MoveMulPastMaxPool` and `MoveScalarLinearPastInvariants`.
 //!
@@ -69,6 +71,13 @@ fn try_move(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
     let factor: Tensor = match &reader.op {
         Op::Conv(_) | Op::MatMul if slot == 0 && scalar => c.clone(),
         Op::Reshape { .. } | Op::Transpose { .. } if scalar => c.clone(),
+        Op::AveragePool { .. } | Op::GlobalAveragePool if shape.len() == 4 => {
+            match per_axis(&c, &shape, 1) {
+                Some(_) if scalar => c.clone(),
+                Some(v) => along(v, 4, 1),
+                None => return Ok(false),
+            }
+        }
         Op::MaxPool(_) if shape.len() == 4 => match per_axis(&c, &shape, 1) {
             Some(v) if v.iter().all(|&a| a > 0.0) => {
                 if scalar {

@@ -1,6 +1,6 @@
-//! `quant-act-to-multithreshold`: a QONNX quantiser of an activation (`Quant` or
-//! `BipolarQuant` whose data input is computed) becomes a `MultiThreshold` giving the
-//! integer it selects, then a `Mul` by its scale.
+//! `quant-act-to-multithreshold`: a QONNX quantiser of an activation (`Quant`,
+//! `BipolarQuant` or `Trunc` whose data input is computed) becomes a `MultiThreshold`
+//! giving the integer it selects, then a `Mul` by its (output) scale.
 //!
 //! Each threshold is the least f32 at which the quantiser reaches the next integer,
 //! found by searching the f32 numbers with the quantiser itself (qonnx's steps: divide by
@@ -10,13 +10,18 @@
 //! from the range's low end (`out_bias = min − zero point`); a 1-bit signed quantiser and
 //! `BipolarQuant` give FINN's bipolar form (one threshold, `out_scale` 2, `out_bias` −1).
 //!
+//! A `Trunc` (Brevitas' truncating average pool: shift the integers right by
+//! `log2(out_scale / scale)` bits, round, clamp) is searched the same way with qonnx's
+//! steps for it; its output integers are those of its output bit width.
+//!
 //! Refused, by node: a scale that is not positive and finite, scales or zero points that
-//! vary along other axes than the channels (axis 1), a zero point that is not one integer.
+//! vary along other axes than the channels (axis 1), a zero point that is not one integer
+//! (or, for `Trunc`, not zero), a version-1 `Trunc` (its output is not clamped to a range).
 
 use super::{along, constant, edit_error, insert_after, int_type, least_f32, node_error, per_axis};
 use crate::{Pass, PassError};
 use trellis_interp::qonnx::round;
-use trellis_ir::{BinaryOp, DType, Graph, IntQuant, MultiThreshold, Op, Tensor};
+use trellis_ir::{BinaryOp, DType, Graph, IntQuant, MultiThreshold, Op, Tensor, TruncVersion};
 
 const PASS: &str = "quant-act-to-multithreshold";
 
@@ -35,6 +40,10 @@ impl Pass for QuantActToMultithreshold {
             let quant = match node.op {
                 Op::Quant(q) => Some(q),
                 Op::BipolarQuant => None,
+                Op::Trunc(_) => {
+                    changed |= trunc_to_multithreshold(g, n)?;
+                    continue;
+                }
                 _ => continue,
             };
             let x = node.inputs[0];
@@ -173,4 +182,118 @@ fn threshold_tensor(rows: Vec<Vec<f32>>) -> Tensor {
     }
     let c = rows.len();
     Tensor::from_f32(vec![c, n], rows.concat())
+}
+
+/// A `Trunc` of an activation becomes thresholds on its input and a `Mul` by its output
+/// scale.
+fn trunc_to_multithreshold(g: &mut Graph, n: trellis_ir::NodeId) -> Result<bool, PassError> {
+    let node = g.node(n).clone();
+    let Op::Trunc(t) = &node.op else {
+        return Ok(false);
+    };
+    let x = node.inputs[0];
+    if g.const_of(x).is_some() {
+        return Ok(false);
+    }
+    let fail = |m: String| node_error(PASS, &node.name, m);
+    let TruncVersion::V2 { signed, narrow } = t.version else {
+        return Err(fail(
+            "a version-1 Trunc (qonnx.custom_op.general opset 1) does not clamp its output to a range; only version 2 is streamlined".into(),
+        ));
+    };
+    let shape = g.value(x).ty.shape.clone();
+    let axis = usize::from(shape.len() > 1);
+    let param = |i: usize, what: &str| -> Result<Vec<f32>, PassError> {
+        let c = g
+            .const_of(node.inputs[i])
+            .ok_or_else(|| fail(format!("its {what} is computed, not a constant")))?;
+        per_axis(c, &shape, axis).ok_or_else(|| {
+            fail(format!(
+                "its {what} varies along an axis other than the channels (axis {axis})"
+            ))
+        })
+    };
+    let (scale, zero, out_scale) = (
+        param(1, "scale")?,
+        param(2, "zero point")?,
+        param(4, "output scale")?,
+    );
+    if let Some(s) = scale
+        .iter()
+        .chain(&out_scale)
+        .find(|s| !(s.is_finite() && **s > 0.0))
+    {
+        return Err(fail(format!("its scale {s} is not positive and finite")));
+    }
+    if zero.iter().any(|&z| z != 0.0) {
+        return Err(fail("its zero point is not zero".into()));
+    }
+    let bits = g
+        .const_of(node.inputs[5])
+        .ok_or_else(|| fail("its output bit width is computed".into()))?
+        .to_f64_vec()[0] as u32;
+    let q = IntQuant {
+        signed,
+        narrow,
+        rounding: t.rounding,
+    };
+    let (lo, hi) = q.range(bits);
+    let (lo_f, hi_f) = (lo as f32, hi as f32);
+    let rows = scale
+        .iter()
+        .zip(&out_scale)
+        .map(|(&s, &os)| {
+            // qonnx: round(x / s), divided by 2^round(log2(os / s)), clamped, rounded
+            let shift = libm::powf(2.0, libm::log2f(os / s).round_ties_even());
+            let level = |v: f32| {
+                let y = ((v / s).round_ties_even() / shift).clamp(lo_f, hi_f);
+                round(t.rounding, y)
+            };
+            (1..=(hi - lo) as usize)
+                .map(|k| least_f32(|v| level(v) >= lo_f + k as f32).unwrap_or(f32::INFINITY))
+                .collect()
+        })
+        .collect();
+    let out_dtype = int_type(lo, hi)
+        .ok_or_else(|| fail(format!("its range {lo}..={hi} has no integer type")))?;
+    let mt = MultiThreshold {
+        out_dtype,
+        out_scale: 1.0,
+        out_bias: lo as f32,
+        channel_axis: axis,
+    };
+    let th = constant(
+        g,
+        &format!("{}.thresholds", node.name),
+        threshold_tensor(rows),
+    );
+    let y = node.outputs[0];
+    let base = g.value(y).name.clone();
+    let out = super::append(
+        g,
+        PASS,
+        &format!("{base}.int"),
+        Op::MultiThreshold(mt),
+        vec![x, th],
+    )?;
+    g.value_mut(out).quant = Some(super::integer(out_dtype));
+    g.replace_uses(y, out);
+    if out_scale.iter().any(|&s| s != 1.0) {
+        let sc = constant(
+            g,
+            &format!("{}.scale", node.name),
+            along(out_scale, shape.len(), axis),
+        );
+        insert_after(
+            g,
+            PASS,
+            out,
+            &format!("{base}.scaled"),
+            Op::Binary(BinaryOp::Mul),
+            vec![sc],
+        )?;
+    }
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    Ok(true)
 }
