@@ -4,7 +4,8 @@ Usage:
   qonnx_cases.py make OUT     writes OUT/<case>.onnx, OUT/<case>.in.npy, OUT/<case>.out.npy
                               and OUT/cases.json (the case names)
   qonnx_cases.py networks OUT
-                              writes the streamlining networks: OUT/<net>.onnx, .in.npy,
+                              writes the streamlining networks (three CNVs, a ReLU net,
+                              a MobileNet-style net): OUT/<net>.onnx, .in.npy,
                               .out.npy and OUT/networks.json
   qonnx_cases.py run DIR [TAG]
                               executes every DIR/<case>.<TAG>.onnx (a model Trellis wrote;
@@ -430,6 +431,47 @@ def relu_net(rng, batch=1, images=16):
     return m, x_in
 
 
+def mobilenet_net(rng, images=16):
+    """Brevitas' MobileNet conventions at toy size: an 8-bit input quantiser, a 3×3
+    convolution with 8-bit per-channel weights, a depthwise-separable block (depthwise 3×3
+    padded, pointwise 1×1; 4-bit per-channel weights), BatchNorm and unsigned 4-bit ReLUs
+    on power-of-two scales, Brevitas' truncating average pool (AveragePool, then a version-2
+    `Trunc` shifting the sum of four back to 4 bits), a Gemm with a float bias and a 4-bit
+    ReLU on the logits."""
+    inits = {"zero": 0.0, "in_s": 1.0 / 128, "b8": 8.0, "b4": 4.0, "b6": 6.0, "a_s": 0.25, "a_s4": 0.0625}
+    nodes = []
+    n, x = q("x", "in_s", "b8", 1, 0)
+    nodes.append(n)
+    layers = [(3, 6, 3, 1, "b8"), (6, 6, 3, 6, "b4"), (6, 8, 1, 1, "b4")]  # cin, cout, k, groups
+    for i, (cin, cout, k, groups, bits) in enumerate(layers):
+        inits[f"w{i}"] = rng.normal(0, 0.5, (cout, cin // groups, k, k))
+        inits[f"w{i}_s"] = rng.uniform(0.02, 0.1, (cout, 1, 1, 1))
+        n, w = q(f"w{i}", f"w{i}_s", bits, 1, 1)
+        nodes.append(n)
+        nodes.append(oh.make_node("Conv", [x, w], [f"c{i}"], kernel_shape=[k, k], pads=[k // 2] * 4,
+                                  strides=[1, 1], dilations=[1, 1], group=groups))
+        n, y = bn(f"c{i}", cout, rng, inits, f"bn{i}", negative=(i == 1))
+        nodes.append(n)
+        nodes.append(oh.make_node("Relu", [y], [f"r{i}"]))
+        n, x = q(f"r{i}", "a_s", "b4", 0, 0)
+        nodes.append(n)
+    nodes.append(oh.make_node("AveragePool", [x], ["avg"], kernel_shape=[2, 2], strides=[2, 2], pads=[0, 0, 0, 0],
+                              ceil_mode=0, count_include_pad=1))
+    nodes.append(oh.make_node("Trunc", ["avg", "a_s4", "zero", "b6", "a_s", "b4"], ["trunc"], domain=QONNX,
+                              rounding_mode="ROUND", signed=0, narrow=0))
+    nodes.append(oh.make_node("Flatten", ["trunc"], ["flat"], axis=1))
+    inits["fc"] = rng.normal(0, 0.5, (3, 32))
+    inits["fc_s"] = rng.uniform(0.05, 0.2, (3, 1))
+    inits["fc_b"] = rng.normal(0, 0.2, 3)
+    n, w = q("fc", "fc_s", "b4", 1, 1)
+    nodes.append(n)
+    nodes.append(oh.make_node("Gemm", ["flat", w, "fc_b"], ["logits"], alpha=1.0, beta=1.0, transB=1))
+    nodes.append(oh.make_node("Relu", ["logits"], ["logits_r"]))
+    nodes.append(q("logits_r", "a_s", "b4", 0, 0, out="y")[0])
+    x_in = rng.uniform(-1, 1, (images, 1, 3, 4, 4)).astype(np.float32)
+    return model(nodes, (1, 3, 4, 4), (1, 3), inits, domain_opset=2), x_in
+
+
 def networks(out):
     os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(1)
@@ -438,6 +480,7 @@ def networks(out):
         "cnv_w2a2": cnv_net(rng, 2, 2),
         "cnv_w4a3": cnv_net(rng, 4, 3),
         "relu_w4a4": relu_net(rng),
+        "mobilenet_w4a4": mobilenet_net(rng),
     }
     for name, (m, x) in nets.items():
         with open(os.path.join(out, f"{name}.onnx"), "wb") as f:

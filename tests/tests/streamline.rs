@@ -4,8 +4,10 @@
 //! exports for FINN — CNV-style stacks at 1/1, 2/2 and 4/3 bits (8-bit unsigned input
 //! quantiser, quantised weights per output channel, BatchNorm with negative scales on
 //! some channels, signed narrow or bipolar activations, a max pool, Gemm heads with
-//! `transB`) and a ReLU stack (padded convolutions with biases, unsigned 4-bit
-//! activations, a MatMul head with a float bias) — and records qonnx's outputs on 16
+//! `transB`), a ReLU stack (padded convolutions with biases, unsigned 4-bit
+//! activations, a MatMul head with a float bias) and a MobileNet-style stack (depthwise and
+//! pointwise convolutions, Brevitas' truncating average pool, a quantised ReLU on the
+//! logits) — and records qonnx's outputs on 16
 //! random images each, one at a time (batch 1, as a FINN accelerator streams them). For
 //! every network:
 //!
@@ -20,8 +22,8 @@
 //! * written as FINN-ONNX and executed by qonnx, the streamlined graph gives Trellis'
 //!   streamlined outputs bit for bit (integer products are exact in any summation order).
 //!
-//! The IR before and after each pass on the 2/2-bit CNV is an insta snapshot (the book's
-//! Streamlining chapter shows it).
+//! The IR before and after each pass on the 2/2-bit CNV and on the MobileNet-style stack
+//! is an insta snapshot (the book's Streamlining chapter shows the first).
 
 use std::path::Path;
 use trellis_frontend::{ImportOptions, load_file};
@@ -106,7 +108,7 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
     qonnx_cases(&["networks", dir.to_str().unwrap()]);
     let names: Vec<String> =
         serde_json::from_str(&std::fs::read_to_string(dir.join("networks.json")).unwrap()).unwrap();
-    assert_eq!(names.len(), 4);
+    assert_eq!(names.len(), 5);
     let mut streamlined = Vec::new();
     for name in &names {
         let mut g = import(&dir, name);
@@ -118,8 +120,8 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
         PassManager::new(trellis_passes::streamline::streamline())
             .run(&mut g, &mut record)
             .unwrap_or_else(|e| panic!("{name}: {e}"));
-        if name == "cnv_w2a2" {
-            insta::assert_snapshot!("streamline_cnv_w2a2", record.0);
+        if name == "cnv_w2a2" || name == "mobilenet_w4a4" {
+            insta::assert_snapshot!(format!("streamline_{name}"), record.0);
         }
         let mut kinds = std::collections::BTreeMap::new();
         for n in g.topo_order().unwrap() {
@@ -148,11 +150,13 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
             }
         }
         let count = |k: &str| kinds.get(k).copied().unwrap_or(0);
-        assert_eq!(
-            count("Im2Col"),
-            3 - usize::from(name == "relu_w4a4"),
-            "{name}: {kinds:?}"
-        );
+        // one per convolution; the MobileNet's average pool is a depthwise sum
+        let im2col = match name.as_str() {
+            "relu_w4a4" => 2,
+            "mobilenet_w4a4" => 4,
+            _ => 3,
+        };
+        assert_eq!(count("Im2Col"), im2col, "{name}: {kinds:?}");
         // the layout transposes cancel but for the one after the input's threshold
         assert_eq!(count("Transpose"), 1, "{name}: {kinds:?}");
         // bipolar × bipolar products become XNOR-popcount (the first layer reads the 8-bit
