@@ -37,6 +37,18 @@ pub enum PassError {
         /// What went wrong.
         message: String,
     },
+    /// The model holds a form the pass cannot rewrite (the model's fault, not the pass's:
+    /// a float operation streamlining cannot absorb, a quantiser it has no threshold form
+    /// for).
+    #[error("pass {pass}: node {node:?}: {message}")]
+    Refused {
+        /// Pass name.
+        pass: &'static str,
+        /// Node name.
+        node: String,
+        /// What the model would need to change.
+        message: String,
+    },
     /// The graph failed verification after the pass (a bug in the pass).
     #[error("the graph is invalid after pass {pass}: {source}")]
     Verify {

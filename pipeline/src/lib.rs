@@ -98,7 +98,7 @@ impl PipelineError {
             | PipelineError::Board(_)
             | PipelineError::Target(_)
             | PipelineError::Write { .. }
-            | PipelineError::Pass(PassError::Memory(_)) => true,
+            | PipelineError::Pass(PassError::Memory(_) | PassError::Refused { .. }) => true,
             PipelineError::Interp { source, .. } => matches!(
                 source,
                 InterpError::InputCount { .. }

@@ -10,6 +10,11 @@
 //! * QONNX path: a Brevitas-style QONNX CNV compiles without calibration (its quantisers
 //!   are its own; the report says `qonnx`), `--dump-after` shows each streamlining pass,
 //!   and the bundle is byte-identical at 1 and 2 threads.
+//! * Brevitas-trained models (`models/rg2c_cnv_w1a1`, `rg2c_cnv_w2a2`,
+//!   `rg2c_mobilenetv1_w4a4`): `trellis eval` reproduces each card's accuracy on the 32
+//!   committed chunks; each streamlines to integer products, thresholds and a `TopK`; on
+//!   every chunk qonnx gives the bundle the class of the original's largest logit; and
+//!   `trellis run` computes qonnx's outputs before and after streamlining.
 //! * Refusals: a QONNX activation quantiser on a board whose target cannot stream it
 //!   (exit 2, naming the node, nothing written); `--io int8` on the FINN board.
 
@@ -290,6 +295,38 @@ fn a_qonnx_model_compiles_as_it_is_quantised() {
             out.display()
         );
     }
+    // float work streamlining cannot absorb (a sigmoid between two quantised layers) is
+    // the model's fault: exit 2, naming the node, nothing written
+    let sigmoid = base.join("sigmoid.onnx");
+    let code = format!(
+        "import numpy as np, onnx\nfrom onnx import helper as h, numpy_helper as nh, TensorProto as T\n\
+         D='qonnx.custom_op.general'\n\
+         q=lambda x, s, b, sg, o: h.make_node('Quant', [x, s, 'z', b], [o], domain=D, signed=sg, narrow=0, rounding_mode='ROUND')\n\
+         nodes=[q('x', 's8', 'b8', 1, 'xq'), q('w', 'sw', 'b4', 1, 'wq'), h.make_node('Conv', ['xq', 'wq'], ['c'], kernel_shape=[1, 1]),\n\
+         h.make_node('Sigmoid', ['c'], ['sg'], name='the_sigmoid'), q('sg', 's4', 'b4', 0, 'y')]\n\
+         init=[nh.from_array(np.array(v, np.float32), k) for k, v in dict(z=0, s8=1/128, b8=8, sw=0.1, b4=4, s4=1/16, w=np.ones((2, 3, 1, 1))).items()]\n\
+         g=h.make_graph(nodes, 'g', [h.make_tensor_value_info('x', T.FLOAT, [1, 3, 2, 2])], [h.make_tensor_value_info('y', T.FLOAT, [1, 2, 2, 2])], init)\n\
+         onnx.save(h.make_model(g, ir_version=8, opset_imports=[h.make_opsetid('', 13), h.make_opsetid(D, 1)]), '{}')",
+        sigmoid.display()
+    );
+    let o = std::process::Command::new(python())
+        .args(["-c", &code])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = base.join("refused_sigmoid");
+    assert_bad_input(
+        &trellis(&[
+            "compile",
+            sigmoid.to_str().unwrap(),
+            "--board",
+            "zcu104-finn",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        "\"the_sigmoid\": Sigmoid is float work that neither thresholds nor integer products absorb",
+    );
+    assert!(!out.exists(), "a refused compile wrote {}", out.display());
     assert_bad_input(
         &trellis(&[
             "compile",
@@ -303,4 +340,145 @@ fn a_qonnx_model_compiles_as_it_is_quantised() {
         ]),
         "a FINN accelerator streams",
     );
+}
+
+/// The argmax of each row of logits (the first of equal maxima, as TopK and torch pick).
+fn argmax_rows(t: &trellis_ir::Tensor) -> Vec<i64> {
+    let l = t.as_f32().unwrap();
+    let c = *t.shape.last().unwrap();
+    l.chunks(c)
+        .map(|row| (0..c).fold(0, |best, j| if row[j] > row[best] { j } else { best }) as i64)
+        .collect()
+}
+
+fn npy(path: &Path) -> trellis_ir::Tensor {
+    trellis::npy::read(&std::fs::read(path).unwrap()).unwrap()
+}
+
+#[test]
+fn the_brevitas_models_streamline_and_keep_their_classes() {
+    let base = scratch("finn", "brevitas");
+    for name in ["rg2c_cnv_w1a1", "rg2c_cnv_w2a2", "rg2c_mobilenetv1_w4a4"] {
+        let dir = base.join(name);
+        let model = format!("models/{name}");
+        let card: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(root().join(&model).join("card.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(card["format"], "qonnx");
+        // the interpreter's accuracy on the committed chunks is the trained model's (the
+        // card's figure comes from the Brevitas model in PyTorch)
+        let ins = dir.join("inputs");
+        let metrics: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+            "-q",
+            "eval",
+            &model,
+            "--images",
+            "models/data/rg2c/test32",
+            "--dump-inputs",
+            ins.to_str().unwrap(),
+            "--json",
+        ])))
+        .unwrap();
+        assert_eq!(
+            metrics["accuracy"], card["metrics"]["fixture"]["accuracy"],
+            "{name}: {metrics}"
+        );
+        let mut inputs: Vec<String> = std::fs::read_dir(&ins)
+            .unwrap()
+            .map(|e| e.unwrap().path().display().to_string())
+            .collect();
+        inputs.sort();
+        assert_eq!(inputs.len(), 32);
+        let bundle = dir.join("bundle");
+        ok(&trellis(&[
+            "compile",
+            &model,
+            "--board",
+            "zcu104-finn",
+            "--out",
+            bundle.to_str().unwrap(),
+        ]));
+        let r = report(&bundle);
+        assert_eq!(r["quantised_by"], "qonnx", "{name}");
+        for op in r["streamlined_ops"].as_object().unwrap().keys() {
+            assert!(
+                [
+                    "MatMul",
+                    "XnorPopcountMatMul",
+                    "Im2Col",
+                    "MaxPoolNHWC",
+                    "Transpose",
+                    "MultiThreshold",
+                    "Reshape",
+                    "TopK",
+                ]
+                .contains(&op.as_str()),
+                "{name}: {op} left after streamlining: {r}"
+            );
+        }
+        let th = r["thresholds"].as_object().unwrap();
+        let float_inputs = th.values().filter(|t| t["input_range"].is_null()).count();
+        assert_eq!(
+            float_inputs, 1,
+            "{name}: only the input quantiser reads floats"
+        );
+        let streamlined = bundle.join("model_streamlined.onnx");
+        let original = root().join(&model).join("model.onnx");
+        for (tag, file) in [("original", &original), ("streamlined", &streamlined)] {
+            let out = dir.join(format!("qonnx_{tag}"));
+            let mut args = vec!["exec", file.to_str().unwrap(), out.to_str().unwrap()];
+            args.extend(inputs.iter().map(String::as_str));
+            script(&args);
+        }
+        // the classes of the bundle are the original's, image by image
+        for k in 0..inputs.len() {
+            let logits = npy(&dir.join("qonnx_original").join(format!("{k}.npy")));
+            let class = npy(&dir.join("qonnx_streamlined").join(format!("{k}.npy")));
+            assert_eq!(
+                class.to_i64_vec(),
+                argmax_rows(&logits),
+                "{name}: image {k}"
+            );
+        }
+        // and Trellis computes what qonnx does, before and after streamlining: the bundle's
+        // classes exactly, the original's logits exactly where a quantiser gives them (the
+        // MobileNet's ReLU) and otherwise to 4 ulps of the peak — the CNVs' last product
+        // sums float multiples of a weight scale, in onnxruntime's order or Trellis'; one
+        // quantised value that differed inside would move them by a whole step
+        let ulps = if name == "rg2c_mobilenetv1_w4a4" {
+            0.0
+        } else {
+            4.0
+        };
+        for k in [0, 9, 18, 27] {
+            for (tag, file) in [("original", &original), ("streamlined", &streamlined)] {
+                let ours = dir.join(format!("ours_{tag}_{k}"));
+                ok(&trellis(&[
+                    "run",
+                    file.to_str().unwrap(),
+                    "--input",
+                    &inputs[k],
+                    "--out",
+                    ours.to_str().unwrap(),
+                ]));
+                let theirs = dir.join(format!("qonnx_{tag}")).join(format!("{k}.npy"));
+                let (a, b) = (npy(&ours.join("0.npy")), npy(&theirs));
+                assert_eq!(a.shape, b.shape, "{name} {tag}: image {k}");
+                let (a, b) = (a.to_f64_vec(), b.to_f64_vec());
+                let peak = b.iter().fold(0f64, |m, v| m.max(v.abs())) as f32;
+                let tolerance = if tag == "original" {
+                    f64::from(ulps * (f32::from_bits(peak.to_bits() + 1) - peak))
+                } else {
+                    0.0
+                };
+                for (x, y) in a.iter().zip(&b) {
+                    assert!(
+                        (x - y).abs() <= tolerance,
+                        "{name} {tag}: trellis run {a:?} against qonnx {b:?}, image {k}"
+                    );
+                }
+            }
+        }
+    }
 }

@@ -3,7 +3,9 @@
 //! product — a tail of constant `Mul`/`Add`/`Sub`/`Div` that reaches only graph outputs
 //! (a classifier's scale). Any other node is float work streamlining could not absorb:
 //! the pass fails naming the first, its op, and why, so that the model can be changed (a
-//! missing activation quantiser, a float operation between two quantised layers).
+//! missing activation quantiser, a float operation between two quantised layers) — the
+//! first that is not a constant scale or bias, since such a one is left only because
+//! something after it stopped its move.
 
 use super::{integer_ranges, node_error};
 use crate::{Pass, PassError};
@@ -45,6 +47,8 @@ impl Pass for CheckStreamlined {
             }
         }
         let ranges = integer_ranges(g);
+        // a scale left over stands in front of what stopped it: name that first
+        let mut offenders = Vec::new();
         for n in order {
             let node = g.node(n);
             let why = match &node.op {
@@ -59,12 +63,20 @@ impl Pass for CheckStreamlined {
                 _ => Some("is float work that neither thresholds nor integer products absorb"),
             };
             if let Some(why) = why {
-                return Err(node_error(
-                    PASS,
-                    &node.name,
-                    format!("{} {why}", node.op.kind()),
-                ));
+                offenders.push((n, why));
             }
+        }
+        let first = offenders
+            .iter()
+            .find(|(n, _)| !tail_op(g, *n))
+            .or(offenders.first());
+        if let Some(&(n, why)) = first {
+            let node = g.node(n);
+            return Err(node_error(
+                PASS,
+                &node.name,
+                format!("{} {why}", node.op.kind()),
+            ));
         }
         Ok(false)
     }

@@ -99,9 +99,9 @@ pub(crate) fn rewrite_until_fixed(
     }
 }
 
-/// A pass error on a node.
+/// A node of the model that streamlining cannot rewrite (bad input: exit 2).
 pub(crate) fn node_error(pass: &'static str, node: &str, message: impl Into<String>) -> PassError {
-    PassError::Node {
+    PassError::Refused {
         pass,
         node: node.to_string(),
         message: message.into(),
@@ -110,7 +110,11 @@ pub(crate) fn node_error(pass: &'static str, node: &str, message: impl Into<Stri
 
 /// An edit the IR refused (a bug in the pass).
 pub(crate) fn edit_error(pass: &'static str, node: &str, e: trellis_ir::IrError) -> PassError {
-    node_error(pass, node, e.to_string())
+    PassError::Node {
+        pass,
+        node: node.to_string(),
+        message: e.to_string(),
+    }
 }
 
 /// The one node reading `v` (and the slot), when `v` has exactly one reader and is not a
