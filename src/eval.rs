@@ -27,7 +27,8 @@ pub struct EvalArgs {
     #[arg(long, value_parser = PossibleValuesParser::new(Numerics::NAMES))]
     precision: Option<String>,
     /// Evaluate in a board's numerics (see `trellis boards`; a name or FILE.toml);
-    /// calibrates on --calib unless MODEL is a quantised folder of the same scheme.
+    /// calibrates on --calib unless MODEL is a quantised folder of the same scheme, or a
+    /// QONNX model on a board that streams its quantisers (`zcu104-finn`: evaluated in them).
     #[arg(long, value_name = "NAME", conflicts_with = "precision")]
     board: Option<String>,
     /// Calibration images or .npy batch for an int8 --precision.

@@ -217,15 +217,7 @@ impl Pipeline {
     /// Whether the legalised graph already carries its quantisation: QONNX quantisers or
     /// thresholds, on a target that reads them (it streamlines them; nothing to calibrate).
     pub fn prequantised(&self, graph: &Graph) -> bool {
-        self.target.reads_qonnx()
-            && graph.topo_order().is_ok_and(|o| {
-                o.into_iter().any(|n| {
-                    matches!(
-                        graph.node(n).op,
-                        Op::Quant(_) | Op::BipolarQuant | Op::MultiThreshold(_)
-                    )
-                })
-            })
+        self.target.reads_qonnx() && carries_quantisers(graph)
     }
 
     /// Whether the board's build calibrates: an integer precision on a graph that does not
@@ -625,5 +617,18 @@ fn estimate(
         outputs,
         method: qopts.method.name(),
         calibration_samples,
+    })
+}
+
+/// Whether a graph holds its own quantisation: QONNX quantisers (`Quant`, `BipolarQuant`,
+/// `Trunc`) or FINN thresholds.
+pub fn carries_quantisers(graph: &Graph) -> bool {
+    graph.topo_order().is_ok_and(|o| {
+        o.into_iter().any(|n| {
+            matches!(
+                graph.node(n).op,
+                Op::Quant(_) | Op::BipolarQuant | Op::Trunc(_) | Op::MultiThreshold(_)
+            )
+        })
     })
 }

@@ -611,6 +611,25 @@ pub fn eval(
     };
     let mut fp32 = crate::model::import(&model, &onnx, &opts)?;
     crate::model::canonicalize(&mut fp32, dumps)?;
+    // a QONNX model on a board that streams its quantisers (FINN) runs as it is: its own
+    // quantisers are the board's numerics (the streamlined bundle computes the same), so
+    // nothing is quantised again
+    let own = job.board.is_some()
+        && folder.is_none()
+        && matches!(numerics, Numerics::Quantized(_))
+        && crate::compile::carries_quantisers(&fp32)
+        && job
+            .board
+            .as_deref()
+            .map(trellis_backends::boards::find)
+            .transpose()?
+            .is_some_and(|b| trellis_backends::target_of(&b).reads_qonnx());
+    let numerics = if own {
+        log::info!("the model carries its own quantisers: evaluated in them, not calibrated");
+        Numerics::Fp32
+    } else {
+        numerics
+    };
     let names: Vec<String> = fp32
         .outputs()
         .iter()
@@ -632,7 +651,7 @@ pub fn eval(
                 scheme: None,
             }
         }
-        Numerics::Fp32 => Runner::float("fp32", &fp32),
+        Numerics::Fp32 => Runner::float(if own { "qonnx" } else { "fp32" }, &fp32),
         Numerics::Quantized(w) if folder.as_ref().is_some_and(|f| f.record.scheme == w) => {
             let f = folder.as_ref().expect("checked");
             let mut g = fp32.clone();
