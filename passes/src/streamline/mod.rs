@@ -10,7 +10,8 @@
 //! 3. [`quant_act_to_multithreshold`] — activation quantisers become a `MultiThreshold`
 //!    that reproduces them exactly on every f32 input, then a `Mul` by their scale;
 //! 4. [`move_mul_past_linear`] — scalar `Mul`s move past MatMul, Conv, MaxPool and the
-//!    reshapes, so every product reads integers;
+//!    reshapes, so every product reads integers; then [`avgpool_to_sum`] makes an average
+//!    pool of integers a depthwise sum by ones and a scale;
 //! 5. [`absorb_into_multithreshold`] — the chain of per-channel `Mul`/`Add`/ReLU between an
 //!    integer product and its `MultiThreshold` folds into integer thresholds, found by
 //!    evaluating the chain exactly at every candidate integer (rounding and clipping are
@@ -31,8 +32,9 @@
 //! 12. [`annotate_datatypes`] — every integer value gets its FINN data type.
 //!
 //! Numerics: passes 1–3, 5, 6 and 9–12 are exact (the same f32 results on every input); 4 and 7
-//! re-associate float products, which the book measures against qonnx's execution of the
-//! original model.
+//! re-associate float products (and `avgpool-to-sum` multiplies by `1/k` where a pool
+//! divided by a window size `k` that is not a power of two), which the book measures
+//! against qonnx's execution of the original model.
 
 pub mod absorb_into_multithreshold;
 pub mod absorb_transposes;
