@@ -150,12 +150,10 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
             }
         }
         let count = |k: &str| kinds.get(k).copied().unwrap_or(0);
-        // one per convolution; the MobileNet's average pool is a depthwise sum
-        let im2col = match name.as_str() {
-            "relu_w4a4" => 2,
-            "mobilenet_w4a4" => 4,
-            _ => 3,
-        };
+        // one per convolution but a pointwise one (its MatMul reads the pixels): the CNVs'
+        // three, the ReLU net's two, and the MobileNet's first and depthwise ones plus its
+        // average pool (a depthwise sum)
+        let im2col = if name == "relu_w4a4" { 2 } else { 3 };
         assert_eq!(count("Im2Col"), im2col, "{name}: {kinds:?}");
         // the layout transposes cancel but for the one after the input's threshold
         assert_eq!(count("Transpose"), 1, "{name}: {kinds:?}");

@@ -9,8 +9,9 @@
 //! it) are lowered, so the sum stays exact whatever its order. A depthwise convolution's
 //! `Im2Col` is marked `depthwise` and its weights become the block-diagonal `[kh·kw·C, C]`
 //! matrix (zero where the input channel is not the output's), as qonnx lowers it and FINN's
-//! vector-vector unit reads it. A max pool becomes `MaxPoolNHWC` between the same
-//! transposes. Numerics: exact.
+//! vector-vector unit reads it. A pointwise convolution (1×1, stride 1, unpadded) needs no
+//! `Im2Col`: its `MatMul` reads the NHWC input directly, as qonnx lowers it. A max pool
+//! becomes `MaxPoolNHWC` between the same transposes. Numerics: exact.
 
 use super::{append, constant, edit_error, integer_range};
 use crate::{Pass, PassError};
@@ -98,16 +99,24 @@ fn lower_conv(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
     }
     let base = g.value(node.outputs[0]).name.clone();
     let x = transpose(g, &format!("{base}.input_nhwc"), node.inputs[0], TO_NHWC)?;
-    let im2col = Op::Im2Col(Im2Col {
-        kernel: c.kernel,
-        strides: c.strides,
-        pads: c.pads,
-        dilations: c.dilations,
-        pad_value: 0,
-        depthwise,
-    });
-    let cols = append(g, PASS, &format!("{base}.im2col"), im2col, vec![x])?;
-    g.value_mut(cols).quant = g.value(node.inputs[0]).quant.clone();
+    // a pointwise convolution's rows are the NHWC pixels themselves
+    let pointwise =
+        !depthwise && c.kernel == [1, 1] && c.strides == [1, 1] && c.pads.iter().all(|&p| p == 0);
+    let cols = if pointwise {
+        x
+    } else {
+        let im2col = Op::Im2Col(Im2Col {
+            kernel: c.kernel,
+            strides: c.strides,
+            pads: c.pads,
+            dilations: c.dilations,
+            pad_value: 0,
+            depthwise,
+        });
+        let cols = append(g, PASS, &format!("{base}.im2col"), im2col, vec![x])?;
+        g.value_mut(cols).quant = g.value(node.inputs[0]).quant.clone();
+        cols
+    };
     let wname = format!("{}.matmul", g.value(node.inputs[1]).name);
     let wc = constant(g, &wname, Tensor::from_f32(vec![kh * kw * ch, m], w2));
     g.value_mut(wc).quant = wq;
