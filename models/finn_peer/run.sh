@@ -6,15 +6,17 @@
 #     && /tmp/finnvenv/bin/pip install --no-deps -r models/finn_peer/requirements.txt
 #   FINN_PYTHON=/tmp/finnvenv/bin/python models/finn_peer/run.sh
 #
-# Models: the four streamlining networks of tests/python/qonnx_cases.py and the RG2C CNV
-# quantised by `trellis quantize --scheme nbit --format qonnx` at w4a4, w2a2 and w1a1.
+# Models: the five streamlining networks of tests/python/qonnx_cases.py, the RG2C CNV
+# quantised by `trellis quantize --scheme nbit --format qonnx` at w4a4, w2a2 and w1a1
+# (rg2c_cnv_ptq_*), and the three Brevitas-trained zoo models (models/rg2c_*_w*a*).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 py=${FINN_PYTHON:?set FINN_PYTHON to the venv with finn-plus}
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-cargo build -q --release
-trellis=target/release/trellis
+# TRELLIS=path/to/trellis uses that binary instead of a release build
+trellis=${TRELLIS:-target/release/trellis}
+[ -n "${TRELLIS:-}" ] || cargo build -q --release
 "$py" tests/python/qonnx_cases.py networks "$work" > /dev/null
 "$py" - "$work" <<'PY'
 import numpy as np, shutil, sys
@@ -25,10 +27,14 @@ np.save(f"{work}/rg2c_inputs.npy", np.stack(x))
 PY
 for p in "4 4" "2 2" "1 1"; do
   set -- $p
-  name=rg2c_cnv_w$1a$2
+  name=rg2c_cnv_ptq_w$1a$2
   $trellis quantize models/rg2c_cnv --scheme nbit --weight-bits "$1" --act-bits "$2" \
     --calib models/data/rg2c/calib --format qonnx --out "$work/q_$name" > /dev/null
   cp "$work/q_$name/model_qonnx.onnx" "$work/$name.onnx"
+  cp "$work/rg2c_inputs.npy" "$work/$name.in.npy"
+done
+for name in rg2c_cnv_w1a1 rg2c_cnv_w2a2 rg2c_mobilenetv1_w4a4; do
+  cp "models/$name/model.onnx" "$work/$name.onnx"
   cp "$work/rg2c_inputs.npy" "$work/$name.in.npy"
 done
 for f in "$work"/*.in.npy; do

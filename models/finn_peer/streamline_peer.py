@@ -7,10 +7,13 @@ outputs of the original) and <name>.trellis.json (the `report.json` of
 `trellis compile <name>.onnx --board zcu104-finn`). For each model this runs the
 transformations of finn-plus 1.6.1's `step_qonnx_to_finn`, `step_tidy_up` and
 `step_streamline` (the builder module itself imports Vivado's simulator, so its steps are
-replayed here in their order), counts the nodes FINN leaves by op type, and executes FINN's
+replayed here in their order) and, for a classifier of two classes or more, the head of
+FINN's end-to-end flows (`InsertTopK` with k = 1, `AbsorbScalarMulAddIntoTopK`) as
+Trellis' FINN board adds it; counts the nodes FINN leaves by op type, and executes FINN's
 streamlined model with qonnx on the same inputs, one image at a time, against qonnx's
 outputs of the original. Writes one JSON object per model: FINN's op counts, Trellis' op
-counts, and for each the largest logit difference and the images whose class changed.
+counts, and for each the images whose class changed and, where it still outputs logits,
+the largest logit difference.
 Environment: models/finn_peer/requirements.txt (finn-plus installed --no-deps; no torch,
 no Vivado).
 """
@@ -24,6 +27,7 @@ import onnx
 
 import finn.util.settings as settings
 import qonnx.core.onnx_exec as qexec
+import qonnx.custom_op.general.quantavgpool2d as qavgpool
 from finn.transformation.qonnx.convert_qonnx_to_finn import ConvertQONNXtoFINN
 from finn.transformation.qonnx.quant_act_to_multithreshold import default_filter_function_generator
 from finn.transformation.streamline import Streamline
@@ -41,13 +45,16 @@ from qonnx.transformation.general import (
 from qonnx.transformation.infer_data_layouts import InferDataLayouts
 from qonnx.transformation.infer_datatypes import InferDataTypes
 from qonnx.transformation.infer_shapes import InferShapes
+from qonnx.transformation.insert_topk import InsertTopK
 from qonnx.transformation.lower_convs_to_matmul import LowerConvsToMatMul
 from qonnx.util.cleanup import cleanup_model
 
 # qonnx runs standard nodes in onnxruntime models stamped by onnx.helper (IR 14 with onnx
 # 1.23; onnxruntime 1.31 reads up to 13)
+# (the executor's own models, and the ones FINN's QuantAvgPool2d builds for its pooling)
 _make = qexec.qonnx_make_model
 qexec.qonnx_make_model = lambda graph, **kw: _make(graph, ir_version=8, **kw)
+qavgpool.qonnx_make_model = qexec.qonnx_make_model
 
 
 def finn_streamline(model):
@@ -71,7 +78,10 @@ def finn_streamline(model):
         model = model.transform(absorb.AbsorbConsecutiveTransposes())
     model = model.transform(ConvertBipolarMatMulToXnorPopcount())
     model = model.transform(Streamline())
+    if model.get_tensor_shape(model.graph.output[0].name)[-1] > 1:
+        model = model.transform(InsertTopK(k=1))
     model = model.transform(absorb.AbsorbScalarMulAddIntoTopK())
+    model = model.transform(InferShapes())
     model = model.transform(InferDataLayouts())
     model = model.transform(RemoveUnusedTensors())
     return model
@@ -84,12 +94,19 @@ def run(model, x):
 
 
 def compare(got, want):
+    """Classes changed (and the largest logit difference while `got` is logits); `got`
+    of one column against several classes is a TopK's class index."""
     classes = want.shape[-1]
-    g, w = got.reshape(-1, classes), want.reshape(-1, classes)
-    changed = [int(i) for i in np.nonzero(g.argmax(1) != w.argmax(1))[0]] if classes > 1 else []
+    w = want.reshape(-1, classes)
     if classes == 1:
-        changed = [int(i) for i in np.nonzero(np.sign(g[:, 0]) != np.sign(w[:, 0]))[0]]
-    return {"max_logit_diff": float(np.abs(g - w).max()), "class_changed": changed}
+        g = got.reshape(-1, 1)
+        changed = np.nonzero(np.sign(g[:, 0]) != np.sign(w[:, 0]))[0]
+    elif got.size == w.shape[0]:
+        return {"class_changed": [int(i) for i in np.nonzero(got.reshape(-1) != w.argmax(1))[0]]}
+    else:
+        g = got.reshape(-1, classes)
+        changed = np.nonzero(g.argmax(1) != w.argmax(1))[0]
+    return {"max_logit_diff": float(np.abs(g - w).max()), "class_changed": [int(i) for i in changed]}
 
 
 def main():

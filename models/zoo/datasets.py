@@ -13,7 +13,11 @@ writes, under OUT:
   like the tomato scenes (VineSet, §3.2.1.2).
 * ``rg2c/`` — 32×32 chunks of red-grape vineyard scenes, cut without overlap and labelled
   ``grape`` / ``no_grape`` (RG2C, §3.2.1.3) in an image-directory layout
-  (``train/grape/…``).
+  (``train/grape/…``). Colour alone does not separate the classes: the vines' leaves turn
+  red in the grapes' hue, berries range from red to blue-black, shade and dark soil clods
+  darken whole chunks, and the negatives are drawn mostly from the hard places (red leaves,
+  the edges of bunches). Drawn from its own random stream (``--only rg2c`` regenerates it
+  alone).
 
 Detection sets: ``images/<split>/*.png`` and Pascal VOC XML in ``annotations/<split>/``, with
 ``train``, ``val``, ``test`` split by *scene* (tiles of one scene never straddle splits) and
@@ -24,6 +28,7 @@ train and val (as the thesis discarded empty splits) and kept in test.
 """
 import argparse
 import os
+import shutil
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -188,13 +193,18 @@ def grape_bunch(cv, rng, cx, cy, size, berry, colour, oid, light):
         cv.paint(int(y) - rr, int(x) - rr, mask, col, owner=oid)
 
 
-def vineyard_scene(rng, red=False):
+def sky_and_soil(rng, soil):
+    """A vineyard canvas: sky fading into `soil` colour downwards, and a random light."""
     cv = Canvas(W, H)
     grad = np.linspace(0, 1, H, dtype=np.float32)[:, None, None]
-    sky, soil = np.array([150, 170, 190]), np.array([110, 90, 70])
-    cv.img[:] = sky * (1 - grad) ** 2 + soil * (1 - (1 - grad) ** 2)
+    sky = np.array([150, 170, 190])
+    cv.img[:] = sky * (1 - grad) ** 2 + np.array(soil) * (1 - (1 - grad) ** 2)
     light = np.array([rng.uniform(-0.5, 0.5), -0.5, 0.8])
-    light /= np.linalg.norm(light)
+    return cv, light / np.linalg.norm(light)
+
+
+def vineyard_scene(rng):
+    cv, light = sky_and_soil(rng, [110, 90, 70])
     objects = []
     for _ in range(int(rng.integers(60, 120))):
         leaf(cv, rng, rng.uniform(0, W), rng.uniform(0, H * 0.7), rng.uniform(20, 50), 0.8)
@@ -210,14 +220,11 @@ def vineyard_scene(rng, red=False):
             col = bark * (0.6 + 0.4 * np.sqrt(1 - row**2))[:, None] + rng.normal(0, 8, (width, 3))
             cv.paint(yy, int(xs[i] - width / 2), np.ones((1, width), np.float32), col[None], owner=oid)
         objects.append("trunk")
-    # grape bunches hanging from the cordon (many, large and red on the RG2C slopes)
-    for _ in range(int(rng.integers(10, 18)) if red else int(rng.integers(3, 9))):
+    # grape bunches hanging from the cordon
+    for _ in range(int(rng.integers(3, 9))):
         cx, cy = rng.uniform(50, W - 50), rng.uniform(H * 0.35, H * 0.75)
         oid = len(objects)
-        if red:
-            grape_bunch(cv, rng, cx, cy, rng.uniform(50, 110), rng.uniform(4, 6), np.array([90, 30, 60]), oid, light)
-            objects.append("grape")
-        elif rng.uniform() < 0.5:
+        if rng.uniform() < 0.5:
             grape_bunch(cv, rng, cx, cy, rng.uniform(22, 45), rng.uniform(2.2, 3.2), np.array([120, 160, 70]), oid, light)
             objects.append("tiny_grape_bunch")
         else:
@@ -290,20 +297,81 @@ def detection_set(out, scene_fn, n_scenes, rng, calib=64):
         f.writelines(f"{train_tiles[i]}\n" for i in pick)
 
 
+RED_LEAF = -2  # owner of the red (autumn) leaves in the RG2C scenes
+
+
+def red_leaf(canvas, rng, cx, cy, size, shade):
+    """A vine leaf of a red variety turning in autumn: the grapes' hue, flat-shaded."""
+    rx, ry = size, size * rng.uniform(0.35, 0.6)
+    mask, u, v, nz, r = ellipse_mask(rx, ry, rng.uniform(0, np.pi))
+    red = np.array([112, 34, 52]) * shade * rng.uniform(0.55, 1.25, 3)
+    col = red * (0.65 + 0.45 * nz[..., None]) + rng.normal(0, 7, (1, 1, 3))
+    canvas.paint(int(cy) - r, int(cx) - r, mask, col, owner=RED_LEAF)
+
+
+def rg2c_scene(rng):
+    """A red-grape vineyard slope in autumn (RG2C): green and reddening leaves, trunks,
+    grape bunches of red to blue-black berries, dark soil clods, soft shadows, more sensor
+    noise and blur than the detection sets."""
+    cv, light = sky_and_soil(rng, [95, 70, 62])
+    for _ in range(int(rng.integers(40, 90))):  # soil clods: dark, round, matt
+        r = rng.uniform(3, 9)
+        mask, u, v, nz, rr = ellipse_mask(r, r * rng.uniform(0.6, 1.0), rng.uniform(0, np.pi))
+        col = shaded(np.array([70, 40, 45]) * rng.uniform(0.6, 1.2), 0, 0.0, u, v, nz, light, rng, specular=False)
+        cv.paint(int(rng.uniform(H * 0.6, H)) - rr, int(rng.uniform(0, W)) - rr, mask, col)
+    red_share = rng.uniform(0.3, 0.7)
+    for _ in range(int(rng.integers(70, 130))):
+        paint = red_leaf if rng.uniform() < red_share else leaf
+        paint(cv, rng, rng.uniform(0, W), rng.uniform(0, H * 0.75), rng.uniform(16, 50), 0.8)
+    for x in np.sort(rng.uniform(80, W - 80, int(rng.integers(2, 5)))):
+        width = int(rng.integers(18, 36))
+        top, bottom = int(rng.uniform(H * 0.25, H * 0.45)), int(rng.uniform(H * 0.85, H))
+        xs = x + np.cumsum(rng.normal(0, 0.6, bottom - top))
+        bark = np.array([95, 70, 50]) * rng.uniform(0.7, 1.1)
+        for i, yy in enumerate(range(top, bottom)):
+            row = np.linspace(-1, 1, width, dtype=np.float32)
+            col = bark * (0.6 + 0.4 * np.sqrt(1 - row**2))[:, None] + rng.normal(0, 8, (width, 3))
+            cv.paint(yy, int(xs[i] - width / 2), np.ones((1, width), np.float32), col[None])
+    names = []
+    for _ in range(int(rng.integers(8, 16))):
+        cx, cy = rng.uniform(50, W - 50), rng.uniform(H * 0.3, H * 0.75)
+        ripe = rng.uniform()  # 0: red, 1: blue-black
+        colour = np.array([112, 30, 58]) * (1 - ripe) + np.array([48, 30, 62]) * ripe
+        grape_bunch(cv, rng, cx, cy, rng.uniform(45, 110), rng.uniform(2.8, 6), colour * rng.uniform(0.8, 1.2, 3),
+                    len(names), light)
+        names.append("grape")
+    for _ in range(int(rng.integers(10, 30))):
+        paint = red_leaf if rng.uniform() < red_share else leaf
+        paint(cv, rng, rng.uniform(0, W), rng.uniform(0, H * 0.8), rng.uniform(16, 45), 1.0)
+    img = cv.img
+    for _ in range(int(rng.integers(2, 6))):  # soft shadows of the canopy
+        sx, sy = rng.uniform(0, W), rng.uniform(0, H)
+        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        d = ((xx - sx) / rng.uniform(80, 300)) ** 2 + ((yy - sy) / rng.uniform(60, 200)) ** 2
+        img = img * (1 - rng.uniform(0.3, 0.6) * np.exp(-d))[..., None]
+    brightness = rng.choice([rng.uniform(0.45, 0.75), rng.uniform(0.85, 1.1), rng.uniform(1.1, 1.3)])
+    im = finish(img + rng.normal(0, rng.uniform(4, 14), img.shape), rng, brightness)
+    return im.filter(ImageFilter.GaussianBlur(rng.uniform(0.4, 1.8))), cv, names
+
+
 def rg2c_set(out, n_scenes, rng):
+    """Chunks with at least 10 % of grape pixels are ``grape``; chunks with at most 1 % are
+    ``no_grape``, kept with a probability that favours the hard ones (red leaves or a
+    bunch's edge in view) and keeps the classes near balance; the rest are left out."""
     counts = {}
     for i in range(n_scenes):
         split = "train" if i < n_scenes * 0.7 else ("val" if i < n_scenes * 0.85 else "test")
-        im, cv, names = vineyard_scene(rng, red=True)
+        im, cv, names = rg2c_scene(rng)
         img = np.asarray(im)
-        grape_ids = [k for k, n in enumerate(names) if n == "grape"]
-        is_grape = np.isin(cv.owner, grape_ids)
+        is_grape = cv.owner >= 0
+        is_red_leaf = cv.owner == RED_LEAF
         for y in range(0, H - 31, 32):
             for x in range(0, W - 31, 32):
                 frac = is_grape[y : y + 32, x : x + 32].mean()
-                if frac >= 0.25:
+                hard = frac > 0 or is_red_leaf[y : y + 32, x : x + 32].mean() >= 0.15
+                if frac >= 0.1:
                     label = "grape"
-                elif frac == 0 and rng.uniform() < 0.06:  # keep the classes near balance
+                elif frac <= 0.01 and rng.uniform() < (0.3 if hard else 0.03):
                     label = "no_grape"
                 else:
                     continue
@@ -319,12 +387,21 @@ def main():
     ap.add_argument("--out", default="models/.cache/data")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scale", type=float, default=1.0, help="multiplies the number of scenes")
+    ap.add_argument("--only", choices=["tomato", "vineyard", "rg2c"], action="append",
+                    help="generate only these sets (repeatable; the same data as a full run for rg2c, "
+                    "which has its own random stream; tomato and vineyard share one)")
     a = ap.parse_args()
+    only = set(a.only or ["tomato", "vineyard", "rg2c"])
     rng = np.random.default_rng(a.seed)
-    detection_set(f"{a.out}/tomato", tomato_scene, int(80 * a.scale), rng)
-    detection_set(f"{a.out}/vineyard", vineyard_scene, int(60 * a.scale), rng)
-    counts = rg2c_set(f"{a.out}/rg2c", int(40 * a.scale), rng)
-    print("rg2c chunks:", dict(sorted(counts.items())))
+    if only & {"tomato", "vineyard"}:
+        detection_set(f"{a.out}/tomato", tomato_scene, int(80 * a.scale), rng)
+    if "vineyard" in only:
+        detection_set(f"{a.out}/vineyard", vineyard_scene, int(60 * a.scale), rng)
+    if "rg2c" in only:
+        if os.path.isdir(f"{a.out}/rg2c"):
+            shutil.rmtree(f"{a.out}/rg2c")
+        counts = rg2c_set(f"{a.out}/rg2c", int(40 * a.scale), np.random.default_rng([a.seed, 2]))
+        print("rg2c chunks:", dict(sorted(counts.items())))
 
 
 if __name__ == "__main__":

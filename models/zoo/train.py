@@ -498,23 +498,34 @@ class MobileNetV1(nn.Module):
         return self.head(self.features(x))
 
 
-def train_classifier(a, name, model, epochs, lr):
-    seed_all(a.seed)
-    root = os.path.join(a.data, "rg2c")
-    x, y = load_chunks(root, "train")
-    xt = torch.from_numpy((x.astype(np.float32) / 255.0 - 0.5) / 0.5).permute(0, 3, 1, 2)
-    yt = torch.from_numpy(y)
-    binary = name.endswith("cnv")
-    # balance the classes by sampling weights
+def chunk_tensors(root, split):
+    """A split's chunks as NCHW tensors, x = (pixel / 255 − 0.5) / 0.5, and their labels."""
+    x, y = load_chunks(root, split)
+    return torch.from_numpy((x.astype(np.float32) / 255.0 - 0.5) / 0.5).permute(0, 3, 1, 2), torch.from_numpy(y)
+
+
+def balanced_loader(xt, yt):
+    """Batches of 64 drawn with replacement, each class equally likely."""
+    y = yt.numpy()
     w = 1.0 / np.bincount(y)[y]
     sampler = torch.utils.data.WeightedRandomSampler(torch.from_numpy(w), len(y), replacement=True)
-    data = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(xt, yt), batch_size=64, sampler=sampler)
+    return torch.utils.data.DataLoader(torch.utils.data.TensorDataset(xt, yt), batch_size=64, sampler=sampler)
+
+
+def random_flip(xb):
+    """The batch mirrored left–right half of the time."""
+    return xb.flip(-1) if random.random() < 0.5 else xb
+
+
+def train_classifier(a, name, model, epochs, lr):
+    seed_all(a.seed)
+    xt, yt = chunk_tensors(os.path.join(a.data, "rg2c"), "train")
+    binary = name.endswith("cnv")
+    data = balanced_loader(xt, yt)
 
     def step(m, batch):
         xb, yb = batch
-        if random.random() < 0.5:
-            xb = xb.flip(-1)
-        out = m(xb)
+        out = m(random_flip(xb))
         if binary:
             return F.binary_cross_entropy_with_logits(out[:, 0], yb.float())
         return F.cross_entropy(out, yb)
@@ -528,7 +539,7 @@ def train_classifier(a, name, model, epochs, lr):
     card = base_card(name, "classification", "rg2c", a, size=(32, 32))
     card["training"]["epochs"] = epochs
     card["preprocess"] = preprocess_card((32, 32), [0.5] * 3, [0.5] * 3)
-    card["architecture"] = model.__doc__.strip().split("\n")[0] if model.__doc__ else name
+    card["architecture"] = " ".join(model.__doc__.split()) if model.__doc__ else name
     card["classes"] = RG2C_CLASSES
     card["output"] = ({"kind": "binary-logit", "positive_class": "grape", "threshold": 0.0} if binary
                       else {"kind": "logits", "activation": "softmax"})
@@ -547,26 +558,32 @@ def base_card(name, task, dataset, a, size):
     }
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def cli(doc, jobs_of):
+    """The training scripts' command line: MODEL (or all), --data, --epochs, --seed; runs
+    the jobs `jobs_of(args)` names."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model")
     ap.add_argument("--data", default=os.path.join(ROOT, ".cache", "data"))
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
-    jobs = {
-        "tomato_retinanet": lambda: train_retinanet(a),
-        "tomato_ssd_mobilenetv2": lambda: train_ssd(a),
-        "vineyard_yolov4tiny": lambda: train_yolo(a),
-        "rg2c_cnv": lambda: train_classifier(a, "rg2c_cnv", CNV(), a.epochs or 8, 2e-3),
-        "rg2c_mobilenetv1": lambda: train_classifier(a, "rg2c_mobilenetv1", MobileNetV1(), a.epochs or 12, 3e-3),
-    }
+    jobs = jobs_of(a)
     names = list(jobs) if a.model == "all" else [a.model]
     for n in names:
         if n not in jobs:
             sys.exit(f"unknown model {n!r}; one of {', '.join(jobs)} or all")
         print(f"== {n}")
         jobs[n]()
+
+
+def main():
+    cli(__doc__, lambda a: {
+        "tomato_retinanet": lambda: train_retinanet(a),
+        "tomato_ssd_mobilenetv2": lambda: train_ssd(a),
+        "vineyard_yolov4tiny": lambda: train_yolo(a),
+        "rg2c_cnv": lambda: train_classifier(a, "rg2c_cnv", CNV(), a.epochs or 8, 2e-3),
+        "rg2c_mobilenetv1": lambda: train_classifier(a, "rg2c_mobilenetv1", MobileNetV1(), a.epochs or 12, 3e-3),
+    })
 
 
 if __name__ == "__main__":

@@ -12,9 +12,11 @@
 //!   and the bundle is byte-identical at 1 and 2 threads.
 //! * Brevitas-trained models (`models/rg2c_cnv_w1a1`, `rg2c_cnv_w2a2`,
 //!   `rg2c_mobilenetv1_w4a4`): `trellis eval` reproduces each card's accuracy on the 32
-//!   committed chunks; each streamlines to integer products, thresholds and a `TopK`; on
-//!   every chunk qonnx gives the bundle the class of the original's largest logit; and
-//!   `trellis run` computes qonnx's outputs before and after streamlining.
+//!   committed chunks, and `eval --board zcu104-finn` evaluates them in their own
+//!   quantisers (nothing calibrated); each streamlines to integer products, thresholds
+//!   and a `TopK`; on every chunk qonnx gives the bundle the class of the original's
+//!   largest logit; and `trellis run` computes qonnx's outputs before and after
+//!   streamlining.
 //! * Refusals: a QONNX activation quantiser on a board whose target cannot stream it
 //!   (exit 2, naming the node, nothing written); `--io int8` on the FINN board.
 
@@ -381,8 +383,24 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
         ])))
         .unwrap();
         assert_eq!(
-            metrics["accuracy"], card["metrics"]["fixture"]["accuracy"],
+            metrics["metrics"]["fp32"]["accuracy"], card["metrics"]["fixture"]["accuracy"],
             "{name}: {metrics}"
+        );
+        // on the FINN board it is evaluated in its own quantisers, not quantised again
+        let on_board: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+            "-q",
+            "eval",
+            &model,
+            "--images",
+            "models/data/rg2c/test32",
+            "--board",
+            "zcu104-finn",
+            "--json",
+        ])))
+        .unwrap();
+        assert_eq!(
+            on_board["metrics"]["qonnx"], metrics["metrics"]["fp32"],
+            "{name}: {on_board}"
         );
         let mut inputs: Vec<String> = std::fs::read_dir(&ins)
             .unwrap()
@@ -443,13 +461,16 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
         }
         // and Trellis computes what qonnx does, before and after streamlining: the bundle's
         // classes exactly, the original's logits exactly where a quantiser gives them (the
-        // MobileNet's ReLU) and otherwise to 4 ulps of the peak — the CNVs' last product
-        // sums float multiples of a weight scale, in onnxruntime's order or Trellis'; one
-        // quantised value that differed inside would move them by a whole step
-        let ulps = if name == "rg2c_mobilenetv1_w4a4" {
+        // MobileNet's ReLU) and otherwise to 1e-3. The CNVs' last product sums 512 float
+        // multiples of a weight scale (w1a1: ±0.1 × ±1; w2a2: {0, ±0.189} × {0, ±1}) in
+        // onnxruntime's order or Trellis' (whose kernels follow the CPU), then scales by the
+        // norm's gain (0.046, 0.053): f32 summation moves a logit by at most
+        // 512 · 2⁻²⁴ · Σ|terms| · gain ≤ 1.6e-4, while one quantised value that differed
+        // inside would move it by a whole step of 0.2 · 0.046 = 0.0092 or 0.189 · 0.053 = 0.010
+        let abs_tolerance = if name == "rg2c_mobilenetv1_w4a4" {
             0.0
         } else {
-            4.0
+            1e-3
         };
         for k in [0, 9, 18, 27] {
             for (tag, file) in [("original", &original), ("streamlined", &streamlined)] {
@@ -466,9 +487,8 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
                 let (a, b) = (npy(&ours.join("0.npy")), npy(&theirs));
                 assert_eq!(a.shape, b.shape, "{name} {tag}: image {k}");
                 let (a, b) = (a.to_f64_vec(), b.to_f64_vec());
-                let peak = b.iter().fold(0f64, |m, v| m.max(v.abs())) as f32;
                 let tolerance = if tag == "original" {
-                    f64::from(ulps * (f32::from_bits(peak.to_bits() + 1) - peak))
+                    abs_tolerance
                 } else {
                     0.0
                 };

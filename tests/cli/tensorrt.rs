@@ -203,6 +203,16 @@ fn every_model_matches_the_interpreter_under_onnxruntime() {
                 // casts around them and keeps runs of such nodes in float32, so it rounds
                 // less often than the simulation, and than TensorRT, which rounds at each
                 // fused layer's output.)
+                // The trained models' activations are BatchNorm'd, of order 1, and float16
+                // rounds relative to them: an output near zero (the RG2C MobileNet's first
+                // test chunk sits at its decision boundary, logits ±0.27, float16 error
+                // 0.008 against FP32 and the simulation alike) is held to the bounds at a
+                // peak of 1.
+                let scale = if model.starts_with("models/fixtures") {
+                    p
+                } else {
+                    p.max(1.0)
+                };
                 let ort16 = read(&ort_fp16.join("fp16").join(&f));
                 let sim16 = read(&base.join(format!("interp_fp16/{j}.npy")));
                 let d16 = max_abs(&sim16, &ort16);
@@ -213,13 +223,13 @@ fn every_model_matches_the_interpreter_under_onnxruntime() {
                     0.02
                 };
                 assert!(
-                    d16_fp32 <= fp16_bound * p,
+                    d16_fp32 <= fp16_bound * scale,
                     "{tag} {board} {name}: the float16 model differs from FP32 by {d16_fp32:e} (peak {p:e})"
                 );
                 let sim_bound = if model.starts_with("models/fixtures") {
                     fp16_bound * p
                 } else {
-                    8.0 * f16_ulp(p)
+                    8.0 * f16_ulp(scale)
                 };
                 assert!(
                     d16 <= sim_bound,
