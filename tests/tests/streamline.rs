@@ -22,8 +22,9 @@
 //! * written as FINN-ONNX and executed by qonnx, the streamlined graph gives Trellis'
 //!   streamlined outputs bit for bit (integer products are exact in any summation order).
 //!
-//! The IR before and after each pass on the 2/2-bit CNV and on the MobileNet-style stack
-//! is an insta snapshot (the book's Streamlining chapter shows the first).
+//! The IR before and after each pass on the 1/1- and 2/2-bit CNVs (the first shows
+//! `bipolar-to-xnor` at work) and on the MobileNet-style stack is an insta snapshot (the
+//! book's Streamlining chapter shows the 2/2-bit one).
 
 use std::path::Path;
 use trellis_frontend::{ImportOptions, load_file};
@@ -120,7 +121,7 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
         PassManager::new(trellis_passes::streamline::streamline())
             .run(&mut g, &mut record)
             .unwrap_or_else(|e| panic!("{name}: {e}"));
-        if name == "cnv_w2a2" || name == "mobilenet_w4a4" {
+        if ["cnv_w1a1", "cnv_w2a2", "mobilenet_w4a4"].contains(&name.as_str()) {
             insta::assert_snapshot!(format!("streamline_{name}"), record.0);
         }
         let mut kinds = std::collections::BTreeMap::new();
