@@ -7,9 +7,11 @@
 //!   become exact thresholds, consecutive ones compose, and every product reads integers.
 //!   The same quantisation written as QONNX (`quantize --format qonnx`) runs in qonnx to
 //!   those bits, and compiled for `zcu104-finn` as a QONNX model streamlines to them too.
+//!   The IR before and after `quant-from-annotations` (w2a2) is an insta snapshot.
 //! * QONNX path: a Brevitas-style QONNX CNV compiles without calibration (its quantisers
-//!   are its own; the report says `qonnx`), `--dump-after` shows each streamlining pass,
-//!   and the bundle is byte-identical at 1 and 2 threads.
+//!   are its own; the report says `qonnx`), `--dump-after` shows each streamlining pass
+//!   (the IR before and after `insert-topk` is an insta snapshot), and the bundle is
+//!   byte-identical at 1 and 2 threads.
 //! * Brevitas-trained models (`models/rg2c_cnv_w1a1`, `rg2c_cnv_w2a2`,
 //!   `rg2c_mobilenetv1_w4a4`): `trellis eval` reproduces each card's accuracy on the 32
 //!   committed chunks, and `eval --board zcu104-finn` evaluates them in their own
@@ -27,6 +29,15 @@ use std::path::Path;
 
 fn report(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
+}
+
+/// The IR dumps (`--dump-before`/`--dump-after`) a compile printed, without the summary
+/// that follows them (which names scratch paths).
+fn dumps(stdout: &str) -> String {
+    let end = stdout
+        .find("\nboard ")
+        .expect("a compile summary after the dumps");
+    stdout[..end].to_string()
 }
 
 fn npy_f32(path: &Path) -> Vec<u32> {
@@ -74,7 +85,7 @@ fn post_training_nbit_streamlines_to_the_bits_of_its_simulation() {
     for (precision, w, a) in [("w4a4", "4", "4"), ("w2a2", "2", "2"), ("w1a1", "1", "1")] {
         let bundle = base.join(precision);
         let b = bundle.to_str().unwrap();
-        ok(&trellis(&[
+        let printed = ok(&trellis(&[
             "compile",
             "models/rg2c_cnv",
             "--board",
@@ -83,9 +94,18 @@ fn post_training_nbit_streamlines_to_the_bits_of_its_simulation() {
             precision,
             "--calib",
             "models/data/rg2c/calib",
+            "--dump-before",
+            "quant-from-annotations",
+            "--dump-after",
+            "quant-from-annotations",
             "--out",
             b,
         ]));
+        // the n-bit annotations before the pass, its QONNX quantisers after (the image's
+        // quantiser has 8 bits whatever the activations')
+        if precision == "w2a2" {
+            insta::assert_snapshot!("quant_from_annotations_rg2c_cnv_w2a2", dumps(&printed));
+        }
         let r = report(&bundle);
         assert_eq!(r["quantised_by"], "nbit");
         assert_eq!(r["precision"], precision);
@@ -217,6 +237,10 @@ fn a_qonnx_model_compiles_as_it_is_quantised() {
             threads,
             "--dump-after",
             "absorb-into-multithreshold",
+            "--dump-before",
+            "insert-topk",
+            "--dump-after",
+            "insert-topk",
             "--out",
             out.to_str().unwrap(),
         ]);
@@ -226,6 +250,10 @@ fn a_qonnx_model_compiles_as_it_is_quantised() {
                 && dump.contains("MultiThreshold"),
             "{dump}"
         );
+        // the classifier's head: the logits' tail before, the TopK after
+        let head = dumps(&dump);
+        let head = &head[head.find("// IR before insert-topk").unwrap()..];
+        insta::assert_snapshot!("insert_topk_cnv_w2a2", head);
         let r = report(&out);
         assert_eq!(r["precision"], "qonnx");
         assert_eq!(r["quantised_by"], "qonnx");

@@ -4,8 +4,10 @@
 //! Weights are symmetric per output channel on a signed `w`-bit grid (`scale = max|w| /
 //! (2^(w−1) − 1)`); activations symmetric per tensor on an `a`-bit grid, unsigned when
 //! the calibrated range is non-negative (after a ReLU). One bit means bipolar (±1 times a
-//! scale) for both. Biases stay float. The interpreter runs the result as a Q/DQ
-//! simulation. Changes no op.
+//! scale) for both. The graph's inputs take 8 bits whatever `a` (FINN's networks read
+//! 8-bit pixels — the CNV's and MobileNet's input quantisers — where a 2-bit or bipolar
+//! image would keep little of the picture). Biases stay float. The interpreter runs the
+//! result as a Q/DQ simulation. Changes no op.
 
 use super::{QuantizeOptions, activations, observed};
 use crate::calibrate::Calibration;
@@ -23,6 +25,9 @@ pub struct QuantizeNbit<'a> {
     /// Activation bits, 1..=8.
     pub act_bits: u8,
 }
+
+/// The bits of a graph input's quantiser (FINN's image input).
+pub const INPUT_BITS: u8 = 8;
 
 /// The storage type and largest magnitude of an n-bit grid.
 pub fn grid(bits: u8, signed: bool) -> (DType, f32) {
@@ -58,8 +63,13 @@ impl Pass for QuantizeNbit<'_> {
             let Some(r) = observed(self.calibration, g, v, &self.options) else {
                 continue;
             };
-            let unsigned = r.lo >= 0.0 && self.act_bits > 1;
-            let (dtype, qmax) = grid(self.act_bits, !unsigned);
+            let bits = if g.inputs().contains(&v) {
+                INPUT_BITS
+            } else {
+                self.act_bits
+            };
+            let unsigned = r.lo >= 0.0 && bits > 1;
+            let (dtype, qmax) = grid(bits, !unsigned);
             let amax = r.amax();
             let scale = if amax > 0.0 { amax / qmax } else { 1.0 };
             g.value_mut(v).quant = Some(Quant {
