@@ -31,6 +31,32 @@ fn report(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
 }
 
+/// A FINN bundle's `report.json` says only integer products, thresholds and FINN's layout
+/// ops are left, besides `tail`, and every threshold but the input's reads integers.
+fn assert_streamlined(r: &serde_json::Value, tail: &[&str], what: &str) {
+    const STREAMLINED: [&str; 7] = [
+        "MatMul",
+        "XnorPopcountMatMul",
+        "Im2Col",
+        "MaxPoolNHWC",
+        "Transpose",
+        "MultiThreshold",
+        "Reshape",
+    ];
+    for op in r["streamlined_ops"].as_object().unwrap().keys() {
+        assert!(
+            STREAMLINED.contains(&op.as_str()) || tail.contains(&op.as_str()),
+            "{what}: {op} left after streamlining: {r}"
+        );
+    }
+    let th = r["thresholds"].as_object().unwrap();
+    let float_inputs = th.values().filter(|t| t["input_range"].is_null()).count();
+    assert_eq!(
+        float_inputs, 1,
+        "{what}: only the input quantiser reads floats: {th:?}"
+    );
+}
+
 /// The IR dumps (`--dump-before`/`--dump-after`) a compile printed, without the summary
 /// that follows them (which names scratch paths).
 fn dumps(stdout: &str) -> String {
@@ -109,33 +135,8 @@ fn post_training_nbit_streamlines_to_the_bits_of_its_simulation() {
         let r = report(&bundle);
         assert_eq!(r["quantised_by"], "nbit");
         assert_eq!(r["precision"], precision);
-        let ops: Vec<&str> = r["streamlined_ops"]
-            .as_object()
-            .unwrap()
-            .keys()
-            .map(|k| k.as_str())
-            .collect();
-        for op in &ops {
-            assert!(
-                [
-                    "MatMul",
-                    "XnorPopcountMatMul",
-                    "Im2Col",
-                    "MaxPoolNHWC",
-                    "Transpose",
-                    "Mul",
-                    "Add",
-                    "MultiThreshold",
-                    "Reshape"
-                ]
-                .contains(op),
-                "{precision}: {op} left after streamlining"
-            );
-        }
-        // every threshold after the first reads integers
-        let th = r["thresholds"].as_object().unwrap();
-        let float_inputs = th.values().filter(|t| t["input_range"].is_null()).count();
-        assert_eq!(float_inputs, 1, "{precision}: {th:?}");
+        // the n-bit scheme leaves the logits' scale and bias (one logit: no TopK)
+        assert_streamlined(&r, &["Mul", "Add"], precision);
         let q = base.join(format!("{precision}_quantised"));
         ok(&trellis(&[
             "quantize",
@@ -447,28 +448,8 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
         ]));
         let r = report(&bundle);
         assert_eq!(r["quantised_by"], "qonnx", "{name}");
-        for op in r["streamlined_ops"].as_object().unwrap().keys() {
-            assert!(
-                [
-                    "MatMul",
-                    "XnorPopcountMatMul",
-                    "Im2Col",
-                    "MaxPoolNHWC",
-                    "Transpose",
-                    "MultiThreshold",
-                    "Reshape",
-                    "TopK",
-                ]
-                .contains(&op.as_str()),
-                "{name}: {op} left after streamlining: {r}"
-            );
-        }
-        let th = r["thresholds"].as_object().unwrap();
-        let float_inputs = th.values().filter(|t| t["input_range"].is_null()).count();
-        assert_eq!(
-            float_inputs, 1,
-            "{name}: only the input quantiser reads floats"
-        );
+        // a class from integers: no float tail
+        assert_streamlined(&r, &["TopK"], name);
         let streamlined = bundle.join("model_streamlined.onnx");
         let original = root().join(&model).join("model.onnx");
         for (tag, file) in [("original", &original), ("streamlined", &streamlined)] {

@@ -21,7 +21,9 @@
 use super::{along, constant, edit_error, insert_after, int_type, least_f32, node_error, per_axis};
 use crate::{Pass, PassError};
 use trellis_interp::qonnx::round;
-use trellis_ir::{BinaryOp, DType, Graph, IntQuant, MultiThreshold, Op, Tensor, TruncVersion};
+use trellis_ir::{
+    BinaryOp, DType, Graph, IntQuant, MultiThreshold, Node, NodeId, Op, Tensor, TruncVersion,
+};
 
 const PASS: &str = "quant-act-to-multithreshold";
 
@@ -53,20 +55,9 @@ impl Pass for QuantActToMultithreshold {
             let fail = |m: String| node_error(PASS, &node.name, m);
             let shape = g.value(x).ty.shape.clone();
             let axis = usize::from(shape.len() > 1);
-            let param = |i: usize, what: &str| -> Result<Vec<f32>, PassError> {
-                let t = g
-                    .const_of(node.inputs[i])
-                    .ok_or_else(|| fail(format!("its {what} is computed, not a constant")))?;
-                per_axis(t, &shape, axis).ok_or_else(|| {
-                    fail(format!(
-                        "its {what} varies along an axis other than the channels (axis {axis})"
-                    ))
-                })
-            };
+            let param = |i: usize, what: &str| channel_param(g, &node, i, what, &shape, axis);
             let scale = param(1, "scale")?;
-            if let Some(s) = scale.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
-                return Err(fail(format!("its scale {s} is not positive and finite")));
-            }
+            positive(&node, &scale)?;
             let (zero, bits) = match quant {
                 Some(_) => {
                     let z = param(2, "zero point")?;
@@ -114,38 +105,7 @@ impl Pass for QuantActToMultithreshold {
                 };
                 (mt, rows)
             };
-            let thresholds = threshold_tensor(rows);
-            let t = constant(g, &format!("{}.thresholds", node.name), thresholds);
-            let y = node.outputs[0];
-            let base = g.value(y).name.clone();
-            let out_name = g.fresh_name(&format!("{base}.int"));
-            let (_, outs) = g
-                .add_node(
-                    node.name.clone() + "/thresholds",
-                    Op::MultiThreshold(mt),
-                    vec![x, t],
-                    vec![out_name],
-                )
-                .map_err(|e| edit_error(PASS, &node.name, e))?;
-            g.value_mut(outs[0]).quant = Some(super::integer(mt.out_dtype));
-            g.replace_uses(y, outs[0]);
-            if scale.iter().any(|&s| s != 1.0) {
-                let sc = constant(
-                    g,
-                    &format!("{}.scale", node.name),
-                    along(scale, shape.len(), axis),
-                );
-                insert_after(
-                    g,
-                    PASS,
-                    outs[0],
-                    &format!("{base}.scaled"),
-                    Op::Binary(BinaryOp::Mul),
-                    vec![sc],
-                )?;
-            }
-            g.remove_node(n)
-                .map_err(|e| edit_error(PASS, &node.name, e))?;
+            replace_by_thresholds(g, n, mt, rows, scale)?;
             changed = true;
         }
         Ok(changed)
@@ -174,6 +134,88 @@ fn levels(q: &IntQuant, s: f32, z: f32, lo: f32, hi: f32) -> Vec<f32> {
         .collect()
 }
 
+/// Input `i` of a quantiser `node` as one value per channel (`axis` of `shape`), or the
+/// refusal naming it (`what`) when it is computed or varies along another axis.
+fn channel_param(
+    g: &Graph,
+    node: &Node,
+    i: usize,
+    what: &str,
+    shape: &[usize],
+    axis: usize,
+) -> Result<Vec<f32>, PassError> {
+    let fail = |m: String| node_error(PASS, &node.name, m);
+    let t = g
+        .const_of(node.inputs[i])
+        .ok_or_else(|| fail(format!("its {what} is computed, not a constant")))?;
+    per_axis(t, shape, axis).ok_or_else(|| {
+        fail(format!(
+            "its {what} varies along an axis other than the channels (axis {axis})"
+        ))
+    })
+}
+
+/// Refuses a quantiser `node` whose scales are not all positive and finite.
+fn positive(node: &Node, scales: &[f32]) -> Result<(), PassError> {
+    match scales.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+        Some(s) => Err(node_error(
+            PASS,
+            &node.name,
+            format!("its scale {s} is not positive and finite"),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// Replaces quantiser `n` by `mt` counting its data input against the thresholds `rows`
+/// (one per channel), then a `Mul` by `scale` (per channel) unless it is all ones.
+fn replace_by_thresholds(
+    g: &mut Graph,
+    n: NodeId,
+    mt: MultiThreshold,
+    rows: Vec<Vec<f32>>,
+    scale: Vec<f32>,
+) -> Result<(), PassError> {
+    let node = g.node(n).clone();
+    let (x, y) = (node.inputs[0], node.outputs[0]);
+    let rank = g.value(x).ty.shape.len();
+    let t = constant(
+        g,
+        &format!("{}.thresholds", node.name),
+        threshold_tensor(rows),
+    );
+    let base = g.value(y).name.clone();
+    let out_name = g.fresh_name(&format!("{base}.int"));
+    let (_, outs) = g
+        .add_node(
+            node.name.clone() + "/thresholds",
+            Op::MultiThreshold(mt),
+            vec![x, t],
+            vec![out_name],
+        )
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    g.value_mut(outs[0]).quant = Some(super::integer(mt.out_dtype));
+    g.replace_uses(y, outs[0]);
+    if scale.iter().any(|&s| s != 1.0) {
+        let sc = constant(
+            g,
+            &format!("{}.scale", node.name),
+            along(scale, rank, mt.channel_axis),
+        );
+        insert_after(
+            g,
+            PASS,
+            outs[0],
+            &format!("{base}.scaled"),
+            Op::Binary(BinaryOp::Mul),
+            vec![sc],
+        )?;
+    }
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    Ok(())
+}
+
 /// `[C, N]` thresholds, or `[1, N]` when every channel has the same.
 fn threshold_tensor(rows: Vec<Vec<f32>>) -> Tensor {
     let n = rows[0].len();
@@ -186,7 +228,7 @@ fn threshold_tensor(rows: Vec<Vec<f32>>) -> Tensor {
 
 /// A `Trunc` of an activation becomes thresholds on its input and a `Mul` by its output
 /// scale.
-fn trunc_to_multithreshold(g: &mut Graph, n: trellis_ir::NodeId) -> Result<bool, PassError> {
+fn trunc_to_multithreshold(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
     let node = g.node(n).clone();
     let Op::Trunc(t) = &node.op else {
         return Ok(false);
@@ -203,28 +245,14 @@ fn trunc_to_multithreshold(g: &mut Graph, n: trellis_ir::NodeId) -> Result<bool,
     };
     let shape = g.value(x).ty.shape.clone();
     let axis = usize::from(shape.len() > 1);
-    let param = |i: usize, what: &str| -> Result<Vec<f32>, PassError> {
-        let c = g
-            .const_of(node.inputs[i])
-            .ok_or_else(|| fail(format!("its {what} is computed, not a constant")))?;
-        per_axis(c, &shape, axis).ok_or_else(|| {
-            fail(format!(
-                "its {what} varies along an axis other than the channels (axis {axis})"
-            ))
-        })
-    };
+    let param = |i: usize, what: &str| channel_param(g, &node, i, what, &shape, axis);
     let (scale, zero, out_scale) = (
         param(1, "scale")?,
         param(2, "zero point")?,
         param(4, "output scale")?,
     );
-    if let Some(s) = scale
-        .iter()
-        .chain(&out_scale)
-        .find(|s| !(s.is_finite() && **s > 0.0))
-    {
-        return Err(fail(format!("its scale {s} is not positive and finite")));
-    }
+    positive(&node, &scale)?;
+    positive(&node, &out_scale)?;
     if zero.iter().any(|&z| z != 0.0) {
         return Err(fail("its zero point is not zero".into()));
     }
@@ -262,38 +290,6 @@ fn trunc_to_multithreshold(g: &mut Graph, n: trellis_ir::NodeId) -> Result<bool,
         out_bias: lo as f32,
         channel_axis: axis,
     };
-    let th = constant(
-        g,
-        &format!("{}.thresholds", node.name),
-        threshold_tensor(rows),
-    );
-    let y = node.outputs[0];
-    let base = g.value(y).name.clone();
-    let out = super::append(
-        g,
-        PASS,
-        &format!("{base}.int"),
-        Op::MultiThreshold(mt),
-        vec![x, th],
-    )?;
-    g.value_mut(out).quant = Some(super::integer(out_dtype));
-    g.replace_uses(y, out);
-    if out_scale.iter().any(|&s| s != 1.0) {
-        let sc = constant(
-            g,
-            &format!("{}.scale", node.name),
-            along(out_scale, shape.len(), axis),
-        );
-        insert_after(
-            g,
-            PASS,
-            out,
-            &format!("{base}.scaled"),
-            Op::Binary(BinaryOp::Mul),
-            vec![sc],
-        )?;
-    }
-    g.remove_node(n)
-        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    replace_by_thresholds(g, n, mt, rows, out_scale)?;
     Ok(true)
 }
