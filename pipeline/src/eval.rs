@@ -544,9 +544,14 @@ pub fn eval(
         return Err(bad(format!("--threshold must be in [0, 1], got {t}")));
     }
     let folder = crate::model::quantized_folder(&job.model)?;
+    let board = job
+        .board
+        .as_deref()
+        .map(trellis_backends::boards::find)
+        .transpose()?;
     // The numerics: a board's, a precision's, or the quantised folder's.
-    let numerics = match (&job.board, job.numerics) {
-        (Some(b), _) => board_numerics(&trellis_backends::boards::find(b)?),
+    let numerics = match (&board, job.numerics) {
+        (Some(b), _) => board_numerics(b),
         (None, Some(n)) => n,
         (None, None) => folder
             .as_ref()
@@ -614,16 +619,12 @@ pub fn eval(
     // a QONNX model on a board that streams its quantisers (FINN) runs as it is: its own
     // quantisers are the board's numerics (the streamlined bundle computes the same), so
     // nothing is quantised again
-    let own = job.board.is_some()
-        && folder.is_none()
+    let own = folder.is_none()
         && matches!(numerics, Numerics::Quantized(_))
-        && crate::compile::carries_quantisers(&fp32)
-        && job
-            .board
-            .as_deref()
-            .map(trellis_backends::boards::find)
-            .transpose()?
-            .is_some_and(|b| trellis_backends::target_of(&b).reads_qonnx());
+        && board
+            .as_ref()
+            .is_some_and(|b| trellis_backends::target_of(b).reads_qonnx())
+        && crate::compile::carries_quantisers(&fp32);
     let numerics = if own {
         log::info!("the model carries its own quantisers: evaluated in them, not calibrated");
         Numerics::Fp32
