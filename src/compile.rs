@@ -60,6 +60,20 @@ pub struct CompileArgs {
     /// P6 on a RetinaNet); the partition then shows the CPU split.
     #[arg(long)]
     no_duplicate: bool,
+    /// FINN boards: PE/SIMD per layer from a folding file in FINN's folding_config.json
+    /// format (layer names as the bundle's folding_config.json has them) instead of
+    /// automatic folding.
+    #[arg(long, value_name = "FILE.json", conflicts_with = "target_fps")]
+    folding: Option<PathBuf>,
+    /// FINN boards: fold each layer just enough for this frame rate (FINN's SetFolding);
+    /// the report says when it does not fit the board [default: the fastest folding that
+    /// fits the board's resources].
+    #[arg(long, value_name = "FPS")]
+    target_fps: Option<f64>,
+    /// FINN boards: clock period in nanoseconds for the frame-rate estimate and synthesis
+    /// [default: the board's, 5.0 on zcu104-finn].
+    #[arg(long, value_name = "NS")]
+    clock_ns: Option<f64>,
     #[command(flatten)]
     dumps: DumpArgs,
     /// Worker threads (default: all cores).
@@ -87,6 +101,9 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
         int8_io: matches!(a.io, IoArg::Int8),
         runtime_version: a.runtime_version.clone(),
         no_duplicate: a.no_duplicate,
+        folding: a.folding.clone(),
+        target_fps: a.target_fps,
+        clock_ns: a.clock_ns,
     };
     let pipeline = Pipeline::for_board(board, &request)?;
     output::check_replaceable(&a.out)

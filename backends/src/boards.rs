@@ -398,7 +398,7 @@ mod tests {
                 .to_string()
                 .contains("does not match")
         );
-        let finn = "name = \"x\"\ndescription = \"d\"\nprecisions = [\"w9a4\"]\n[target]\nkind = \"finn\"\n";
+        let finn = "name = \"x\"\ndescription = \"d\"\nprecisions = [\"w9a4\"]\n[target]\nkind = \"finn\"\npart = \"p\"\nclock_ns = 5.0\nmax_utilisation = 0.7\n[target.resources]\nlut = 1\nff = 1\nbram18 = 1\nuram = 1\ndsp = 1\n";
         assert!(bad(finn).contains("w9a4"));
         // a performance table with a rate a prediction cannot use
         let gpu = |rate: &str| {

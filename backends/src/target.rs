@@ -29,6 +29,32 @@ pub struct Request {
     /// DPU boards: leave an activation whose producer's raw output is read elsewhere on the
     /// CPU instead of duplicating the producer (`--no-duplicate`).
     pub no_duplicate: bool,
+    /// FINN boards: a folding file in FINN's `folding_config.json` format (`--folding`).
+    pub folding: Option<std::path::PathBuf>,
+    /// FINN boards: fold for this many frames per second (`--target-fps`).
+    pub target_fps: Option<f64>,
+    /// FINN boards: the clock period in nanoseconds (`--clock-ns`) [default: the board's].
+    pub clock_ns: Option<f64>,
+}
+
+impl Request {
+    /// Refuses the dataflow options (`--folding`, `--target-fps`, `--clock-ns`) on a board
+    /// that is not a dataflow accelerator.
+    pub fn refuse_dataflow(&self, board: &Board) -> Result<(), TargetError> {
+        for (set, flag) in [
+            (self.folding.is_some(), "--folding"),
+            (self.target_fps.is_some(), "--target-fps"),
+            (self.clock_ns.is_some(), "--clock-ns"),
+        ] {
+            if set {
+                return Err(TargetError::Request(format!(
+                    "{flag} is for FINN dataflow boards (zcu104-finn); {} is not one",
+                    board.name
+                )));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// How the interpreter computes what a board computes.

@@ -3,7 +3,8 @@
 # models/finn_peer/streamline_counts.json and the book's Streamlining chapter).
 #
 #   python3 -m venv /tmp/finnvenv && /tmp/finnvenv/bin/pip install -r requirements.txt \
-#     && /tmp/finnvenv/bin/pip install --no-deps -r models/finn_peer/requirements.txt
+#     && /tmp/finnvenv/bin/pip install --no-deps -r models/finn_peer/requirements.txt \
+#       -r models/finn_peer/requirements-dataflow.txt
 #   FINN_PYTHON=/tmp/finnvenv/bin/python models/finn_peer/run.sh
 #
 # Models: the five streamlining networks of tests/python/qonnx_cases.py, the RG2C CNV
@@ -58,3 +59,14 @@ np.save(f"{work}/{name}.trellis_out.npy", qc.execute(m, np.load(f"{work}/{name}.
 PY
 done
 "$py" models/finn_peer/streamline_peer.py "$work" models/finn_peer/streamline_counts.json
+
+# FINN's hardware layers and estimates beside Trellis' (models/finn_peer/dataflow/): each
+# trained model compiled with Trellis' automatic folding, whose folding_config.json is
+# kept as <name>.folding.json; FINN runs its estimate-only steps on the bundle's
+# model_streamlined.onnx with that folding and writes <name>.finn.json, which
+# tests/cli/finn_dataflow.rs compares with Trellis' estimates layer by layer.
+for name in rg2c_cnv_w1a1 rg2c_cnv_w2a2 rg2c_mobilenetv1_w4a4; do
+  $trellis compile "models/$name" --board zcu104-finn --out "$work/d_$name" > /dev/null
+  cp "$work/d_$name/folding_config.json" "models/finn_peer/dataflow/$name.folding.json"
+  "$py" models/finn_peer/dataflow_peer.py "$work/d_$name" "models/finn_peer/dataflow/$name.finn.json"
+done

@@ -411,6 +411,43 @@ fn finn_annotations(
         .collect();
     out.sort_by(|a, b| a.tensor_name.cmp(&b.tensor_name));
     out.dedup_by(|a, b| a.tensor_name == b.tensor_name);
+    // a depthwise convolution's block-diagonal MatMul weights carry FINN's sparsity
+    // annotation, from which FINN's InferVectorVectorActivation makes a VVAU
+    for n in g.topo_order().unwrap_or_default() {
+        let node = g.node(n);
+        if !matches!(node.op, trellis_ir::Op::MatMul) {
+            continue;
+        }
+        let Some(p) = g.producer(node.inputs[0]) else {
+            continue;
+        };
+        let trellis_ir::Op::Im2Col(ic) = &g.node(p).op else {
+            continue;
+        };
+        let Some(name) = consts.get(&node.inputs[1]) else {
+            continue;
+        };
+        if !ic.depthwise {
+            continue;
+        }
+        let entry = pb::StringStringEntryProto {
+            key: "tensor_sparsity".into(),
+            value: format!(
+                "{{'dw': {{'kernel_shape': [{}, {}]}}}}",
+                ic.kernel[0], ic.kernel[1]
+            ),
+        };
+        match out.binary_search_by(|a| a.tensor_name.cmp(name)) {
+            Ok(i) => out[i].quant_parameter_tensor_names.push(entry),
+            Err(i) => out.insert(
+                i,
+                pb::TensorAnnotation {
+                    tensor_name: name.clone(),
+                    quant_parameter_tensor_names: vec![entry],
+                },
+            ),
+        }
+    }
     out
 }
 

@@ -275,6 +275,12 @@ pub const PASSES: &[PassInfo] = &[
         summary: "bipolar x bipolar products into XnorPopcountMatMul and 2P - K",
     },
     PassInfo {
+        name: "transpose-to-input",
+        stage: Stage::Lower,
+        changes_numerics: false,
+        summary: "an input's layout Transpose in front of its shared-threshold MultiThreshold (left to the host)",
+    },
+    PassInfo {
         name: "insert-topk",
         stage: Stage::Lower,
         changes_numerics: true,

@@ -897,6 +897,7 @@ impl DeployFile {
                     int8_io,
                     runtime_version: keys.tensorrt.clone(),
                     no_duplicate: false,
+                    ..Default::default()
                 },
                 calibration: cal,
             });

@@ -84,6 +84,10 @@ pub fn write_bundle(dir: &Path, files: &[(String, Vec<u8>)]) -> std::io::Result<
     let result = (|| {
         for (f, bytes) in files {
             let path = stage.join(f);
+            // artefacts in a subfolder of the bundle (a FINN bundle's hls/)
+            if let Some(dir) = path.parent().filter(|d| *d != stage) {
+                std::fs::create_dir_all(dir)?;
+            }
             let mut file = std::fs::File::create(&path)?;
             std::io::Write::write_all(&mut file, bytes)?;
             #[cfg(unix)]
@@ -126,9 +130,16 @@ pub fn check_replaceable(dir: &Path) -> std::io::Result<()> {
     if entries.peek().is_none() {
         return Ok(());
     }
+    let mut has_hls = false;
     for e in entries {
-        if e?.file_type()?.is_dir() {
-            return refuse("has sub-folders, so it is not a Trellis bundle");
+        let e = e?;
+        if e.file_type()?.is_dir() {
+            // a FINN bundle's HLS project is its only sub-folder
+            if e.file_name() == "hls" {
+                has_hls = true;
+            } else {
+                return refuse("has sub-folders, so it is not a Trellis bundle");
+            }
         }
     }
     let json = |f: &str| {
@@ -140,7 +151,7 @@ pub fn check_replaceable(dir: &Path) -> std::io::Result<()> {
         json("report.json").is_some_and(|r| r.get("board").is_some() && r.get("model").is_some());
     let quantised = json("quantized.json")
         .is_some_and(|r| r.get("format").and_then(|f| f.as_str()) == Some("trellis-quantized/1"));
-    if bundle || quantised {
+    if bundle || (quantised && !has_hls) {
         Ok(())
     } else {
         refuse("holds files but is neither a Trellis bundle nor a quantised folder")

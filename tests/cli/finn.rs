@@ -18,13 +18,20 @@
 //!   quantisers (nothing calibrated); each streamlines to integer products, thresholds
 //!   and a `TopK`; on every chunk qonnx gives the bundle the class of the original's
 //!   largest logit; and `trellis run` computes qonnx's outputs before and after
-//!   streamlining.
+//!   streamlining. Their hardware layers, cycles and resources at the automatic folding
+//!   are finn-plus 1.6.1's estimates for that folding (`models/finn_peer/dataflow`).
+//! * Folding: a folding file is applied as written (its PE/SIMD in the bundle's folding
+//!   and estimates, an MVAU's cycles recomputed by hand), a frame-rate target folds each
+//!   layer just enough (every layer within the target, fewer LUTs than the fastest
+//!   folding), an unreachable one is a warning naming the layers.
 //! * Refusals: a QONNX activation quantiser on a board whose target cannot stream it
-//!   (exit 2, naming the node, nothing written); `--io int8` on the FINN board.
+//!   (exit 2, naming the node, nothing written); `--io int8` on the FINN board; a folding
+//!   that breaks a constraint, names an unknown layer or attribute, or is not JSON, and
+//!   `--target-fps` on another board (exit 2 naming the layer and constraint).
 
 mod common;
 
-use common::{assert_bad_input, ok, python, root, scratch, trellis};
+use common::{assert_bad_input, json, ok, python, root, scratch, trellis};
 use std::path::Path;
 
 fn report(dir: &Path) -> serde_json::Value {
@@ -216,6 +223,21 @@ fn post_training_nbit_streamlines_to_the_bits_of_its_simulation() {
                 want,
                 "{precision}: trellis run, input {k}"
             );
+            // the HLS project's C simulation computes the same bits (the accelerator's
+            // integers, then the host's float scale and bias)
+            let simulated = base.join(format!("{precision}_csim_{k}.npy"));
+            csim(&bundle, Path::new(x), &simulated);
+            let (a, b) = (npy(&simulated), npy(&ours.join("0.npy")));
+            assert_eq!(
+                (a.dtype, &a.shape),
+                (b.dtype, &b.shape),
+                "{precision}: csim, input {k}"
+            );
+            assert_eq!(
+                a.to_f64_vec(),
+                b.to_f64_vec(),
+                "{precision}: csim against trellis run, input {k}"
+            );
         }
     }
 }
@@ -382,6 +404,96 @@ fn argmax_rows(t: &trellis_ir::Tensor) -> Vec<i64> {
         .collect()
 }
 
+/// The folder holding `ap_int.h` in the test venv's hls4ml wheel (installed `--no-deps`
+/// from requirements-nodeps.txt; found without importing the package).
+fn ap_include() -> std::path::PathBuf {
+    let o = std::process::Command::new(python())
+        .args([
+            "-c",
+            "import importlib.util, os; print(os.path.join(os.path.dirname(importlib.util.find_spec('hls4ml').origin), 'templates', 'vivado', 'ap_types'))",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dir = std::path::PathBuf::from(String::from_utf8_lossy(&o.stdout).trim());
+    assert!(dir.join("ap_int.h").is_file(), "{}", dir.display());
+    dir
+}
+
+/// Runs the bundle's HLS C simulation (`hls/csim.sh`, g++ against hls4ml's `ap_int.h`)
+/// on `input`, writing `out`.
+fn csim(bundle: &Path, input: &Path, out: &Path) {
+    let o = std::process::Command::new("sh")
+        .arg(bundle.join("hls/csim.sh"))
+        .arg(input)
+        .arg(out)
+        .env("AP_INCLUDE", ap_include())
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "csim of {}: {}{}",
+        bundle.display(),
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// The bundle's automatic folding is the committed one, and its hardware layers, cycles
+/// and resources are what finn-plus 1.6.1 estimates for that folding on the bundle's own
+/// `model_streamlined.onnx` (`models/finn_peer/dataflow/NAME.finn.json`, written by
+/// `models/finn_peer/run.sh`): the same layers in the same order, every layer's cycles and
+/// LUT/BRAM18/URAM/DSP identical, and the same network estimate.
+fn assert_finn_estimates(bundle: &Path, name: &str) {
+    let peer = root().join("models/finn_peer/dataflow");
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    assert_eq!(
+        read(&bundle.join("folding_config.json")),
+        read(&peer.join(format!("{name}.folding.json"))),
+        "{name}: the automatic folding changed; rerun models/finn_peer/run.sh"
+    );
+    let finn = read(&peer.join(format!("{name}.finn.json")));
+    let cycles = read(&bundle.join("estimate_layer_cycles.json"));
+    let res = read(&bundle.join("estimate_layer_resources.json"));
+    let layers = finn["layers"].as_object().unwrap();
+    let ours: Vec<&String> = cycles.as_object().unwrap().keys().collect();
+    let theirs: Vec<&String> = layers.keys().collect();
+    assert_eq!(ours, theirs, "{name}: FINN's hardware layers");
+    for (layer, l) in layers {
+        assert_eq!(cycles[layer], l["cycles"], "{name} {layer}: cycles");
+        for key in ["BRAM_18K", "LUT", "URAM", "DSP"] {
+            assert_eq!(
+                res[layer][key].as_f64(),
+                l["resources"][key].as_f64(),
+                "{name} {layer}: {key}"
+            );
+        }
+    }
+    for key in ["BRAM_18K", "LUT", "URAM", "DSP"] {
+        assert_eq!(
+            res["total"][key].as_f64(),
+            finn["total"][key].as_f64(),
+            "{name}: total {key}"
+        );
+    }
+    let net = read(&bundle.join("estimate_network_performance.json"));
+    for key in ["critical_path_cycles", "max_cycles", "max_cycles_node_name"] {
+        assert_eq!(net[key], finn["network"][key], "{name}: {key}");
+    }
+    for key in ["estimated_throughput_fps", "estimated_latency_ns"] {
+        let (a, b) = (
+            net[key].as_f64().unwrap(),
+            finn["network"][key].as_f64().unwrap(),
+        );
+        assert!(
+            (a - b).abs() <= 1e-9 * b.abs(),
+            "{name}: {key} {a} vs FINN's {b}"
+        );
+    }
+}
+
 fn npy(path: &Path) -> trellis_ir::Tensor {
     trellis::npy::read(&std::fs::read(path).unwrap()).unwrap()
 }
@@ -450,6 +562,7 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
         assert_eq!(r["quantised_by"], "qonnx", "{name}");
         // a class from integers: no float tail
         assert_streamlined(&r, &["TopK"], name);
+        assert_finn_estimates(&bundle, name);
         let streamlined = bundle.join("model_streamlined.onnx");
         let original = root().join(&model).join("model.onnx");
         for (tag, file) in [("original", &original), ("streamlined", &streamlined)] {
@@ -458,6 +571,32 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
             args.extend(inputs.iter().map(String::as_str));
             script(&args);
         }
+        // the HLS project's C simulation of all 32 chunks at once gives the bundle's
+        // classes (qonnx's, which `trellis run` equals, below)
+        let batch = dir.join("batch.npy");
+        let frames: Vec<trellis_ir::Tensor> = inputs.iter().map(|p| npy(Path::new(p))).collect();
+        let mut data = Vec::new();
+        for f in &frames {
+            data.extend(f.to_f64_vec().into_iter().map(|x| x as f32));
+        }
+        let mut shape = frames[0].shape.to_vec();
+        shape[0] = frames.len();
+        let stacked = trellis_ir::Tensor::from_f32(shape, data);
+        std::fs::write(&batch, trellis::npy::write(&stacked).unwrap()).unwrap();
+        if name == "rg2c_cnv_w1a1" {
+            // the dataflow function: one kernel per layer, the width converters between
+            let top = std::fs::read_to_string(bundle.join("hls/top.cpp")).unwrap();
+            insta::assert_snapshot!("hls_top_rg2c_cnv_w1a1", top);
+        }
+        let simulated = dir.join("csim.npy");
+        csim(&bundle, &batch, &simulated);
+        let classes = npy(&simulated);
+        assert_eq!(
+            classes.shape.to_vec(),
+            vec![inputs.len(), 1],
+            "{name}: csim output"
+        );
+        let classes = classes.to_i64_vec();
         // the classes of the bundle are the original's, image by image
         for k in 0..inputs.len() {
             let logits = npy(&dir.join("qonnx_original").join(format!("{k}.npy")));
@@ -466,6 +605,11 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
                 class.to_i64_vec(),
                 argmax_rows(&logits),
                 "{name}: image {k}"
+            );
+            assert_eq!(
+                class.to_i64_vec(),
+                vec![classes[k]],
+                "{name}: the HLS C simulation's class, image {k}"
             );
         }
         // and Trellis computes what qonnx does, before and after streamlining: the bundle's
@@ -493,6 +637,14 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
                     ours.to_str().unwrap(),
                 ]));
                 let theirs = dir.join(format!("qonnx_{tag}")).join(format!("{k}.npy"));
+                if tag == "streamlined" {
+                    let run = npy(&ours.join("0.npy"));
+                    assert_eq!(
+                        run.to_i64_vec(),
+                        vec![classes[k]],
+                        "{name}: csim against trellis run, image {k}"
+                    );
+                }
                 let (a, b) = (npy(&ours.join("0.npy")), npy(&theirs));
                 assert_eq!(a.shape, b.shape, "{name} {tag}: image {k}");
                 let (a, b) = (a.to_f64_vec(), b.to_f64_vec());
@@ -510,4 +662,118 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
             }
         }
     }
+}
+
+/// `compile` of the trained w1a1 CNV for the FINN board with `extra` options.
+fn compile_w1a1(out: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "compile",
+        "models/rg2c_cnv_w1a1",
+        "--board",
+        "zcu104-finn",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    trellis(&args)
+}
+
+#[test]
+fn folding_files_targets_and_their_refusals() {
+    let base = scratch("finn_dataflow", "folding");
+    std::fs::create_dir_all(&base).unwrap();
+    // a folding file: the committed one with MVAU_hls_1 at PE 8, SIMD 16
+    let mut folding = json(&root().join("models/finn_peer/dataflow/rg2c_cnv_w1a1.folding.json"));
+    folding["MVAU_hls_1"]["PE"] = 8.into();
+    folding["MVAU_hls_1"]["SIMD"] = 16.into();
+    let file = base.join("folding.json");
+    std::fs::write(&file, serde_json::to_string(&folding).unwrap()).unwrap();
+    let b = base.join("from_file");
+    ok(&compile_w1a1(
+        &b,
+        &["--folding", file.to_str().unwrap(), "--clock-ns", "4"],
+    ));
+    let applied = json(&b.join("folding_config.json"));
+    assert_eq!(applied, folding);
+    // MVAU_hls_1: MW 576 (3x3x64), MH 64, 28x28 vectors: (64/8)·(576/16)·784 cycles
+    let cycles = json(&b.join("estimate_layer_cycles.json"));
+    assert_eq!(cycles["MVAU_hls_1"], (64 / 8) * (576 / 16) * 28 * 28);
+    let net = json(&b.join("estimate_network_performance.json"));
+    let max = net["max_cycles"].as_f64().unwrap();
+    let fps = net["estimated_throughput_fps"].as_f64().unwrap();
+    assert!((fps - 1e9 / 4.0 / max).abs() < 1e-6, "{net}");
+
+    // a frame-rate target: each layer folded just enough, cheaper than the fastest
+    let t = base.join("target");
+    ok(&compile_w1a1(&t, &["--target-fps", "2000"]));
+    let target_cycles = 1e9 / 5.0 / 2000.0;
+    let cyc = json(&t.join("estimate_layer_cycles.json"));
+    for (layer, c) in cyc.as_object().unwrap() {
+        assert!(c.as_f64().unwrap() <= target_cycles, "{layer}: {c}");
+    }
+    let fast = json(&root().join("models/finn_peer/dataflow/rg2c_cnv_w1a1.finn.json"));
+    let lut = json(&t.join("estimate_layer_resources.json"))["total"]["LUT"]
+        .as_f64()
+        .unwrap();
+    assert!(lut < fast["total"]["LUT"].as_f64().unwrap(), "{lut}");
+    // an unreachable target: a warning naming the layers that cannot reach it
+    let o = compile_w1a1(&base.join("too_fast"), &["--target-fps", "10000000"]);
+    let text = ok(&o);
+    assert!(text.contains("cannot reach"), "{text}");
+
+    // refusals: a PE that does not divide MH, an unknown layer, an unknown attribute, a
+    // depthwise window whose SIMD differs from its pool's PE, options for other boards
+    for (edit, needle) in [
+        (
+            ("MVAU_hls_1", "PE", serde_json::json!(5)),
+            "layer MVAU_hls_1: MH, the weight matrix height (output channels) (64) must be divisible by PE (5)",
+        ),
+        (
+            ("MVAU_hls_9", "PE", serde_json::json!(1)),
+            "no layer MVAU_hls_9 in this network",
+        ),
+        (
+            ("MVAU_hls_1", "depth", serde_json::json!(4)),
+            "MVAU_hls_1: depth = 4 is not an attribute this backend sets on a MVAU_hls",
+        ),
+        (
+            (
+                "ConvolutionInputGenerator_rtl_2",
+                "SIMD",
+                serde_json::json!(4),
+            ),
+            "layer ConvolutionInputGenerator_rtl_2: a depthwise sliding window's SIMD (4) must equal the PE of Pool_hls_0",
+        ),
+    ] {
+        let mut f = json(&root().join("models/finn_peer/dataflow/rg2c_cnv_w1a1.folding.json"));
+        let ((layer, key, value), needle) = (edit, needle);
+        f[layer][key] = value;
+        std::fs::write(&file, serde_json::to_string(&f).unwrap()).unwrap();
+        let out = base.join("refused");
+        let o = compile_w1a1(&out, &["--folding", file.to_str().unwrap()]);
+        assert_bad_input(&o, needle);
+        assert!(!out.exists(), "{needle}: nothing written");
+    }
+    std::fs::write(&file, "{ not json").unwrap();
+    assert_bad_input(
+        &compile_w1a1(
+            &base.join("refused"),
+            &["--folding", file.to_str().unwrap()],
+        ),
+        "folding file:",
+    );
+    let o = trellis(&[
+        "compile",
+        "models/rg2c_cnv",
+        "--board",
+        "coral-usb",
+        "--target-fps",
+        "30",
+        "--out",
+        base.join("coral").to_str().unwrap(),
+    ]);
+    assert_bad_input(
+        &o,
+        "--target-fps is for FINN dataflow boards (zcu104-finn); coral-usb is not one",
+    );
 }

@@ -227,6 +227,7 @@ impl Target for DpuTarget {
                 "--tensorrt is for TensorRT boards".into(),
             ));
         }
+        request.refuse_dataflow(board)?;
         profile(board)?;
         Ok(precision)
     }

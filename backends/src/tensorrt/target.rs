@@ -113,6 +113,7 @@ impl Target for TensorrtTarget {
         if let Some(v) = &request.runtime_version {
             TrtVersion::parse(v)?;
         }
+        request.refuse_dataflow(board)?;
         Ok(precision)
     }
 

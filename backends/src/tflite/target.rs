@@ -115,6 +115,7 @@ impl Target for TfliteTarget {
                 board.name
             )));
         }
+        request.refuse_dataflow(board)?;
         Ok(precision)
     }
 

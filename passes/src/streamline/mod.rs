@@ -51,6 +51,7 @@ pub mod lower_conv_to_matmul;
 pub mod move_mul_past_linear;
 pub mod quant_act_to_multithreshold;
 pub mod quant_from_annotations;
+pub mod transpose_to_input;
 
 use crate::{Pass, PassError};
 use std::collections::HashMap;

@@ -1,0 +1,99 @@
+"""FINN's hardware layers and estimates beside Trellis' on the same streamlined model.
+
+Usage: dataflow_peer.py BUNDLE OUT.json
+
+BUNDLE is a `trellis compile MODEL --board zcu104-finn` bundle. This runs finn-plus
+1.6.1's build steps from `step_convert_to_hw` to `step_generate_estimate_reports` (the
+estimate-only flow after streamlining) on the bundle's model_streamlined.onnx, with the
+bundle's specialize_layers_config.json and folding_config.json, for the bundle's clock and
+the ZCU104's part, and writes what FINN estimates: per layer its op type, PE/SIMD, data
+types, cycles and resources, and FINN's network performance. Trellis' CI compares its own
+estimates with this file (tests/cli/finn_dataflow.rs).
+
+Environment: models/finn_peer/requirements.txt (finn-plus --no-deps). finn-plus' builder
+imports Vivado's simulator (finn.xsi) and torch at module level without using them for
+these steps; both are stubbed here.
+"""
+
+import json
+import os
+import sys
+import tempfile
+import types
+
+for _m in ("finn.xsi", "torch", "torch.nn", "torch.nn.functional"):
+    sys.modules[_m] = types.ModuleType(_m)
+sys.modules["finn.xsi"].SimEngine = object
+sys.modules["torch"].Tensor = type("Tensor", (), {})
+sys.modules["torch"].nn = sys.modules["torch.nn"]
+sys.modules["torch.nn"].Module = type("Module", (), {})
+
+import finn.builder.build_dataflow_steps as steps  # noqa: E402
+import finn.util.settings as settings  # noqa: E402
+from finn.builder.build_dataflow_config import DataflowBuildConfig, DataflowOutputType  # noqa: E402
+from qonnx.core.modelwrapper import ModelWrapper  # noqa: E402
+from qonnx.custom_op.registry import getCustomOp  # noqa: E402
+
+STEPS = [
+    "step_convert_to_hw",
+    "step_minimize_bit_width_initial",
+    "step_create_dataflow_partition",
+    "step_specialize_layers",
+    "step_target_fps_parallelization",
+    "step_apply_folding_config",
+    "step_minimize_bit_width",
+    "step_generate_estimate_reports",
+]
+
+
+def main():
+    settings.initialize_dummy_settings()
+    bundle, out = sys.argv[1:3]
+    report = json.load(open(os.path.join(bundle, "report.json")))
+    clock = report["clock_ns"]
+    with tempfile.TemporaryDirectory() as work:
+        cfg = DataflowBuildConfig(
+            output_dir=work,
+            synth_clk_period_ns=clock,
+            board="ZCU104",
+            fpga_part="xczu7ev-ffvc1156-2-e",
+            generate_outputs=[DataflowOutputType.ESTIMATE_REPORTS],
+            folding_config_file=os.path.join(bundle, "folding_config.json"),
+            specialize_layers_config_file=os.path.join(bundle, "specialize_layers_config.json"),
+        )
+        model = ModelWrapper(os.path.join(bundle, "model_streamlined.onnx"))
+        for s in STEPS:
+            model = getattr(steps, s)(model, cfg)
+        rep = os.path.join(work, "report")
+        cycles = json.load(open(os.path.join(rep, "estimate_layer_cycles.json")))
+        res = json.load(open(os.path.join(rep, "estimate_layer_resources.json")))
+        perf = json.load(open(os.path.join(rep, "estimate_network_performance.json")))
+    layers = {}
+    for node in model.graph.node:
+        inst = getCustomOp(node)
+        attrs = {a: inst.get_nodeattr(a) for a in ("PE", "SIMD") if a in inst.get_nodeattr_types()}
+        types_ = {}
+        for a in ("inputDataType", "outputDataType", "weightDataType", "accDataType", "InputDataType", "OutputDataType"):
+            if a in inst.get_nodeattr_types():
+                types_[a] = str(inst.get_nodeattr(a))
+        layers[node.name] = {
+            "op_type": node.op_type,
+            **attrs,
+            **types_,
+            "cycles": int(cycles[node.name]),
+            "resources": {k: res[node.name][k] for k in ("BRAM_18K", "LUT", "URAM", "DSP")},
+        }
+    result = {
+        "producer": "finn-plus 1.6.1 (" + ", ".join(STEPS) + ")",
+        "clock_ns": clock,
+        "layers": layers,
+        "total": {k: res["total"][k] for k in ("BRAM_18K", "LUT", "URAM", "DSP")},
+        "network": perf,
+    }
+    with open(out, "w") as f:
+        json.dump(result, f, indent=1, sort_keys=False)
+        f.write("\n")
+
+
+if __name__ == "__main__":
+    main()
