@@ -716,6 +716,13 @@ fn folding_files_targets_and_their_refusals() {
         .as_f64()
         .unwrap();
     assert!(lut < fast["total"]["LUT"].as_f64().unwrap(), "{lut}");
+    // a target any folding meets still folds every matrix unit validly (SIMD ≥ MW/1024:
+    // the w1a1 CNV's MVAU_hls_3 has MW 1152)
+    let slow = base.join("slow");
+    ok(&compile_w1a1(&slow, &["--target-fps", "1"]));
+    let f = json(&slow.join("folding_config.json"));
+    assert_eq!(f["MVAU_hls_3"]["SIMD"], 2, "{f}");
+    assert_eq!(f["MVAU_hls_3"]["PE"], 1, "{f}");
     // an unreachable target: a warning naming the layers that cannot reach it
     let o = compile_w1a1(&base.join("too_fast"), &["--target-fps", "10000000"]);
     let text = ok(&o);

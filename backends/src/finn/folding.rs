@@ -359,15 +359,19 @@ pub fn fold_for_cycles(layers: &mut [Layer], target: u64) -> Vec<String> {
                 mw, mh, weight_dt, ..
             } => {
                 let (mw, mh, w) = (*mw, *mh, weight_dt.bits() as usize);
+                // the HLS unit buffers at most 1024 input words: SIMD starts at the
+                // smallest divisor of MW that keeps MW / SIMD within that (FINN's
+                // SetFolding starts at 1 and leaves such a layer to fail at synthesis)
+                let least = divisors(mw).find(|&d| d * 1024 >= mw).unwrap_or(mw);
                 l.pe = 1;
-                l.simd = 1;
-                for s in divisors(mw) {
+                l.simd = least;
+                for s in divisors(mw).filter(|&d| d >= least) {
                     let prev = l.simd;
                     l.simd = s;
                     if meets(l) {
                         break;
                     }
-                    if w * s > MVAU_WWIDTH_MAX {
+                    if w * s > MVAU_WWIDTH_MAX && s > least {
                         l.simd = prev;
                         break;
                     }
