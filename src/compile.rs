@@ -47,7 +47,9 @@ pub struct CompileArgs {
     /// also edgetpu_report.txt, edgetpu.log, compile_edgetpu.sh). TensorRT boards:
     /// model_fp32.onnx, model_fp16.onnx (fp16), model_qdq.onnx + .txt and
     /// calibration.cache (int8; the cache for TensorRT ≤ 10), build_engine.sh. DPU boards:
-    /// model_int.xmodel (+ .txt dump), arch.json, compile_dpu.sh. Always
+    /// model_int.xmodel (+ .txt dump), arch.json, compile_dpu.sh. FINN boards:
+    /// model_streamlined.onnx, model_dataflow.onnx, folding_config.json,
+    /// specialize_layers_config.json, estimate_*.json and the HLS project hls/. Always
     /// report.json, report.txt, preprocess.json and decoding.json (when the card has them).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,

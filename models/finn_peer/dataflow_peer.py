@@ -7,7 +7,9 @@ BUNDLE is a `trellis compile MODEL --board zcu104-finn` bundle. This runs finn-p
 estimate-only flow after streamlining) on the bundle's model_streamlined.onnx, with the
 bundle's specialize_layers_config.json and folding_config.json, for the bundle's clock and
 the ZCU104's part, and writes what FINN estimates: per layer its op type, PE/SIMD, data
-types, cycles and resources, and FINN's network performance. Trellis' CI compares its own
+types, cycles and resources, and FINN's network performance; and, under
+`model_dataflow`, what FINN's own layer classes compute from the bundle's
+model_dataflow.onnx (the nodes Trellis wrote, read by getCustomOp). Trellis' CI compares its own
 estimates with this file (tests/cli/finn_dataflow.rs).
 
 Environment: models/finn_peer/requirements.txt (finn-plus --no-deps). finn-plus' builder
@@ -83,12 +85,25 @@ def main():
             "cycles": int(cycles[node.name]),
             "resources": {k: res[node.name][k] for k in ("BRAM_18K", "LUT", "URAM", "DSP")},
         }
+    # FINN's own classes on Trellis' model_dataflow.onnx: each node's cycles and resources
+    # as FINN computes them from the attributes Trellis wrote
+    dm = ModelWrapper(os.path.join(bundle, "model_dataflow.onnx"))
+    from_trellis = {}
+    for node in dm.graph.node:
+        inst = getCustomOp(node)
+        r = inst.node_res_estimation("xczu7ev-ffvc1156-2-e")
+        from_trellis[node.name] = {
+            "op_type": node.op_type,
+            "cycles": int(inst.get_exp_cycles()),
+            "resources": {k: r[k] for k in ("BRAM_18K", "LUT", "URAM", "DSP")},
+        }
     result = {
         "producer": "finn-plus 1.6.1 (" + ", ".join(STEPS) + ")",
         "clock_ns": clock,
         "layers": layers,
         "total": {k: res["total"][k] for k in ("BRAM_18K", "LUT", "URAM", "DSP")},
         "network": perf,
+        "model_dataflow": from_trellis,
     }
     with open(out, "w") as f:
         json.dump(result, f, indent=1, sort_keys=False)

@@ -31,7 +31,7 @@
 
 mod common;
 
-use common::{assert_bad_input, json, ok, python, root, scratch, trellis};
+use common::{assert_bad_input, json, ok, python, python_json, root, scratch, trellis};
 use std::path::Path;
 
 fn report(dir: &Path) -> serde_json::Value {
@@ -443,7 +443,8 @@ fn csim(bundle: &Path, input: &Path, out: &Path) {
 /// and resources are what finn-plus 1.6.1 estimates for that folding on the bundle's own
 /// `model_streamlined.onnx` (`models/finn_peer/dataflow/NAME.finn.json`, written by
 /// `models/finn_peer/run.sh`): the same layers in the same order, every layer's cycles and
-/// LUT/BRAM18/URAM/DSP identical, and the same network estimate.
+/// LUT/BRAM18/URAM/DSP identical, and the same network estimate; and FINN's layer classes
+/// give those figures from the bundle's `model_dataflow.onnx`, which `onnx.checker` accepts.
 fn assert_finn_estimates(bundle: &Path, name: &str) {
     let peer = root().join("models/finn_peer/dataflow");
     let read = |p: &Path| -> serde_json::Value {
@@ -478,6 +479,44 @@ fn assert_finn_estimates(bundle: &Path, name: &str) {
             "{name}: total {key}"
         );
     }
+    // FINN's own layer classes read the bundle's model_dataflow.onnx (its nodes, attributes
+    // and initialisers as Trellis wrote them) to the same cycles and resources
+    let from_ours = finn["model_dataflow"].as_object().unwrap();
+    let nodes: Vec<&String> = from_ours.keys().collect();
+    assert_eq!(nodes, theirs, "{name}: model_dataflow.onnx's nodes");
+    for (layer, l) in from_ours {
+        assert_eq!(l["op_type"], layers[layer]["op_type"], "{name} {layer}");
+        assert_eq!(
+            cycles[layer], l["cycles"],
+            "{name} {layer}: cycles from model_dataflow.onnx"
+        );
+        for key in ["BRAM_18K", "LUT", "URAM", "DSP"] {
+            assert_eq!(
+                res[layer][key].as_f64(),
+                l["resources"][key].as_f64(),
+                "{name} {layer}: {key} from model_dataflow.onnx"
+            );
+        }
+    }
+    // and the file is an ONNX model the official checker accepts, its nodes FINN's layers
+    // in FINN's stream order, which is also the order of the bundle's estimate files
+    // (serde_json sorts the keys above; the orders are read in Python)
+    let checked = python_json(
+        "onnx_check.py",
+        &[
+            bundle.join("model_dataflow.onnx"),
+            peer.join(format!("{name}.finn.json")),
+            bundle.join("estimate_layer_cycles.json"),
+        ],
+    );
+    assert_eq!(
+        checked["nodes"], checked["keys"][0]["layers"],
+        "{name}: {checked}"
+    );
+    assert_eq!(
+        checked["nodes"], checked["keys"][1][""],
+        "{name}: {checked}"
+    );
     let net = read(&bundle.join("estimate_network_performance.json"));
     for key in ["critical_path_cycles", "max_cycles", "max_cycles_node_name"] {
         assert_eq!(net[key], finn["network"][key], "{name}: {key}");

@@ -20,6 +20,7 @@ pub mod dataflow;
 pub mod estimate;
 pub mod folding;
 pub mod hls;
+pub mod model_dataflow;
 pub mod types;
 
 use crate::target::{
@@ -478,6 +479,10 @@ impl Target for FinnTarget {
             name: "model_streamlined.onnx".into(),
             bytes: onnx,
         }];
+        files.push(Artefact {
+            name: "model_dataflow.onnx".into(),
+            bytes: model_dataflow::write(&df, env!("CARGO_PKG_VERSION")),
+        });
         files.push(Artefact {
             name: "folding_config.json".into(),
             bytes: folding::to_json(&df.layers).into_bytes(),
