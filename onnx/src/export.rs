@@ -470,7 +470,8 @@ fn data_layout(rank: usize, axis: usize) -> Option<String> {
     }
 }
 
-fn attr_i(name: &str, i: i64) -> pb::AttributeProto {
+/// An integer attribute.
+pub fn attr_i(name: &str, i: i64) -> pb::AttributeProto {
     pb::AttributeProto {
         name: name.into(),
         r#type: pb::attribute_proto::AttributeType::Int as i32,
@@ -488,7 +489,8 @@ fn attr_f(name: &str, f: f32) -> pb::AttributeProto {
     }
 }
 
-fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+/// A list-of-integers attribute.
+pub fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
     pb::AttributeProto {
         name: name.into(),
         r#type: pb::attribute_proto::AttributeType::Ints as i32,
@@ -497,7 +499,8 @@ fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
     }
 }
 
-fn attr_s(name: &str, s: &str) -> pb::AttributeProto {
+/// A string attribute.
+pub fn attr_s(name: &str, s: &str) -> pb::AttributeProto {
     pb::AttributeProto {
         name: name.into(),
         r#type: pb::attribute_proto::AttributeType::String as i32,

@@ -224,6 +224,50 @@ impl Layer {
         }
     }
 
+    /// The shape of what the layer writes per frame (NHWC, or `[N, C]` for a vector).
+    pub fn out_shape(&self) -> Vec<usize> {
+        match &self.kind {
+            Kind::Mvau {
+                mh,
+                num_input_vectors,
+                ..
+            } => {
+                let mut s = num_input_vectors.clone();
+                s.push(*mh);
+                s
+            }
+            Kind::Vvau { channels, dim, .. } => vec![1, dim[0], dim[1], *channels],
+            Kind::Thresholding {
+                num_input_vectors,
+                thresholds,
+            } => {
+                let mut s = num_input_vectors.clone();
+                s.push(thresholds.channels);
+                s
+            }
+            Kind::Swg {
+                ifm_ch,
+                ofm_dim,
+                kernel,
+                ..
+            } => vec![1, ofm_dim[0], ofm_dim[1], ifm_ch * kernel[0] * kernel[1]],
+            Kind::FmPadding {
+                img_dim,
+                padding,
+                channels,
+            } => vec![
+                1,
+                img_dim[0] + padding[0] + padding[2],
+                img_dim[1] + padding[1] + padding[3],
+                *channels,
+            ],
+            Kind::Pool {
+                channels, out_dims, ..
+            } => vec![1, out_dims[0], out_dims[1], *channels],
+            Kind::LabelSelect { k, .. } => vec![1, *k],
+        }
+    }
+
     /// Bits of one input stream word at the layer's folding (FINN's `get_instream_width`).
     pub fn instream_width(&self) -> usize {
         let a = self.input_dt.bits() as usize;

@@ -98,37 +98,7 @@ fn lanes(l: &Layer) -> (usize, usize) {
 
 /// Elements of one frame a layer writes.
 fn out_elems(l: &Layer) -> usize {
-    match &l.kind {
-        Kind::Mvau {
-            mh,
-            num_input_vectors,
-            ..
-        } => mh * num_input_vectors.iter().product::<usize>(),
-        Kind::Vvau { channels, dim, .. } => channels * dim[0] * dim[1],
-        Kind::Thresholding {
-            num_input_vectors,
-            thresholds,
-        } => thresholds.channels * num_input_vectors.iter().product::<usize>(),
-        Kind::Swg {
-            ifm_ch,
-            ofm_dim,
-            kernel,
-            ..
-        } => ifm_ch * ofm_dim[0] * ofm_dim[1] * kernel[0] * kernel[1],
-        Kind::FmPadding {
-            img_dim,
-            padding,
-            channels,
-        } => {
-            channels
-                * (img_dim[0] + padding[0] + padding[2])
-                * (img_dim[1] + padding[1] + padding[3])
-        }
-        Kind::Pool {
-            channels, out_dims, ..
-        } => channels * out_dims[0] * out_dims[1],
-        Kind::LabelSelect { .. } => 1,
-    }
+    l.out_shape().iter().product()
 }
 
 /// The 64-bit limbs (least significant first) of `values` packed as lanes of `bits` bits,

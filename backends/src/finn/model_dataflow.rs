@@ -6,35 +6,14 @@
 //! `[C, 1, kh, kw]`, thresholds `[channels, steps]`). Its input is the NHWC stream the host
 //! feeds the accelerator; FINN's custom-op classes read it.
 
-use super::dataflow::{Dataflow, Kind, Layer, Thresholds};
+use super::dataflow::{Dataflow, Kind, Thresholds};
 use prost::Message;
+use trellis_onnx::export::{attr_i, attr_s};
 use trellis_onnx::pb;
 
-fn attr_i(name: &str, i: i64) -> pb::AttributeProto {
-    pb::AttributeProto {
-        name: name.into(),
-        r#type: pb::attribute_proto::AttributeType::Int as i32,
-        i,
-        ..Default::default()
-    }
-}
-
 fn attr_ints(name: &str, v: &[usize]) -> pb::AttributeProto {
-    pb::AttributeProto {
-        name: name.into(),
-        r#type: pb::attribute_proto::AttributeType::Ints as i32,
-        ints: v.iter().map(|&x| x as i64).collect(),
-        ..Default::default()
-    }
-}
-
-fn attr_s(name: &str, s: &str) -> pb::AttributeProto {
-    pb::AttributeProto {
-        name: name.into(),
-        r#type: pb::attribute_proto::AttributeType::String as i32,
-        s: s.as_bytes().to_vec(),
-        ..Default::default()
-    }
+    let v: Vec<i64> = v.iter().map(|&x| x as i64).collect();
+    trellis_onnx::export::attr_ints(name, &v)
 }
 
 fn tensor(name: &str, dims: &[usize], data: Vec<f32>) -> pb::TensorProto {
@@ -77,50 +56,6 @@ fn thresholds_tensor(name: &str, t: &Thresholds) -> pb::TensorProto {
         t.float.clone()
     };
     tensor(name, &[t.channels, t.steps], data)
-}
-
-/// The layer's output shape (NHWC, or `[N, C]` for a vector).
-fn out_shape(l: &Layer) -> Vec<usize> {
-    match &l.kind {
-        Kind::Mvau {
-            mh,
-            num_input_vectors,
-            ..
-        } => {
-            let mut s = num_input_vectors.clone();
-            s.push(*mh);
-            s
-        }
-        Kind::Vvau { channels, dim, .. } => vec![1, dim[0], dim[1], *channels],
-        Kind::Thresholding {
-            num_input_vectors,
-            thresholds,
-        } => {
-            let mut s = num_input_vectors.clone();
-            s.push(thresholds.channels);
-            s
-        }
-        Kind::Swg {
-            ifm_ch,
-            ofm_dim,
-            kernel,
-            ..
-        } => vec![1, ofm_dim[0], ofm_dim[1], ifm_ch * kernel[0] * kernel[1]],
-        Kind::FmPadding {
-            img_dim,
-            padding,
-            channels,
-        } => vec![
-            1,
-            img_dim[0] + padding[0] + padding[2],
-            img_dim[1] + padding[1] + padding[3],
-            *channels,
-        ],
-        Kind::Pool {
-            channels, out_dims, ..
-        } => vec![1, out_dims[0], out_dims[1], *channels],
-        Kind::LabelSelect { k, .. } => vec![1, *k],
-    }
 }
 
 /// The dataflow model's bytes.
@@ -322,7 +257,7 @@ pub fn write(df: &Dataflow, producer_version: &str) -> Vec<u8> {
             attribute: a,
             ..Default::default()
         });
-        let info = value_info(&out, &out_shape(l));
+        let info = value_info(&out, &l.out_shape());
         if i + 1 == df.layers.len() {
             output = info;
         } else {
