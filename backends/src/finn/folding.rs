@@ -514,21 +514,24 @@ pub fn auto(
             fits,
         };
     }
+    // fold_for_cycles sets every layer's PE and SIMD from the target alone, so the layers
+    // are folded in place for each candidate (no copies of their weights)
     // the slowest possible frame: everything unfolded
-    let mut hi = {
-        let mut l = layers.to_vec();
-        fold_for_cycles(&mut l, u64::MAX);
-        l.iter().map(estimate::cycles).max().unwrap_or(1).max(1)
-    };
+    fold_for_cycles(layers, u64::MAX);
+    let mut hi = layers
+        .iter()
+        .map(estimate::cycles)
+        .max()
+        .unwrap_or(1)
+        .max(1);
     let mut lo = 1u64;
     let mut best = hi;
     // the smallest target whose folding fits; folding is monotone enough in the target
     // that bisection finds it within a factor of the layers' divisor steps
     while lo < hi {
         let mid = lo + (hi - lo) / 2;
-        let mut l = layers.to_vec();
-        fold_for_cycles(&mut l, mid);
-        if fits(&total(&l), cap) {
+        fold_for_cycles(layers, mid);
+        if fits(&total(layers), cap) {
             best = mid;
             hi = mid;
         } else {
