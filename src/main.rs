@@ -14,6 +14,7 @@ use trellis_frontend::ImportOptions;
 use trellis_pipeline::dumps::Dumps;
 use trellis_pipeline::{PipelineError, inspect as insp, model};
 
+mod bench;
 mod compile;
 mod deploy;
 mod eval;
@@ -64,6 +65,9 @@ enum Cmd {
     Inspect(InspectArgs),
     /// Run a model with the FP32 reference interpreter and write its outputs as .npy files.
     Run(RunArgs),
+    /// Time a model in the interpreter: load and prepare once, warm up, then time each
+    /// run (min, median, p90, max latency, throughput, peak memory; --profile per node).
+    Bench(Box<bench::BenchArgs>),
     /// Estimate 3D fruit positions from camera poses and detection boxes (histogram
     /// filter, EKF, or their ensemble).
     Localize(localize::LocalizeArgs),
@@ -292,6 +296,7 @@ fn main() -> ExitCode {
     let result = std::panic::catch_unwind(|| match cli.cmd {
         Cmd::Inspect(a) => inspect(a),
         Cmd::Run(a) => run(a),
+        Cmd::Bench(a) => bench::run(*a),
         Cmd::Localize(a) => localize::localize(a),
         Cmd::Simulate(a) => localize::simulate(a),
         Cmd::Metrics(a) => metrics::run(a),

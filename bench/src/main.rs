@@ -1,7 +1,7 @@
-//! `trellis-bench MODEL INPUT.npy THREADS ITERS`: median FP32 latency of the Trellis
-//! interpreter and of tract (single-threaded, its default) on one model, measured in one
-//! sitting after warm-up; prints one JSON line. `bench/run.sh` adds onnxruntime and the
-//! ratios.
+//! `trellis-bench MODEL INPUT.npy THREADS ITERS`: median FP32 latency of tract
+//! (single-threaded, its default; THREADS is recorded, not used) on one model after 3
+//! warm-up runs; prints one JSON line. `bench/run.sh` measures Trellis with `trellis bench`
+//! and onnxruntime beside it, in alternating rounds, and prints the ratios.
 
 use std::time::Instant;
 use tract_onnx::prelude::{Framework, InferenceModelExt, IntoRunnable, IntoTensor, tvec};
@@ -22,30 +22,6 @@ fn main() {
     let iters: usize = args[4].parse().expect("ITERS is a number");
     let x = trellis::npy::read(&std::fs::read(input).expect("input readable")).expect("valid npy");
 
-    let mut g = trellis_frontend::load_file(model.as_ref(), &Default::default()).expect("imports");
-    trellis_passes::canonicalize()
-        .run(&mut g, &mut trellis_passes::NoObserver)
-        .expect("canonicalises");
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .expect("pool");
-    let inputs = vec![x.clone()];
-    let mut ours = Vec::new();
-    pool.install(|| {
-        for i in 0..iters + 3 {
-            let t = Instant::now();
-            let out = trellis_interp::run(&g, &inputs).expect("runs");
-            std::hint::black_box(out);
-            if i >= 3 {
-                ours.push(t.elapsed().as_secs_f64() * 1e3);
-            }
-        }
-    });
-
-    if std::env::var("TRELLIS_PROFILE").is_ok_and(|v| v == "1") {
-        pool.install(|| profile(&g, &inputs));
-    }
     let plan = tract_onnx::onnx()
         .model_for_path(model)
         .expect("tract loads")
@@ -69,17 +45,7 @@ fn main() {
         }
     }
     println!(
-        "{{\"trellis_ms\": {:.3}, \"tract_ms\": {:.3}, \"threads\": {threads}, \"iters\": {iters}}}",
-        median(ours),
+        "{{\"tract_ms\": {:.3}, \"threads\": {threads}, \"iters\": {iters}}}",
         median(theirs)
     );
-}
-
-/// Per-op-kind and slowest-node times of one run, printed to stderr when
-/// `TRELLIS_PROFILE=1`.
-pub fn profile(g: &trellis_ir::Graph, inputs: &[trellis_ir::Tensor]) {
-    let (_, times) = trellis_interp::run_profiled(g, inputs).expect("runs");
-    for line in trellis::profile::render(g, &times, 12) {
-        eprintln!("{line}");
-    }
 }

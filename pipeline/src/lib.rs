@@ -17,11 +17,13 @@
 //! * [`deploy`]: one model to many boards, calibrated once, with the boards compared;
 //! * [`dumps`]: `--dump-before`/`--dump-after`, checked against the pipeline that runs;
 //! * [`inspect`]: a model's summary and its Graphviz form; [`run`]: a model on `.npy` inputs;
+//!   [`bench`]: its latency, prepared once and run many times;
 //! * [`npy`], [`output`] (atomic writes), [`plot`] (SVG), [`progress`].
 //!
 //! Every function returns [`PipelineError`], which says whether the input or Trellis is
 //! at fault.
 
+pub mod bench;
 pub mod compile;
 pub mod data;
 pub mod deploy;

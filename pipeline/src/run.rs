@@ -44,7 +44,8 @@ pub struct RunOutcome {
     pub outputs: Vec<Tensor>,
     /// Per-node times, when profiled.
     pub times: Option<Vec<NodeTime>>,
-    /// Milliseconds the execution took (loading and import not counted).
+    /// Milliseconds the execution took (loading, import and a scheme's preparation of its
+    /// weights not counted).
     pub run_ms: f64,
 }
 
@@ -158,8 +159,25 @@ pub fn run_xmodel(job: &RunJob) -> Result<(trellis_ir::Graph, Vec<Tensor>, f64)>
     Ok((g, outputs, started.elapsed().as_secs_f64() * 1e3))
 }
 
-/// Loads, binds and runs (in the current rayon pool).
-pub fn run(job: &RunJob) -> Result<RunOutcome> {
+/// A model loaded, its inputs bound and its executed form prepared (a scheme's weights
+/// quantised once): ready to execute any number of times (`run` once, `bench` many).
+pub struct Prepared {
+    /// The model as loaded.
+    pub loaded: Loaded,
+    /// The graph inputs, in order.
+    pub inputs: Vec<Tensor>,
+    /// The graph as executed: a quantised folder's prepared form, else the loaded graph.
+    exec: Option<trellis_ir::Graph>,
+    float: FloatForm,
+    qdq: bool,
+}
+
+/// Makes up a graph input a job leaves unbound.
+pub type Fill<'a> = &'a dyn Fn(&Loaded, trellis_ir::ValueId) -> Tensor;
+
+/// Loads `job.model`, binds `job.inputs`, and fills every input they leave unbound with
+/// `fill` (an error without one); checks the job's options against the model.
+pub fn prepare(job: &RunJob, fill: Option<Fill<'_>>) -> Result<Prepared> {
     let folder = model::quantized_folder(&job.model)?;
     if folder.is_some() && job.profile {
         return Err(bad(
@@ -198,12 +216,16 @@ pub fn run(job: &RunJob) -> Result<RunOutcome> {
     let mut inputs = Vec::new();
     for &i in g.inputs() {
         let val = g.value(i);
-        let t = bound.remove(&val.name).ok_or_else(|| {
-            bad(format!(
-                "input {:?} ({}) is not given; pass --input {}=FILE.npy",
-                val.name, val.ty, val.name
-            ))
-        })?;
+        let t = match (bound.remove(&val.name), fill) {
+            (Some(t), _) => t,
+            (None, Some(fill)) => fill(&loaded, i),
+            (None, None) => {
+                return Err(bad(format!(
+                    "input {:?} ({}) is not given; pass --input {}=FILE.npy",
+                    val.name, val.ty, val.name
+                )));
+            }
+        };
         let t = if t.dtype != val.ty.dtype && t.dtype.is_float() && val.ty.dtype.is_float() {
             t.cast(val.ty.dtype)
         } else {
@@ -219,38 +241,81 @@ pub fn run(job: &RunJob) -> Result<RunOutcome> {
         }
         inputs.push(t);
     }
-    let interp_err = |source| crate::PipelineError::Interp {
-        what: match source {
-            trellis_interp::InterpError::Memory { .. } => "cannot run the model",
-            _ => "the interpreter failed",
-        }
-        .into(),
-        source,
+    let exec = match &loaded.folder {
+        Some(f) if !job.qdq => Some(f.record.scheme.prepare(g)),
+        _ => None,
     };
-    let started = std::time::Instant::now();
-    let (outputs, times) = if let Some(f) = &loaded.folder {
-        let o = if job.qdq {
-            trellis_interp::quant::qdq::run_qdq(g, &inputs, None).map_err(interp_err)?
-        } else {
-            let scheme = f.record.scheme;
-            let prepared = scheme.prepare(g);
-            scheme
-                .execute(&prepared, &f.record.keep_float, &inputs, None)
-                .map_err(interp_err)?
+    Ok(Prepared {
+        loaded,
+        inputs,
+        exec,
+        float: job.float,
+        qdq: job.qdq,
+    })
+}
+
+impl Prepared {
+    /// What the model computes on it (a quantised folder: its scheme's exact integer
+    /// execution, or its Q/DQ simulation), in the current rayon pool; per-node times when
+    /// `profile` (FP32 only: [`prepare`] refuses it elsewhere).
+    pub fn execute(&self, profile: bool) -> Result<(Vec<Tensor>, Option<Vec<NodeTime>>)> {
+        let interp_err = |source| crate::PipelineError::Interp {
+            what: match source {
+                trellis_interp::InterpError::Memory { .. } => "cannot run the model",
+                _ => "the interpreter failed",
+            }
+            .into(),
+            source,
         };
-        (o, None)
-    } else if job.float == FloatForm::Fp16Storage {
-        let o = trellis_interp::fp16::run_f16_storage(g, &inputs).map_err(interp_err)?;
-        (o, None)
-    } else if job.profile {
-        let (o, t) = trellis_interp::run_profiled(g, &inputs).map_err(interp_err)?;
-        (o, Some(t))
-    } else {
-        (trellis_interp::run(g, &inputs).map_err(interp_err)?, None)
-    };
+        let g = &self.loaded.graph;
+        let inputs = &self.inputs;
+        Ok(if let Some(f) = &self.loaded.folder {
+            let o = match &self.exec {
+                Some(prepared) => f
+                    .record
+                    .scheme
+                    .execute(prepared, &f.record.keep_float, inputs, None)
+                    .map_err(interp_err)?,
+                None => trellis_interp::quant::qdq::run_qdq(g, inputs, None).map_err(interp_err)?,
+            };
+            (o, None)
+        } else if self.float == FloatForm::Fp16Storage {
+            let o = trellis_interp::fp16::run_f16_storage(g, inputs).map_err(interp_err)?;
+            (o, None)
+        } else if profile {
+            let (o, t) = trellis_interp::run_profiled(g, inputs).map_err(interp_err)?;
+            (o, Some(t))
+        } else {
+            (trellis_interp::run(g, inputs).map_err(interp_err)?, None)
+        })
+    }
+
+    /// A label for the numerics it runs in: `fp32`, `fp16`, `fp16-weights`, a scheme's
+    /// name, or `SCHEME qdq`.
+    pub fn numerics(&self) -> String {
+        match (&self.loaded.folder, self.float) {
+            (Some(f), _) if self.qdq => format!("{} qdq", f.record.scheme.name()),
+            (Some(f), _) => f.record.scheme.name().to_string(),
+            (None, FloatForm::Fp32) => "fp32".into(),
+            (None, FloatForm::Fp16Weights) => "fp16-weights".into(),
+            (None, FloatForm::Fp16Storage) => "fp16".into(),
+        }
+    }
+
+    /// Whether it is a quantised folder run in its scheme's integer execution.
+    pub fn is_quantized(&self) -> bool {
+        self.loaded.folder.is_some()
+    }
+}
+
+/// Loads, binds and runs (in the current rayon pool).
+pub fn run(job: &RunJob) -> Result<RunOutcome> {
+    let prepared = prepare(job, None)?;
+    let started = std::time::Instant::now();
+    let (outputs, times) = prepared.execute(job.profile)?;
     let run_ms = started.elapsed().as_secs_f64() * 1e3;
     Ok(RunOutcome {
-        loaded,
+        loaded: prepared.loaded,
         outputs,
         times,
         run_ms,

@@ -1135,3 +1135,115 @@ fn verbosity_flags_and_rust_log_control_stderr() {
     assert_eq!(report(&quiet), report(&verbose));
     assert_eq!(report(&quiet), report(&debug));
 }
+
+/// `trellis bench`: the JSON statistics follow from the latencies it lists (median, nearest
+/// rank p90, throughput at the median), the profile covers every node `inspect` counts,
+/// random inputs are the card's preprocessing of random pixels (`(p/255 − 0.5)/0.5` on
+/// the 8-bit grid, the RG2C card's formula), given inputs are used as given, and misuse
+/// exits 2 naming the fix. Nothing here asserts on time.
+#[test]
+fn bench_statistics_profile_inputs_and_errors() {
+    let model = fixture("mobilenet_v2_050.onnx");
+    let input = fixture("mobilenet_v2_050.input.npy");
+    let dir = tmp("bench");
+    let saved = dir.join("given");
+    let o = trellis(&[
+        "bench",
+        model.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--threads",
+        "1",
+        "--runs",
+        "5",
+        "--warmup",
+        "1",
+        "--save-inputs",
+        saved.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let mut ms: Vec<f64> = doc["latencies_ms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(ms.len(), 5);
+    assert_eq!(doc["runs"], 5);
+    assert_eq!(doc["threads"], 1);
+    assert_eq!(doc["numerics"], "fp32");
+    assert_eq!(doc["random_inputs"], serde_json::json!([]));
+    ms.sort_by(f64::total_cmp);
+    let f = |k: &str| doc[k].as_f64().unwrap();
+    assert_eq!(f("min_ms"), ms[0]);
+    assert_eq!(f("median_ms"), ms[2]);
+    assert_eq!(f("p90_ms"), ms[4]); // nearest rank: ceil(0.9 · 5) = 5
+    assert_eq!(f("max_ms"), ms[4]);
+    assert!((f("throughput_per_s") - 1e3 / ms[2]).abs() < 1e-9);
+    if cfg!(target_os = "linux") {
+        assert!(doc["peak_rss_bytes"].as_u64().unwrap() > 1 << 20);
+    }
+    assert!(
+        read_npy(&saved.join("0.npy")) == read_npy(&input),
+        "the given input is what ran"
+    );
+
+    // random inputs through the card's preprocessing, and a profile of every node
+    let cnv = root().join("models/rg2c_cnv");
+    let random = dir.join("random");
+    let o = trellis(&[
+        "bench",
+        cnv.to_str().unwrap(),
+        "--runs",
+        "2",
+        "--warmup",
+        "0",
+        "--profile",
+        "--save-inputs",
+        random.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(doc["random_inputs"], serde_json::json!(["images"]));
+    let inspect = trellis(&[
+        "inspect",
+        cnv.join("model.onnx").to_str().unwrap(),
+        "--json",
+    ]);
+    let summary: serde_json::Value = serde_json::from_slice(&inspect.stdout).unwrap();
+    let profile = doc["profile"].as_array().unwrap();
+    assert_eq!(
+        profile.len() as u64,
+        summary["total"]["nodes"].as_u64().unwrap(),
+        "one profile entry per node"
+    );
+    assert!(profile.iter().all(|p| p["ms"].as_f64().unwrap() >= 0.0));
+    let x = read_npy(&random.join("0.npy"));
+    assert_eq!(x.len(), 3 * 32 * 32);
+    let mut levels = std::collections::BTreeSet::new();
+    for &v in &x {
+        let p = (f64::from(v) + 1.0) * 255.0 / 2.0;
+        assert!(
+            (p - p.round()).abs() < 1e-3 && (0.0..=255.0).contains(&p),
+            "{v}"
+        );
+        levels.insert(p.round() as i64);
+    }
+    assert!(levels.len() > 200, "random pixels, not a constant image");
+
+    // misuse: exit 2, the fix named
+    let m = model.to_str().unwrap();
+    assert_bad_input(&trellis(&["bench", m, "--runs", "0"]), "--runs");
+    assert_bad_input(
+        &trellis(&["bench", m, "--board", "cpu-tflite"]),
+        "trellis quantize",
+    );
+    assert_bad_input(
+        &trellis(&["bench", m, "--precision", "fp16", "--profile"]),
+        "--profile",
+    );
+    assert_bad_input(&trellis(&["bench", m, "--qdq"]), "--qdq");
+}
