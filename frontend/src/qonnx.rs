@@ -16,18 +16,21 @@ use trellis_ir::qonnx::parse_finn_dtype;
 use trellis_ir::{IntQuant, MultiThreshold, Op, RoundingMode, Trunc, TruncVersion};
 use trellis_onnx::pb;
 
-/// Domains whose nodes this module imports: qonnx's, Brevitas' older name for it, and
-/// FINN's (older FINN-ONNX files put `MultiThreshold` there).
-pub const DOMAINS: [&str; 4] = [
+/// Domains whose nodes this module imports: qonnx's, Brevitas' older name for it, FINN's
+/// (older FINN-ONNX files put `MultiThreshold` there), and FINN's hardware layers' (a
+/// streamlined graph's `GlobalAccPool`).
+pub const DOMAINS: [&str; 5] = [
     "qonnx.custom_op.general",
     "onnx.brevitas",
     "finn.custom_op.general",
     "finn",
+    "finn.custom_op.fpgadataflow",
 ];
 
 /// Op types of those domains that Trellis imports.
-pub const SUPPORTED: [&str; 8] = [
+pub const SUPPORTED: [&str; 9] = [
     "BipolarQuant",
+    "GlobalAccPool",
     "Im2Col",
     "IntQuant",
     "MaxPoolNHWC",
@@ -188,6 +191,8 @@ pub(crate) fn translate(cx: &mut NodeCx<'_>, opset: i64) -> R<Vec<Val>> {
             })
         }
         "XnorPopcountMatMul" => Op::XnorPopcountMatMul,
+        // the input's shape says what NumChannels and numInputVectors repeat
+        "GlobalAccPool" => Op::GlobalAccPool,
         _ => return Err(OpError::Unsupported),
     };
     let (lo, hi) = op.arity();

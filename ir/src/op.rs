@@ -443,6 +443,10 @@ pub enum Op {
     /// output is the number of +1s of the XNOR (qonnx's `XnorPopcountMatMul`), `(a'·b' + K)/2`
     /// for `a' = 2a − 1`, `b' = 2b − 1`.
     XnorPopcountMatMul,
+    /// FINN's `GlobalAccPool`: each channel's sum over the spatial axes of an NHWC input,
+    /// `[N, H, W, C] → [N, 1, 1, C]` (a global average pool of integers before its
+    /// `1/(H·W)`, which streamlining moves downstream).
+    GlobalAccPool,
     /// The `k` largest (or smallest) entries along an axis: values, then i64 indices.
     TopK {
         /// How many.
@@ -545,6 +549,7 @@ impl Op {
             Op::Im2Col(_) => "Im2Col",
             Op::MaxPoolNhwc(_) => "MaxPoolNHWC",
             Op::XnorPopcountMatMul => "XnorPopcountMatMul",
+            Op::GlobalAccPool => "GlobalAccPool",
             Op::TopK { .. } => "TopK",
         }
     }
@@ -1031,6 +1036,16 @@ impl Op {
                     vec![x.shape[0], oh, ow, x.shape[3]],
                 )])
             }
+            Op::GlobalAccPool => {
+                float_in()?;
+                if x.rank() != 4 {
+                    return Err(format!("expects a 4-D NHWC input, got {x}"));
+                }
+                Ok(vec![TensorType::new(
+                    x.dtype,
+                    vec![x.shape[0], 1, 1, x.shape[3]],
+                )])
+            }
             Op::XnorPopcountMatMul => {
                 float_in()?;
                 let w = inputs[1];
@@ -1349,7 +1364,8 @@ impl fmt::Display for Op {
             | Op::MatMul
             | Op::Identity
             | Op::BipolarQuant
-            | Op::XnorPopcountMatMul => f.write_str(k),
+            | Op::XnorPopcountMatMul
+            | Op::GlobalAccPool => f.write_str(k),
         }
     }
 }

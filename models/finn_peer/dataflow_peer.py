@@ -10,7 +10,7 @@ the ZCU104's part, and writes what FINN estimates: per layer its op type, PE/SIM
 types, cycles and resources, and FINN's network performance; and, under
 `model_dataflow`, what FINN's own layer classes compute from the bundle's
 model_dataflow.onnx (the nodes Trellis wrote, read by getCustomOp). Trellis' CI compares its own
-estimates with this file (tests/cli/finn_dataflow.rs).
+estimates with this file (tests/cli/finn.rs).
 
 Environment: models/finn_peer/requirements.txt (finn-plus --no-deps). finn-plus' builder
 imports Vivado's simulator (finn.xsi) and torch at module level without using them for

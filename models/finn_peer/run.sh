@@ -64,9 +64,16 @@ done
 # trained model compiled with Trellis' automatic folding, whose folding_config.json is
 # kept as <name>.folding.json; FINN runs its estimate-only steps on the bundle's
 # model_streamlined.onnx with that folding and writes <name>.finn.json, which
-# tests/cli/finn_dataflow.rs compares with Trellis' estimates layer by layer.
-for name in rg2c_cnv_w1a1 rg2c_cnv_w2a2 rg2c_mobilenetv1_w4a4; do
-  $trellis compile "models/$name" --board zcu104-finn --out "$work/d_$name" > /dev/null
+# tests/cli/finn.rs compares with Trellis' estimates layer by layer. rg2c_mobilenetv1_ptq
+# is the float MobileNet v1 quantised post-training (w4a4 n-bit, the board's default):
+# its global average pool is FINN's GlobalAccPool, its standalone thresholds on integers
+# have FINN's minimised threshold types.
+for name in rg2c_cnv_w1a1 rg2c_cnv_w2a2 rg2c_mobilenetv1_w4a4 rg2c_mobilenetv1_ptq; do
+  case $name in
+    *_ptq) $trellis compile "models/${name%_ptq}" --board zcu104-finn \
+             --calib models/data/rg2c/calib --out "$work/d_$name" > /dev/null ;;
+    *) $trellis compile "models/$name" --board zcu104-finn --out "$work/d_$name" > /dev/null ;;
+  esac
   cp "$work/d_$name/folding_config.json" "models/finn_peer/dataflow/$name.folding.json"
   "$py" models/finn_peer/dataflow_peer.py "$work/d_$name" "models/finn_peer/dataflow/$name.finn.json"
 done

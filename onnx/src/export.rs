@@ -45,6 +45,9 @@ use trellis_ir::{
 /// The domain Trellis writes QONNX and FINN ops in.
 pub const QONNX_DOMAIN: &str = "qonnx.custom_op.general";
 
+/// FINN's domain of hardware layers, which a streamlined graph's `GlobalAccPool` is in.
+pub const FINN_HW_DOMAIN: &str = "finn.custom_op.fpgadataflow";
+
 /// Lowest and highest opset the exporter writes.
 pub const EXPORT_OPSETS: (i64, i64) = (13, 17);
 
@@ -288,6 +291,15 @@ pub fn export(g: &Graph, o: &ExportOptions) -> Result<Vec<u8>, ExportError> {
             domain: QONNX_DOMAIN.into(),
             version,
         }))
+        .chain(
+            order
+                .iter()
+                .any(|&n| matches!(g.node(n).op, Op::GlobalAccPool))
+                .then(|| pb::OperatorSetIdProto {
+                    domain: FINN_HW_DOMAIN.into(),
+                    version: 1,
+                }),
+        )
         .collect(),
         producer_name: "trellis".into(),
         producer_version: o.producer_version.clone(),
@@ -1205,6 +1217,29 @@ impl Writer<'_> {
             Op::XnorPopcountMatMul => {
                 domain = QONNX_DOMAIN;
                 ("XnorPopcountMatMul", vec![])
+            }
+            Op::GlobalAccPool => {
+                // FINN's layer as its InferGlobalAccPoolLayer makes it, unfolded (PE 1);
+                // FINN re-reads the input type from the tensor's annotation
+                domain = FINN_HW_DOMAIN;
+                let x = g.value(node.inputs[0]);
+                let s = &x.ty.shape;
+                let idt = x
+                    .quant
+                    .as_ref()
+                    .filter(|q| q.is_unit())
+                    .and_then(|q| finn_dtype_name(q.dtype))
+                    .unwrap_or_else(|| "FLOAT32".into());
+                (
+                    "GlobalAccPool",
+                    vec![
+                        attr_i("NumChannels", s[3] as i64),
+                        attr_i("PE", 1),
+                        attr_s("inputDataType", &idt),
+                        attr_ints("numInputVectors", &[s[0] as i64, s[1] as i64, s[2] as i64]),
+                        attr_s("backend", "fpgadataflow"),
+                    ],
+                )
             }
             Op::TopK {
                 k,

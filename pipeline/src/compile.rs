@@ -241,6 +241,7 @@ impl Pipeline {
                     | Op::Im2Col(_)
                     | Op::MaxPoolNhwc(_)
                     | Op::XnorPopcountMatMul
+                    | Op::GlobalAccPool
             )
         }) else {
             return Ok(());

@@ -823,3 +823,116 @@ fn folding_files_targets_and_their_refusals() {
         "--target-fps is for FINN dataflow boards (zcu104-finn); coral-usb is not one",
     );
 }
+
+/// The float MobileNet v1 quantised post-training for the FINN board (w4a4 n-bit, its
+/// default) ends in a global average pool: streamlining makes it FINN's `GlobalAccPool`
+/// (the sum, its 1/(H·W) in the next threshold), and the bundle's layers, cycles and
+/// resources are finn-plus 1.6.1's on the bundle's own `model_streamlined.onnx` (the
+/// pool's cycles; the standalone thresholds' types FINN minimises from their values). The
+/// quantised model computes what qonnx computes on its QONNX export, bit for bit; the
+/// streamlined model in the interpreter and the HLS project's C simulation give the class
+/// of those logits on all 32 committed test chunks.
+#[test]
+fn a_global_average_pool_streams_as_a_global_acc_pool() {
+    let base = scratch("finn", "global_pool");
+    let ins = base.join("inputs");
+    ok(&trellis(&[
+        "-q",
+        "eval",
+        "models/rg2c_mobilenetv1",
+        "--images",
+        "models/data/rg2c/test32",
+        "--dump-inputs",
+        ins.to_str().unwrap(),
+    ]));
+    let mut inputs: Vec<String> = std::fs::read_dir(&ins)
+        .unwrap()
+        .map(|e| e.unwrap().path().display().to_string())
+        .collect();
+    inputs.sort();
+    assert_eq!(inputs.len(), 32);
+    let bundle = base.join("bundle");
+    ok(&trellis(&[
+        "compile",
+        "models/rg2c_mobilenetv1",
+        "--board",
+        "zcu104-finn",
+        "--calib",
+        "models/data/rg2c/calib",
+        "--out",
+        bundle.to_str().unwrap(),
+    ]));
+    let r = report(&bundle);
+    assert_eq!(r["quantised_by"], "nbit");
+    assert_eq!(r["streamlined_ops"]["GlobalAccPool"], 1, "{r}");
+    assert_streamlined(&r, &["GlobalAccPool", "TopK"], "rg2c_mobilenetv1");
+    assert_finn_estimates(&bundle, "rg2c_mobilenetv1_ptq");
+    let q = base.join("quantised");
+    ok(&trellis(&[
+        "quantize",
+        "models/rg2c_mobilenetv1",
+        "--scheme",
+        "nbit",
+        "--weight-bits",
+        "4",
+        "--act-bits",
+        "4",
+        "--calib",
+        "models/data/rg2c/calib",
+        "--format",
+        "qonnx",
+        "--out",
+        q.to_str().unwrap(),
+    ]));
+    let qonnx = base.join("qonnx");
+    let model = q.join("model_qonnx.onnx");
+    let mut args = vec!["exec", model.to_str().unwrap(), qonnx.to_str().unwrap()];
+    args.extend(inputs.iter().map(String::as_str));
+    script(&args);
+    let logits: Vec<trellis_ir::Tensor> = (0..inputs.len())
+        .map(|k| npy(&qonnx.join(format!("{k}.npy"))))
+        .collect();
+    let streamlined = bundle.join("model_streamlined.onnx");
+    for k in [0, 13, 26] {
+        let sim = base.join(format!("sim_{k}"));
+        ok(&trellis(&[
+            "run",
+            q.to_str().unwrap(),
+            "--input",
+            &inputs[k],
+            "--out",
+            sim.to_str().unwrap(),
+        ]));
+        assert_eq!(
+            npy_f32(&sim.join("0.npy")),
+            npy_f32(&qonnx.join(format!("{k}.npy"))),
+            "the n-bit simulation against qonnx on the QONNX export, chunk {k}"
+        );
+        let ours = base.join(format!("ours_{k}"));
+        ok(&trellis(&[
+            "run",
+            streamlined.to_str().unwrap(),
+            "--input",
+            &inputs[k],
+            "--out",
+            ours.to_str().unwrap(),
+        ]));
+        assert_eq!(
+            npy(&ours.join("0.npy")).to_i64_vec(),
+            argmax_rows(&logits[k]),
+            "the streamlined model's class, chunk {k}"
+        );
+    }
+    let batch = base.join("batch.npy");
+    let mut data = Vec::new();
+    for p in &inputs {
+        data.extend(npy(Path::new(p)).to_f64_vec().into_iter().map(|x| x as f32));
+    }
+    let stacked = trellis_ir::Tensor::from_f32(vec![inputs.len(), 3, 32, 32], data);
+    std::fs::write(&batch, trellis::npy::write(&stacked).unwrap()).unwrap();
+    let simulated = base.join("csim.npy");
+    csim(&bundle, &batch, &simulated);
+    let classes = npy(&simulated).to_i64_vec();
+    let want: Vec<i64> = logits.iter().flat_map(argmax_rows).collect();
+    assert_eq!(classes, want, "the C simulation's classes, chunk by chunk");
+}

@@ -6,9 +6,10 @@
 //! `MultiThreshold` that reads it is an `MVAU_hls` (thresholds fused, or `noActivation`
 //! without one; binary XNOR mode for bipolar × bipolar), a depthwise one a `VVAU_hls`, an
 //! `Im2Col` a `ConvolutionInputGenerator_rtl` behind an `FMPadding_rtl` where it pads, a
-//! `MaxPoolNHWC` a depthwise sliding window and a `Pool_hls`, any other multi-threshold a
-//! `Thresholding_rtl`, the `TopK` a `LabelSelect_hls`, and a flatten of a 1 × 1 map
-//! nothing. The layout transpose in front of the first layer stays on the host (as FINN
+//! `MaxPoolNHWC` a depthwise sliding window and a `Pool_hls`, a `GlobalAccPool` a
+//! `GlobalAccPool_hls`, any other multi-threshold a `Thresholding_rtl` (its threshold type
+//! minimised from its values, as FINN's `minimize_weight_bit_width` does), the `TopK` a
+//! `LabelSelect_hls`, and a flatten of a 1 × 1 map nothing. The layout transpose in front of the first layer stays on the host (as FINN
 //! leaves the first `Transpose`), and so does float work after the last integer layer (a
 //! logit scale and bias, as FINN leaves unmapped nodes at the end). Names are FINN's: op type and a counter per op type in
 //! stream order (`MVAU_hls_3`). Data types follow FINN's bit-width minimisation (weights
@@ -27,7 +28,7 @@ use trellis_ir::{Graph, NodeId, Op, ValueId};
 pub enum DataflowError {
     /// A node the accelerator has no layer for.
     #[error(
-        "node {node} ({op}) has no FINN hardware layer: {why}; the dataflow takes integer MatMul/XnorPopcountMatMul (+ MultiThreshold), Im2Col, MaxPoolNHWC, MultiThreshold, a flatten of a 1x1 map and TopK"
+        "node {node} ({op}) has no FINN hardware layer: {why}; the dataflow takes integer MatMul/XnorPopcountMatMul (+ MultiThreshold), Im2Col, MaxPoolNHWC, GlobalAccPool, MultiThreshold, a flatten of a 1x1 map and TopK"
     )]
     Unsupported {
         /// The node.
@@ -184,6 +185,14 @@ pub enum Kind {
         /// Output height and width.
         out_dims: [usize; 2],
     },
+    /// Each channel's sum over an NHWC map (FINN's `GlobalAccPool`; the `1/(H·W)` of the
+    /// average is in the next threshold).
+    GlobalAccPool {
+        /// Channels.
+        channels: usize,
+        /// Input height and width.
+        dims: [usize; 2],
+    },
     /// The index of the largest of `labels` values (first on ties).
     LabelSelect {
         /// Classes.
@@ -204,6 +213,7 @@ impl Layer {
             Kind::FmPadding { .. } => "FMPadding_rtl",
             Kind::Pool { .. } => "Pool_hls",
             Kind::LabelSelect { .. } => "LabelSelect_hls",
+            Kind::GlobalAccPool { .. } => "GlobalAccPool_hls",
         }
     }
 
@@ -221,6 +231,7 @@ impl Layer {
                 channels, kernel, ..
             } => channels * kernel[0] * kernel[1],
             Kind::LabelSelect { labels, .. } => *labels,
+            Kind::GlobalAccPool { channels, .. } => *channels,
         }
     }
 
@@ -265,6 +276,7 @@ impl Layer {
                 channels, out_dims, ..
             } => vec![1, out_dims[0], out_dims[1], *channels],
             Kind::LabelSelect { k, .. } => vec![1, *k],
+            Kind::GlobalAccPool { channels, .. } => vec![1, 1, 1, *channels],
         }
     }
 
@@ -274,7 +286,10 @@ impl Layer {
         match &self.kind {
             Kind::Mvau { .. } => self.simd * a,
             Kind::Vvau { .. } => self.simd * self.pe * a,
-            Kind::Thresholding { .. } | Kind::Pool { .. } | Kind::LabelSelect { .. } => self.pe * a,
+            Kind::Thresholding { .. }
+            | Kind::Pool { .. }
+            | Kind::LabelSelect { .. }
+            | Kind::GlobalAccPool { .. } => self.pe * a,
             Kind::Swg { .. } | Kind::FmPadding { .. } => self.simd * a,
         }
     }
@@ -284,7 +299,7 @@ impl Layer {
         let o = self.output_dt.bits() as usize;
         match &self.kind {
             Kind::Mvau { .. } | Kind::Vvau { .. } | Kind::Thresholding { .. } => self.pe * o,
-            Kind::Pool { .. } => self.pe * o,
+            Kind::Pool { .. } | Kind::GlobalAccPool { .. } => self.pe * o,
             Kind::Swg { .. } | Kind::FmPadding { .. } => self.simd * o,
             Kind::LabelSelect { .. } => o,
         }
@@ -519,6 +534,27 @@ fn spatial(g: &Graph, v: ValueId) -> [usize; 3] {
     }
 }
 
+/// The threshold type FINN's `minimize_weight_bit_width` gives a standalone thresholding
+/// layer on integers: the smallest type holding its (rounded and clipped) thresholds,
+/// signed when they or the input are.
+fn minimised_threshold_type(int: &[i64], input_signed: bool) -> FinnType {
+    let lo = int.iter().copied().min().unwrap_or(0);
+    let hi = int.iter().copied().max().unwrap_or(0);
+    if lo == 0 && hi == 0 {
+        return FinnType::Int {
+            bits: if input_signed { 2 } else { 1 },
+            signed: input_signed,
+        };
+    }
+    if lo < 0 {
+        FinnType::smallest(if lo.abs() > hi { lo } else { -hi - 1 })
+    } else if input_signed {
+        FinnType::smallest(-hi - 1)
+    } else {
+        FinnType::smallest(hi)
+    }
+}
+
 /// Whether transposing `shape` by `perm` leaves the elements in the same order (only axes
 /// of size one move relative to the others).
 fn keeps_order(shape: &[usize], perm: &[usize]) -> bool {
@@ -583,13 +619,46 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
             Op::Transpose { perm } if keeps_order(&g.value(node.inputs[0]).ty.shape, perm) => {
                 // moves only axes of size one: the stream is unchanged
             }
+            Op::GlobalAccPool => {
+                let [h, w, c] = spatial(g, node.inputs[0]);
+                let idt = dt_of(g, node.inputs[0]);
+                if matches!(idt, FinnType::Float32) {
+                    return Err(unsupported(g, n, "its input is not integer"));
+                }
+                // FINN types the sum from the input type and the pixel count
+                let pixels = (h * w) as i64;
+                let extreme = if idt.signed() {
+                    pixels * idt.min()
+                } else {
+                    pixels * idt.max()
+                };
+                layers.push(Layer {
+                    name: namer.name("GlobalAccPool_hls"),
+                    source: node.name.clone(),
+                    kind: Kind::GlobalAccPool {
+                        channels: c,
+                        dims: [h, w],
+                    },
+                    input_dt: idt,
+                    output_dt: FinnType::smallest(extreme),
+                    pe: 1,
+                    simd: 1,
+                });
+            }
             Op::MultiThreshold(_) => {
                 let x = node.inputs[0];
-                let in_dt = dt_of(g, x);
+                // after a global sum FINN reads the type the sum's layer gives it
+                let in_dt = match layers.last() {
+                    Some(l) if matches!(l.kind, Kind::GlobalAccPool { .. }) => l.output_dt,
+                    _ => dt_of(g, x),
+                };
                 let shape = g.value(x).ty.shape.clone();
                 let channels = *shape.last().unwrap_or(&1);
                 let range = (in_dt.min(), in_dt.max());
-                let (thresholds, out_dt) = thresholds_of(g, n, channels, in_dt, range)?;
+                let (mut thresholds, out_dt) = thresholds_of(g, n, channels, in_dt, range)?;
+                if !matches!(in_dt, FinnType::Float32) {
+                    thresholds.dt = minimised_threshold_type(&thresholds.int, in_dt.signed());
+                }
                 layers.push(Layer {
                     name: namer.name("Thresholding_rtl"),
                     source: node.name.clone(),

@@ -98,6 +98,11 @@ pub fn cycles(l: &Layer) -> u64 {
             out_dims,
         } => ((*channels * kernel[0] * kernel[1]) as f64 / pe) * (out_dims[0] * out_dims[1]) as f64,
         Kind::LabelSelect { labels, .. } => *labels as f64 / pe,
+        // every pixel's folds read, then each fold written
+        Kind::GlobalAccPool { channels, dims } => {
+            let folds = (channels / l.pe) as f64;
+            (dims[0] * dims[1]) as f64 * folds + folds
+        }
     };
     c as u64
 }
@@ -438,9 +443,10 @@ pub fn resources(l: &Layer) -> Resources {
             }
         }
         // FINN has no resource model for these (zero in its reports)
-        Kind::FmPadding { .. } | Kind::Pool { .. } | Kind::LabelSelect { .. } => {
-            Resources::default()
-        }
+        Kind::FmPadding { .. }
+        | Kind::Pool { .. }
+        | Kind::LabelSelect { .. }
+        | Kind::GlobalAccPool { .. } => Resources::default(),
     }
 }
 

@@ -157,6 +157,7 @@ pub fn check(layers: &[Layer]) -> Result<(), FoldingError> {
             Kind::FmPadding { channels, .. } => div("NumChannels", *channels, "SIMD", simd)?,
             Kind::Pool { channels, .. } => div("Channels", *channels, "PE", pe)?,
             Kind::LabelSelect { labels, .. } => div("Labels", *labels, "PE", pe)?,
+            Kind::GlobalAccPool { channels, .. } => div("NumChannels", *channels, "PE", pe)?,
         }
         for (what, w) in [
             ("input", l.instream_width()),
@@ -205,9 +206,10 @@ fn attrs(l: &Layer) -> Map<String, Value> {
             put("ram_style", ram_style.clone().into());
         }
         Kind::FmPadding { .. } => put("SIMD", l.simd.into()),
-        Kind::Thresholding { .. } | Kind::Pool { .. } | Kind::LabelSelect { .. } => {
-            put("PE", l.pe.into())
-        }
+        Kind::Thresholding { .. }
+        | Kind::Pool { .. }
+        | Kind::LabelSelect { .. }
+        | Kind::GlobalAccPool { .. } => put("PE", l.pe.into()),
     }
     m
 }
@@ -395,6 +397,10 @@ pub fn fold_for_cycles(layers: &mut [Layer], target: u64) -> Vec<String> {
             }
             Kind::LabelSelect { labels, .. } => {
                 let c = *labels;
+                fold_attr(l, c, true, &meets);
+            }
+            Kind::GlobalAccPool { channels, .. } => {
+                let c = *channels;
                 fold_attr(l, c, true, &meets);
             }
             Kind::Vvau {

@@ -90,7 +90,10 @@ pub struct HlsError(String);
 fn lanes(l: &Layer) -> (usize, usize) {
     match &l.kind {
         Kind::Mvau { .. } => (l.simd, l.pe),
-        Kind::Vvau { .. } | Kind::Thresholding { .. } | Kind::Pool { .. } => (l.pe, l.pe),
+        Kind::Vvau { .. }
+        | Kind::Thresholding { .. }
+        | Kind::Pool { .. }
+        | Kind::GlobalAccPool { .. } => (l.pe, l.pe),
         Kind::Swg { .. } | Kind::FmPadding { .. } => (l.simd, l.simd),
         Kind::LabelSelect { .. } => (l.pe, 1),
     }
@@ -493,6 +496,19 @@ pub fn project(
                     ie.bits,
                     ie.s(),
                     out_dims[0] * out_dims[1]
+                );
+            }
+            Kind::GlobalAccPool { channels, dims } => {
+                let pixels = dims[0] * dims[1];
+                // the accumulator: the output type's bits and one, so no sum wraps
+                let _ = writeln!(
+                    body,
+                    "  trellis::global_acc_pool<{channels}, {}, {}, {}, {}, {}>({prev_stream}, {out_s}, {pixels});",
+                    l.pe,
+                    ie.bits,
+                    ie.s(),
+                    oe.bits,
+                    oe.bits + 1
                 );
             }
             Kind::LabelSelect { labels, k } => {

@@ -242,6 +242,12 @@ pub fn write(df: &Dataflow, producer_version: &str) -> Vec<u8> {
                 attr_s("outputDataType", &odt),
                 attr_ints("numInputVectors", &[1]),
             ]),
+            Kind::GlobalAccPool { channels, dims } => a.extend([
+                attr_i("NumChannels", *channels as i64),
+                attr_i("PE", l.pe as i64),
+                attr_s("inputDataType", &idt),
+                attr_ints("numInputVectors", &[1, dims[0], dims[1]]),
+            ]),
         }
         let style = if l.op_type().ends_with("_rtl") {
             "rtl"

@@ -4,7 +4,10 @@
 //! one, or none when they undo each other; a transpose to NCHW in front of a flatten read
 //! by a `MatMul` with constant weights is absorbed by reordering the weights' rows to the
 //! NHWC order (FINN's `AbsorbTransposeIntoMultiThreshold`, `AbsorbConsecutiveTransposes`
-//! and the CNV-to-FC flatten). Runs until nothing changes. Numerics: exact.
+//! and the CNV-to-FC flatten); and a transpose that moves only axes of size one (a 1 × 1
+//! map to NCHW) in front of a reshape is dropped, the reshape reading the same elements in
+//! the same order (so a flatten between two hardware layers is one FINN removes). Runs
+//! until nothing changes. Numerics: exact.
 
 use super::{append, constant, edit_error, only_reader, rewrite_until_fixed};
 use crate::{Pass, PassError};
@@ -22,7 +25,10 @@ impl Pass for AbsorbTransposes {
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
         rewrite_until_fixed(g, |g, n| {
-            Ok(past_threshold(g, n)? || consecutive(g, n)? || into_flatten(g, n)?)
+            Ok(past_threshold(g, n)?
+                || consecutive(g, n)?
+                || into_flatten(g, n)?
+                || before_reshape(g, n)?)
         })
     }
 }
@@ -112,6 +118,29 @@ fn consecutive(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
         g.remove_node(first)
             .map_err(|e| edit_error(PASS, &name, e))?;
     }
+    Ok(true)
+}
+
+/// `Reshape(T(x))` → `Reshape(x)` when `T` moves only axes of size one.
+fn before_reshape(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let Some(perm) = perm_of(g, n) else {
+        return Ok(false);
+    };
+    let node = g.node(n).clone();
+    let shape = &g.value(node.inputs[0]).ty.shape;
+    let moved: Vec<usize> = perm.iter().copied().filter(|&a| shape[a] > 1).collect();
+    if !moved.windows(2).all(|w| w[0] < w[1]) {
+        return Ok(false);
+    }
+    let Some((r, 0)) = only_reader(g, node.outputs[0]) else {
+        return Ok(false);
+    };
+    if !matches!(g.node(r).op, Op::Reshape { .. }) {
+        return Ok(false);
+    }
+    g.set_input(r, 0, node.inputs[0]);
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
     Ok(true)
 }
 

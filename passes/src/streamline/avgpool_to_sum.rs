@@ -1,8 +1,9 @@
 //! `avgpool-to-sum`: an average pool of integers becomes their sum over the window — a
 //! depthwise convolution by ones, an integer product — and a `Mul` by one over the window
 //! size, which the next threshold absorbs (FINN's `QuantAvgPool2d` and `GlobalAccPool`
-//! split the same way into an accumulating pool and a scale). `GlobalAveragePool` is the
-//! window of the whole plane.
+//! split the same way into an accumulating pool and a scale). A `GlobalAveragePool`
+//! becomes a `ReduceSum` over the plane, which `lower-conv-to-matmul` makes FINN's
+//! `GlobalAccPool`.
 //!
 //! Only pools whose divisor is the same for every window are rewritten: no padding, or
 //! padding that counts toward the divisor, and no partial windows (`ceil_mode` off).
@@ -13,7 +14,7 @@
 
 use super::{constant, edit_error, int_type, integer, integer_range, scale_then_bias};
 use crate::{Pass, PassError};
-use trellis_ir::{Conv, Graph, NodeId, Op, Tensor};
+use trellis_ir::{Conv, Graph, NodeId, Op, ReduceOp, Tensor};
 
 const PASS: &str = "avgpool-to-sum";
 
@@ -41,44 +42,49 @@ fn rewrite(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
     if shape.len() != 4 || integer_range(g, x).is_none() {
         return Ok(false);
     }
-    let conv = match &node.op {
+    let y = node.outputs[0];
+    let base = g.value(y).name.clone();
+    let (sum, window) = match &node.op {
         Op::AveragePool {
             pool,
             count_include_pad,
-        } if !pool.ceil_mode && (*count_include_pad || pool.pads.iter().all(|&p| p == 0)) => Conv {
-            kernel: pool.kernel,
-            strides: pool.strides,
-            pads: pool.pads,
-            dilations: pool.dilations,
-            group: shape[1],
-        },
-        Op::GlobalAveragePool => Conv {
-            kernel: [shape[2], shape[3]],
-            strides: [1, 1],
-            pads: [0; 4],
-            dilations: [1, 1],
-            group: shape[1],
-        },
+        } if !pool.ceil_mode && (*count_include_pad || pool.pads.iter().all(|&p| p == 0)) => {
+            let c = shape[1];
+            let conv = Conv {
+                kernel: pool.kernel,
+                strides: pool.strides,
+                pads: pool.pads,
+                dilations: pool.dilations,
+                group: c,
+            };
+            let [kh, kw] = conv.kernel;
+            let ones = constant(
+                g,
+                &format!("{}.ones", node.name),
+                Tensor::from_f32(vec![c, 1, kh, kw], vec![1.0; c * kh * kw]),
+            );
+            let one = int_type(1.0, 1.0).expect("one bit holds 1");
+            g.value_mut(ones).quant = Some(integer(one));
+            let sum = super::append(
+                g,
+                PASS,
+                &format!("{base}.sum"),
+                Op::Conv(conv),
+                vec![x, ones],
+            )?;
+            (sum, kh * kw)
+        }
+        Op::GlobalAveragePool => {
+            let reduce = Op::Reduce {
+                op: ReduceOp::Sum,
+                axes: vec![2, 3],
+                keep_dims: true,
+            };
+            let sum = super::append(g, PASS, &format!("{base}.sum"), reduce, vec![x])?;
+            (sum, shape[2] * shape[3])
+        }
         _ => return Ok(false),
     };
-    let (c, [kh, kw]) = (shape[1], conv.kernel);
-    let window = kh * kw;
-    let ones = constant(
-        g,
-        &format!("{}.ones", node.name),
-        Tensor::from_f32(vec![c, 1, kh, kw], vec![1.0; c * window]),
-    );
-    let one = int_type(1.0, 1.0).expect("one bit holds 1");
-    g.value_mut(ones).quant = Some(integer(one));
-    let y = node.outputs[0];
-    let base = g.value(y).name.clone();
-    let sum = super::append(
-        g,
-        PASS,
-        &format!("{base}.sum"),
-        Op::Conv(conv),
-        vec![x, ones],
-    )?;
     g.replace_uses(y, sum);
     g.remove_node(n)
         .map_err(|e| edit_error(PASS, &node.name, e))?;

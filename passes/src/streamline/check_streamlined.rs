@@ -54,9 +54,10 @@ impl Pass for CheckStreamlined {
             let why = match &node.op {
                 Op::MultiThreshold(_)
                 | Op::MaxPool(_)
+                | Op::GlobalAccPool
                 | Op::Reshape { .. }
                 | Op::Transpose { .. } => None,
-                Op::Conv(_) | Op::MatMul => (!ranges.contains_key(&node.outputs[0])).then_some(
+                Op::Conv(_) | Op::MatMul | Op::Reduce { .. } => (!ranges.contains_key(&node.outputs[0])).then_some(
                     "multiplies values that are not integers (a missing activation or weight quantiser in front of it, or partial sums beyond 2^24)",
                 ),
                 _ if tail.contains(&n) => None,

@@ -11,7 +11,9 @@
 //! matrix (zero where the input channel is not the output's), as qonnx lowers it and FINN's
 //! vector-vector unit reads it. A pointwise convolution (1×1, stride 1, unpadded) needs no
 //! `Im2Col`: its `MatMul` reads the NHWC input directly, as qonnx lowers it. A max pool
-//! becomes `MaxPoolNHWC` between the same transposes. Numerics: exact.
+//! becomes `MaxPoolNHWC` between the same transposes, and the sum over the plane that
+//! `avgpool-to-sum` makes of a global average pool FINN's `GlobalAccPool` (the NHWC sum
+//! per channel, `[1, 1, 1, C]`). Numerics: exact.
 
 use super::{append, constant, edit_error, integer_range};
 use crate::{Pass, PassError};
@@ -33,6 +35,7 @@ impl Pass for LowerConvToMatmul {
             changed |= match g.node(n).op {
                 Op::Conv(_) => lower_conv(g, n)?,
                 Op::MaxPool(_) => lower_pool(g, n)?,
+                Op::Reduce { .. } => lower_global_sum(g, n)?,
                 _ => false,
             };
         }
@@ -122,6 +125,34 @@ fn lower_conv(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
     g.value_mut(wc).quant = wq;
     let mm = append(g, PASS, &format!("{base}.nhwc"), Op::MatMul, vec![cols, wc])?;
     let y = transpose(g, &format!("{base}.nchw"), mm, TO_NCHW)?;
+    g.replace_uses(node.outputs[0], y);
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    Ok(true)
+}
+
+/// A sum of integers over the H and W axes of a 4-D map, kept as `[N, C, 1, 1]`.
+fn lower_global_sum(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let node = g.node(n).clone();
+    let Op::Reduce {
+        op: trellis_ir::ReduceOp::Sum,
+        axes,
+        keep_dims: true,
+    } = &node.op
+    else {
+        return Ok(false);
+    };
+    if axes != &[2, 3]
+        || g.value(node.inputs[0]).ty.shape.len() != 4
+        || g.value(node.inputs[0]).ty.shape[0] != 1
+        || integer_range(g, node.outputs[0]).is_none()
+    {
+        return Ok(false);
+    }
+    let base = g.value(node.outputs[0]).name.clone();
+    let x = transpose(g, &format!("{base}.input_nhwc"), node.inputs[0], TO_NHWC)?;
+    let sum = append(g, PASS, &format!("{base}.nhwc"), Op::GlobalAccPool, vec![x])?;
+    let y = transpose(g, &format!("{base}.nchw"), sum, TO_NCHW)?;
     g.replace_uses(node.outputs[0], y);
     g.remove_node(n)
         .map_err(|e| edit_error(PASS, &node.name, e))?;

@@ -55,7 +55,9 @@ pub mod transpose_to_input;
 
 use crate::{Pass, PassError};
 use std::collections::HashMap;
-use trellis_ir::{BinaryOp, DType, Graph, NodeId, Op, Quant, QuantParams, Tensor, ValueId};
+use trellis_ir::{
+    BinaryOp, DType, Graph, NodeId, Op, Quant, QuantParams, ReduceOp, Tensor, ValueId,
+};
 
 /// The streamlining passes, in order, `quant-from-annotations` first.
 pub fn streamline() -> Vec<Box<dyn Pass>> {
@@ -342,6 +344,20 @@ fn range_from(
             }
         }
         Op::XnorPopcountMatMul => Some((0, g.value(node.inputs[1]).ty.shape[0] as i64)),
+        // a sum of `count` integers of a..=b
+        Op::GlobalAccPool
+        | Op::Reduce {
+            op: ReduceOp::Sum, ..
+        } => {
+            let (a, b) = input(node.inputs[0])?;
+            let x = &g.value(node.inputs[0]).ty.shape;
+            let count = match &node.op {
+                Op::Reduce { axes, .. } => axes.iter().map(|&a| x[a]).product::<usize>(),
+                _ => x[1] * x[2],
+            } as i64;
+            let (lo, hi) = (a.checked_mul(count)?, b.checked_mul(count)?);
+            (lo.abs().max(hi.abs()) <= EXACT).then_some((lo, hi))
+        }
         Op::Conv(c) if node.inputs.len() == 2 => {
             let (a, b) = input(node.inputs[0])?;
             let padded = c.pads.iter().any(|&p| p > 0);

@@ -434,6 +434,7 @@ pub fn eval(op: &Op, x: &[&Tensor], out: &[&TensorType]) -> KernelResult {
         Op::Im2Col(c) => qonnx::im2col(c, x[0], out[0]),
         Op::MaxPoolNhwc(p) => qonnx::max_pool_nhwc(p, x[0], out[0]),
         Op::XnorPopcountMatMul => qonnx::xnor_popcount(x[0], x[1]),
+        Op::GlobalAccPool => qonnx::global_acc_pool(x[0]),
         Op::TopK {
             k, axis, largest, ..
         } => qonnx::top_k(x[0], *k, *axis, *largest),

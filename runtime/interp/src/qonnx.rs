@@ -193,6 +193,27 @@ pub fn max_pool_nhwc(p: &Pool, x: &Tensor, out: &TensorType) -> KernelResult {
     Ok(vec![movement::transpose(&y[0], &[0, 2, 3, 1])])
 }
 
+/// `GlobalAccPool`: each channel's sum over the H and W axes of an NHWC input, added in
+/// f64 in pixel order (exact for the integers it is given), then rounded to f32 once.
+pub fn global_acc_pool(x: &Tensor) -> KernelResult {
+    let xs = f32s(x)?;
+    let (n, pixels, c) = (x.shape[0], x.shape[1] * x.shape[2], x.shape[3]);
+    let mut out = vec![0f32; n * c];
+    for b in 0..n {
+        let mut acc = vec![0f64; c];
+        for p in 0..pixels {
+            let row = &xs[(b * pixels + p) * c..(b * pixels + p + 1) * c];
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += f64::from(v);
+            }
+        }
+        for (o, a) in out[b * c..(b + 1) * c].iter_mut().zip(acc) {
+            *o = a as f32;
+        }
+    }
+    Ok(vec![Tensor::from_f32(vec![n, 1, 1, c], out)])
+}
+
 /// `XnorPopcountMatMul`: inputs of {0, 1} standing for ±1; the product of the ±1 values
 /// plus `K`, halved — the count of agreeing positions. Every step is exact in f32.
 pub fn xnor_popcount(a: &Tensor, b: &Tensor) -> KernelResult {

@@ -359,6 +359,36 @@ void maxpool(hls::stream<ap_uint<PE * B> > &in, hls::stream<ap_uint<PE * B> > &o
   }
 }
 
+// Each channel's sum over `pixels` pixels of C channels (C/PE words of PE lanes per
+// pixel), written as C/PE words of PE lanes of O bits once the frame is read (FINN's
+// GlobalAccPool; the accumulator holds the exact sum's range).
+template <unsigned C, unsigned PE, unsigned B, bool S, unsigned O, unsigned ACC>
+void global_acc_pool(hls::stream<ap_uint<PE * B> > &in, hls::stream<ap_uint<PE * O> > &out,
+                     unsigned pixels) {
+  ap_int<ACC> acc[C];
+#pragma HLS ARRAY_PARTITION variable = acc cyclic factor = PE
+  for (unsigned c = 0; c < C; c++) acc[c] = 0;
+  for (unsigned p = 0; p < pixels; p++) {
+    for (unsigned cf = 0; cf < C / PE; cf++) {
+#pragma HLS PIPELINE II = 1
+      const ap_uint<PE * B> x = in.read();
+      for (unsigned pe = 0; pe < PE; pe++) {
+#pragma HLS UNROLL
+        acc[cf * PE + pe] += lane<B, S>(x, pe);
+      }
+    }
+  }
+  for (unsigned cf = 0; cf < C / PE; cf++) {
+#pragma HLS PIPELINE II = 1
+    ap_uint<PE * O> word = 0;
+    for (unsigned pe = 0; pe < PE; pe++) {
+#pragma HLS UNROLL
+      set_lane<O>(word, pe, acc[cf * PE + pe]);
+    }
+    out.write(word);
+  }
+}
+
 // The index of the largest of L values (L/PE words of PE lanes); the first of equals.
 template <unsigned L, unsigned PE, unsigned B, bool S, unsigned O>
 void label_select(hls::stream<ap_uint<PE * B> > &in, hls::stream<ap_uint<O> > &out) {
