@@ -56,7 +56,7 @@ pub(crate) struct BenchArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// After the timed runs, as many profiled ones: the median time of every node, by op
-    /// kind and slowest first (FP32).
+    /// kind and slowest first (FP32, or a quantised folder's integer execution).
     #[arg(long)]
     profile: bool,
     /// Write the inputs every run took as `<k>.npy` (k-th graph input) into DIR, to time

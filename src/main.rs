@@ -216,7 +216,8 @@ struct RunArgs {
     /// Print the outputs written (path, name, type) and the run time as JSON.
     #[arg(long)]
     json: bool,
-    /// Time every node and print where the time goes (per op kind, slowest nodes).
+    /// Time every node and print where the time goes (per op kind, slowest nodes): FP32,
+    /// or a quantised folder's exact integer execution.
     #[arg(long)]
     profile: bool,
     /// Round convolution and matrix weights and biases to float16 first: what a model with

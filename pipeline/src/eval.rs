@@ -426,11 +426,14 @@ struct Runner {
     /// Run in float16 storage (the graph's constants already rounded).
     fp16: bool,
     scheme: Option<(Scheme, std::collections::BTreeSet<String>)>,
+    /// The integer execution's weights, made on the first image.
+    weights: trellis_interp::quant::WeightCache,
 }
 
 impl Runner {
     fn float(label: &str, graph: &trellis_ir::Graph) -> Runner {
         Runner {
+            weights: Default::default(),
             label: label.into(),
             graph: graph.clone(),
             fp16: false,
@@ -443,12 +446,12 @@ impl Runner {
             None if self.fp16 => trellis_interp::fp16::run_f16_storage(&self.graph, &x)
                 .map_err(|e| bad(format!("float16 run: {e}"))),
             None => trellis_interp::run(&self.graph, &x).map_err(|e| bad(format!("FP32 run: {e}"))),
-            Some((s, keep)) => s.execute(&self.graph, keep, &x, None).map_err(|source| {
-                crate::PipelineError::Interp {
+            Some((s, keep)) => s
+                .execute_cached(&self.graph, keep, &x, None, &self.weights)
+                .map_err(|source| crate::PipelineError::Interp {
                     what: format!("{} execution", s.name()),
                     source,
-                }
-            }),
+                }),
         }
     }
 }
@@ -493,6 +496,7 @@ pub fn score(
             let mut g = graph.clone();
             trellis_interp::fp16::round_constants(&mut g);
             Runner {
+                weights: Default::default(),
                 label: label.into(),
                 graph: g,
                 fp16: true,
@@ -500,6 +504,7 @@ pub fn score(
             }
         }
         Numerics::Quantized(s) => Runner {
+            weights: Default::default(),
             label: label.into(),
             graph: s.prepare(graph),
             fp16: false,
@@ -646,6 +651,7 @@ pub fn eval(
             let mut g = fp32.clone();
             trellis_interp::fp16::round_constants(&mut g);
             Runner {
+                weights: Default::default(),
                 label: "fp16".into(),
                 graph: g,
                 fp16: true,
@@ -658,6 +664,7 @@ pub fn eval(
             let mut g = fp32.clone();
             f.apply(&mut g, dumps)?;
             Runner {
+                weights: Default::default(),
                 fp16: false,
                 label: w.name().into(),
                 graph: w.prepare(&g),
@@ -697,6 +704,7 @@ pub fn eval(
             )?
             .graph;
             Runner {
+                weights: Default::default(),
                 fp16: false,
                 label: scheme.name().into(),
                 graph: scheme.prepare(&g),

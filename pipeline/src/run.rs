@@ -168,6 +168,8 @@ pub struct Prepared {
     pub inputs: Vec<Tensor>,
     /// The graph as executed: a quantised folder's prepared form, else the loaded graph.
     exec: Option<trellis_ir::Graph>,
+    /// The integer execution's weights, made on the first run.
+    weights: trellis_interp::quant::WeightCache,
     float: FloatForm,
     qdq: bool,
 }
@@ -179,10 +181,14 @@ pub type Fill<'a> = &'a dyn Fn(&Loaded, trellis_ir::ValueId) -> Tensor;
 /// `fill` (an error without one); checks the job's options against the model.
 pub fn prepare(job: &RunJob, fill: Option<Fill<'_>>) -> Result<Prepared> {
     let folder = model::quantized_folder(&job.model)?;
-    if folder.is_some() && job.profile {
-        return Err(bad(
-            "--profile times the FP32 interpreter; give the ONNX model, not a quantised folder",
-        ));
+    if let Some(f) = &folder
+        && job.profile
+        && (job.qdq || f.record.scheme.numerics().is_none())
+    {
+        return Err(bad(format!(
+            "--profile times the FP32 interpreter and the exact integer executions; the Q/DQ simulation of {} (--qdq, or the tensorrt scheme) is not profiled",
+            job.model.display()
+        )));
     }
     if folder.is_none() && job.qdq {
         return Err(bad(
@@ -249,6 +255,7 @@ pub fn prepare(job: &RunJob, fill: Option<Fill<'_>>) -> Result<Prepared> {
         loaded,
         inputs,
         exec,
+        weights: Default::default(),
         float: job.float,
         qdq: job.qdq,
     })
@@ -257,7 +264,7 @@ pub fn prepare(job: &RunJob, fill: Option<Fill<'_>>) -> Result<Prepared> {
 impl Prepared {
     /// What the model computes on it (a quantised folder: its scheme's exact integer
     /// execution, or its Q/DQ simulation), in the current rayon pool; per-node times when
-    /// `profile` (FP32 only: [`prepare`] refuses it elsewhere).
+    /// `profile` (FP32 and the integer executions: [`prepare`] refuses it elsewhere).
     pub fn execute(&self, profile: bool) -> Result<(Vec<Tensor>, Option<Vec<NodeTime>>)> {
         let interp_err = |source| crate::PipelineError::Interp {
             what: match source {
@@ -270,15 +277,26 @@ impl Prepared {
         let g = &self.loaded.graph;
         let inputs = &self.inputs;
         Ok(if let Some(f) = &self.loaded.folder {
-            let o = match &self.exec {
-                Some(prepared) => f
-                    .record
-                    .scheme
-                    .execute(prepared, &f.record.keep_float, inputs, None)
-                    .map_err(interp_err)?,
-                None => trellis_interp::quant::qdq::run_qdq(g, inputs, None).map_err(interp_err)?,
-            };
-            (o, None)
+            let scheme = f.record.scheme;
+            match &self.exec {
+                Some(prepared) if profile => {
+                    let (o, t) = scheme
+                        .execute_profiled(prepared, &f.record.keep_float, inputs, &self.weights)
+                        .ok_or_else(|| bad("a Q/DQ simulation is not profiled"))?
+                        .map_err(interp_err)?;
+                    (o, Some(t))
+                }
+                Some(prepared) => (
+                    scheme
+                        .execute_cached(prepared, &f.record.keep_float, inputs, None, &self.weights)
+                        .map_err(interp_err)?,
+                    None,
+                ),
+                None => (
+                    trellis_interp::quant::qdq::run_qdq(g, inputs, None).map_err(interp_err)?,
+                    None,
+                ),
+            }
         } else if self.float == FloatForm::Fp16Storage {
             let o = trellis_interp::fp16::run_f16_storage(g, inputs).map_err(interp_err)?;
             (o, None)

@@ -1234,6 +1234,49 @@ fn bench_statistics_profile_inputs_and_errors() {
     }
     assert!(levels.len() > 200, "random pixels, not a constant image");
 
+    // a quantised folder runs in its scheme's integer execution, profiled node by node;
+    // the board's numerics must be the folder's
+    let q = dir.join("q");
+    let o = trellis(&[
+        "-q",
+        "quantize",
+        cnv.to_str().unwrap(),
+        "--scheme",
+        "tflite",
+        "--calib",
+        "models/data/rg2c/calib",
+        "--max-samples",
+        "4",
+        "--out",
+        q.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let qs = q.to_str().unwrap();
+    let o = trellis(&[
+        "bench",
+        qs,
+        "--board",
+        "cpu-tflite",
+        "--runs",
+        "1",
+        "--warmup",
+        "0",
+        "--profile",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(doc["numerics"], "tflite");
+    assert_eq!(
+        doc["profile"].as_array().unwrap().len() as u64,
+        summary["total"]["nodes"].as_u64().unwrap()
+    );
+    assert_bad_input(
+        &trellis(&["bench", qs, "--precision", "dpu"]),
+        "quantised for tflite",
+    );
+    assert_bad_input(&trellis(&["bench", qs, "--qdq", "--profile"]), "--qdq");
+
     // misuse: exit 2, the fix named
     let m = model.to_str().unwrap();
     assert_bad_input(&trellis(&["bench", m, "--runs", "0"]), "--runs");

@@ -333,6 +333,10 @@ pub fn unknown_nodes(g: &Graph, keep_float: &BTreeSet<String>) -> Vec<String> {
         .collect()
 }
 
+/// The outputs of a profiled run and every node's time, or why the run failed.
+pub type Profiled =
+    Result<(Vec<trellis_ir::Tensor>, Vec<trellis_interp::NodeTime>), trellis_interp::InterpError>;
+
 /// A target's quantisation scheme.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(tag = "name", rename_all = "kebab-case")]
@@ -454,6 +458,38 @@ impl Scheme {
             Some(n) => trellis_interp::quant::run_integer(g, n, keep_float, inputs, observe),
             None => trellis_interp::quant::qdq::run_qdq_prepared(g, inputs, observe),
         }
+    }
+
+    /// [`Scheme::execute`] with an integer execution's weights kept in `cache` between
+    /// runs of the same prepared graph (the same results; a Q/DQ simulation ignores it).
+    pub fn execute_cached(
+        self,
+        g: &Graph,
+        keep_float: &BTreeSet<String>,
+        inputs: &[trellis_ir::Tensor],
+        observe: trellis_interp::quant::Observe<'_>,
+        cache: &trellis_interp::quant::WeightCache,
+    ) -> Result<Vec<trellis_ir::Tensor>, trellis_interp::InterpError> {
+        match self.numerics() {
+            Some(n) => {
+                trellis_interp::quant::run_integer_cached(g, n, keep_float, inputs, observe, cache)
+            }
+            None => trellis_interp::quant::qdq::run_qdq_prepared(g, inputs, observe),
+        }
+    }
+
+    /// [`Scheme::execute_cached`] timing every node, for a scheme with an exact integer
+    /// execution (`None` for a Q/DQ scheme, whose simulation is not profiled).
+    pub fn execute_profiled(
+        self,
+        g: &Graph,
+        keep_float: &BTreeSet<String>,
+        inputs: &[trellis_ir::Tensor],
+        cache: &trellis_interp::quant::WeightCache,
+    ) -> Option<Profiled> {
+        self.numerics().map(|n| {
+            trellis_interp::quant::run_integer_profiled(g, n, keep_float, inputs, Some(cache))
+        })
     }
 
     /// The graph [`Scheme::execute`] should be given: Q/DQ schemes fake-quantise their

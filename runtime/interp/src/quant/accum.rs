@@ -110,18 +110,11 @@ pub fn conv(
     y
 }
 
-/// Sums of a matrix product `x (rows×k) · wᵀ` where `w` is `n×k` (a fully connected
-/// layer's weight rows); returns `rows×n`.
-pub fn fully_connected(x: &[f64], rows: usize, k: usize, w: &[f64], n: usize) -> Vec<f64> {
-    // Transpose the weights once so DGEMM reads both operands row-major.
-    let mut wt = vec![0f64; k * n];
-    for o in 0..n {
-        for i in 0..k {
-            wt[i * n + o] = w[o * k + i];
-        }
-    }
+/// Sums of a matrix product `x (rows×k) · w` where `w` is `k×n` (the weights packed once
+/// in that layout); returns `rows×n`.
+pub fn matmul(x: &[f64], rows: usize, k: usize, w: &[f64], n: usize) -> Vec<f64> {
     let mut y = vec![0f64; rows * n];
-    dgemm(rows, k, n, x, &wt, &mut y);
+    dgemm(rows, k, n, x, w, &mut y);
     y
 }
 
@@ -159,7 +152,8 @@ mod tests {
             .map(|&i| x2[16 + i])
             .sum();
         assert_eq!(y2[16 + 5], -2.0 * s1);
-        let fc = fully_connected(&[1.0, 2.0, 3.0], 1, 3, &[1.0, 0.0, -1.0, 2.0, 2.0, 2.0], 2);
+        // x · w with w = [[1, 2], [0, 2], [-1, 2]] (k = 3 rows of n = 2)
+        let fc = matmul(&[1.0, 2.0, 3.0], 1, 3, &[1.0, 2.0, 0.0, 2.0, -1.0, 2.0], 2);
         assert_eq!(fc, vec![-2.0, 12.0]);
     }
 }

@@ -74,7 +74,7 @@ fn map_exact(x: &QTensor, oq: &Quant, f: impl Fn(i32) -> f64) -> QTensor {
 
 fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
-    let (w, wt, wq) = weights(args, Numerics::Dpu)?;
+    let (w, wt, wq) = weights(op, args, Numerics::Dpu)?;
     if !matches!(wq.params, QuantParams::PowerOfTwo { .. }) {
         return Err("DPU weights need a power-of-two annotation".into());
     }
@@ -110,7 +110,9 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
 fn operand(a: &Arg) -> Result<QTensor, KernelError> {
     match a {
         Arg::Q(q) => Ok((*q).clone()),
-        Arg::Const(t, Some(q)) => super::quantize_activation(t, q, Numerics::Dpu.weight_rounding()),
+        Arg::Const(t, Some(q)) | Arg::Packed(t, q, _) => {
+            super::quantize_activation(t, q, Numerics::Dpu.weight_rounding())
+        }
         Arg::Const(_, None) => Err("a constant operand needs a quantisation annotation".into()),
     }
 }

@@ -42,7 +42,7 @@ pub type Observe<'a> = Option<&'a mut dyn FnMut(ValueId, &Tensor)>;
 pub(crate) type Bias<'a> = Option<(&'a [f32], Option<&'a Quant>)>;
 
 /// Integer arithmetic of a target.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Numerics {
     /// TFLite int8 reference kernels (what LiteRT's `BUILTIN_REF` resolver computes).
     Tflite,
@@ -124,13 +124,67 @@ pub(crate) enum Arg<'a> {
     Q(&'a QTensor),
     /// A constant with its annotation (weights, biases, constant operands).
     Const(&'a Tensor, Option<&'a Quant>),
+    /// A weighted node's weights with their annotation and their exact integers already
+    /// in the layout its product reads ([`pack_weights`]).
+    Packed(&'a Tensor, &'a Quant, &'a [f64]),
+}
+
+/// The integer weights of a graph's weighted nodes (convolutions, `Gemm`, `MatMul`) as
+/// the exact f64 operands of their products, made once and shared by every run of that
+/// graph in one numerics (a quantised model evaluated over many images) instead of
+/// quantised again on each run. The integers are the same, so the results are too.
+#[derive(Debug, Default)]
+pub struct WeightCache {
+    packed: std::sync::Mutex<PackedWeights>,
+}
+
+/// Packed weights by weight value and numerics.
+type PackedWeights = HashMap<(ValueId, Numerics), Arc<Vec<f64>>>;
+
+impl WeightCache {
+    fn get(
+        &self,
+        key: (ValueId, Numerics),
+        make: impl FnOnce() -> Result<Vec<f64>, KernelError>,
+    ) -> Result<Arc<Vec<f64>>, KernelError> {
+        if let Some(p) = self.lock().get(&key) {
+            return Ok(p.clone());
+        }
+        let p = Arc::new(make()?);
+        self.lock().insert(key, p.clone());
+        Ok(p)
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, PackedWeights> {
+        // a panic elsewhere cannot leave a half-written entry: entries are whole Arcs
+        self.packed.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// Integer weights as the f64 operand of their product: a convolution's `[M, C/g, kh, kw]`
+/// as they are (the left operand of `W · cols`), a `Gemm`'s `[N, K]` transposed to
+/// `[K, N]`, a `MatMul`'s `[K, N]` as it is (the right operand of `x · W`).
+pub(crate) fn pack_weights(op: &Op, ints: &[i32], shape: &[usize]) -> Vec<f64> {
+    match op {
+        Op::Gemm(_) if shape.len() == 2 => {
+            let (n, k) = (shape[0], shape[1]);
+            let mut wt = vec![0f64; k * n];
+            for o in 0..n {
+                for i in 0..k {
+                    wt[i * n + o] = ints[o * k + i] as f64;
+                }
+            }
+            wt
+        }
+        _ => ints.iter().map(|&v| v as f64).collect(),
+    }
 }
 
 impl<'a> Arg<'a> {
     pub(crate) fn q(&self) -> Option<&'a QTensor> {
         match self {
             Arg::Q(q) => Some(q),
-            Arg::Const(..) => None,
+            Arg::Const(..) | Arg::Packed(..) => None,
         }
     }
 }
@@ -322,7 +376,54 @@ pub fn run_integer(
     numerics: Numerics,
     keep_float: &BTreeSet<String>,
     inputs: &[Tensor],
+    observe: Observe<'_>,
+) -> Result<Vec<Tensor>, InterpError> {
+    integer_run(g, numerics, keep_float, inputs, observe, None, None)
+}
+
+/// [`run_integer`] with the weights' integers taken from (and put into) `cache`: the same
+/// results, without quantising the weights again on every run.
+pub fn run_integer_cached(
+    g: &Graph,
+    numerics: Numerics,
+    keep_float: &BTreeSet<String>,
+    inputs: &[Tensor],
+    observe: Observe<'_>,
+    cache: &WeightCache,
+) -> Result<Vec<Tensor>, InterpError> {
+    integer_run(g, numerics, keep_float, inputs, observe, None, Some(cache))
+}
+
+/// [`run_integer`], timing every node: the outputs and each node's wall time (its inputs
+/// gathered, its kernel, its outputs stored), in execution order.
+pub fn run_integer_profiled(
+    g: &Graph,
+    numerics: Numerics,
+    keep_float: &BTreeSet<String>,
+    inputs: &[Tensor],
+    cache: Option<&WeightCache>,
+) -> Result<(Vec<Tensor>, Vec<crate::NodeTime>), InterpError> {
+    let mut times = Vec::new();
+    let outs = integer_run(
+        g,
+        numerics,
+        keep_float,
+        inputs,
+        None,
+        Some(&mut times),
+        cache,
+    )?;
+    Ok((outs, times))
+}
+
+fn integer_run(
+    g: &Graph,
+    numerics: Numerics,
+    keep_float: &BTreeSet<String>,
+    inputs: &[Tensor],
     mut observe: Observe<'_>,
+    mut times: Option<&mut Vec<crate::NodeTime>>,
+    cache: Option<&WeightCache>,
 ) -> Result<Vec<Tensor>, InterpError> {
     let (order, mut remaining) = crate::schedule(g, inputs)?;
     let mut env: HashMap<ValueId, Slot> = HashMap::new();
@@ -345,6 +446,7 @@ pub fn run_integer(
         env.insert(v, slot);
     }
     for &n in &order {
+        let started = std::time::Instant::now();
         let node = g.node(n);
         let err = |message: KernelError| InterpError::Node {
             node: node.name.clone(),
@@ -370,12 +472,38 @@ pub fn run_integer(
         let integer = has_integer_kernel(g, n, numerics, keep_float)
             && slots.iter().all(|s| !matches!(s, Some(Slot::F(_))));
         let outs: Vec<Slot> = if integer {
+            // a weighted node's weights from the cache, packed on first use
+            let packed = match (cache, &node.op) {
+                (Some(c), Op::Conv(_) | Op::Gemm(_) | Op::MatMul) if node.inputs.len() > 1 => {
+                    let wv = g.value(node.inputs[1]);
+                    match (wv.constant(), wv.quant.as_ref()) {
+                        (Some(t), Some(q)) => Some(
+                            c.get((node.inputs[1], numerics), || {
+                                Ok(pack_weights(
+                                    &node.op,
+                                    &weight_ints(t, q, numerics)?,
+                                    &t.shape,
+                                ))
+                            })
+                            .map_err(err)?,
+                        ),
+                        _ => None,
+                    }
+                }
+                _ => None,
+            };
             let args: Vec<Arg> = node
                 .inputs
                 .iter()
                 .zip(&slots)
-                .map(|(&i, s)| match s {
-                    Some(Slot::Q(q)) => Arg::Q(q),
+                .enumerate()
+                .map(|(k, (&i, s))| match (s, &packed) {
+                    (Some(Slot::Q(q)), _) => Arg::Q(q),
+                    (_, Some(p)) if k == 1 => Arg::Packed(
+                        g.value(i).constant().expect("constant input"),
+                        g.value(i).quant.as_ref().expect("annotated weights"),
+                        p,
+                    ),
                     _ => Arg::Const(
                         g.value(i).constant().expect("constant input"),
                         g.value(i).quant.as_ref(),
@@ -436,6 +564,12 @@ pub fn run_integer(
                 obs(v, &real(&slot));
             }
             env.insert(v, slot);
+        }
+        if let Some(t) = times.as_mut() {
+            t.push(crate::NodeTime {
+                node: n,
+                time: started.elapsed(),
+            });
         }
         for &i in &node.inputs {
             if let Some(r) = remaining.get_mut(&i) {
@@ -703,40 +837,31 @@ impl Accumulated {
 pub(crate) fn accumulate(
     op: &Op,
     x: &QTensor,
-    w: &[i32],
+    w: &[f64],
     w_shape: &[usize],
     out: &TensorType,
 ) -> Result<Accumulated, KernelError> {
     let (_, zp) = x.scale_zp();
     let xf: Vec<f64> = x.data.iter().map(|&v| (v as i64 - zp) as f64).collect();
-    let wf: Vec<f64> = w.iter().map(|&v| v as f64).collect();
     match op {
         Op::Conv(c) => {
-            let acc = accum::conv(c, &xf, &x.shape, &wf, w_shape, (out.shape[2], out.shape[3]));
+            let acc = accum::conv(c, &xf, &x.shape, w, w_shape, (out.shape[2], out.shape[3]));
             Ok(Accumulated {
                 acc,
                 channels: w_shape[0],
                 inner: out.shape[2] * out.shape[3],
             })
         }
-        Op::Gemm(_) => {
-            let (rows, k, n) = (x.shape[0], x.shape[1], w_shape[0]);
+        // `w` is `[K, N]` for both ([`pack_weights`])
+        Op::Gemm(_) | Op::MatMul => {
+            let n = if matches!(op, Op::Gemm(_)) {
+                w_shape[0]
+            } else {
+                w_shape[1]
+            };
+            let (rows, k) = (x.shape[0], x.shape[1]);
             Ok(Accumulated {
-                acc: accum::fully_connected(&xf, rows, k, &wf, n),
-                channels: n,
-                inner: 1,
-            })
-        }
-        Op::MatMul => {
-            let (rows, k, n) = (x.shape[0], x.shape[1], w_shape[1]);
-            let mut wt = vec![0f64; k * n];
-            for i in 0..k {
-                for o in 0..n {
-                    wt[o * k + i] = wf[i * n + o];
-                }
-            }
-            Ok(Accumulated {
-                acc: accum::fully_connected(&xf, rows, k, &wt, n),
+                acc: accum::matmul(&xf, rows, k, w, n),
                 channels: n,
                 inner: 1,
             })
@@ -755,11 +880,17 @@ pub fn channel_scales(q: &Quant, channels: usize) -> Vec<f64> {
 
 /// The weight argument of a weighted op, quantised.
 pub(crate) fn weights<'a>(
+    op: &Op,
     args: &'a [Arg],
     numerics: Numerics,
-) -> Result<(Vec<i32>, &'a Tensor, &'a Quant), KernelError> {
+) -> Result<(std::borrow::Cow<'a, [f64]>, &'a Tensor, &'a Quant), KernelError> {
     match args.get(1) {
-        Some(Arg::Const(t, Some(q))) => Ok((weight_ints(t, q, numerics)?, t, q)),
+        Some(Arg::Packed(t, q, w)) => Ok((std::borrow::Cow::Borrowed(*w), t, q)),
+        Some(Arg::Const(t, Some(q))) => Ok((
+            std::borrow::Cow::Owned(pack_weights(op, &weight_ints(t, q, numerics)?, &t.shape)),
+            t,
+            q,
+        )),
         _ => Err("the weights must be an annotated constant".into()),
     }
 }
@@ -768,17 +899,22 @@ pub(crate) fn weights<'a>(
 pub(crate) fn bias_values<'a>(args: &'a [Arg], channels: usize) -> Result<Bias<'a>, KernelError> {
     match args.get(2) {
         None => Ok(None),
-        Some(Arg::Const(t, q)) => {
-            let b = t.as_f32().ok_or("the bias must be f32")?;
-            if b.len() != channels {
-                return Err(
-                    format!("the bias has {} values for {channels} channels", b.len()).into(),
-                );
-            }
-            Ok(Some((b, *q)))
-        }
+        Some(Arg::Const(t, q)) => bias_of(t, *q, channels),
+        Some(Arg::Packed(t, q, _)) => bias_of(t, Some(*q), channels),
         Some(Arg::Q(_)) => Err("the bias must be a constant".into()),
     }
+}
+
+fn bias_of<'a>(
+    t: &'a Tensor,
+    q: Option<&'a Quant>,
+    channels: usize,
+) -> Result<Bias<'a>, KernelError> {
+    let b = t.as_f32().ok_or("the bias must be f32")?;
+    if b.len() != channels {
+        return Err(format!("the bias has {} values for {channels} channels", b.len()).into());
+    }
+    Ok(Some((b, q)))
 }
 
 /// TFLite's int32 bias: `round(b / (input_scale · weight_scale[c]))`, half away from zero,

@@ -76,7 +76,7 @@ pub(super) fn kernel(
 fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     require_8bit(&x.q)?;
-    let (w, wt, wq) = weights(args, Numerics::Tflite)?;
+    let (w, wt, wq) = weights(op, args, Numerics::Tflite)?;
     let a = accumulate(op, x, &w, &wt.shape, out)?;
     let (s_in, _) = x.scale_zp();
     let (s_out, zp_out) = oq.scale_zp(0);
@@ -113,7 +113,7 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
 fn operand(a: &Arg) -> Result<QTensor, KernelError> {
     match a {
         Arg::Q(q) => Ok((*q).clone()),
-        Arg::Const(t, Some(q)) => {
+        Arg::Const(t, Some(q)) | Arg::Packed(t, q, _) => {
             super::quantize_activation(t, q, trellis_ir::Rounding::HalfAwayFromZero)
         }
         Arg::Const(_, None) => Err("a constant operand needs a quantisation annotation".into()),
