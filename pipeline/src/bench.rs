@@ -179,15 +179,7 @@ fn needs_quantizing(job: &BenchJob, scheme: &str) -> crate::PipelineError {
 /// the scheme a QONNX model must carry its own quantisers for (a board that streams
 /// them). A model folder runs its `model.onnx`.
 fn resolve(job: &BenchJob) -> Result<(RunJob, Option<&'static str>)> {
-    let board = job
-        .board
-        .as_deref()
-        .map(trellis_backends::boards::find)
-        .transpose()?;
-    let numerics = match (&board, job.numerics) {
-        (Some(b), _) => Some(crate::eval::board_numerics(b)),
-        (None, n) => n,
-    };
+    let (board, numerics) = crate::eval::asked_numerics(job.board.as_deref(), job.numerics)?;
     let folder = crate::model::quantized_folder(&job.run.model)?;
     let model = if folder.is_none() && job.run.model.is_dir() {
         crate::model::resolve(&job.run.model)?.onnx

@@ -536,6 +536,17 @@ pub fn board_numerics(board: &trellis_backends::Board) -> Numerics {
     trellis_backends::target_of(board).numerics(board, precision)
 }
 
+/// The board `--board` names (looked up) and the numerics asked: the board's, else
+/// `--precision`'s.
+pub fn asked_numerics(
+    board: Option<&str>,
+    numerics: Option<Numerics>,
+) -> Result<(Option<trellis_backends::Board>, Option<Numerics>)> {
+    let board = board.map(trellis_backends::boards::find).transpose()?;
+    let numerics = board.as_ref().map(board_numerics).or(numerics);
+    Ok((board, numerics))
+}
+
 /// `trellis eval`: the metrics of a model in some numerics on a labelled folder.
 pub fn eval(
     job: &EvalJob,
@@ -549,19 +560,13 @@ pub fn eval(
         return Err(bad(format!("--threshold must be in [0, 1], got {t}")));
     }
     let folder = crate::model::quantized_folder(&job.model)?;
-    let board = job
-        .board
-        .as_deref()
-        .map(trellis_backends::boards::find)
-        .transpose()?;
     // The numerics: a board's, a precision's, or the quantised folder's.
-    let numerics = match (&board, job.numerics) {
-        (Some(b), _) => board_numerics(b),
-        (None, Some(n)) => n,
-        (None, None) => folder
+    let (board, asked) = asked_numerics(job.board.as_deref(), job.numerics)?;
+    let numerics = asked.unwrap_or_else(|| {
+        folder
             .as_ref()
-            .map_or(Numerics::Fp32, |f| Numerics::Quantized(f.record.scheme)),
-    };
+            .map_or(Numerics::Fp32, |f| Numerics::Quantized(f.record.scheme))
+    });
     let mut pipeline = trellis_passes::canonicalize().names();
     if let Numerics::Quantized(scheme) = numerics {
         let keep = folder

@@ -893,30 +893,26 @@ fn a_global_average_pool_streams_as_a_global_acc_pool() {
         .map(|k| npy(&qonnx.join(format!("{k}.npy"))))
         .collect();
     let streamlined = bundle.join("model_streamlined.onnx");
-    for k in [0, 13, 26] {
-        let sim = base.join(format!("sim_{k}"));
+    let run = |model: &Path, input: &str, out: &Path| {
         ok(&trellis(&[
             "run",
-            q.to_str().unwrap(),
+            model.to_str().unwrap(),
             "--input",
-            &inputs[k],
+            input,
             "--out",
-            sim.to_str().unwrap(),
-        ]));
+            out.to_str().unwrap(),
+        ]))
+    };
+    for k in [0, 13, 26] {
+        let sim = base.join(format!("sim_{k}"));
+        run(&q, &inputs[k], &sim);
         assert_eq!(
             npy_f32(&sim.join("0.npy")),
             npy_f32(&qonnx.join(format!("{k}.npy"))),
             "the n-bit simulation against qonnx on the QONNX export, chunk {k}"
         );
         let ours = base.join(format!("ours_{k}"));
-        ok(&trellis(&[
-            "run",
-            streamlined.to_str().unwrap(),
-            "--input",
-            &inputs[k],
-            "--out",
-            ours.to_str().unwrap(),
-        ]));
+        run(&streamlined, &inputs[k], &ours);
         assert_eq!(
             npy(&ours.join("0.npy")).to_i64_vec(),
             argmax_rows(&logits[k]),
