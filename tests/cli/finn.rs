@@ -533,6 +533,17 @@ fn assert_finn_estimates(bundle: &Path, name: &str) {
     }
 }
 
+/// The 32 test chunks `eval --dump-inputs` wrote into `dir`, in file order.
+fn chunks(dir: &Path) -> Vec<String> {
+    let mut inputs: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path().display().to_string())
+        .collect();
+    inputs.sort();
+    assert_eq!(inputs.len(), 32);
+    inputs
+}
+
 fn npy(path: &Path) -> trellis_ir::Tensor {
     trellis::npy::read(&std::fs::read(path).unwrap()).unwrap()
 }
@@ -582,12 +593,7 @@ fn the_brevitas_models_streamline_and_keep_their_classes() {
             on_board["metrics"]["qonnx"], metrics["metrics"]["fp32"],
             "{name}: {on_board}"
         );
-        let mut inputs: Vec<String> = std::fs::read_dir(&ins)
-            .unwrap()
-            .map(|e| e.unwrap().path().display().to_string())
-            .collect();
-        inputs.sort();
-        assert_eq!(inputs.len(), 32);
+        let inputs = chunks(&ins);
         let bundle = dir.join("bundle");
         ok(&trellis(&[
             "compile",
@@ -845,12 +851,7 @@ fn a_global_average_pool_streams_as_a_global_acc_pool() {
         "--dump-inputs",
         ins.to_str().unwrap(),
     ]));
-    let mut inputs: Vec<String> = std::fs::read_dir(&ins)
-        .unwrap()
-        .map(|e| e.unwrap().path().display().to_string())
-        .collect();
-    inputs.sort();
-    assert_eq!(inputs.len(), 32);
+    let inputs = chunks(&ins);
     let bundle = base.join("bundle");
     ok(&trellis(&[
         "compile",
