@@ -2,8 +2,8 @@
 # TFLite backend benchmark, for the book: for every zoo model, the time `trellis compile`
 # takes for cpu-tflite (calibration included), the file's size against the ONNX model's,
 # and one inference of the int8 file in LiteRT (XNNPACK and the reference kernels, one
-# thread) against Trellis' integer interpreter on the same input (one thread), with the
-# ratios. Release build; not a test. Needs .venv (ai-edge-litert).
+# thread) against Trellis' integer interpreter on the same input (`trellis bench`, one
+# thread), with the ratios. Release build; not a test. Needs .venv (ai-edge-litert).
 # Usage: bench/tflite.sh   (writes book/src/tflite_results.md)
 set -euo pipefail
 . "$(dirname "$0")/zoo.sh"
@@ -19,20 +19,18 @@ set -euo pipefail
         end=$(date +%s.%N)
         "$bin" quantize "models/$m" --scheme tflite --calib "models/data/$d/calib" \
             --out "$tmp/$m-q" --threads 1 >/dev/null 2>&1
-        # The interpreter: median of 5 runs of one inference (`run --json` times the run).
-        times=()
-        for _ in 1 2 3 4 5; do
-            times+=("$("$bin" run "$tmp/$m-q" --input "models/$m/sample.input.npy" \
-                --out "$tmp/$m-out" --threads 1 --json | "$py" -c 'import json,sys; print(json.load(sys.stdin)["run_ms"])')")
-        done
+        # The interpreter: `trellis bench` of the quantised folder (loaded and prepared
+        # once, one warm-up), median of 5 runs of one inference.
+        interp=$("$bin" -q bench "$tmp/$m-q" --input "models/$m/sample.input.npy" \
+            --threads 1 --runs 5 --warmup 1 --json | "$py" -c 'import json,sys; print(json.load(sys.stdin)["median_ms"])')
         "$py" - "$m" "$start" "$end" "$tmp/$m" "models/$m/model.onnx" \
-            "models/$m/sample.input.npy" "${times[@]}" <<'PY'
+            "models/$m/sample.input.npy" "$interp" <<'PY'
 import json, os, statistics, sys, time
 import numpy as np
 from ai_edge_litert.interpreter import Interpreter, OpResolverType
 
 m, start, end, bundle, onnx, x = sys.argv[1:7]
-interp_ms = statistics.median(float(t) for t in sys.argv[7:])
+interp_ms = float(sys.argv[7])
 rep = json.load(open(os.path.join(bundle, "report.json")))
 xin = np.ascontiguousarray(np.load(x).transpose(rep["inputs"][0]["perm_from_onnx"]))
 
