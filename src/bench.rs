@@ -14,7 +14,9 @@ use trellis_pipeline::run::{FloatForm, RunJob};
 #[command(
     after_long_help = "Load and prepare once (import, canonicalise, a quantised folder's weights), \
 run --warmup untimed runs, then --runs timed ones, one at a time, in the numerics asked. \
-Latency is the interpreter's execution alone (no file reading or writing). peak_rss_bytes \
+Latency is the interpreter's execution alone (no file reading or writing). MODEL may also \
+be a compile bundle (FINN: its streamlined model; TensorRT fp32/fp16: its FP32 model in \
+those numerics). peak_rss_bytes \
 is the process' peak resident memory (Linux VmHWM), loading included.\n\n\
 Examples:\n  trellis bench models/rg2c_cnv --threads 1\n  \
 trellis bench models/rg2c_cnv --profile\n  \

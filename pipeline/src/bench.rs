@@ -115,14 +115,15 @@ pub struct BenchOutcome {
     pub loaded: Loaded,
 }
 
-/// The preprocessing of the model or folder at `path`, if it has one.
+/// The preprocessing of the model, folder or bundle at `path`, if it has one.
 fn spec_of(path: &std::path::Path, loaded: &Loaded) -> Option<PreprocessSpec> {
-    if let Some(f) = &loaded.folder {
-        let p = f.dir.join("preprocess.json");
-        return p
-            .is_file()
-            .then(|| crate::data::read_spec(&p).ok())
-            .flatten();
+    let dir = loaded.folder.as_ref().map_or(path, |f| f.dir.as_path());
+    let p = dir.join("preprocess.json");
+    if p.is_file() {
+        return crate::data::read_spec(&p).ok();
+    }
+    if loaded.folder.is_some() {
+        return None;
     }
     let card = crate::model::resolve(path).ok()?.card;
     crate::model::card_spec(card.as_ref()).ok().flatten()
@@ -166,6 +167,68 @@ fn random_input(
     Tensor::from_f32(shape, data).cast(ty.dtype)
 }
 
+/// A `compile` bundle's model in the numerics that predict its board, with their label: a
+/// FINN bundle's streamlined model (its thresholds compute the accelerator's integers), a
+/// TensorRT bundle's FP32 model in FP32 or float16 storage; `None` when `dir` is not a
+/// bundle; refused, with what to time instead, for a bundle the interpreter cannot read
+/// (a `.tflite`, an xmodel's DPU program, a Q/DQ model).
+fn bundle_model(
+    dir: &std::path::Path,
+) -> Result<Option<(std::path::PathBuf, run::FloatForm, String)>> {
+    let report = dir.join("report.json");
+    if !dir.is_dir()
+        || !report.is_file()
+        || dir.join("quantized.json").is_file()
+        || dir.join("model.onnx").is_file()
+    {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(&report).map_err(|e| bad(format!("{}: {e}", report.display())))?;
+    let r: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(format!("{}: {e}", report.display())))?;
+    let field = |k: &str| r.get(k).and_then(serde_json::Value::as_str).unwrap_or("?");
+    let (target, precision, model, scheme) = (
+        field("target"),
+        field("precision"),
+        field("model"),
+        field("scheme"),
+    );
+    let found = |file: &str, float, label: String| {
+        let p = dir.join(file);
+        if p.is_file() {
+            Ok(Some((p, float, label)))
+        } else {
+            Err(bad(format!(
+                "{} is a {target} bundle without its {file}",
+                dir.display()
+            )))
+        }
+    };
+    match (target, precision) {
+        ("finn", _) => found(
+            "model_streamlined.onnx",
+            run::FloatForm::Fp32,
+            format!("finn {precision} (streamlined thresholds)"),
+        ),
+        ("tensorrt", "fp32") => found(
+            "model_fp32.onnx",
+            run::FloatForm::Fp32,
+            "tensorrt fp32".into(),
+        ),
+        ("tensorrt", "fp16") => found(
+            "model_fp32.onnx",
+            run::FloatForm::Fp16Storage,
+            "tensorrt fp16 (float16 storage)".into(),
+        ),
+        _ => Err(bad(format!(
+            "{} is a {target} {precision} bundle, which holds no model the interpreter times in its board's numerics; time the prediction of its numerics on the quantised folder instead: `trellis quantize {model} --scheme {scheme} --calib DATA --out Q`, then `trellis bench Q{}`",
+            dir.display(),
+            if scheme == "tensorrt" { " --qdq" } else { "" }
+        ))),
+    }
+}
+
 fn needs_quantizing(job: &BenchJob, scheme: &str) -> crate::PipelineError {
     let what = job.board.as_deref().unwrap_or("--precision");
     bad(format!(
@@ -178,7 +241,24 @@ fn needs_quantizing(job: &BenchJob, scheme: &str) -> crate::PipelineError {
 /// scheme for a quantised one (checked against the board's or `--precision`'s), and
 /// the scheme a QONNX model must carry its own quantisers for (a board that streams
 /// them). A model folder runs its `model.onnx`.
-fn resolve(job: &BenchJob) -> Result<(RunJob, Option<&'static str>)> {
+fn resolve(job: &BenchJob) -> Result<(RunJob, Option<&'static str>, Option<String>)> {
+    if let Some((model, float, label)) = bundle_model(&job.run.model)? {
+        if job.numerics.is_some() || job.board.is_some() || job.run.qdq {
+            return Err(bad(format!(
+                "{} is a compile bundle: it runs in its board's numerics ({label}); --precision, --board and --qdq apply to a model or a quantised folder",
+                job.run.model.display()
+            )));
+        }
+        let run = RunJob {
+            model,
+            inputs: job.run.inputs.clone(),
+            input_shapes: job.run.input_shapes.clone(),
+            float,
+            profile: job.run.profile,
+            qdq: false,
+        };
+        return Ok((run, None, Some(label)));
+    }
     let (board, numerics) = crate::eval::asked_numerics(job.board.as_deref(), job.numerics)?;
     let folder = crate::model::quantized_folder(&job.run.model)?;
     let model = if folder.is_none() && job.run.model.is_dir() {
@@ -229,7 +309,7 @@ fn resolve(job: &BenchJob) -> Result<(RunJob, Option<&'static str>)> {
             }
         }
     }
-    Ok((run, own))
+    Ok((run, own, None))
 }
 
 /// The process' peak resident set in bytes (Linux), else `None`.
@@ -263,7 +343,7 @@ pub fn bench(job: &BenchJob, progress: &dyn crate::progress::Progress) -> Result
         random_input(&mut rng.borrow_mut(), spec.as_ref(), loaded, v)
     };
     let profile = job.run.profile;
-    let (run_job, own) = resolve(job)?;
+    let (run_job, own, bundle) = resolve(job)?;
     if profile && run_job.float == run::FloatForm::Fp16Storage {
         return Err(bad(
             "--profile times the FP32 interpreter; float16 storage runs unprofiled",
@@ -323,10 +403,10 @@ pub fn bench(job: &BenchJob, progress: &dyn crate::progress::Progress) -> Result
         None
     };
     let stats = Stats::of(&latencies_ms);
-    let numerics = if own {
-        "qonnx".to_string()
-    } else {
-        prepared.numerics()
+    let numerics = match bundle {
+        Some(label) => label,
+        None if own => "qonnx".to_string(),
+        None => prepared.numerics(),
     };
     progress.finish(&format!(
         "{} runs, median {:.3} ms",

@@ -1277,6 +1277,58 @@ fn bench_statistics_profile_inputs_and_errors() {
     );
     assert_bad_input(&trellis(&["bench", qs, "--qdq", "--profile"]), "--qdq");
 
+    // a compile bundle runs in its board's numerics: a TensorRT fp16 bundle's FP32 model in
+    // float16 storage; a .tflite bundle has no model the interpreter reads, and the refusal
+    // names the quantised folder to time instead
+    let fp16 = dir.join("fp16_bundle");
+    let o = trellis(&[
+        "-q",
+        "compile",
+        cnv.to_str().unwrap(),
+        "--board",
+        "jetson-nano-4gb",
+        "--precision",
+        "fp16",
+        "--out",
+        fp16.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = trellis(&[
+        "bench",
+        fp16.to_str().unwrap(),
+        "--runs",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(doc["numerics"], "tensorrt fp16 (float16 storage)");
+    let tflite = dir.join("tflite_bundle");
+    let o = trellis(&[
+        "-q",
+        "compile",
+        cnv.to_str().unwrap(),
+        "--board",
+        "cpu-tflite",
+        "--calib",
+        "models/data/rg2c/calib",
+        "--max-samples",
+        "4",
+        "--out",
+        tflite.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_bad_input(
+        &trellis(&["bench", tflite.to_str().unwrap()]),
+        "--scheme tflite",
+    );
+    assert_bad_input(
+        &trellis(&["bench", fp16.to_str().unwrap(), "--precision", "fp32"]),
+        "compile bundle",
+    );
+
     // misuse: exit 2, the fix named
     let m = model.to_str().unwrap();
     assert_bad_input(&trellis(&["bench", m, "--runs", "0"]), "--runs");
