@@ -77,3 +77,23 @@ for name in rg2c_cnv_w1a1 rg2c_cnv_w2a2 rg2c_mobilenetv1_w4a4 rg2c_mobilenetv1_p
   cp "$work/d_$name/folding_config.json" "models/finn_peer/dataflow/$name.folding.json"
   "$py" models/finn_peer/dataflow_peer.py "$work/d_$name" "models/finn_peer/dataflow/$name.finn.json"
 done
+
+# FINN's SetFolding beside Trellis' --target-fps folding (models/finn_peer/dataflow/
+# target_fps.finn.json): each model compiled at each target, FINN folding the bundle's
+# model_streamlined.onnx for the same target; tests/cli/finn.rs requires the same PE and
+# SIMD on every layer. (The MobileNet above ~20,000 FPS is left out: FINN then switches
+# its first sliding window to parallel_window mode, which this backend does not build.)
+cases=()
+for spec in "rg2c_cnv_w1a1 1000" "rg2c_cnv_w1a1 5000" "rg2c_cnv_w1a1 30000" \
+    "rg2c_cnv_w2a2 2000" "rg2c_cnv_w2a2 20000" "rg2c_mobilenetv1_w4a4 3000" \
+    "rg2c_mobilenetv1_w4a4 20000" "rg2c_mobilenetv1_ptq 5000"; do
+  set -- $spec
+  d="$work/t_$1_$2"
+  case $1 in
+    *_ptq) $trellis compile "models/${1%_ptq}" --board zcu104-finn --calib models/data/rg2c/calib \
+             --target-fps "$2" --out "$d" > /dev/null ;;
+    *) $trellis compile "models/$1" --board zcu104-finn --target-fps "$2" --out "$d" > /dev/null ;;
+  esac
+  cases+=("$1=$d@$2")
+done
+"$py" models/finn_peer/setfolding_peer.py models/finn_peer/dataflow/target_fps.finn.json "${cases[@]}"

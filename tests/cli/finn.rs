@@ -933,3 +933,51 @@ fn a_global_average_pool_streams_as_a_global_acc_pool() {
     let want: Vec<i64> = logits.iter().flat_map(argmax_rows).collect();
     assert_eq!(classes, want, "the C simulation's classes, chunk by chunk");
 }
+
+/// `--target-fps F` folds as FINN's `SetFolding` does (its two-pass relaxation included):
+/// for each model and target of `models/finn_peer/dataflow/target_fps.finn.json`, written
+/// by finn-plus 1.6.1 on the bundle's own `model_streamlined.onnx` at the same target
+/// (`models/finn_peer/run.sh`), every layer gets FINN's PE and SIMD.
+#[test]
+fn target_fps_folds_as_finns_set_folding() {
+    let base = scratch("finn_dataflow", "set_folding");
+    let peer = json(&root().join("models/finn_peer/dataflow/target_fps.finn.json"));
+    let cases = peer["cases"].as_object().unwrap();
+    assert_eq!(cases.len(), 8);
+    for (case, layers) in cases {
+        let (name, fps) = case.split_once('@').unwrap();
+        let out = base.join(case.replace('@', "_"));
+        let model = format!("models/{}", name.strip_suffix("_ptq").unwrap_or(name));
+        let mut args = vec![
+            "compile",
+            &model,
+            "--board",
+            "zcu104-finn",
+            "--target-fps",
+            fps,
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if name.ends_with("_ptq") {
+            args.extend(["--calib", "models/data/rg2c/calib"]);
+        }
+        ok(&trellis(&args));
+        let ours = json(&out.join("folding_config.json"));
+        let layers = layers.as_object().unwrap();
+        let names: Vec<&String> = ours
+            .as_object()
+            .unwrap()
+            .keys()
+            .filter(|k| *k != "Defaults")
+            .collect();
+        let theirs: Vec<&String> = layers.keys().collect();
+        let mut sorted = theirs.clone();
+        sorted.sort();
+        assert_eq!(names, sorted, "{case}: the layers");
+        for (layer, attrs) in layers {
+            for (attr, v) in attrs.as_object().unwrap() {
+                assert_eq!(&ours[layer][attr], v, "{case} {layer}: {attr}");
+            }
+        }
+    }
+}

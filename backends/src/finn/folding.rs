@@ -513,6 +513,12 @@ pub fn auto(
     if let Some(fps) = target_fps {
         let target = (1e9 / clock_ns / fps).floor().max(1.0) as u64;
         let missed = fold_for_cycles(layers, target);
+        // FINN's two-pass relaxation: a layer that cannot reach the target sets the frame
+        // rate, and the others are folded once more just for it (no wider than helps)
+        let reached = layers.iter().map(estimate::cycles).max().unwrap_or(target);
+        if reached > target {
+            fold_for_cycles(layers, reached);
+        }
         let fits = fits(&total(layers), cap);
         return AutoFolding {
             target_cycles: target,
