@@ -271,6 +271,22 @@ mod tests {
     use super::*;
 
     #[test]
+    fn global_acc_pool_sums_each_channel_over_the_plane() {
+        // FINN's GlobalAccPool.execute_node: np.sum over axes 1 and 2 of an NHWC map; two
+        // frames of 2 × 2 pixels, 3 channels, x = 0, 1, …, 23
+        let x = Tensor::from_f32(vec![2, 2, 2, 3], (0..24).map(|v| v as f32).collect());
+        let y = global_acc_pool(&x).unwrap().remove(0);
+        assert_eq!(y.shape.to_vec(), vec![2, 1, 1, 3]);
+        // channel c of frame b: Σ_p (12b + 3p + c) over p = 0..4
+        let want: Vec<f32> = (0..2)
+            .flat_map(|b| {
+                (0..3).map(move |c| (0..4).map(|p| 12 * b + 3 * p + c).sum::<i32>() as f32)
+            })
+            .collect();
+        assert_eq!(y.as_f32().unwrap(), &want[..]);
+    }
+
+    #[test]
     fn rounding_modes_match_numpy_formulas() {
         // values with ties and both signs; expected columns computed by hand from qonnx's
         // NumPy definitions
