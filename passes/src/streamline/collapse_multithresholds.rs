@@ -4,7 +4,8 @@
 //! reaches the first's `j`-th smallest threshold, so each composed threshold is one of the
 //! first's (or ±∞ where the second's is always or never reached). A max pool between them
 //! first moves behind the second (`t(max(v)) = max(t(v))` for a non-decreasing `t`; ONNX
-//! pads a max pool with −∞, which no threshold reaches). This is what a quantisation that
+//! pads a max pool with −∞, which no threshold reaches); so does a flatten of `[N, C, 1, 1]`
+//! to `[N, C]` (every value keeps its channel). This is what a quantisation that
 //! annotates both a convolution's output and the ReLU after it leaves — two rounding steps
 //! where FINN's layer has one. Numerics: exact.
 
@@ -23,7 +24,9 @@ impl Pass for CollapseMultithresholds {
     }
 
     fn run(&self, g: &mut Graph) -> Result<bool, PassError> {
-        rewrite_until_fixed(g, |g, n| Ok(swap_pool(g, n)? || compose(g, n)?))
+        rewrite_until_fixed(g, |g, n| {
+            Ok(swap_pool(g, n)? || swap_flatten(g, n)? || compose(g, n)?)
+        })
     }
 }
 
@@ -69,6 +72,61 @@ fn swap_pool(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
     g.value_mut(pooled).quant = quant;
     g.replace_uses(node.outputs[0], pooled);
     for k in [n, pool] {
+        let name = g.node(k).name.clone();
+        g.remove_node(k).map_err(|e| edit_error(PASS, &name, e))?;
+    }
+    Ok(true)
+}
+
+/// `MT(Flatten(v))` → `Flatten(MT(v))` when `v` is another threshold's `[N, C, 1, …]`
+/// output and the flatten to `[N, C]` keeps every value's channel (a global pool's
+/// quantised output, quantised again after its flatten), so that the two can then compose.
+fn swap_flatten(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let node = g.node(n).clone();
+    let Op::MultiThreshold(mt) = node.op else {
+        return Ok(false);
+    };
+    let Some(r) = g.producer(node.inputs[0]) else {
+        return Ok(false);
+    };
+    let rnode = g.node(r).clone();
+    if !matches!(rnode.op, Op::Reshape { .. }) || mt.channel_axis != 1 {
+        return Ok(false);
+    }
+    let v = rnode.inputs[0];
+    let (from, to) = (&g.value(v).ty.shape, &g.value(node.inputs[0]).ty.shape);
+    let keeps_channels =
+        from.len() > 2 && to.len() == 2 && from[..2] == to[..] && from[2..].iter().all(|&d| d == 1);
+    let from_threshold = g
+        .producer(v)
+        .is_some_and(|p| matches!(&g.node(p).op, Op::MultiThreshold(m) if m.channel_axis == 1));
+    if !keeps_channels
+        || !from_threshold
+        || only_reader(g, v).is_none()
+        || only_reader(g, rnode.outputs[0]).is_none()
+    {
+        return Ok(false);
+    }
+    let base = g.value(node.outputs[0]).name.clone();
+    let quant = g.value(node.outputs[0]).quant.clone();
+    let t = append(
+        g,
+        PASS,
+        &format!("{base}.before_flatten"),
+        node.op.clone(),
+        vec![v, node.inputs[1]],
+    )?;
+    g.value_mut(t).quant = quant.clone();
+    let flat = append(
+        g,
+        PASS,
+        &format!("{base}.flattened"),
+        rnode.op.clone(),
+        vec![t],
+    )?;
+    g.value_mut(flat).quant = quant;
+    g.replace_uses(node.outputs[0], flat);
+    for k in [n, r] {
         let name = g.node(k).name.clone();
         g.remove_node(k).map_err(|e| edit_error(PASS, &name, e))?;
     }
