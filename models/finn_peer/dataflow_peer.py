@@ -4,7 +4,8 @@ Usage: dataflow_peer.py BUNDLE OUT.json
 
 BUNDLE is a `trellis compile MODEL --board zcu104-finn` bundle. This runs finn-plus
 1.6.1's build steps from `step_convert_to_hw` to `step_generate_estimate_reports` (the
-estimate-only flow after streamlining) on the bundle's model_streamlined.onnx, with the
+estimate-only flow after streamlining) on the bundle's model_streamlined.onnx (without the
+float tail Trellis leaves to the host, see accelerator_part), with the
 bundle's specialize_layers_config.json and folding_config.json, for the bundle's clock and
 the ZCU104's part, and writes what FINN estimates: per layer its op type, PE/SIMD, data
 types, cycles and resources, and FINN's network performance; and, under
@@ -33,6 +34,7 @@ sys.modules["torch.nn"].Module = type("Module", (), {})
 import finn.builder.build_dataflow_steps as steps  # noqa: E402
 import finn.util.settings as settings  # noqa: E402
 from finn.builder.build_dataflow_config import DataflowBuildConfig, DataflowOutputType  # noqa: E402
+from onnx import TensorProto, helper  # noqa: E402
 from qonnx.core.modelwrapper import ModelWrapper  # noqa: E402
 from qonnx.custom_op.registry import getCustomOp  # noqa: E402
 
@@ -46,6 +48,33 @@ STEPS = [
     "step_minimize_bit_width",
     "step_generate_estimate_reports",
 ]
+
+
+def accelerator_part(bundle):
+    """The bundle's model_streamlined.onnx without the float tail Trellis runs on the host
+    (report.json's `host_tail`: a logit scale and bias after the last integer layer), the
+    tail's input becoming the graph output. finn-plus' InferElementwiseBinaryOperation
+    would put those float nodes on the fabric as FLOAT32 ElementwiseMul/ElementwiseAdd
+    layers (one cycle each, no resource model); cut here, FINN estimates the same
+    accelerator Trellis builds."""
+    report = json.load(open(os.path.join(bundle, "report.json")))
+    model = ModelWrapper(os.path.join(bundle, "model_streamlined.onnx"))
+    tail = set(report.get("host_tail") or [])
+    if not tail:
+        return model
+    g = model.graph
+    nodes = [n for n in g.node if n.name in tail]
+    produced = {o for n in nodes for o in n.output}
+    # the tail's one input from the accelerator
+    (entry,) = {i for n in nodes for i in n.input if i not in produced and model.get_initializer(i) is None}
+    for n in nodes:
+        g.node.remove(n)
+    shape = model.get_tensor_shape(entry)
+    for vi in [v for v in g.value_info if v.name == entry]:
+        g.value_info.remove(vi)
+    g.output.remove(g.output[0])
+    g.output.append(helper.make_tensor_value_info(entry, TensorProto.FLOAT, shape))
+    return model
 
 
 def main():
@@ -63,7 +92,7 @@ def main():
             folding_config_file=os.path.join(bundle, "folding_config.json"),
             specialize_layers_config_file=os.path.join(bundle, "specialize_layers_config.json"),
         )
-        model = ModelWrapper(os.path.join(bundle, "model_streamlined.onnx"))
+        model = accelerator_part(bundle)
         for s in STEPS:
             model = getattr(steps, s)(model, cfg)
         rep = os.path.join(work, "report")
@@ -75,7 +104,8 @@ def main():
         inst = getCustomOp(node)
         attrs = {a: inst.get_nodeattr(a) for a in ("PE", "SIMD") if a in inst.get_nodeattr_types()}
         types_ = {}
-        for a in ("inputDataType", "outputDataType", "weightDataType", "accDataType", "InputDataType", "OutputDataType"):
+        for a in ("inputDataType", "outputDataType", "weightDataType", "accDataType", "InputDataType",
+                  "OutputDataType", "lhs_dtype", "rhs_dtype", "out_dtype"):
             if a in inst.get_nodeattr_types():
                 types_[a] = str(inst.get_nodeattr(a))
         layers[node.name] = {

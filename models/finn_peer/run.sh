@@ -67,11 +67,13 @@ done
 # tests/cli/finn.rs compares with Trellis' estimates layer by layer. rg2c_mobilenetv1_ptq
 # is the float MobileNet v1 quantised post-training (w4a4 n-bit, the board's default):
 # its global average pool is FINN's GlobalAccPool, its standalone thresholds on integers
-# have FINN's minimised threshold types.
-for name in rg2c_cnv_w1a1 rg2c_cnv_w2a2 rg2c_mobilenetv1_w4a4 rg2c_mobilenetv1_ptq; do
+# have FINN's minimised threshold types. resnet_w4a4 is the residual block of
+# tests/python/qonnx_cases.py (its fork a DuplicateStreams, its join an ElementwiseAdd).
+for name in rg2c_cnv_w1a1 rg2c_cnv_w2a2 rg2c_mobilenetv1_w4a4 rg2c_mobilenetv1_ptq resnet_w4a4; do
   case $name in
     *_ptq) $trellis compile "models/${name%_ptq}" --board zcu104-finn \
              --calib models/data/rg2c/calib --out "$work/d_$name" > /dev/null ;;
+    resnet_*) $trellis compile "$work/$name.onnx" --board zcu104-finn --out "$work/d_$name" > /dev/null ;;
     *) $trellis compile "models/$name" --board zcu104-finn --out "$work/d_$name" > /dev/null ;;
   esac
   cp "$work/d_$name/folding_config.json" "models/finn_peer/dataflow/$name.folding.json"
@@ -86,12 +88,14 @@ done
 cases=()
 for spec in "rg2c_cnv_w1a1 1000" "rg2c_cnv_w1a1 5000" "rg2c_cnv_w1a1 30000" \
     "rg2c_cnv_w2a2 2000" "rg2c_cnv_w2a2 20000" "rg2c_mobilenetv1_w4a4 3000" \
-    "rg2c_mobilenetv1_w4a4 20000" "rg2c_mobilenetv1_ptq 5000"; do
+    "rg2c_mobilenetv1_w4a4 20000" "rg2c_mobilenetv1_ptq 5000" "resnet_w4a4 50000" \
+    "resnet_w4a4 200000"; do
   set -- $spec
   d="$work/t_$1_$2"
   case $1 in
     *_ptq) $trellis compile "models/${1%_ptq}" --board zcu104-finn --calib models/data/rg2c/calib \
              --target-fps "$2" --out "$d" > /dev/null ;;
+    resnet_*) $trellis compile "$work/$1.onnx" --board zcu104-finn --target-fps "$2" --out "$d" > /dev/null ;;
     *) $trellis compile "models/$1" --board zcu104-finn --target-fps "$2" --out "$d" > /dev/null ;;
   esac
   cases+=("$1=$d@$2")

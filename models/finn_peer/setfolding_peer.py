@@ -5,7 +5,8 @@ Usage: setfolding_peer.py OUT.json NAME=BUNDLE@FPS...
 Each BUNDLE is a `trellis compile MODEL --board zcu104-finn --target-fps FPS` bundle. This
 runs finn-plus 1.6.1's build steps from `step_convert_to_hw` through
 `step_target_fps_parallelization` (FINN's SetFolding with its two-pass relaxation, for the
-bundle's clock) on the bundle's model_streamlined.onnx and writes, per NAME@FPS, FINN's PE
+bundle's clock) on the bundle's model_streamlined.onnx (its accelerator part, as
+dataflow_peer.py cuts it) and writes, per NAME@FPS, FINN's PE
 and SIMD of every layer. tests/cli/finn.rs compiles the same models at the same targets
 and requires Trellis' folding_config.json to give every layer the same PE and SIMD.
 
@@ -28,8 +29,10 @@ sys.modules["torch.nn"].Module = type("Module", (), {})
 import finn.builder.build_dataflow_steps as steps  # noqa: E402
 import finn.util.settings as settings  # noqa: E402
 from finn.builder.build_dataflow_config import DataflowBuildConfig, DataflowOutputType  # noqa: E402
-from qonnx.core.modelwrapper import ModelWrapper  # noqa: E402
 from qonnx.custom_op.registry import getCustomOp  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from dataflow_peer import accelerator_part  # noqa: E402
 
 STEPS = [
     "step_convert_to_hw",
@@ -52,7 +55,7 @@ def fold(bundle, fps):
             target_fps=fps,
             specialize_layers_config_file=os.path.join(bundle, "specialize_layers_config.json"),
         )
-        model = ModelWrapper(os.path.join(bundle, "model_streamlined.onnx"))
+        model = accelerator_part(bundle)
         for s in STEPS:
             model = getattr(steps, s)(model, cfg)
     layers = {}

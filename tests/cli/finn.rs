@@ -20,6 +20,10 @@
 //!   largest logit; and `trellis run` computes qonnx's outputs before and after
 //!   streamlining. Their hardware layers, cycles and resources at the automatic folding
 //!   are finn-plus 1.6.1's estimates for that folding (`models/finn_peer/dataflow`).
+//! * Residual block: the fork of `qonnx_cases.py`'s `resnet_w4a4` is a `DuplicateStreams`,
+//!   its join an `ElementwiseAdd` typed as FINN types it; estimates (critical path along
+//!   the longer branch) equal finn-plus's; the C simulation equals `trellis run` bit for bit
+//!   on 16 images and qonnx's outputs of the original model.
 //! * Folding: a folding file is applied as written (its PE/SIMD in the bundle's folding
 //!   and estimates, an MVAU's cycles recomputed by hand), a frame-rate target folds each
 //!   layer just enough (every layer within the target, fewer LUTs than the fastest
@@ -934,6 +938,134 @@ fn a_global_average_pool_streams_as_a_global_acc_pool() {
     assert_eq!(classes, want, "the C simulation's classes, chunk by chunk");
 }
 
+/// A residual block (`tests/python/qonnx_cases.py`'s `resnet_w4a4`: a stem, then a fork
+/// into two padded convolutions and a skip, joined by an add of two quantisers on one
+/// scale): streamlined to integer products, thresholds and one integer sum, its fork is a
+/// `DuplicateStreams_hls` and its join an `ElementwiseAdd_hls` of the two streams' types
+/// (FINN's: the unsigned skip and the signed branch sum to INT6), while a join of two
+/// different scales is refused naming the add; its layers, cycles,
+/// resources and critical path (the longer branch) are finn-plus 1.6.1's for the same
+/// folding (`models/finn_peer/dataflow/resnet_w4a4.*`); and the C simulation of all 16
+/// images equals `trellis run` of the streamlined model bit for bit, and qonnx's outputs
+/// of the original model to 4 ulps of the peak (onnxruntime adds the head's bias in its
+/// own order).
+#[test]
+fn a_residual_block_forks_and_joins_streams() {
+    let base = scratch("finn", "residual");
+    script(&["networks", base.to_str().unwrap()]);
+    let bundle = base.join("bundle");
+    let model = base.join("resnet_w4a4.onnx");
+    ok(&trellis(&[
+        "compile",
+        model.to_str().unwrap(),
+        "--board",
+        "zcu104-finn",
+        "--out",
+        bundle.to_str().unwrap(),
+    ]));
+    let r = report(&bundle);
+    assert_eq!(r["quantised_by"], "qonnx");
+    assert_streamlined(&r, &["Mul", "Add"], "resnet_w4a4");
+    // a join of two scales (the branch's quantiser on its own) is float work between
+    // layers: refused naming the add, nothing written
+    let bad = base.join("two_scales.onnx");
+    let code = format!(
+        "import numpy as np, onnx\nfrom onnx import numpy_helper as nh\n\
+         m = onnx.load('{}')\n\
+         m.graph.initializer.append(nh.from_array(np.array(0.125, np.float32), 'a_s2'))\n\
+         [n for n in m.graph.node if n.output[0] == 'bn2_out_q'][0].input[1] = 'a_s2'\n\
+         onnx.save(m, '{}')",
+        model.display(),
+        bad.display()
+    );
+    let o = std::process::Command::new(python())
+        .args(["-c", &code])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let refused = base.join("refused");
+    assert_bad_input(
+        &trellis(&[
+            "compile",
+            bad.to_str().unwrap(),
+            "--board",
+            "zcu104-finn",
+            "--out",
+            refused.to_str().unwrap(),
+        ]),
+        "\"Add_15\": Add is float work that neither thresholds nor integer products absorb",
+    );
+    assert!(
+        !refused.exists(),
+        "a refused compile wrote {}",
+        refused.display()
+    );
+    let layer = |op: &str| -> Vec<serde_json::Value> {
+        r["layers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|l| l["op_type"] == op)
+            .cloned()
+            .collect()
+    };
+    assert_eq!(layer("DuplicateStreams_hls").len(), 1, "{r}");
+    let add = layer("ElementwiseAdd_hls");
+    assert_eq!(add.len(), 1, "{r}");
+    assert_eq!(add[0]["types"], "UINT4 -> INT6", "{r}");
+    assert_finn_estimates(&bundle, "resnet_w4a4");
+    let peer = json(&root().join("models/finn_peer/dataflow/resnet_w4a4.finn.json"));
+    let theirs = &peer["layers"]["ElementwiseAdd_hls_0"];
+    assert_eq!(
+        (
+            &theirs["lhs_dtype"],
+            &theirs["rhs_dtype"],
+            &theirs["out_dtype"]
+        ),
+        (&"UINT4".into(), &"INT4".into(), &"INT6".into()),
+        "FINN's types of the join"
+    );
+    let x = npy(&base.join("resnet_w4a4.in.npy"));
+    let want = npy(&base.join("resnet_w4a4.out.npy"));
+    let per = x.numel() / x.shape[0];
+    let frames = x.as_f32().unwrap().to_vec();
+    let batch = base.join("batch.npy");
+    let stacked = trellis_ir::Tensor::from_f32(vec![x.shape[0], 3, 8, 8], frames.clone());
+    std::fs::write(&batch, trellis::npy::write(&stacked).unwrap()).unwrap();
+    let simulated = base.join("csim.npy");
+    csim(&bundle, &batch, &simulated);
+    let sim = npy_f32(&simulated);
+    assert_eq!(sim.len(), x.shape[0]);
+    let streamlined = bundle.join("model_streamlined.onnx");
+    let want = want.as_f32().unwrap();
+    let peak = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+    for (k, frame) in frames.chunks(per).enumerate() {
+        let input = base.join(format!("in_{k}.npy"));
+        let t = trellis_ir::Tensor::from_f32(vec![1, 3, 8, 8], frame.to_vec());
+        std::fs::write(&input, trellis::npy::write(&t).unwrap()).unwrap();
+        let out = base.join(format!("run_{k}"));
+        ok(&trellis(&[
+            "run",
+            streamlined.to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        assert_eq!(
+            npy_f32(&out.join("0.npy")),
+            vec![sim[k]],
+            "image {k}: the C simulation against trellis run"
+        );
+        let got = f32::from_bits(sim[k]);
+        assert!(
+            (got - want[k]).abs() <= 4.0 * f32::EPSILON * peak,
+            "image {k}: the C simulation {got} against qonnx's {}",
+            want[k]
+        );
+    }
+}
+
 /// `--target-fps F` folds as FINN's `SetFolding` does (its two-pass relaxation included):
 /// for each model and target of `models/finn_peer/dataflow/target_fps.finn.json`, written
 /// by finn-plus 1.6.1 on the bundle's own `model_streamlined.onnx` at the same target
@@ -943,11 +1075,17 @@ fn target_fps_folds_as_finns_set_folding() {
     let base = scratch("finn_dataflow", "set_folding");
     let peer = json(&root().join("models/finn_peer/dataflow/target_fps.finn.json"));
     let cases = peer["cases"].as_object().unwrap();
-    assert_eq!(cases.len(), 8);
+    assert_eq!(cases.len(), 10);
+    // the residual block is generated (tests/python/qonnx_cases.py networks)
+    let nets = base.join("networks");
+    script(&["networks", nets.to_str().unwrap()]);
     for (case, layers) in cases {
         let (name, fps) = case.split_once('@').unwrap();
         let out = base.join(case.replace('@', "_"));
-        let model = format!("models/{}", name.strip_suffix("_ptq").unwrap_or(name));
+        let model = match name {
+            "resnet_w4a4" => nets.join("resnet_w4a4.onnx").display().to_string(),
+            _ => format!("models/{}", name.strip_suffix("_ptq").unwrap_or(name)),
+        };
         let mut args = vec![
             "compile",
             &model,

@@ -5,7 +5,7 @@ Usage:
                               and OUT/cases.json (the case names)
   qonnx_cases.py networks OUT
                               writes the streamlining networks (three CNVs, a ReLU net,
-                              a MobileNet-style net): OUT/<net>.onnx, .in.npy,
+                              a MobileNet-style net, a residual block): OUT/<net>.onnx, .in.npy,
                               .out.npy and OUT/networks.json
   qonnx_cases.py run DIR [TAG]
                               executes every DIR/<case>.<TAG>.onnx (a model Trellis wrote;
@@ -472,6 +472,53 @@ def mobilenet_net(rng, images=16):
     return model(nodes, (1, 3, 4, 4), (1, 3), inits, domain_opset=2), x_in
 
 
+def resnet_net(rng, images=16):
+    """Brevitas' residual conventions at toy size: an 8-bit unsigned input quantiser, a
+    padded 3×3 stem (4-bit per-channel weights, BatchNorm, unsigned 4-bit ReLU), a basic
+    block whose second padded 3×3 convolution ends in a signed 4-bit identity quantiser on
+    the skip's scale (Brevitas shares the quantiser of a residual add's inputs), the add
+    and an unsigned 4-bit ReLU after it, a 2×2 max pool and a Gemm head to one logit with a
+    float bias (the accelerator's integer sum, scaled and biased on the host)."""
+    inits = {"zero": 0.0, "in_s": 1.0 / 255, "b8": 8.0, "b4": 4.0, "a_s": 0.25}
+    nodes = []
+    n, x = q("x", "in_s", "b8", 0, 0)
+    nodes.append(n)
+
+    def conv(x, i, cin, cout):
+        inits[f"w{i}"] = rng.normal(0, 0.4, (cout, cin, 3, 3))
+        inits[f"w{i}_s"] = rng.uniform(0.05, 0.15, (cout, 1, 1, 1))
+        n, w = q(f"w{i}", f"w{i}_s", "b4", 1, 1)
+        nodes.append(n)
+        nodes.append(oh.make_node("Conv", [x, w], [f"c{i}"], kernel_shape=[3, 3], pads=[1, 1, 1, 1],
+                                  strides=[1, 1], dilations=[1, 1], group=1))
+        n, y = bn(f"c{i}", cout, rng, inits, f"bn{i}", negative=(i == 1))
+        nodes.append(n)
+        return y
+
+    def relu_q(y, name):
+        nodes.append(oh.make_node("Relu", [y], [f"{name}_r"]))
+        n, x = q(f"{name}_r", "a_s", "b4", 0, 0)
+        nodes.append(n)
+        return x
+
+    skip = relu_q(conv(x, 0, 3, 8), "stem")
+    h = relu_q(conv(skip, 1, 8, 8), "b1")
+    n, h = q(conv(h, 2, 8, 8), "a_s", "b4", 1, 0)
+    nodes.append(n)
+    nodes.append(oh.make_node("Add", [skip, h], ["res"]))
+    x = relu_q("res", "res")
+    nodes.append(oh.make_node("MaxPool", [x], ["pool"], kernel_shape=[2, 2], strides=[2, 2], pads=[0, 0, 0, 0]))
+    nodes.append(oh.make_node("Flatten", ["pool"], ["flat"], axis=1))
+    inits["fc"] = rng.normal(0, 0.5, (1, 8 * 4 * 4))
+    inits["fc_s"] = 0.125
+    inits["fc_b"] = rng.normal(0, 0.2, 1)
+    n, w = q("fc", "fc_s", "b4", 1, 1)
+    nodes.append(n)
+    nodes.append(oh.make_node("Gemm", ["flat", w, "fc_b"], ["y"], alpha=1.0, beta=1.0, transB=1))
+    x_in = rng.uniform(0, 1, (images, 1, 3, 8, 8)).astype(np.float32)
+    return model(nodes, (1, 3, 8, 8), (1, 1), inits), x_in
+
+
 def networks(out):
     os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(1)
@@ -481,6 +528,7 @@ def networks(out):
         "cnv_w4a3": cnv_net(rng, 4, 3),
         "relu_w4a4": relu_net(rng),
         "mobilenet_w4a4": mobilenet_net(rng),
+        "resnet_w4a4": resnet_net(rng),
     }
     for name, (m, x) in nets.items():
         with open(os.path.join(out, f"{name}.onnx"), "wb") as f:

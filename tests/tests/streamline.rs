@@ -7,7 +7,8 @@
 //! `transB`), a ReLU stack (padded convolutions with biases, unsigned 4-bit
 //! activations, a MatMul head with a float bias) and a MobileNet-style stack (depthwise and
 //! pointwise convolutions, Brevitas' truncating average pool, a quantised ReLU on the
-//! logits) — and records qonnx's outputs on 16
+//! logits) and a residual block (a fork into a convolution branch and a skip, joined by an
+//! add of two quantisers on one scale) — and records qonnx's outputs on 16
 //! random images each, one at a time (batch 1, as a FINN accelerator streams them). For
 //! every network:
 //!
@@ -23,8 +24,9 @@
 //!   streamlined outputs bit for bit (integer products are exact in any summation order).
 //!
 //! The IR before and after each pass on the 1/1- and 2/2-bit CNVs (the first shows
-//! `bipolar-to-xnor` at work) and on the MobileNet-style stack is an insta snapshot (the
-//! book's Streamlining chapter shows the 2/2-bit one).
+//! `bipolar-to-xnor` at work), on the MobileNet-style stack and on the residual block (the
+//! scale moved past the fork and the join, the transposes past the join) is an insta
+//! snapshot (the book's Streamlining chapter shows the 2/2-bit one).
 
 use std::path::Path;
 use trellis_frontend::{ImportOptions, load_file};
@@ -109,7 +111,7 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
     qonnx_cases(&["networks", dir.to_str().unwrap()]);
     let names: Vec<String> =
         serde_json::from_str(&std::fs::read_to_string(dir.join("networks.json")).unwrap()).unwrap();
-    assert_eq!(names.len(), 5);
+    assert_eq!(names.len(), 6);
     let mut streamlined = Vec::new();
     for name in &names {
         let mut g = import(&dir, name);
@@ -121,7 +123,7 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
         PassManager::new(trellis_passes::streamline::streamline())
             .run(&mut g, &mut record)
             .unwrap_or_else(|e| panic!("{name}: {e}"));
-        if ["cnv_w1a1", "cnv_w2a2", "mobilenet_w4a4"].contains(&name.as_str()) {
+        if ["cnv_w1a1", "cnv_w2a2", "mobilenet_w4a4", "resnet_w4a4"].contains(&name.as_str()) {
             insta::assert_snapshot!(format!("streamline_{name}"), record.0);
         }
         let mut kinds = std::collections::BTreeMap::new();
@@ -152,10 +154,23 @@ fn streamlined_networks_compute_what_qonnx_computes_on_the_originals() {
         }
         let count = |k: &str| kinds.get(k).copied().unwrap_or(0);
         // one per convolution but a pointwise one (its MatMul reads the pixels): the CNVs'
-        // three, the ReLU net's two, and the MobileNet's first and depthwise ones plus its
-        // average pool (a depthwise sum)
+        // three, the ReLU net's two, the MobileNet's first and depthwise ones plus its
+        // average pool (a depthwise sum), the residual block's stem and two
         let im2col = if name == "relu_w4a4" { 2 } else { 3 };
         assert_eq!(count("Im2Col"), im2col, "{name}: {kinds:?}");
+        // the residual join adds two integer streams; every other Binary is the float tail
+        let joins = g
+            .topo_order()
+            .unwrap()
+            .into_iter()
+            .filter(|&n| {
+                let node = g.node(n);
+                node.op == Op::Binary(trellis_ir::BinaryOp::Add)
+                    && node.inputs.iter().all(|&i| g.const_of(i).is_none())
+            })
+            .count();
+        let want_joins = usize::from(name == "resnet_w4a4");
+        assert_eq!(joins, want_joins, "{name}: {kinds:?}");
         // the layout transposes cancel but for the one after the input's threshold
         assert_eq!(count("Transpose"), 1, "{name}: {kinds:?}");
         // bipolar × bipolar products become XNOR-popcount (the first layer reads the 8-bit

@@ -9,7 +9,11 @@
 //! `MaxPoolNHWC` a depthwise sliding window and a `Pool_hls`, a `GlobalAccPool` a
 //! `GlobalAccPool_hls`, any other multi-threshold a `Thresholding_rtl` (its threshold type
 //! minimised from its values, as FINN's `minimize_weight_bit_width` does), the `TopK` a
-//! `LabelSelect_hls`, and a flatten of a 1 × 1 map nothing. The layout transpose in front of the first layer stays on the host (as FINN
+//! `LabelSelect_hls`, an `Add` of two integer streams (a residual join) an
+//! `ElementwiseAdd_hls`, and a flatten of a 1 × 1 map nothing; a stream read by several
+//! layers (a residual fork) gets a `DuplicateStreams_hls` after its producer, as FINN's
+//! `InferDuplicateStreamsLayer` inserts one. The layers form a graph: each names the
+//! streams it reads. The layout transpose in front of the first layer stays on the host (as FINN
 //! leaves the first `Transpose`), and so does float work after the last integer layer (a
 //! logit scale and bias, as FINN leaves unmapped nodes at the end). Names are FINN's: op type and a counter per op type in
 //! stream order (`MVAU_hls_3`). Data types follow FINN's bit-width minimisation (weights
@@ -20,15 +24,15 @@
 //! the interpreter does; anything the accelerator has no layer for is refused, named.
 
 use super::types::FinnType;
-use std::collections::BTreeMap;
-use trellis_ir::{Graph, NodeId, Op, ValueId};
+use std::collections::{BTreeMap, HashMap};
+use trellis_ir::{BinaryOp, Graph, NodeId, Op, ValueId};
 
 /// Why a streamlined graph has no dataflow form.
 #[derive(Debug, thiserror::Error)]
 pub enum DataflowError {
     /// A node the accelerator has no layer for.
     #[error(
-        "node {node} ({op}) has no FINN hardware layer: {why}; the dataflow takes integer MatMul/XnorPopcountMatMul (+ MultiThreshold), Im2Col, MaxPoolNHWC, GlobalAccPool, MultiThreshold, a flatten of a 1x1 map and TopK"
+        "node {node} ({op}) has no FINN hardware layer: {why}; the dataflow takes integer MatMul/XnorPopcountMatMul (+ MultiThreshold), Im2Col, MaxPoolNHWC, GlobalAccPool, MultiThreshold, an Add of two integer streams, a flatten of a 1x1 map and TopK"
     )]
     Unsupported {
         /// The node.
@@ -60,6 +64,10 @@ pub struct Layer {
     pub pe: usize,
     /// Input elements consumed in parallel (MVAU, VVAU, sliding window, padding).
     pub simd: usize,
+    /// The streams it reads, in input order: the index of the layer writing each and that
+    /// layer's output port (a `DuplicateStreams` has several). Empty for the one layer
+    /// that reads the graph input.
+    pub inputs: Vec<(usize, usize)>,
 }
 
 /// Per-channel thresholds: `steps` thresholds for each of `channels` channels (one shared
@@ -193,6 +201,26 @@ pub enum Kind {
         /// Input height and width.
         dims: [usize; 2],
     },
+    /// One stream copied to `outputs` streams (a residual block's fork).
+    DuplicateStreams {
+        /// Channels.
+        channels: usize,
+        /// Vectors per frame (all but the channel axis).
+        num_input_vectors: Vec<usize>,
+        /// Copies written.
+        outputs: usize,
+    },
+    /// The elementwise sum of two integer streams of one shape (a residual join); the
+    /// first input's type is the layer's `input_dt`.
+    ElementwiseAdd {
+        /// The shape of each input and of the sum (NHWC, or `[N, C]`).
+        shape: Vec<usize>,
+        /// The second input's type.
+        rhs_dt: FinnType,
+        /// The exact range of the sums (FINN's output type, from the input types alone,
+        /// is one bit short for a signed input first and an unsigned one as wide).
+        exact: (i64, i64),
+    },
     /// The index of the largest of `labels` values (first on ties).
     LabelSelect {
         /// Classes.
@@ -214,6 +242,8 @@ impl Layer {
             Kind::Pool { .. } => "Pool_hls",
             Kind::LabelSelect { .. } => "LabelSelect_hls",
             Kind::GlobalAccPool { .. } => "GlobalAccPool_hls",
+            Kind::DuplicateStreams { .. } => "DuplicateStreams_hls",
+            Kind::ElementwiseAdd { .. } => "ElementwiseAdd_hls",
         }
     }
 
@@ -232,6 +262,8 @@ impl Layer {
             } => channels * kernel[0] * kernel[1],
             Kind::LabelSelect { labels, .. } => *labels,
             Kind::GlobalAccPool { channels, .. } => *channels,
+            Kind::DuplicateStreams { channels, .. } => *channels,
+            Kind::ElementwiseAdd { shape, .. } => *shape.last().unwrap_or(&1),
         }
     }
 
@@ -277,6 +309,24 @@ impl Layer {
             } => vec![1, out_dims[0], out_dims[1], *channels],
             Kind::LabelSelect { k, .. } => vec![1, *k],
             Kind::GlobalAccPool { channels, .. } => vec![1, 1, 1, *channels],
+            Kind::DuplicateStreams {
+                channels,
+                num_input_vectors,
+                ..
+            } => {
+                let mut s = num_input_vectors.clone();
+                s.push(*channels);
+                s
+            }
+            Kind::ElementwiseAdd { shape, .. } => shape.clone(),
+        }
+    }
+
+    /// Output streams written (one but for a `DuplicateStreams`).
+    pub fn output_ports(&self) -> usize {
+        match &self.kind {
+            Kind::DuplicateStreams { outputs, .. } => *outputs,
+            _ => 1,
         }
     }
 
@@ -289,7 +339,9 @@ impl Layer {
             Kind::Thresholding { .. }
             | Kind::Pool { .. }
             | Kind::LabelSelect { .. }
-            | Kind::GlobalAccPool { .. } => self.pe * a,
+            | Kind::GlobalAccPool { .. }
+            | Kind::DuplicateStreams { .. }
+            | Kind::ElementwiseAdd { .. } => self.pe * a,
             Kind::Swg { .. } | Kind::FmPadding { .. } => self.simd * a,
         }
     }
@@ -299,17 +351,34 @@ impl Layer {
         let o = self.output_dt.bits() as usize;
         match &self.kind {
             Kind::Mvau { .. } | Kind::Vvau { .. } | Kind::Thresholding { .. } => self.pe * o,
-            Kind::Pool { .. } | Kind::GlobalAccPool { .. } => self.pe * o,
+            Kind::Pool { .. }
+            | Kind::GlobalAccPool { .. }
+            | Kind::DuplicateStreams { .. }
+            | Kind::ElementwiseAdd { .. } => self.pe * o,
             Kind::Swg { .. } | Kind::FmPadding { .. } => self.simd * o,
             Kind::LabelSelect { .. } => o,
         }
     }
 }
 
+/// The layers reading layer `i`'s output streams: `(reader, its input slot)` per port.
+pub fn readers(layers: &[Layer], i: usize) -> Vec<Vec<(usize, usize)>> {
+    let mut r = vec![Vec::new(); layers[i].output_ports()];
+    for (j, l) in layers.iter().enumerate() {
+        for (slot, &(p, port)) in l.inputs.iter().enumerate() {
+            if p == i {
+                r[port].push((j, slot));
+            }
+        }
+    }
+    r
+}
+
 /// The accelerator: its layers in stream order, and what the host does around it.
 #[derive(Clone, Debug)]
 pub struct Dataflow {
-    /// The layers, first to last.
+    /// The layers in a topological order of their streams, the one reading the graph
+    /// input first and the one writing the graph output last.
     pub layers: Vec<Layer>,
     /// The graph input's name, shape and the permutation the host applies before the
     /// first layer (NCHW → NHWC), if any.
@@ -562,7 +631,86 @@ fn keeps_order(shape: &[usize], perm: &[usize]) -> bool {
     moved.windows(2).all(|w| w[0] < w[1])
 }
 
-/// Converts a streamlined graph (one input, one output, a chain of the layers above).
+/// FINN's type of the sum of `lhs` and `rhs` (`ElementwiseAdd._derive_out_dtype`, after
+/// UG1399): one bit more than the wider input, two when the wider is unsigned and the
+/// narrower signed; signed when either is.
+fn sum_type(lhs: FinnType, rhs: FinnType) -> FinnType {
+    let (lw, rw) = (lhs.bits(), rhs.bits());
+    let signed = lhs.signed() || rhs.signed();
+    let (wider, narrower) = if rw > lw { (rhs, lhs) } else { (lhs, rhs) };
+    let extra = if signed && !wider.signed() && narrower.signed() {
+        2
+    } else {
+        1
+    };
+    FinnType::Int {
+        bits: lw.max(rw) + extra,
+        signed,
+    }
+}
+
+/// The layers with a `DuplicateStreams` after every stream read by more than one layer
+/// (FINN's `InferDuplicateStreamsLayer`), each layer's inputs as `(layer, port)`;
+/// `reads[i]` names what layer `i` reads (`None`: the graph input, read once).
+fn with_duplicates(
+    layers: Vec<Layer>,
+    reads: &[Vec<Option<usize>>],
+    namer: &mut Namer,
+) -> Vec<Layer> {
+    let mut readers: BTreeMap<Option<usize>, usize> = BTreeMap::new();
+    for r in reads.iter().flatten() {
+        *readers.entry(*r).or_insert(0) += 1;
+    }
+    let mut out: Vec<Layer> = Vec::new();
+    // where each original stream is read from now: (layer, next port, a duplicate's ports)
+    let mut source: BTreeMap<Option<usize>, (usize, usize, bool)> = BTreeMap::new();
+    // a copy of stream `from` (shape `shape`, type `dt`) for each of its readers
+    let mut duplicate = |out: &mut Vec<Layer>, from: usize, shape: Vec<usize>, dt, src: &str| {
+        let copies = readers.get(&Some(from)).copied().unwrap_or(0);
+        if copies < 2 {
+            return None;
+        }
+        let (vectors, channels) = shape.split_at(shape.len() - 1);
+        out.push(Layer {
+            name: namer.name("DuplicateStreams_hls"),
+            source: src.to_string(),
+            kind: Kind::DuplicateStreams {
+                channels: channels[0],
+                num_input_vectors: vectors.to_vec(),
+                outputs: copies,
+            },
+            input_dt: dt,
+            output_dt: dt,
+            pe: 1,
+            simd: 1,
+            inputs: vec![(out.len() - 1, 0)],
+        });
+        Some(out.len() - 1)
+    };
+    let mut reads_of: Vec<(usize, Vec<Option<usize>>)> = Vec::new();
+    for (i, l) in layers.into_iter().enumerate() {
+        reads_of.push((out.len(), reads[i].clone()));
+        let (shape, dt, src) = (l.out_shape(), l.output_dt, l.source.clone());
+        out.push(l);
+        source.insert(Some(i), (out.len() - 1, 0, false));
+        if let Some(d) = duplicate(&mut out, i, shape, dt, &src) {
+            source.insert(Some(i), (d, 0, true));
+        }
+    }
+    for (j, rs) in reads_of {
+        let mut ins = Vec::new();
+        for r in rs {
+            if let Some((layer, port, dup)) = source.get_mut(&r) {
+                ins.push((*layer, *port));
+                *port += usize::from(*dup);
+            }
+        }
+        out[j].inputs = ins;
+    }
+    out
+}
+
+/// Converts a streamlined graph (one input, one output; forks and joins as above).
 pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
     let order = trellis_passes::order(g)?;
     let [input] = g.inputs()[..] else {
@@ -590,12 +738,19 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
     let mut host_perm = None;
     let mut host_tail = Vec::new();
     let mut done: std::collections::HashSet<NodeId> = Default::default();
+    // the layer writing each value's stream (none: the graph input's stream), and what
+    // each layer reads (a layer index, or the graph input)
+    let mut stream: HashMap<ValueId, usize> = HashMap::new();
+    let mut reads: Vec<Vec<Option<usize>>> = Vec::new();
     for (i, &n) in order.iter().enumerate() {
         if done.contains(&n) {
             continue;
         }
         let node = g.node(n);
         let x = node.inputs.first().copied();
+        let before = layers.len();
+        // values the node's last layer writes besides its own outputs (a fused threshold's)
+        let mut fused: Vec<ValueId> = Vec::new();
         match &node.op {
             Op::Transpose { perm } if i == 0 && x == Some(input) => {
                 host_perm = Some(perm.clone());
@@ -618,6 +773,47 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
             }
             Op::Transpose { perm } if keeps_order(&g.value(node.inputs[0]).ty.shape, perm) => {
                 // moves only axes of size one: the stream is unchanged
+            }
+            Op::Binary(BinaryOp::Add) if node.inputs.iter().all(|&v| g.const_of(v).is_none()) => {
+                let (a, b) = (node.inputs[0], node.inputs[1]);
+                let shape = g.value(a).ty.shape.clone();
+                if g.value(b).ty.shape != shape {
+                    return Err(unsupported(
+                        g,
+                        n,
+                        "a sum of two streams of different shapes",
+                    ));
+                }
+                let (lhs, rhs) = (dt_of(g, a), dt_of(g, b));
+                if matches!(lhs, FinnType::Float32) || matches!(rhs, FinnType::Float32) {
+                    return Err(unsupported(g, n, "a sum of streams that are not integers"));
+                }
+                let shape = match shape.len() {
+                    4 | 2 => shape.to_vec(),
+                    _ => {
+                        return Err(unsupported(
+                            g,
+                            n,
+                            "a sum of streams that are not NHWC maps or vectors",
+                        ));
+                    }
+                };
+                let exact = trellis_passes::streamline::integer_range(g, node.outputs[0])
+                    .ok_or_else(|| unsupported(g, n, "its sums are not exact integers"))?;
+                layers.push(Layer {
+                    name: namer.name("ElementwiseAdd_hls"),
+                    source: node.name.clone(),
+                    kind: Kind::ElementwiseAdd {
+                        shape,
+                        rhs_dt: rhs,
+                        exact,
+                    },
+                    input_dt: lhs,
+                    output_dt: sum_type(lhs, rhs),
+                    pe: 1,
+                    simd: 1,
+                    inputs: Vec::new(),
+                });
             }
             Op::GlobalAccPool => {
                 let [h, w, c] = spatial(g, node.inputs[0]);
@@ -643,12 +839,13 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                     output_dt: FinnType::smallest(extreme),
                     pe: 1,
                     simd: 1,
+                    inputs: Vec::new(),
                 });
             }
             Op::MultiThreshold(_) => {
                 let x = node.inputs[0];
                 // after a global sum FINN reads the type the sum's layer gives it
-                let in_dt = match layers.last() {
+                let in_dt = match stream.get(&x).map(|&p| &layers[p]) {
                     Some(l) if matches!(l.kind, Kind::GlobalAccPool { .. }) => l.output_dt,
                     _ => dt_of(g, x),
                 };
@@ -670,6 +867,7 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                     output_dt: out_dt,
                     pe: 1,
                     simd: 1,
+                    inputs: Vec::new(),
                 });
             }
             Op::Im2Col(ic) => {
@@ -692,6 +890,7 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                         output_dt: dt,
                         pe: 1,
                         simd: c,
+                        inputs: Vec::new(),
                     });
                 }
                 let out = spatial(g, node.outputs[0]);
@@ -712,6 +911,7 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                     output_dt: dt,
                     pe: 1,
                     simd: c,
+                    inputs: Vec::new(),
                 });
             }
             Op::MaxPoolNhwc(p) => {
@@ -738,6 +938,7 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                     output_dt: dt,
                     pe: 1,
                     simd: c,
+                    inputs: Vec::new(),
                 });
                 layers.push(Layer {
                     name: namer.name("Pool_hls"),
@@ -751,6 +952,7 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                     output_dt: dt,
                     pe: c,
                     simd: 1,
+                    inputs: Vec::new(),
                 });
             }
             Op::MatMul | Op::XnorPopcountMatMul => {
@@ -829,14 +1031,11 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                     thresholds = Some(t);
                     out_dt = odt;
                     done.insert(c);
+                    fused.extend(g.node(c).outputs.iter().copied());
                 } else {
+                    // (the last layer's is widened to whole bytes below)
                     thresholds = None;
-                    let last = g.uses(node.outputs[0]).is_empty();
-                    out_dt = if last {
-                        acc_dt.round_up_to_bytes()
-                    } else {
-                        acc_dt
-                    };
+                    out_dt = acc_dt;
                 }
                 let source = node.name.clone();
                 let exact = trellis_passes::streamline::integer_range(g, node.outputs[0])
@@ -889,6 +1088,7 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                         output_dt: out_dt,
                         pe: mh,
                         simd: 1,
+                        inputs: Vec::new(),
                     });
                 } else {
                     layers.push(Layer {
@@ -913,6 +1113,7 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                         output_dt: out_dt,
                         pe: 1,
                         simd: 1,
+                        inputs: Vec::new(),
                     });
                 }
             }
@@ -935,6 +1136,7 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                     output_dt: FinnType::smallest(labels as i64 - 1),
                     pe: 1,
                     simd: 1,
+                    inputs: Vec::new(),
                 });
             }
             _ => {
@@ -955,18 +1157,92 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
                 break;
             }
         }
+        if layers.len() == before {
+            // a pass-through: the output is the input's stream
+            if let Some(&p) = x.and_then(|x| stream.get(&x)) {
+                for &o in &node.outputs {
+                    stream.insert(o, p);
+                }
+            }
+            continue;
+        }
+        // the node's layers form a chain: the first reads the node's streams
+        let data = if matches!(node.op, Op::Binary(_)) {
+            node.inputs.clone()
+        } else {
+            vec![node.inputs[0]]
+        };
+        for k in before..layers.len() {
+            reads.push(if k == before {
+                data.iter().map(|v| stream.get(v).copied()).collect()
+            } else {
+                vec![Some(k - 1)]
+            });
+        }
+        for &o in node.outputs.iter().chain(&fused) {
+            stream.insert(o, layers.len() - 1);
+        }
+    }
+    if reads.iter().flatten().filter(|r| r.is_none()).count() > 1 {
+        return Err(DataflowError::Unsupported {
+            node: g.value(input).name.clone(),
+            op: "graph input".into(),
+            why: "it is read by more than one layer (fork it after a first layer)".into(),
+        });
+    }
+    let mut layers = with_duplicates(layers, &reads, &mut namer);
+    // the accelerator's output leaves in whole bytes: a last matrix unit without
+    // thresholds has its accumulator, and so its output, rounded up to a multiple of 8
+    // bits (FINN's minimize_accumulator_width for a node without successors)
+    if let Some(l) = layers.last_mut()
+        && let Kind::Mvau {
+            acc_dt,
+            thresholds: None,
+            ..
+        }
+        | Kind::Vvau {
+            acc_dt,
+            thresholds: None,
+            ..
+        } = &mut l.kind
+    {
+        *acc_dt = acc_dt.round_up_to_bytes();
+        l.output_dt = *acc_dt;
     }
     // each layer reads the type its producer writes (a last matrix unit's accumulator
     // type is FINN's, wider than the graph's exact range); pass-through layers keep it
-    for i in 1..layers.len() {
-        let dt = layers[i - 1].output_dt;
+    for i in 0..layers.len() {
+        let dts: Vec<FinnType> = layers[i]
+            .inputs
+            .iter()
+            .map(|&(p, _)| layers[p].output_dt)
+            .collect();
         let l = &mut layers[i];
-        l.input_dt = dt;
-        if matches!(
-            l.kind,
-            Kind::Swg { .. } | Kind::FmPadding { .. } | Kind::Pool { .. }
-        ) {
-            l.output_dt = dt;
+        if let Some(&dt) = dts.first() {
+            l.input_dt = dt;
+        }
+        match &mut l.kind {
+            Kind::Swg { .. }
+            | Kind::FmPadding { .. }
+            | Kind::Pool { .. }
+            | Kind::DuplicateStreams { .. } => l.output_dt = l.input_dt,
+            Kind::ElementwiseAdd { rhs_dt, .. } => {
+                if let Some(&dt) = dts.get(1) {
+                    *rhs_dt = dt;
+                }
+                l.output_dt = sum_type(l.input_dt, *rhs_dt);
+            }
+            _ => {}
+        }
+    }
+    // one sink: every stream but the last layer's is read
+    for i in 0..layers.len().saturating_sub(1) {
+        if readers(&layers, i).iter().any(Vec::is_empty) {
+            return Err(DataflowError::Unsupported {
+                node: layers[i].source.clone(),
+                op: layers[i].op_type().into(),
+                why: "its output leaves the accelerator before the end (a dataflow streams one output)".into(),
+            });
         }
     }
     if layers.is_empty() {
@@ -989,4 +1265,34 @@ pub fn convert_to_hw(g: &Graph) -> Result<Dataflow, DataflowError> {
         ),
         host_tail,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{FinnType, sum_type};
+
+    fn int(bits: u32, signed: bool) -> FinnType {
+        FinnType::Int { bits, signed }
+    }
+
+    /// FINN's `ElementwiseAdd._derive_out_dtype` (finn-plus 1.6.1): one bit more than the
+    /// wider input, two when the wider is unsigned and the narrower signed.
+    #[test]
+    fn sums_are_typed_as_finn_types_them() {
+        let cases = [
+            ((4, false), (4, true), "INT6"),
+            ((4, false), (4, false), "UINT5"),
+            ((8, true), (4, false), "INT9"),
+            ((8, false), (4, true), "INT10"),
+            ((4, true), (8, false), "INT10"),
+            ((3, true), (5, true), "INT6"),
+        ];
+        for ((a, sa), (b, sb), want) in cases {
+            assert_eq!(
+                sum_type(int(a, sa), int(b, sb)).name(),
+                want,
+                "{a} {sa} + {b} {sb}"
+            );
+        }
+    }
 }

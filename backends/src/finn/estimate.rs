@@ -103,6 +103,16 @@ pub fn cycles(l: &Layer) -> u64 {
             let folds = (channels / l.pe) as f64;
             (dims[0] * dims[1]) as f64 * folds + folds
         }
+        // one folded vector per cycle (the folded output shape but its PE axis)
+        Kind::DuplicateStreams {
+            channels,
+            num_input_vectors,
+            ..
+        } => (num_input_vectors.iter().product::<usize>() * (channels / l.pe)) as f64,
+        Kind::ElementwiseAdd { shape, .. } => {
+            let (vectors, c) = shape.split_at(shape.len() - 1);
+            (vectors.iter().product::<usize>() * (c[0] / l.pe)) as f64
+        }
     };
     c as u64
 }
@@ -446,7 +456,10 @@ pub fn resources(l: &Layer) -> Resources {
         Kind::FmPadding { .. }
         | Kind::Pool { .. }
         | Kind::LabelSelect { .. }
-        | Kind::GlobalAccPool { .. } => Resources::default(),
+        | Kind::GlobalAccPool { .. }
+        | Kind::DuplicateStreams { .. } => Resources::default(),
+        // FINN counts only the memory of a constant operand, and both are streams here
+        Kind::ElementwiseAdd { .. } => Resources::default(),
     }
 }
 
@@ -464,11 +477,20 @@ pub fn estimate(
     let mut cyc = BTreeMap::new();
     let mut res = BTreeMap::new();
     let mut total = Resources::default();
-    let (mut critical, mut max, mut max_name) = (0u64, 0u64, String::new());
+    let (mut max, mut max_name) = (0u64, String::new());
+    // FINN's dataflow_performance: a layer's latency is its cycles after the slowest of
+    // its inputs' (the layers are in topological order)
+    let mut at_output: Vec<u64> = Vec::with_capacity(layers.len());
     for l in layers {
         let c = cycles(l);
         let r = resources(l);
-        critical += c;
+        let before = l
+            .inputs
+            .iter()
+            .map(|&(p, _)| at_output[p])
+            .max()
+            .unwrap_or(0);
+        at_output.push(before + c);
         if c > max {
             max = c;
             max_name = l.name.clone();
@@ -477,6 +499,7 @@ pub fn estimate(
         cyc.insert(l.name.clone(), c);
         res.insert(l.name.clone(), r);
     }
+    let critical = at_output.iter().copied().max().unwrap_or(0);
     let perf = NetworkPerformance {
         critical_path_cycles: critical,
         max_cycles: max,

@@ -9,7 +9,7 @@
 //! gets the layer's PE as its SIMD). Without a frame-rate target, the fastest folding
 //! whose estimated resources fit the board is searched for.
 
-use super::dataflow::{Kind, Layer};
+use super::dataflow::{Kind, Layer, readers};
 use super::estimate;
 use serde_json::{Map, Value};
 
@@ -141,7 +141,11 @@ pub fn check(layers: &[Layer]) -> Result<(), FoldingError> {
             }
             Kind::Swg { ifm_ch, .. } => {
                 div("IFMChannels", *ifm_ch, "SIMD", simd)?;
-                if let Some(next) = layers.get(i + 1)
+                let reader = readers(layers, i)
+                    .concat()
+                    .first()
+                    .map(|&(r, _)| &layers[r]);
+                if let Some(next) = reader
                     && matches!(next.kind, Kind::Vvau { .. } | Kind::Pool { .. })
                     && next.pe != simd
                 {
@@ -157,7 +161,12 @@ pub fn check(layers: &[Layer]) -> Result<(), FoldingError> {
             Kind::FmPadding { channels, .. } => div("NumChannels", *channels, "SIMD", simd)?,
             Kind::Pool { channels, .. } => div("Channels", *channels, "PE", pe)?,
             Kind::LabelSelect { labels, .. } => div("Labels", *labels, "PE", pe)?,
-            Kind::GlobalAccPool { channels, .. } => div("NumChannels", *channels, "PE", pe)?,
+            Kind::GlobalAccPool { channels, .. } | Kind::DuplicateStreams { channels, .. } => {
+                div("NumChannels", *channels, "PE", pe)?
+            }
+            Kind::ElementwiseAdd { shape, .. } => {
+                div("the channels", *shape.last().unwrap_or(&1), "PE", pe)?
+            }
         }
         for (what, w) in [
             ("input", l.instream_width()),
@@ -209,7 +218,9 @@ fn attrs(l: &Layer) -> Map<String, Value> {
         Kind::Thresholding { .. }
         | Kind::Pool { .. }
         | Kind::LabelSelect { .. }
-        | Kind::GlobalAccPool { .. } => put("PE", l.pe.into()),
+        | Kind::GlobalAccPool { .. }
+        | Kind::DuplicateStreams { .. }
+        | Kind::ElementwiseAdd { .. } => put("PE", l.pe.into()),
     }
     m
 }
@@ -399,8 +410,12 @@ pub fn fold_for_cycles(layers: &mut [Layer], target: u64) -> Vec<String> {
                 let c = *labels;
                 fold_attr(l, c, true, &meets);
             }
-            Kind::GlobalAccPool { channels, .. } => {
+            Kind::GlobalAccPool { channels, .. } | Kind::DuplicateStreams { channels, .. } => {
                 let c = *channels;
+                fold_attr(l, c, true, &meets);
+            }
+            Kind::ElementwiseAdd { shape, .. } => {
+                let c = *shape.last().unwrap_or(&1);
                 fold_attr(l, c, true, &meets);
             }
             Kind::Vvau {
@@ -421,15 +436,16 @@ pub fn fold_for_cycles(layers: &mut [Layer], target: u64) -> Vec<String> {
                 // the sliding window in front takes this PE as its SIMD, raised until it
                 // meets the target too
                 let mut pe = layers[i].pe;
-                if i > 0 && matches!(layers[i - 1].kind, Kind::Swg { .. }) {
-                    layers[i - 1].simd = pe;
-                    if estimate::cycles(&layers[i - 1]) > target {
+                let window = layers[i].inputs.first().map(|&(p, _)| p);
+                if let Some(w) = window.filter(|&w| matches!(layers[w].kind, Kind::Swg { .. })) {
+                    layers[w].simd = pe;
+                    if estimate::cycles(&layers[w]) > target {
                         let start = pe;
                         for d in divisors(c).filter(|&d| d > start) {
                             pe = d;
                             layers[i].pe = pe;
-                            layers[i - 1].simd = pe;
-                            if estimate::cycles(&layers[i - 1]) <= target {
+                            layers[w].simd = pe;
+                            if estimate::cycles(&layers[w]) <= target {
                                 break;
                             }
                         }

@@ -68,16 +68,28 @@ pub fn write(df: &Dataflow, producer_version: &str) -> Vec<u8> {
     let mut nodes = Vec::new();
     let mut inits = Vec::new();
     let mut infos = Vec::new();
-    let mut prev = "global_in".to_string();
-    let input = value_info(&prev, &stream_shape);
+    let input = value_info("global_in", &stream_shape);
     let mut output = input.clone();
+    // each layer's output tensors, one per port
+    let outs: Vec<Vec<String>> = df
+        .layers
+        .iter()
+        .enumerate()
+        .map(|(i, l)| match l.output_ports() {
+            _ if i + 1 == df.layers.len() => vec!["global_out".to_string()],
+            1 => vec![format!("{}_out", l.name)],
+            n => (0..n).map(|k| format!("{}_out{k}", l.name)).collect(),
+        })
+        .collect();
     for (i, l) in df.layers.iter().enumerate() {
-        let out = if i + 1 == df.layers.len() {
-            "global_out".to_string()
+        let mut inputs: Vec<String> = if l.inputs.is_empty() {
+            vec!["global_in".to_string()]
         } else {
-            format!("{}_out", l.name)
+            l.inputs
+                .iter()
+                .map(|&(p, port)| outs[p][port].clone())
+                .collect()
         };
-        let mut inputs = vec![prev.clone()];
         let (idt, odt) = (l.input_dt.name(), l.output_dt.name());
         let mut a = vec![attr_s("backend", "fpgadataflow")];
         match &l.kind {
@@ -248,6 +260,28 @@ pub fn write(df: &Dataflow, producer_version: &str) -> Vec<u8> {
                 attr_s("inputDataType", &idt),
                 attr_ints("numInputVectors", &[1, dims[0], dims[1]]),
             ]),
+            Kind::DuplicateStreams {
+                channels,
+                num_input_vectors,
+                outputs,
+            } => a.extend([
+                attr_i("NumChannels", *channels as i64),
+                attr_i("PE", l.pe as i64),
+                attr_i("NumOutputStreams", *outputs as i64),
+                attr_s("inputDataType", &idt),
+                attr_ints("numInputVectors", num_input_vectors),
+            ]),
+            Kind::ElementwiseAdd { shape, rhs_dt, .. } => a.extend([
+                attr_s("lhs_dtype", &idt),
+                attr_s("rhs_dtype", &rhs_dt.name()),
+                attr_s("out_dtype", &odt),
+                attr_ints("lhs_shape", shape),
+                attr_ints("rhs_shape", shape),
+                attr_ints("out_shape", shape),
+                attr_s("lhs_style", "input"),
+                attr_s("rhs_style", "input"),
+                attr_i("PE", l.pe as i64),
+            ]),
         }
         let style = if l.op_type().ends_with("_rtl") {
             "rtl"
@@ -256,20 +290,21 @@ pub fn write(df: &Dataflow, producer_version: &str) -> Vec<u8> {
         };
         nodes.push(pb::NodeProto {
             input: inputs,
-            output: vec![out.clone()],
+            output: outs[i].clone(),
             name: l.name.clone(),
             op_type: l.op_type().into(),
             domain: format!("finn.custom_op.fpgadataflow.{style}"),
             attribute: a,
             ..Default::default()
         });
-        let info = value_info(&out, &l.out_shape());
-        if i + 1 == df.layers.len() {
-            output = info;
-        } else {
-            infos.push(info);
+        for out in &outs[i] {
+            let info = value_info(out, &l.out_shape());
+            if i + 1 == df.layers.len() {
+                output = info;
+            } else {
+                infos.push(info);
+            }
         }
-        prev = out;
     }
     let model = pb::ModelProto {
         ir_version: 8,

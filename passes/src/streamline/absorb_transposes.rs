@@ -6,12 +6,13 @@
 //! NHWC order (FINN's `AbsorbTransposeIntoMultiThreshold`, `AbsorbConsecutiveTransposes`
 //! and the CNV-to-FC flatten); and a transpose that moves only axes of size one (a 1 × 1
 //! map to NCHW) in front of a reshape is dropped, the reshape reading the same elements in
-//! the same order (so a flatten between two hardware layers is one FINN removes). Runs
-//! until nothing changes. Numerics: exact.
+//! the same order (so a flatten between two hardware layers is one FINN removes); and an
+//! `Add` of two values transposed alike (a residual join) adds them before the transpose
+//! (FINN's `MoveTransposePastJoinAdd`). Runs until nothing changes. Numerics: exact.
 
 use super::{append, constant, edit_error, only_reader, rewrite_until_fixed};
 use crate::{Pass, PassError};
-use trellis_ir::{Graph, NodeId, Op, Tensor};
+use trellis_ir::{BinaryOp, Graph, NodeId, Op, Tensor};
 
 const PASS: &str = "absorb-transposes";
 
@@ -28,7 +29,8 @@ impl Pass for AbsorbTransposes {
             Ok(past_threshold(g, n)?
                 || consecutive(g, n)?
                 || into_flatten(g, n)?
-                || before_reshape(g, n)?)
+                || before_reshape(g, n)?
+                || past_join(g, n)?)
         })
     }
 }
@@ -196,5 +198,55 @@ fn into_flatten(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
     g.set_input(r, 0, node.inputs[0]);
     g.remove_node(n)
         .map_err(|e| edit_error(PASS, &node.name, e))?;
+    Ok(true)
+}
+
+/// `Add(T(x), T(y))` → `T(Add(x, y))` for one permutation `T`.
+fn past_join(g: &mut Graph, n: NodeId) -> Result<bool, PassError> {
+    let node = g.node(n).clone();
+    if node.op != Op::Binary(BinaryOp::Add) || node.inputs.len() != 2 {
+        return Ok(false);
+    }
+    let Some(ts) = node
+        .inputs
+        .iter()
+        .map(|&v| g.producer(v).filter(|&p| perm_of(g, p).is_some()))
+        .collect::<Option<Vec<NodeId>>>()
+    else {
+        return Ok(false);
+    };
+    let perm = perm_of(g, ts[0]).expect("a transpose");
+    let (x, y) = (g.node(ts[0]).inputs[0], g.node(ts[1]).inputs[0]);
+    if perm_of(g, ts[1]).as_ref() != Some(&perm) || g.value(x).ty.shape != g.value(y).ty.shape {
+        return Ok(false);
+    }
+    let out = node.outputs[0];
+    let base = g.value(out).name.clone();
+    let quant = g.value(out).quant.clone();
+    let sum = append(
+        g,
+        PASS,
+        &format!("{base}.before_transpose"),
+        Op::Binary(BinaryOp::Add),
+        vec![x, y],
+    )?;
+    g.value_mut(sum).quant = quant.clone();
+    let t = append(
+        g,
+        PASS,
+        &format!("{base}.transposed"),
+        Op::Transpose { perm },
+        vec![sum],
+    )?;
+    g.value_mut(t).quant = quant;
+    g.replace_uses(out, t);
+    g.remove_node(n)
+        .map_err(|e| edit_error(PASS, &node.name, e))?;
+    for p in ts {
+        if g.contains_node(p) && g.use_count(g.node(p).outputs[0]) == 0 {
+            let name = g.node(p).name.clone();
+            g.remove_node(p).map_err(|e| edit_error(PASS, &name, e))?;
+        }
+    }
     Ok(true)
 }

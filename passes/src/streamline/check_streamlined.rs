@@ -1,5 +1,5 @@
 //! `check-streamlined`: the streamlined graph may hold only multi-thresholds, products of
-//! integers with integer weights, pools and reshapes of integers, and — after the last
+//! integers with integer weights, pools, reshapes and sums of integers, and — after the last
 //! product — a tail of constant `Mul`/`Add`/`Sub`/`Div` that reaches only graph outputs
 //! (a classifier's scale). Any other node is float work streamlining could not absorb:
 //! the pass fails naming the first, its op, and why, so that the model can be changed (a
@@ -60,6 +60,7 @@ impl Pass for CheckStreamlined {
                 Op::Conv(_) | Op::MatMul | Op::Reduce { .. } => (!ranges.contains_key(&node.outputs[0])).then_some(
                     "multiplies values that are not integers (a missing activation or weight quantiser in front of it, or partial sums beyond 2^24)",
                 ),
+                Op::Binary(BinaryOp::Add) if ranges.contains_key(&node.outputs[0]) => None,
                 _ if tail.contains(&n) => None,
                 _ => Some("is float work that neither thresholds nor integer products absorb"),
             };

@@ -274,8 +274,8 @@ pub(crate) const EXACT: i64 = 1 << 24;
 /// The range of integers value `v` holds, when it provably holds integers that f32
 /// represents exactly: an input or constant annotated with an integer type, a
 /// `MultiThreshold` with integer scale and bias, a convolution or matrix product of such
-/// a value with annotated integer weights (every partial sum within ±2^24), and pools,
-/// reshapes and transposes of one.
+/// a value with annotated integer weights (every partial sum within ±2^24), pools,
+/// reshapes and transposes of one, and the sum of two (a residual add).
 ///
 /// Each call walks back to the graph's inputs; [`integer_ranges`] gives every value's
 /// range in one pass.
@@ -344,6 +344,16 @@ fn range_from(
             }
         }
         Op::XnorPopcountMatMul => Some((0, g.value(node.inputs[1]).ty.shape[0] as i64)),
+        // two integer streams joined (a residual add)
+        Op::Binary(BinaryOp::Add)
+            if node.inputs.iter().all(|&i| g.const_of(i).is_none())
+                && g.value(node.inputs[0]).ty.shape == g.value(node.inputs[1]).ty.shape =>
+        {
+            let (a, b) = input(node.inputs[0])?;
+            let (c, d) = input(node.inputs[1])?;
+            let (lo, hi) = (a + c, b + d);
+            (lo.abs().max(hi.abs()) <= EXACT).then_some((lo, hi))
+        }
         // a sum of `count` integers of a..=b
         Op::GlobalAccPool
         | Op::Reduce {

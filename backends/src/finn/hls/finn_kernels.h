@@ -409,6 +409,41 @@ void label_select(hls::stream<ap_uint<PE * B> > &in, hls::stream<ap_uint<O> > &o
   out.write(ap_uint<O>(index));
 }
 
+// A residual block's fork: every word of the input written to each of N streams (FINN's
+// DuplicateStreams); `words` words per frame.
+template <unsigned N, unsigned W>
+void duplicate_streams(hls::stream<ap_uint<W> > &in, hls::stream<ap_uint<W> > out[N],
+                       unsigned words) {
+  for (unsigned i = 0; i < words; i++) {
+#pragma HLS PIPELINE II = 1
+    const ap_uint<W> x = in.read();
+    for (unsigned k = 0; k < N; k++) {
+#pragma HLS UNROLL
+      out[k].write(x);
+    }
+  }
+}
+
+// A residual join: the lane-wise sum of two integer streams of PE lanes (FINN's
+// ElementwiseAdd), A and B bits in, O bits out (wide enough for every sum); `words` words
+// per frame.
+template <unsigned PE, unsigned A, bool AS, unsigned B, bool BS, unsigned O>
+void add_streams(hls::stream<ap_uint<PE * A> > &lhs, hls::stream<ap_uint<PE * B> > &rhs,
+                 hls::stream<ap_uint<PE * O> > &out, unsigned words) {
+  for (unsigned i = 0; i < words; i++) {
+#pragma HLS PIPELINE II = 1
+    const ap_uint<PE * A> x = lhs.read();
+    const ap_uint<PE * B> y = rhs.read();
+    ap_uint<PE * O> word = 0;
+    for (unsigned pe = 0; pe < PE; pe++) {
+#pragma HLS UNROLL
+      const ap_int<O + 1> sum = ap_int<O + 1>(lane<A, AS>(x, pe)) + ap_int<O + 1>(lane<B, BS>(y, pe));
+      set_lane<O>(word, pe, sum);
+    }
+    out.write(word);
+  }
+}
+
 // A data-width converter: `words` words of IN bits re-cut into words of OUT bits, the bits
 // in order (lane order is kept: both sides pack lanes from the least significant bit).
 template <unsigned IN, unsigned OUT>
