@@ -155,29 +155,70 @@ pub struct DetectionRun {
     pub images: Vec<(Vec<GroundTruth>, Vec<Detection>)>,
 }
 
+/// One inference: the model's inputs to its outputs. It may be called from several
+/// threads at once (`evaluate` runs images in parallel).
+pub type Infer<'a> = dyn Fn(Vec<Tensor>) -> Result<Vec<Tensor>> + Sync + 'a;
+
+/// `work(i)` for every `i < n`, in parallel on the current thread pool when `parallel`,
+/// results in index order, ticking `progress` as each finishes. On failure the error of
+/// the smallest failing index (whatever the thread count: items past a known failure are
+/// skipped, those before it still run).
+fn for_each_item<T: Send>(
+    n: usize,
+    parallel: bool,
+    progress: &dyn Progress,
+    work: &(dyn Fn(usize) -> Result<T> + Sync),
+) -> Result<Vec<T>> {
+    use rayon::prelude::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let done = AtomicUsize::new(0);
+    let first_failure = AtomicUsize::new(usize::MAX);
+    let run = |i: usize| -> Option<Result<T>> {
+        if i > first_failure.load(Ordering::Relaxed) {
+            return None;
+        }
+        let r = work(i);
+        if r.is_err() {
+            first_failure.fetch_min(i, Ordering::Relaxed);
+        }
+        progress.tick(done.fetch_add(1, Ordering::Relaxed) + 1);
+        Some(r)
+    };
+    let results: Vec<Option<Result<T>>> = if parallel {
+        (0..n).into_par_iter().map(run).collect()
+    } else {
+        (0..n).map(run).collect()
+    };
+    results.into_iter().flatten().collect()
+}
+
 /// Runs `infer` over a dataset and returns the metrics as JSON (the model card's keys:
 /// `map50`, `ap50`, `threshold`, `precision`, `recall`, `f1`, `tp`, `fp`, `fn`, `images`
 /// for detection; `accuracy`, `balanced_accuracy`, `macro_f1`, `confusion`, `images` for
-/// classification) and, for detection, the per-image results.
+/// classification) and, for detection, the per-image results. With `parallel`, images are
+/// decoded, preprocessed, run and decoded on every thread of the current pool at once
+/// (the results, merged in input order, are the same as one at a time); without, one
+/// after another, so that `infer` sees the inputs in order.
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     card: &Value,
     spec: &PreprocessSpec,
     data: &Dataset,
     output_names: &[String],
-    infer: &mut dyn FnMut(Vec<Tensor>) -> Result<Vec<Tensor>>,
+    infer: &Infer<'_>,
+    parallel: bool,
     threshold: Option<f64>,
     label: &str,
     progress: &dyn Progress,
 ) -> Result<(Value, Option<DetectionRun>)> {
     let shape = spec.shape();
     progress.start(label, data.len());
-    let bar = progress;
     match data {
         Dataset::Classification(items) => {
             let names = classes(card)?;
-            let mut confusion = vec![vec![0usize; names.len()]; names.len()];
             let out_spec = card.get("output");
-            for (i, (path, truth)) in items.iter().enumerate() {
+            let predict = |i: usize| -> Result<(usize, usize)> {
+                let (path, truth) = &items[i];
                 let img = preprocess::load_image(path).map_err(|e| bad(e.to_string()))?;
                 let outs = infer(vec![Tensor::from_f32(shape.clone(), spec.tensor(&img))])?;
                 let y = outs
@@ -213,8 +254,11 @@ pub fn evaluate(
                         names.len()
                     )));
                 }
-                confusion[*truth][pred] += 1;
-                bar.tick(i + 1);
+                Ok((*truth, pred))
+            };
+            let mut confusion = vec![vec![0usize; names.len()]; names.len()];
+            for (truth, pred) in for_each_item(items.len(), parallel, progress, &predict)? {
+                confusion[truth][pred] += 1;
             }
             let c = metrics::classification(confusion);
             Ok((
@@ -236,8 +280,8 @@ pub fn evaluate(
                     .ok_or_else(|| bad("the model card has no decoding"))?,
             )
             .map_err(|e| bad(format!("card.json decoding: {e}")))?;
-            let mut images = Vec::new();
-            for (i, (path, ann)) in items.iter().enumerate() {
+            let detect = |i: usize| -> Result<(Vec<GroundTruth>, Vec<Detection>)> {
+                let (path, ann) = &items[i];
                 let gts = metrics::read_voc(ann).map_err(|e| bad(e.to_string()))?;
                 let img = preprocess::load_image(path).map_err(|e| bad(e.to_string()))?;
                 // The whole image, or each tile (decoded in tile pixels, then mapped back
@@ -290,9 +334,9 @@ pub fn evaluate(
                         bbox: d.bbox,
                     })
                     .collect();
-                images.push((gts, dets));
-                bar.tick(i + 1);
-            }
+                Ok((gts, dets))
+            };
+            let images = for_each_item(items.len(), parallel, progress, &detect)?;
             let run = DetectionRun { images };
             let (summary, _, _) = detection_summary(&run, threshold);
             Ok((summary, Some(run)))
@@ -516,7 +560,8 @@ pub fn score(
         spec,
         data,
         &names,
-        &mut |x| runner.infer(x),
+        &|x| runner.infer(x),
+        true,
         Some(default_threshold(card)),
         &format!("eval {label}"),
         progress,
@@ -740,16 +785,19 @@ pub fn eval(
         external = Runner::float("external", &fp32);
         runners = vec![&external];
     }
+    // inputs dumped or outputs read by index need the inferences in order
+    let parallel = job.dump_inputs.is_none() && job.outputs_from.is_none();
+    let mut throughput = serde_json::Map::new();
     for r in runners {
-        let mut k = 0usize;
+        let k = std::sync::atomic::AtomicUsize::new(0);
+        let started = std::time::Instant::now();
         let (m, det) = evaluate(
             &card,
             &spec,
             &data,
             &names,
-            &mut |x| {
-                let idx = k;
-                k += 1;
+            &|x| {
+                let idx = k.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 if let (Some(d), Some(t)) = (&job.dump_inputs, x.first())
                     && std::ptr::eq(r, &target)
                 {
@@ -770,10 +818,20 @@ pub fn eval(
                     None => r.infer(x),
                 }
             },
+            parallel,
             threshold,
             &format!("eval {}", r.label),
             progress,
         )?;
+        let seconds = started.elapsed().as_secs_f64();
+        throughput.insert(
+            r.label.clone(),
+            json!({
+                "seconds": seconds,
+                "images_per_s": data.len() as f64 / seconds.max(1e-9),
+                "inferences_per_s": k.into_inner() as f64 / seconds.max(1e-9),
+            }),
+        );
         results.push((r.label.clone(), m, det));
     }
     // Detection: headline metrics at the chosen threshold; curves.
@@ -833,6 +891,8 @@ pub fn eval(
         doc["drop"] = drops(&doc["metrics"]["fp32"], &doc["metrics"][&target.label]);
     }
     files.push(("metrics.json".into(), crate::quantize::pretty(&doc)?));
+    // timings go to the terminal and --json only: the written metrics stay the same bytes
+    doc["throughput"] = Value::Object(throughput);
     if !pr_series.is_empty() {
         let plot = |title: &str,
                     x: &str,
@@ -964,6 +1024,23 @@ pub fn render(doc: &Value) -> String {
     }
     if let Some(c) = m.values().next().and_then(|v| v.get("confusion")) {
         let _ = writeln!(s, "\n  confusion (rows truth, columns predicted): {c}");
+    }
+    if let Some(t) = doc.get("throughput").and_then(Value::as_object) {
+        let parts: Vec<String> = cols
+            .iter()
+            .filter_map(|c| t.get(*c).map(|v| (c, v)))
+            .map(|(c, v)| {
+                format!(
+                    "{c} {:.1} images/s ({:.1} inferences/s, {:.2} s)",
+                    v["images_per_s"].as_f64().unwrap_or(0.0),
+                    v["inferences_per_s"].as_f64().unwrap_or(0.0),
+                    v["seconds"].as_f64().unwrap_or(0.0)
+                )
+            })
+            .collect();
+        if !parts.is_empty() {
+            let _ = writeln!(s, "\n  throughput: {}", parts.join("; "));
+        }
     }
     s
 }

@@ -616,25 +616,28 @@ fn eval_drop(
         spec,
         &dataset,
         &names,
-        &mut |x| trellis_interp::run(g, &x).map_err(|e| bad(format!("FP32 run: {e}"))),
+        &|x| trellis_interp::run(g, &x).map_err(|e| bad(format!("FP32 run: {e}"))),
+        true,
         Some(threshold),
         "eval fp32",
         progress,
     )?;
     let prepared = scheme.prepare(qg);
+    let weights = trellis_interp::quant::WeightCache::default();
     let (qm, _) = crate::eval::evaluate(
         card,
         spec,
         &dataset,
         &names,
-        &mut |x| {
+        &|x| {
             scheme
-                .execute(&prepared, keep_float, &x, None)
+                .execute_cached(&prepared, keep_float, &x, None, &weights)
                 .map_err(|source| PipelineError::Interp {
                     what: format!("{} execution", scheme.name()),
                     source,
                 })
         },
+        true,
         Some(threshold),
         &format!("eval {}", scheme.name()),
         progress,

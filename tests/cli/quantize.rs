@@ -536,6 +536,19 @@ fn eval_reproduces_every_card_in_fp32() {
         }
         let doc: serde_json::Value = serde_json::from_str(&ok(&trellis(&args))).unwrap();
         let got = &doc["metrics"]["fp32"];
+        // the throughput of the (parallel) run: every image in the time taken, at least
+        // one inference per image (a tiled detector runs several)
+        let t = &doc["throughput"]["fp32"];
+        let (per_s, inf_s, secs) = (
+            t["images_per_s"].as_f64().unwrap(),
+            t["inferences_per_s"].as_f64().unwrap(),
+            t["seconds"].as_f64().unwrap(),
+        );
+        assert!(per_s > 0.0 && inf_s >= per_s * (1.0 - 1e-9), "{m}: {t}");
+        assert!(
+            (per_s * secs - got["images"].as_f64().unwrap()).abs() < 1e-6,
+            "{m}: {t}"
+        );
         let keys: &[&str] = if card["task"] == "classification" {
             &["accuracy", "balanced_accuracy", "macro_f1"]
         } else {
