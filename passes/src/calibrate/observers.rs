@@ -254,48 +254,120 @@ pub fn entropy_amax(h: &Histogram) -> f64 {
 /// The clip among the bin centres (from bin 128 on) that minimises the count-weighted
 /// squared error of symmetric int8 fake quantisation (scale 127/amax, ties to even,
 /// clamp to [-128, 127]) of the bin centres; the first minimum wins.
+///
+/// The bins one level takes form a run (rounding is monotone), so each candidate's error
+/// is a sum over its 128 levels of moments of those runs, read from prefix sums of the
+/// counts: `Σ m (c − q)²` with `c = (i + ½)·w` and `q` the level's value is
+/// `w² Σ m (i − t)²`, `t = q/w − ½`, expanded about the run's first bin so that the terms
+/// stay small. With integer counts (every histogram calibration builds) the index moments
+/// are exact integers, so a candidate costs 128 levels instead of every occupied bin
+/// (a grown histogram has tens of thousands); otherwise the bins are summed one by one.
 pub fn mse_amax(h: &Histogram) -> f64 {
     let n = h.counts.len();
     if n <= START_BIN || h.width == 0.0 {
         return h.max_edge();
     }
-    let centres: Vec<f64> = (0..n).map(|i| (i as f64 + 0.5) * h.width).collect();
-    // Empty bins add nothing to the error; skip them (most bins of a ReLU output).
-    let occupied: Vec<(f64, f64)> = centres
+    let integral = h
+        .counts
         .iter()
-        .zip(&h.counts)
-        .filter(|(_, w)| **w != 0.0)
-        .map(|(&c, &w)| (c, w))
-        .collect();
-    // Ties-to-even rounding by the 1.5·2^52 trick: exact for |v| < 2^51 (here
-    // |v| ≤ 127 · bins / 128), and it vectorises where `round_ties_even` is a call.
-    const MAGIC: f64 = 6_755_399_441_055_744.0;
-    // Candidates in parallel (a grown histogram has many); each error is summed in bin
-    // order and the first minimum is taken in candidate order, so the result does not
-    // depend on the thread count.
-    use rayon::prelude::*;
-    let errors: Vec<f64> = centres[START_BIN..]
-        .par_iter()
-        .map(|&amax| {
-            let scale = 127.0 / amax;
-            occupied
-                .iter()
-                .map(|&(c, w)| {
-                    let r = ((c * scale + MAGIC) - MAGIC).clamp(-128.0, 127.0);
-                    let q = r / scale;
-                    (q - c) * (q - c) * w
-                })
-                .sum::<f64>()
-                / n as f64
-        })
-        .collect();
-    let mut best = (f64::INFINITY, centres[n - 1]);
+        .all(|&m| m >= 0.0 && m.fract() == 0.0 && m < (1u64 << 53) as f64);
+    let errors = mse_errors(h, integral);
+    let centre = |i: usize| (i as f64 + 0.5) * h.width;
+    let mut best = (f64::INFINITY, centre(n - 1));
     for (k, &mse) in errors.iter().enumerate() {
         if mse < best.0 {
-            best = (mse, centres[START_BIN + k]);
+            best = (mse, centre(START_BIN + k));
         }
     }
     best.1
+}
+
+/// The mean squared error of each candidate clip (bin centres from [`START_BIN`] on), by
+/// the runs' moments (`by_runs`, integer counts only) or bin by bin.
+fn mse_errors(h: &Histogram, by_runs: bool) -> Vec<f64> {
+    let n = h.counts.len();
+    let w = h.width;
+    let centre = |i: usize| (i as f64 + 0.5) * w;
+    // Ties-to-even rounding by the 1.5·2^52 trick: exact for |v| < 2^51 (here
+    // |v| ≤ 127 · bins / 128), and it vectorises where `round_ties_even` is a call.
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    let level = |c: f64, scale: f64| ((c * scale + MAGIC) - MAGIC).clamp(-128.0, 127.0);
+    // Candidates in parallel (a grown histogram has many); each error is summed in a fixed
+    // order and the first minimum is taken in candidate order, so the result does not
+    // depend on the thread count.
+    use rayon::prelude::*;
+    if by_runs {
+        // prefix sums of m, m·i and m·i² (exact in i128)
+        let mut p = vec![[0i128; 3]; n + 1];
+        for (i, &m) in h.counts.iter().enumerate() {
+            let (m, i2) = (m as i128, i as i128);
+            p[i + 1] = [p[i][0] + m, p[i][1] + m * i2, p[i][2] + m * i2 * i2];
+        }
+        (START_BIN..n)
+            .into_par_iter()
+            .map(|j| {
+                let scale = 127.0 / centre(j);
+                let mut err = 0.0;
+                let mut a = 0usize;
+                for k in 0..=127usize {
+                    // the run of level k: bins a..b (the last level takes the rest)
+                    let b = if k == 127 {
+                        n
+                    } else {
+                        let next = (k + 1) as f64;
+                        let guess = ((next - 0.5) / (scale * w) - 0.5).floor();
+                        let mut b = (guess.max(a as f64) as usize).min(n);
+                        while b > a && level(centre(b - 1), scale) >= next {
+                            b -= 1;
+                        }
+                        while b < n && level(centre(b), scale) < next {
+                            b += 1;
+                        }
+                        b
+                    };
+                    if b > a {
+                        let (s, e) = (&p[a], &p[b]);
+                        let m0 = e[0] - s[0];
+                        if m0 > 0 {
+                            let a2 = a as i128;
+                            // moments about bin a: Σ m (i−a), Σ m (i−a)²
+                            let m1 = (e[1] - s[1]) - a2 * m0;
+                            let m2 = (e[2] - s[2]) - 2 * a2 * (e[1] - s[1]) + a2 * a2 * m0;
+                            let q = k as f64 / scale;
+                            let t = q / w - 0.5 - a as f64;
+                            let (m0, m1, m2) = (m0 as f64, m1 as f64, m2 as f64);
+                            err += w * w * (m2 - 2.0 * t * m1 + t * t * m0);
+                        }
+                    }
+                    a = b;
+                    if a == n {
+                        break;
+                    }
+                }
+                err / n as f64
+            })
+            .collect()
+    } else {
+        // Empty bins add nothing to the error; skip them (most bins of a ReLU output).
+        let occupied: Vec<(f64, f64)> = (0..n)
+            .filter(|&i| h.counts[i] != 0.0)
+            .map(|i| (centre(i), h.counts[i]))
+            .collect();
+        (START_BIN..n)
+            .into_par_iter()
+            .map(|j| {
+                let scale = 127.0 / centre(j);
+                occupied
+                    .iter()
+                    .map(|&(c, m)| {
+                        let q = level(c, scale) / scale;
+                        (q - c) * (q - c) * m
+                    })
+                    .sum::<f64>()
+                    / n as f64
+            })
+            .collect()
+    }
 }
 
 /// Largest fix position the DPU flow accepts for 8-bit tensors.
@@ -428,6 +500,66 @@ pub fn modal(votes: &std::collections::BTreeMap<i32, usize>) -> Option<i32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The run-moment errors equal the bin-by-bin sums (to 1e-9 of the error) and pick
+    /// the same clip, on histograms of every shape a calibration grows: sparse, dense,
+    /// heavy-tailed, a ReLU's spike at zero, a few occupied bins, grown to 4096 bins.
+    #[test]
+    fn mse_by_runs_equals_the_bin_by_bin_sum() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for case in 0..60 {
+            let n = [2048usize, 2300, 4096][case % 3];
+            let mut counts = vec![0.0; n];
+            for (i, c) in counts.iter_mut().enumerate() {
+                let r = next();
+                *c = match case % 5 {
+                    // sparse
+                    0 => (r % 50 == 0) as u64 as f64 * (r % 1000) as f64,
+                    // dense, decaying
+                    1 => ((r % 100_000) as f64 * (-(i as f64) / 300.0).exp()).floor(),
+                    // heavy tail
+                    2 => (1e6 / (1.0 + i as f64).powi(2)).floor() + (r % 3) as f64,
+                    // a spike at zero and noise
+                    3 => {
+                        if i == 0 {
+                            1e7
+                        } else {
+                            (r % 7) as f64
+                        }
+                    }
+                    // a handful of bins
+                    _ => (i % (n / 5) == 17) as u64 as f64 * (1 + r % 9) as f64,
+                };
+            }
+            let h = Histogram {
+                width: 0.01 + (case as f64) * 0.003,
+                counts,
+            };
+            let (runs, bins) = (mse_errors(&h, true), mse_errors(&h, false));
+            for (j, (a, b)) in runs.iter().zip(&bins).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-9 * b.abs().max(1e-300),
+                    "case {case}, candidate {j}: {a} vs {b}"
+                );
+            }
+            let argmin = |e: &[f64]| {
+                e.iter()
+                    .enumerate()
+                    .fold(
+                        (0, f64::INFINITY),
+                        |b, (k, &v)| if v < b.1 { (k, v) } else { b },
+                    )
+                    .0
+            };
+            assert_eq!(argmin(&runs), argmin(&bins), "case {case}");
+        }
+    }
 
     #[test]
     fn histogram_grows_with_the_same_width() {
