@@ -22,16 +22,17 @@ out=book/src/eval_throughput.md
         set_dir=$tmp/$m-set
         mkdir -p "$set_dir/images" "$set_dir/annotations"
         "$py" - "models/data/$d/test32" "$set_dir" "$tiles" <<'PY'
-import os, sys
+import os, shutil, sys
 src, dst, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 imgs = sorted(os.listdir(os.path.join(src, "images", "test")))
 for k in range(n):
     name = imgs[k % len(imgs)]
     stem, ext = os.path.splitext(name)
     new = f"r{k:05d}_{stem}"
-    os.symlink(os.path.abspath(os.path.join(src, "images", "test", name)), os.path.join(dst, "images", new + ext))
-    os.symlink(os.path.abspath(os.path.join(src, "annotations", "test", stem + ".xml")),
-               os.path.join(dst, "annotations", new + ".xml"))
+    # copies: eval reads regular files only (it does not follow links)
+    shutil.copy(os.path.join(src, "images", "test", name), os.path.join(dst, "images", new + ext))
+    shutil.copy(os.path.join(src, "annotations", "test", stem + ".xml"),
+                os.path.join(dst, "annotations", new + ".xml"))
 PY
         "$bin" -q quantize "models/$m" --scheme tflite --calib "models/data/$d/calib" \
             --out "$tmp/$m-q" >/dev/null
