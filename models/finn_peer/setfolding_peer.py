@@ -17,22 +17,16 @@ import json
 import os
 import sys
 import tempfile
-import types
 
-for _m in ("finn.xsi", "torch", "torch.nn", "torch.nn.functional"):
-    sys.modules[_m] = types.ModuleType(_m)
-sys.modules["finn.xsi"].SimEngine = object
-sys.modules["torch"].Tensor = type("Tensor", (), {})
-sys.modules["torch"].nn = sys.modules["torch.nn"]
-sys.modules["torch.nn"].Module = type("Module", (), {})
+# dataflow_peer stubs what finn-plus' builder imports without using (Vivado's simulator,
+# torch) before it imports the builder
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from dataflow_peer import accelerator_part  # noqa: E402
 
 import finn.builder.build_dataflow_steps as steps  # noqa: E402
 import finn.util.settings as settings  # noqa: E402
 from finn.builder.build_dataflow_config import DataflowBuildConfig, DataflowOutputType  # noqa: E402
 from qonnx.custom_op.registry import getCustomOp  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from dataflow_peer import accelerator_part  # noqa: E402
 
 STEPS = [
     "step_convert_to_hw",

@@ -97,6 +97,16 @@ fn script(args: &[&str]) {
     );
 }
 
+/// Runs a Python snippet in the test venv from the repository root.
+fn python_code(code: &str) {
+    let o = std::process::Command::new(python())
+        .args(["-c", code])
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 /// Four inputs for the RG2C CNV: its sample and three seeded normal images.
 fn inputs(dir: &Path) -> Vec<String> {
     std::fs::create_dir_all(dir).unwrap();
@@ -104,12 +114,7 @@ fn inputs(dir: &Path) -> Vec<String> {
         "import numpy as np, shutil\nrng=np.random.default_rng(3)\nshutil.copy('models/rg2c_cnv/sample.input.npy', '{d}/0.npy')\nfor k in range(1, 4): np.save('{d}/%d.npy' % k, rng.normal(0, 1, (1, 3, 32, 32)).astype(np.float32))",
         d = dir.display()
     );
-    let o = std::process::Command::new(python())
-        .args(["-c", &code])
-        .current_dir(root())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    python_code(&code);
     (0..4)
         .map(|k| dir.join(format!("{k}.npy")).display().to_string())
         .collect()
@@ -366,11 +371,7 @@ fn a_qonnx_model_compiles_as_it_is_quantised() {
          onnx.save(h.make_model(g, ir_version=8, opset_imports=[h.make_opsetid('', 13), h.make_opsetid(D, 1)]), '{}')",
         sigmoid.display()
     );
-    let o = std::process::Command::new(python())
-        .args(["-c", &code])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    python_code(&code);
     let out = base.join("refused_sigmoid");
     assert_bad_input(
         &trellis(&[
@@ -978,11 +979,7 @@ fn a_residual_block_forks_and_joins_streams() {
         model.display(),
         bad.display()
     );
-    let o = std::process::Command::new(python())
-        .args(["-c", &code])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    python_code(&code);
     let refused = base.join("refused");
     assert_bad_input(
         &trellis(&[

@@ -104,12 +104,8 @@ pub fn cycles(l: &Layer) -> u64 {
             (dims[0] * dims[1]) as f64 * folds + folds
         }
         // one folded vector per cycle (the folded output shape but its PE axis)
-        Kind::DuplicateStreams {
-            channels,
-            num_input_vectors,
-            ..
-        } => (num_input_vectors.iter().product::<usize>() * (channels / l.pe)) as f64,
-        Kind::ElementwiseAdd { shape, .. } => {
+        Kind::DuplicateStreams { .. } | Kind::ElementwiseAdd { .. } => {
+            let shape = l.out_shape();
             let (vectors, c) = shape.split_at(shape.len() - 1);
             (vectors.iter().product::<usize>() * (c[0] / l.pe)) as f64
         }
