@@ -7,10 +7,12 @@ Rust: the filter is bench/mv3d_numpy.py (thesis Algorithm 1) plus the per-cell v
 blobs are scipy.ndimage.label with 26-connectivity; probability maxima a 3x3x3 maximum
 filter; each seed grows into a sphere by scipy.optimize.least_squares (MINPACK
 Levenberg-Marquardt) on the box-edge residuals (open edges of truncated boxes one-sided,
-pulled weakly where a neighbour bounds them, a log-normal size prior once the scene's sizes
-are known), matching and leave-one-out outlier removal alternating; fruits are the greedy
-quality cover of the boxes with its removal pass; pair seeds and ray crossings as the second
-and third rounds.
+pulled weakly where a neighbour bounds them, the other edges of truncated boxes soft, a
+log-normal size prior once the scene's sizes are known), matching and leave-one-out outlier
+removal alternating; fruits are the greedy quality cover of the boxes (the nearest fruit
+owning a box), the coverage pass and the removal pass; pair seeds and ray crossings as the
+second round, fits among the unfitted boxes as the third, refits without the boxes of fruits
+in front as the last.
 
 usage: localize_numpy.py OBS.json [--time N]
   prints {"objects": [[x, y, z, r], ...], "stages_ms": {...}, "elapsed_ms": ...} (the last of
@@ -30,6 +32,7 @@ import mv3d_numpy as mv  # noqa: E402
 FAR = 1e9
 MIN_SCORE, BOX_NOISE, RADII = 0.5, 0.05, (0.003, 0.2)
 OUTLIER, OPEN_PULL, MIN_GAIN, WELL = 4.0, 0.2, 1.0, 0.9
+SOFT_BEYOND, COVER_ERROR, REFIT_ROUNDS = 0.3, 6.0, 4
 
 
 def optical(view):
@@ -53,11 +56,13 @@ class View:
         self.fx, self.fy, self.cx, self.cy = mv.intrinsics(cam)
         self.w, self.h = cam["width"], cam["height"]
         self.m, self.t = optical(view)
+        self.hard = None
         dets = view["detections"]
         self.boxes = np.array([d["bbox"] for d in dets], dtype=float).reshape(-1, 4)
         flagged = [bool(d.get("truncated", False)) for d in dets]
         n = len(dets)
         self.open = np.zeros((n, 4), dtype=bool)
+        self.soft = np.zeros((n, 4), dtype=bool)
         self.allowed = self.boxes.copy()
         self.trunc = np.zeros(n, dtype=bool)
         for i, b in enumerate(self.boxes):
@@ -77,11 +82,16 @@ class View:
                             o[s] = met = True
                             if not border[s]:
                                 a[s] = min(a[s], other[s]) if s < 2 else max(a[s], other[s])
-                if not met:
+                if not met and not any(border):
                     o = [True] * 4
                     a[:] = [-FAR, -FAR, FAR, FAR]
+                else:
+                    # edges no detection meets: something undetected may have cut them too
+                    self.soft[i] = [not x for x in o]
             self.open[i] = o
             self.trunc[i] = flagged[i] or any(border)
+        # how far a truncated box's fruit may reach when scoring: soft edges do not limit it
+        self.hard = np.where(self.soft, np.where(np.arange(4) < 2, -FAR, FAR), self.allowed)
 
     def predict(self, c, r):
         """Silhouette boxes of spheres c (N, 3), r (N,); NaN rows behind the camera."""
@@ -107,7 +117,7 @@ class View:
         """Agreement of predicted (clipped) boxes p (..., 4) with every box (or box `only`);
         NaN predictions agree with nothing."""
         sel = slice(None) if only is None else slice(only, only + 1)
-        b, al, tr = self.boxes[sel], self.allowed[sel], self.trunc[sel]
+        b, al, tr = self.boxes[sel], self.hard[sel], self.trunc[sel]
         p = np.asarray(p)[..., None, :]
         w = np.minimum(p[..., 2], b[:, 2]) - np.maximum(p[..., 0], b[:, 0])
         h = np.minimum(p[..., 3], b[:, 3]) - np.maximum(p[..., 1], b[:, 1])
@@ -122,17 +132,20 @@ class View:
         s = np.nan_to_num(s, nan=0.0)
         return s[..., 0] if only is not None else s
 
-    def best(self, p, mn):
+    def best(self, p, mn, among=None):
         if np.isnan(p[0]) or len(self.boxes) == 0:
             return None
         s = self.scores(p)
+        if among is not None:
+            s = np.where(among, s, -1.0)
         i = int(np.argmax(s))
         return (i, s[i]) if s[i] >= mn else None
 
 
-def match(views, excluded, th, mn):
+def match(views, excluded, th, mn, among=None):
     c, r = th[None, :3], th[3:4]
-    return [None if x else v.best(v.clip(v.predict(c, r))[0], mn) for v, x in zip(views, excluded)]
+    return [None if x else v.best(v.clip(v.predict(c, r))[0], mn, None if among is None else among[k])
+            for k, (v, x) in enumerate(zip(views, excluded))]
 
 
 def residuals(th, views, matches, prior, only=None):
@@ -142,14 +155,17 @@ def residuals(th, views, matches, prior, only=None):
         if m is None or (only is not None and k != only):
             continue
         i = m[0]
-        o, a, op = v.boxes[i], v.allowed[i], v.open[i]
+        o, a, op, so = v.boxes[i], v.allowed[i], v.open[i], v.soft[i]
         sigma = max(BOX_NOISE * 0.5 * ((o[2] - o[0]) + (o[3] - o[1])), 1.0)
         p = v.predict(c, r)[0]
         if np.isnan(p[0]):
             out.extend([1e3] * 4)
             continue
         for s in range(4):
-            if not op[s]:
+            if so[s]:
+                beyond = p[s] < o[s] if s < 2 else p[s] > o[s]
+                d = (SOFT_BEYOND if beyond else 1.0) * (p[s] - o[s])
+            elif not op[s]:
                 d = p[s] - o[s]
             else:
                 pull = OPEN_PULL if abs(a[s]) < FAR else 0.0
@@ -178,11 +194,11 @@ def view_error(views, k, m, th):
     return float(np.mean(residuals(th, views, [m if j == k else None for j in range(len(views))], None, k) ** 2))
 
 
-def fit(views, c0, r0, prior):
+def fit(views, c0, r0, prior, among=None):
     th = np.array([*c0, np.clip(r0, *RADII)], dtype=float)
     matches, excluded = [None] * len(views), [False] * len(views)
     for rnd in range(4):
-        new = match(views, excluded, th, 0.5 * MIN_SCORE if rnd == 0 else MIN_SCORE)
+        new = match(views, excluded, th, 0.5 * MIN_SCORE if rnd == 0 else MIN_SCORE, among)
         same = all((a and a[0]) == (b and b[0]) for a, b in zip(new, matches))
         matches = new
         if rnd > 0 and same:
@@ -205,7 +221,7 @@ def fit(views, c0, r0, prior):
                 if best is None or cst < best[0]:
                     best = (cst, k, t2)
             matches[best[1]], excluded[best[1]], th = None, True, best[2]
-    matches = match(views, excluded, th, MIN_SCORE)
+    matches = match(views, excluded, th, MIN_SCORE, among)
     n = sum(m is not None for m in matches)
     if n < 2 or not (RADII[0] <= th[3] <= RADII[1]) or not np.all(np.isfinite(th)):
         return None
@@ -219,7 +235,8 @@ def fit(views, c0, r0, prior):
             partial.append(1.0)
     quality = [np.exp(-0.5 * e) * p if m is not None else 0.0 for e, p, m in zip(errors, partial, matches)]
     cost = sum(e for e in errors if np.isfinite(e)) * 4 / n
-    return {"c": th[:3], "r": th[3], "matches": matches, "quality": quality, "cost": cost}
+    return {"c": th[:3], "r": th[3], "matches": matches, "quality": quality, "cost": cost,
+            "errors": errors}
 
 
 def implied_radius(v, p, i):
@@ -243,11 +260,22 @@ def start_radius(views, p):
     return sorted(rs)[len(rs) // 2] if rs else None
 
 
-def grow(views, starts, prior, hyps):
+def within(h, among):
+    return among is None or all(m is None or among[k][m[0]] for k, m in enumerate(h["matches"]))
+
+
+def add_new(hyps, f):
+    ids = [m and m[0] for m in f["matches"]]
+    if not any(np.linalg.norm(h["c"] - f["c"]) < 0.5 * min(h["r"], f["r"]) and [m and m[0] for m in h["matches"]] == ids for h in hyps):
+        hyps.append(f)
+
+
+def grow(views, starts, prior, hyps, among=None):
     tried = []
     for p, r in starts:
         p = np.asarray(p, dtype=float)
-        if any(np.linalg.norm(h["c"] - p) < 0.3 * h["r"] and (r is None or abs(h["r"] - r) < 0.15 * r) for h in hyps):
+        if any(np.linalg.norm(h["c"] - p) < 0.3 * h["r"] and (r is None or abs(h["r"] - r) < 0.15 * r)
+               and within(h, among) for h in hyps):
             continue
         r0 = r if r is not None else start_radius(views, p)
         if r0 is None:
@@ -255,12 +283,13 @@ def grow(views, starts, prior, hyps):
         if any(np.linalg.norm(q - p) < 0.4 * min(rq, r0) and abs(rq - r0) < 0.15 * r0 for q, rq in tried):
             continue
         tried.append((p, r0))
-        f = fit(views, p, r0, prior)
-        if f is None:
-            continue
-        ids = [m and m[0] for m in f["matches"]]
-        if not any(np.linalg.norm(h["c"] - f["c"]) < 0.5 * min(h["r"], f["r"]) and [m and m[0] for m in h["matches"]] == ids for h in hyps):
-            hyps.append(f)
+        f = fit(views, p, r0, prior, among)
+        if f is not None:
+            add_new(hyps, f)
+
+
+def depth(h, v):
+    return float((v.m @ h["c"] + v.t)[2])
 
 
 def select(hyps, views, min_views):
@@ -268,35 +297,66 @@ def select(hyps, views, min_views):
     open_ = [k for k, h in enumerate(hyps) if nv(h) >= min_views]
 
     def explain(chosen):
+        # per box: quality and depth of the nearest chosen fruit that explains it
         best = [np.zeros(len(v.boxes)) for v in views]
+        near = [np.full(len(v.boxes), np.inf) for v in views]
         for k in chosen:
             for vi, m in enumerate(hyps[k]["matches"]):
                 if m is not None:
-                    best[vi][m[0]] = max(best[vi][m[0]], hyps[k]["quality"][vi])
-        return best
+                    d = depth(hyps[k], views[vi])
+                    if d < near[vi][m[0]]:
+                        near[vi][m[0]], best[vi][m[0]] = d, hyps[k]["quality"][vi]
+        return best, near
 
-    def gain(k, best):
-        return sum(max(hyps[k]["quality"][vi] - best[vi][m[0]], 0.0) for vi, m in enumerate(hyps[k]["matches"]) if m is not None)
+    def gain(k, bn):
+        best, near = bn
+        g = 0.0
+        for vi, m in enumerate(hyps[k]["matches"]):
+            if m is None:
+                continue
+            if depth(hyps[k], views[vi]) < near[vi][m[0]]:
+                g += hyps[k]["quality"][vi] - best[vi][m[0]]
+        return g
 
-    chosen, best = [], explain([])
-    while True:
-        cands = [(gain(k, best), -hyps[k]["cost"], -k) for k in open_]
-        cands = [c for c in cands if c[0] >= MIN_GAIN]
-        if not cands:
-            break
-        k = -max(cands)[2]
-        open_.remove(k)
-        chosen.append(k)
-        best = explain(chosen)
-    total = lambda b: sum(x.sum() for x in b)  # noqa: E731
+    def fitted(chosen):
+        f = [np.zeros(len(v.boxes), dtype=bool) for v in views]
+        for k in chosen:
+            for vi, m in enumerate(hyps[k]["matches"]):
+                if m is not None and hyps[k]["errors"][vi] <= COVER_ERROR:
+                    f[vi][m[0]] = True
+        return f
+
+    def newly(k, f):
+        return sum(1 for vi, m in enumerate(hyps[k]["matches"])
+                   if m is not None and not f[vi][m[0]] and hyps[k]["errors"][vi] <= COVER_ERROR)
+
+    def greedy(chosen, floor, state, score):
+        # the highest score (then the cheapest, then the first) while it reaches the floor
+        while True:
+            st = state(chosen)
+            cands = [(score(k, st), -hyps[k]["cost"], -k) for k in open_]
+            cands = [c for c in cands if c[0] >= floor]
+            if not cands:
+                return
+            k = -max(cands)[2]
+            open_.remove(k)
+            chosen.append(k)
+
+    chosen = []
+    greedy(chosen, MIN_GAIN, explain, gain)
+    # every box comes from some fruit: those fitting boxes nobody fits, in min_views views
+    greedy(chosen, min_views, fitted, newly)
+    best = explain(chosen)
+    total = lambda b: sum(x.sum() for x in b[0])  # noqa: E731
     i = len(chosen)
     while i > 0:
         i -= 1
-        after = explain([x for x in chosen if x != chosen[i]])
-        if total(best) - total(after) < 0.5 * MIN_GAIN:
+        without = [x for x in chosen if x != chosen[i]]
+        after = explain(without)
+        if total(best) - total(after) < 0.5 * MIN_GAIN and newly(chosen[i], fitted(without)) < min_views:
             chosen.pop(i)
             best = after
-    return chosen, best
+    return chosen, best[0], fitted(chosen)
 
 
 def box_family(v, i):
@@ -395,9 +455,31 @@ def ray_crossings(views, unexplained):
                 continue
             gap = np.linalg.norm(pa - pb) / min(ra, rb)
             if gap <= 1:
-                out.append((gap, mid))
+                out.append((gap, mid, 0.5 * (ra + rb)))
     out.sort(key=lambda x: x[0])
-    return [(m, None) for _, m in out[: 4 * len(unexplained)]]
+    return [(m, r) for _, m, r in out[: 4 * len(unexplained)]]
+
+
+def refit_behind(views, hyps, chosen, prior):
+    # a rejected hypothesis holding a box that a chosen fruit in front of it fits, refitted
+    # without the boxes of the chosen fruits in front of it
+    holders = [[[] for _ in v.boxes] for v in views]
+    for g in chosen:
+        for vi, m in enumerate(hyps[g]["matches"]):
+            if m is not None and hyps[g]["errors"][vi] <= COVER_ERROR:
+                holders[vi][m[0]].append(g)
+    out = []
+    for k, h in enumerate(hyps):
+        if k in chosen:
+            continue
+        mask = [np.array([all(depth(hyps[g], v) >= depth(h, v) for g in gs) for gs in holders[vi]], dtype=bool)
+                for vi, v in enumerate(views)]
+        if not any(m is not None and not mask[vi][m[0]] for vi, m in enumerate(h["matches"])):
+            continue
+        f = fit(views, h["c"], h["r"], prior, mask)
+        if f is not None:
+            out.append(f)
+    return out
 
 
 def localize(obs):
@@ -452,7 +534,7 @@ def localize(obs):
     min_views = min(3, max(2, len(views)))  # localize's default, capped at the views
     hyps = []
     grow(views, starts, None, hyps)
-    chosen, best = select(hyps, views, min_views)
+    chosen, best, fitted = select(hyps, views, min_views)
     lap()
     logs = [np.log(hyps[k]["r"]) for k in chosen
             if any(m is not None and not views[vi].trunc[m[0]] for vi, m in enumerate(hyps[k]["matches"]))]
@@ -466,13 +548,30 @@ def localize(obs):
             n0 = len(hyps)
             grow(views, seeds, prior, hyps)
             if len(hyps) > n0:
-                chosen, best = select(hyps, views, min_views)
+                chosen, best, fitted = select(hyps, views, min_views)
     unexplained = [(vi, bi) for vi, q in enumerate(best) for bi in range(len(q)) if q[bi] < 0.5]
     if unexplained:
         n0 = len(hyps)
         grow(views, ray_crossings(views, unexplained), prior, hyps)
         if len(hyps) > n0:
-            chosen, best = select(hyps, views, min_views)
+            chosen, best, fitted = select(hyps, views, min_views)
+    # third round: among the boxes no chosen fruit fits
+    unfitted = [~f for f in fitted]
+    free = [(vi, bi) for vi, u in enumerate(unfitted) for bi in range(len(u)) if u[bi]]
+    if len(free) >= min_views:
+        starts = [(h["c"], h["r"]) for k, h in enumerate(hyps) if k not in chosen
+                  and sum(1 for vi, m in enumerate(h["matches"]) if m is not None and unfitted[vi][m[0]]) >= 2]
+        n0 = len(hyps)
+        grow(views, starts + ray_crossings(views, free), prior, hyps, unfitted)
+        if len(hyps) > n0:
+            chosen, best, fitted = select(hyps, views, min_views)
+    for _ in range(REFIT_ROUNDS):
+        n0 = len(hyps)
+        for f in refit_behind(views, hyps, chosen, prior):
+            add_new(hyps, f)
+        if len(hyps) == n0:
+            break
+        chosen, best, fitted = select(hyps, views, min_views)
     lap()
     if obs.get("objects") is not None:
         chosen = chosen[: obs["objects"]]

@@ -516,11 +516,12 @@ fn mixed_sizes_and_tight_groups_keep_every_fruit() {
 fn presets_find_the_fruits_of_generated_scenes() {
     // regression floors at the measured figures (book: localisation, generated scenes);
     // the thesis' k-means on the same scenes for contrast. Spurious fruits per scene: the
-    // bunch trades some (pair seeds find more real berries, and a few ghosts) for recall
+    // bunch trades some (pair seeds and the coverage pass find more real berries, and a few
+    // ghosts) for recall
     for (name, floor, spurious_per_run) in [
-        ("truss.json", 0.98, 1.0),
+        ("truss.json", 1.0, 0.5),
         ("wall.json", 1.0, 0.5),
-        ("bunch.json", 0.92, 4.0),
+        ("bunch.json", 0.98, 2.5),
     ] {
         let w = world(name);
         let runs = if name == "bunch.json" { 6 } else { 15 };
@@ -618,4 +619,95 @@ fn a_truncated_box_bounds_only_the_visible_side() {
         unmarked > 3.0 * marked.max(0.0005),
         "unmarked {unmarked} vs marked {marked}"
     );
+}
+
+#[test]
+fn an_edge_no_detection_meets_may_still_be_cut() {
+    // as above, with a second fruit touching the first on its left: in the views where the
+    // leaf hides the first fruit's right half, its truncated box meets a detection on the
+    // left only. The right edge looks exact but the leaf cut it; read as exact it pulls
+    // the fit off, read as soft (the silhouette may reach beyond it) it only bounds it
+    use trellis_perception::localise::scene::{Fruit, Leaf, RenderOptions, render};
+    let fruits = [
+        Fruit {
+            centre: Vec3::new(0.7, 0.0, 0.5),
+            radius: 0.04,
+        },
+        Fruit {
+            centre: Vec3::new(0.7, 0.0805, 0.5),
+            radius: 0.04,
+        },
+    ];
+    let w = arc_world(
+        &[([0.7, 0.0, 0.5], 0.04), ([0.7, 0.0805, 0.5], 0.04)],
+        [0.7, 0.04, 0.5],
+        0.5,
+        4,
+    );
+    let ropts = RenderOptions {
+        occlusion: true,
+        min_visible: 0.1,
+    };
+    let mut views = Vec::new();
+    let mut cut_and_met = 0;
+    for (i, pose) in w.views.iter().enumerate() {
+        let (m, _) = pose.world_to_optical();
+        let right = m.transpose() * Vec3::x();
+        let toward = (pose.position - fruits[0].centre).normalize();
+        let leaves: Vec<Leaf> = if i % 2 == 1 {
+            vec![Leaf {
+                centre: fruits[0].centre + toward * 0.1 + right * 0.045,
+                normal: toward,
+                radius: 0.04,
+            }]
+        } else {
+            vec![]
+        };
+        let d = render(&w.intrinsics, pose, &fruits, &leaves, &ropts);
+        let view = observation::View {
+            pose: *pose,
+            boxes: d.iter().map(|x| x.bbox).collect(),
+            truncated: d.iter().map(|x| x.truncated).collect(),
+        };
+        let refv = trellis_perception::localise::objects::ViewRef {
+            intrinsics: &w.intrinsics,
+            pose,
+            boxes: &view.boxes,
+            truncated: &view.truncated,
+        };
+        let fv = trellis_perception::localise::fit::FitView::new(&refv);
+        for (b, x) in d.iter().enumerate() {
+            if x.fruit == 0 && x.truncated && fv.soft[b].iter().any(|&s| s) {
+                cut_and_met += 1;
+            }
+        }
+        views.push(view);
+    }
+    // the scene shows what it claims: a truncated box of the first fruit with a soft edge
+    assert!(cut_and_met >= 1, "{cut_and_met}");
+    let obs = Observation {
+        intrinsics: w.intrinsics,
+        views,
+        grid: None,
+        objects: None,
+    };
+    let out = observation::localize_on(
+        &obs,
+        Some(w.grid.clone()),
+        &LocalizeOptions {
+            min_views: 2,
+            size_noise: 0.01,
+            centre: trellis_perception::localise::objects::Centre::Fit,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    for f in &fruits {
+        let d = out
+            .objects
+            .iter()
+            .map(|o| (o.position - f.centre).norm())
+            .fold(f64::INFINITY, f64::min);
+        assert!(d < 0.001, "fruit at {:?}: nearest estimate {d} m", f.centre);
+    }
 }

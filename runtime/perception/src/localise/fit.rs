@@ -13,7 +13,11 @@
 //! at the image border, or on the side of a truncated box where another detection meets it —
 //! is a one-sided bound: the predicted silhouette must reach at least that far. When a
 //! truncated box meets no other box (a leaf hid the rest), all four edges are bounds. This is
-//! how a truncated box constrains only the visible side of a fruit. Where a detected
+//! how a truncated box constrains only the visible side of a fruit. The other edges of a
+//! truncated box look exact, but an undetected occluder (a leaf) may have cut them as well:
+//! they are *soft* ([`FitView::soft`]), the silhouette must reach them and may reach beyond
+//! them at a reduced cost ([`SOFT_BEYOND`]); likewise the edges of a box cut by the image
+//! border and flagged truncated, when no detection meets it. Where a detected
 //! neighbour bounds an open edge, the edge also pulls weakly ([`OPEN_PULL`]) towards the
 //! observed one: of the spheres the bounds allow, the one whose silhouette reaches least
 //! beyond what was seen, which keeps small half-hidden fruits small. A matched box the fit
@@ -72,6 +76,10 @@ pub struct FitView<'a> {
     /// edge, the far side of the detections that meet it (what can hide the rest), or
     /// without limit at the image border or when nothing detected meets the box (a leaf).
     pub allowed: Vec<BBox>,
+    /// Per box and edge: an edge of a truncated box that no detection meets. It looks exact,
+    /// but something undetected (a leaf) may have cut it too, so the silhouette may reach
+    /// beyond it at a reduced cost ([`SOFT_BEYOND`]); it must still reach it.
+    pub soft: Vec<[bool; 4]>,
 }
 
 impl<'a> FitView<'a> {
@@ -83,6 +91,7 @@ impl<'a> FitView<'a> {
         let n = v.boxes.len();
         let mut truncated = vec![false; n];
         let mut open = vec![[false; 4]; n];
+        let mut soft = vec![[false; 4]; n];
         let mut allowed: Vec<BBox> = v.boxes.to_vec();
         for (i, b) in v.boxes.iter().enumerate() {
             let border = [b[0] <= 0.5, b[1] <= 0.5, b[2] >= w - 0.5, b[3] >= h - 0.5];
@@ -119,9 +128,11 @@ impl<'a> FitView<'a> {
                         }
                     }
                 }
-                if !any {
+                if !any && !border.iter().any(|&x| x) {
                     o = [true; 4];
                     *a = [-FAR, -FAR, FAR, FAR];
+                } else {
+                    soft[i] = std::array::from_fn(|s| !o[s]);
                 }
             }
             truncated[i] = flagged || border.iter().any(|&x| x);
@@ -135,6 +146,7 @@ impl<'a> FitView<'a> {
             truncated,
             open,
             allowed,
+            soft,
         }
     }
 
@@ -218,18 +230,27 @@ impl<'a> FitView<'a> {
         if self.truncated[i] {
             // the observed part inside the prediction, times the prediction inside what may
             // hide the rest
-            let a = &self.allowed[i];
-            let inside = intersection(p, a) / area(p).max(1e-12);
+            let mut a = self.allowed[i];
+            for s in 0..4 {
+                if self.soft[i][s] {
+                    a[s] = if s < 2 { -FAR } else { FAR };
+                }
+            }
+            let inside = intersection(p, &a) / area(p).max(1e-12);
             inter / area(o) * inside
         } else {
             inter / (area(p) + area(o) - inter)
         }
     }
 
-    /// The box that best explains a predicted box, with its score, if any reaches `min`.
-    pub fn best_match(&self, p: &BBox, min: f64) -> Option<(usize, f64)> {
+    /// The box that best explains a predicted box, with its score, if any reaches `min`;
+    /// only the boxes `among` marks when given.
+    pub fn best_match(&self, p: &BBox, min: f64, among: Option<&[bool]>) -> Option<(usize, f64)> {
         let mut best: Option<(usize, f64)> = None;
         for i in 0..self.boxes.len() {
+            if among.is_some_and(|a| !a[i]) {
+                continue;
+            }
             let s = self.score(p, i);
             if s >= min && best.is_none_or(|(_, bs)| s > bs) {
                 best = Some((i, s));
@@ -414,6 +435,19 @@ pub fn implied_radius(v: &FitView<'_>, p: &Vec3, i: usize) -> Option<f64> {
 /// Fits a sphere starting from centre `c0` and radius `r0`; `None` when it explains boxes
 /// in fewer than two views or leaves the plausible radii.
 pub fn fit(views: &[FitView<'_>], c0: Vec3, r0: f64, opts: &FitOptions) -> Option<SphereFit> {
+    fit_among(views, c0, r0, opts, None)
+}
+
+/// [`fit`], matching only the boxes `among` marks (per view and box) when given: a fruit
+/// sought among the boxes no chosen fruit fits, so that the box of the fruit in front of it
+/// in a view where it is hidden cannot drag it.
+pub fn fit_among(
+    views: &[FitView<'_>],
+    c0: Vec3,
+    r0: f64,
+    opts: &FitOptions,
+    among: Option<&[Vec<bool>]>,
+) -> Option<SphereFit> {
     let (rmin, rmax) = opts.radius_range;
     let mut theta = Vector4::new(c0.x, c0.y, c0.z, r0.clamp(rmin, rmax));
     let mut matches = vec![None; views.len()];
@@ -425,7 +459,7 @@ pub fn fit(views: &[FitView<'_>], c0: Vec3, r0: f64, opts: &FitOptions) -> Optio
         } else {
             opts.min_score
         };
-        let new = match_views(views, &excluded, &theta, min);
+        let new = match_views(views, &excluded, &theta, min, among);
         let same = new
             .iter()
             .zip(&matches)
@@ -473,7 +507,7 @@ pub fn fit(views: &[FitView<'_>], c0: Vec3, r0: f64, opts: &FitOptions) -> Optio
     }
     let c = Vec3::new(theta[0], theta[1], theta[2]);
     // the final verdict uses the final sphere
-    let matches = match_views(views, &excluded, &theta, opts.min_score);
+    let matches = match_views(views, &excluded, &theta, opts.min_score, among);
     let n = matches.iter().filter(|m| m.is_some()).count();
     if n < 2 || !(rmin..=rmax).contains(&theta[3]) || theta.iter().any(|x| !x.is_finite()) {
         return None;
@@ -523,17 +557,19 @@ fn match_views(
     excluded: &[bool],
     theta: &Vector4<f64>,
     min: f64,
+    among: Option<&[Vec<bool>]>,
 ) -> Vec<Option<(usize, f64)>> {
     let c = Vec3::new(theta[0], theta[1], theta[2]);
     views
         .iter()
         .zip(excluded)
-        .map(|(v, &x)| {
+        .enumerate()
+        .map(|(i, (v, &x))| {
             if x {
                 return None;
             }
             v.predict_clipped(&c, theta[3])
-                .and_then(|p| v.best_match(&p, min))
+                .and_then(|p| v.best_match(&p, min, among.map(|a| &a[i][..])))
         })
         .collect()
 }
@@ -546,6 +582,10 @@ const FAR: f64 = 1e9;
 /// the fit prefers the one whose silhouette reaches least beyond what was seen
 /// (not at the image border, beyond which nothing is known).
 pub const OPEN_PULL: f64 = 0.2;
+
+/// Weight of a soft edge's residual when the silhouette reaches beyond it (see
+/// [`FitView::soft`]).
+pub const SOFT_BEYOND: f64 = 0.3;
 
 /// A matched box whose mean squared edge residual exceeds this (σ²) is an outlier.
 const OUTLIER: f64 = 4.0;
@@ -608,7 +648,12 @@ fn residuals_jac(
             Some((p, dp)) => {
                 for s in 0..4 {
                     // the residual and its slope with respect to the predicted edge
-                    let (d, slope) = if !v.open[*i][s] {
+                    let (d, slope) = if v.soft[*i][s] {
+                        // short of the edge in full, beyond it at SOFT_BEYOND
+                        let beyond = if s < 2 { p[s] < o[s] } else { p[s] > o[s] };
+                        let w = if beyond { SOFT_BEYOND } else { 1.0 };
+                        (w * (p[s] - o[s]), w)
+                    } else if !v.open[*i][s] {
                         (p[s] - o[s], 1.0)
                     } else {
                         // allowed ≤ p ≤ observed (mirrored on the far sides), and where a

@@ -19,20 +19,32 @@
 //!
 //! **Ghosts.** With several fruits and few views, cones of *different* fruits cross and the
 //! crossing is inside a box in every view too: a ghost that the thesis' k-means takes for a
-//! fruit. A ghost explains no box of its own: every box it claims was made by a real fruit,
-//! which explains it better. So fruits are chosen as a cover of the boxes (see `select`):
-//! each box counts as explained by the chosen fruit that explains it best; repeatedly the
-//! hypothesis that raises the total explanation quality most is chosen, while it raises it
-//! by at least [`MIN_GAIN`]; then a chosen fruit whose removal costs less than half of that is
-//! dropped, because the views explain its boxes as well without it. A hypothesis must
-//! explain boxes in [`ExtractOptions::min_views`] views. Nothing compares the sizes of
-//! fruits: a small fruit beside a large one is as good a fruit as any. Every rejected
-//! hypothesis keeps its reason ([`Hypothesis::reason`]).
+//! fruit. A ghost explains no box of its own: every box it claims was made by a real fruit.
+//! So fruits are chosen as a cover of the boxes (see `select`): each box counts as explained
+//! by the nearest chosen fruit that explains it (of two fruits on one line of sight, the one
+//! in front is seen); repeatedly the hypothesis that raises the total explanation quality
+//! most is chosen, while it raises it by at least [`MIN_GAIN`]; then, because every box was
+//! made by some fruit, hypotheses that fit boxes no chosen fruit fits, in `min_views` views,
+//! are chosen however little of them those boxes show (a berry seen as slivers between its
+//! neighbours); last, a chosen fruit whose removal costs less than half of [`MIN_GAIN`] and
+//! leaves its boxes fitted by others is dropped, because the views explain its boxes as well
+//! without it. A hypothesis must explain boxes in [`ExtractOptions::min_views`] views.
+//! Nothing compares the sizes of fruits: a small fruit beside a large one is as good a fruit
+//! as any. Every rejected hypothesis keeps its reason ([`Hypothesis::reason`]).
 //!
 //! Boxes the first cover explains poorly (a fruit outside the hull because a leaf or a
 //! dropped detection hid it in some view, or heavily truncated boxes) seed a second round: the
-//! crossings of the rays through the centres of two such boxes in different views, fitted and
-//! covered again with every hypothesis.
+//! crossings of the rays through the centres of two such boxes in different views, with the
+//! radius the two boxes imply there, fitted and covered again with every hypothesis.
+//!
+//! **Hidden behind a neighbour.** A fruit hidden in one view behind a fruit in front of it
+//! projects inside that fruit's box, and its fit takes that box for its own: dragged, it
+//! fits none of its boxes well and loses them to ghosts. So two more rounds fit fruits only
+//! to boxes that are free for them: the third among the boxes no chosen fruit fits (seeded
+//! by the rejected hypotheses that claim two of them and by the ray crossings of such
+//! boxes); then, up to [`REFIT_ROUNDS`] times, every rejected hypothesis that claims a box a
+//! chosen fruit *in front of it* fits is refitted without the boxes of the chosen fruits in
+//! front of it, and the cover is chosen again.
 //!
 //! **Centres.** [`Centre::Fit`] reports the fitted sphere's centre. [`Centre::Weighted`] and
 //! [`Centre::Geometric`] follow the thesis: k-means (eq. 4.9) over the support cells of the
@@ -288,7 +300,7 @@ pub fn extract(
         ..FitOptions::default()
     };
     let mut hyps: Vec<SphereFit> = Vec::new();
-    grow(&fviews, &starts, &fopts, &mut hyps);
+    grow(&fviews, &starts, &fopts, None, &mut hyps);
     let mut cover = select(&hyps, &fviews, min_views);
     // the scene's sizes, from the fruits whose whole boxes fix them, become the prior of the
     // later rounds (fruits seen only truncated take a typical size instead of any size)
@@ -310,7 +322,7 @@ pub fn extract(
             let radii = (mean.exp() / spread, mean.exp() * spread);
             let seeds = fit::pair_seeds(&fviews, radii, &wanted);
             let before = hyps.len();
-            grow(&fviews, &seeds, &fopts, &mut hyps);
+            grow(&fviews, &seeds, &fopts, None, &mut hyps);
             if hyps.len() > before {
                 cover = select(&hyps, &fviews, min_views);
             }
@@ -325,15 +337,60 @@ pub fn extract(
         .filter(|&(v, b)| cover.quality[v][b] < 0.5)
         .collect();
     if !unexplained.is_empty() {
-        let crossings: Vec<(Vec3, Option<f64>)> = ray_crossings(&fviews, &unexplained)
-            .into_iter()
-            .map(|p| (p, None))
-            .collect();
+        let crossings = ray_crossings(&fviews, &unexplained);
         let before = hyps.len();
-        grow(&fviews, &crossings, &fopts, &mut hyps);
+        grow(&fviews, &crossings, &fopts, None, &mut hyps);
         if hyps.len() > before {
             cover = select(&hyps, &fviews, min_views);
         }
+    }
+
+    // third round: a fruit hidden in some views, seen there as the box of the fruit in front
+    // of it, is sought among the boxes no chosen fruit fits, from the rejected hypotheses
+    // that claim two of them and the ray crossings of such boxes
+    let unfitted: Vec<Vec<bool>> = cover
+        .fitted
+        .iter()
+        .map(|v| v.iter().map(|&f| !f).collect())
+        .collect();
+    let open: Vec<(usize, usize)> = unfitted
+        .iter()
+        .enumerate()
+        .flat_map(|(v, bs)| (0..bs.len()).filter(move |&b| bs[b]).map(move |b| (v, b)))
+        .collect();
+    if open.len() >= min_views {
+        let mut starts: Vec<(Vec3, Option<f64>)> = hyps
+            .iter()
+            .enumerate()
+            .filter(|&(h, f)| {
+                cover.reason[h].is_some()
+                    && f.matches
+                        .iter()
+                        .enumerate()
+                        .filter(|&(v, m)| m.is_some_and(|(b, _)| unfitted[v][b]))
+                        .count()
+                        >= 2
+            })
+            .map(|(_, f)| (f.centre, Some(f.radius)))
+            .collect();
+        starts.extend(ray_crossings(&fviews, &open));
+        let before = hyps.len();
+        grow(&fviews, &starts, &fopts, Some(&unfitted), &mut hyps);
+        if hyps.len() > before {
+            cover = select(&hyps, &fviews, min_views);
+        }
+    }
+
+    // a rejected hypothesis may have been dragged by the box of a chosen fruit in front of
+    // it, in a view where the fruit in front hides it: refitted without those boxes
+    for _ in 0..REFIT_ROUNDS {
+        let before = hyps.len();
+        let fresh = refit_behind(&hyps, &cover, &fviews, &fopts);
+        add_new(&mut hyps, fresh);
+        if hyps.len() == before {
+            break;
+        }
+        cover = select(&hyps, &fviews, min_views);
     }
 
     clock.lap("cover");
@@ -467,8 +524,17 @@ fn grow(
     views: &[FitView<'_>],
     starts: &[(Vec3, Option<f64>)],
     opts: &FitOptions,
+    among: Option<&[Vec<bool>]>,
     hyps: &mut Vec<SphereFit>,
 ) {
+    let within = |h: &SphereFit| {
+        among.is_none_or(|a| {
+            h.matches
+                .iter()
+                .enumerate()
+                .all(|(v, m)| m.is_none_or(|(b, _)| a[v][b]))
+        })
+    };
     // starts already tried (a start near one tried before converges the same way)
     let mut tried: Vec<(Vec3, f64)> = Vec::new();
     for (p, r) in starts {
@@ -476,6 +542,7 @@ fn grow(
         let known = |h: &SphereFit| {
             (h.centre - p).norm() < 0.3 * h.radius
                 && r.is_none_or(|r| (h.radius - r).abs() < 0.15 * r)
+                && within(h)
         };
         if hyps.iter().any(known) {
             continue;
@@ -490,9 +557,80 @@ fn grow(
             continue;
         }
         tried.push((*p, r0));
-        let Some(f) = fit::fit(views, *p, r0, opts) else {
+        let Some(f) = fit::fit_among(views, *p, r0, opts, among) else {
             continue;
         };
+        let same = hyps.iter().any(|h| {
+            (h.centre - f.centre).norm() < 0.5 * h.radius.min(f.radius)
+                && h.matches
+                    .iter()
+                    .zip(&f.matches)
+                    .all(|(a, b)| a.map(|x| x.0) == b.map(|x| x.0))
+        });
+        if !same {
+            hyps.push(f);
+        }
+    }
+}
+
+/// The rejected hypotheses that claim a box a chosen fruit in front of them fits, refitted
+/// without the boxes of the chosen fruits in front of them (nearer the camera of the view).
+fn refit_behind(
+    hyps: &[SphereFit],
+    cover: &Cover,
+    views: &[FitView<'_>],
+    opts: &FitOptions,
+) -> Vec<SphereFit> {
+    let depth = |h: usize, v: usize| (views[v].m * hyps[h].centre + views[v].t).z;
+    // per view and box, the chosen fruits that fit it
+    let mut holders: Vec<Vec<Vec<usize>>> = views
+        .iter()
+        .map(|v| vec![Vec::new(); v.boxes.len()])
+        .collect();
+    for &g in &cover.chosen {
+        for (v, m) in hyps[g].matches.iter().enumerate() {
+            if let Some((b, _)) = m
+                && hyps[g].errors[v] <= COVER_ERROR
+            {
+                holders[v][*b].push(g);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for (h, f) in hyps.iter().enumerate() {
+        if cover.reason[h].is_none() {
+            continue;
+        }
+        let mask: Vec<Vec<bool>> = holders
+            .iter()
+            .enumerate()
+            .map(|(v, bs)| {
+                bs.iter()
+                    .map(|gs| gs.iter().all(|&g| depth(g, v) >= depth(h, v)))
+                    .collect()
+            })
+            .collect();
+        let dragged = f
+            .matches
+            .iter()
+            .enumerate()
+            .any(|(v, m)| m.is_some_and(|(b, _)| !mask[v][b]));
+        if !dragged {
+            continue;
+        }
+        if let Some(g) = fit::fit_among(views, f.centre, f.radius, opts, Some(&mask)) {
+            out.push(g);
+        }
+    }
+    out
+}
+
+/// Rounds of [`refit_behind`] at most.
+const REFIT_ROUNDS: usize = 4;
+
+/// Appends the fits that are new spheres (see [`grow`]).
+fn add_new(hyps: &mut Vec<SphereFit>, fits: Vec<SphereFit>) {
+    for f in fits {
         let same = hyps.iter().any(|h| {
             (h.centre - f.centre).norm() < 0.5 * h.radius.min(f.radius)
                 && h.matches
@@ -560,8 +698,11 @@ fn start_radius(views: &[FitView<'_>], p: &Vec3) -> Option<f64> {
 
 /// Seeds from pairs of rays through box centres: for each pair of poorly explained boxes in
 /// two views, the midpoint of the rays' closest approach, when they pass within the implied
-/// fruit radius of each other.
-fn ray_crossings(views: &[FitView<'_>], unexplained: &[(usize, usize)]) -> Vec<Vec3> {
+/// fruit radius of each other, with the radius the two boxes imply there (the mean).
+fn ray_crossings(
+    views: &[FitView<'_>],
+    unexplained: &[(usize, usize)],
+) -> Vec<(Vec3, Option<f64>)> {
     // each box's ray: origin and unit direction, base frame
     let rays: Vec<(Vec3, Vec3)> = unexplained
         .iter()
@@ -577,7 +718,7 @@ fn ray_crossings(views: &[FitView<'_>], unexplained: &[(usize, usize)]) -> Vec<V
             (-(mt * view.t), (mt * d).normalize())
         })
         .collect();
-    let mut out: Vec<(f64, Vec3)> = Vec::new();
+    let mut out: Vec<(f64, Vec3, f64)> = Vec::new();
     for (n, &(va, ba)) in unexplained.iter().enumerate() {
         let (oa, da) = rays[n];
         for (m, &(vb, bb)) in unexplained.iter().enumerate().skip(n + 1) {
@@ -606,14 +747,14 @@ fn ray_crossings(views: &[FitView<'_>], unexplained: &[(usize, usize)]) -> Vec<V
             };
             let gap = (pa - pb).norm() / ra.min(rb);
             if gap <= 1.0 {
-                out.push((gap, mid));
+                out.push((gap, mid, 0.5 * (ra + rb)));
             }
         }
     }
     // the closest crossings first, a few per box
     out.sort_by(|a, b| a.0.total_cmp(&b.0));
     out.truncate(4 * unexplained.len());
-    out.into_iter().map(|x| x.1).collect()
+    out.into_iter().map(|x| (x.1, Some(x.2))).collect()
 }
 
 /// Why a hypothesis is not a fruit.
@@ -646,22 +787,60 @@ impl Rejection {
 
 struct Cover {
     chosen: Vec<usize>,
+    /// per view and box, whether a chosen fruit fits it (within [`COVER_ERROR`])
+    fitted: Vec<Vec<bool>>,
     /// per view and box, how well the chosen fruits explain it
     quality: Vec<Vec<f64>>,
     reason: Vec<Option<Rejection>>,
+}
+
+/// Moves from `open` to `chosen`, one at a time, the hypothesis of the highest score (then
+/// the cheapest, then the first) while that score reaches `floor`; `state` is computed from
+/// the chosen once per step and passed to `score`.
+fn greedy<T>(
+    hyps: &[SphereFit],
+    open: &mut Vec<usize>,
+    chosen: &mut Vec<usize>,
+    floor: f64,
+    state: &dyn Fn(&[usize]) -> T,
+    score: impl Fn(usize, &T) -> f64,
+) {
+    loop {
+        let st = state(chosen);
+        let pick = open
+            .iter()
+            .map(|&h| (h, score(h, &st)))
+            .filter(|(_, g)| *g >= floor)
+            .max_by(|a, b| {
+                a.1.total_cmp(&b.1)
+                    .then(hyps[b.0].cost.total_cmp(&hyps[a.0].cost))
+                    .then(b.0.cmp(&a.0))
+            });
+        let Some((h, _)) = pick else { break };
+        open.retain(|&x| x != h);
+        chosen.push(h);
+    }
 }
 
 /// Smallest gain in explained quality for a hypothesis to become a fruit: about two boxes
 /// explained well, or several explained fairly.
 pub const MIN_GAIN: f64 = 1.0;
 
+/// A chosen fruit fits a box when the box's mean squared edge residual is at most this (σ²).
+pub const COVER_ERROR: f64 = 6.0;
+
 /// The greedy cover of the boxes by hypotheses, then the removal of redundant fruits.
 ///
-/// Each box counts as explained by the chosen fruit that explains it best, with that fruit's
-/// quality ([`SphereFit::quality`], 1 for a perfect fit). Repeatedly the hypothesis that
+/// Each box counts as explained by the nearest chosen fruit (in that view) that explains
+/// it, with that fruit's quality ([`SphereFit::quality`], 1 for a perfect fit): of two fruits
+/// on one line of sight the one in front is the one seen. Repeatedly the hypothesis that
 /// raises the total quality of the boxes most is chosen, while it raises it by at least
-/// [`MIN_GAIN`]; then, last chosen first, a fruit whose removal would lower the total by less
-/// than half of that is dropped: the views explain its boxes as well without it.
+/// [`MIN_GAIN`]. Then every box must come from some fruit: while a hypothesis fits (within
+/// [`COVER_ERROR`]) boxes in `min_views` views that no chosen fruit fits, the one fitting
+/// most such boxes (then the cheapest) is chosen, however little of it those boxes show.
+/// Last, last chosen first, a fruit whose removal would lower the total by less than half of
+/// [`MIN_GAIN`] and leave fewer than `min_views` of its boxes unfitted is dropped: the views
+/// explain its boxes as well without it.
 fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover {
     let mut reason: Vec<Option<Rejection>> = vec![None; hyps.len()];
     let mut open: Vec<usize> = Vec::new();
@@ -675,6 +854,7 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
             open.push(h);
         }
     }
+    let depth = |h: usize, v: usize| (views[v].m * hyps[h].centre + views[v].t).z;
     // best quality per box among the chosen, and who gives it
     let explain = |chosen: &[usize]| {
         let mut best: Vec<Vec<(f64, Option<usize>)>> = views
@@ -685,7 +865,11 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
             for (v, m) in hyps[h].matches.iter().enumerate() {
                 if let Some((b, _)) = m {
                     let q = hyps[h].quality(v);
-                    if q > best[v][*b].0 {
+                    let wins = match best[v][*b].1 {
+                        None => true,
+                        Some(g) => depth(h, v) < depth(g, v),
+                    };
+                    if wins {
                         best[v][*b] = (q, Some(h));
                     }
                 }
@@ -698,7 +882,13 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
             .matches
             .iter()
             .enumerate()
-            .filter_map(|(v, m)| m.map(|(b, _)| (hyps[h].quality(v) - best[v][b].0).max(0.0)))
+            .filter_map(|(v, m)| {
+                m.map(|(b, _)| match best[v][b].1 {
+                    Some(g) if depth(g, v) <= depth(h, v) => 0.0,
+                    Some(_) => hyps[h].quality(v) - best[v][b].0,
+                    None => hyps[h].quality(v),
+                })
+            })
             .sum::<f64>()
     };
     // the fruits that explain best the boxes `h` explains
@@ -711,22 +901,46 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
             .collect()
     };
     let mut chosen = Vec::new();
-    let mut best = explain(&chosen);
-    loop {
-        let pick = open
+    greedy(
+        hyps,
+        &mut open,
+        &mut chosen,
+        MIN_GAIN,
+        &explain,
+        |h, best| gain_of(h, best),
+    );
+    // every box must come from some fruit: a hypothesis that fits boxes no chosen fruit
+    // fits, in `min_views` views, is a fruit however little of it those boxes show
+    let fitted = |chosen: &[usize]| {
+        let mut f: Vec<Vec<bool>> = views.iter().map(|v| vec![false; v.boxes.len()]).collect();
+        for &h in chosen {
+            for (v, m) in hyps[h].matches.iter().enumerate() {
+                if let Some((b, _)) = m
+                    && hyps[h].errors[v] <= COVER_ERROR
+                {
+                    f[v][*b] = true;
+                }
+            }
+        }
+        f
+    };
+    let newly = |h: usize, f: &[Vec<bool>]| {
+        hyps[h]
+            .matches
             .iter()
-            .map(|&h| (h, gain_of(h, &best)))
-            .filter(|(_, g)| *g >= MIN_GAIN)
-            .max_by(|a, b| {
-                a.1.total_cmp(&b.1)
-                    .then(hyps[b.0].cost.total_cmp(&hyps[a.0].cost))
-                    .then(b.0.cmp(&a.0))
-            });
-        let Some((h, _)) = pick else { break };
-        open.retain(|&x| x != h);
-        chosen.push(h);
-        best = explain(&chosen);
-    }
+            .enumerate()
+            .filter(|&(v, m)| m.is_some_and(|(b, _)| !f[v][b] && hyps[h].errors[v] <= COVER_ERROR))
+            .count()
+    };
+    greedy(
+        hyps,
+        &mut open,
+        &mut chosen,
+        min_views as f64,
+        &fitted,
+        |h, f| newly(h, f) as f64,
+    );
+    let mut best = explain(&chosen);
     let total =
         |best: &[Vec<(f64, Option<usize>)>]| best.iter().flatten().map(|x| x.0).sum::<f64>();
     let mut i = chosen.len();
@@ -735,7 +949,8 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
         let h = chosen[i];
         let without: Vec<usize> = chosen.iter().copied().filter(|&x| x != h).collect();
         let after = explain(&without);
-        if total(&best) - total(&after) < 0.5 * MIN_GAIN {
+        if total(&best) - total(&after) < 0.5 * MIN_GAIN && newly(h, &fitted(&without)) < min_views
+        {
             reason[h] = Some(Rejection::ExplainedBy(explainers(h, &after)));
             chosen.remove(i);
             best = after;
@@ -749,6 +964,7 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
         .map(|v| v.iter().map(|x| x.0).collect())
         .collect();
     Cover {
+        fitted: fitted(&chosen),
         chosen,
         quality,
         reason,
