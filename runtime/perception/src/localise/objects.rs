@@ -61,6 +61,7 @@ use super::camera::{Intrinsics, Pose};
 use super::fit::{self, FitOptions, FitView, SphereFit};
 use super::histogram::{BBox, HistogramFilter};
 use super::{Mat3, Vec3};
+use rayon::prelude::*;
 
 /// Which centre of a cluster to report.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -596,33 +597,31 @@ fn refit_behind(
             }
         }
     }
-    let mut out = Vec::new();
-    for (h, f) in hyps.iter().enumerate() {
-        if cover.reason[h].is_none() {
-            continue;
-        }
-        let mask: Vec<Vec<bool>> = holders
-            .iter()
-            .enumerate()
-            .map(|(v, bs)| {
-                bs.iter()
-                    .map(|gs| gs.iter().all(|&g| depth(g, v) >= depth(h, v)))
-                    .collect()
-            })
-            .collect();
-        let dragged = f
-            .matches
-            .iter()
-            .enumerate()
-            .any(|(v, m)| m.is_some_and(|(b, _)| !mask[v][b]));
-        if !dragged {
-            continue;
-        }
-        if let Some(g) = fit::fit_among(views, f.centre, f.radius, opts, Some(&mask)) {
-            out.push(g);
-        }
-    }
-    out
+    // the refits are independent: in parallel, collected in hypothesis order
+    hyps.par_iter()
+        .enumerate()
+        .filter_map(|(h, f)| {
+            cover.reason[h].as_ref()?;
+            let mask: Vec<Vec<bool>> = holders
+                .iter()
+                .enumerate()
+                .map(|(v, bs)| {
+                    bs.iter()
+                        .map(|gs| gs.iter().all(|&g| depth(g, v) >= depth(h, v)))
+                        .collect()
+                })
+                .collect();
+            let dragged = f
+                .matches
+                .iter()
+                .enumerate()
+                .any(|(v, m)| m.is_some_and(|(b, _)| !mask[v][b]));
+            if !dragged {
+                return None;
+            }
+            fit::fit_among(views, f.centre, f.radius, opts, Some(&mask))
+        })
+        .collect()
 }
 
 /// Rounds of [`refit_behind`] at most.
