@@ -32,7 +32,7 @@ import mv3d_numpy as mv  # noqa: E402
 FAR = 1e9
 MIN_SCORE, BOX_NOISE, RADII = 0.5, 0.05, (0.003, 0.2)
 OUTLIER, OPEN_PULL, MIN_GAIN, WELL = 4.0, 0.2, 1.0, 0.9
-SOFT_BEYOND, COVER_ERROR, REFIT_ROUNDS = 0.3, 6.0, 4
+SOFT_BEYOND, SOFT_SCALE, COVER_ERROR, REFIT_ROUNDS = 0.3, 0.04, 6.0, 4
 
 
 def optical(view):
@@ -164,7 +164,10 @@ def residuals(th, views, matches, prior, only=None):
         for s in range(4):
             if so[s]:
                 beyond = p[s] < o[s] if s < 2 else p[s] > o[s]
-                d = (SOFT_BEYOND if beyond else 1.0) * (p[s] - o[s])
+                # beside a detection, the reach beyond counts in a share of the box
+                met = any(op[k] and abs(a[k]) < FAR for k in range(4))
+                scale = max(SOFT_SCALE * 0.5 * ((o[2] - o[0]) + (o[3] - o[1])), sigma) if met else sigma
+                d = (SOFT_BEYOND * sigma / scale if beyond else 1.0) * (p[s] - o[s])
             elif not op[s]:
                 d = p[s] - o[s]
             else:

@@ -16,8 +16,9 @@
 //! how a truncated box constrains only the visible side of a fruit. The other edges of a
 //! truncated box look exact, but an undetected occluder (a leaf) may have cut them as well:
 //! they are *soft* ([`FitView::soft`]), the silhouette must reach them and may reach beyond
-//! them at a reduced cost ([`SOFT_BEYOND`]); likewise the edges of a box cut by the image
-//! border and flagged truncated, when no detection meets it. Where a detected
+//! them at a reduced cost ([`SOFT_BEYOND`], in units of [`SOFT_SCALE`] of the box); likewise
+//! the edges of a box cut by the image border and flagged truncated, when no detection meets
+//! it (in units of σ there). Where a detected
 //! neighbour bounds an open edge, the edge also pulls weakly ([`OPEN_PULL`]) towards the
 //! observed one: of the spheres the bounds allow, the one whose silhouette reaches least
 //! beyond what was seen, which keeps small half-hidden fruits small. A matched box the fit
@@ -587,6 +588,12 @@ pub const OPEN_PULL: f64 = 0.2;
 /// [`FitView::soft`]).
 pub const SOFT_BEYOND: f64 = 0.3;
 
+/// On a truncated box that a detection meets, the reach beyond a soft edge is measured in
+/// this share of the box size (at least the edge's σ): a prior on what an undetected
+/// occluder may hide, the same whatever the detector's noise. A box cut only by the image
+/// border keeps σ, since the border already explains its truncation.
+pub const SOFT_SCALE: f64 = 0.04;
+
 /// A matched box whose mean squared edge residual exceeds this (σ²) is an outlier.
 const OUTLIER: f64 = 4.0;
 
@@ -651,7 +658,19 @@ fn residuals_jac(
                     let (d, slope) = if v.soft[*i][s] {
                         // short of the edge in full, beyond it at SOFT_BEYOND
                         let beyond = if s < 2 { p[s] < o[s] } else { p[s] > o[s] };
-                        let w = if beyond { SOFT_BEYOND } else { 1.0 };
+                        // beside a detection, the reach beyond counts in SOFT_SCALE of the box
+                        // (what an occluder may hide), not in the detector's σ
+                        let met = (0..4).any(|k| v.open[*i][k] && a[k].abs() < FAR);
+                        let scale = if met {
+                            (SOFT_SCALE * 0.5 * ((o[2] - o[0]) + (o[3] - o[1]))).max(sigma)
+                        } else {
+                            sigma
+                        };
+                        let w = if beyond {
+                            SOFT_BEYOND * sigma / scale
+                        } else {
+                            1.0
+                        };
                         (w * (p[s] - o[s]), w)
                     } else if !v.open[*i][s] {
                         (p[s] - o[s], 1.0)
