@@ -386,8 +386,9 @@ pub fn extract(
     // it, in a view where the fruit in front hides it: refitted without those boxes
     for _ in 0..REFIT_ROUNDS {
         let before = hyps.len();
-        let fresh = refit_behind(&hyps, &cover, &fviews, &fopts);
-        add_new(&mut hyps, fresh);
+        for f in refit_behind(&hyps, &cover, &fviews, &fopts) {
+            add_new(&mut hyps, f);
+        }
         if hyps.len() == before {
             break;
         }
@@ -558,18 +559,8 @@ fn grow(
             continue;
         }
         tried.push((*p, r0));
-        let Some(f) = fit::fit_among(views, *p, r0, opts, among) else {
-            continue;
-        };
-        let same = hyps.iter().any(|h| {
-            (h.centre - f.centre).norm() < 0.5 * h.radius.min(f.radius)
-                && h.matches
-                    .iter()
-                    .zip(&f.matches)
-                    .all(|(a, b)| a.map(|x| x.0) == b.map(|x| x.0))
-        });
-        if !same {
-            hyps.push(f);
+        if let Some(f) = fit::fit_among(views, *p, r0, opts, among) {
+            add_new(hyps, f);
         }
     }
 }
@@ -627,19 +618,18 @@ fn refit_behind(
 /// Rounds of [`refit_behind`] at most.
 const REFIT_ROUNDS: usize = 4;
 
-/// Appends the fits that are new spheres (see [`grow`]).
-fn add_new(hyps: &mut Vec<SphereFit>, fits: Vec<SphereFit>) {
-    for f in fits {
-        let same = hyps.iter().any(|h| {
-            (h.centre - f.centre).norm() < 0.5 * h.radius.min(f.radius)
-                && h.matches
-                    .iter()
-                    .zip(&f.matches)
-                    .all(|(a, b)| a.map(|x| x.0) == b.map(|x| x.0))
-        });
-        if !same {
-            hyps.push(f);
-        }
+/// Appends `f` unless it is a known sphere: a fit whose centre lies within half the smaller
+/// radius of a known hypothesis with the same boxes is the same hypothesis.
+fn add_new(hyps: &mut Vec<SphereFit>, f: SphereFit) {
+    let same = hyps.iter().any(|h| {
+        (h.centre - f.centre).norm() < 0.5 * h.radius.min(f.radius)
+            && h.matches
+                .iter()
+                .zip(&f.matches)
+                .all(|(a, b)| a.map(|x| x.0) == b.map(|x| x.0))
+    });
+    if !same {
+        hyps.push(f);
     }
 }
 
