@@ -151,6 +151,12 @@ impl<'a> FitView<'a> {
         }
     }
 
+    /// Depth of point `c` along the view's optical axis: of two fruits on one line of sight,
+    /// the nearer one is seen.
+    pub fn depth(&self, c: &Vec3) -> f64 {
+        (self.m * c + self.t).z
+    }
+
     /// The exact box of sphere (c, r), unclipped; `None` behind the camera.
     pub fn predict(&self, c: &Vec3, r: f64) -> Option<BBox> {
         let q = self.m * c + self.t;

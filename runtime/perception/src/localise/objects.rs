@@ -322,11 +322,9 @@ pub fn extract(
             let spread = (3.0 * sd).exp();
             let radii = (mean.exp() / spread, mean.exp() * spread);
             let seeds = fit::pair_seeds(&fviews, radii, &wanted);
-            let before = hyps.len();
-            grow(&fviews, &seeds, &fopts, None, &mut hyps);
-            if hyps.len() > before {
-                cover = select(&hyps, &fviews, min_views);
-            }
+            grow_round(
+                &fviews, &seeds, &fopts, None, min_views, &mut hyps, &mut cover,
+            );
         }
     }
 
@@ -339,11 +337,9 @@ pub fn extract(
         .collect();
     if !unexplained.is_empty() {
         let crossings = ray_crossings(&fviews, &unexplained);
-        let before = hyps.len();
-        grow(&fviews, &crossings, &fopts, None, &mut hyps);
-        if hyps.len() > before {
-            cover = select(&hyps, &fviews, min_views);
-        }
+        grow_round(
+            &fviews, &crossings, &fopts, None, min_views, &mut hyps, &mut cover,
+        );
     }
 
     // third round: a fruit hidden in some views, seen there as the box of the fruit in front
@@ -375,11 +371,10 @@ pub fn extract(
             .map(|(_, f)| (f.centre, Some(f.radius)))
             .collect();
         starts.extend(ray_crossings(&fviews, &open));
-        let before = hyps.len();
-        grow(&fviews, &starts, &fopts, Some(&unfitted), &mut hyps);
-        if hyps.len() > before {
-            cover = select(&hyps, &fviews, min_views);
-        }
+        let among = Some(&unfitted[..]);
+        grow_round(
+            &fviews, &starts, &fopts, among, min_views, &mut hyps, &mut cover,
+        );
     }
 
     // a rejected hypothesis may have been dragged by the box of a chosen fruit in front of
@@ -519,6 +514,24 @@ fn cmp_position(a: &Vec3, b: &Vec3) -> std::cmp::Ordering {
         .then(a.z.total_cmp(&b.z))
 }
 
+/// One round of hypotheses: [`grow`] from `starts`, and the cover chosen again when it added
+/// any.
+fn grow_round(
+    views: &[FitView<'_>],
+    starts: &[(Vec3, Option<f64>)],
+    opts: &FitOptions,
+    among: Option<&[Vec<bool>]>,
+    min_views: usize,
+    hyps: &mut Vec<SphereFit>,
+    cover: &mut Cover,
+) {
+    let before = hyps.len();
+    grow(views, starts, opts, among, hyps);
+    if hyps.len() > before {
+        *cover = select(hyps, views, min_views);
+    }
+}
+
 /// Fits a hypothesis from every start not already inside a known one, and keeps the fits
 /// that are new spheres (a fit whose centre lies within half the smaller radius of a known
 /// hypothesis with the same boxes is the same hypothesis).
@@ -573,7 +586,7 @@ fn refit_behind(
     views: &[FitView<'_>],
     opts: &FitOptions,
 ) -> Vec<SphereFit> {
-    let depth = |h: usize, v: usize| (views[v].m * hyps[h].centre + views[v].t).z;
+    let depth = |h: usize, v: usize| views[v].depth(&hyps[h].centre);
     // per view and box, the chosen fruits that fit it
     let mut holders: Vec<Vec<Vec<usize>>> = views
         .iter()
@@ -593,23 +606,22 @@ fn refit_behind(
         .enumerate()
         .filter_map(|(h, f)| {
             cover.reason[h].as_ref()?;
-            let mask: Vec<Vec<bool>> = holders
-                .iter()
-                .enumerate()
-                .map(|(v, bs)| {
-                    bs.iter()
-                        .map(|gs| gs.iter().all(|&g| depth(g, v) >= depth(h, v)))
-                        .collect()
-                })
-                .collect();
+            // box b of view v is free for h unless a chosen fruit in front of h fits it
+            let free =
+                |v: usize, b: usize| holders[v][b].iter().all(|&g| depth(g, v) >= depth(h, v));
             let dragged = f
                 .matches
                 .iter()
                 .enumerate()
-                .any(|(v, m)| m.is_some_and(|(b, _)| !mask[v][b]));
+                .any(|(v, m)| m.is_some_and(|(b, _)| !free(v, b)));
             if !dragged {
                 return None;
             }
+            let mask: Vec<Vec<bool>> = holders
+                .iter()
+                .enumerate()
+                .map(|(v, bs)| (0..bs.len()).map(|b| free(v, b)).collect())
+                .collect();
             fit::fit_among(views, f.centre, f.radius, opts, Some(&mask))
         })
         .collect()
@@ -843,7 +855,12 @@ fn select(hyps: &[SphereFit], views: &[FitView<'_>], min_views: usize) -> Cover 
             open.push(h);
         }
     }
-    let depth = |h: usize, v: usize| (views[v].m * hyps[h].centre + views[v].t).z;
+    // each hypothesis' depth in each view, once: the cover compares them at every step
+    let depths: Vec<Vec<f64>> = hyps
+        .iter()
+        .map(|f| views.iter().map(|v| v.depth(&f.centre)).collect())
+        .collect();
+    let depth = |h: usize, v: usize| depths[h][v];
     // best quality per box among the chosen, and who gives it
     let explain = |chosen: &[usize]| {
         let mut best: Vec<Vec<(f64, Option<usize>)>> = views
