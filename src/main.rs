@@ -653,3 +653,6 @@ mod tests {
         );
     }
 }
+
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;

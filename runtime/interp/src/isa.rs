@@ -163,6 +163,39 @@ pub fn with_cap<R>(cap: Isa, f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// Defines `fn $name(args) -> R`, which runs `$body(args)` — an `#[inline(always)]`
+/// function — compiled for the active level: one copy per level, each built for that
+/// level's instruction set, so the plain loops in `$body` are vectorised for it. For
+/// integer kernels, whose results cannot depend on the level; float kernels go through
+/// [`crate::mac`]'s per-level copies, which also fix the multiply-accumulate.
+macro_rules! by_level {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),* $(,)?) $(-> $r:ty)? => $body:path) => {
+        $(#[$m])*
+        $vis fn $name($($a: $t),*) $(-> $r)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma")]
+                fn v4($($a: $t),*) $(-> $r)? {
+                    $body($($a),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn v3($($a: $t),*) $(-> $r)? {
+                    $body($($a),*)
+                }
+                match $crate::isa::active() {
+                    // SAFETY: `active` never exceeds the level the CPU was detected to run.
+                    $crate::isa::Isa::Avx512 => return unsafe { v4($($a),*) },
+                    // SAFETY: as above.
+                    $crate::isa::Isa::Avx2 => return unsafe { v3($($a),*) },
+                    $crate::isa::Isa::Portable => {}
+                }
+            }
+            $body($($a),*)
+        }
+    };
+}
+pub(crate) use by_level;
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -26,6 +26,7 @@ pub mod conv;
 pub mod elementwise;
 pub mod fp16;
 mod gemm;
+mod igemm;
 pub mod isa;
 pub mod linalg;
 mod mac;

@@ -1,159 +1,529 @@
 //! Exact integer accumulation for the quantised kernels.
 //!
-//! Integer convolutions and matrix products accumulate `Σ w·x` over int8 weights and
-//! offset int8 inputs. Every such product is below 2^16 in magnitude and a sum of 2^37 of
-//! them is still exactly representable in an f64, so the accumulation runs through the
-//! interpreter's DGEMM and every result is the exact integer a target's int32
-//! accumulator holds (targets overflow only past 2^31, far beyond any layer here; the
-//! callers convert with a check).
+//! Integer convolutions and matrix products accumulate `Σ w·(x − zp)` over integer weights
+//! and offset integer inputs, exactly as a target's int32 accumulator holds it. When the
+//! operands fit 16 bits and no partial sum can leave int32 (always, for 8-bit schemes and
+//! depths below 65,000) the sums run on the 16-bit integer kernels ([`crate::igemm`]);
+//! otherwise on plain 64-bit sums, which are then checked to fit int32. Integer sums do
+//! not depend on their order, so both give the same integers at every instruction-set
+//! level and thread count.
 
+use crate::KernelError;
+use crate::igemm::{self, PairRows, ROW_ALIGN};
 use rayon::prelude::*;
-use trellis_ir::Conv;
+use trellis_ir::{Conv, Op};
 
-/// `C (m×n) = A (m×k) · B (k×n)`, all row-major and contiguous.
-pub fn dgemm(m: usize, k: usize, n: usize, a: &[f64], b: &[f64], c: &mut [f64]) {
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
-    let mat = |ptr: *const f64, rs: usize| crate::gemm::Mat {
-        ptr,
-        rs: rs as isize,
-        cs: 1,
-    };
-    // SAFETY: the slices hold matrices of the stated shapes (checked above), row-major
-    // with unit column stride; `c` is a distinct mutable slice.
-    unsafe {
-        crate::gemm::gemm(
-            (m, k, n),
-            mat(a.as_ptr(), k),
-            mat(b.as_ptr(), n),
-            c.as_mut_ptr(),
-            n,
-            false,
-            true,
-        );
+/// The integer weights of a weighted op as rows of output channels, made once per
+/// prepared graph: a convolution's `[M, C/g, kh, kw]` as `M` rows of `C/g · kh · kw`, a
+/// `Gemm`'s `[N, K]` as it is, a `MatMul`'s `[K, N]` transposed to `N` rows of `K`.
+#[derive(Clone, Debug)]
+pub struct IntWeights {
+    /// Output channels.
+    pub rows: usize,
+    /// Depth of each row.
+    pub k: usize,
+    /// `rows × k` integers.
+    wide: Vec<i32>,
+    /// The same as int16 with an even row stride and [`ROW_ALIGN`] zero rows appended,
+    /// when every weight fits 16 bits.
+    narrow: Option<Vec<i16>>,
+    /// The largest weight magnitude.
+    max_abs: i64,
+}
+
+impl IntWeights {
+    /// The weights `ints` of `op`, stored in `shape` (the weight tensor's shape).
+    pub fn new(op: &Op, ints: &[i32], shape: &[usize]) -> IntWeights {
+        let (rows, k, wide) = match op {
+            Op::MatMul if shape.len() == 2 => {
+                let (k, n) = (shape[0], shape[1]);
+                let mut t = vec![0i32; k * n];
+                for i in 0..k {
+                    for o in 0..n {
+                        t[o * k + i] = ints[i * n + o];
+                    }
+                }
+                (n, k, t)
+            }
+            _ => {
+                let rows = shape.first().copied().unwrap_or(1);
+                (rows, ints.len() / rows.max(1), ints.to_vec())
+            }
+        };
+        let max_abs = wide.iter().map(|&v| (v as i64).abs()).max().unwrap_or(0);
+        let narrow = (max_abs <= igemm::MAX_OPERAND).then(|| {
+            let k2 = k.div_ceil(2) * 2;
+            let mut a = vec![0i16; (rows + ROW_ALIGN) * k2];
+            for (dst, src) in a.chunks_mut(k2).zip(wide.chunks(k.max(1))) {
+                for (d, &s) in dst.iter_mut().zip(src) {
+                    *d = s as i16;
+                }
+            }
+            a
+        });
+        IntWeights {
+            rows,
+            k,
+            wide,
+            narrow,
+            max_abs,
+        }
+    }
+
+    /// The 16-bit rows, when a product of this depth with inputs of at most `max_x` in
+    /// magnitude runs exactly on them.
+    fn narrow_for(&self, depth: usize, max_x: i64) -> Option<&[i16]> {
+        self.narrow
+            .as_deref()
+            .filter(|_| igemm::fits(depth, self.max_abs, max_x))
     }
 }
 
-/// Convolution sums of `x` (`[N,C,H,W]`, already offset so that padding is 0) with
-/// integer weights `w` (`[M,C/g,kh,kw]`); returns `[N,M,oh,ow]` exact sums.
-pub fn conv(
+/// `x − zp` as int16 and the largest magnitude among them; `None` if one leaves int16.
+fn offset(x: &[i32], zp: i64) -> (Option<Vec<i16>>, i64) {
+    let (lo, hi) = min_max(x);
+    let max = (lo as i64 - zp).abs().max((hi as i64 - zp).abs());
+    if x.is_empty() || max > igemm::MAX_OPERAND {
+        return (None, max);
+    }
+    let mut out = vec![0i16; x.len()];
+    narrow(&mut out, x, zp as i32);
+    (Some(out), max)
+}
+
+crate::isa::by_level!(
+    /// The smallest and largest value (`(MAX, MIN)` when empty).
+    fn min_max(x: &[i32]) -> (i32, i32) => min_max_body
+);
+
+#[inline(always)]
+fn min_max_body(x: &[i32]) -> (i32, i32) {
+    x.iter()
+        .fold((i32::MAX, i32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)))
+}
+
+crate::isa::by_level!(
+    /// `out[i] = x[i] − zp`, which the caller knows to fit int16.
+    fn narrow(out: &mut [i16], x: &[i32], zp: i32) => narrow_body
+);
+
+#[inline(always)]
+fn narrow_body(out: &mut [i16], x: &[i32], zp: i32) {
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o = v.wrapping_sub(zp) as i16;
+    }
+}
+
+/// The checked int32 of an exact 64-bit sum.
+fn to_i32(s: i64) -> Result<i32, KernelError> {
+    i32::try_from(s).map_err(|_| format!("an accumulator of {s} overflows int32").into())
+}
+
+/// The valid output columns `lo..hi` of a kernel tap whose input column is
+/// `ox · stride + off`, in an input row of `width`.
+fn tap_range(ow: usize, stride: usize, off: isize, width: usize) -> (usize, usize) {
+    let s = stride as isize;
+    let lo = if off >= 0 { 0 } else { (-off + s - 1) / s };
+    let hi = if (width as isize) > off {
+        ((width as isize - off + s - 1) / s).min(ow as isize)
+    } else {
+        0
+    };
+    (lo.min(ow as isize) as usize, hi.max(lo) as usize)
+}
+
+/// Convolution sums of `x` (`[N,C,H,W]` stored integers with zero point `zp`; padding
+/// contributes nothing) with the weights `w` (of shape `ws = [M,C/g,kh,kw]`); returns
+/// `[N,M,oh,ow]` exact sums.
+pub(crate) fn conv(
     c: &Conv,
-    x: &[f64],
+    x: &[i32],
+    zp: i64,
     xs: &[usize],
-    w: &[f64],
+    w: &IntWeights,
     ws: &[usize],
     (oh, ow): (usize, usize),
-) -> Vec<f64> {
+) -> Result<Vec<i32>, KernelError> {
     let (n, ci, h, wd) = (xs[0], xs[1], xs[2], xs[3]);
     let (m, cg, kh, kw) = (ws[0], ws[1], ws[2], ws[3]);
     let g = c.group;
     let mg = m / g;
     let k = cg * kh * kw;
     let np = oh * ow;
-    let mut y = vec![0f64; n * m * np];
+    let (xo, max_x) = offset(x, zp);
+    let (Some(xo), Some(a)) = (xo, w.narrow_for(k, max_x)) else {
+        return conv_exact(c, x, zp, xs, w, ws, (oh, ow));
+    };
+    let mut y = vec![0i32; n * m * np];
+    let (s, d, p) = (c.strides, c.dilations, c.pads);
     if cg == 1 && g == ci && g > 1 {
-        // Depthwise: one tap loop per output channel.
+        // Depthwise: one plane per output channel, taps added in whole output rows.
         y.par_chunks_mut(np).enumerate().for_each(|(bo, out)| {
             let (b, o) = (bo / m, bo % m);
-            let ch = o / mg;
-            let xc = &x[(b * ci + ch) * h * wd..][..h * wd];
-            let wk = &w[o * kh * kw..][..kh * kw];
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let mut s = 0.0;
-                    for ky in 0..kh {
-                        let iy =
-                            (oy * c.strides[0] + ky * c.dilations[0]) as isize - c.pads[0] as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        for kx in 0..kw {
-                            let ix = (ox * c.strides[1] + kx * c.dilations[1]) as isize
-                                - c.pads[1] as isize;
-                            if ix < 0 || ix >= wd as isize {
-                                continue;
-                            }
-                            s += wk[ky * kw + kx] * xc[iy as usize * wd + ix as usize];
-                        }
-                    }
-                    out[oy * ow + ox] = s;
-                }
-            }
+            let plane = &xo[(b * ci + o / mg) * h * wd..][..h * wd];
+            depthwise_plane(
+                plane,
+                (h, wd),
+                &w.wide[o * kh * kw..][..kh * kw],
+                c,
+                (oh, ow),
+                out,
+            );
         });
-        return y;
+        return Ok(y);
     }
-    let mut col = vec![0f64; k * np];
+    let k2 = k.div_ceil(2) * 2;
+    let pointwise = kh == 1 && kw == 1 && s == [1, 1] && p == [0; 4] && (oh, ow) == (h, wd);
     for b in 0..n {
         for gi in 0..g {
-            let xg = &x[(b * ci + gi * cg) * h * wd..][..cg * h * wd];
-            col.par_chunks_mut(np).enumerate().for_each(|(r, row)| {
-                let (ch, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
-                let plane = &xg[ch * h * wd..][..h * wd];
-                for oy in 0..oh {
-                    let iy =
-                        (oy * c.strides[0] + ky * c.dilations[0]) as isize - c.pads[0] as isize;
-                    for ox in 0..ow {
-                        let ix =
-                            (ox * c.strides[1] + kx * c.dilations[1]) as isize - c.pads[1] as isize;
-                        row[oy * ow + ox] =
-                            if iy < 0 || iy >= h as isize || ix < 0 || ix >= wd as isize {
-                                0.0
-                            } else {
-                                plane[iy as usize * wd + ix as usize]
-                            };
+            let xg = &xo[(b * ci + gi * cg) * h * wd..][..cg * h * wd];
+            let cols = PairRows::build(k, np, true, |r, row| {
+                let plane = &xg[(r / (kh * kw)) * h * wd..][..h * wd];
+                if pointwise {
+                    row.copy_from_slice(plane);
+                    return;
+                }
+                let (ky, kx) = ((r / kw) % kh, r % kw);
+                let off = (kx * d[1]) as isize - p[1] as isize;
+                let (lo, hi) = tap_range(ow, s[1], off, wd);
+                for (oy, out) in row.chunks_mut(ow).enumerate() {
+                    let iy = (oy * s[0] + ky * d[0]) as isize - p[0] as isize;
+                    if iy < 0 || iy >= h as isize || lo >= hi {
+                        out.fill(0);
+                        continue;
+                    }
+                    let src = &plane[iy as usize * wd..][..wd];
+                    out[..lo].fill(0);
+                    out[hi..].fill(0);
+                    let first = (lo * s[1]) as isize + off;
+                    if s[1] == 1 {
+                        out[lo..hi].copy_from_slice(&src[first as usize..][..hi - lo]);
+                    } else {
+                        for (j, v) in out[lo..hi].iter_mut().enumerate() {
+                            *v = src[first as usize + j * s[1]];
+                        }
                     }
                 }
             });
             let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
-            dgemm(mg, k, np, &w[gi * mg * k..][..mg * k], &col, yg);
+            igemm::gemm(mg, &a[gi * mg * k2..], &cols, yg, true);
         }
     }
-    y
+    Ok(y)
 }
 
-/// Sums of a matrix product `x (rows×k) · w` where `w` is `k×n` (the weights packed once
-/// in that layout); returns `rows×n`.
-pub fn matmul(x: &[f64], rows: usize, k: usize, w: &[f64], n: usize) -> Vec<f64> {
-    let mut y = vec![0f64; rows * n];
-    dgemm(rows, k, n, x, w, &mut y);
-    y
+/// One depthwise output plane: `out[oy][ox] = Σ_taps w · x[oy·s + ky·d − p][ox·s + kx·d − p]`.
+///
+/// The input plane is first copied into `s` phase planes, zero-padded: phase `q` holds the
+/// padded columns `q, q + s, q + 2s, …`, so that every tap reads one contiguous run of a
+/// phase row for a whole output row, with no bounds to test.
+fn depthwise_plane(
+    plane: &[i16],
+    (h, wd): (usize, usize),
+    taps: &[i32],
+    c: &Conv,
+    (oh, ow): (usize, usize),
+    out: &mut [i32],
+) {
+    let (kh, kw) = (c.kernel[0], c.kernel[1]);
+    let (s, d, p) = (c.strides, c.dilations, c.pads);
+    // Padded extent the taps can reach.
+    let ph = (oh - 1) * s[0] + (kh - 1) * d[0] + 1;
+    let pw = ((ow - 1) * s[1] + (kw - 1) * d[1] + 1).next_multiple_of(s[1]);
+    let cols = pw / s[1];
+    let mut phases = vec![0i16; s[1] * ph * cols];
+    for py in 0..ph {
+        let iy = py as isize - p[0] as isize;
+        if iy < 0 || iy >= h as isize {
+            continue;
+        }
+        let src = &plane[iy as usize * wd..][..wd];
+        for q in 0..s[1] {
+            // padded column j·s + q reads input column j·s + q − p
+            let (lo, hi) = tap_range(cols, s[1], q as isize - p[1] as isize, wd);
+            let dst = &mut phases[(q * ph + py) * cols..][..cols];
+            let first = (lo * s[1] + q) as isize - p[1] as isize;
+            if lo >= hi {
+                continue;
+            }
+            if s[1] == 1 {
+                dst[lo..hi].copy_from_slice(&src[first as usize..][..hi - lo]);
+            } else {
+                for (o, &v) in dst[lo..hi]
+                    .iter_mut()
+                    .zip(src[first as usize..].iter().step_by(s[1]))
+                {
+                    *o = v;
+                }
+            }
+        }
+    }
+    depthwise_rows(&phases, (ph, cols), taps, c, (oh, ow), out);
+}
+
+crate::isa::by_level!(
+    /// The taps of a depthwise plane over its phase planes (`ph` rows of `cols`).
+    fn depthwise_rows(
+        phases: &[i16],
+        dims: (usize, usize),
+        taps: &[i32],
+        c: &Conv,
+        ohw: (usize, usize),
+        out: &mut [i32],
+    ) => depthwise_rows_body
+);
+
+#[inline(always)]
+fn depthwise_rows_body(
+    phases: &[i16],
+    (ph, cols): (usize, usize),
+    taps: &[i32],
+    c: &Conv,
+    (oh, ow): (usize, usize),
+    out: &mut [i32],
+) {
+    let (kh, kw) = (c.kernel[0], c.kernel[1]);
+    let (s, d) = (c.strides, c.dilations);
+    for (oy, row) in out.chunks_mut(ow).enumerate().take(oh) {
+        row.fill(0);
+        for ky in 0..kh {
+            let py = oy * s[0] + ky * d[0];
+            for kx in 0..kw {
+                let wv = taps[ky * kw + kx];
+                let cx = kx * d[1];
+                let src = &phases[((cx % s[1]) * ph + py) * cols + cx / s[1]..][..ow];
+                for (o, &v) in row.iter_mut().zip(src) {
+                    *o += wv * v as i32;
+                }
+            }
+        }
+    }
+}
+
+/// Sums of a matrix product `x (rows×k) · Wᵀ` (the weights' rows are output channels);
+/// returns `rows × n`.
+pub(crate) fn matmul(
+    x: &[i32],
+    zp: i64,
+    rows: usize,
+    w: &IntWeights,
+) -> Result<Vec<i32>, KernelError> {
+    let (k, n) = (w.k, w.rows);
+    let (xo, max_x) = offset(x, zp);
+    let mut y = vec![0i32; rows * n];
+    match (xo, w.narrow_for(k, max_x)) {
+        (Some(xo), Some(a)) => igemm::dots(&xo, rows, k, a, k.div_ceil(2) * 2, n, &mut y),
+        _ => {
+            for (r, out) in y.chunks_mut(n.max(1)).enumerate().take(rows) {
+                for (o, v) in out.iter_mut().enumerate() {
+                    let s = (0..k)
+                        .map(|i| (x[r * k + i] as i64 - zp) * w.wide[o * k + i] as i64)
+                        .sum();
+                    *v = to_i32(s)?;
+                }
+            }
+        }
+    }
+    Ok(y)
+}
+
+/// The convolution in plain 64-bit sums, each checked to fit int32: for operands the
+/// 16-bit kernels cannot take.
+fn conv_exact(
+    c: &Conv,
+    x: &[i32],
+    zp: i64,
+    xs: &[usize],
+    w: &IntWeights,
+    ws: &[usize],
+    (oh, ow): (usize, usize),
+) -> Result<Vec<i32>, KernelError> {
+    let (n, ci, h, wd) = (xs[0], xs[1], xs[2], xs[3]);
+    let (m, cg, kh, kw) = (ws[0], ws[1], ws[2], ws[3]);
+    let mg = m / c.group;
+    let mut y = Vec::with_capacity(n * m * oh * ow);
+    for b in 0..n {
+        for o in 0..m {
+            let c0 = (o / mg) * cg;
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut s = 0i64;
+                    for ch in 0..cg {
+                        for ky in 0..kh {
+                            let iy = (oy * c.strides[0] + ky * c.dilations[0]) as isize
+                                - c.pads[0] as isize;
+                            for kx in 0..kw {
+                                let ix = (ox * c.strides[1] + kx * c.dilations[1]) as isize
+                                    - c.pads[1] as isize;
+                                if iy < 0 || iy >= h as isize || ix < 0 || ix >= wd as isize {
+                                    continue;
+                                }
+                                let xv = x
+                                    [((b * ci + c0 + ch) * h + iy as usize) * wd + ix as usize]
+                                    as i64
+                                    - zp;
+                                s += xv * w.wide[((o * cg + ch) * kh + ky) * kw + kx] as i64;
+                            }
+                        }
+                    }
+                    y.push(to_i32(s)?);
+                }
+            }
+        }
+    }
+    Ok(y)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::isa;
+
+    fn conv_op(
+        kernel: [usize; 2],
+        strides: [usize; 2],
+        pads: [usize; 4],
+        dil: [usize; 2],
+        group: usize,
+    ) -> Conv {
+        Conv {
+            kernel,
+            strides,
+            pads,
+            dilations: dil,
+            group,
+        }
+    }
+
+    fn out_size(c: &Conv, h: usize, w: usize) -> (usize, usize) {
+        let o = |i: usize, k: usize, s: usize, d: usize, p0: usize, p1: usize| {
+            (i + p0 + p1 - d * (k - 1) - 1) / s + 1
+        };
+        (
+            o(
+                h,
+                c.kernel[0],
+                c.strides[0],
+                c.dilations[0],
+                c.pads[0],
+                c.pads[2],
+            ),
+            o(
+                w,
+                c.kernel[1],
+                c.strides[1],
+                c.dilations[1],
+                c.pads[1],
+                c.pads[3],
+            ),
+        )
+    }
 
     #[test]
     fn integer_convolution_sums_are_exact() {
         // A 3×3 kernel of 127s over a 4×4 plane of 255s with one pixel of padding: the
         // corner output sums 4 taps, the edge 6, the centre 9.
-        let c = Conv {
-            kernel: [3, 3],
-            strides: [1, 1],
-            pads: [1, 1, 1, 1],
-            dilations: [1, 1],
-            group: 1,
+        let c = conv_op([3, 3], [1, 1], [1, 1, 1, 1], [1, 1], 1);
+        let w = IntWeights::new(&Op::Conv(c.clone()), &[127; 9], &[1, 1, 3, 3]);
+        let y = conv(
+            &c,
+            &[127; 16],
+            -128,
+            &[1, 1, 4, 4],
+            &w,
+            &[1, 1, 3, 3],
+            (4, 4),
+        )
+        .unwrap();
+        assert_eq!(y[0], 4 * 127 * 255);
+        assert_eq!(y[1], 6 * 127 * 255);
+        assert_eq!(y[5], 9 * 127 * 255);
+        // x · Wᵀ with a MatMul's W = [[1, 2], [0, 2], [-1, 2]] (k = 3 rows of n = 2)
+        let mm = IntWeights::new(&Op::MatMul, &[1, 2, 0, 2, -1, 2], &[3, 2]);
+        assert_eq!(matmul(&[1, 2, 3], 0, 1, &mm).unwrap(), vec![-2, 12]);
+        // Operands past 16 bits take the 64-bit sums, and a sum past int32 is an error.
+        let big = IntWeights::new(&Op::MatMul, &[40_000, 1], &[2, 1]);
+        assert_eq!(matmul(&[3, 5], 0, 1, &big).unwrap(), vec![120_005]);
+        let e = matmul(&[60_000, 0], 0, 1, &big).unwrap_err();
+        assert!(e.0.contains("overflows int32"), "{}", e.0);
+    }
+
+    /// The 16-bit kernels against the 64-bit sums on convolutions of every kind (strides,
+    /// dilations, asymmetric padding, groups, depthwise, pointwise), at every level.
+    #[test]
+    fn fast_convolutions_match_the_plain_sums() {
+        let mut seed = 11u64;
+        let mut next = |m: u64| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) % m
         };
-        let x = vec![255.0; 16];
-        let w = vec![127.0; 9];
-        let y = conv(&c, &x, &[1, 1, 4, 4], &w, &[1, 1, 3, 3], (4, 4));
-        assert_eq!(y[0], 4.0 * 127.0 * 255.0);
-        assert_eq!(y[1], 6.0 * 127.0 * 255.0);
-        assert_eq!(y[5], 9.0 * 127.0 * 255.0);
-        // Depthwise with two channels of different weights.
-        let dw = Conv { group: 2, ..c };
-        let x2: Vec<f64> = (0..32).map(|i| i as f64 - 16.0).collect();
-        let w2: Vec<f64> = (0..18).map(|i| if i < 9 { 1.0 } else { -2.0 }).collect();
-        let y2 = conv(&dw, &x2, &[1, 2, 4, 4], &w2, &[2, 1, 3, 3], (4, 4));
-        // Channel 0, output (1,1): sum of x[0..3, 0..3] = rows 0-2, cols 0-2.
-        let s: f64 = [0, 1, 2, 4, 5, 6, 8, 9, 10].iter().map(|&i| x2[i]).sum();
-        assert_eq!(y2[5], s);
-        let s1: f64 = [0, 1, 2, 4, 5, 6, 8, 9, 10]
-            .iter()
-            .map(|&i| x2[16 + i])
-            .sum();
-        assert_eq!(y2[16 + 5], -2.0 * s1);
-        // x · w with w = [[1, 2], [0, 2], [-1, 2]] (k = 3 rows of n = 2)
-        let fc = matmul(&[1.0, 2.0, 3.0], 1, 3, &[1.0, 2.0, 0.0, 2.0, -1.0, 2.0], 2);
-        assert_eq!(fc, vec![-2.0, 12.0]);
+        let cases = [
+            (conv_op([3, 3], [1, 1], [1, 1, 1, 1], [1, 1], 1), 5, 7, 9, 6),
+            (conv_op([1, 1], [1, 1], [0; 4], [1, 1], 1), 16, 9, 11, 24),
+            (
+                conv_op([3, 3], [2, 2], [0, 1, 1, 0], [1, 1], 1),
+                3,
+                13,
+                12,
+                10,
+            ),
+            (
+                conv_op([3, 3], [1, 2], [2, 2, 2, 2], [2, 2], 2),
+                4,
+                10,
+                9,
+                6,
+            ),
+            (
+                conv_op([3, 3], [1, 1], [1, 1, 1, 1], [1, 1], 8),
+                8,
+                12,
+                17,
+                8,
+            ),
+            (
+                conv_op([3, 3], [2, 2], [1, 1, 1, 1], [1, 1], 6),
+                6,
+                11,
+                10,
+                12,
+            ),
+            (
+                conv_op([5, 5], [1, 1], [2, 2, 2, 2], [1, 1], 4),
+                4,
+                6,
+                40,
+                4,
+            ),
+            (
+                conv_op([7, 7], [2, 2], [3, 3, 3, 3], [1, 1], 1),
+                3,
+                20,
+                21,
+                9,
+            ),
+        ];
+        for (c, ci, h, wd, m) in cases {
+            let cg = ci / c.group;
+            let ws = [m, cg, c.kernel[0], c.kernel[1]];
+            let wi: Vec<i32> = (0..ws.iter().product::<usize>())
+                .map(|_| next(256) as i32 - 128)
+                .collect();
+            let zp = next(256) as i64 - 128;
+            let x: Vec<i32> = (0..2 * ci * h * wd)
+                .map(|_| next(256) as i32 - 128)
+                .collect();
+            let (oh, ow) = out_size(&c, h, wd);
+            let w = IntWeights::new(&Op::Conv(c.clone()), &wi, &ws);
+            let want = conv_exact(&c, &x, zp, &[2, ci, h, wd], &w, &ws, (oh, ow)).unwrap();
+            for level in isa::available() {
+                let got = isa::with_cap(level, || {
+                    conv(&c, &x, zp, &[2, ci, h, wd], &w, &ws, (oh, ow)).unwrap()
+                });
+                assert_eq!(got, want, "{level}: {c:?}");
+            }
+        }
     }
 }

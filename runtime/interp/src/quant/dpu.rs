@@ -98,7 +98,7 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
         .acc
         .iter()
         .enumerate()
-        .map(|(i, &acc)| round_out((acc + bias[a.channel(i)]) * shift, oq))
+        .map(|(i, &acc)| round_out((acc as f64 + bias[a.channel(i)]) * shift, oq))
         .collect();
     Ok(QTensor {
         shape: out.shape.clone(),
@@ -107,11 +107,12 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
     })
 }
 
-fn operand(a: &Arg) -> Result<QTensor, KernelError> {
+fn operand<'a>(a: &Arg<'a>) -> Result<std::borrow::Cow<'a, QTensor>, KernelError> {
     match a {
-        Arg::Q(q) => Ok((*q).clone()),
+        Arg::Q(q) => Ok(std::borrow::Cow::Borrowed(q)),
         Arg::Const(t, Some(q)) | Arg::Packed(t, q, _) => {
             super::quantize_activation(t, q, Numerics::Dpu.weight_rounding())
+                .map(std::borrow::Cow::Owned)
         }
         Arg::Const(_, None) => Err("a constant operand needs a quantisation annotation".into()),
     }

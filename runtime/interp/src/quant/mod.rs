@@ -29,6 +29,7 @@ pub use qdq::run_qdq;
 
 use crate::KernelError;
 use crate::{InterpError, eval};
+pub use accum::IntWeights;
 use std::collections::{BTreeSet, HashMap};
 use std::sync::Arc;
 use trellis_ir::{
@@ -124,13 +125,13 @@ pub(crate) enum Arg<'a> {
     Q(&'a QTensor),
     /// A constant with its annotation (weights, biases, constant operands).
     Const(&'a Tensor, Option<&'a Quant>),
-    /// A weighted node's weights with their annotation and their exact integers already
-    /// in the layout its product reads ([`pack_weights`]).
-    Packed(&'a Tensor, &'a Quant, &'a [f64]),
+    /// A weighted node's weights with their annotation and their integers already in the
+    /// layout its product reads ([`IntWeights`]).
+    Packed(&'a Tensor, &'a Quant, &'a IntWeights),
 }
 
-/// The integer weights of a graph's weighted nodes (convolutions, `Gemm`, `MatMul`) as
-/// the exact f64 operands of their products, made once and shared by every run of that
+/// The integer weights of a graph's weighted nodes (convolutions, `Gemm`, `MatMul`) in
+/// the layout of their products ([`IntWeights`]), made once and shared by every run of that
 /// graph in one numerics (a quantised model evaluated over many images) instead of
 /// quantised again on each run. The integers are the same, so the results are too.
 #[derive(Debug, Default)]
@@ -139,14 +140,14 @@ pub struct WeightCache {
 }
 
 /// Packed weights by weight value and numerics.
-type PackedWeights = HashMap<(ValueId, Numerics), Arc<Vec<f64>>>;
+type PackedWeights = HashMap<(ValueId, Numerics), Arc<IntWeights>>;
 
 impl WeightCache {
     fn get(
         &self,
         key: (ValueId, Numerics),
-        make: impl FnOnce() -> Result<Vec<f64>, KernelError>,
-    ) -> Result<Arc<Vec<f64>>, KernelError> {
+        make: impl FnOnce() -> Result<IntWeights, KernelError>,
+    ) -> Result<Arc<IntWeights>, KernelError> {
         if let Some(p) = self.lock().get(&key) {
             return Ok(p.clone());
         }
@@ -158,25 +159,6 @@ impl WeightCache {
     fn lock(&self) -> std::sync::MutexGuard<'_, PackedWeights> {
         // a panic elsewhere cannot leave a half-written entry: entries are whole Arcs
         self.packed.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
-
-/// Integer weights as the f64 operand of their product: a convolution's `[M, C/g, kh, kw]`
-/// as they are (the left operand of `W · cols`), a `Gemm`'s `[N, K]` transposed to
-/// `[K, N]`, a `MatMul`'s `[K, N]` as it is (the right operand of `x · W`).
-pub(crate) fn pack_weights(op: &Op, ints: &[i32], shape: &[usize]) -> Vec<f64> {
-    match op {
-        Op::Gemm(_) if shape.len() == 2 => {
-            let (n, k) = (shape[0], shape[1]);
-            let mut wt = vec![0f64; k * n];
-            for o in 0..n {
-                for i in 0..k {
-                    wt[i * n + o] = ints[o * k + i] as f64;
-                }
-            }
-            wt
-        }
-        _ => ints.iter().map(|&v| v as f64).collect(),
     }
 }
 
@@ -226,11 +208,10 @@ pub(crate) fn requantize(x: &QTensor, to: &Quant, numerics: Numerics) -> QTensor
         Numerics::Tflite => {
             let (si, zi) = x.scale_zp();
             let (so, zo) = to.scale_zp(0);
+            let mut data = vec![0; x.data.len()];
             let m = arith::Multiplier::new(si / so);
-            x.data
-                .iter()
-                .map(|&v| (zo + m.apply(v - zi as i32) as i64).clamp(lo, hi) as i32)
-                .collect()
+            rescale(&mut data, &x.data, m, -(zi as i32), zo, (lo, hi));
+            data
         }
         Numerics::Dpu => {
             let shift = fix_pos(&x.q) - fix_pos(to);
@@ -479,7 +460,7 @@ fn integer_run(
                     match (wv.constant(), wv.quant.as_ref()) {
                         (Some(t), Some(q)) => Some(
                             c.get((node.inputs[1], numerics), || {
-                                Ok(pack_weights(
+                                Ok(IntWeights::new(
                                     &node.op,
                                     &weight_ints(t, q, numerics)?,
                                     &t.shape,
@@ -688,7 +669,6 @@ fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTe
         Op::Clip { min, max } => (min, max),
         _ => (0.0, f32::INFINITY),
     };
-    let mut y = requantize(x, to, numerics);
     let (s, zp) = to.scale_zp(0);
     let (lo, hi) = to.range();
     let qlo = if lo_f.is_finite() {
@@ -701,10 +681,50 @@ fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTe
     } else {
         hi
     };
-    for v in &mut y.data {
-        *v = (*v as i64).clamp(qlo, qhi) as i32;
-    }
+    // min then max, as ONNX's Clip (a minimum above the maximum gives the maximum)
+    let (qlo, qhi) = (qlo as i32, qhi as i32);
+    let mut y = requantize(x, to, numerics);
+    clip(&mut y.data, qlo, qhi);
     y
+}
+
+crate::isa::by_level!(
+    /// `v = min(max(v, lo), hi)` for every element.
+    fn clip(data: &mut [i32], lo: i32, hi: i32) => clip_body
+);
+
+#[inline(always)]
+fn clip_body(data: &mut [i32], lo: i32, hi: i32) {
+    for v in data {
+        *v = (*v).max(lo).min(hi);
+    }
+}
+
+crate::isa::by_level!(
+    /// TFLite's requantisation of a run of int32 values: `dst[i] = clamp(zp + m · (src[i] +
+    /// add))` with `m` applied in its double rounding, clamped to `range`.
+    pub(crate) fn rescale(
+        dst: &mut [i32],
+        src: &[i32],
+        m: arith::Multiplier,
+        add: i32,
+        zp: i64,
+        range: (i64, i64),
+    ) => rescale_body
+);
+
+#[inline(always)]
+fn rescale_body(
+    dst: &mut [i32],
+    src: &[i32],
+    m: arith::Multiplier,
+    add: i32,
+    zp: i64,
+    (lo, hi): (i64, i64),
+) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = (m.apply(s.wrapping_add(add)) as i64 + zp).clamp(lo, hi) as i32;
+    }
 }
 
 /// An element-wise activation through a table over every input integer: dequantise in
@@ -747,9 +767,9 @@ pub fn weight_ints(t: &Tensor, q: &Quant, numerics: Numerics) -> Result<Vec<i32>
     Ok(q.quantize(x, &t.shape, numerics.weight_rounding()))
 }
 
-/// Index of `i` in a tensor of `shape` read as broadcast to `out` (row-major).
-pub(crate) fn broadcast_source(i: usize, shape: &[usize], out: &[usize]) -> usize {
-    let strides = trellis_ir::broadcast_strides(shape, out);
+/// Index of `i` in a tensor read as broadcast to `out` (row-major), given its
+/// [`trellis_ir::broadcast_strides`].
+fn broadcast_source(i: usize, strides: &[usize], out: &[usize]) -> usize {
     let mut rem = i;
     let mut idx = 0;
     for d in (0..out.len()).rev() {
@@ -798,11 +818,20 @@ pub(crate) fn broadcast_pairs<'a>(
     b: &'a QTensor,
     out: &'a [usize],
 ) -> impl Iterator<Item = (i32, i32)> + 'a {
+    let (sa, sb) = (
+        trellis_ir::broadcast_strides(&a.shape, out),
+        trellis_ir::broadcast_strides(&b.shape, out),
+    );
+    let same = a.shape == out && b.shape == out;
     (0..trellis_ir::numel(out)).map(move |i| {
-        (
-            a.data[broadcast_source(i, &a.shape, out)],
-            b.data[broadcast_source(i, &b.shape, out)],
-        )
+        if same {
+            (a.data[i], b.data[i])
+        } else {
+            (
+                a.data[broadcast_source(i, &sa, out)],
+                b.data[broadcast_source(i, &sb, out)],
+            )
+        }
     })
 }
 
@@ -817,7 +846,7 @@ pub(crate) fn require_8bit(q: &Quant) -> Result<(), KernelError> {
 /// Exact integer sums of a weighted op (Conv, Gemm, MatMul) before requantisation.
 pub(crate) struct Accumulated {
     /// One exact sum per output element.
-    pub acc: Vec<f64>,
+    pub acc: Vec<i32>,
     /// Output channels (the weights' output axis).
     pub channels: usize,
     /// Elements per channel run: element `i` belongs to channel `(i / inner) % channels`.
@@ -837,32 +866,38 @@ impl Accumulated {
 pub(crate) fn accumulate(
     op: &Op,
     x: &QTensor,
-    w: &[f64],
+    w: &IntWeights,
     w_shape: &[usize],
     out: &TensorType,
 ) -> Result<Accumulated, KernelError> {
     let (_, zp) = x.scale_zp();
-    let xf: Vec<f64> = x.data.iter().map(|&v| (v as i64 - zp) as f64).collect();
     match op {
         Op::Conv(c) => {
-            let acc = accum::conv(c, &xf, &x.shape, w, w_shape, (out.shape[2], out.shape[3]));
+            let acc = accum::conv(
+                c,
+                &x.data,
+                zp,
+                &x.shape,
+                w,
+                w_shape,
+                (out.shape[2], out.shape[3]),
+            )?;
             Ok(Accumulated {
                 acc,
                 channels: w_shape[0],
                 inner: out.shape[2] * out.shape[3],
             })
         }
-        // `w` is `[K, N]` for both ([`pack_weights`])
+        // `w` holds one row per output channel for both ([`IntWeights`])
         Op::Gemm(_) | Op::MatMul => {
-            let n = if matches!(op, Op::Gemm(_)) {
-                w_shape[0]
-            } else {
-                w_shape[1]
-            };
-            let (rows, k) = (x.shape[0], x.shape[1]);
+            if x.shape.len() != 2 || x.shape[1] != w.k {
+                return Err(
+                    format!("a {:?} input cannot meet weights of depth {}", x.shape, w.k).into(),
+                );
+            }
             Ok(Accumulated {
-                acc: accum::matmul(&xf, rows, k, w, n),
-                channels: n,
+                acc: accum::matmul(&x.data, zp, x.shape[0], w)?,
+                channels: w.rows,
                 inner: 1,
             })
         }
@@ -883,11 +918,11 @@ pub(crate) fn weights<'a>(
     op: &Op,
     args: &'a [Arg],
     numerics: Numerics,
-) -> Result<(std::borrow::Cow<'a, [f64]>, &'a Tensor, &'a Quant), KernelError> {
+) -> Result<(std::borrow::Cow<'a, IntWeights>, &'a Tensor, &'a Quant), KernelError> {
     match args.get(1) {
         Some(Arg::Packed(t, q, w)) => Ok((std::borrow::Cow::Borrowed(*w), t, q)),
         Some(Arg::Const(t, Some(q))) => Ok((
-            std::borrow::Cow::Owned(pack_weights(op, &weight_ints(t, q, numerics)?, &t.shape)),
+            std::borrow::Cow::Owned(IntWeights::new(op, &weight_ints(t, q, numerics)?, &t.shape)),
             t,
             q,
         )),
@@ -929,12 +964,4 @@ pub fn tflite_bias(b: &[f32], input_scale: f32, weight_scales: &[f64]) -> Vec<i3
                 .clamp(i32::MIN as f64, i32::MAX as f64) as i32
         })
         .collect()
-}
-
-/// Checks that an exact sum fits the int32 accumulator.
-pub(crate) fn to_i32(acc: f64) -> Result<i32, KernelError> {
-    if acc.abs() > i32::MAX as f64 {
-        return Err(format!("an accumulator of {acc} overflows int32").into());
-    }
-    Ok(acc as i32)
 }

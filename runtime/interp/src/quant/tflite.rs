@@ -6,9 +6,10 @@
 use super::arith::{Multiplier, rounded_average};
 use super::{
     Arg, Numerics, QTensor, accumulate, bias_values, broadcast_pairs, channel_scales, requantize,
-    require_8bit, tflite_bias, to_i32, weights, window_sums,
+    require_8bit, tflite_bias, weights, window_sums,
 };
 use crate::KernelError;
+use rayon::prelude::*;
 use trellis_ir::{BinaryOp, CoordTransform, Op, Quant, ResizeMode, TensorType, UnaryOp};
 
 /// The TFLite kernel for `op`, or `None` when the shared kernel applies.
@@ -91,16 +92,23 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
         .map(|&w| Multiplier::new(s_in * w / s_out))
         .collect();
     let (lo, hi) = oq.range();
-    let data = a
-        .acc
-        .iter()
-        .enumerate()
-        .map(|(i, &acc)| {
-            let c = a.channel(i);
-            let acc = to_i32(acc)?.wrapping_add(bias[c]);
-            Ok((mult[c].apply(acc) as i64 + zp_out).clamp(lo, hi) as i32)
-        })
-        .collect::<Result<_, KernelError>>()?;
+    let mut data = vec![0i32; a.acc.len()];
+    // One run of `inner` outputs per channel: its multiplier and bias hoisted.
+    let requant = |(run, (dst, src)): (usize, (&mut [i32], &[i32]))| {
+        let c = run % a.channels;
+        super::rescale(dst, src, mult[c], bias[c], zp_out, (lo, hi));
+    };
+    if a.acc.len() >= 1 << 14 {
+        data.par_chunks_mut(a.inner)
+            .zip(a.acc.par_chunks(a.inner))
+            .enumerate()
+            .for_each(requant);
+    } else {
+        data.chunks_mut(a.inner)
+            .zip(a.acc.chunks(a.inner))
+            .enumerate()
+            .for_each(requant);
+    }
     Ok(QTensor {
         shape: out.shape.clone(),
         data,
@@ -110,11 +118,12 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
 
 /// An operand of a binary op: a computed activation or a constant quantised on its own
 /// annotation.
-fn operand(a: &Arg) -> Result<QTensor, KernelError> {
+fn operand<'a>(a: &Arg<'a>) -> Result<std::borrow::Cow<'a, QTensor>, KernelError> {
     match a {
-        Arg::Q(q) => Ok((*q).clone()),
+        Arg::Q(q) => Ok(std::borrow::Cow::Borrowed(q)),
         Arg::Const(t, Some(q)) | Arg::Packed(t, q, _) => {
             super::quantize_activation(t, q, trellis_ir::Rounding::HalfAwayFromZero)
+                .map(std::borrow::Cow::Owned)
         }
         Arg::Const(_, None) => Err("a constant operand needs a quantisation annotation".into()),
     }
@@ -132,21 +141,27 @@ fn add_sub(
     let (s1, z1) = x1.scale_zp();
     let (s2, z2) = x2.scale_zp();
     let (so, zo) = oq.scale_zp(0);
-    let left_shift = 20;
     let twice_max = 2.0 * s1.max(s2);
     let m1 = Multiplier::new(s1 / twice_max);
     let m2 = Multiplier::new(s2 / twice_max);
-    let mo = Multiplier::new(twice_max / ((1i64 << left_shift) as f64 * so));
-    let (lo, hi) = oq.range();
-    let data = broadcast_pairs(&x1, &x2, &out.shape)
-        .map(|(a, c)| {
-            let (a, c) = (a - z1 as i32, c - z2 as i32);
-            let v1 = m1.apply(a << left_shift);
-            let v2 = m2.apply(c << left_shift);
-            let raw = if b == BinaryOp::Add { v1 + v2 } else { v1 - v2 };
-            (mo.apply(raw) as i64 + zo).clamp(lo, hi) as i32
-        })
-        .collect();
+    let mo = Multiplier::new(twice_max / ((1i64 << AddSub::LEFT_SHIFT) as f64 * so));
+    let p = AddSub {
+        zps: (z1 as i32, z2 as i32),
+        ms: (m1, m2),
+        mo,
+        zo,
+        range: oq.range(),
+        sub: b == BinaryOp::Sub,
+    };
+    let data = if x1.shape == out.shape && x2.shape == out.shape {
+        let mut data = vec![0; x1.data.len()];
+        add_sub_same(&mut data, &x1.data, &x2.data, &p);
+        data
+    } else {
+        broadcast_pairs(&x1, &x2, &out.shape)
+            .map(|(a, c)| p.apply(a, c))
+            .collect()
+    };
     Ok(QTensor {
         shape: out.shape.clone(),
         data,
@@ -155,6 +170,41 @@ fn add_sub(
 }
 
 /// MUL int8: `zp_out + (x1 − zp1)(x2 − zp2) · s1·s2/s_out`.
+/// The constants of an int8 ADD / SUB.
+struct AddSub {
+    zps: (i32, i32),
+    ms: (Multiplier, Multiplier),
+    mo: Multiplier,
+    zo: i64,
+    range: (i64, i64),
+    sub: bool,
+}
+
+impl AddSub {
+    /// The headroom both inputs are shifted into before rescaling.
+    const LEFT_SHIFT: i32 = 20;
+
+    #[inline(always)]
+    fn apply(&self, a: i32, c: i32) -> i32 {
+        let v1 = self.ms.0.apply((a - self.zps.0) << Self::LEFT_SHIFT);
+        let v2 = self.ms.1.apply((c - self.zps.1) << Self::LEFT_SHIFT);
+        let raw = if self.sub { v1 - v2 } else { v1 + v2 };
+        (self.mo.apply(raw) as i64 + self.zo).clamp(self.range.0, self.range.1) as i32
+    }
+}
+
+crate::isa::by_level!(
+    /// ADD / SUB of two operands of the output's shape.
+    fn add_sub_same(dst: &mut [i32], a: &[i32], c: &[i32], p: &AddSub) => add_sub_same_body
+);
+
+#[inline(always)]
+fn add_sub_same_body(dst: &mut [i32], a: &[i32], c: &[i32], p: &AddSub) {
+    for ((d, &x), &y) in dst.iter_mut().zip(a).zip(c) {
+        *d = p.apply(x, y);
+    }
+}
+
 fn mul(args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, KernelError> {
     let (x1, x2) = (operand(&args[0])?, operand(&args[1])?);
     let (s1, z1) = x1.scale_zp();

@@ -1,0 +1,562 @@
+//! Exact integer matrix products: int16 × int16 → int32.
+//!
+//! The quantised kernels accumulate `Σ w·x` over integer weights and offset integer
+//! activations (for 8-bit schemes |w| ≤ 128 and |x − zp| ≤ 255). Integer sums do not
+//! depend on their order, so every instruction-set level, tile shape and thread count
+//! gives the same int32 — as long as no partial sum overflows, which the callers rule out
+//! before calling ([`fits`]: `k · max|a| · max|b|` within int32, so that *every* partial sum
+//! of every order fits).
+//!
+//! The operands are 16-bit and the depth runs in pairs: `A` is row-major with an even row
+//! stride, so each 32-bit word of a row holds the two weights `a[i][2p]`, `a[i][2p+1]`;
+//! `B` is held as [`PairRows`], row `p` of which holds, for every column `j`, the word
+//! `(b[2p][j], b[2p+1][j])`. One `vpmaddwd` (or, with VNNI, one `vpdpwssd`) then multiplies
+//! a broadcast word of `A` by a vector of `B` words and adds each lane's two products: 16
+//! (AVX2) or 32 (AVX-512) multiply-adds per instruction, where the exact f64 products this
+//! replaces did 4 or 8. The pair sum cannot overflow: both operands are at most 2^15 − 1
+//! in magnitude ([`fits`] again).
+
+use crate::isa::{self, Isa};
+use rayon::prelude::*;
+
+/// The largest magnitude an operand may have (so that a lane's pair sum fits int32).
+pub(crate) const MAX_OPERAND: i64 = i16::MAX as i64;
+
+/// Whether a product of depth `k` with operands of at most `max_a` and `max_b` in
+/// magnitude runs exactly on the 16-bit kernels: both fit 16 bits and every partial sum,
+/// in any order, fits int32.
+pub(crate) fn fits(k: usize, max_a: i64, max_b: i64) -> bool {
+    max_a <= MAX_OPERAND
+        && max_b <= MAX_OPERAND
+        && (k as i128) * (max_a as i128) * (max_b as i128) <= i32::MAX as i128
+}
+
+/// Rows of `A` are padded to a multiple of this (the tallest tile), with zero rows.
+pub(crate) const ROW_ALIGN: usize = 8;
+/// Rows of [`PairRows`] are padded to a multiple of this many words (the widest tile).
+const COL_ALIGN: usize = 32;
+
+/// An int16 matrix `B` (`k × n`) held as `⌈k/2⌉` rows of `n` 32-bit words, word `j` of row
+/// `p` holding `b[2p][j]` in its low half and `b[2p+1][j]` (0 past the last row) in its
+/// high half. Rows are padded with zero words to a multiple of 32.
+pub(crate) struct PairRows {
+    /// Pair rows (`⌈k/2⌉`).
+    pub pairs: usize,
+    /// Columns.
+    pub n: usize,
+    /// Words per row (`n` rounded up to a multiple of 32).
+    pub stride: usize,
+    /// `pairs × stride` words.
+    pub words: Vec<i32>,
+}
+
+impl PairRows {
+    /// Builds `B` from a function that writes row `r` (`0 ≤ r < k`) into a slice of `n`
+    /// values; rows are filled in parallel when `parallel`.
+    pub fn build(
+        k: usize,
+        n: usize,
+        parallel: bool,
+        row: impl Fn(usize, &mut [i16]) + Sync,
+    ) -> PairRows {
+        let pairs = k.div_ceil(2);
+        let stride = n.div_ceil(COL_ALIGN) * COL_ALIGN;
+        let mut words = vec![0i32; pairs * stride];
+        let fill = |(p, dst): (usize, &mut [i32])| {
+            let mut lo = vec![0i16; n];
+            let mut hi = vec![0i16; n];
+            row(2 * p, &mut lo);
+            if 2 * p + 1 < k {
+                row(2 * p + 1, &mut hi);
+            }
+            interleave(dst, &lo, &hi);
+        };
+        if parallel && pairs > 1 {
+            words.par_chunks_mut(stride).enumerate().for_each(fill);
+        } else {
+            words.chunks_mut(stride).enumerate().for_each(fill);
+        }
+        PairRows {
+            pairs,
+            n,
+            stride,
+            words,
+        }
+    }
+}
+
+isa::by_level!(
+    /// `dst[j] = pair(lo[j], hi[j])`.
+    fn interleave(dst: &mut [i32], lo: &[i16], hi: &[i16]) => interleave_body
+);
+
+#[inline(always)]
+fn interleave_body(dst: &mut [i32], lo: &[i16], hi: &[i16]) {
+    for ((d, &l), &h) in dst.iter_mut().zip(lo).zip(hi) {
+        *d = pair(l, h);
+    }
+}
+
+/// The word holding `lo` in its low half and `hi` in its high half.
+#[inline(always)]
+fn pair(lo: i16, hi: i16) -> i32 {
+    (lo as u16 as u32 | ((hi as u16 as u32) << 16)) as i32
+}
+
+/// `C (m × n, row-major, contiguous) = A · B` where `A` is `rows × k2` int16, row-major
+/// with even stride `k2 = 2 · b.pairs` and `rows ≥ m` a multiple of [`ROW_ALIGN`] (rows
+/// past `m` are ignored). Parallel over the current rayon pool when `parallel` and the
+/// product is large enough; the result is the same either way.
+///
+/// The caller guarantees [`fits`] for the operands.
+pub(crate) fn gemm(m: usize, a: &[i16], b: &PairRows, c: &mut [i32], parallel: bool) {
+    let (n, pairs) = (b.n, b.pairs);
+    let k2 = 2 * pairs;
+    assert!(c.len() >= m * n, "C holds {} of {}", c.len(), m * n);
+    let rows = m.div_ceil(ROW_ALIGN) * ROW_ALIGN;
+    assert!(a.len() >= rows * k2, "A holds {} of {rows} × {k2}", a.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    if pairs == 0 {
+        c[..m * n].fill(0);
+        return;
+    }
+    let kern = kernel(isa::active(), vnni());
+    let (mr, nr) = (kern.mr, kern.nr);
+    // Columns per task: a block of B small enough to stay in L2 while every row panel of
+    // A passes over it.
+    let nc = ((256 * 1024) / (4 * pairs)).clamp(nr, 512) / nr * nr;
+    let par = parallel && m * n * k2 >= 1 << 20 && rayon::current_num_threads() > 1;
+    let nc = if par {
+        nc.min(
+            (n / (4 * rayon::current_num_threads()))
+                .max(nr)
+                .div_ceil(nr)
+                * nr,
+        )
+    } else {
+        nc
+    };
+    let blocks = n.div_ceil(nc);
+    let cp = Shared(c.as_mut_ptr());
+    let task = |t: usize| {
+        let (c0, cols) = (t * nc, (n - t * nc).min(nc));
+        let c = cp.get();
+        for j0 in (c0..c0 + cols).step_by(nr) {
+            let width = (c0 + cols - j0).min(nr);
+            for i0 in (0..m).step_by(mr) {
+                let height = (m - i0).min(mr);
+                let a = a[i0 * k2..].as_ptr().cast::<i32>();
+                let bp = b.words[j0..].as_ptr();
+                if height == mr && width == nr {
+                    // SAFETY: a full tile: rows i0.. of A (padded to ROW_ALIGN), words j0..
+                    // of every pair row (padded to COL_ALIGN), and tile (i0, j0) of C,
+                    // which no other task writes.
+                    unsafe { (kern.tile)(pairs, a, pairs, bp, b.stride, c.add(i0 * n + j0), n) };
+                } else {
+                    let mut buf = [0i32; 8 * 32];
+                    // SAFETY: as above, into a tile-sized buffer (rows past `m` are A's
+                    // zero padding, columns past `n` B's).
+                    unsafe { (kern.tile)(pairs, a, pairs, bp, b.stride, buf.as_mut_ptr(), nr) };
+                    for i in 0..height {
+                        for j in 0..width {
+                            // SAFETY: (i0 + i, j0 + j) lies inside this task's part of C.
+                            unsafe { *c.add((i0 + i) * n + j0 + j) = buf[i * nr + j] };
+                        }
+                    }
+                }
+            }
+        }
+    };
+    if par {
+        (0..blocks).into_par_iter().for_each(task);
+    } else {
+        (0..blocks).for_each(task);
+    }
+}
+
+/// Dot products of int16 rows: `c[r·n + o] = Σ_k x[r][k] · w[o][k]` for `rows` rows of `x`
+/// (row stride `k`) and `n` rows of `w` (row stride `ldw ≥ k`), the matrix-vector form of
+/// the fully connected layers (one image is one row). The caller guarantees [`fits`].
+pub(crate) fn dots(
+    x: &[i16],
+    rows: usize,
+    k: usize,
+    w: &[i16],
+    ldw: usize,
+    n: usize,
+    c: &mut [i32],
+) {
+    assert!(x.len() >= rows * k && c.len() >= rows * n && (n == 0 || w.len() >= (n - 1) * ldw + k));
+    let run = |(r, out): (usize, &mut [i32])| {
+        let xr = &x[r * k..][..k];
+        for (o, v) in out.iter_mut().enumerate() {
+            *v = dot(xr, &w[o * ldw..][..k]);
+        }
+    };
+    if rows * n * k >= 1 << 20 && rayon::current_num_threads() > 1 {
+        c[..rows * n].par_chunks_mut(n).enumerate().for_each(run);
+    } else {
+        c[..rows * n].chunks_mut(n).enumerate().for_each(run);
+    }
+}
+
+isa::by_level!(
+    /// `Σ a[i]·b[i]` in int32 (LLVM turns the widening products into `pmaddwd`).
+    fn dot(a: &[i16], b: &[i16]) -> i32 => dot_body
+);
+
+#[inline(always)]
+fn dot_body(a: &[i16], b: &[i16]) -> i32 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| x as i32 * y as i32)
+        .fold(0i32, i32::wrapping_add)
+}
+
+/// Raw pointers handed to worker threads; tasks write disjoint tiles.
+#[derive(Clone, Copy)]
+struct Shared(*mut i32);
+// SAFETY: used only for C, which outlives the parallel section and whose tiles each task
+// writes alone.
+unsafe impl Send for Shared {}
+// SAFETY: as above.
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    /// The pointer (a method, so that closures capture the whole `Shared`).
+    fn get(&self) -> *mut i32 {
+        self.0
+    }
+}
+
+/// One compiled tile: `MR × NR` outputs over all pairs, `A` word rows at `a + i·lda`, `B`
+/// pair rows at `b + p·ldb`, written to `c + i·ldc + j`.
+type TileFn = unsafe fn(usize, *const i32, usize, *const i32, usize, *mut i32, usize);
+
+#[derive(Clone, Copy)]
+struct Kernel {
+    mr: usize,
+    nr: usize,
+    tile: TileFn,
+}
+
+/// Whether the CPU has the fused 16-bit dot-product instructions (AVX-512 VNNI, or
+/// AVX-VNNI for 256-bit vectors). They change the speed, never a result.
+fn vnni() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<(bool, bool)> = std::sync::OnceLock::new();
+        let (v512, v256) = *HAS.get_or_init(|| {
+            (
+                std::arch::is_x86_feature_detected!("avx512vnni"),
+                std::arch::is_x86_feature_detected!("avxvnni"),
+            )
+        });
+        match isa::active() {
+            Isa::Avx512 => v512,
+            Isa::Avx2 => v256,
+            Isa::Portable => false,
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// The tile for a level (with or without VNNI where the level has vectors).
+fn kernel(level: Isa, vnni: bool) -> Kernel {
+    #[cfg(target_arch = "x86_64")]
+    match (level, vnni) {
+        (Isa::Avx512, true) => {
+            return Kernel {
+                mr: 8,
+                nr: 32,
+                tile: x86::tile512_vnni,
+            };
+        }
+        (Isa::Avx512, false) => {
+            return Kernel {
+                mr: 8,
+                nr: 32,
+                tile: x86::tile512,
+            };
+        }
+        (Isa::Avx2, true) => {
+            return Kernel {
+                mr: 4,
+                nr: 16,
+                tile: x86::tile256_vnni,
+            };
+        }
+        (Isa::Avx2, false) => {
+            return Kernel {
+                mr: 4,
+                nr: 16,
+                tile: x86::tile256,
+            };
+        }
+        (Isa::Portable, _) => {}
+    }
+    let _ = (level, vnni);
+    Kernel {
+        mr: 4,
+        nr: 8,
+        tile: tile_portable,
+    }
+}
+
+/// The baseline tile: 4 × 8, plain integer arithmetic.
+///
+/// # Safety
+/// `a` must address 4 word rows of `pairs` words at stride `lda`, `b` `pairs` rows of 8
+/// words at stride `ldb`, and `c` a 4 × 8 tile at stride `ldc`.
+unsafe fn tile_portable(
+    pairs: usize,
+    a: *const i32,
+    lda: usize,
+    b: *const i32,
+    ldb: usize,
+    c: *mut i32,
+    ldc: usize,
+) {
+    const MR: usize = 4;
+    const NR: usize = 8;
+    let mut acc = [[0i32; NR]; MR];
+    for p in 0..pairs {
+        // SAFETY: row p of B's panel has NR words.
+        let bw = unsafe { *(b.add(p * ldb) as *const [i32; NR]) };
+        let (bl, bh) = (bw.map(|w| w as i16 as i32), bw.map(|w| w >> 16));
+        for (i, row) in acc.iter_mut().enumerate() {
+            // SAFETY: word p of row i of A.
+            let aw = unsafe { *a.add(i * lda + p) };
+            let (al, ah) = (aw as i16 as i32, aw >> 16);
+            for j in 0..NR {
+                row[j] = row[j].wrapping_add(al * bl[j] + ah * bh[j]);
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        // SAFETY: row i of the tile in C.
+        unsafe { *(c.add(i * ldc) as *mut [i32; NR]) = *row };
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    /// Stamps out an `MR × (2 vectors)` tile: two vectors of `B` words per pair row, one
+    /// broadcast word of `A` per row, `$madd(acc, a, b)` adding the lane's two products.
+    macro_rules! tile {
+        ($(#[$m:meta])* $name:ident, $feat:literal, $mr:literal, $v:ty, $lanes:literal,
+         $zero:ident, $load:ident, $store:ident, $set1:ident, |$acc:ident, $x:ident, $y:ident| $madd:expr) => {
+            $(#[$m])*
+            /// # Safety
+            /// The CPU must have the named features; `a` must address the tile's word rows
+            /// of `pairs` words at stride `lda`, `b` `pairs` rows of two vectors at stride
+            /// `ldb`, and `c` the tile at stride `ldc`.
+            #[target_feature(enable = $feat)]
+            pub(super) unsafe fn $name(
+                pairs: usize,
+                a: *const i32,
+                lda: usize,
+                b: *const i32,
+                ldb: usize,
+                c: *mut i32,
+                ldc: usize,
+            ) {
+                let mut acc: [[$v; 2]; $mr] = [[$zero(); 2]; $mr];
+                for p in 0..pairs {
+                    // SAFETY: row p of B's panel holds two vectors.
+                    let (b0, b1) = unsafe {
+                        let r = b.add(p * ldb);
+                        ($load(r.cast()), $load(r.add($lanes).cast()))
+                    };
+                    for i in 0..$mr {
+                        // SAFETY: word p of row i of A.
+                        let $x = $set1(unsafe { *a.add(i * lda + p) });
+                        let [a0, a1] = acc[i];
+                        acc[i] = [
+                            { let ($acc, $y) = (a0, b0); $madd },
+                            { let ($acc, $y) = (a1, b1); $madd },
+                        ];
+                    }
+                }
+                for (i, [v0, v1]) in acc.into_iter().enumerate() {
+                    // SAFETY: row i of the tile in C.
+                    unsafe {
+                        let r = c.add(i * ldc);
+                        $store(r.cast(), v0);
+                        $store(r.add($lanes).cast(), v1);
+                    }
+                }
+            }
+        };
+    }
+
+    tile!(
+        tile256,
+        "avx2",
+        4,
+        __m256i,
+        8,
+        _mm256_setzero_si256,
+        _mm256_loadu_si256,
+        _mm256_storeu_si256,
+        _mm256_set1_epi32,
+        |acc, x, y| _mm256_add_epi32(acc, _mm256_madd_epi16(x, y))
+    );
+    tile!(
+        tile256_vnni,
+        "avx2,avxvnni",
+        4,
+        __m256i,
+        8,
+        _mm256_setzero_si256,
+        _mm256_loadu_si256,
+        _mm256_storeu_si256,
+        _mm256_set1_epi32,
+        |acc, x, y| _mm256_dpwssd_avx_epi32(acc, x, y)
+    );
+    tile!(
+        tile512,
+        "avx512f,avx512bw",
+        8,
+        __m512i,
+        16,
+        _mm512_setzero_si512,
+        _mm512_loadu_si512,
+        _mm512_storeu_si512,
+        _mm512_set1_epi32,
+        |acc, x, y| _mm512_add_epi32(acc, _mm512_madd_epi16(x, y))
+    );
+    tile!(
+        tile512_vnni,
+        "avx512f,avx512bw,avx512vnni",
+        8,
+        __m512i,
+        16,
+        _mm512_setzero_si512,
+        _mm512_loadu_si512,
+        _mm512_storeu_si512,
+        _mm512_set1_epi32,
+        |acc, x, y| _mm512_dpwssd_epi32(acc, x, y)
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg(seed: &mut u64) -> u64 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        *seed >> 33
+    }
+
+    /// Every kernel this CPU runs (each level, with and without VNNI) against plain i64
+    /// sums, on shapes with every kind of edge tile, operands at the 8-bit extremes.
+    #[test]
+    fn every_kernel_gives_the_exact_sums() {
+        let mut seed = 7u64;
+        for &(m, k, n) in &[
+            (1usize, 1usize, 1usize),
+            (3, 5, 7),
+            (8, 2, 32),
+            (9, 17, 33),
+            (16, 9, 100),
+            (24, 64, 65),
+            (5, 300, 19),
+            (40, 27, 600),
+        ] {
+            let rows = m.div_ceil(ROW_ALIGN) * ROW_ALIGN;
+            let k2 = k.div_ceil(2) * 2;
+            let mut a = vec![0i16; rows * k2];
+            let mut wi = vec![vec![0i64; k]; m];
+            for i in 0..m {
+                for p in 0..k {
+                    let v = match lcg(&mut seed) % 5 {
+                        0 => -128,
+                        1 => 127,
+                        _ => (lcg(&mut seed) % 256) as i64 - 128,
+                    };
+                    a[i * k2 + p] = v as i16;
+                    wi[i][p] = v;
+                }
+            }
+            let xb: Vec<Vec<i64>> = (0..k)
+                .map(|_| {
+                    (0..n)
+                        .map(|_| (lcg(&mut seed) % 511) as i64 - 255)
+                        .collect()
+                })
+                .collect();
+            let b = PairRows::build(k, n, true, |r, dst| {
+                for (d, &v) in dst.iter_mut().zip(&xb[r]) {
+                    *d = v as i16;
+                }
+            });
+            let want: Vec<i32> = (0..m * n)
+                .map(|e| (0..k).map(|p| wi[e / n][p] * xb[p][e % n]).sum::<i64>() as i32)
+                .collect();
+            for level in isa::available() {
+                for v in [false, true] {
+                    if v && !isa::with_cap(level, vnni) {
+                        continue;
+                    }
+                    let kern = kernel(level, v);
+                    // Run that kernel directly (the driver picks by the active level).
+                    let mut c = vec![i32::MIN; m * n];
+                    isa::with_cap(level, || {
+                        for j0 in (0..n).step_by(kern.nr) {
+                            for i0 in (0..m).step_by(kern.mr) {
+                                let mut buf = [0i32; 8 * 32];
+                                // SAFETY: padded operands, a tile-sized buffer; this CPU
+                                // has the level's features.
+                                unsafe {
+                                    (kern.tile)(
+                                        b.pairs,
+                                        a[i0 * k2..].as_ptr().cast(),
+                                        b.pairs,
+                                        b.words[j0..].as_ptr(),
+                                        b.stride,
+                                        buf.as_mut_ptr(),
+                                        kern.nr,
+                                    )
+                                };
+                                for i in 0..kern.mr.min(m - i0) {
+                                    for j in 0..kern.nr.min(n - j0) {
+                                        c[(i0 + i) * n + j0 + j] = buf[i * kern.nr + j];
+                                    }
+                                }
+                            }
+                        }
+                    });
+                    assert_eq!(c, want, "{level} vnni={v}: {m}×{k}×{n}");
+                }
+                let mut c = vec![i32::MIN; m * n];
+                isa::with_cap(level, || gemm(m, &a, &b, &mut c, true));
+                assert_eq!(c, want, "{level} driver: {m}×{k}×{n}");
+                let xt: Vec<i16> = (0..n)
+                    .flat_map(|j| (0..k).map(|p| xb[p][j] as i16).collect::<Vec<_>>())
+                    .collect();
+                let mut d = vec![0i32; n * m];
+                isa::with_cap(level, || dots(&xt, n, k, &a, k2, m, &mut d));
+                for e in 0..m * n {
+                    assert_eq!(d[(e % n) * m + e / n], want[e], "{level} dots");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_bound_admits_exactly_the_sums_that_fit() {
+        assert!(fits(4608, 128, 255));
+        assert!(fits(65_000, 128, 255));
+        assert!(!fits(70_000, 128, 255));
+        assert!(!fits(1, 32_768, 1));
+        assert!(fits(1, 32_767, 32_767));
+    }
+}
