@@ -593,25 +593,24 @@ fn shared_kernel(
 ) -> Result<Vec<QTensor>, KernelError> {
     let x = args[0].q().ok_or("the first input must be an activation")?;
     let moved = |t: Tensor| requantize(&x.with_f32_ints(&t), oq[0], numerics);
-    let ints = x.as_f32_ints();
+    // the data-movement kernels run on the integers held exactly in f32
+    let ints = || x.as_f32_ints();
     Ok(match op {
         Op::Concat { axis } => {
-            let parts: Vec<Tensor> = args
+            let parts: Vec<std::borrow::Cow<QTensor>> = args
                 .iter()
                 .map(|a| {
                     let q = a.q().ok_or("concat of a constant")?;
-                    Ok(requantize(q, oq[0], numerics).as_f32_ints())
+                    Ok(if q.q == *oq[0] {
+                        std::borrow::Cow::Borrowed(q)
+                    } else {
+                        std::borrow::Cow::Owned(requantize(q, oq[0], numerics))
+                    })
                 })
                 .collect::<Result<_, KernelError>>()?;
-            let refs: Vec<&Tensor> = parts.iter().collect();
-            let t = crate::movement::concat(&refs, *axis, out[0])?.remove(0);
-            vec![QTensor {
-                shape: t.shape.clone(),
-                data: t.as_f32().unwrap().iter().map(|&v| v as i32).collect(),
-                q: oq[0].clone(),
-            }]
+            vec![concat_ints(&parts, *axis, out[0], oq[0])?]
         }
-        Op::Split { axis, sizes } => crate::movement::split(&ints, *axis, sizes)
+        Op::Split { axis, sizes } => crate::movement::split(&ints(), *axis, sizes)
             .into_iter()
             .zip(oq)
             .map(|(t, q)| requantize(&x.with_f32_ints(&t), q, numerics))
@@ -621,7 +620,7 @@ fn shared_kernel(
             // point for zero padding).
             let (s, zp) = x.scale_zp();
             let qv = numerics.activation_rounding().round(*value as f64 / s) + zp as f64;
-            let t = crate::movement::pad(&ints, pads, *mode, qv as f32, out[0])?.remove(0);
+            let t = crate::movement::pad(&ints(), pads, *mode, qv as f32, out[0])?.remove(0);
             vec![moved(t)]
         }
         Op::MaxPool(_)
@@ -630,7 +629,7 @@ fn shared_kernel(
         | Op::Slice { .. }
         | Op::Identity
         | Op::Resize(_) => {
-            let t = eval(op, &[&ints], out)?.remove(0);
+            let t = eval(op, &[&ints()], out)?.remove(0);
             vec![moved(t)]
         }
         Op::Unary(trellis_ir::UnaryOp::Relu) | Op::Clip { .. } => {
@@ -664,6 +663,39 @@ fn shared_kernel(
 
 /// RELU / RELU6 / Clip: requantise onto the output, then clamp to the quantised bounds
 /// (`Quantize(f) = zp + round(f / scale)` in f32, as TFLite's activation range).
+/// Integer activations of one mapping joined along `axis` into `out`.
+fn concat_ints(
+    parts: &[std::borrow::Cow<QTensor>],
+    axis: usize,
+    out: &TensorType,
+    q: &Quant,
+) -> Result<QTensor, KernelError> {
+    if axis >= out.shape.len() {
+        return Err(format!("concat axis {axis} is outside rank {}", out.shape.len()).into());
+    }
+    let outer: usize = out.shape[..axis].iter().product();
+    // each part's run per outer index: its extent along the axis times the inner size
+    let runs: Vec<usize> = parts
+        .iter()
+        .map(|p| p.data.len().checked_div(outer).unwrap_or(0))
+        .collect();
+    let total: usize = runs.iter().sum::<usize>() * outer;
+    if total != trellis_ir::numel(&out.shape) {
+        return Err(format!("concat parts do not fill {:?}", out.shape).into());
+    }
+    let mut data = Vec::with_capacity(total);
+    for o in 0..outer {
+        for (p, &r) in parts.iter().zip(&runs) {
+            data.extend_from_slice(&p.data[o * r..][..r]);
+        }
+    }
+    Ok(QTensor {
+        shape: out.shape.clone(),
+        data,
+        q: q.clone(),
+    })
+}
+
 fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTensor {
     let (lo_f, hi_f) = match *op {
         Op::Clip { min, max } => (min, max),
@@ -686,6 +718,41 @@ fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTe
     let mut y = requantize(x, to, numerics);
     clip(&mut y.data, qlo, qhi);
     y
+}
+
+/// A function of one stored integer, tabulated over every integer of its type.
+pub(crate) struct Table {
+    lo: i32,
+    values: Vec<i32>,
+}
+
+impl Table {
+    /// The tabulated value of `v` (an integer of the table's type).
+    #[inline(always)]
+    pub(crate) fn get(&self, v: i32) -> i32 {
+        self.values[(v - self.lo) as usize]
+    }
+}
+
+/// `f` tabulated over the stored integers of an 8-bit annotation (`None` for wider ones).
+pub(crate) fn tabulate(q: &Quant, f: impl Fn(i32) -> i32) -> Option<Table> {
+    if !matches!(q.dtype, DType::I8 | DType::U8) {
+        return None;
+    }
+    let (lo, hi) = q.range();
+    Some(Table {
+        lo: lo as i32,
+        values: (lo as i32..=hi as i32).map(f).collect(),
+    })
+}
+
+/// `f` of every element, through a table of `f` when the tensor is larger than its type's
+/// range (the same values either way).
+pub(crate) fn map_by_table(data: &[i32], q: &Quant, f: impl Fn(i32) -> i32) -> Vec<i32> {
+    match tabulate(q, &f).filter(|t| t.values.len() < data.len()) {
+        Some(t) => data.iter().map(|&v| t.get(v)).collect(),
+        None => data.iter().map(|&v| f(v)).collect(),
+    }
 }
 
 crate::isa::by_level!(

@@ -154,9 +154,23 @@ fn add_sub(
         sub: b == BinaryOp::Sub,
     };
     let data = if x1.shape == out.shape && x2.shape == out.shape {
-        let mut data = vec![0; x1.data.len()];
-        add_sub_same(&mut data, &x1.data, &x2.data, &p);
-        data
+        // Each input's rescaled value depends on that input alone: one table per input
+        // (every stored integer of its type), then one rescale per element.
+        let t1 = super::tabulate(&x1.q, |a| p.ms.0.apply((a - p.zps.0) << AddSub::LEFT_SHIFT));
+        let t2 = super::tabulate(&x2.q, |c| p.ms.1.apply((c - p.zps.1) << AddSub::LEFT_SHIFT));
+        match (t1, t2) {
+            (Some(t1), Some(t2)) => x1
+                .data
+                .iter()
+                .zip(&x2.data)
+                .map(|(&a, &c)| p.finish(t1.get(a), t2.get(c)))
+                .collect(),
+            _ => {
+                let mut data = vec![0; x1.data.len()];
+                add_sub_same(&mut data, &x1.data, &x2.data, &p);
+                data
+            }
+        }
     } else {
         broadcast_pairs(&x1, &x2, &out.shape)
             .map(|(a, c)| p.apply(a, c))
@@ -188,6 +202,12 @@ impl AddSub {
     fn apply(&self, a: i32, c: i32) -> i32 {
         let v1 = self.ms.0.apply((a - self.zps.0) << Self::LEFT_SHIFT);
         let v2 = self.ms.1.apply((c - self.zps.1) << Self::LEFT_SHIFT);
+        self.finish(v1, v2)
+    }
+
+    /// The output from the two rescaled inputs.
+    #[inline(always)]
+    fn finish(&self, v1: i32, v2: i32) -> i32 {
         let raw = if self.sub { v1 - v2 } else { v1 + v2 };
         (self.mo.apply(raw) as i64 + self.zo).clamp(self.range.0, self.range.1) as i32
     }
@@ -324,15 +344,12 @@ fn leaky_relu(alpha: f32, args: &[Arg], oq: &Quant) -> Result<QTensor, KernelErr
     let identity = Multiplier::new((si as f32 / so as f32) as f64);
     let scaled = Multiplier::new((si as f32 * alpha / so as f32) as f64);
     let (lo, hi) = oq.range();
-    let data = x
-        .data
-        .iter()
-        .map(|&v| {
-            let d = v - zi as i32;
-            let m = if d >= 0 { identity } else { scaled };
-            (m.apply(d) as i64 + zo).clamp(lo, hi) as i32
-        })
-        .collect();
+    let f = |v: i32| {
+        let d = v - zi as i32;
+        let m = if d >= 0 { identity } else { scaled };
+        (m.apply(d) as i64 + zo).clamp(lo, hi) as i32
+    };
+    let data = super::map_by_table(&x.data, &x.q, f);
     Ok(QTensor {
         shape: x.shape.clone(),
         data,
