@@ -9,8 +9,8 @@
 //!
 //! The operands are 16-bit and the depth runs in pairs: `A` is row-major with an even row
 //! stride, so each 32-bit word of a row holds the two weights `a[i][2p]`, `a[i][2p+1]`;
-//! `B` is held as [`PairRows`], row `p` of which holds, for every column `j`, the word
-//! `(b[2p][j], b[2p+1][j])`. One `vpmaddwd` (or, with VNNI, one `vpdpwssd`) then multiplies
+//! `B` is held as [`PairRows`], pair row `p` of which holds, for every column `j`, the
+//! word `(b[2p][j], b[2p+1][j])`, in panels of 32 columns. One `vpmaddwd` (or, with VNNI, one `vpdpwssd`) then multiplies
 //! a broadcast word of `A` by a vector of `B` words and adds each lane's two products: 16
 //! (AVX2) or 32 (AVX-512) multiply-adds per instruction, where the exact f64 products this
 //! replaces did 4 or 8. The pair sum cannot overflow: both operands are at most 2^15 − 1
@@ -33,61 +33,91 @@ pub(crate) fn fits(k: usize, max_a: i64, max_b: i64) -> bool {
 
 /// Rows of `A` are padded to a multiple of this (the tallest tile), with zero rows.
 pub(crate) const ROW_ALIGN: usize = 8;
-/// Rows of [`PairRows`] are padded to a multiple of this many words (the widest tile).
-const COL_ALIGN: usize = 32;
+/// Columns of one panel of [`PairRows`] (the widest tile).
+const PANEL: usize = 32;
 
-/// An int16 matrix `B` (`k × n`) held as `⌈k/2⌉` rows of `n` 32-bit words, word `j` of row
-/// `p` holding `b[2p][j]` in its low half and `b[2p+1][j]` (0 past the last row) in its
-/// high half. Rows are padded with zero words to a multiple of 32.
+/// An int16 matrix `B` (`k × n`) as `⌈k/2⌉` pair rows of 32-bit words, word `j` of pair
+/// row `p` holding `b[2p][j]` in its low half and `b[2p+1][j]` (0 past the last row) in
+/// its high half, stored in panels of 32 columns: panel `jp` holds its columns' words of
+/// every pair row, one row of 32 words after another, so that a tile walking down the
+/// depth reads memory in sequence. Columns past `n` are zero words.
 pub(crate) struct PairRows {
     /// Pair rows (`⌈k/2⌉`).
     pub pairs: usize,
     /// Columns.
     pub n: usize,
-    /// Words per row (`n` rounded up to a multiple of 32).
-    pub stride: usize,
-    /// `pairs × stride` words.
-    pub words: Vec<i32>,
+    /// `⌈n/32⌉` panels of `pairs × 32` words.
+    words: Vec<i32>,
+}
+
+thread_local! {
+    /// The words of the last [`PairRows`] dropped on this thread, kept for the next.
+    static SPARE: std::cell::RefCell<Vec<i32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl Drop for PairRows {
+    fn drop(&mut self) {
+        let words = std::mem::take(&mut self.words);
+        SPARE.with(|s| {
+            let mut s = s.borrow_mut();
+            if words.capacity() > s.capacity() {
+                *s = words;
+            }
+        });
+    }
 }
 
 impl PairRows {
-    /// Builds `B` from a function that writes row `r` (`0 ≤ r < k`) into a slice of `n`
-    /// values; rows are filled in parallel when `parallel`.
+    /// Builds `B` from a function that writes pair row `p` (`0 ≤ p < ⌈k/2⌉`: the words of
+    /// rows `2p` and `2p + 1`, see [`pair`]) into a slice of `n` words; pair rows are
+    /// filled in parallel when `parallel`.
     pub fn build(
         k: usize,
         n: usize,
         parallel: bool,
-        row: impl Fn(usize, &mut [i16]) + Sync,
+        line: impl Fn(usize, &mut [i32]) + Sync,
     ) -> PairRows {
         let pairs = k.div_ceil(2);
-        let stride = n.div_ceil(COL_ALIGN) * COL_ALIGN;
-        let mut words = vec![0i32; pairs * stride];
-        let fill = |(p, dst): (usize, &mut [i32])| {
-            let mut lo = vec![0i16; n];
-            let mut hi = vec![0i16; n];
-            row(2 * p, &mut lo);
-            if 2 * p + 1 < k {
-                row(2 * p + 1, &mut hi);
+        let panels = n.div_ceil(PANEL);
+        // This thread's buffer from an earlier product (resident pages, no fresh zeroed
+        // memory from the system); every word is written below or zeroed here.
+        let mut words = SPARE.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        words.clear();
+        words.resize(panels * pairs * PANEL, 0);
+        let out = Shared(words.as_mut_ptr());
+        let fill = |p: usize| {
+            let mut words = vec![0i32; panels * PANEL];
+            line(p, &mut words[..n]);
+            for (jp, chunk) in words.chunks(PANEL).enumerate() {
+                // SAFETY: row p of panel jp lies inside `words`, and pair row p is written
+                // by this call alone.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        chunk.as_ptr(),
+                        out.get().add((jp * pairs + p) * PANEL),
+                        PANEL,
+                    )
+                };
             }
-            interleave(dst, &lo, &hi);
         };
         if parallel && pairs > 1 {
-            words.par_chunks_mut(stride).enumerate().for_each(fill);
+            (0..pairs).into_par_iter().for_each(fill);
         } else {
-            words.chunks_mut(stride).enumerate().for_each(fill);
+            (0..pairs).for_each(fill);
         }
-        PairRows {
-            pairs,
-            n,
-            stride,
-            words,
-        }
+        PairRows { pairs, n, words }
+    }
+
+    /// Column `j`'s word of pair row 0; pair row `p` is `p · PANEL` words further. Column
+    /// `j` and the columns after it up to its panel's end share that row stride.
+    fn column(&self, j: usize) -> *const i32 {
+        self.words[(j / PANEL) * self.pairs * PANEL + j % PANEL..].as_ptr()
     }
 }
 
 isa::by_level!(
     /// `dst[j] = pair(lo[j], hi[j])`.
-    fn interleave(dst: &mut [i32], lo: &[i16], hi: &[i16]) => interleave_body
+    pub(crate) fn interleave(dst: &mut [i32], lo: &[i16], hi: &[i16]) => interleave_body
 );
 
 #[inline(always)]
@@ -99,7 +129,7 @@ fn interleave_body(dst: &mut [i32], lo: &[i16], hi: &[i16]) {
 
 /// The word holding `lo` in its low half and `hi` in its high half.
 #[inline(always)]
-fn pair(lo: i16, hi: i16) -> i32 {
+pub(crate) fn pair(lo: i16, hi: i16) -> i32 {
     (lo as u16 as u32 | ((hi as u16 as u32) << 16)) as i32
 }
 
@@ -148,17 +178,17 @@ pub(crate) fn gemm(m: usize, a: &[i16], b: &PairRows, c: &mut [i32], parallel: b
             for i0 in (0..m).step_by(mr) {
                 let height = (m - i0).min(mr);
                 let a = a[i0 * k2..].as_ptr().cast::<i32>();
-                let bp = b.words[j0..].as_ptr();
+                let bp = b.column(j0);
                 if height == mr && width == nr {
-                    // SAFETY: a full tile: rows i0.. of A (padded to ROW_ALIGN), words j0..
-                    // of every pair row (padded to COL_ALIGN), and tile (i0, j0) of C,
-                    // which no other task writes.
-                    unsafe { (kern.tile)(pairs, a, pairs, bp, b.stride, c.add(i0 * n + j0), n) };
+                    // SAFETY: a full tile: rows i0.. of A (padded to ROW_ALIGN), the tile's
+                    // columns of every pair row (inside one panel: nr divides PANEL), and
+                    // tile (i0, j0) of C, which no other task writes.
+                    unsafe { (kern.tile)(pairs, a, pairs, bp, PANEL, c.add(i0 * n + j0), n) };
                 } else {
                     let mut buf = [0i32; 8 * 32];
                     // SAFETY: as above, into a tile-sized buffer (rows past `m` are A's
                     // zero padding, columns past `n` B's).
-                    unsafe { (kern.tile)(pairs, a, pairs, bp, b.stride, buf.as_mut_ptr(), nr) };
+                    unsafe { (kern.tile)(pairs, a, pairs, bp, PANEL, buf.as_mut_ptr(), nr) };
                     for i in 0..height {
                         for j in 0..width {
                             // SAFETY: (i0 + i, j0 + j) lies inside this task's part of C.
@@ -215,11 +245,11 @@ fn dot_body(a: &[i16], b: &[i16]) -> i32 {
         .fold(0i32, i32::wrapping_add)
 }
 
-/// Raw pointers handed to worker threads; tasks write disjoint tiles.
+/// Raw pointers handed to worker threads; tasks write disjoint elements.
 #[derive(Clone, Copy)]
 struct Shared(*mut i32);
-// SAFETY: used only for C, which outlives the parallel section and whose tiles each task
-// writes alone.
+// SAFETY: used only for C and for the words of `PairRows`, which outlive the parallel
+// section and whose elements each task writes alone.
 unsafe impl Send for Shared {}
 // SAFETY: as above.
 unsafe impl Sync for Shared {}
@@ -493,9 +523,10 @@ mod tests {
                         .collect()
                 })
                 .collect();
-            let b = PairRows::build(k, n, true, |r, dst| {
-                for (d, &v) in dst.iter_mut().zip(&xb[r]) {
-                    *d = v as i16;
+            let b = PairRows::build(k, n, true, |p, dst| {
+                for (j, d) in dst.iter_mut().enumerate() {
+                    let hi = xb.get(2 * p + 1).map_or(0, |r| r[j] as i16);
+                    *d = pair(xb[2 * p][j] as i16, hi);
                 }
             });
             let want: Vec<i32> = (0..m * n)
@@ -520,8 +551,8 @@ mod tests {
                                         b.pairs,
                                         a[i0 * k2..].as_ptr().cast(),
                                         b.pairs,
-                                        b.words[j0..].as_ptr(),
-                                        b.stride,
+                                        b.column(j0),
+                                        PANEL,
                                         buf.as_mut_ptr(),
                                         kern.nr,
                                     )

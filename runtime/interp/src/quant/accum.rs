@@ -81,37 +81,32 @@ impl IntWeights {
 
 /// `x − zp` as int16 and the largest magnitude among them; `None` if one leaves int16.
 fn offset(x: &[i32], zp: i64) -> (Option<Vec<i16>>, i64) {
-    let (lo, hi) = min_max(x);
-    let max = (lo as i64 - zp).abs().max((hi as i64 - zp).abs());
-    if x.is_empty() || max > igemm::MAX_OPERAND {
-        return (None, max);
+    // With |zp| ≤ 2^16 a difference that wraps in int32 still shows a magnitude past
+    // 2^31 − 2^17, far past any 16-bit operand, so one wrapping pass decides.
+    if zp.abs() > 1 << 16 {
+        let max = x.iter().map(|&v| (v as i64 - zp).abs()).max().unwrap_or(0);
+        return (None, max.max(igemm::MAX_OPERAND + 1));
     }
     let mut out = vec![0i16; x.len()];
-    narrow(&mut out, x, zp as i32);
-    (Some(out), max)
+    let max = narrow(&mut out, x, zp as i32) as i64;
+    ((max <= igemm::MAX_OPERAND).then_some(out), max)
 }
 
 crate::isa::by_level!(
-    /// The smallest and largest value (`(MAX, MIN)` when empty).
-    fn min_max(x: &[i32]) -> (i32, i32) => min_max_body
+    /// `out[i] = x[i] − zp` in wrapping int32, truncated to 16 bits, returning the largest
+    /// magnitude of those differences (the values are right when it fits 16 bits).
+    fn narrow(out: &mut [i16], x: &[i32], zp: i32) -> u32 => narrow_body
 );
 
 #[inline(always)]
-fn min_max_body(x: &[i32]) -> (i32, i32) {
-    x.iter()
-        .fold((i32::MAX, i32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)))
-}
-
-crate::isa::by_level!(
-    /// `out[i] = x[i] − zp`, which the caller knows to fit int16.
-    fn narrow(out: &mut [i16], x: &[i32], zp: i32) => narrow_body
-);
-
-#[inline(always)]
-fn narrow_body(out: &mut [i16], x: &[i32], zp: i32) {
+fn narrow_body(out: &mut [i16], x: &[i32], zp: i32) -> u32 {
+    let mut max = 0u32;
     for (o, &v) in out.iter_mut().zip(x) {
-        *o = v.wrapping_sub(zp) as i16;
+        let d = v.wrapping_sub(zp);
+        max = max.max(d.unsigned_abs());
+        *o = d as i16;
     }
+    max
 }
 
 /// The checked int32 of an exact 64-bit sum.
@@ -156,6 +151,14 @@ pub(crate) fn conv(
     };
     let mut y = vec![0i32; n * m * np];
     let (s, d, p) = (c.strides, c.dilations, c.pads);
+    if cg == 1 && g == ci && g > 1 && ow < HWC_BELOW {
+        // Depthwise on short rows: vectors across channels instead.
+        for (b, yb) in y.chunks_mut(m * np).enumerate() {
+            let xb = &xo[b * ci * h * wd..][..ci * h * wd];
+            depthwise_hwc(xb, (ci, h, wd), w, c, m, (oh, ow), yb);
+        }
+        return Ok(y);
+    }
     if cg == 1 && g == ci && g > 1 {
         // Depthwise: one plane per output channel, taps added in whole output rows.
         y.par_chunks_mut(np).enumerate().for_each(|(bo, out)| {
@@ -173,37 +176,28 @@ pub(crate) fn conv(
         return Ok(y);
     }
     let k2 = k.div_ceil(2) * 2;
+    let geo = Geometry { h, wd, ow, s, d, p };
     let pointwise = kh == 1 && kw == 1 && s == [1, 1] && p == [0; 4] && (oh, ow) == (h, wd);
     for b in 0..n {
         for gi in 0..g {
             let xg = &xo[(b * ci + gi * cg) * h * wd..][..cg * h * wd];
-            let cols = PairRows::build(k, np, true, |r, row| {
-                let plane = &xg[(r / (kh * kw)) * h * wd..][..h * wd];
+            let cols = PairRows::build(k, np, true, |pr, line| {
+                let (r0, r1) = (2 * pr, 2 * pr + 1);
+                let plane = |r: usize| &xg[(r / (kh * kw)) * h * wd..][..h * wd];
                 if pointwise {
-                    row.copy_from_slice(plane);
+                    if r1 < k {
+                        igemm::interleave(line, plane(r0), plane(r1));
+                    } else {
+                        igemm::interleave(line, plane(r0), &vec![0; np]);
+                    }
                     return;
                 }
-                let (ky, kx) = ((r / kw) % kh, r % kw);
-                let off = (kx * d[1]) as isize - p[1] as isize;
-                let (lo, hi) = tap_range(ow, s[1], off, wd);
-                for (oy, out) in row.chunks_mut(ow).enumerate() {
-                    let iy = (oy * s[0] + ky * d[0]) as isize - p[0] as isize;
-                    if iy < 0 || iy >= h as isize || lo >= hi {
-                        out.fill(0);
-                        continue;
-                    }
-                    let src = &plane[iy as usize * wd..][..wd];
-                    out[..lo].fill(0);
-                    out[hi..].fill(0);
-                    let first = (lo * s[1]) as isize + off;
-                    if s[1] == 1 {
-                        out[lo..hi].copy_from_slice(&src[first as usize..][..hi - lo]);
-                    } else {
-                        for (j, v) in out[lo..hi].iter_mut().enumerate() {
-                            *v = src[first as usize + j * s[1]];
-                        }
-                    }
-                }
+                let tap = |r: usize| Tap {
+                    plane: plane(r),
+                    ky: (r / kw) % kh,
+                    kx: r % kw,
+                };
+                im2col_line(line, &geo, tap(r0), (r1 < k).then(|| tap(r1)));
             });
             let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
             igemm::gemm(mg, &a[gi * mg * k2..], &cols, yg, true);
@@ -212,12 +206,166 @@ pub(crate) fn conv(
     Ok(y)
 }
 
-/// One depthwise output plane: `out[oy][ox] = Σ_taps w · x[oy·s + ky·d − p][ox·s + kx·d − p]`.
-///
-/// The input plane is first copied into `s` phase planes, zero-padded: phase `q` holds the
-/// padded columns `q, q + s, q + 2s, …`, so that every tap reads one contiguous run of a
-/// phase row for a whole output row, with no bounds to test.
-fn depthwise_plane(
+/// The spatial shape of a convolution: input `h × wd`, output rows of `ow`, strides,
+/// dilations and pads.
+#[derive(Clone, Copy)]
+struct Geometry {
+    h: usize,
+    wd: usize,
+    ow: usize,
+    s: [usize; 2],
+    d: [usize; 2],
+    p: [usize; 4],
+}
+
+/// One row of the im2col matrix: an input plane read at kernel tap `(ky, kx)`.
+#[derive(Clone, Copy)]
+struct Tap<'a> {
+    plane: &'a [i16],
+    ky: usize,
+    kx: usize,
+}
+
+crate::isa::by_level!(
+    /// One pair row of the im2col matrix of a convolution: for every output pixel `j`, the
+    /// word of tap `lo`'s input and tap `hi`'s (0 outside the image, or without `hi`).
+    fn im2col_line(line: &mut [i32], g: &Geometry, lo: Tap, hi: Option<Tap>) => im2col_line_body
+);
+
+#[inline(always)]
+fn im2col_line_body(line: &mut [i32], g: &Geometry, lo: Tap, hi: Option<Tap>) {
+    line.fill(0);
+    for (t, shift) in [(Some(lo), 0u32), (hi, 16)] {
+        let Some(t) = t else { continue };
+        let off = (t.kx * g.d[1]) as isize - g.p[1] as isize;
+        let (c0, c1) = tap_range(g.ow, g.s[1], off, g.wd);
+        if c0 >= c1 {
+            continue;
+        }
+        let first = ((c0 * g.s[1]) as isize + off) as usize;
+        for (oy, out) in line.chunks_mut(g.ow).enumerate() {
+            let iy = (oy * g.s[0] + t.ky * g.d[0]) as isize - g.p[0] as isize;
+            if iy < 0 || iy >= g.h as isize {
+                continue;
+            }
+            let src = &t.plane[iy as usize * g.wd + first..];
+            let dst = &mut out[c0..c1];
+            if g.s[1] == 1 {
+                for (o, &v) in dst.iter_mut().zip(src) {
+                    *o |= ((v as u16 as u32) << shift) as i32;
+                }
+            } else {
+                for (o, &v) in dst.iter_mut().zip(src.iter().step_by(g.s[1])) {
+                    *o |= ((v as u16 as u32) << shift) as i32;
+                }
+            }
+        }
+    }
+}
+
+/// Output rows shorter than this take the channels-last depthwise kernel (a row of a few
+/// pixels is too short for vectors along it).
+const HWC_BELOW: usize = 12;
+
+/// A depthwise convolution of one image (`[ci, h, w]` offset inputs) with `m` output
+/// channels (output channel `o` reads input channel `o / (m / ci)`), run channels-last:
+/// the zero-padded input is transposed to `[row][column][channel]`, each output pixel
+/// sums its taps as vectors across the channels, and the result is transposed back into
+/// `y` (`[m, oh, ow]`). The same sums as the planar kernel, in the same integers.
+fn depthwise_hwc(
+    x: &[i16],
+    (ci, h, wd): (usize, usize, usize),
+    w: &IntWeights,
+    c: &Conv,
+    m: usize,
+    (oh, ow): (usize, usize),
+    y: &mut [i32],
+) {
+    let (kh, kw) = (c.kernel[0], c.kernel[1]);
+    let (s, d, p) = (c.strides, c.dilations, c.pads);
+    let mg = m / ci;
+    let ph = (oh - 1) * s[0] + (kh - 1) * d[0] + 1;
+    let pw = (ow - 1) * s[1] + (kw - 1) * d[1] + 1;
+    let mut xp = vec![0i16; ph * pw * m];
+    // the padded columns that hold input columns
+    let (px0, px1) = (p[1].min(pw), (p[1] + wd).min(pw));
+    for py in 0..ph {
+        let iy = py as isize - p[0] as isize;
+        if iy < 0 || iy >= h as isize {
+            continue;
+        }
+        let row = iy as usize * wd;
+        for px in px0..px1 {
+            let dst = &mut xp[(py * pw + px) * m..][..m];
+            let at = row + px - p[1];
+            for (o, v) in dst.iter_mut().enumerate() {
+                *v = x[(o / mg) * h * wd + at];
+            }
+        }
+    }
+    // taps as `[tap][channel]`, and each tap's offset from its pixel's first tap
+    let taps = kh * kw;
+    let mut wt = vec![0i32; taps * m];
+    for o in 0..m {
+        for t in 0..taps {
+            wt[t * m + o] = w.wide[o * taps + t];
+        }
+    }
+    let offsets: Vec<usize> = (0..taps)
+        .map(|t| ((t / kw) * d[0] * pw + (t % kw) * d[1]) * m)
+        .collect();
+    let mut out = vec![0i32; oh * ow * m];
+    out.par_chunks_mut(ow * m)
+        .enumerate()
+        .for_each(|(oy, row)| {
+            for (ox, acc) in row.chunks_mut(m).enumerate() {
+                let base = (oy * s[0] * pw + ox * s[1]) * m;
+                depthwise_pixel(acc, &xp[base..], &wt, &offsets);
+            }
+        });
+    for (i, px) in out.chunks(m).enumerate() {
+        for (o, &v) in px.iter().enumerate() {
+            y[o * oh * ow + i] = v;
+        }
+    }
+}
+
+crate::isa::by_level!(
+    /// One channels-last depthwise pixel: `acc[c] = Σ_t wt[t][c] · x[offsets[t] + c]`.
+    fn depthwise_pixel(acc: &mut [i32], x: &[i16], wt: &[i32], offsets: &[usize]) => depthwise_pixel_body
+);
+
+#[inline(always)]
+fn depthwise_pixel_body(acc: &mut [i32], x: &[i16], wt: &[i32], offsets: &[usize]) {
+    let m = acc.len();
+    acc.fill(0);
+    for (t, &off) in offsets.iter().enumerate() {
+        let (src, wv) = (&x[off..][..m], &wt[t * m..][..m]);
+        for ((a, &v), &k) in acc.iter_mut().zip(src).zip(wv) {
+            *a += k * v as i32;
+        }
+    }
+}
+
+crate::isa::by_level!(
+    /// One depthwise output plane: `out[oy][ox] = Σ_taps w · x[oy·s + ky·d − p][ox·s + kx·d − p]`
+    /// for an input plane of `hw` and an output of `ohw`.
+    ///
+    /// The input plane is first copied into `s` phase planes, zero-padded: phase `q` holds
+    /// the padded columns `q, q + s, q + 2s, …`, so that every tap reads one contiguous run
+    /// of a phase row for a whole output row, with no bounds to test.
+    fn depthwise_plane(
+        plane: &[i16],
+        hw: (usize, usize),
+        taps: &[i32],
+        c: &Conv,
+        ohw: (usize, usize),
+        out: &mut [i32],
+    ) => depthwise_plane_body
+);
+
+#[inline(always)]
+fn depthwise_plane_body(
     plane: &[i16],
     (h, wd): (usize, usize),
     taps: &[i32],
@@ -261,20 +409,9 @@ fn depthwise_plane(
     depthwise_rows(&phases, (ph, cols), taps, c, (oh, ow), out);
 }
 
-crate::isa::by_level!(
-    /// The taps of a depthwise plane over its phase planes (`ph` rows of `cols`).
-    fn depthwise_rows(
-        phases: &[i16],
-        dims: (usize, usize),
-        taps: &[i32],
-        c: &Conv,
-        ohw: (usize, usize),
-        out: &mut [i32],
-    ) => depthwise_rows_body
-);
-
+/// The taps of a depthwise plane over its phase planes (`ph` rows of `cols`).
 #[inline(always)]
-fn depthwise_rows_body(
+fn depthwise_rows(
     phases: &[i16],
     (ph, cols): (usize, usize),
     taps: &[i32],
@@ -446,6 +583,13 @@ mod tests {
         assert_eq!(matmul(&[3, 5], 0, 1, &big).unwrap(), vec![120_005]);
         let e = matmul(&[60_000, 0], 0, 1, &big).unwrap_err();
         assert!(e.0.contains("overflows int32"), "{}", e.0);
+        // An offset that wraps int32 is seen as the large operand it is.
+        let ones = IntWeights::new(&Op::MatMul, &[1, 1], &[2, 1]);
+        assert_eq!(
+            matmul(&[i32::MAX - 200, -128], -128, 1, &ones).unwrap(),
+            vec![i32::MAX - 72]
+        );
+        assert!(matmul(&[i32::MAX, -128], -128, 1, &ones).is_err());
     }
 
     /// The 16-bit kernels against the 64-bit sums on convolutions of every kind (strides,
@@ -504,6 +648,30 @@ mod tests {
                 21,
                 9,
             ),
+            // depthwise on rows long enough for the planar kernel and short enough for
+            // the channels-last one, with a channel multiplier of 2
+            (
+                conv_op([3, 3], [1, 1], [1, 1, 1, 1], [1, 1], 5),
+                5,
+                30,
+                33,
+                10,
+            ),
+            (
+                conv_op([3, 3], [2, 2], [1, 0, 1, 2], [1, 1], 5),
+                5,
+                30,
+                60,
+                10,
+            ),
+            (
+                conv_op([3, 3], [2, 1], [1, 1, 0, 1], [2, 1], 40),
+                40,
+                9,
+                7,
+                40,
+            ),
+            (conv_op([3, 3], [1, 1], [1, 1, 1, 1], [1, 1], 3), 3, 5, 6, 6),
         ];
         for (c, ci, h, wd, m) in cases {
             let cg = ci / c.group;

@@ -208,9 +208,14 @@ pub(crate) fn requantize(x: &QTensor, to: &Quant, numerics: Numerics) -> QTensor
         Numerics::Tflite => {
             let (si, zi) = x.scale_zp();
             let (so, zo) = to.scale_zp(0);
-            let mut data = vec![0; x.data.len()];
-            let m = arith::Multiplier::new(si / so);
-            rescale(&mut data, &x.data, m, -(zi as i32), zo, (lo, hi));
+            let mut data = x.data.clone();
+            rescale(
+                &mut data,
+                arith::Multiplier::new(si / so),
+                -(zi as i32),
+                zo,
+                (lo, hi),
+            );
             data
         }
         Numerics::Dpu => {
@@ -768,11 +773,10 @@ fn clip_body(data: &mut [i32], lo: i32, hi: i32) {
 }
 
 crate::isa::by_level!(
-    /// TFLite's requantisation of a run of int32 values: `dst[i] = clamp(zp + m · (src[i] +
+    /// TFLite's requantisation of a run of int32 values, in place: `v = clamp(zp + m · (v +
     /// add))` with `m` applied in its double rounding, clamped to `range`.
     pub(crate) fn rescale(
-        dst: &mut [i32],
-        src: &[i32],
+        data: &mut [i32],
         m: arith::Multiplier,
         add: i32,
         zp: i64,
@@ -781,16 +785,9 @@ crate::isa::by_level!(
 );
 
 #[inline(always)]
-fn rescale_body(
-    dst: &mut [i32],
-    src: &[i32],
-    m: arith::Multiplier,
-    add: i32,
-    zp: i64,
-    (lo, hi): (i64, i64),
-) {
-    for (d, &s) in dst.iter_mut().zip(src) {
-        *d = (m.apply(s.wrapping_add(add)) as i64 + zp).clamp(lo, hi) as i32;
+fn rescale_body(data: &mut [i32], m: arith::Multiplier, add: i32, zp: i64, (lo, hi): (i64, i64)) {
+    for v in data {
+        *v = (m.apply(v.wrapping_add(add)) as i64 + zp).clamp(lo, hi) as i32;
     }
 }
 

@@ -92,22 +92,18 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
         .map(|&w| Multiplier::new(s_in * w / s_out))
         .collect();
     let (lo, hi) = oq.range();
-    let mut data = vec![0i32; a.acc.len()];
-    // One run of `inner` outputs per channel: its multiplier and bias hoisted.
-    let requant = |(run, (dst, src)): (usize, (&mut [i32], &[i32]))| {
-        let c = run % a.channels;
-        super::rescale(dst, src, mult[c], bias[c], zp_out, (lo, hi));
+    let (channels, inner) = (a.channels, a.inner);
+    let mut data = a.acc;
+    // One run of `inner` outputs per channel, requantised in place: its multiplier and
+    // bias hoisted.
+    let requant = |(run, v): (usize, &mut [i32])| {
+        let c = run % channels;
+        super::rescale(v, mult[c], bias[c], zp_out, (lo, hi));
     };
-    if a.acc.len() >= 1 << 14 {
-        data.par_chunks_mut(a.inner)
-            .zip(a.acc.par_chunks(a.inner))
-            .enumerate()
-            .for_each(requant);
+    if data.len() >= 1 << 14 {
+        data.par_chunks_mut(inner).enumerate().for_each(requant);
     } else {
-        data.chunks_mut(a.inner)
-            .zip(a.acc.chunks(a.inner))
-            .enumerate()
-            .for_each(requant);
+        data.chunks_mut(inner).enumerate().for_each(requant);
     }
     Ok(QTensor {
         shape: out.shape.clone(),
