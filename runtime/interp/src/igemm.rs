@@ -140,15 +140,80 @@ pub(crate) fn pair(lo: i16, hi: i16) -> i32 {
 ///
 /// The caller guarantees [`fits`] for the operands.
 pub(crate) fn gemm(m: usize, a: &[i16], b: &PairRows, c: &mut [i32], parallel: bool) {
-    let (n, pairs) = (b.n, b.pairs);
-    let k2 = 2 * pairs;
+    let n = b.n;
+    if n > 0 && b.pairs > 0 {
+        assert!(b.words.len() >= n.div_ceil(PANEL) * b.pairs * PANEL);
+    }
+    product(m, a, b.pairs, &[0], BView::Panels(b), n, c, parallel);
+}
+
+/// The sum over kernel taps of shifted products: `C[i][j] = Σ_t Σ_p A[i][t][p] · B[p][j +
+/// offs[t]]`, for a stride-1 convolution computed over a zero-padded input without an
+/// im2col matrix. `B` is `pairs` rows of `stride` words, row-major (pair rows as in
+/// [`PairRows`]: channels `2p`, `2p + 1`), and `stride` must reach every column a tile can
+/// read: `stride ≥ ⌈n/32⌉·32 + max(offs)`. `A` is `rows × (2 · taps · pairs)` int16, tap
+/// by tap, rows as for [`gemm`].
+///
+/// The caller guarantees [`fits`] for a depth of `2 · taps · pairs`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_shifted(
+    m: usize,
+    a: &[i16],
+    pairs: usize,
+    offs: &[usize],
+    words: &[i32],
+    stride: usize,
+    n: usize,
+    c: &mut [i32],
+) {
+    let reach = n.div_ceil(PANEL) * PANEL + offs.iter().max().copied().unwrap_or(0);
+    assert!(
+        stride >= reach && words.len() >= pairs * stride,
+        "B is too small"
+    );
+    product(m, a, pairs, offs, BView::Rows { words, stride }, n, c, true);
+}
+
+/// `B` as the tiles read it.
+#[derive(Clone, Copy)]
+enum BView<'a> {
+    /// [`PairRows`] in panels.
+    Panels(&'a PairRows),
+    /// Pair rows one after another, `stride` words each.
+    Rows { words: &'a [i32], stride: usize },
+}
+
+impl BView<'_> {
+    /// Column `j`'s word of pair row 0 and the stride between pair rows.
+    fn at(&self, j: usize) -> (*const i32, usize) {
+        match *self {
+            BView::Panels(b) => (b.column(j), PANEL),
+            BView::Rows { words, stride } => (words[j..].as_ptr(), stride),
+        }
+    }
+}
+
+/// The tiled product behind [`gemm`] and [`gemm_shifted`].
+#[allow(clippy::too_many_arguments)]
+fn product(
+    m: usize,
+    a: &[i16],
+    pairs: usize,
+    offs: &[usize],
+    b: BView,
+    n: usize,
+    c: &mut [i32],
+    parallel: bool,
+) {
+    let depth = pairs * offs.len();
+    let k2 = 2 * depth;
     assert!(c.len() >= m * n, "C holds {} of {}", c.len(), m * n);
     let rows = m.div_ceil(ROW_ALIGN) * ROW_ALIGN;
     assert!(a.len() >= rows * k2, "A holds {} of {rows} × {k2}", a.len());
     if m == 0 || n == 0 {
         return;
     }
-    if pairs == 0 {
+    if depth == 0 {
         c[..m * n].fill(0);
         return;
     }
@@ -156,7 +221,7 @@ pub(crate) fn gemm(m: usize, a: &[i16], b: &PairRows, c: &mut [i32], parallel: b
     let (mr, nr) = (kern.mr, kern.nr);
     // Columns per task: a block of B small enough to stay in L2 while every row panel of
     // A passes over it.
-    let nc = ((256 * 1024) / (4 * pairs)).clamp(nr, 512) / nr * nr;
+    let nc = ((256 * 1024) / (4 * depth)).clamp(nr, 512) / nr * nr;
     let par = parallel && m * n * k2 >= 1 << 20 && rayon::current_num_threads() > 1;
     let nc = if par {
         nc.min(
@@ -175,20 +240,21 @@ pub(crate) fn gemm(m: usize, a: &[i16], b: &PairRows, c: &mut [i32], parallel: b
         let c = cp.get();
         for j0 in (c0..c0 + cols).step_by(nr) {
             let width = (c0 + cols - j0).min(nr);
+            let (bp, ldb) = b.at(j0);
             for i0 in (0..m).step_by(mr) {
                 let height = (m - i0).min(mr);
                 let a = a[i0 * k2..].as_ptr().cast::<i32>();
-                let bp = b.column(j0);
                 if height == mr && width == nr {
                     // SAFETY: a full tile: rows i0.. of A (padded to ROW_ALIGN), the tile's
-                    // columns of every pair row (inside one panel: nr divides PANEL), and
-                    // tile (i0, j0) of C, which no other task writes.
-                    unsafe { (kern.tile)(pairs, a, pairs, bp, PANEL, c.add(i0 * n + j0), n) };
+                    // columns of every pair row (inside one panel: nr divides PANEL; or
+                    // inside the stride, which reaches every shifted column), and tile
+                    // (i0, j0) of C, which no other task writes.
+                    unsafe { (kern.tile)(pairs, offs, a, depth, bp, ldb, c.add(i0 * n + j0), n) };
                 } else {
                     let mut buf = [0i32; 8 * 32];
                     // SAFETY: as above, into a tile-sized buffer (rows past `m` are A's
                     // zero padding, columns past `n` B's).
-                    unsafe { (kern.tile)(pairs, a, pairs, bp, PANEL, buf.as_mut_ptr(), nr) };
+                    unsafe { (kern.tile)(pairs, offs, a, depth, bp, ldb, buf.as_mut_ptr(), nr) };
                     for i in 0..height {
                         for j in 0..width {
                             // SAFETY: (i0 + i, j0 + j) lies inside this task's part of C.
@@ -261,9 +327,10 @@ impl Shared {
     }
 }
 
-/// One compiled tile: `MR × NR` outputs over all pairs, `A` word rows at `a + i·lda`, `B`
-/// pair rows at `b + p·ldb`, written to `c + i·ldc + j`.
-type TileFn = unsafe fn(usize, *const i32, usize, *const i32, usize, *mut i32, usize);
+/// One compiled tile: `MR × NR` outputs summed over taps `t` and pairs `p`, `A` word rows
+/// at `a + i·lda` (word `t·pairs + p`), `B` pair rows at `b + offs[t] + p·ldb`, written to
+/// `c + i·ldc + j`.
+type TileFn = unsafe fn(usize, &[usize], *const i32, usize, *const i32, usize, *mut i32, usize);
 
 #[derive(Clone, Copy)]
 struct Kernel {
@@ -339,10 +406,13 @@ fn kernel(level: Isa, vnni: bool) -> Kernel {
 /// The baseline tile: 4 × 8, plain integer arithmetic.
 ///
 /// # Safety
-/// `a` must address 4 word rows of `pairs` words at stride `lda`, `b` `pairs` rows of 8
-/// words at stride `ldb`, and `c` a 4 × 8 tile at stride `ldc`.
+/// `a` must address 4 word rows of `offs.len() · pairs` words at stride `lda`, `b + offs[t]`
+/// `pairs` rows of 8 words at stride `ldb` for every tap, and `c` a 4 × 8 tile at stride
+/// `ldc`.
+#[allow(clippy::too_many_arguments)]
 unsafe fn tile_portable(
     pairs: usize,
+    offs: &[usize],
     a: *const i32,
     lda: usize,
     b: *const i32,
@@ -353,16 +423,18 @@ unsafe fn tile_portable(
     const MR: usize = 4;
     const NR: usize = 8;
     let mut acc = [[0i32; NR]; MR];
-    for p in 0..pairs {
-        // SAFETY: row p of B's panel has NR words.
-        let bw = unsafe { *(b.add(p * ldb) as *const [i32; NR]) };
-        let (bl, bh) = (bw.map(|w| w as i16 as i32), bw.map(|w| w >> 16));
-        for (i, row) in acc.iter_mut().enumerate() {
-            // SAFETY: word p of row i of A.
-            let aw = unsafe { *a.add(i * lda + p) };
-            let (al, ah) = (aw as i16 as i32, aw >> 16);
-            for j in 0..NR {
-                row[j] = row[j].wrapping_add(al * bl[j] + ah * bh[j]);
+    for (t, &off) in offs.iter().enumerate() {
+        for p in 0..pairs {
+            // SAFETY: row p of the tap's B columns has NR words.
+            let bw = unsafe { *(b.add(off + p * ldb) as *const [i32; NR]) };
+            let (bl, bh) = (bw.map(|w| w as i16 as i32), bw.map(|w| w >> 16));
+            for (i, row) in acc.iter_mut().enumerate() {
+                // SAFETY: word t·pairs + p of row i of A.
+                let aw = unsafe { *a.add(i * lda + t * pairs + p) };
+                let (al, ah) = (aw as i16 as i32, aw >> 16);
+                for j in 0..NR {
+                    row[j] = row[j].wrapping_add(al * bl[j] + ah * bh[j]);
+                }
             }
         }
     }
@@ -384,11 +456,13 @@ mod x86 {
             $(#[$m])*
             /// # Safety
             /// The CPU must have the named features; `a` must address the tile's word rows
-            /// of `pairs` words at stride `lda`, `b` `pairs` rows of two vectors at stride
-            /// `ldb`, and `c` the tile at stride `ldc`.
+            /// of `offs.len() · pairs` words at stride `lda`, `b + offs[t]` `pairs` rows of
+            /// two vectors at stride `ldb` for every tap, and `c` the tile at stride `ldc`.
             #[target_feature(enable = $feat)]
+            #[allow(clippy::too_many_arguments)]
             pub(super) unsafe fn $name(
                 pairs: usize,
+                offs: &[usize],
                 a: *const i32,
                 lda: usize,
                 b: *const i32,
@@ -397,20 +471,24 @@ mod x86 {
                 ldc: usize,
             ) {
                 let mut acc: [[$v; 2]; $mr] = [[$zero(); 2]; $mr];
-                for p in 0..pairs {
-                    // SAFETY: row p of B's panel holds two vectors.
-                    let (b0, b1) = unsafe {
-                        let r = b.add(p * ldb);
-                        ($load(r.cast()), $load(r.add($lanes).cast()))
-                    };
-                    for i in 0..$mr {
-                        // SAFETY: word p of row i of A.
-                        let $x = $set1(unsafe { *a.add(i * lda + p) });
-                        let [a0, a1] = acc[i];
-                        acc[i] = [
-                            { let ($acc, $y) = (a0, b0); $madd },
-                            { let ($acc, $y) = (a1, b1); $madd },
-                        ];
+                for (t, &off) in offs.iter().enumerate() {
+                    // SAFETY: the tap's columns and words (the caller's promise).
+                    let (bt, at) = unsafe { (b.add(off), a.add(t * pairs)) };
+                    for p in 0..pairs {
+                        // SAFETY: row p of the tap's B columns holds two vectors.
+                        let (b0, b1) = unsafe {
+                            let r = bt.add(p * ldb);
+                            ($load(r.cast()), $load(r.add($lanes).cast()))
+                        };
+                        for i in 0..$mr {
+                            // SAFETY: word t·pairs + p of row i of A.
+                            let $x = $set1(unsafe { *at.add(i * lda + p) });
+                            let [a0, a1] = acc[i];
+                            acc[i] = [
+                                { let ($acc, $y) = (a0, b0); $madd },
+                                { let ($acc, $y) = (a1, b1); $madd },
+                            ];
+                        }
                     }
                 }
                 for (i, [v0, v1]) in acc.into_iter().enumerate() {
@@ -549,6 +627,7 @@ mod tests {
                                 unsafe {
                                     (kern.tile)(
                                         b.pairs,
+                                        &[0],
                                         a[i0 * k2..].as_ptr().cast(),
                                         b.pairs,
                                         b.column(j0),

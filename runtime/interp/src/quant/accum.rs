@@ -27,6 +27,10 @@ pub struct IntWeights {
     /// The same as int16 with an even row stride and [`ROW_ALIGN`] zero rows appended,
     /// when every weight fits 16 bits.
     narrow: Option<Vec<i16>>,
+    /// For a convolution of more than one tap: the int16 weights tap by tap, each tap's
+    /// input channels in pairs (`[rows + ROW_ALIGN][taps][⌈C/2⌉ · 2]`), for the shifted
+    /// products of stride-1 convolutions.
+    tapwise: Option<Vec<i16>>,
     /// The largest weight magnitude.
     max_abs: i64,
 }
@@ -61,11 +65,31 @@ impl IntWeights {
             }
             a
         });
+        let tapwise = match op {
+            Op::Conv(c)
+                if narrow.is_some() && c.kernel[0] * c.kernel[1] > 1 && shape.len() == 4 =>
+            {
+                let (cg, taps) = (shape[1], shape[2] * shape[3]);
+                let width = taps * cg.div_ceil(2) * 2;
+                let mut a = vec![0i16; (rows + ROW_ALIGN) * width];
+                for o in 0..rows {
+                    for ch in 0..cg {
+                        for t in 0..taps {
+                            a[o * width + t * cg.div_ceil(2) * 2 + ch] =
+                                wide[(o * cg + ch) * taps + t] as i16;
+                        }
+                    }
+                }
+                Some(a)
+            }
+            _ => None,
+        };
         IntWeights {
             rows,
             k,
             wide,
             narrow,
+            tapwise,
             max_abs,
         }
     }
@@ -173,6 +197,50 @@ pub(crate) fn conv(
                 out,
             );
         });
+        return Ok(y);
+    }
+    if let (Some(tw), [1, 1], true) = (&w.tapwise, s, kh * kw > 1) {
+        // Stride 1: each tap is the padded input shifted, so the product runs on the
+        // padded input itself, over output rows as wide as the padded ones.
+        let (ph, pw) = (h + p[0] + p[2], wd + p[1] + p[3]);
+        let wide_n = oh * pw;
+        let offs: Vec<usize> = (0..kh * kw)
+            .map(|t| (t / kw) * d[0] * pw + (t % kw) * d[1])
+            .collect();
+        let stride = wide_n.div_ceil(32) * 32 + offs.iter().max().copied().unwrap_or(0);
+        let (pairs, width) = (cg.div_ceil(2), kh * kw * cg.div_ceil(2) * 2);
+        let zeros = vec![0i16; wd];
+        let mut words = vec![0i32; pairs * stride];
+        let mut wide_y = vec![0i32; mg * wide_n];
+        for b in 0..n {
+            for gi in 0..g {
+                let xg = &xo[(b * ci + gi * cg) * h * wd..][..cg * h * wd];
+                words
+                    .par_chunks_mut(stride)
+                    .enumerate()
+                    .for_each(|(pr, row)| {
+                        for iy in 0..h {
+                            let src = |ch: usize| &xg[(ch * h + iy) * wd..][..wd];
+                            let hi = if 2 * pr + 1 < cg {
+                                src(2 * pr + 1)
+                            } else {
+                                &zeros
+                            };
+                            let at = (iy + p[0]) * pw + p[1];
+                            igemm::interleave(&mut row[at..at + wd], src(2 * pr), hi);
+                        }
+                    });
+                debug_assert!(stride >= ph * pw);
+                let a = &tw[gi * mg * width..];
+                igemm::gemm_shifted(mg, a, pairs, &offs, &words, stride, wide_n, &mut wide_y);
+                let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
+                for (out, src) in yg.chunks_mut(np).zip(wide_y.chunks(wide_n)) {
+                    for (o, s) in out.chunks_mut(ow).zip(src.chunks(pw)) {
+                        o.copy_from_slice(&s[..ow]);
+                    }
+                }
+            }
+        }
         return Ok(y);
     }
     let k2 = k.div_ceil(2) * 2;
@@ -672,6 +740,29 @@ mod tests {
                 40,
             ),
             (conv_op([3, 3], [1, 1], [1, 1, 1, 1], [1, 1], 3), 3, 5, 6, 6),
+            // stride 1 on shifted products: groups, odd channel counts, dilation,
+            // asymmetric and missing padding
+            (
+                conv_op([3, 3], [1, 1], [2, 0, 1, 2], [2, 1], 2),
+                6,
+                9,
+                10,
+                4,
+            ),
+            (
+                conv_op([5, 5], [1, 1], [2, 2, 2, 2], [1, 1], 1),
+                3,
+                7,
+                40,
+                17,
+            ),
+            (
+                conv_op([2, 3], [1, 1], [0, 0, 0, 0], [1, 1], 1),
+                16,
+                6,
+                5,
+                9,
+            ),
         ];
         for (c, ci, h, wd, m) in cases {
             let cg = ci / c.group;
