@@ -138,14 +138,38 @@ pub(crate) fn pair(lo: i16, hi: i16) -> i32 {
 /// past `m` are ignored). Parallel over the current rayon pool when `parallel` and the
 /// product is large enough; the result is the same either way.
 ///
+/// `finish(i, run)` is applied to each run of finished sums of row `i` while it is still
+/// in cache (the requantisation of a layer), or the sums are left as they are when it is
+/// `None`.
+///
 /// The caller guarantees [`fits`] for the operands.
-pub(crate) fn gemm(m: usize, a: &[i16], b: &PairRows, c: &mut [i32], parallel: bool) {
+pub(crate) fn gemm(
+    m: usize,
+    a: &[i16],
+    b: &PairRows,
+    c: &mut [i32],
+    parallel: bool,
+    finish: Option<Finish>,
+) {
     let n = b.n;
     if n > 0 && b.pairs > 0 {
         assert!(b.words.len() >= n.div_ceil(PANEL) * b.pairs * PANEL);
     }
-    product(m, a, b.pairs, &[0], BView::Panels(b), n, c, parallel);
+    product(
+        m,
+        a,
+        b.pairs,
+        &[0],
+        BView::Panels(b),
+        n,
+        c,
+        parallel,
+        finish,
+    );
 }
+
+/// What is done to a row's finished sums: `finish(row, run)` (in place).
+pub(crate) type Finish<'a> = &'a (dyn Fn(usize, &mut [i32]) + Sync);
 
 /// The sum over kernel taps of shifted products: `C[i][j] = Σ_t Σ_p A[i][t][p] · B[p][j +
 /// offs[t]]`, for a stride-1 convolution computed over a zero-padded input without an
@@ -154,7 +178,8 @@ pub(crate) fn gemm(m: usize, a: &[i16], b: &PairRows, c: &mut [i32], parallel: b
 /// read: `stride ≥ ⌈n/32⌉·32 + max(offs)`. `A` is `rows × (2 · taps · pairs)` int16, tap
 /// by tap, rows as for [`gemm`].
 ///
-/// The caller guarantees [`fits`] for a depth of `2 · taps · pairs`.
+/// `finish` as for [`gemm`]. The caller guarantees [`fits`] for a depth of
+/// `2 · taps · pairs`.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm_shifted(
     m: usize,
@@ -165,13 +190,24 @@ pub(crate) fn gemm_shifted(
     stride: usize,
     n: usize,
     c: &mut [i32],
+    finish: Option<Finish>,
 ) {
     let reach = n.div_ceil(PANEL) * PANEL + offs.iter().max().copied().unwrap_or(0);
     assert!(
         stride >= reach && words.len() >= pairs * stride,
         "B is too small"
     );
-    product(m, a, pairs, offs, BView::Rows { words, stride }, n, c, true);
+    product(
+        m,
+        a,
+        pairs,
+        offs,
+        BView::Rows { words, stride },
+        n,
+        c,
+        true,
+        finish,
+    );
 }
 
 /// `B` as the tiles read it.
@@ -204,6 +240,7 @@ fn product(
     n: usize,
     c: &mut [i32],
     parallel: bool,
+    finish: Option<Finish>,
 ) {
     let depth = pairs * offs.len();
     let k2 = 2 * depth;
@@ -215,6 +252,11 @@ fn product(
     }
     if depth == 0 {
         c[..m * n].fill(0);
+        if let Some(f) = finish {
+            for (i, row) in c[..m * n].chunks_mut(n).enumerate() {
+                f(i, row);
+            }
+        }
         return;
     }
     let kern = kernel(isa::active(), vnni());
@@ -262,6 +304,14 @@ fn product(
                         }
                     }
                 }
+            }
+        }
+        if let Some(f) = finish {
+            for i in 0..m {
+                // SAFETY: columns c0.. of row i lie inside C and belong to this task alone.
+                f(i, unsafe {
+                    std::slice::from_raw_parts_mut(c.add(i * n + c0), cols)
+                });
             }
         }
     };
@@ -647,8 +697,18 @@ mod tests {
                     assert_eq!(c, want, "{level} vnni={v}: {m}×{k}×{n}");
                 }
                 let mut c = vec![i32::MIN; m * n];
-                isa::with_cap(level, || gemm(m, &a, &b, &mut c, true));
+                isa::with_cap(level, || gemm(m, &a, &b, &mut c, true, None));
                 assert_eq!(c, want, "{level} driver: {m}×{k}×{n}");
+                // the finishing pass sees every sum once, with its row
+                let f = |i: usize, run: &mut [i32]| {
+                    for v in run {
+                        *v = v.wrapping_add(7 * i as i32);
+                    }
+                };
+                isa::with_cap(level, || gemm(m, &a, &b, &mut c, true, Some(&f)));
+                for (e, (&got, &w)) in c.iter().zip(&want).enumerate() {
+                    assert_eq!(got, w + 7 * (e / n) as i32, "{level} finish");
+                }
                 let xt: Vec<i16> = (0..n)
                     .flat_map(|j| (0..k).map(|p| xb[p][j] as i16).collect::<Vec<_>>())
                     .collect();

@@ -9,7 +9,7 @@
 //! level and thread count.
 
 use crate::KernelError;
-use crate::igemm::{self, PairRows, ROW_ALIGN};
+use crate::igemm::{self, Finish, PairRows, ROW_ALIGN};
 use rayon::prelude::*;
 use trellis_ir::{Conv, Op};
 
@@ -153,7 +153,9 @@ fn tap_range(ow: usize, stride: usize, off: isize, width: usize) -> (usize, usiz
 
 /// Convolution sums of `x` (`[N,C,H,W]` stored integers with zero point `zp`; padding
 /// contributes nothing) with the weights `w` (of shape `ws = [M,C/g,kh,kw]`); returns
-/// `[N,M,oh,ow]` exact sums.
+/// `[N,M,oh,ow]`: the exact sums, each run of output channel `o` passed through
+/// `finish(o, run)` as soon as it is complete (while it is in cache).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn conv(
     c: &Conv,
     x: &[i32],
@@ -162,6 +164,7 @@ pub(crate) fn conv(
     w: &IntWeights,
     ws: &[usize],
     (oh, ow): (usize, usize),
+    finish: Finish,
 ) -> Result<Vec<i32>, KernelError> {
     let (n, ci, h, wd) = (xs[0], xs[1], xs[2], xs[3]);
     let (m, cg, kh, kw) = (ws[0], ws[1], ws[2], ws[3]);
@@ -171,7 +174,11 @@ pub(crate) fn conv(
     let np = oh * ow;
     let (xo, max_x) = offset(x, zp);
     let (Some(xo), Some(a)) = (xo, w.narrow_for(k, max_x)) else {
-        return conv_exact(c, x, zp, xs, w, ws, (oh, ow));
+        let mut y = conv_exact(c, x, zp, xs, w, ws, (oh, ow))?;
+        for (run, plane) in y.chunks_mut((oh * ow).max(1)).enumerate() {
+            finish(run % m, plane);
+        }
+        return Ok(y);
     };
     let mut y = vec![0i32; n * m * np];
     let (s, d, p) = (c.strides, c.dilations, c.pads);
@@ -180,6 +187,9 @@ pub(crate) fn conv(
         for (b, yb) in y.chunks_mut(m * np).enumerate() {
             let xb = &xo[b * ci * h * wd..][..ci * h * wd];
             depthwise_hwc(xb, (ci, h, wd), w, c, m, (oh, ow), yb);
+            for (o, plane) in yb.chunks_mut(np).enumerate() {
+                finish(o, plane);
+            }
         }
         return Ok(y);
     }
@@ -196,6 +206,7 @@ pub(crate) fn conv(
                 (oh, ow),
                 out,
             );
+            finish(o, out);
         });
         return Ok(y);
     }
@@ -232,7 +243,18 @@ pub(crate) fn conv(
                     });
                 debug_assert!(stride >= ph * pw);
                 let a = &tw[gi * mg * width..];
-                igemm::gemm_shifted(mg, a, pairs, &offs, &words, stride, wide_n, &mut wide_y);
+                let f = |i: usize, run: &mut [i32]| finish(gi * mg + i, run);
+                igemm::gemm_shifted(
+                    mg,
+                    a,
+                    pairs,
+                    &offs,
+                    &words,
+                    stride,
+                    wide_n,
+                    &mut wide_y,
+                    Some(&f),
+                );
                 let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
                 for (out, src) in yg.chunks_mut(np).zip(wide_y.chunks(wide_n)) {
                     for (o, s) in out.chunks_mut(ow).zip(src.chunks(pw)) {
@@ -268,7 +290,8 @@ pub(crate) fn conv(
                 im2col_line(line, &geo, tap(r0), (r1 < k).then(|| tap(r1)));
             });
             let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
-            igemm::gemm(mg, &a[gi * mg * k2..], &cols, yg, true);
+            let f = |i: usize, run: &mut [i32]| finish(gi * mg + i, run);
+            igemm::gemm(mg, &a[gi * mg * k2..], &cols, yg, true, Some(&f));
         }
     }
     Ok(y)
@@ -506,12 +529,13 @@ fn depthwise_rows(
 }
 
 /// Sums of a matrix product `x (rows×k) · Wᵀ` (the weights' rows are output channels);
-/// returns `rows × n`.
+/// returns `rows × n`, each sum of output channel `o` passed through `finish(o, ·)`.
 pub(crate) fn matmul(
     x: &[i32],
     zp: i64,
     rows: usize,
     w: &IntWeights,
+    finish: Finish,
 ) -> Result<Vec<i32>, KernelError> {
     let (k, n) = (w.k, w.rows);
     let (xo, max_x) = offset(x, zp);
@@ -527,6 +551,11 @@ pub(crate) fn matmul(
                     *v = to_i32(s)?;
                 }
             }
+        }
+    }
+    for row in y.chunks_mut(n.max(1)) {
+        for (o, v) in row.iter_mut().enumerate() {
+            finish(o, std::slice::from_mut(v));
         }
     }
     Ok(y)
@@ -638,6 +667,7 @@ mod tests {
             &w,
             &[1, 1, 3, 3],
             (4, 4),
+            &|_, _| {},
         )
         .unwrap();
         assert_eq!(y[0], 4 * 127 * 255);
@@ -645,19 +675,25 @@ mod tests {
         assert_eq!(y[5], 9 * 127 * 255);
         // x · Wᵀ with a MatMul's W = [[1, 2], [0, 2], [-1, 2]] (k = 3 rows of n = 2)
         let mm = IntWeights::new(&Op::MatMul, &[1, 2, 0, 2, -1, 2], &[3, 2]);
-        assert_eq!(matmul(&[1, 2, 3], 0, 1, &mm).unwrap(), vec![-2, 12]);
+        assert_eq!(
+            matmul(&[1, 2, 3], 0, 1, &mm, &|_, _| {}).unwrap(),
+            vec![-2, 12]
+        );
         // Operands past 16 bits take the 64-bit sums, and a sum past int32 is an error.
         let big = IntWeights::new(&Op::MatMul, &[40_000, 1], &[2, 1]);
-        assert_eq!(matmul(&[3, 5], 0, 1, &big).unwrap(), vec![120_005]);
-        let e = matmul(&[60_000, 0], 0, 1, &big).unwrap_err();
+        assert_eq!(
+            matmul(&[3, 5], 0, 1, &big, &|_, _| {}).unwrap(),
+            vec![120_005]
+        );
+        let e = matmul(&[60_000, 0], 0, 1, &big, &|_, _| {}).unwrap_err();
         assert!(e.0.contains("overflows int32"), "{}", e.0);
         // An offset that wraps int32 is seen as the large operand it is.
         let ones = IntWeights::new(&Op::MatMul, &[1, 1], &[2, 1]);
         assert_eq!(
-            matmul(&[i32::MAX - 200, -128], -128, 1, &ones).unwrap(),
+            matmul(&[i32::MAX - 200, -128], -128, 1, &ones, &|_, _| {}).unwrap(),
             vec![i32::MAX - 72]
         );
-        assert!(matmul(&[i32::MAX, -128], -128, 1, &ones).is_err());
+        assert!(matmul(&[i32::MAX, -128], -128, 1, &ones, &|_, _| {}).is_err());
     }
 
     /// The 16-bit kernels against the 64-bit sums on convolutions of every kind (strides,
@@ -776,10 +812,21 @@ mod tests {
                 .collect();
             let (oh, ow) = out_size(&c, h, wd);
             let w = IntWeights::new(&Op::Conv(c.clone()), &wi, &ws);
-            let want = conv_exact(&c, &x, zp, &[2, ci, h, wd], &w, &ws, (oh, ow)).unwrap();
+            let sums = conv_exact(&c, &x, zp, &[2, ci, h, wd], &w, &ws, (oh, ow)).unwrap();
+            // every sum finished exactly once, with its own channel
+            let finish = |o: usize, run: &mut [i32]| {
+                for v in run {
+                    *v = v.wrapping_mul(3).wrapping_add(o as i32);
+                }
+            };
+            let want: Vec<i32> = sums
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| v.wrapping_mul(3).wrapping_add(((i / (oh * ow)) % m) as i32))
+                .collect();
             for level in isa::available() {
                 let got = isa::with_cap(level, || {
-                    conv(&c, &x, zp, &[2, ci, h, wd], &w, &ws, (oh, ow)).unwrap()
+                    conv(&c, &x, zp, &[2, ci, h, wd], &w, &ws, (oh, ow), &finish).unwrap()
                 });
                 assert_eq!(got, want, "{level}: {c:?}");
             }

@@ -78,11 +78,11 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
     if !matches!(wq.params, QuantParams::PowerOfTwo { .. }) {
         return Err("DPU weights need a power-of-two annotation".into());
     }
-    let a = accumulate(op, x, &w, &wt.shape, out)?;
+    let channels = w.rows;
     let (pw, pi, po) = (fix_pos(wq), fix_pos(&x.q), fix_pos(oq));
     // The bias as an 8-bit fixed-point number at its own position, aligned to the
     // accumulator (whose unit is 2^-(p_w + p_in)).
-    let bias: Vec<f64> = match bias_values(args, a.channels)? {
+    let bias: Vec<f64> = match bias_values(args, channels)? {
         Some((b, Some(bq))) => {
             let pb = fix_pos(bq);
             let ints = bq.quantize(b, &[b.len()], Numerics::Dpu.weight_rounding());
@@ -91,15 +91,15 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
                 .collect()
         }
         Some((_, None)) => return Err("a DPU bias needs a power-of-two annotation".into()),
-        None => vec![0.0; a.channels],
+        None => vec![0.0; channels],
     };
     let shift = trellis_ir::pow2(po - pw - pi);
-    let data = a
-        .acc
-        .iter()
-        .enumerate()
-        .map(|(i, &acc)| round_out((acc as f64 + bias[a.channel(i)]) * shift, oq))
-        .collect();
+    let finish = |c: usize, run: &mut [i32]| {
+        for v in run {
+            *v = round_out((*v as f64 + bias[c]) * shift, oq);
+        }
+    };
+    let data = accumulate(op, x, &w, &wt.shape, out, &finish)?;
     Ok(QTensor {
         shape: out.shape.clone(),
         data,

@@ -907,51 +907,30 @@ pub(crate) fn require_8bit(q: &Quant) -> Result<(), KernelError> {
     }
 }
 
-/// Exact integer sums of a weighted op (Conv, Gemm, MatMul) before requantisation.
-pub(crate) struct Accumulated {
-    /// One exact sum per output element.
-    pub acc: Vec<i32>,
-    /// Output channels (the weights' output axis).
-    pub channels: usize,
-    /// Elements per channel run: element `i` belongs to channel `(i / inner) % channels`.
-    pub inner: usize,
-}
-
-impl Accumulated {
-    /// The output channel of element `i`.
-    pub fn channel(&self, i: usize) -> usize {
-        (i / self.inner) % self.channels
-    }
-}
-
 /// `Σ w·(x − zp_x)` for every output of a Conv, Gemm (weights `[N,K]`, transB) or MatMul
 /// (weights `[K,N]`); padding contributes nothing (TFLite skips taps outside the image,
-/// the DPU pads with zero, which is its zero point).
+/// the DPU pads with zero, which is its zero point). Each run of sums of output channel
+/// `c` is passed through `finish(c, run)` as soon as it is complete.
 pub(crate) fn accumulate(
     op: &Op,
     x: &QTensor,
     w: &IntWeights,
     w_shape: &[usize],
     out: &TensorType,
-) -> Result<Accumulated, KernelError> {
+    finish: crate::igemm::Finish,
+) -> Result<Vec<i32>, KernelError> {
     let (_, zp) = x.scale_zp();
     match op {
-        Op::Conv(c) => {
-            let acc = accum::conv(
-                c,
-                &x.data,
-                zp,
-                &x.shape,
-                w,
-                w_shape,
-                (out.shape[2], out.shape[3]),
-            )?;
-            Ok(Accumulated {
-                acc,
-                channels: w_shape[0],
-                inner: out.shape[2] * out.shape[3],
-            })
-        }
+        Op::Conv(c) => accum::conv(
+            c,
+            &x.data,
+            zp,
+            &x.shape,
+            w,
+            w_shape,
+            (out.shape[2], out.shape[3]),
+            finish,
+        ),
         // `w` holds one row per output channel for both ([`IntWeights`])
         Op::Gemm(_) | Op::MatMul => {
             if x.shape.len() != 2 || x.shape[1] != w.k {
@@ -959,11 +938,7 @@ pub(crate) fn accumulate(
                     format!("a {:?} input cannot meet weights of depth {}", x.shape, w.k).into(),
                 );
             }
-            Ok(Accumulated {
-                acc: accum::matmul(&x.data, zp, x.shape[0], w)?,
-                channels: w.rows,
-                inner: 1,
-            })
+            accum::matmul(&x.data, zp, x.shape[0], w, finish)
         }
         other => Err(format!("{} has no weights to accumulate", other.kind()).into()),
     }

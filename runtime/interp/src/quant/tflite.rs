@@ -9,7 +9,6 @@ use super::{
     require_8bit, tflite_bias, weights, window_sums,
 };
 use crate::KernelError;
-use rayon::prelude::*;
 use trellis_ir::{BinaryOp, CoordTransform, Op, Quant, ResizeMode, TensorType, UnaryOp};
 
 /// The TFLite kernel for `op`, or `None` when the shared kernel applies.
@@ -78,33 +77,23 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
     let x = args[0].q().ok_or("the input must be an activation")?;
     require_8bit(&x.q)?;
     let (w, wt, wq) = weights(op, args, Numerics::Tflite)?;
-    let a = accumulate(op, x, &w, &wt.shape, out)?;
+    let channels = w.rows;
     let (s_in, _) = x.scale_zp();
     let (s_out, zp_out) = oq.scale_zp(0);
-    let ws = channel_scales(wq, a.channels);
-    let bias = match bias_values(args, a.channels)? {
+    let ws = channel_scales(wq, channels);
+    let bias = match bias_values(args, channels)? {
         Some((b, _)) => tflite_bias(b, s_in as f32, &ws),
-        None => vec![0; a.channels],
+        None => vec![0; channels],
     };
     // eff[c] = input_scale * filter_scale[c] / output_scale, from the f32 scales in f64.
     let mult: Vec<Multiplier> = ws
         .iter()
         .map(|&w| Multiplier::new(s_in * w / s_out))
         .collect();
-    let (lo, hi) = oq.range();
-    let (channels, inner) = (a.channels, a.inner);
-    let mut data = a.acc;
-    // One run of `inner` outputs per channel, requantised in place: its multiplier and
-    // bias hoisted.
-    let requant = |(run, v): (usize, &mut [i32])| {
-        let c = run % channels;
-        super::rescale(v, mult[c], bias[c], zp_out, (lo, hi));
-    };
-    if data.len() >= 1 << 14 {
-        data.par_chunks_mut(inner).enumerate().for_each(requant);
-    } else {
-        data.chunks_mut(inner).enumerate().for_each(requant);
-    }
+    let range = oq.range();
+    // each channel's sums requantised in place as they are finished
+    let requant = |c: usize, run: &mut [i32]| super::rescale(run, mult[c], bias[c], zp_out, range);
+    let data = accumulate(op, x, &w, &wt.shape, out, &requant)?;
     Ok(QTensor {
         shape: out.shape.clone(),
         data,
