@@ -413,44 +413,18 @@ fn vnni() -> bool {
 
 /// The tile for a level (with or without VNNI where the level has vectors).
 fn kernel(level: Isa, vnni: bool) -> Kernel {
-    #[cfg(target_arch = "x86_64")]
-    match (level, vnni) {
-        (Isa::Avx512, true) => {
-            return Kernel {
-                mr: 8,
-                nr: 32,
-                tile: x86::tile512_vnni,
-            };
-        }
-        (Isa::Avx512, false) => {
-            return Kernel {
-                mr: 8,
-                nr: 32,
-                tile: x86::tile512,
-            };
-        }
-        (Isa::Avx2, true) => {
-            return Kernel {
-                mr: 4,
-                nr: 16,
-                tile: x86::tile256_vnni,
-            };
-        }
-        (Isa::Avx2, false) => {
-            return Kernel {
-                mr: 4,
-                nr: 16,
-                tile: x86::tile256,
-            };
-        }
-        (Isa::Portable, _) => {}
-    }
-    let _ = (level, vnni);
-    Kernel {
-        mr: 4,
-        nr: 8,
-        tile: tile_portable,
-    }
+    let (mr, nr, tile): (usize, usize, TileFn) = match (level, vnni) {
+        #[cfg(target_arch = "x86_64")]
+        (Isa::Avx512, true) => (8, 32, x86::tile512_vnni),
+        #[cfg(target_arch = "x86_64")]
+        (Isa::Avx512, false) => (8, 32, x86::tile512),
+        #[cfg(target_arch = "x86_64")]
+        (Isa::Avx2, true) => (4, 16, x86::tile256_vnni),
+        #[cfg(target_arch = "x86_64")]
+        (Isa::Avx2, false) => (4, 16, x86::tile256),
+        _ => (4, 8, tile_portable),
+    };
+    Kernel { mr, nr, tile }
 }
 
 /// The baseline tile: 4 × 8, plain integer arithmetic.
