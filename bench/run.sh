@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # FP32 latency of Trellis' interpreter (`trellis bench`) vs onnxruntime and tract, at 1
-# and 2 threads, on the committed MobileNetV2 and RetinaNet-core fixtures. Release build;
-# not a test. Each configuration is measured in ROUNDS alternating rounds (trellis, tract,
-# onnxruntime, each after 3 warm-up runs), and the table reports the median over rounds,
-# so a drift in the machine's speed hits all three alike.
+# and 2 threads, on the committed MobileNetV2 and RetinaNet-core fixtures; then int8
+# latency of its exact TFLite integer interpreter vs LiteRT (XNNPACK and the reference
+# kernels) on every zoo model, one thread. Release build; not a test. Each configuration
+# is measured in ROUNDS alternating rounds (each after warm-up runs), and the tables
+# report the median over rounds with ratios taken per round, so a drift in the machine's
+# speed hits every peer alike.
 # Usage: bench/run.sh [ITERS] [ROUNDS]   (needs .venv from .ci/run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -36,4 +38,40 @@ print(f"| {m} | {t} | {med(tr):.2f} | {med(ort):.2f} | {med(ta):.2f} | "
       f"{med(a / b for a, b in zip(tr, ort)):.2f}x | {med(a / b for a, b in zip(tr, ta)):.2f}x |")
 PY
     done
+done
+
+# int8: `trellis bench` of a `quantize --scheme tflite` folder against LiteRT running the
+# same model compiled for cpu-tflite (the reference kernels, which it reproduces bit for
+# bit, get a sixth of the iterations: they are slow).
+. bench/zoo.sh
+printf '\n| model | trellis int8 ms | LiteRT XNNPACK ms | LiteRT reference ms | trellis / XNNPACK | trellis / reference |\n'
+printf '|---|---|---|---|---|---|\n'
+for pair in "${ZOO[@]}"; do
+    m=${pair%%:*}
+    d=${pair##*:}
+    "$bin" -q quantize "models/$m" --scheme tflite --calib "models/data/$d/calib" \
+        --out "$tmp/$m-q" --threads 1 >/dev/null
+    "$bin" -q compile "models/$m" --board cpu-tflite --calib "models/data/$d/calib" \
+        --out "$tmp/$m" --threads 1 >/dev/null
+    input=models/$m/sample.input.npy
+    ref_iters=$(( iters / 6 > 3 ? iters / 6 : 3 ))
+    samples=()
+    for _ in $(seq "$rounds"); do
+        ours=$("$bin" -q bench "$tmp/$m-q" --input "$input" --threads 1 --runs "$iters" \
+            --warmup 3 --json | tr -d '\n ')
+        xnn=$("$py" bench/litert_latency.py "$tmp/$m" "$input" xnnpack "$iters")
+        ref=$("$py" bench/litert_latency.py "$tmp/$m" "$input" reference "$ref_iters")
+        samples+=("$ours|$xnn|$ref")
+    done
+    "$py" - "$m" "${samples[@]}" <<'PY'
+import json, statistics, sys
+m, rounds = sys.argv[1], sys.argv[2:]
+tr, xnn, ref = [], [], []
+for r in rounds:
+    ours, x, f = r.split("|")
+    tr.append(json.loads(ours)["median_ms"]); xnn.append(float(x)); ref.append(float(f))
+med = statistics.median
+print(f"| {m} | {med(tr):.2f} | {med(xnn):.2f} | {med(ref):.1f} | "
+      f"{med(a / b for a, b in zip(tr, xnn)):.1f}x | {med(a / b for a, b in zip(tr, ref)):.2f}x |")
+PY
 done

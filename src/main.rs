@@ -654,5 +654,8 @@ mod tests {
     }
 }
 
+/// mimalloc keeps the pages of freed activations for the next node's outputs, where the
+/// system allocator handed large blocks back to the kernel and every inference paid the
+/// page faults again (a fifth of the integer interpreter's time; book: Benchmarks).
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;

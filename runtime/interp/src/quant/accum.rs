@@ -485,14 +485,20 @@ fn depthwise_plane_body(
             if lo >= hi {
                 continue;
             }
-            if s[1] == 1 {
-                dst[lo..hi].copy_from_slice(&src[first as usize..][..hi - lo]);
-            } else {
-                for (o, &v) in dst[lo..hi]
-                    .iter_mut()
-                    .zip(src[first as usize..].iter().step_by(s[1]))
-                {
-                    *o = v;
+            let (dst, src) = (&mut dst[lo..hi], &src[first as usize..]);
+            match s[1] {
+                1 => dst.copy_from_slice(&src[..hi - lo]),
+                // a constant stride, so that the gather vectorises
+                2 => {
+                    let src = &src[..2 * dst.len() - 1];
+                    for (j, o) in dst.iter_mut().enumerate() {
+                        *o = src[2 * j];
+                    }
+                }
+                st => {
+                    for (o, &v) in dst.iter_mut().zip(src.iter().step_by(st)) {
+                        *o = v;
+                    }
                 }
             }
         }
@@ -723,6 +729,7 @@ mod tests {
             (conv_op([3, 3], [2, 2], [1, 0, 1, 2], [1, 1], 5), 5, 30, 60, 10),
             (conv_op([3, 3], [2, 1], [1, 1, 0, 1], [2, 1], 40), 40, 9, 7, 40),
             (conv_op([3, 3], [1, 1], [1, 1, 1, 1], [1, 1], 3), 3, 5, 6, 6),
+            (conv_op([3, 3], [3, 3], [1, 1, 1, 1], [1, 1], 4), 4, 40, 80, 4),
             // stride 1 on shifted products: groups, odd channel counts, dilation,
             // asymmetric and missing padding
             (conv_op([3, 3], [1, 1], [2, 0, 1, 2], [2, 1], 2), 6, 9, 10, 4),
