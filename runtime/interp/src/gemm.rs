@@ -425,7 +425,7 @@ level!(baseline, [], Portable, f32: (4, 8), f64: (4, 4));
 #[cfg(target_arch = "x86_64")]
 level!(v3, ["avx2,fma"], Fused, f32: (6, 16), f64: (6, 8));
 #[cfg(target_arch = "x86_64")]
-level!(v4, ["avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma"], Fused, f32: (8, 32), f64: (8, 16));
+level!(v4, ["avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma"], Fused, f32: (6, 32), f64: (6, 16));
 
 fn kernel_of<T>(
     shape: (usize, usize),
