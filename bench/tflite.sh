@@ -23,33 +23,16 @@ set -euo pipefail
         # once, one warm-up), median of 5 runs of one inference.
         interp=$("$bin" -q bench "$tmp/$m-q" --input "models/$m/sample.input.npy" \
             --threads 1 --runs 5 --warmup 1 --json | "$py" -c 'import json,sys; print(json.load(sys.stdin)["median_ms"])')
-        "$py" - "$m" "$start" "$end" "$tmp/$m" "models/$m/model.onnx" \
-            "models/$m/sample.input.npy" "$interp" <<'PY'
-import json, os, statistics, sys, time
-import numpy as np
-from ai_edge_litert.interpreter import Interpreter, OpResolverType
+        # LiteRT on the compiled bundle (bench/litert_latency.py): XNNPACK, median of 20,
+        # and the reference kernels, median of 5.
+        input=models/$m/sample.input.npy
+        xnn=$("$py" bench/litert_latency.py "$tmp/$m" "$input" xnnpack 20 2>/dev/null)
+        ref=$("$py" bench/litert_latency.py "$tmp/$m" "$input" reference 5 2>/dev/null)
+        "$py" - "$m" "$start" "$end" "$tmp/$m" "models/$m/model.onnx" "$interp" "$xnn" "$ref" <<'PY'
+import os, sys
 
-m, start, end, bundle, onnx, x = sys.argv[1:7]
-interp_ms = float(sys.argv[7])
-rep = json.load(open(os.path.join(bundle, "report.json")))
-xin = np.ascontiguousarray(np.load(x).transpose(rep["inputs"][0]["perm_from_onnx"]))
-
-
-def median_ms(resolver, runs):
-    it = Interpreter(os.path.join(bundle, "model.tflite"), experimental_op_resolver_type=resolver, num_threads=1)
-    it.allocate_tensors()
-    idx = it.get_input_details()[0]["index"]
-    ts = []
-    for _ in range(runs + 1):
-        it.set_tensor(idx, xin)
-        t0 = time.perf_counter()
-        it.invoke()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts[1:])
-
-
-xnn = median_ms(OpResolverType.AUTO, 20)
-ref = median_ms(OpResolverType.BUILTIN_REF, 5)
+m, start, end, bundle, onnx = sys.argv[1:6]
+interp_ms, xnn, ref = (float(v) for v in sys.argv[6:9])
 kib = lambda p: os.path.getsize(p) / 1024
 print(f"| {m} | {float(end) - float(start):.1f} | {kib(onnx):.0f} | {kib(os.path.join(bundle, 'model.tflite')):.0f} "
       f"| {xnn:.2f} | {ref:.1f} | {interp_ms:.1f} | {interp_ms / xnn:.1f}× | {interp_ms / ref:.2f}× |")
