@@ -332,6 +332,10 @@ pub struct CommonReport {
     /// snapped to what the accelerator computes) and what that alone costs.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub legalisation: Option<LegalisationCost>,
+    /// Concatenations whose inputs' ranges one int8 scale cannot carry (`separate-scales`:
+    /// those in the head's tail run in float, each input at its own scale).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub separated_scales: Vec<trellis_passes::quantize::separate_scales::Separation>,
 }
 
 /// The FP32 cost of a legalisation that changes numerics: the parameters it changed and
@@ -441,6 +445,13 @@ impl CommonReport {
                     o.cosine
                 );
             }
+        }
+        for sep in &self.separated_scales {
+            s += &format!(
+                "{}: {}\n",
+                if sep.separated { "note" } else { "warning" },
+                sep.describe()
+            );
         }
         s + &self.render_simulation()
     }

@@ -179,6 +179,12 @@ pub const PASSES: &[PassInfo] = &[
         summary: "TFLite int8: asymmetric activations, per-channel weights, int32 biases",
     },
     PassInfo {
+        name: "separate-scales",
+        stage: Stage::Quantize,
+        changes_numerics: true,
+        summary: "a concatenation in the head's tail whose inputs' ranges differ by more than 2 bits of the int8 grid runs in float, each input at its own scale",
+    },
+    PassInfo {
         name: "quantize-tensorrt",
         stage: Stage::Quantize,
         changes_numerics: true,
@@ -401,7 +407,6 @@ mod tests {
                 act_bits: 4,
             },
         ];
-        let cal = calibrate::Calibration::default();
         for s in schemes {
             at(
                 legalize(s, &BTreeSet::new())
@@ -410,10 +415,7 @@ mod tests {
                     .collect(),
                 Stage::Legalize,
             );
-            at(
-                vec![s.pass(&cal, Default::default()).name()],
-                Stage::Quantize,
-            );
+            at(s.pass_names(), Stage::Quantize);
         }
         at(
             streamline::streamline().iter().map(|p| p.name()).collect(),

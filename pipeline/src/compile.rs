@@ -21,6 +21,7 @@ use trellis_backends::target::{
 use trellis_backends::{Board, Precision};
 use trellis_ir::{Graph, Op};
 use trellis_passes::calibrate::{CalibrateOptions, Calibration};
+use trellis_passes::quantize::separate_scales::Separation;
 use trellis_passes::quantize::{QuantizeOptions, Scheme};
 use trellis_passes::{PassManager, PassObserver};
 use trellis_perception::preprocess::PreprocessSpec;
@@ -122,6 +123,8 @@ pub struct Quantised {
     pub calibration: Option<Calibration>,
     /// What the legalisation alone changed in the FP32 function, and its cost.
     pub legalisation: Option<trellis_backends::target::LegalisationCost>,
+    /// The concatenations `separate-scales` found (separated or only reported).
+    pub separations: Vec<Separation>,
 }
 
 /// A board's pipeline: its target and the precision it builds.
@@ -159,8 +162,7 @@ impl Pipeline {
         let mut names = trellis_passes::canonicalize().names();
         names.extend(self.legalize_passes(keep_float).names());
         if self.precision.is_integer() {
-            let cal = Calibration::default();
-            names.push(self.scheme().pass(&cal, Default::default()).name());
+            names.extend(self.scheme().pass_names());
         }
         names.extend(self.lower().names());
         names
@@ -199,7 +201,9 @@ impl Pipeline {
             self.refuse_qonnx(&graph)?;
         }
         let default_method = self.target.default_method(&self.board, self.precision);
-        let options = calibration.resolve(&graph, default_method)?;
+        let mut options = calibration.resolve(&graph, default_method)?;
+        // int8 outputs are one int8 tensor each: a concatenation feeding one shares a scale
+        options.separate_scales = !self.request.int8_io;
         log::debug!(
             "{}: legalised for {} {} by {}",
             self.board.name,
@@ -346,10 +350,12 @@ impl Pipeline {
             options: qopts,
         } = legal;
         let numerics = self.target.numerics(&self.board, self.precision);
+        let mut separations = Vec::new();
         let (graph, accuracy, calibration, legalisation) = match stats {
             Some((cal, calib)) => {
                 let q = quantize::quantize_calibrated(&g, cal, scheme, &qopts, observer)?;
-                passes.push(q.pass);
+                passes.extend(q.passes);
+                separations = q.separations;
                 let in_shape = g.value(g.inputs()[0]).ty.shape.clone();
                 let test = job.calibration.test_source(&in_shape, imp.spec.as_ref())?;
                 let legalisation = legalisation_cost(
@@ -410,6 +416,7 @@ impl Pipeline {
             accuracy,
             calibration,
             legalisation,
+            separations,
         })
     }
 
@@ -446,6 +453,7 @@ impl Pipeline {
             accuracy,
             calibration,
             legalisation,
+            separations,
         } = q;
         // a model quantised by its own QONNX quantisers has the bit widths it has
         let precision = if self.precision.is_integer() && calibration.is_none() {
@@ -464,6 +472,7 @@ impl Pipeline {
             accuracy_estimate: accuracy,
             keep_float: qopts.keep_float.clone(),
             legalisation,
+            separated_scales: separations,
         };
         let bundle = self.target.emit(&EmitInput {
             board: &self.board,

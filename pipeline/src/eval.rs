@@ -624,8 +624,7 @@ pub fn eval(
                 .map(|p| p.name()),
         );
         if folder.as_ref().is_none_or(|f| f.record.scheme != scheme) && job.outputs_from.is_none() {
-            let cal = trellis_passes::calibrate::Calibration::default();
-            pipeline.push(scheme.pass(&cal, Default::default()).name());
+            pipeline.extend(scheme.pass_names());
         }
     }
     dumps.check(&pipeline)?;

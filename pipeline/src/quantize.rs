@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 use trellis_ir::{Graph, Tensor, ValueId};
 use trellis_passes::calibrate::{self, CalibrateOptions, Calibration, Method};
+use trellis_passes::quantize::separate_scales::{self, Separation};
 use trellis_passes::quantize::{self, QuantizeOptions, QuantizedModel, Scheme};
 use trellis_passes::{PassManager, PassObserver};
 
@@ -77,6 +78,7 @@ impl CalibrationOptions {
             percentile: self.percentile,
             keep_float,
             calib_batch: self.calib_batch,
+            separate_scales: true,
         })
     }
 
@@ -209,8 +211,11 @@ pub struct Quantized {
     pub graph: Graph,
     /// The statistics (ranges precomputed for the method used).
     pub calibration: Calibration,
-    /// The scheme pass's name.
-    pub pass: &'static str,
+    /// The scheme's passes, in the order they ran.
+    pub passes: Vec<&'static str>,
+    /// The concatenations whose inputs lose too much to a shared scale (TFLite schemes;
+    /// `separate-scales` ran the separated ones in float).
+    pub separations: Vec<Separation>,
 }
 
 /// What calibration must collect for `opts`' observer.
@@ -258,13 +263,26 @@ pub fn quantize_calibrated(
 ) -> Result<Quantized> {
     cal.precompute(opts.method, opts.percentile);
     let mut qg = g.clone();
-    let pass = scheme.pass(&cal, opts.clone());
-    let name = pass.name();
-    PassManager::new(vec![pass]).run(&mut qg, observer)?;
+    let passes = scheme.passes(&cal, opts.clone());
+    let names = passes.iter().map(|p| p.name()).collect();
+    PassManager::new(passes).run(&mut qg, observer)?;
+    let separations = if matches!(scheme, Scheme::Tflite | Scheme::Edgetpu) {
+        separate_scales::plan(g, &cal, opts)?
+    } else {
+        Vec::new()
+    };
+    for s in &separations {
+        if s.separated {
+            log::info!("separate-scales: {}", s.describe());
+        } else {
+            log::warn!("separate-scales: {}", s.describe());
+        }
+    }
     Ok(Quantized {
         graph: qg,
         calibration: cal,
-        pass: name,
+        passes: names,
+        separations,
     })
 }
 
@@ -376,11 +394,7 @@ pub fn quantize_pipeline(scheme: Scheme) -> Vec<&'static str> {
             .iter()
             .map(|p| p.name()),
     );
-    names.push(
-        scheme
-            .pass(&Calibration::default(), Default::default())
-            .name(),
-    );
+    names.extend(scheme.pass_names());
     names
 }
 
@@ -432,7 +446,7 @@ pub fn quantize(
     let t0 = Instant::now();
     let max = job.calibration.max_samples;
     let q = calibrate_and_quantize(&g, &calib, max, scheme, &qopts, progress, dumps)?;
-    let (qg, cal, pass_name) = (q.graph, q.calibration, q.pass);
+    let (qg, cal, pass_name, separations) = (q.graph, q.calibration, q.passes[0], q.separations);
     let calibration_seconds = t0.elapsed().as_secs_f64();
 
     // Report.
@@ -516,6 +530,10 @@ pub fn quantize(
         "float_nodes": float_nodes,
         "keep_float": keep_float,
     });
+    if !separations.is_empty() {
+        report["separated_scales"] =
+            serde_json::to_value(&separations).map_err(|e| internal(format!("report: {e}")))?;
+    }
     if let Some(dir) = &job.eval {
         report["eval"] = eval_drop(
             &files,
@@ -720,6 +738,17 @@ pub fn render(r: &Value) -> String {
             "  {:<40} {:>9} dB",
             l["node"].as_str().unwrap_or(""),
             db(&l["sqnr_db"])
+        );
+    }
+    for sep in r["separated_scales"].as_array().into_iter().flatten() {
+        let separated = sep["separated"].as_bool().unwrap_or(false);
+        let _ = writeln!(
+            s,
+            "\n{}: {}: inputs' ranges differ by {:.1} bits of the int8 grid; {}",
+            if separated { "note" } else { "warning" },
+            sep["node"].as_str().unwrap_or(""),
+            sep["bits_lost"].as_f64().unwrap_or(0.0),
+            sep["action"].as_str().unwrap_or("")
         );
     }
     if let Some(e) = r.get("eval") {

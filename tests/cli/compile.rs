@@ -106,11 +106,24 @@ fn every_model_on_every_tflite_board_matches_litert() {
                     "{tag} {board} {name}: {diff} of {} values differ from BUILTIN_REF",
                     a.len()
                 );
-                // XNNPACK against the reference kernels, in LSB of the int8 output.
-                let (scale, _) = (
-                    desc["output_quantization"][name][0].as_f64().unwrap(),
-                    desc["output_quantization"][name][1].as_i64().unwrap(),
-                );
+                // XNNPACK against the reference kernels, in LSB of the int8 output (of the
+                // coarsest int8 tensor a float tail concatenates: `separate-scales`).
+                let int8 = lite.join(format!("ref/output_00000_{j}.int8.npy"));
+                let scale = match desc["output_quantization"][name][0].as_f64() {
+                    Some(scale) => {
+                        assert!(int8.is_file(), "{tag}: no int8 output");
+                        scale
+                    }
+                    None => {
+                        assert!(
+                            !report["separated_scales"].as_array().unwrap().is_empty(),
+                            "{tag} {board} {name}: a float output, and no separated scales"
+                        );
+                        desc["float_tail_scale"][name].as_f64().unwrap_or_else(|| {
+                            panic!("{tag} {board} {name}: float, not a float tail: {desc}")
+                        })
+                    }
+                };
                 let (_, u) = read_npy(&lite.join(format!("auto/output_00000_{j}.npy")));
                 let lsb = r
                     .iter()
@@ -118,8 +131,6 @@ fn every_model_on_every_tflite_board_matches_litert() {
                     .map(|(x, y)| ((x - y) as f64 / scale).abs().round() as i64)
                     .max()
                     .unwrap_or(0);
-                let int8 = lite.join(format!("ref/output_00000_{j}.int8.npy"));
-                assert!(int8.is_file(), "{tag}: no int8 output");
                 let w = worst.entry(format!("{tag}/{name}")).or_default();
                 *w = (*w).max(lsb);
                 eprintln!("{tag} {board} {name}: XNNPACK vs BUILTIN_REF {lsb} LSB");
@@ -229,7 +240,11 @@ fn float_variants_agree_with_the_fp32_interpreter() {
 }
 
 /// The detectors evaluated on their test split: the mAP of LiteRT's outputs (reference
-/// kernels) equals the mAP `trellis quantize` predicts with the integer interpreter.
+/// kernels) equals the mAP `trellis quantize` predicts with the integer interpreter. With
+/// no flags, the RetinaNet's Edge TPU build (one bundle for both Coral boards: the same
+/// model bytes) keeps its FP32 mAP within 2 points under LiteRT, and so does the
+/// cpu-tflite build: `separate-scales` keeps each FPN level's scale (shared, the scores
+/// rounded away and the mAP was 0).
 #[test]
 fn detector_map_under_litert_equals_the_prediction() {
     for (m, d) in [
@@ -288,6 +303,55 @@ fn detector_map_under_litert_equals_the_prediction() {
             "{m}: mAP predicted {} / LiteRT reference kernels {} / XNNPACK {}",
             p["map50"], g["map50"], a["metrics"]["external"]["map50"]
         );
+        if m != "tomato_retinanet" {
+            continue;
+        }
+        let fp32: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+            "eval",
+            &model,
+            "--images",
+            &imgs,
+            "--annotations",
+            &anns,
+            "--json",
+        ])))
+        .unwrap();
+        let fp32 = fp32["metrics"]["fp32"]["map50"].as_f64().unwrap();
+        let coral = base.join("coral");
+        compile(&model, &calib, "coral-devboard", &coral, &[]);
+        let usb = base.join("coral_usb");
+        compile(&model, &calib, "coral-usb", &usb, &[]);
+        assert_eq!(
+            std::fs::read(coral.join("model.tflite")).unwrap(),
+            std::fs::read(usb.join("model.tflite")).unwrap(),
+            "both Coral boards get one model"
+        );
+        let coral_lite = base.join("coral_litert");
+        litert(&coral, &[s(&inputs)], &coral_lite);
+        let map = |dir: &Path| -> f64 {
+            let r: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+                "eval",
+                &model,
+                "--images",
+                &imgs,
+                "--annotations",
+                &anns,
+                "--outputs-from",
+                s(dir),
+                "--json",
+            ])))
+            .unwrap();
+            r["metrics"]["external"]["map50"].as_f64().unwrap()
+        };
+        for (board, got) in [
+            ("cpu-tflite", g["map50"].as_f64().unwrap()),
+            ("coral", map(&coral_lite.join("ref"))),
+        ] {
+            assert!(
+                (got - fp32).abs() <= 0.02,
+                "{m} on {board}: mAP {got} under LiteRT vs FP32 {fp32}"
+            );
+        }
     }
 }
 
@@ -326,11 +390,39 @@ fn edgetpu_report_on_the_zoo() {
             .iter()
             .map(|c| c["op"].as_str().unwrap())
             .collect();
+        // Besides the edges, only the float tail `separate-scales` leaves: concatenations
+        // after every TPU operator (the RetinaNet's two per-level heads).
+        let on_cpu: Vec<u64> = e["cpu"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["index"].as_u64().unwrap())
+            .collect();
+        let total = e["tpu_operations"].as_u64().unwrap() + on_cpu.len() as u64;
+        let last_tpu = (0..total).rev().find(|i| !on_cpu.contains(i)).unwrap();
+        let tail: Vec<u64> = e["cpu"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|c| c["op"] == "CONCATENATION")
+            .map(|c| c["index"].as_u64().unwrap())
+            .collect();
         assert!(
             cpu.iter()
-                .all(|op| *op == "QUANTIZE" || *op == "DEQUANTIZE"),
+                .all(|op| matches!(*op, "QUANTIZE" | "DEQUANTIZE" | "CONCATENATION"))
+                && tail.iter().all(|&i| i > last_tpu),
             "{tag}: CPU ops {cpu:?}\n{text}"
         );
+        let separated = report["separated_scales"].as_array().map_or(0, Vec::len);
+        assert_eq!(
+            tail.len(),
+            separated,
+            "{tag}: {:?}",
+            report["separated_scales"]
+        );
+        if tag == "tomato_retinanet" {
+            assert_eq!(tail.len(), 2, "{tag}");
+        }
         let script = std::fs::read_to_string(bundle.join("compile_edgetpu.sh")).unwrap();
         assert!(script.contains("edgetpu_compiler -s -o . model.tflite"));
     }
@@ -449,7 +541,35 @@ fn bundles_are_deterministic_and_complete() {
     let shown: serde_json::Value =
         serde_json::from_str(&ok(&trellis(&["inspect", "--perf", "--json", s(&a)]))).unwrap();
     assert_eq!(shown["fps"], perf["fps"]);
-    // int8 I/O: int8 tensors at the edges, no QUANTIZE/DEQUANTIZE for them.
+    // int8 I/O: int8 tensors at the edges, no QUANTIZE/DEQUANTIZE for them. The SSD's head
+    // concatenations then keep their shared scale (each output is one int8 tensor), and
+    // the report says so instead of separating them as the float-I/O build does.
+    let separations = |r: &serde_json::Value| -> Vec<bool> {
+        r["separated_scales"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x["separated"].as_bool().unwrap())
+            .collect()
+    };
+    assert_eq!(separations(&json(&a.join("report.json"))), [true, true]);
+    let ssd_int8 = out_dir("det_int8io_ssd");
+    compile(model, calib, "cpu-tflite", &ssd_int8, &["--io", "int8"]);
+    let r = json(&ssd_int8.join("report.json"));
+    assert_eq!(separations(&r), [false, false]);
+    assert!(
+        r["separated_scales"][0]["action"]
+            .as_str()
+            .unwrap()
+            .contains("must be int8 tensors"),
+        "{}",
+        r["separated_scales"]
+    );
+    assert_eq!(r["outputs"][0]["dtype"], "INT8");
+    // The int8 I/O model against the float-I/O one, on a model with nothing to separate.
+    let (model, calib) = ("models/vineyard_yolov4tiny", "models/data/vineyard/calib");
+    let a = out_dir("det_yolo_float_io");
+    compile(model, calib, "cpu-tflite", &a, &[]);
     let c = out_dir("det_int8io");
     compile(model, calib, "cpu-tflite", &c, &["--io", "int8"]);
     let r = json(&c.join("report.json"));
@@ -465,7 +585,7 @@ fn bundles_are_deterministic_and_complete() {
     // And LiteRT runs it with the quantised input, bit-exact with the float-I/O model.
     let lite_c = out_dir("det_int8io_litert");
     let lite_a = out_dir("det_a_litert");
-    let x = "models/tomato_ssd_mobilenetv2/sample.input.npy";
+    let x = "models/vineyard_yolov4tiny/sample.input.npy";
     litert(&c, &[x], &lite_c);
     litert(&a, &[x], &lite_a);
     let (_, qi) = read_npy(&lite_c.join("ref/output_00000_0.npy"));
@@ -924,7 +1044,8 @@ fn pass_lists_and_dumps_follow_the_pipeline_that_runs() {
             "legalize-tflite",
             "legalize-edgetpu",
             "dead-code",
-            "quantize-tflite"
+            "quantize-tflite",
+            "separate-scales"
         ]
     );
     let (m, x) = (

@@ -10,7 +10,9 @@ input_*.npy files (as `trellis eval --dump-inputs` writes them). For each resolv
 XNNPACK) — and input k, output j is written as OUT_DIR/<resolver>/output_KKKKK_J.npy in
 ONNX layout: the form `trellis eval --outputs-from` reads. For an int8 model with float
 I/O, the int8 tensor behind each output is written too (output_KKKKK_J.int8.npy).
-Prints a JSON line with the model's I/O and the quantisation of each output.
+Prints a JSON line with the model's I/O and the quantisation of each output; an output
+concatenated in float from dequantised int8 tensors (a float tail) has instead the
+coarsest of their scales in "float_tail_scale".
 """
 
 import json
@@ -53,7 +55,9 @@ def run_bundle(bundle, out_dir, inputs):
         outs = {d["name"]: d for d in it.get_output_details()}
         d = os.path.join(out_dir, tag)
         os.makedirs(d, exist_ok=True)
-        quant = {}
+        quant, tails = {}, {}
+        if tag == "ref":
+            tails = float_tail_scales(it, details, [o["name"] for o in out_info])
         for k, path in enumerate(inputs):
             x = np.load(path).astype(np.float32)
             x = np.ascontiguousarray(x.transpose(in_info["perm_from_onnx"]))
@@ -73,7 +77,29 @@ def run_bundle(bundle, out_dir, inputs):
                     quant[o["name"]] = [float(src["quantization"][0]), int(src["quantization"][1])]
         if quant:
             desc["output_quantization"] = quant
+        if tails:
+            desc["float_tail_scale"] = tails
     return desc
+
+
+def float_tail_scales(it, details, names):
+    """For each float output computed by a CONCATENATION of DEQUANTIZE results (the float
+    tail `separate-scales` leaves), the coarsest scale among the int8 tensors dequantised:
+    the unit in which two runs of the model can be compared."""
+    ops = it._get_ops_details()
+    producer = {int(t): op for op in ops for t in op["outputs"]}
+    by_index = {d["index"]: d for d in details.values()}
+    out = {}
+    for name in names:
+        if name + "_int8" in details or name not in details:
+            continue
+        op = producer.get(details[name]["index"])
+        if op is None or op["op_name"] != "CONCATENATION":
+            continue
+        sources = [producer.get(int(t)) for t in op["inputs"]]
+        if all(p is not None and p["op_name"] == "DEQUANTIZE" for p in sources):
+            out[name] = max(float(by_index[int(p["inputs"][0])]["quantization"][0]) for p in sources)
+    return out
 
 
 def main():

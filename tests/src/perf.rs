@@ -50,7 +50,9 @@ pub fn compile(board: &str, precision: &str, mut g: Graph) -> Compiled {
     });
     if let Some(cal) = &calibration {
         let scheme = target.scheme(&board, precision);
-        scheme.pass(cal, options.clone()).run(&mut g).unwrap();
+        for p in scheme.passes(cal, options.clone()) {
+            p.run(&mut g).unwrap();
+        }
     }
     PassManager::new(target.lower(&board, precision))
         .run(&mut g, obs)
@@ -79,6 +81,7 @@ pub fn emit_performance(c: &Compiled) -> Performance {
         },
         keep_float: BTreeSet::new(),
         legalisation: None,
+        separated_scales: vec![],
     };
     let bundle = target
         .emit(&EmitInput {

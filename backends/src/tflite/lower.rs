@@ -1757,6 +1757,31 @@ fn nearest_tflite_mapping(n_in: usize, n_out: usize, align: bool, half: bool) ->
         .collect()
 }
 
+/// `order` with the float tail last: a node that runs in float and whose every reader is in
+/// the tail too (a concatenation `separate-scales` or `--keep-float` left in float, and
+/// what follows it) moves after every other node, keeping the topological order inside
+/// each part (nothing outside the tail reads it). The Edge TPU compiler maps operators in
+/// file order and stops at the first it cannot run, so a float tail scheduled in the middle
+/// (after one head, before the other) would cut its segment in two.
+fn tail_last(l: &Lowering<'_>, order: Vec<NodeId>) -> Vec<NodeId> {
+    let g = l.g;
+    let mut tail: HashSet<NodeId> = HashSet::new();
+    for &n in order.iter().rev() {
+        let readers_in_tail = g
+            .node(n)
+            .outputs
+            .iter()
+            .all(|&o| g.uses(o).iter().all(|(r, _)| tail.contains(r)));
+        if readers_in_tail && l.repr(n) == Repr::Float {
+            tail.insert(n);
+        }
+    }
+    let (mut head, rest): (Vec<NodeId>, Vec<NodeId>) =
+        order.into_iter().partition(|n| !tail.contains(n));
+    head.extend(rest);
+    head
+}
+
 /// Lowers `g` (quantised for TFLite when `opts.precision` is int8) to a TFLite model.
 pub fn lower(g: &Graph, opts: &LowerOptions) -> Result<Lowered, TfliteError> {
     let quantised = opts.precision == Precision::Int8;
@@ -1826,7 +1851,7 @@ pub fn lower(g: &Graph, opts: &LowerOptions) -> Result<Lowered, TfliteError> {
             )));
         }
     }
-    for n in order {
+    for n in tail_last(&l, order) {
         l.lower_node(n)?;
     }
     let mut outputs = Vec::new();

@@ -19,6 +19,7 @@
 
 pub mod dpu;
 pub mod nbit;
+pub mod separate_scales;
 pub mod tensorrt;
 pub mod tflite;
 
@@ -38,6 +39,9 @@ pub struct QuantizeOptions {
     pub keep_float: BTreeSet<String>,
     /// Calibration samples per "diffs" batch.
     pub calib_batch: usize,
+    /// Whether `separate-scales` may run a concatenation in float (not when the model's
+    /// outputs must be int8 tensors: `--io int8`).
+    pub separate_scales: bool,
 }
 
 impl Default for QuantizeOptions {
@@ -47,6 +51,7 @@ impl Default for QuantizeOptions {
             percentile: 99.99,
             keep_float: BTreeSet::new(),
             calib_batch: crate::calibrate::DEFAULT_CALIB_BATCH,
+            separate_scales: true,
         }
     }
 }
@@ -414,35 +419,50 @@ impl Scheme {
         }
     }
 
-    /// The scheme's pass over a calibrated graph.
-    pub fn pass<'a>(
+    /// The scheme's passes over a calibrated graph, in order: its annotation, then (for
+    /// the TFLite schemes) `separate-scales`.
+    pub fn passes<'a>(
         self,
         calibration: &'a Calibration,
         options: QuantizeOptions,
-    ) -> Box<dyn crate::Pass + 'a> {
+    ) -> Vec<Box<dyn crate::Pass + 'a>> {
         match self {
-            Scheme::Tflite | Scheme::Edgetpu => Box::new(tflite::QuantizeTflite {
+            Scheme::Tflite | Scheme::Edgetpu => vec![
+                Box::new(tflite::QuantizeTflite {
+                    calibration,
+                    options: options.clone(),
+                }),
+                Box::new(separate_scales::SeparateScales {
+                    calibration,
+                    options,
+                }),
+            ],
+            Scheme::Tensorrt => vec![Box::new(tensorrt::QuantizeTensorrt {
                 calibration,
                 options,
-            }),
-            Scheme::Tensorrt => Box::new(tensorrt::QuantizeTensorrt {
+            })],
+            Scheme::Dpu => vec![Box::new(dpu::QuantizeDpu {
                 calibration,
                 options,
-            }),
-            Scheme::Dpu => Box::new(dpu::QuantizeDpu {
-                calibration,
-                options,
-            }),
+            })],
             Scheme::Nbit {
                 weight_bits,
                 act_bits,
-            } => Box::new(nbit::QuantizeNbit {
+            } => vec![Box::new(nbit::QuantizeNbit {
                 calibration,
                 options,
                 weight_bits,
                 act_bits,
-            }),
+            })],
         }
+    }
+
+    /// The names of [`Scheme::passes`].
+    pub fn pass_names(self) -> Vec<&'static str> {
+        self.passes(&Calibration::default(), QuantizeOptions::default())
+            .iter()
+            .map(|p| p.name())
+            .collect()
     }
 
     /// Runs the quantised graph on f32 inputs in this scheme's numerics; `observe` sees

@@ -53,6 +53,50 @@ pub fn fixed_output(op: &Op) -> Option<QuantParams> {
     Some(QuantParams::PerTensor { scale, zero_point })
 }
 
+/// The values whose parameters TFLite fixes (LOGISTIC, SOFTMAX, TANH outputs).
+fn fixed_outputs(g: &Graph) -> Result<HashMap<ValueId, QuantParams>, PassError> {
+    let mut fixed = HashMap::new();
+    for n in crate::order(g)? {
+        if let Some(p) = fixed_output(&g.node(n).op) {
+            fixed.insert(g.node(n).outputs[0], p);
+        }
+    }
+    Ok(fixed)
+}
+
+/// The range each activation gets when the values TFLite makes share parameters (with the
+/// nodes in `keep` joining no group) take the union of their members' calibrated ranges:
+/// per activation, its group's range; values with fixed parameters or never observed are
+/// absent.
+pub(crate) fn group_ranges(
+    g: &Graph,
+    calibration: &Calibration,
+    options: &QuantizeOptions,
+    keep: &BTreeSet<String>,
+) -> Result<HashMap<ValueId, Range>, PassError> {
+    let fixed = fixed_outputs(g)?;
+    let fixed_ids: BTreeSet<ValueId> = fixed.keys().copied().collect();
+    let mut groups = Groups::new(g, &fixed_ids, keep)?;
+    let acts = activations(g)?;
+    let classes = groups.classes(&acts);
+    let mut ranges: HashMap<ValueId, Range> = HashMap::new();
+    for &v in &acts {
+        if groups.is_rangeless(v) || fixed.contains_key(&v) {
+            continue;
+        }
+        if let Some(r) = observed(calibration, g, v, options) {
+            let root = classes[&v];
+            let merged = ranges.get(&root).map_or(r, |m: &Range| m.union(r));
+            ranges.insert(root, merged);
+        }
+    }
+    Ok(acts
+        .iter()
+        .filter(|v| !fixed.contains_key(v))
+        .filter_map(|&v| ranges.get(&classes[&v]).map(|&r| (v, r)))
+        .collect())
+}
+
 impl Pass for QuantizeTflite<'_> {
     fn name(&self) -> &'static str {
         "quantize-tflite"
@@ -62,32 +106,12 @@ impl Pass for QuantizeTflite<'_> {
         super::clear(g);
         let order = crate::order(g)?;
         let keep = &self.options.keep_float;
-        // Fixed outputs first: they never join a group.
-        let mut fixed: HashMap<ValueId, QuantParams> = HashMap::new();
-        for &n in &order {
-            if let Some(p) = fixed_output(&g.node(n).op) {
-                fixed.insert(g.node(n).outputs[0], p);
-            }
-        }
-        let fixed_ids: BTreeSet<ValueId> = fixed.keys().copied().collect();
-        let mut groups = Groups::new(g, &fixed_ids, keep)?;
-        let acts = activations(g)?;
-        let classes = groups.classes(&acts);
-        let mut ranges: HashMap<ValueId, Range> = HashMap::new();
-        for &v in &acts {
-            if groups.is_rangeless(v) || fixed.contains_key(&v) {
-                continue;
-            }
-            if let Some(r) = observed(self.calibration, g, v, &self.options) {
-                let root = classes[&v];
-                let merged = ranges.get(&root).map_or(r, |m: &Range| m.union(r));
-                ranges.insert(root, merged);
-            }
-        }
-        for &v in &acts {
+        let fixed = fixed_outputs(g)?;
+        let ranges = group_ranges(g, self.calibration, &self.options, keep)?;
+        for v in activations(g)? {
             let params = match fixed.get(&v) {
                 Some(p) => Some(p.clone()),
-                None => ranges.get(&classes[&v]).map(|&r| asymmetric_int8(r)),
+                None => ranges.get(&v).map(|&r| asymmetric_int8(r)),
             };
             g.value_mut(v).quant = params.map(Quant::i8);
         }
