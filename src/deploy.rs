@@ -37,7 +37,7 @@ pub struct DeployArgs {
     /// Static shape for a graph input, e.g. `--input-shape images=1x3x320x320`.
     #[arg(long = "input-shape", value_name = "NAME=DxDx…")]
     input_shape: Vec<String>,
-    /// Range observer for every integer board [default: each scheme's own].
+    /// Range observer for every integer board (see `compile --help`) [default: auto].
     #[arg(long, value_parser = PossibleValuesParser::new(Method::ALL.map(Method::name)))]
     method: Option<String>,
     /// Percentile of |x| for --method percentile [default: 99.99].

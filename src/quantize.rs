@@ -13,10 +13,12 @@ use trellis_pipeline::quantize::{CalibrationOptions, QuantizeJob};
 /// The calibration and accuracy-report options `quantize` and `compile` share.
 #[derive(Args)]
 pub(crate) struct CalibrationArgs {
-    /// Range observer: minmax, percentile (--percentile), entropy (TensorRT's
+    /// Range observer: auto (per value, whichever of the scheme's own observer, minmax,
+    /// percentile, mse and entropy costs the value's readers least on held-out calibration
+    /// samples), minmax, percentile (--percentile), entropy (TensorRT's
     /// EntropyCalibration2), mse (the MSE-optimal clip) or diffs (Vitis AI's power-of-two
-    /// search) [default: the scheme's: minmax for tflite, edgetpu and nbit, entropy for
-    /// tensorrt, diffs for dpu].
+    /// search). The schemes' own: minmax for tflite, edgetpu and nbit, entropy for
+    /// tensorrt, diffs for dpu [default: auto].
     #[arg(long, value_parser = PossibleValuesParser::new(Method::ALL.map(Method::name)))]
     pub method: Option<String>,
     /// Percentile of |x| for --method percentile.

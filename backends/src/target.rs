@@ -364,6 +364,9 @@ pub enum AccuracyEstimate {
         method: &'static str,
         /// Calibration samples.
         calibration_samples: usize,
+        /// How `auto` chose the observers, when it did.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        auto: Option<trellis_passes::calibrate::auto::AutoReport>,
     },
     /// Float arithmetic: nothing to estimate.
     Float {
@@ -458,12 +461,29 @@ impl CommonReport {
 
     fn render_simulation(&self) -> String {
         let AccuracyEstimate::Measured {
-            samples, outputs, ..
+            samples,
+            outputs,
+            auto,
+            ..
         } = &self.accuracy_estimate
         else {
             return String::new();
         };
-        let mut s = format!("accuracy estimate (int8 vs FP32 on {samples} samples):\n");
+        let mut s = String::new();
+        if let Some(a) = auto {
+            let scores: Vec<String> = a
+                .sqnr_db
+                .iter()
+                .map(|(l, d)| format!("{l} {d:.1} dB"))
+                .collect();
+            s += &format!(
+                "observer auto: {} (output SQNR on {} samples: {})\n",
+                a.winner,
+                a.selection_samples,
+                scores.join(", ")
+            );
+        }
+        s += &format!("accuracy estimate (int8 vs FP32 on {samples} samples):\n");
         for o in outputs {
             s += &format!(
                 "  {:<24} SQNR {}, cosine {:.5}\n",

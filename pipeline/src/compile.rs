@@ -285,7 +285,7 @@ impl Pipeline {
 
     /// What calibration must collect for this board.
     pub fn collect(&self, legal: &Legalised) -> CalibrateOptions {
-        quantize::collect_for(&legal.options)
+        quantize::collect_for(&legal.options, self.scheme())
     }
 
     /// Runs the pipeline on `job`, showing every pass to `dumps`.
@@ -372,6 +372,7 @@ impl Pipeline {
                     job.calibration.test_samples,
                     scheme,
                     q.calibration.samples,
+                    q.auto.clone(),
                     progress,
                 )?;
                 (q.graph, acc, Some(q.calibration), legalisation)
@@ -598,6 +599,7 @@ fn estimate(
     samples: usize,
     scheme: Scheme,
     calibration_samples: usize,
+    auto: Option<trellis_passes::calibrate::auto::AutoReport>,
     progress: &dyn Progress,
 ) -> Result<AccuracyEstimate> {
     progress.start("estimating", src.count()?.min(samples));
@@ -627,6 +629,7 @@ fn estimate(
         outputs,
         method: qopts.method.name(),
         calibration_samples,
+        auto,
     })
 }
 

@@ -206,26 +206,29 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
         .collect();
 
     // One calibration per distinct legalised graph (and sample budget) of the integer
-    // boards, collecting what each of their observers needs.
-    let mut groups: BTreeMap<(&str, usize), Vec<usize>> = BTreeMap::new();
+    // boards, collecting what each of their observers needs; `auto` holds samples out of
+    // the statistics, so its boards and those naming an observer calibrate apart.
+    let mut groups: BTreeMap<(&str, usize, bool), Vec<usize>> = BTreeMap::new();
     for (i, r) in ready.iter().enumerate() {
         if let (Ok(r), Some(text)) = (r, &printed[i])
             && r.pipeline.calibrates(&r.legal)
         {
-            let key = (text.as_str(), r.job.calibration.max_samples);
+            let hold_out = r.pipeline.collect(&r.legal).hold_out;
+            let key = (text.as_str(), r.job.calibration.max_samples, hold_out);
             groups.entry(key).or_default().push(i);
         }
     }
     // the statistics of each group, and each integer board's group
     let mut stats: Vec<Result<(Calibration, Source)>> = Vec::with_capacity(groups.len());
     let mut group_of: BTreeMap<usize, usize> = BTreeMap::new();
-    for ((_, max), members) in &groups {
+    for ((_, max, _), members) in &groups {
         let first = ready[members[0]].as_ref().map_err(share)?;
         let collect = members.iter().fold(
             CalibrateOptions {
                 histograms: false,
                 fix_positions: false,
                 batch: 1,
+                hold_out: false,
             },
             |acc, &i| match &ready[i] {
                 Ok(r) => {
@@ -234,6 +237,7 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
                         histograms: acc.histograms || c.histograms,
                         fix_positions: acc.fix_positions || c.fix_positions,
                         batch: acc.batch.max(c.batch),
+                        hold_out: acc.hold_out || c.hold_out,
                     }
                 }
                 Err(_) => acc,

@@ -12,6 +12,7 @@ use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use trellis_ir::{Graph, Tensor, ValueId};
+use trellis_passes::calibrate::auto::AutoReport;
 use trellis_passes::calibrate::{self, CalibrateOptions, Calibration, Method};
 use trellis_passes::quantize::separate_scales::{self, Separation};
 use trellis_passes::quantize::{self, QuantizeOptions, QuantizedModel, Scheme};
@@ -216,14 +217,141 @@ pub struct Quantized {
     /// The concatenations whose inputs lose too much to a shared scale (TFLite schemes;
     /// `separate-scales` ran the separated ones in float).
     pub separations: Vec<Separation>,
+    /// How `auto` chose, when it did.
+    pub auto: Option<AutoReport>,
 }
 
-/// What calibration must collect for `opts`' observer.
-pub fn collect_for(opts: &QuantizeOptions) -> CalibrateOptions {
+/// `--method auto`: scores every candidate observer per value on the selection samples
+/// (`trellis_passes::calibrate::auto`), then lets that per-value mix compete with the
+/// scheme's own observer, min-max and percentile used for every value, each quantised by
+/// the scheme's passes and run in the scheme's numerics on the same samples against FP32;
+/// the highest mean output SQNR wins (ties: the earlier, the scheme's own first). Per-value
+/// scores see one value at a time, and small clips that each look free can add up; the
+/// comparison in the board's own arithmetic keeps `auto` from predicting worse outputs
+/// than a single observer would. Leaves the winner's choices in `cal`.
+fn choose_observers(
+    g: &Graph,
+    cal: &mut Calibration,
+    scheme: Scheme,
+    opts: &QuantizeOptions,
+) -> Result<AutoReport> {
+    use std::collections::BTreeMap;
+    let t0 = Instant::now();
+    let scored = trellis_passes::calibrate::auto::choose(
+        g,
+        cal,
+        &scheme.candidates(),
+        opts.percentile,
+        &|v, r| scheme.grid(g, v, r),
+    )
+    .map_err(|e| bad(format!("observer selection: {e}")))?;
+    let mix: BTreeMap<String, Method> = scored.iter().map(|(k, s)| (k.clone(), s.method)).collect();
+    let uniform =
+        |m: Method| -> BTreeMap<String, Method> { mix.keys().map(|k| (k.clone(), m)).collect() };
+    let own = scheme.own_method();
+    let mut configs = vec![(own.name().to_string(), uniform(own))];
+    configs.push(("per-value".to_string(), mix.clone()));
+    for m in [Method::MinMax, Method::Percentile] {
+        if m != own {
+            configs.push((m.name().to_string(), uniform(m)));
+        }
+    }
+    let selection = cal.selection.clone();
+    let mut reference = Vec::with_capacity(selection.len());
+    for inputs in &selection {
+        reference.push(
+            trellis_interp::run(g, inputs).map_err(|source| PipelineError::Interp {
+                what: "the FP32 interpreter".into(),
+                source,
+            })?,
+        );
+    }
+    let mut sqnr_db = Vec::with_capacity(configs.len());
+    for (label, methods) in &configs {
+        cal.choices = methods.clone();
+        cal.precompute(Method::Auto, opts.percentile);
+        let mut qg = g.clone();
+        PassManager::new(scheme.passes(cal, opts.clone()))
+            .run(&mut qg, &mut trellis_passes::NoObserver)?;
+        let prepared = scheme.prepare(&qg);
+        let (mut ratio, mut n) = (0.0, 0usize);
+        for (inputs, want) in selection.iter().zip(&reference) {
+            let got = scheme
+                .execute(&prepared, &opts.keep_float, inputs, None)
+                .map_err(|source| PipelineError::Interp {
+                    what: format!("{} execution", scheme.name()),
+                    source,
+                })?;
+            for (a, b) in want.iter().zip(&got) {
+                if let (Some(a), Some(b)) = (a.as_f32(), b.as_f32()) {
+                    let mut e = ErrStats::default();
+                    e.add(a, b);
+                    ratio += if e.signal > 0.0 {
+                        e.noise / e.signal
+                    } else {
+                        e.noise
+                    };
+                    n += 1;
+                }
+            }
+        }
+        let mean = ratio / n.max(1) as f64;
+        sqnr_db.push((
+            label.clone(),
+            if mean > 0.0 {
+                -10.0 * mean.log10()
+            } else {
+                f64::INFINITY
+            },
+        ));
+    }
+    let best = sqnr_db
+        .iter()
+        .enumerate()
+        .fold(
+            (0, f64::NEG_INFINITY),
+            |b, (i, (_, d))| if *d > b.1 { (i, *d) } else { b },
+        )
+        .0;
+    let (winner, methods) = configs.swap_remove(best);
+    cal.choices = methods;
+    log::info!(
+        "auto: {winner} for {} values on {} samples ({} held out) in {:.2} s; SQNR {}",
+        cal.choices.len(),
+        selection.len(),
+        cal.held_out,
+        t0.elapsed().as_secs_f64(),
+        sqnr_db
+            .iter()
+            .map(|(l, d)| format!("{l} {d:.1} dB"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let mut observers = BTreeMap::new();
+    for m in cal.choices.values() {
+        *observers.entry(m.name().to_string()).or_default() += 1;
+    }
+    Ok(AutoReport {
+        selection_samples: selection.len(),
+        held_out: cal.held_out,
+        winner,
+        sqnr_db,
+        observers,
+    })
+}
+
+/// What calibration must collect for `opts`' observer under `scheme` (`auto`: what every
+/// candidate needs, and the held-out samples it scores them on).
+pub fn collect_for(opts: &QuantizeOptions, scheme: Scheme) -> CalibrateOptions {
+    let methods = match opts.method {
+        Method::Auto => scheme.candidates(),
+        m => vec![m],
+    };
     CalibrateOptions {
-        histograms: opts.method.needs_histogram(),
-        fix_positions: opts.method == Method::Diffs,
+        histograms: methods.iter().any(|m| m.needs_histogram()),
+        fix_positions: methods.contains(&Method::Diffs),
         batch: opts.calib_batch,
+        hold_out: opts.method == Method::Auto,
     }
 }
 
@@ -261,6 +389,11 @@ pub fn quantize_calibrated(
     opts: &QuantizeOptions,
     observer: &mut dyn PassObserver,
 ) -> Result<Quantized> {
+    let auto = if opts.method == Method::Auto {
+        Some(choose_observers(g, &mut cal, scheme, opts)?)
+    } else {
+        None
+    };
     cal.precompute(opts.method, opts.percentile);
     let mut qg = g.clone();
     let passes = scheme.passes(&cal, opts.clone());
@@ -283,6 +416,7 @@ pub fn quantize_calibrated(
         calibration: cal,
         passes: names,
         separations,
+        auto,
     })
 }
 
@@ -297,7 +431,7 @@ pub fn calibrate_and_quantize(
     progress: &dyn Progress,
     observer: &mut dyn PassObserver,
 ) -> Result<Quantized> {
-    let cal = calibrate(g, src, max, &collect_for(opts), progress)?;
+    let cal = calibrate(g, src, max, &collect_for(opts, scheme), progress)?;
     quantize_calibrated(g, cal, scheme, opts, observer)
 }
 
@@ -446,7 +580,8 @@ pub fn quantize(
     let t0 = Instant::now();
     let max = job.calibration.max_samples;
     let q = calibrate_and_quantize(&g, &calib, max, scheme, &qopts, progress, dumps)?;
-    let (qg, cal, pass_name, separations) = (q.graph, q.calibration, q.passes[0], q.separations);
+    let (qg, cal, pass_name, separations, auto) =
+        (q.graph, q.calibration, q.passes[0], q.separations, q.auto);
     let calibration_seconds = t0.elapsed().as_secs_f64();
 
     // Report.
@@ -530,6 +665,9 @@ pub fn quantize(
         "float_nodes": float_nodes,
         "keep_float": keep_float,
     });
+    if let Some(a) = &auto {
+        report["auto"] = serde_json::to_value(a).map_err(|e| internal(format!("report: {e}")))?;
+    }
     if !separations.is_empty() {
         report["separated_scales"] =
             serde_json::to_value(&separations).map_err(|e| internal(format!("report: {e}")))?;
@@ -707,6 +845,39 @@ pub fn render(r: &Value) -> String {
         "calibration: {} samples; report on {} samples",
         r["calibration"]["samples"], r["test_samples"]
     );
+    if let Some(a) = r.get("auto") {
+        let counts: Vec<String> = a["observers"]
+            .as_object()
+            .into_iter()
+            .flatten()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect();
+        let scores: Vec<String> = a["sqnr_db"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|p| {
+                format!(
+                    "{} {:.1} dB",
+                    p[0].as_str().unwrap_or(""),
+                    p[1].as_f64().unwrap_or(0.0)
+                )
+            })
+            .collect();
+        let _ = writeln!(
+            s,
+            "observer auto: {} on {} {} samples (output SQNR: {}); values per observer: {}",
+            a["winner"].as_str().unwrap_or(""),
+            a["selection_samples"],
+            if a["held_out"].as_u64().unwrap_or(0) > 0 {
+                "held-out"
+            } else {
+                "calibration"
+            },
+            scores.join(", "),
+            counts.join(", ")
+        );
+    }
     let _ = writeln!(s, "\noutputs:");
     let _ = writeln!(
         s,

@@ -77,9 +77,12 @@ fn every_bundle_is_what_compile_writes_and_the_file_round_trips() {
     args.push("--json");
     let summary: serde_json::Value = serde_json::from_str(&ok(&trellis(&args))).unwrap();
     assert_eq!(summary, json(&out.join("summary.json")));
+    // The boards on the default `auto` share one calibration; the H100, which names its
+    // observer, has its own (`auto` holds samples out of the statistics, a named observer
+    // uses all of them, as `compile` does).
     assert_eq!(
-        summary["calibration_runs"], 1,
-        "every integer board of this model shares one calibration"
+        summary["calibration_runs"], 2,
+        "one calibration per legalised graph and hold-out"
     );
     // Each board as its own compile, with the override as the flag it stands for.
     let flags: [(&str, &[&str]); 6] = [

@@ -103,28 +103,77 @@ fn every_model_quantises_under_every_8bit_scheme() {
     }
 }
 
+/// `auto` is every scheme's default: it records its choice per value in calibration.json
+/// and the contest it ran in the report (the winner has the best output SQNR); each
+/// scheme's own observer stays available by name.
 #[test]
-fn schemes_use_their_own_observers_by_default() {
-    for (scheme, method) in [
+fn auto_is_the_default_and_the_schemes_own_observers_stay_by_name() {
+    for (scheme, own) in [
         ("tflite", "minmax"),
         ("tensorrt", "entropy"),
         ("dpu", "diffs"),
     ] {
-        let out = out_dir(&format!("default_{scheme}"));
-        ok(&trellis(&[
-            "quantize",
-            "models/fixtures/tiny_resnet.onnx",
-            "--calib",
-            "models/fixtures/tiny_resnet.input.npy",
-            "--scheme",
-            scheme,
-            "--out",
-            out.to_str().unwrap(),
-        ]));
-        let r = json(&out.join("report.json"));
-        assert_eq!(r["method"], method);
-        let cal = json(&out.join("calibration.json"));
-        assert_eq!(cal["method"], method);
+        let run = |method: Option<&str>| {
+            let out = out_dir(&format!("default_{scheme}_{}", method.unwrap_or("auto")));
+            let mut args = vec![
+                "quantize",
+                "models/fixtures/tiny_resnet.onnx",
+                "--calib",
+                "models/fixtures/tiny_resnet.input.npy",
+                "--scheme",
+                scheme,
+                "--out",
+                out.to_str().unwrap(),
+            ];
+            if let Some(m) = method {
+                args.extend(["--method", m]);
+            }
+            ok(&trellis(&args));
+            (
+                json(&out.join("report.json")),
+                json(&out.join("calibration.json")),
+            )
+        };
+        let (r, cal) = run(None);
+        assert_eq!(r["method"], "auto", "{scheme}");
+        assert_eq!(cal["method"], "auto", "{scheme}");
+        let a = &r["auto"];
+        let scores = a["sqnr_db"].as_array().unwrap();
+        assert_eq!(
+            scores[0][0], own,
+            "{scheme}: the scheme's own observer competes first"
+        );
+        assert!(scores.iter().any(|p| p[0] == "per-value"), "{scheme}: {a}");
+        let best = scores
+            .iter()
+            .map(|p| p[1].as_f64().unwrap())
+            .fold(f64::NEG_INFINITY, f64::max);
+        let winner = scores.iter().find(|p| p[0] == a["winner"]).unwrap();
+        assert_eq!(winner[1].as_f64().unwrap(), best, "{scheme}: {a}");
+        let chosen: Vec<&str> = cal["values"]
+            .as_object()
+            .unwrap()
+            .values()
+            .filter_map(|v| v["method"].as_str())
+            .collect();
+        assert!(!chosen.is_empty(), "{scheme}: no choice per value");
+        if a["winner"] != "per-value" {
+            assert!(
+                chosen.iter().all(|m| *m == a["winner"]),
+                "{scheme}: {chosen:?}"
+            );
+        }
+        let counted: u64 = a["observers"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_u64().unwrap())
+            .sum();
+        assert_eq!(counted as usize, chosen.len(), "{scheme}");
+        let (r, cal) = run(Some(own));
+        assert_eq!(r["method"], own);
+        assert_eq!(cal["method"], own);
+        assert!(r.get("auto").is_none());
         if scheme == "dpu" {
             let any_fix = cal["values"]
                 .as_object()
@@ -190,6 +239,11 @@ fn artefacts_are_deterministic_and_round_trip() {
             "6",
             "--test-samples",
             "2",
+            // min-max, so that the one-image check below measures the int8 execution,
+            // not an observer's clips (`auto` picks clips here that move this image's
+            // logit by 18 %; its determinism is in tests/cli/determinism.rs)
+            "--method",
+            "minmax",
             "--threads",
             threads,
             "--out",
@@ -511,6 +565,40 @@ fn bad_input_exits_2_and_writes_nothing() {
         "broken.png",
     );
     assert!(!out.exists(), "no output after a refused run");
+}
+
+/// TensorRT's own entropy calibrator calls every RG2C chunk one class (balanced accuracy
+/// 0.5, FP32 0.97); the default `auto` loses at most one point there, which min-max does
+/// too (measured on the test split, FP32 from the model as the card computes it).
+#[test]
+fn auto_avoids_the_entropy_collapse_of_the_rg2c_mobilenet() {
+    let run = |method: Option<&str>| -> serde_json::Value {
+        let out = out_dir(&format!("auto_rg2c_{}", method.unwrap_or("auto")));
+        let mut args = vec![
+            "quantize",
+            "models/rg2c_mobilenetv1",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "tensorrt",
+            "--test-samples",
+            "1",
+            "--eval",
+            "models/data/rg2c/test32",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if let Some(m) = method {
+            args.extend(["--method", m]);
+        }
+        ok(&trellis(&args));
+        json(&out.join("report.json"))["eval"]["drop"]["balanced_accuracy"].clone()
+    };
+    let drop = |v: serde_json::Value| v.as_f64().unwrap();
+    let (auto, entropy, minmax) = (run(None), run(Some("entropy")), run(Some("minmax")));
+    assert!(drop(entropy.clone()) > 0.3, "entropy: {entropy}");
+    assert!(drop(minmax.clone()) <= 0.01, "minmax: {minmax}");
+    assert!(drop(auto.clone()) <= 0.01, "auto: {auto}");
 }
 
 #[test]
@@ -891,6 +979,10 @@ fn read_f32(path: &Path) -> Vec<f32> {
 /// elements and within two steps of its grid everywhere: the float sums between the pairs
 /// run in another order in onnxruntime and now and then flip a rounding (YOLOv4-tiny under
 /// tflite: 98.7 % equal, one step at most, measured; every other case is bit-identical).
+/// Each case uses its scheme's own observer: on 4 calibration samples `auto` gives the
+/// SSD percentile-like clips under which one depthwise sum lands 2e-6 from a rounding tie
+/// (x/s = 30.499998), onnxruntime's order rounds it the other way, and the flip spreads
+/// through the network (84.6 % of the outputs bit-equal; book: Quantisation).
 #[test]
 fn qdq_export_runs_in_onnxruntime_as_the_simulation_predicts() {
     let cases: [(&str, &str, &str, &[&str]); 8] = [
@@ -924,6 +1016,10 @@ fn qdq_export_runs_in_onnxruntime_as_the_simulation_predicts() {
         let calib = format!("models/data/{data}/calib");
         let input = format!("models/{model}/sample.input.npy");
         let model_dir = format!("models/{model}");
+        let own = trellis_passes::quantize::Scheme::parse(scheme)
+            .unwrap()
+            .own_method()
+            .name();
         let mut args = vec![
             "quantize",
             &model_dir,
@@ -937,6 +1033,8 @@ fn qdq_export_runs_in_onnxruntime_as_the_simulation_predicts() {
             "1",
             "--format",
             "qdq",
+            "--method",
+            own,
         ];
         args.extend_from_slice(extra);
         let q = dir.join("q");

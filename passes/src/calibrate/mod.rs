@@ -7,6 +7,7 @@
 //! record per value, whatever the number of samples. [`Calibration::range`] then turns a
 //! record into the range a quantiser covers, by the chosen [`Method`].
 
+pub mod auto;
 pub mod observers;
 
 use observers::Histogram;
@@ -29,11 +30,15 @@ pub enum Method {
     Mse,
     /// Vitis AI's power-of-two search (fix positions directly).
     Diffs,
+    /// Per value, whichever of the scheme's candidate observers gives that value's readers
+    /// the least error on held-out calibration samples ([`auto`]).
+    Auto,
 }
 
 impl Method {
     /// Every method, in the order the CLI lists them.
-    pub const ALL: [Method; 5] = [
+    pub const ALL: [Method; 6] = [
+        Method::Auto,
         Method::MinMax,
         Method::Percentile,
         Method::Entropy,
@@ -49,6 +54,7 @@ impl Method {
             Method::Entropy => "entropy",
             Method::Mse => "mse",
             Method::Diffs => "diffs",
+            Method::Auto => "auto",
         }
     }
 
@@ -59,7 +65,10 @@ impl Method {
 
     /// Whether the method reads the |x| histogram.
     pub fn needs_histogram(self) -> bool {
-        matches!(self, Method::Percentile | Method::Entropy | Method::Mse)
+        matches!(
+            self,
+            Method::Percentile | Method::Entropy | Method::Mse | Method::Auto
+        )
     }
 }
 
@@ -73,7 +82,13 @@ pub struct CalibrateOptions {
     /// Samples per "diffs" batch (Vitis AI chooses a position per batch, then the modal
     /// one across batches); at least 1.
     pub batch: usize,
+    /// Keep every fourth sample (up to [`MAX_SELECTION`]) out of the statistics, for
+    /// [`Method::Auto`] to score the observers on ([`Calibration::selection`]).
+    pub hold_out: bool,
 }
+
+/// At most this many samples are kept for [`Method::Auto`]'s selection.
+pub const MAX_SELECTION: usize = 8;
 
 /// Samples per "diffs" batch unless asked otherwise: the `calib_batch_size` of Vitis AI's
 /// TensorFlow 2 quantiser.
@@ -233,6 +248,14 @@ pub struct Calibration {
     pub samples: usize,
     /// Ranges already computed by [`Calibration::precompute`], for one method.
     cache: Option<(Method, u64, BTreeMap<String, Option<Range>>)>,
+    /// The samples [`Method::Auto`] scores observers on (kept when
+    /// [`CalibrateOptions::hold_out`]): the held-out ones, or, with fewer than four
+    /// samples, the first calibration samples themselves.
+    pub selection: Vec<Vec<Tensor>>,
+    /// How many of `selection` were held out of the statistics (0: it repeats them).
+    pub held_out: usize,
+    /// The observer [`Method::Auto`] chose per value ([`auto::choose`]).
+    pub choices: BTreeMap<String, Method>,
 }
 
 /// Why a calibration sample could not be produced (the data source's own error).
@@ -284,15 +307,36 @@ pub fn calibrate(
     // one per worker thread, each into its own partial records, merged in sample order.
     let round = rayon::current_num_threads().max(1);
     let mut count = 0;
-    let mut index = 0;
+    // Every fourth sample is held out for the observer selection; the first few are kept
+    // in case there are too few samples to hold any out.
+    let (mut held, mut first): (Vec<Vec<Tensor>>, Vec<Vec<Tensor>>) = (vec![], vec![]);
+    let mut seen = 0;
+    let mut next = std::iter::from_fn(|| {
+        loop {
+            let s = samples.next()?;
+            let i = seen;
+            seen += 1;
+            if let (true, Ok(t)) = (opts.hold_out, &s) {
+                if i % 4 == 3 && held.len() < MAX_SELECTION {
+                    held.push(t.clone());
+                    continue;
+                }
+                if first.len() < 3 {
+                    first.push(t.clone());
+                }
+            }
+            return Some((i, s));
+        }
+    });
     loop {
         let take = if count == 0 { 1 } else { round };
         let mut batch = Vec::with_capacity(take);
-        for s in (&mut *samples).take(take) {
-            batch.push(s.map_err(|e| CalibrationError::Sample {
-                index: index + batch.len(),
+        for (i, s) in (&mut next).take(take) {
+            let s = s.map_err(|e| CalibrationError::Sample {
+                index: i,
                 message: e.to_string(),
-            })?);
+            })?;
+            batch.push((i, s));
         }
         if batch.is_empty() {
             break;
@@ -303,7 +347,7 @@ pub fn calibrate(
             .collect();
         let inputs_set: std::collections::HashSet<ValueId> = g.inputs().iter().copied().collect();
         let run =
-            |inputs: &Vec<Tensor>| -> Result<Vec<(ValueId, Partial)>, trellis_interp::InterpError> {
+            |(_, inputs): &(usize, Vec<Tensor>)| -> Result<Vec<(ValueId, Partial)>, trellis_interp::InterpError> {
                 let mut parts = Vec::new();
                 trellis_interp::run_observed(g, inputs, &mut |v, t| {
                     if t.dtype != DType::F32 {
@@ -321,18 +365,14 @@ pub fn calibrate(
             };
         use rayon::prelude::*;
         let results: Vec<_> = batch.par_iter().map(run).collect();
-        for (k, r) in results.into_iter().enumerate() {
-            let parts = r.map_err(|source| CalibrationError::Run {
-                index: index + k,
-                source,
-            })?;
+        for ((i, _), r) in batch.iter().zip(results) {
+            let parts = r.map_err(|source| CalibrationError::Run { index: *i, source })?;
             for (v, p) in parts {
                 stats.entry(v).or_default().merge(p, opts.batch);
             }
             count += 1;
             progress(count);
         }
-        index += batch.len();
     }
     if count == 0 {
         return Err(CalibrationError::Empty);
@@ -341,6 +381,7 @@ pub fn calibrate(
     for st in stats.values_mut() {
         st.close_batch();
     }
+    let held_out = held.len();
     Ok(Calibration {
         values: stats
             .into_iter()
@@ -348,6 +389,9 @@ pub fn calibrate(
             .collect(),
         samples: count,
         cache: None,
+        selection: if held_out > 0 { held } else { first },
+        held_out,
+        choices: BTreeMap::new(),
     })
 }
 
@@ -377,7 +421,7 @@ impl Calibration {
         Calibration {
             values,
             samples: 1,
-            cache: None,
+            ..Default::default()
         }
     }
 
@@ -409,6 +453,11 @@ impl Calibration {
     }
 
     fn compute_range(&self, name: &str, method: Method, percentile: f64) -> Option<Range> {
+        if method == Method::Auto {
+            // a value the selection did not score (it reads nothing): its extremes
+            let chosen = self.choices.get(name).copied().unwrap_or(Method::MinMax);
+            return self.compute_range(name, chosen, percentile);
+        }
         let s = self.values.get(name)?;
         let seen = Range {
             lo: s.min.min(0.0),
@@ -427,6 +476,7 @@ impl Calibration {
             Method::Percentile => observers::percentile_amax(&s.histogram, percentile),
             Method::Entropy => observers::entropy_amax(&s.histogram),
             Method::Mse => observers::mse_amax(&s.histogram),
+            Method::Auto => unreachable!("resolved above"),
         } as f32;
         if s.histogram.counts.is_empty() {
             return Some(seen);
@@ -461,6 +511,9 @@ impl Calibration {
                             max: s.max,
                             range: r,
                             fix_pos: self.fix_pos(name),
+                            method: (method == Method::Auto)
+                                .then(|| self.choices.get(name).copied())
+                                .flatten(),
                         },
                     )
                 })
@@ -495,4 +548,7 @@ pub struct TableEntry {
     /// The "diffs" fix position, when collected.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub fix_pos: Option<i32>,
+    /// The observer `auto` chose for this value.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub method: Option<Method>,
 }

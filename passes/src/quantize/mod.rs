@@ -24,6 +24,7 @@ pub mod tensorrt;
 pub mod tflite;
 
 use crate::PassError;
+use crate::calibrate::auto::Grid;
 use crate::calibrate::{Calibration, Method, Range};
 use std::collections::{BTreeSet, HashMap};
 use trellis_ir::{BinaryOp, DType, Graph, NodeId, Op, Quant, QuantParams, UnaryOp, ValueId};
@@ -401,11 +402,79 @@ impl Scheme {
 
     /// The observer a scheme's own toolchain uses by default: TFLite's converter takes
     /// min/max, TensorRT's calibrator entropy, Vitis AI "diffs".
-    pub fn default_method(self) -> Method {
+    pub fn own_method(self) -> Method {
         match self {
             Scheme::Tflite | Scheme::Edgetpu | Scheme::Nbit { .. } => Method::MinMax,
             Scheme::Tensorrt => Method::Entropy,
             Scheme::Dpu => Method::Diffs,
+        }
+    }
+
+    /// The observer Trellis uses unless told otherwise: [`Method::Auto`], for every scheme.
+    pub fn default_method(self) -> Method {
+        Method::Auto
+    }
+
+    /// The observers [`Method::Auto`] chooses among for this scheme, its own first (it wins
+    /// ties).
+    pub fn candidates(self) -> Vec<Method> {
+        let mut c = vec![self.own_method()];
+        for m in [
+            Method::MinMax,
+            Method::Percentile,
+            Method::Mse,
+            Method::Entropy,
+        ] {
+            if !c.contains(&m) {
+                c.push(m);
+            }
+        }
+        c
+    }
+
+    /// The grid this scheme gives activation `v` of `g` for range `r` (what
+    /// [`Method::Auto`] rounds a value onto to score an observer).
+    pub fn grid(self, g: &Graph, v: ValueId, r: Range) -> Grid {
+        let symmetric = |amax: f32, qmax: f32, qmin: f32| Grid {
+            scale: if amax > 0.0 { amax / qmax } else { 1.0 },
+            zero_point: 0.0,
+            qmin,
+            qmax,
+        };
+        match self {
+            Scheme::Tflite | Scheme::Edgetpu => match tflite::asymmetric_int8(r) {
+                QuantParams::PerTensor { scale, zero_point } => Grid {
+                    scale,
+                    zero_point: zero_point as f32,
+                    qmin: -128.0,
+                    qmax: 127.0,
+                },
+                _ => unreachable!("per-tensor parameters"),
+            },
+            Scheme::Tensorrt => symmetric(r.amax(), 127.0, -128.0),
+            Scheme::Dpu => Grid {
+                scale: trellis_ir::pow2(-dpu::fix_pos_for_range(r)) as f32,
+                zero_point: 0.0,
+                qmin: -128.0,
+                qmax: 127.0,
+            },
+            Scheme::Nbit { act_bits, .. } => {
+                let bits = if g.inputs().contains(&v) {
+                    nbit::INPUT_BITS
+                } else {
+                    act_bits
+                };
+                let signed = !(r.lo >= 0.0 && bits > 1);
+                let (_, qmax) = nbit::grid(bits, signed);
+                let qmin = if bits == 1 {
+                    -1.0
+                } else if signed {
+                    -qmax
+                } else {
+                    0.0
+                };
+                symmetric(r.amax(), qmax, qmin)
+            }
         }
     }
 
