@@ -683,6 +683,9 @@ pub fn quantize(
             &keep_float,
             progress,
         )?;
+        if let Some(w) = drop_warning(&report) {
+            report["warnings"] = json!([w]);
+        }
     }
 
     // Artefacts.
@@ -808,6 +811,53 @@ fn eval_drop(
     }))
 }
 
+/// Above this drop of the headline metric (mAP@0.5 or balanced accuracy), `--eval` warns.
+pub const MAX_QUIET_DROP: f64 = 0.01;
+
+/// The warning for a quantised model whose headline metric on `--eval` drops more than
+/// [`MAX_QUIET_DROP`]: by how much, the layers the scheme's numerics hurt most (lowest
+/// SQNR against FP32), and the flags that address them.
+fn drop_warning(report: &Value) -> Option<String> {
+    let e = &report["eval"];
+    let (key, label) = if e["fp32"].get("map50").is_some() {
+        ("map50", "mAP@0.5")
+    } else {
+        ("balanced_accuracy", "balanced accuracy")
+    };
+    let drop = e["drop"][key].as_f64()?;
+    if drop <= MAX_QUIET_DROP {
+        return None;
+    }
+    let worst: Vec<String> = report["worst_layers"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .take(3)
+        .map(|l| {
+            format!(
+                "{} ({:.1} dB)",
+                l["node"].as_str().unwrap_or(""),
+                l["sqnr_db"].as_f64().unwrap_or(0.0)
+            )
+        })
+        .collect();
+    let first = report["worst_layers"][0]["node"].as_str().unwrap_or("NODE");
+    let mut fixes = vec![format!(
+        "`--keep-float {first}` keeps the worst in float (on an accelerator it then runs on the CPU)"
+    )];
+    if report["method"] != "auto" {
+        fixes.push("`--method auto` chooses the observer on held-out samples".into());
+    }
+    Some(format!(
+        "{label} drops {:.1} points on {} (more than {:.0}): the layers its numerics hurt most are {}; {}",
+        100.0 * drop,
+        e["data"].as_str().unwrap_or(""),
+        100.0 * MAX_QUIET_DROP,
+        worst.join(", "),
+        fixes.join("; ")
+    ))
+}
+
 /// A value as pretty JSON with a final newline.
 pub fn pretty(v: &impl serde::Serialize) -> Result<Vec<u8>> {
     serde_json::to_string_pretty(v)
@@ -921,6 +971,9 @@ pub fn render(r: &Value) -> String {
             sep["bits_lost"].as_f64().unwrap_or(0.0),
             sep["action"].as_str().unwrap_or("")
         );
+    }
+    for w in r["warnings"].as_array().into_iter().flatten() {
+        let _ = writeln!(s, "\nwarning: {}", w.as_str().unwrap_or(""));
     }
     if let Some(e) = r.get("eval") {
         // the table `eval --compare` prints, at the same threshold

@@ -278,27 +278,29 @@ fn detector_map_under_litert_equals_the_prediction() {
         compile(&model, &calib, "cpu-tflite", &bundle, &[]);
         let lite = base.join("litert");
         litert(&bundle, &[s(&inputs)], &lite);
-        let measured = |resolver: &str| -> serde_json::Value {
-            serde_json::from_str(&ok(&trellis(&[
+        // `eval` of the model on the test split (of outputs LiteRT computed, with
+        // `--outputs-from` and one folder per resolver)
+        let eval = |extra: &[&str]| -> serde_json::Value {
+            let mut args = vec![
                 "eval",
                 &model,
                 "--images",
                 &imgs,
                 "--annotations",
                 &anns,
-                "--outputs-from",
-                s(&lite.join(resolver)),
                 "--json",
-            ])))
-            .unwrap()
+            ];
+            args.extend_from_slice(extra);
+            serde_json::from_str(&ok(&trellis(&args))).unwrap()
         };
-        let r = measured("ref");
+        let measured = |outputs: &Path| eval(&["--outputs-from", s(outputs)]);
+        let r = measured(&lite.join("ref"));
         let p = &predicted["metrics"]["tflite"];
         let g = &r["metrics"]["external"];
         for k in ["map50", "f1", "precision", "recall"] {
             assert_eq!(p[k], g[k], "{m}: {k} predicted {} vs LiteRT {}", p[k], g[k]);
         }
-        let a = measured("auto");
+        let a = measured(&lite.join("auto"));
         eprintln!(
             "{m}: mAP predicted {} / LiteRT reference kernels {} / XNNPACK {}",
             p["map50"], g["map50"], a["metrics"]["external"]["map50"]
@@ -306,17 +308,7 @@ fn detector_map_under_litert_equals_the_prediction() {
         if m != "tomato_retinanet" {
             continue;
         }
-        let fp32: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
-            "eval",
-            &model,
-            "--images",
-            &imgs,
-            "--annotations",
-            &anns,
-            "--json",
-        ])))
-        .unwrap();
-        let fp32 = fp32["metrics"]["fp32"]["map50"].as_f64().unwrap();
+        let fp32 = eval(&[])["metrics"]["fp32"]["map50"].as_f64().unwrap();
         let coral = base.join("coral");
         compile(&model, &calib, "coral-devboard", &coral, &[]);
         let usb = base.join("coral_usb");
@@ -328,24 +320,10 @@ fn detector_map_under_litert_equals_the_prediction() {
         );
         let coral_lite = base.join("coral_litert");
         litert(&coral, &[s(&inputs)], &coral_lite);
-        let map = |dir: &Path| -> f64 {
-            let r: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
-                "eval",
-                &model,
-                "--images",
-                &imgs,
-                "--annotations",
-                &anns,
-                "--outputs-from",
-                s(dir),
-                "--json",
-            ])))
-            .unwrap();
-            r["metrics"]["external"]["map50"].as_f64().unwrap()
-        };
+        let coral_map = measured(&coral_lite.join("ref"))["metrics"]["external"]["map50"].clone();
         for (board, got) in [
             ("cpu-tflite", g["map50"].as_f64().unwrap()),
-            ("coral", map(&coral_lite.join("ref"))),
+            ("coral", coral_map.as_f64().unwrap()),
         ] {
             assert!(
                 (got - fp32).abs() <= 0.02,

@@ -569,7 +569,8 @@ fn bad_input_exits_2_and_writes_nothing() {
 
 /// TensorRT's own entropy calibrator calls every RG2C chunk one class (balanced accuracy
 /// 0.5, FP32 0.97); the default `auto` loses at most one point there, which min-max does
-/// too (measured on the test split, FP32 from the model as the card computes it).
+/// too (measured on the test split, FP32 from the model as the card computes it). A drop
+/// above one point is a warning in the report that names the worst layers and the flags.
 #[test]
 fn auto_avoids_the_entropy_collapse_of_the_rg2c_mobilenet() {
     let run = |method: Option<&str>| -> serde_json::Value {
@@ -592,13 +593,24 @@ fn auto_avoids_the_entropy_collapse_of_the_rg2c_mobilenet() {
             args.extend(["--method", m]);
         }
         ok(&trellis(&args));
-        json(&out.join("report.json"))["eval"]["drop"]["balanced_accuracy"].clone()
+        json(&out.join("report.json"))
     };
-    let drop = |v: serde_json::Value| v.as_f64().unwrap();
+    let drop = |r: &serde_json::Value| r["eval"]["drop"]["balanced_accuracy"].as_f64().unwrap();
     let (auto, entropy, minmax) = (run(None), run(Some("entropy")), run(Some("minmax")));
-    assert!(drop(entropy.clone()) > 0.3, "entropy: {entropy}");
-    assert!(drop(minmax.clone()) <= 0.01, "minmax: {minmax}");
-    assert!(drop(auto.clone()) <= 0.01, "auto: {auto}");
+    assert!(drop(&entropy) > 0.3, "entropy: {}", entropy["eval"]);
+    assert!(drop(&minmax) <= 0.01, "minmax: {}", minmax["eval"]);
+    assert!(drop(&auto) <= 0.01, "auto: {}", auto["eval"]);
+    let warning = entropy["warnings"][0].as_str().unwrap();
+    let worst = entropy["worst_layers"][0]["node"].as_str().unwrap();
+    for part in [
+        "balanced accuracy drops",
+        worst,
+        &format!("--keep-float {worst}"),
+        "--method auto",
+    ] {
+        assert!(warning.contains(part), "{part:?} not in {warning}");
+    }
+    assert!(auto.get("warnings").is_none(), "{}", auto["warnings"]);
 }
 
 #[test]

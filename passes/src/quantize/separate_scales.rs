@@ -207,28 +207,16 @@ mod tests {
     fn two_branches(wide: f32, mid: bool) -> (Graph, Calibration) {
         let mut g = Graph::new("t");
         let x = g.add_input("x", TensorType::f32(vec![1, 2, 4, 4]));
-        let conv = |g: &mut Graph, name: &str, x: ValueId| {
-            let w = g.add_const(
-                format!("{name}.w"),
-                Tensor::from_f32(vec![2, 2, 1, 1], vec![0.5; 4]),
-            );
-            let op = Op::Conv(Conv {
-                kernel: [1, 1],
-                strides: [1, 1],
-                pads: [0, 0, 0, 0],
-                dilations: [1, 1],
-                group: 1,
-            });
-            g.add_node(name, op, vec![x, w], vec![format!("{name}.y")])
-                .unwrap()
-                .1[0]
-        };
-        let a = conv(&mut g, "a", x);
-        let b = conv(&mut g, "b", x);
+        let a = conv1x1(&mut g, "a", x, 2);
+        let b = conv1x1(&mut g, "b", x, 2);
         let (_, c) = g
             .add_node("cat", Op::Concat { axis: 1 }, vec![a, b], vec!["c".into()])
             .unwrap();
-        let out = if mid { conv_out(&mut g, c[0]) } else { c[0] };
+        let out = if mid {
+            conv1x1(&mut g, "head", c[0], 4)
+        } else {
+            c[0]
+        };
         g.add_output(out);
         let mut values = vec![
             ("x".to_string(), -1.0, 1.0, true),
@@ -242,8 +230,12 @@ mod tests {
         (g, Calibration::from_extremes(values))
     }
 
-    fn conv_out(g: &mut Graph, x: ValueId) -> ValueId {
-        let w = g.add_const("head.w", Tensor::from_f32(vec![2, 4, 1, 1], vec![0.1; 8]));
+    /// A 1×1 convolution from `cin` channels to 2, output `<name>.y`.
+    fn conv1x1(g: &mut Graph, name: &str, x: ValueId, cin: usize) -> ValueId {
+        let w = g.add_const(
+            format!("{name}.w"),
+            Tensor::from_f32(vec![2, cin, 1, 1], vec![0.25; 2 * cin]),
+        );
         let op = Op::Conv(Conv {
             kernel: [1, 1],
             strides: [1, 1],
@@ -251,7 +243,7 @@ mod tests {
             dilations: [1, 1],
             group: 1,
         });
-        g.add_node("head", op, vec![x, w], vec!["head.y".into()])
+        g.add_node(name, op, vec![x, w], vec![format!("{name}.y")])
             .unwrap()
             .1[0]
     }
