@@ -242,7 +242,7 @@ fn choose_observers(
         cal,
         &scheme.candidates(),
         opts.percentile,
-        &|v, r| scheme.grid(g, v, r),
+        &|v, r| scheme.activation_quant(g, v, r),
     )
     .map_err(|e| bad(format!("observer selection: {e}")))?;
     let mix: BTreeMap<String, Method> = scored.iter().map(|(k, s)| (k.clone(), s.method)).collect();

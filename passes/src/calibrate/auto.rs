@@ -15,28 +15,7 @@
 
 use super::{Calibration, CalibrationError, Method, Range};
 use std::collections::{BTreeMap, HashMap};
-use trellis_ir::{DType, Graph, NodeId, Tensor, ValueId};
-
-/// The integer grid a range gives a value under a scheme: `q = clamp(round(x / scale) +
-/// zero_point, qmin, qmax)`, read back as `(q − zero_point) · scale`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Grid {
-    /// Step.
-    pub scale: f32,
-    /// Integer that represents 0.
-    pub zero_point: f32,
-    /// Smallest integer.
-    pub qmin: f32,
-    /// Largest integer.
-    pub qmax: f32,
-}
-
-impl Grid {
-    fn round(&self, x: f32) -> f32 {
-        let q = (x / self.scale).round_ties_even() + self.zero_point;
-        (q.clamp(self.qmin, self.qmax) - self.zero_point) * self.scale
-    }
-}
+use trellis_ir::{DType, Graph, NodeId, Quant, Tensor, ValueId};
 
 /// How [`choose`] scored one value: each candidate's noise-to-signal summed over the
 /// value's readers, in candidate order, and the winner.
@@ -90,20 +69,21 @@ impl Energy {
 }
 
 /// Chooses the observer of every value calibration observed in `g` (graph inputs and f32
-/// node outputs) among `candidates` on `cal.selection`, with `grid` giving the scheme's
-/// grid of a value's range; returns each value's scores and winner, by value name.
+/// node outputs) among `candidates` on `cal.selection`, with `quant` giving the annotation
+/// the scheme's pass would give a value of a range (the value is fake-quantised with it,
+/// as the Q/DQ simulation does); returns each value's scores and winner, by value name.
 pub fn choose(
     g: &Graph,
     cal: &Calibration,
     candidates: &[Method],
     percentile: f64,
-    grid: &(dyn Fn(ValueId, Range) -> Grid + Sync),
+    quant: &(dyn Fn(ValueId, Range) -> Quant + Sync),
 ) -> Result<BTreeMap<String, Scored>, CalibrationError> {
     if cal.selection.is_empty() || candidates.is_empty() {
         return Ok(BTreeMap::new());
     }
     let runs = fp32_runs(g, cal)?;
-    score_values(g, cal, &runs, candidates, percentile, grid)
+    score_values(g, cal, &runs, candidates, percentile, quant)
 }
 
 /// Every value of every selection sample, as FP32 computes it.
@@ -131,7 +111,7 @@ fn score_values(
     runs: &[HashMap<ValueId, Tensor>],
     candidates: &[Method],
     percentile: f64,
-    grid: &(dyn Fn(ValueId, Range) -> Grid + Sync),
+    quant: &(dyn Fn(ValueId, Range) -> Quant + Sync),
 ) -> Result<BTreeMap<String, Scored>, CalibrationError> {
     use rayon::prelude::*;
     let order = g.topo_order().map_err(|n| CalibrationError::Sample {
@@ -147,7 +127,7 @@ fn score_values(
     let scored: Vec<Option<(String, Scored)>> = values
         .par_iter()
         .map(|&v| {
-            score(g, cal, runs, v, candidates, percentile, grid)
+            score(g, cal, runs, v, candidates, percentile, quant)
                 .map(|s| s.map(|s| (g.value(v).name.clone(), s)))
         })
         .collect::<Result<_, _>>()?;
@@ -162,7 +142,7 @@ fn score(
     v: ValueId,
     candidates: &[Method],
     percentile: f64,
-    grid: &(dyn Fn(ValueId, Range) -> Grid + Sync),
+    quant: &(dyn Fn(ValueId, Range) -> Quant + Sync),
 ) -> Result<Option<Scored>, CalibrationError> {
     let name = &g.value(v).name;
     let mut readers: Vec<NodeId> = g.uses(v).iter().map(|&(n, _)| n).collect();
@@ -179,13 +159,12 @@ fn score(
             scores.push((m, s));
             continue;
         }
-        let gr = grid(v, r);
+        let q = quant(v, r);
         let mut total = 0.0;
         for (index, env) in runs.iter().enumerate() {
             let Some(x) = env.get(&v) else { continue };
             let Some(xs) = x.as_f32() else { continue };
-            let rounded =
-                Tensor::from_f32(x.shape.clone(), xs.iter().map(|&a| gr.round(a)).collect());
+            let rounded = trellis_interp::quant::qdq::fake_quantize(x, &q);
             if readers.is_empty() {
                 let mut e = Energy::default();
                 e.add(xs, rounded.as_f32().unwrap());
@@ -249,14 +228,11 @@ mod tests {
     use super::*;
     use trellis_ir::{Op, TensorType, UnaryOp};
 
-    fn symmetric(_: ValueId, r: Range) -> Grid {
-        let amax = r.amax().max(1e-12);
-        Grid {
-            scale: amax / 127.0,
-            zero_point: 0.0,
-            qmin: -127.0,
-            qmax: 127.0,
-        }
+    fn symmetric(_: ValueId, r: Range) -> Quant {
+        Quant::i8(trellis_ir::QuantParams::PerTensor {
+            scale: r.amax().max(1e-12) / 127.0,
+            zero_point: 0,
+        })
     }
 
     /// `x → relu → y` and `z → relu → w`. x's one large negative outlier is zeroed by its

@@ -24,7 +24,6 @@ pub mod tensorrt;
 pub mod tflite;
 
 use crate::PassError;
-use crate::calibrate::auto::Grid;
 use crate::calibrate::{Calibration, Method, Range};
 use std::collections::{BTreeSet, HashMap};
 use trellis_ir::{BinaryOp, DType, Graph, NodeId, Op, Quant, QuantParams, UnaryOp, ValueId};
@@ -432,49 +431,16 @@ impl Scheme {
         c
     }
 
-    /// The grid this scheme gives activation `v` of `g` for range `r` (what
+    /// The annotation this scheme's pass gives activation `v` of `g` for range `r` (what
     /// [`Method::Auto`] rounds a value onto to score an observer).
-    pub fn grid(self, g: &Graph, v: ValueId, r: Range) -> Grid {
-        let symmetric = |amax: f32, qmax: f32, qmin: f32| Grid {
-            scale: if amax > 0.0 { amax / qmax } else { 1.0 },
-            zero_point: 0.0,
-            qmin,
-            qmax,
-        };
+    pub fn activation_quant(self, g: &Graph, v: ValueId, r: Range) -> Quant {
         match self {
-            Scheme::Tflite | Scheme::Edgetpu => match tflite::asymmetric_int8(r) {
-                QuantParams::PerTensor { scale, zero_point } => Grid {
-                    scale,
-                    zero_point: zero_point as f32,
-                    qmin: -128.0,
-                    qmax: 127.0,
-                },
-                _ => unreachable!("per-tensor parameters"),
-            },
-            Scheme::Tensorrt => symmetric(r.amax(), 127.0, -128.0),
-            Scheme::Dpu => Grid {
-                scale: trellis_ir::pow2(-dpu::fix_pos_for_range(r)) as f32,
-                zero_point: 0.0,
-                qmin: -128.0,
-                qmax: 127.0,
-            },
-            Scheme::Nbit { act_bits, .. } => {
-                let bits = if g.inputs().contains(&v) {
-                    nbit::INPUT_BITS
-                } else {
-                    act_bits
-                };
-                let signed = !(r.lo >= 0.0 && bits > 1);
-                let (_, qmax) = nbit::grid(bits, signed);
-                let qmin = if bits == 1 {
-                    -1.0
-                } else if signed {
-                    -qmax
-                } else {
-                    0.0
-                };
-                symmetric(r.amax(), qmax, qmin)
-            }
+            Scheme::Tflite | Scheme::Edgetpu => Quant::i8(tflite::asymmetric_int8(r)),
+            Scheme::Tensorrt => tensorrt::activation_quant(r),
+            Scheme::Dpu => Quant::i8(QuantParams::PowerOfTwo {
+                fix_pos: dpu::fix_pos_for_range(r),
+            }),
+            Scheme::Nbit { act_bits, .. } => nbit::activation_quant(g, v, r, act_bits),
         }
     }
 

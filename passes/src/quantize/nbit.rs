@@ -10,9 +10,9 @@
 //! result as a Q/DQ simulation. Changes no op.
 
 use super::{QuantizeOptions, activations, observed};
-use crate::calibrate::Calibration;
+use crate::calibrate::{Calibration, Range};
 use crate::{Pass, PassError};
-use trellis_ir::{DType, Graph, Quant, QuantParams};
+use trellis_ir::{DType, Graph, Quant, QuantParams, ValueId};
 
 /// The n-bit quantisation pass.
 pub struct QuantizeNbit<'a> {
@@ -43,6 +43,28 @@ pub fn grid(bits: u8, signed: bool) -> (DType, f32) {
     (dtype, qmax)
 }
 
+/// The annotation the n-bit scheme gives activation `v` of `g` with range `r`: symmetric
+/// on `act_bits` (the graph's inputs on [`INPUT_BITS`]), unsigned when the range never goes
+/// below zero, bipolar at one bit.
+pub fn activation_quant(g: &Graph, v: ValueId, r: Range, act_bits: u8) -> Quant {
+    let bits = if g.inputs().contains(&v) {
+        INPUT_BITS
+    } else {
+        act_bits
+    };
+    let unsigned = r.lo >= 0.0 && bits > 1;
+    let (dtype, qmax) = grid(bits, !unsigned);
+    let amax = r.amax();
+    let scale = if amax > 0.0 { amax / qmax } else { 1.0 };
+    Quant {
+        dtype,
+        params: QuantParams::PerTensor {
+            scale,
+            zero_point: 0,
+        },
+    }
+}
+
 impl Pass for QuantizeNbit<'_> {
     fn name(&self) -> &'static str {
         "quantize-nbit"
@@ -63,22 +85,7 @@ impl Pass for QuantizeNbit<'_> {
             let Some(r) = observed(self.calibration, g, v, &self.options) else {
                 continue;
             };
-            let bits = if g.inputs().contains(&v) {
-                INPUT_BITS
-            } else {
-                self.act_bits
-            };
-            let unsigned = r.lo >= 0.0 && bits > 1;
-            let (dtype, qmax) = grid(bits, !unsigned);
-            let amax = r.amax();
-            let scale = if amax > 0.0 { amax / qmax } else { 1.0 };
-            g.value_mut(v).quant = Some(Quant {
-                dtype,
-                params: QuantParams::PerTensor {
-                    scale,
-                    zero_point: 0,
-                },
-            });
+            g.value_mut(v).quant = Some(activation_quant(g, v, r, self.act_bits));
         }
         let (dtype, qmax) = grid(self.weight_bits, true);
         super::annotate_weights_per_channel(g, &self.options.keep_float, qmax, dtype)?;

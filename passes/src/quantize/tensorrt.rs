@@ -9,7 +9,7 @@
 //! (the detection head's tail) stays in float. Changes no op.
 
 use super::{QuantizeOptions, activations, observed};
-use crate::calibrate::Calibration;
+use crate::calibrate::{Calibration, Range};
 use crate::{Pass, PassError};
 use std::collections::BTreeSet;
 use trellis_ir::{BinaryOp, DType, Graph, Op, Quant, QuantParams, ValueId};
@@ -101,14 +101,26 @@ pub fn cache_scales(
                     params: QuantParams::PerTensor { scale, .. },
                     ..
                 }) => *scale,
-                _ => {
-                    let amax = observed(calibration, g, v, options)?.amax();
-                    if amax > 0.0 { amax / 127.0 } else { 1.0 }
-                }
+                _ => symmetric_scale(observed(calibration, g, v, options)?),
             };
             Some((g.value(v).name.clone(), scale))
         })
         .collect())
+}
+
+/// TensorRT's symmetric int8 scale for a range: `amax / 127` (1 for a range that never
+/// left zero).
+fn symmetric_scale(r: Range) -> f32 {
+    let amax = r.amax();
+    if amax > 0.0 { amax / 127.0 } else { 1.0 }
+}
+
+/// The annotation TensorRT's scheme gives an activation of range `r`.
+pub fn activation_quant(r: Range) -> Quant {
+    Quant::i8(QuantParams::PerTensor {
+        scale: symmetric_scale(r),
+        zero_point: 0,
+    })
 }
 
 impl Pass for QuantizeTensorrt<'_> {
@@ -124,12 +136,7 @@ impl Pass for QuantizeTensorrt<'_> {
                 continue;
             }
             if let Some(r) = observed(self.calibration, g, v, &self.options) {
-                let amax = r.amax();
-                let scale = if amax > 0.0 { amax / 127.0 } else { 1.0 };
-                g.value_mut(v).quant = Some(Quant::i8(QuantParams::PerTensor {
-                    scale,
-                    zero_point: 0,
-                }));
+                g.value_mut(v).quant = Some(activation_quant(r));
             }
         }
         super::annotate_weights_per_channel(g, &self.options.keep_float, 127.0, DType::I8)?;
