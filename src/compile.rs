@@ -37,6 +37,12 @@ pub struct CompileArgs {
     io: IoArg,
     #[command(flatten)]
     cal: CalibrationArgs,
+    /// A labelled folder (detection: images/ + annotations/ with Pascal VOC XML;
+    /// classification: one sub-folder per class) on which the board's numerics are scored
+    /// against FP32 (mAP, F1 or accuracy; a drop above one point is a warning naming the
+    /// layers and flags), and on which --max-drop meets its budget. Needs the model card.
+    #[arg(long, value_name = "DIR")]
+    eval: Option<PathBuf>,
     /// Static shape for a graph input, e.g. `--input-shape images=1x3x320x320`.
     #[arg(long = "input-shape", value_name = "NAME=DxDx…")]
     input_shape: Vec<String>,
@@ -117,6 +123,7 @@ fn compile(a: CompileArgs) -> Result<(), Failure> {
         calibration: a.cal.options(),
         input_shapes: a.input_shape.clone(),
         preprocess: a.preprocess.clone(),
+        eval: a.eval.clone(),
     };
     let mut dumps = a.dumps.dumps();
     let outcome = pipeline.run(&job, &trellis::progress::Bars::default(), &mut dumps);

@@ -40,6 +40,13 @@ pub(crate) struct CalibrationArgs {
     /// chosen per batch, then the most frequent across batches (the dpu scheme).
     #[arg(long, default_value_t = trellis_passes::calibrate::DEFAULT_CALIB_BATCH, value_name = "N")]
     pub calib_batch: usize,
+    /// Keep the fewest layers in float that bring the drop of the headline metric
+    /// (mAP@0.5, or balanced accuracy) on --eval within D of FP32, as a fraction (0.01 is
+    /// one point): layers ranked by sensitivity (output SQNR with each alone in float), added
+    /// until the budget holds (at most 8), then pruned. On the Edge TPU a layer takes the ops
+    /// after it along, so the segment stays one. Needs --eval.
+    #[arg(long, value_name = "D")]
+    pub max_drop: Option<f64>,
 }
 
 impl CalibrationArgs {
@@ -53,6 +60,7 @@ impl CalibrationArgs {
             test: self.test.clone(),
             test_samples: self.test_samples,
             calib_batch: self.calib_batch,
+            max_drop: self.max_drop,
         }
     }
 }

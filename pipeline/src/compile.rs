@@ -7,6 +7,7 @@
 
 use crate::data::{self, Source};
 use crate::dumps::Dumps;
+use crate::max_drop::{Budget, Cost, MaxDropReport, Scorer, Search};
 use crate::model::{self, ModelFiles};
 use crate::progress::Progress;
 use crate::quantize::{self, CalibrationOptions};
@@ -40,6 +41,9 @@ pub struct CompileJob {
     pub input_shapes: Vec<String>,
     /// A preprocessing spec file overriding the card's.
     pub preprocess: Option<PathBuf>,
+    /// A labelled folder: the bundle's accuracy drop against FP32 is measured on it (and
+    /// `--max-drop` meets its budget there).
+    pub eval: Option<PathBuf>,
 }
 
 /// The bundle a compile produced.
@@ -125,6 +129,12 @@ pub struct Quantised {
     pub legalisation: Option<trellis_backends::target::LegalisationCost>,
     /// The concatenations `separate-scales` found (separated or only reported).
     pub separations: Vec<Separation>,
+    /// `--eval`: the metrics in FP32 and in the board's numerics, and the drop.
+    pub eval: Option<Value>,
+    /// What `--max-drop` did.
+    pub max_drop: Option<MaxDropReport>,
+    /// Warnings for the report and the terminal (an accuracy drop above a point).
+    pub warnings: Vec<String>,
 }
 
 /// A board's pipeline: its target and the precision it builds.
@@ -347,15 +357,48 @@ impl Pipeline {
         let Legalised {
             graph: g,
             mut passes,
-            options: qopts,
+            options: mut qopts,
         } = legal;
         let numerics = self.target.numerics(&self.board, self.precision);
+        let budget = Budget::new(job.calibration.max_drop, job.eval.as_deref())?;
         let mut separations = Vec::new();
+        let (mut eval, mut max_drop, mut warnings) = (None, None, Vec::new());
         let (graph, accuracy, calibration, legalisation) = match stats {
             Some((cal, calib)) => {
                 let q = quantize::quantize_calibrated(&g, cal, scheme, &qopts, observer)?;
                 passes.extend(q.passes);
                 separations = q.separations;
+                let mut qgraph = q.graph;
+                let scorer = job
+                    .eval
+                    .as_deref()
+                    .map(|dir| {
+                        Scorer::open(
+                            imp.files.card.as_ref(),
+                            imp.spec.as_ref(),
+                            dir,
+                            &g,
+                            progress,
+                        )
+                    })
+                    .transpose()?;
+                let mut metrics = None;
+                if let (Some(b), Some(sc)) = (&budget, &scorer) {
+                    let samples = quantize::sensitivity_samples(&q.calibration, &calib)?;
+                    let search = Search {
+                        graph: &g,
+                        calibration: &q.calibration,
+                        scheme,
+                        options: &qopts,
+                        samples: &samples,
+                    };
+                    let out = search.run(qgraph, b, sc, progress)?;
+                    (qgraph, qopts) = (out.graph, out.options);
+                    metrics = Some(out.metrics);
+                    max_drop = Some(out.report);
+                } else if let Some(sc) = &scorer {
+                    metrics = Some(sc.score(&qgraph, scheme, &qopts.keep_float, progress)?);
+                }
                 let in_shape = g.value(g.inputs()[0]).ty.shape.clone();
                 let test = job.calibration.test_source(&in_shape, imp.spec.as_ref())?;
                 let legalisation = legalisation_cost(
@@ -364,9 +407,9 @@ impl Pipeline {
                     test.as_ref().unwrap_or(&calib),
                     job.calibration.test_samples,
                 )?;
-                let acc = estimate(
+                let (acc, worst) = estimate(
                     &g,
-                    &q.graph,
+                    &qgraph,
                     &qopts,
                     test.as_ref().unwrap_or(&calib),
                     job.calibration.test_samples,
@@ -375,14 +418,35 @@ impl Pipeline {
                     q.auto.clone(),
                     progress,
                 )?;
-                (q.graph, acc, Some(q.calibration), legalisation)
+                if let (Some(sc), Some(m)) = (&scorer, &metrics) {
+                    let section = sc.section(scheme, m);
+                    if let Some(r) = &max_drop
+                        && !r.met
+                    {
+                        warnings.push(r.summary());
+                    } else if let Some(w) = quantize::drop_warning(quantize::DropContext {
+                        metric: crate::max_drop::headline(&sc.fp32).1,
+                        drop: sc.value(&sc.fp32)? - sc.value(m)?,
+                        quiet: budget.as_ref().map_or(quantize::MAX_QUIET_DROP, |b| {
+                            b.max_drop.max(quantize::MAX_QUIET_DROP)
+                        }),
+                        data: section["data"].as_str().unwrap_or(""),
+                        worst: &worst,
+                        named_observer: qopts.method != trellis_passes::calibrate::Method::Auto,
+                        budget_flag: budget.is_none(),
+                    }) {
+                        warnings.push(w);
+                    }
+                    eval = Some(section);
+                }
+                (qgraph, acc, Some(q.calibration), legalisation)
             }
             None if self.precision.is_integer() && !self.prequantised(&g) => {
                 return Err(crate::internal("an integer precision without statistics"));
             }
             None if self.precision.is_integer() => {
                 let note = "quantised by the model's own QONNX quantisers, which the interpreter runs exactly (`trellis run` on the model gives the board's integers); no calibration".to_string();
-                (g, AccuracyEstimate::Float { note }, None, None)
+                (g.clone(), AccuracyEstimate::Float { note }, None, None)
             }
             None => {
                 let note = format!(
@@ -394,7 +458,7 @@ impl Pipeline {
                         ""
                     }
                 );
-                (g, AccuracyEstimate::Float { note }, None, None)
+                (g.clone(), AccuracyEstimate::Float { note }, None, None)
             }
         };
         if let AccuracyEstimate::Measured { outputs, .. } = &accuracy {
@@ -410,7 +474,10 @@ impl Pipeline {
                 );
             }
         }
-        Ok(Quantised {
+        for w in &warnings {
+            log::warn!("{}: {w}", self.board.name);
+        }
+        let mut q = Quantised {
             graph,
             passes,
             options: qopts,
@@ -418,7 +485,78 @@ impl Pipeline {
             calibration,
             legalisation,
             separations,
-        })
+            eval,
+            max_drop,
+            warnings,
+        };
+        if q.max_drop
+            .as_ref()
+            .is_some_and(|r| !r.kept_float.is_empty())
+        {
+            self.bundle_costs(imp, &g, &mut q, job)?;
+        }
+        Ok(q)
+    }
+
+    /// What each layer `--max-drop` kept in float costs the bundle: the bundle built with
+    /// the user's `--keep-float` only, then with each layer added in turn, each lowered and
+    /// emitted like the real one.
+    fn bundle_costs(
+        &self,
+        imp: &Imported,
+        g: &Graph,
+        q: &mut Quantised,
+        job: &CompileJob,
+    ) -> Result<()> {
+        let (Some(report), Some(cal)) = (q.max_drop.as_mut(), q.calibration.as_ref()) else {
+            return Ok(());
+        };
+        let mut keep: BTreeSet<String> = q.options.keep_float.clone();
+        for k in &report.kept_float {
+            for n in &k.nodes {
+                keep.remove(n);
+            }
+        }
+        let cost = |keep: &BTreeSet<String>| -> Result<Cost> {
+            let mut opts = q.options.clone();
+            opts.keep_float = keep.clone();
+            let variant = Quantised {
+                graph: quantize::requantize(g, cal, self.scheme(), &opts)?,
+                passes: q.passes.clone(),
+                options: opts,
+                accuracy: q.accuracy.clone(),
+                calibration: Some(cal.clone()),
+                legalisation: None,
+                separations: Vec::new(),
+                eval: None,
+                max_drop: None,
+                warnings: Vec::new(),
+            };
+            let out = self.emit(imp, variant, job, &mut trellis_passes::NoObserver)?;
+            let r = &out.target_report;
+            Ok(Cost {
+                model_bytes: r.model_bytes().map(|b| b as i64),
+                latency_ms: r.performance().map(|p| p.latency_ms),
+                off_accelerator_ops: r.off_accelerator_ops().map(|o| o as i64),
+            })
+        };
+        let before = cost(&keep)?;
+        let mut last = before.clone();
+        let mut layers = Vec::new();
+        for k in &report.kept_float {
+            keep.extend(k.nodes.iter().cloned());
+            let c = cost(&keep)?;
+            layers.push(c.minus(&last));
+            last = c;
+        }
+        for (k, c) in report.kept_float.iter_mut().zip(layers) {
+            k.cost = Some(c);
+        }
+        report.bundle = Some(crate::max_drop::BundleCost {
+            before,
+            after: last,
+        });
+        Ok(())
     }
 
     /// What decides [`Pipeline::quantise`]'s result besides the legalised graph and the
@@ -426,14 +564,15 @@ impl Pipeline {
     /// estimate, so `deploy` computes it once for them.
     pub fn quantise_key(&self, legal: &Legalised, job: &CompileJob) -> String {
         format!(
-            "{:?} {:?} {:?} {:?} {:?} {} {}",
+            "{:?} {:?} {:?} {:?} {:?} {} {} {:?}",
             self.scheme(),
             self.precision,
             self.target.numerics(&self.board, self.precision),
             legal.options,
             job.calibration.test,
             job.calibration.test_samples,
-            job.calibration.max_samples
+            job.calibration.max_samples,
+            (job.calibration.max_drop, &job.eval)
         )
     }
 
@@ -455,6 +594,9 @@ impl Pipeline {
             calibration,
             legalisation,
             separations,
+            eval,
+            max_drop,
+            warnings,
         } = q;
         // a model quantised by its own QONNX quantisers has the bit widths it has
         let precision = if self.precision.is_integer() && calibration.is_none() {
@@ -486,8 +628,40 @@ impl Pipeline {
         })?;
         let mut report = trellis_backends::target::fields_of(&common);
         report.extend(bundle.report.fields());
+        let mut text = bundle.report.render(&common);
+        if let Some(e) = eval {
+            text.push_str(&format!(
+                "\naccuracy: {}",
+                crate::eval::render(&json!({
+                    "model": common.model,
+                    "images": e["data"],
+                    "threshold": e["threshold"],
+                    "metrics": {"fp32": e["fp32"], scheme.name(): e[scheme.name()]},
+                    "drop": e["drop"],
+                }))
+            ));
+            report.insert("eval".into(), e);
+        }
+        if let Some(r) = max_drop {
+            text.push_str(&r.render());
+            report.insert(
+                "max_drop".into(),
+                serde_json::to_value(&r).map_err(|e| internal(format!("report: {e}")))?,
+            );
+        }
+        for w in &warnings {
+            text.push_str(&format!("\nwarning: {w}\n"));
+        }
+        if !warnings.is_empty() {
+            // after the target's own
+            let mut all = match report.remove("warnings") {
+                Some(Value::Array(a)) => a,
+                _ => Vec::new(),
+            };
+            all.extend(warnings.iter().map(|w| json!(w)));
+            report.insert("warnings".into(), Value::Array(all));
+        }
         let report = Value::Object(report);
-        let text = bundle.report.render(&common);
         let mut out: Vec<(String, Vec<u8>)> = bundle
             .artefacts
             .into_iter()
@@ -589,7 +763,8 @@ fn legalisation_cost(
     }))
 }
 
-/// The accuracy estimate of the integer simulation against FP32 on the test data.
+/// The accuracy estimate of the integer simulation against FP32 on the test data, and the
+/// layers with the lowest SQNR.
 #[allow(clippy::too_many_arguments)]
 fn estimate(
     g: &Graph,
@@ -601,7 +776,7 @@ fn estimate(
     calibration_samples: usize,
     auto: Option<trellis_passes::calibrate::auto::AutoReport>,
     progress: &dyn Progress,
-) -> Result<AccuracyEstimate> {
+) -> Result<(AccuracyEstimate, Vec<(String, f64)>)> {
     progress.start("estimating", src.count()?.min(samples));
     let (stats, n) = quantize::compare(
         g,
@@ -624,13 +799,17 @@ fn estimate(
             }
         })
         .collect();
-    Ok(AccuracyEstimate::Measured {
-        samples: n,
-        outputs,
-        method: qopts.method.name(),
-        calibration_samples,
-        auto,
-    })
+    let worst = quantize::worst_layers(&quantize::layer_sqnrs(g, scheme, &stats)?, 3);
+    Ok((
+        AccuracyEstimate::Measured {
+            samples: n,
+            outputs,
+            method: qopts.method.name(),
+            calibration_samples,
+            auto,
+        },
+        worst,
+    ))
 }
 
 /// Whether a graph holds its own quantisation: QONNX quantisers (`Quant`, `BipolarQuant`,

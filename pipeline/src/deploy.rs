@@ -96,6 +96,35 @@ pub struct Summary {
     pub boards: Vec<SummaryRow>,
     /// Calibration runs made for all the boards (one per distinct legalised graph).
     pub calibration_runs: usize,
+    /// Boards whose metric drops more than a point, and the command that fixes it.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
+}
+
+/// A warning per board whose headline metric on `--eval` drops more than
+/// [`quantize::MAX_QUIET_DROP`], naming `compile --max-drop` for it.
+fn drop_warnings(rows: &[SummaryRow], job: &DeployJob) -> Vec<String> {
+    let Some(dir) = &job.eval else {
+        return Vec::new();
+    };
+    rows.iter()
+        .filter_map(|r| {
+            let drop = r.drop.filter(|d| *d > quantize::MAX_QUIET_DROP)?;
+            Some(format!(
+                "{}: {} drops {:.1} points (more than {:.0}); `trellis compile {} --board {} --calib {} --eval {} --max-drop {:.2}` keeps the fewest layers in float that bring it within {:.0}",
+                r.board,
+                r.metric.unwrap_or("the metric"),
+                100.0 * drop,
+                100.0 * quantize::MAX_QUIET_DROP,
+                job.model.display(),
+                r.board,
+                job.calib.as_ref().map_or("DATA".to_string(), |c| c.display().to_string()),
+                dir.display(),
+                quantize::MAX_QUIET_DROP,
+                100.0 * quantize::MAX_QUIET_DROP,
+            ))
+        })
+        .collect()
 }
 
 /// One board's result.
@@ -150,6 +179,7 @@ fn prepare(pipeline: Pipeline, plan: &BoardPlan, job: &DeployJob, imp: &Imported
         calibration: plan.calibration.clone(),
         input_shapes: job.input_shapes.clone(),
         preprocess: job.preprocess.clone(),
+        eval: None,
     };
     Ok(Ready {
         pipeline,
@@ -365,10 +395,12 @@ pub fn deploy(job: &DeployJob, progress: &dyn Progress) -> Result<DeployOutcome>
         .enumerate()
         .map(|(i, b)| row(b, scores.as_ref().map(|s| (s, i))))
         .collect();
+    let warnings = drop_warnings(&rows, job);
     let summary = Summary {
         model: imp.files.onnx.display().to_string(),
         boards: rows,
         calibration_runs: groups.len(),
+        warnings,
     };
     let files = vec![
         ("summary.json".to_string(), quantize::pretty(&summary)?),
@@ -541,6 +573,9 @@ pub fn render_markdown(s: &Summary) -> String {
         out += "\nFPS: predicted by each board's performance model (book: Performance models); — where a board has no bundle or its profile gives no [target.perf].\n";
     } else {
         out += "\nFPS: predicted by each board's performance model from its profile (book: Performance models), batch 1.\n";
+    }
+    for w in &s.warnings {
+        out += &format!("\nwarning: {w}\n");
     }
     out
 }

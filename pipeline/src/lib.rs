@@ -11,6 +11,8 @@
 //! * [`quantize`]: calibrate and quantise for a scheme, compare a scheme's execution with
 //!   FP32 value by value, the quantisation report;
 //! * [`eval`]: labelled datasets and the accuracy of any numerics on them;
+//! * [`max_drop`]: accuracy-aware mixed precision, the fewest layers kept in float to meet
+//!   `--max-drop` on a labelled folder;
 //! * [`compile`]: [`compile::Pipeline`], one board's import → canonicalise → legalise →
 //!   calibrate → quantise → lower → emit, with a [`PassObserver`](trellis_passes::PassObserver)
 //!   seeing every pass;
@@ -30,6 +32,7 @@ pub mod deploy;
 pub mod dumps;
 pub mod eval;
 pub mod inspect;
+pub mod max_drop;
 pub mod model;
 pub mod npy;
 pub mod output;

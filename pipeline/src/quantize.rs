@@ -4,7 +4,7 @@
 
 use crate::data::{self, Source};
 use crate::dumps::Dumps;
-use crate::model::{self, ModelFiles};
+use crate::model;
 use crate::progress::Progress;
 use crate::{PipelineError, Result, bad, internal, plot};
 use serde_json::{Value, json};
@@ -35,6 +35,8 @@ pub struct CalibrationOptions {
     pub test_samples: usize,
     /// Calibration samples per "diffs" batch (the DPU's per-batch fix positions).
     pub calib_batch: usize,
+    /// `--max-drop`: the largest drop of the headline metric on `--eval` (a fraction).
+    pub max_drop: Option<f64>,
 }
 
 impl Default for CalibrationOptions {
@@ -47,6 +49,7 @@ impl Default for CalibrationOptions {
             test: None,
             test_samples: 8,
             calib_batch: trellis_passes::calibrate::DEFAULT_CALIB_BATCH,
+            max_drop: None,
         }
     }
 }
@@ -206,6 +209,46 @@ pub fn compare(
     Ok((stats, n))
 }
 
+/// One row of the per-layer comparison: node, op, the value reported, its SQNR.
+pub type LayerSqnr = (String, String, ValueId, Option<f64>);
+
+/// The SQNR of every node's output against FP32, in graph order, from [`compare`]'s
+/// statistics. A producer whose activation the target fuses holds the activation's
+/// result: its own FP32 value is not what it stores, so only the activation is reported.
+pub fn layer_sqnrs(
+    g: &Graph,
+    scheme: Scheme,
+    stats: &HashMap<ValueId, ErrStats>,
+) -> Result<Vec<LayerSqnr>> {
+    let mut layers = Vec::new();
+    for n in trellis_passes::order(g)? {
+        let node = g.node(n);
+        for &o in &node.outputs {
+            let fused = scheme.numerics().is_some()
+                && quantize::absorbs_activation(&node.op)
+                && matches!(&g.uses(o)[..], [(r, _)] if quantize::is_fusable_activation(&g.node(*r).op));
+            if fused {
+                continue;
+            }
+            if let Some(s) = stats.get(&o) {
+                layers.push((node.name.clone(), node.op.kind().to_string(), o, s.sqnr()));
+            }
+        }
+    }
+    Ok(layers)
+}
+
+/// The `n` layers with the lowest finite SQNR (ties: by name).
+pub fn worst_layers(layers: &[LayerSqnr], n: usize) -> Vec<(String, f64)> {
+    let mut worst: Vec<(String, f64)> = layers
+        .iter()
+        .filter_map(|l| l.3.filter(|d| d.is_finite()).map(|d| (l.0.clone(), d)))
+        .collect();
+    worst.sort_by(|x, y| x.1.total_cmp(&y.1).then(x.0.cmp(&y.0)));
+    worst.truncate(n);
+    worst
+}
+
 /// A graph quantised for a scheme, with the calibration behind it.
 pub struct Quantized {
     /// The annotated graph.
@@ -270,40 +313,9 @@ fn choose_observers(
     for (label, methods) in &configs {
         cal.choices = methods.clone();
         cal.precompute(Method::Auto, opts.percentile);
-        let mut qg = g.clone();
-        PassManager::new(scheme.passes(cal, opts.clone()))
-            .run(&mut qg, &mut trellis_passes::NoObserver)?;
-        let prepared = scheme.prepare(&qg);
-        let (mut ratio, mut n) = (0.0, 0usize);
-        for (inputs, want) in selection.iter().zip(&reference) {
-            let got = scheme
-                .execute(&prepared, &opts.keep_float, inputs, None)
-                .map_err(|source| PipelineError::Interp {
-                    what: format!("{} execution", scheme.name()),
-                    source,
-                })?;
-            for (a, b) in want.iter().zip(&got) {
-                if let (Some(a), Some(b)) = (a.as_f32(), b.as_f32()) {
-                    let mut e = ErrStats::default();
-                    e.add(a, b);
-                    ratio += if e.signal > 0.0 {
-                        e.noise / e.signal
-                    } else {
-                        e.noise
-                    };
-                    n += 1;
-                }
-            }
-        }
-        let mean = ratio / n.max(1) as f64;
-        sqnr_db.push((
-            label.clone(),
-            if mean > 0.0 {
-                -10.0 * mean.log10()
-            } else {
-                f64::INFINITY
-            },
-        ));
+        let qg = requantize(g, cal, scheme, opts)?;
+        let db = mean_output_sqnr(scheme, &qg, &opts.keep_float, &selection, &reference)?;
+        sqnr_db.push((label.clone(), db));
     }
     let best = sqnr_db
         .iter()
@@ -337,6 +349,58 @@ fn choose_observers(
         winner,
         sqnr_db,
         observers,
+    })
+}
+
+/// Runs the scheme's passes on a copy of `g` with the ranges `cal` holds (precomputed).
+pub fn requantize(
+    g: &Graph,
+    cal: &Calibration,
+    scheme: Scheme,
+    opts: &QuantizeOptions,
+) -> Result<Graph> {
+    let mut qg = g.clone();
+    PassManager::new(scheme.passes(cal, opts.clone()))
+        .run(&mut qg, &mut trellis_passes::NoObserver)?;
+    Ok(qg)
+}
+
+/// The mean over `samples` and outputs of the noise-to-signal ratio of `qg` run in the
+/// scheme's numerics against `reference` (the FP32 outputs), in dB of SQNR (∞: exact).
+pub fn mean_output_sqnr(
+    scheme: Scheme,
+    qg: &Graph,
+    keep_float: &BTreeSet<String>,
+    samples: &[Vec<Tensor>],
+    reference: &[Vec<Tensor>],
+) -> Result<f64> {
+    let prepared = scheme.prepare(qg);
+    let (mut ratio, mut n) = (0.0, 0usize);
+    for (inputs, want) in samples.iter().zip(reference) {
+        let got = scheme
+            .execute(&prepared, keep_float, inputs, None)
+            .map_err(|source| PipelineError::Interp {
+                what: format!("{} execution", scheme.name()),
+                source,
+            })?;
+        for (a, b) in want.iter().zip(&got) {
+            if let (Some(a), Some(b)) = (a.as_f32(), b.as_f32()) {
+                let mut e = ErrStats::default();
+                e.add(a, b);
+                ratio += if e.signal > 0.0 {
+                    e.noise / e.signal
+                } else {
+                    e.noise
+                };
+                n += 1;
+            }
+        }
+    }
+    let mean = ratio / n.max(1) as f64;
+    Ok(if mean > 0.0 {
+        -10.0 * mean.log10()
+    } else {
+        f64::INFINITY
     })
 }
 
@@ -562,8 +626,9 @@ pub fn quantize(
         PassManager::new(trellis_passes::legalize(scheme, &keep)),
         dumps,
     )?;
-    let qopts = job.calibration.resolve(&g, scheme.default_method())?;
-    let (method, keep_float) = (qopts.method, qopts.keep_float.clone());
+    let mut qopts = job.calibration.resolve(&g, scheme.default_method())?;
+    let budget = crate::max_drop::Budget::new(job.calibration.max_drop, job.eval.as_deref())?;
+    let method = qopts.method;
     let mut spec = match &job.preprocess {
         Some(p) => Some(data::read_spec(p)?),
         None => model::card_spec(files.card.as_ref())?,
@@ -580,9 +645,37 @@ pub fn quantize(
     let t0 = Instant::now();
     let max = job.calibration.max_samples;
     let q = calibrate_and_quantize(&g, &calib, max, scheme, &qopts, progress, dumps)?;
-    let (qg, cal, pass_name, separations, auto) =
+    let (mut qg, cal, pass_name, separations, auto) =
         (q.graph, q.calibration, q.passes[0], q.separations, q.auto);
     let calibration_seconds = t0.elapsed().as_secs_f64();
+
+    // The labelled folder, and `--max-drop`'s search on it.
+    let scorer = job
+        .eval
+        .as_deref()
+        .map(|dir| {
+            crate::max_drop::Scorer::open(files.card.as_ref(), spec.as_ref(), dir, &g, progress)
+        })
+        .transpose()?;
+    let mut evaluated = None;
+    let mut searched = None;
+    if let (Some(b), Some(sc)) = (&budget, &scorer) {
+        let samples = sensitivity_samples(&cal, &calib)?;
+        let search = crate::max_drop::Search {
+            graph: &g,
+            calibration: &cal,
+            scheme,
+            options: &qopts,
+            samples: &samples,
+        };
+        let out = search.run(qg, b, sc, progress)?;
+        (qg, qopts) = (out.graph, out.options);
+        evaluated = Some(out.metrics);
+        searched = Some(out.report);
+    } else if let Some(sc) = &scorer {
+        evaluated = Some(sc.score(&qg, scheme, &qopts.keep_float, progress)?);
+    }
+    let keep_float = qopts.keep_float.clone();
 
     // Report.
     let test_owned = job.calibration.test_source(&in_shape, spec.as_ref())?;
@@ -604,29 +697,8 @@ pub fn quantize(
             .collect(),
         None => Vec::new(),
     };
-    let mut layers = Vec::new();
-    for n in trellis_passes::order(&g)? {
-        let node = g.node(n);
-        for &o in &node.outputs {
-            // A producer whose activation the target fuses holds the activation's result:
-            // its own FP32 value is not what it stores, so only the activation is reported.
-            let fused = scheme.numerics().is_some()
-                && quantize::absorbs_activation(&node.op)
-                && matches!(&g.uses(o)[..], [(r, _)] if quantize::is_fusable_activation(&g.node(*r).op));
-            if fused {
-                continue;
-            }
-            if let Some(s) = stats.get(&o) {
-                layers.push((node.name.clone(), node.op.kind().to_string(), o, s.sqnr()));
-            }
-        }
-    }
-    let mut worst: Vec<&(String, String, ValueId, Option<f64>)> = layers
-        .iter()
-        .filter(|l| l.3.is_some_and(f64::is_finite))
-        .collect();
-    worst.sort_by(|x, y| x.3.partial_cmp(&y.3).unwrap().then(x.0.cmp(&y.0)));
-    worst.truncate(5);
+    let layers = layer_sqnrs(&g, scheme, &stats)?;
+    let worst = worst_layers(&layers, 5);
     let outputs: Vec<Value> = g
         .outputs()
         .iter()
@@ -661,7 +733,7 @@ pub fn quantize(
         "layers": layers.iter().map(|(node, op, v, db)| json!({
             "node": node, "op": op, "value": g.value(*v).name, "sqnr_db": db_json(*db),
         })).collect::<Vec<_>>(),
-        "worst_layers": worst.iter().map(|l| json!({"node": l.0, "sqnr_db": l.3})).collect::<Vec<_>>(),
+        "worst_layers": worst.iter().map(|(node, db)| json!({"node": node, "sqnr_db": db})).collect::<Vec<_>>(),
         "float_nodes": float_nodes,
         "keep_float": keep_float,
     });
@@ -672,19 +744,35 @@ pub fn quantize(
         report["separated_scales"] =
             serde_json::to_value(&separations).map_err(|e| internal(format!("report: {e}")))?;
     }
-    if let Some(dir) = &job.eval {
-        report["eval"] = eval_drop(
-            &files,
-            spec.as_ref(),
-            dir,
-            &g,
-            &qg,
-            scheme,
-            &keep_float,
-            progress,
-        )?;
-        if let Some(w) = drop_warning(&report) {
-            report["warnings"] = json!([w]);
+    if let (Some(sc), Some(m)) = (&scorer, &evaluated) {
+        report["eval"] = sc.section(scheme, m);
+        let mut warnings = Vec::new();
+        if let Some(r) = &searched {
+            report["max_drop"] =
+                serde_json::to_value(r).map_err(|e| internal(format!("report: {e}")))?;
+            if !r.met {
+                warnings.push(r.summary());
+            }
+        }
+        let quiet = budget
+            .as_ref()
+            .map_or(MAX_QUIET_DROP, |b| b.max_drop.max(MAX_QUIET_DROP));
+        let drop = sc.value(&sc.fp32)? - sc.value(m)?;
+        if searched.as_ref().is_none_or(|r| r.met)
+            && let Some(w) = drop_warning(DropContext {
+                metric: crate::max_drop::headline(&sc.fp32).1,
+                drop,
+                quiet,
+                data: report["eval"]["data"].as_str().unwrap_or(""),
+                worst: &worst,
+                named_observer: method != Method::Auto,
+                budget_flag: budget.is_none(),
+            })
+        {
+            warnings.push(w);
+        }
+        if !warnings.is_empty() {
+            report["warnings"] = json!(warnings);
         }
     }
 
@@ -710,7 +798,10 @@ pub fn quantize(
         &[],
     )
     .map_err(|e| internal(format!("plot: {e}")))?;
-    let text = render(&report);
+    let mut text = render(&report);
+    if let Some(r) = &searched {
+        text.push_str(&r.render());
+    }
     let mut out: Vec<(String, Vec<u8>)> = vec![
         ("model.onnx".into(), onnx_bytes),
         ("quantized.json".into(), pretty(&record)?),
@@ -746,116 +837,77 @@ pub fn quantize(
     })
 }
 
-/// `--eval`: the card's metrics in FP32 and in the scheme, and the drop.
-#[allow(clippy::too_many_arguments)]
-fn eval_drop(
-    files: &ModelFiles,
-    spec: Option<&trellis_perception::preprocess::PreprocessSpec>,
-    dir: &Path,
-    g: &Graph,
-    qg: &Graph,
-    scheme: Scheme,
-    keep_float: &BTreeSet<String>,
-    progress: &dyn Progress,
-) -> Result<Value> {
-    let card = files.card.as_ref().ok_or_else(|| {
-        bad("--eval needs the model card: pass the model folder (model.onnx + card.json)")
-    })?;
-    let spec =
-        spec.ok_or_else(|| bad("--eval needs a preprocessing spec (card or --preprocess)"))?;
-    let dataset = crate::eval::open_eval_dir(dir, card)?;
-    let threshold = crate::eval::default_threshold(card);
-    let names: Vec<String> = g
-        .outputs()
-        .iter()
-        .map(|&o| g.value(o).name.clone())
-        .collect();
-    let (fp, _) = crate::eval::evaluate(
-        card,
-        spec,
-        &dataset,
-        &names,
-        &|x| trellis_interp::run(g, &x).map_err(|e| bad(format!("FP32 run: {e}"))),
-        true,
-        Some(threshold),
-        "eval fp32",
-        progress,
-    )?;
-    let prepared = scheme.prepare(qg);
-    let weights = trellis_interp::quant::WeightCache::default();
-    let (qm, _) = crate::eval::evaluate(
-        card,
-        spec,
-        &dataset,
-        &names,
-        &|x| {
-            scheme
-                .execute_cached(&prepared, keep_float, &x, None, &weights)
-                .map_err(|source| PipelineError::Interp {
-                    what: format!("{} execution", scheme.name()),
-                    source,
-                })
-        },
-        true,
-        Some(threshold),
-        &format!("eval {}", scheme.name()),
-        progress,
-    )?;
-    let detector = fp.get("map50").is_some();
-    Ok(json!({
-        "data": dir.display().to_string(),
-        "threshold": if detector { json!(threshold) } else { Value::Null },
-        "fp32": fp,
-        scheme.name(): qm,
-        "drop": crate::eval::drops(&fp, &qm),
-    }))
-}
-
 /// Above this drop of the headline metric (mAP@0.5 or balanced accuracy), `--eval` warns.
 pub const MAX_QUIET_DROP: f64 = 0.01;
 
-/// The warning for a quantised model whose headline metric on `--eval` drops more than
-/// [`MAX_QUIET_DROP`]: by how much, the layers the scheme's numerics hurt most (lowest
+/// What a drop warning says: the metric, its drop and the layers behind it.
+pub struct DropContext<'a> {
+    /// The metric's name for people.
+    pub metric: &'a str,
+    /// Its drop against FP32 (a fraction).
+    pub drop: f64,
+    /// The largest drop that stays quiet.
+    pub quiet: f64,
+    /// The labelled folder.
+    pub data: &'a str,
+    /// The layers with the lowest SQNR against FP32, worst first.
+    pub worst: &'a [(String, f64)],
+    /// Whether an observer was named (then `--method auto` is a fix to offer).
+    pub named_observer: bool,
+    /// Whether to offer `--max-drop` (no budget was given).
+    pub budget_flag: bool,
+}
+
+/// The warning for a quantised model whose headline metric drops more than
+/// `quiet` below FP32: by how much, the layers the scheme's numerics hurt most (lowest
 /// SQNR against FP32), and the flags that address them.
-fn drop_warning(report: &Value) -> Option<String> {
-    let e = &report["eval"];
-    let (key, label) = if e["fp32"].get("map50").is_some() {
-        ("map50", "mAP@0.5")
-    } else {
-        ("balanced_accuracy", "balanced accuracy")
-    };
-    let drop = e["drop"][key].as_f64()?;
-    if drop <= MAX_QUIET_DROP {
+pub fn drop_warning(c: DropContext<'_>) -> Option<String> {
+    if c.drop <= c.quiet {
         return None;
     }
-    let worst: Vec<String> = report["worst_layers"]
-        .as_array()
-        .into_iter()
-        .flatten()
+    let worst: Vec<String> = c
+        .worst
+        .iter()
         .take(3)
-        .map(|l| {
-            format!(
-                "{} ({:.1} dB)",
-                l["node"].as_str().unwrap_or(""),
-                l["sqnr_db"].as_f64().unwrap_or(0.0)
-            )
-        })
+        .map(|(node, db)| format!("{node} ({db:.1} dB)"))
         .collect();
-    let first = report["worst_layers"][0]["node"].as_str().unwrap_or("NODE");
-    let mut fixes = vec![format!(
+    let first = c.worst.first().map_or("NODE", |w| w.0.as_str());
+    let mut fixes = Vec::new();
+    if c.budget_flag {
+        fixes.push(format!(
+            "`--max-drop {:.2} --eval {}` keeps the fewest layers in float that bring it within {:.0} point{}",
+            c.quiet,
+            c.data,
+            100.0 * c.quiet,
+            if c.quiet > 0.015 { "s" } else { "" }
+        ));
+    }
+    fixes.push(format!(
         "`--keep-float {first}` keeps the worst in float (on an accelerator it then runs on the CPU)"
-    )];
-    if report["method"] != "auto" {
+    ));
+    if c.named_observer {
         fixes.push("`--method auto` chooses the observer on held-out samples".into());
     }
     Some(format!(
-        "{label} drops {:.1} points on {} (more than {:.0}): the layers its numerics hurt most are {}; {}",
-        100.0 * drop,
-        e["data"].as_str().unwrap_or(""),
-        100.0 * MAX_QUIET_DROP,
+        "{} drops {:.1} points on {} (more than {:.0}): the layers its numerics hurt most are {}; {}",
+        c.metric,
+        100.0 * c.drop,
+        c.data,
+        100.0 * c.quiet,
         worst.join(", "),
         fixes.join("; ")
     ))
+}
+
+/// The samples `--max-drop` measures sensitivity on: the held-out calibration samples
+/// `auto` scores on, else the first calibration samples.
+pub fn sensitivity_samples(cal: &Calibration, calib: &Source) -> Result<Vec<Vec<Tensor>>> {
+    if !cal.selection.is_empty() {
+        return Ok(cal.selection.clone());
+    }
+    calib
+        .samples(calibrate::MAX_SELECTION)
+        .collect::<Result<Vec<_>>>()
 }
 
 /// A value as pretty JSON with a final newline.

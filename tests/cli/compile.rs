@@ -244,7 +244,10 @@ fn float_variants_agree_with_the_fp32_interpreter() {
 /// no flags, the RetinaNet's Edge TPU build (one bundle for both Coral boards: the same
 /// model bytes) keeps its FP32 mAP within 2 points under LiteRT, and so does the
 /// cpu-tflite build: `separate-scales` keeps each FPN level's scale (shared, the scores
-/// rounded away and the mAP was 0).
+/// rounded away and the mAP was 0). The SSD, more than a point below FP32 by default, is
+/// within a point under LiteRT when compiled with `--max-drop 0.01` for cpu-tflite, and
+/// within two (a detector's budget there) with `--max-drop 0.02` for the Edge TPU, whose
+/// mapping stays one segment.
 #[test]
 fn detector_map_under_litert_equals_the_prediction() {
     for (m, d) in [
@@ -305,10 +308,63 @@ fn detector_map_under_litert_equals_the_prediction() {
             "{m}: mAP predicted {} / LiteRT reference kernels {} / XNNPACK {}",
             p["map50"], g["map50"], a["metrics"]["external"]["map50"]
         );
-        if m != "tomato_retinanet" {
+        if m == "vineyard_yolov4tiny" {
             continue;
         }
         let fp32 = eval(&[])["metrics"]["fp32"]["map50"].as_f64().unwrap();
+        if m == "tomato_ssd_mobilenetv2" {
+            // 1.4 points lost by default: `--max-drop 0.01` keeps layers in float until the
+            // interpreter says the drop is within a point, and LiteRT agrees
+            let budget = base.join("max_drop");
+            let test32 = format!("models/data/{d}/test32");
+            compile(
+                &model,
+                &calib,
+                "cpu-tflite",
+                &budget,
+                &["--max-drop", "0.01", "--eval", &test32],
+            );
+            let r = common::json(&budget.join("report.json"));
+            let predicted = r["max_drop"]["after"].as_f64().unwrap();
+            assert!(r["max_drop"]["met"].as_bool().unwrap(), "{}", r["max_drop"]);
+            assert!(r["max_drop"]["drop_before"].as_f64().unwrap() > 0.01);
+            let lite = base.join("max_drop_litert");
+            litert(&budget, &[s(&inputs)], &lite);
+            let got = measured(&lite.join("ref"))["metrics"]["external"]["map50"]
+                .as_f64()
+                .unwrap();
+            eprintln!(
+                "{m} --max-drop 0.01: mAP predicted {predicted} / LiteRT {got} / FP32 {fp32}"
+            );
+            assert!(
+                fp32 - got <= 0.01,
+                "{m}: mAP {got} under LiteRT vs FP32 {fp32}"
+            );
+            // on the Edge TPU (2 points for a detector) the layers kept in float are a
+            // tail: one segment still
+            let coral = base.join("max_drop_coral");
+            compile(
+                &model,
+                &calib,
+                "coral-usb",
+                &coral,
+                &["--max-drop", "0.02", "--eval", &test32],
+            );
+            let r = common::json(&coral.join("report.json"));
+            assert!(r["max_drop"]["met"].as_bool().unwrap(), "{}", r["max_drop"]);
+            assert!(!r["max_drop"]["kept_float"].as_array().unwrap().is_empty());
+            assert_eq!(r["edgetpu"]["subgraphs"], 1, "{}", r["edgetpu"]);
+            let lite = base.join("max_drop_coral_litert");
+            litert(&coral, &[s(&inputs)], &lite);
+            let got = measured(&lite.join("ref"))["metrics"]["external"]["map50"]
+                .as_f64()
+                .unwrap();
+            assert!(
+                fp32 - got <= 0.02,
+                "{m} on coral-usb: mAP {got} under LiteRT vs FP32 {fp32}"
+            );
+            continue;
+        }
         let coral = base.join("coral");
         compile(&model, &calib, "coral-devboard", &coral, &[]);
         let usb = base.join("coral_usb");

@@ -289,6 +289,34 @@ fn the_comparison_reports_what_eval_and_the_bundles_say() {
         }
     }
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    // a board more than a point below FP32 gets a warning naming `compile --max-drop`
+    let warnings: Vec<&str> = summary["warnings"]
+        .as_array()
+        .map(|w| w.iter().map(|w| w.as_str().unwrap()).collect())
+        .unwrap_or_default();
+    for row in summary["boards"].as_array().unwrap() {
+        let board = row["board"].as_str().unwrap();
+        let warned: Vec<&&str> = warnings
+            .iter()
+            .filter(|w| w.starts_with(&format!("{board}: map50 drops")))
+            .collect();
+        if row["drop"].as_f64().unwrap() > 0.01 {
+            let [w] = warned[..] else {
+                panic!("{board}: one warning expected in {warnings:?}")
+            };
+            assert!(
+                w.contains(&format!("--board {board}")) && w.contains("--max-drop 0.01"),
+                "{w}"
+            );
+            assert!(md.contains(*w), "summary.md shows it");
+        } else {
+            assert!(warned.is_empty(), "{board}: {warned:?}");
+        }
+    }
+    assert!(
+        !warnings.is_empty(),
+        "the SSD loses more than a point somewhere: {summary}"
+    );
     let svg = std::fs::read_to_string(out.join("summary.svg")).unwrap();
     assert!(svg.starts_with("<svg"), "{svg}");
     assert!(

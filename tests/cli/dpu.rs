@@ -464,3 +464,85 @@ fn snapshots_of_fixture_artefacts() {
     let dump = std::fs::read_to_string(out.join("model_int.xmodel.txt")).unwrap();
     insta::assert_snapshot!("xmodel_retinanet_core_zcu104", dump);
 }
+
+/// `compile --eval` on a DPU board: the RG2C MobileNet's default build drops 3.1 points
+/// of balanced accuracy (one chunk of 32), which the report and the terminal warn about,
+/// naming the layers and `--max-drop`. With `--max-drop 0.02` the bundle is within budget,
+/// and what the layers kept in float cost is measured on the bundles themselves: the
+/// `before` of the search is the plain build's predicted latency, its `after` the
+/// bundle's own, the per-layer costs add up to the difference, and the layers kept in
+/// float are the partition's CPU operators.
+#[test]
+fn compile_with_max_drop_reports_what_the_float_layers_cost() {
+    let compile = |name: &str, extra: &[&str]| -> (String, serde_json::Value) {
+        let out = out_dir(name);
+        let mut args = vec![
+            "compile",
+            "models/rg2c_mobilenetv1",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--board",
+            "zcu104",
+            "--method",
+            "diffs",
+            "--test-samples",
+            "1",
+            "--eval",
+            "models/data/rg2c/test32",
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        let o = trellis(&args);
+        let stdout = ok(&o);
+        (
+            stdout + &String::from_utf8_lossy(&o.stderr),
+            json(&out.join("report.json")),
+        )
+    };
+    let (text, plain) = compile("max_drop_plain", &[]);
+    let drop = plain["eval"]["drop"]["balanced_accuracy"].as_f64().unwrap();
+    assert!(drop > 0.02, "{}", plain["eval"]);
+    let warning = plain["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|w| w.as_str())
+        .find(|w| w.contains("balanced accuracy drops"))
+        .unwrap_or_else(|| panic!("no drop warning in {}", plain["warnings"]))
+        .to_string();
+    assert!(warning.contains("--max-drop 0.01 --eval"), "{warning}");
+    assert!(text.contains(&warning), "the terminal shows it: {text}");
+
+    let (_, r) = compile("max_drop", &["--max-drop", "0.02"]);
+    let m = &r["max_drop"];
+    assert!(m["met"].as_bool().unwrap(), "{m}");
+    assert!(r["eval"]["drop"]["balanced_accuracy"].as_f64().unwrap() <= 0.02);
+    let lat = |v: &serde_json::Value| v["latency_ms"].as_f64().unwrap();
+    let (before, after) = (&m["bundle"]["before"], &m["bundle"]["after"]);
+    assert_eq!(lat(before), lat(&plain["performance"]));
+    assert_eq!(lat(after), lat(&r["performance"]));
+    let per_layer: f64 = m["kept_float"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| lat(&k["cost"]))
+        .sum();
+    assert!((per_layer - (lat(after) - lat(before))).abs() < 1e-9, "{m}");
+    let cpu: Vec<&str> = r["partition"]["cpu_ops"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| o["op"].as_str().unwrap())
+        .collect();
+    for k in m["kept_float"].as_array().unwrap() {
+        assert!(
+            cpu.contains(&k["node"].as_str().unwrap()),
+            "{k} not in {cpu:?}"
+        );
+    }
+    assert_eq!(
+        after["off_accelerator_ops"].as_u64().unwrap(),
+        cpu.len() as u64
+    );
+}

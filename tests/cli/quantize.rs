@@ -1127,3 +1127,135 @@ fn qdq_export_runs_in_onnxruntime_as_the_simulation_predicts() {
         }
     }
 }
+
+/// `--max-drop`: the DPU's power-of-two scheme costs the RG2C MobileNet one chunk of the
+/// 32 test chunks (3.1 points of balanced accuracy) with its own observer. Within a
+/// 2-point budget the search keeps layers in float until the drop measured on the test
+/// split is within it; the result is exactly what `--keep-float` on those nodes gives (the
+/// folder's files byte for byte), `trellis eval` of the folder (which reads the kept nodes
+/// from quantized.json) measures the value the report claims, and a budget the default
+/// already meets changes nothing and measures no sensitivity.
+#[test]
+fn max_drop_keeps_layers_in_float_until_the_budget_holds() {
+    let run = |name: &str, extra: &[&str]| -> (PathBuf, serde_json::Value) {
+        let out = out_dir(name);
+        let mut args = vec![
+            "quantize",
+            "models/rg2c_mobilenetv1",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "dpu",
+            "--method",
+            "diffs",
+            "--test-samples",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        ok(&trellis(&args));
+        let r = json(&out.join("report.json"));
+        (out, r)
+    };
+    let eval = ["--eval", "models/data/rg2c/test32"];
+    let (out, r) = run("max_drop", &[&eval[..], &["--max-drop", "0.02"]].concat());
+    let m = &r["max_drop"];
+    let f = |k: &str| m[k].as_f64().unwrap();
+    assert!(f("drop_before") > 0.02, "{m}");
+    assert!(
+        m["met"].as_bool().unwrap() && f("drop_after") <= 0.02,
+        "{m}"
+    );
+    assert_eq!(
+        r["eval"]["drop"]["balanced_accuracy"].as_f64().unwrap(),
+        f("drop_after")
+    );
+    let kept = m["kept_float"].as_array().unwrap();
+    assert!(!kept.is_empty() && kept.len() <= 8, "{m}");
+    assert!(r.get("warnings").is_none(), "{}", r["warnings"]);
+    let gains: Vec<f64> = m["sensitivity"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["gain_db"].as_f64().unwrap())
+        .collect();
+    assert!(gains.windows(2).all(|w| w[0] >= w[1]), "{gains:?}");
+    let nodes: Vec<&str> = kept
+        .iter()
+        .flat_map(|k| k["nodes"].as_array().unwrap())
+        .map(|n| n.as_str().unwrap())
+        .collect();
+    let record = json(&out.join("quantized.json"));
+    for n in &nodes {
+        assert!(
+            record["keep_float"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|k| k == n),
+            "{n}"
+        );
+    }
+
+    // the same as naming the nodes
+    let flags: Vec<&str> = nodes.iter().flat_map(|n| ["--keep-float", n]).collect();
+    let (by_name, _) = run("max_drop_by_name", &flags);
+    assert_same_files(
+        &out,
+        &by_name,
+        &["quantized.json", "quantized.txt", "calibration.json"],
+    );
+
+    // `eval` of the folder measures what the report says
+    let measured: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+        "eval",
+        out.to_str().unwrap(),
+        "--images",
+        "models/data/rg2c/test32",
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(
+        measured["metrics"]["dpu"]["balanced_accuracy"]
+            .as_f64()
+            .unwrap(),
+        f("after")
+    );
+
+    // a budget the default meets: nothing kept, nothing measured
+    let (loose, r) = run(
+        "max_drop_loose",
+        &[&eval[..], &["--max-drop", "0.05"]].concat(),
+    );
+    let (plain, _) = run("max_drop_plain", &eval);
+    assert_eq!(r["max_drop"]["kept_float"], serde_json::json!([]));
+    assert_eq!(r["max_drop"]["evaluations"], 1);
+    assert_eq!(r["max_drop"]["sensitivity"], serde_json::json!([]));
+    assert_same_files(&loose, &plain, &["quantized.json", "quantized.txt"]);
+
+    // bad budgets
+    for (args, needle) in [
+        (vec!["--max-drop", "0.02"], "--max-drop needs --eval DIR"),
+        (
+            [&eval[..], &["--max-drop", "2"]].concat(),
+            "--max-drop is a fraction",
+        ),
+    ] {
+        let out = out_dir("max_drop_bad");
+        let _ = std::fs::remove_dir_all(&out);
+        let mut a = vec![
+            "quantize",
+            "models/rg2c_mobilenetv1",
+            "--calib",
+            "models/data/rg2c/calib",
+            "--scheme",
+            "dpu",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        a.extend(args);
+        assert_bad_input(&trellis(&a), needle);
+        assert!(!out.exists(), "no output after a refused run");
+    }
+}

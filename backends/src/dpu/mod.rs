@@ -243,7 +243,10 @@ impl Target for DpuTarget {
         for &n in &order {
             let node = g.node(n);
             if input.quantize.keep_float.contains(&node.name) {
-                cpu.insert(node.name.clone(), "kept in float (--keep-float)".into());
+                cpu.insert(
+                    node.name.clone(),
+                    "kept in float (--keep-float, --max-drop)".into(),
+                );
             } else if node.outputs.iter().all(|&o| g.value(o).quant.is_none()) {
                 cpu.insert(
                     node.name.clone(),
