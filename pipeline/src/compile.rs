@@ -7,7 +7,7 @@
 
 use crate::data::{self, Source};
 use crate::dumps::Dumps;
-use crate::max_drop::{Budget, Cost, MaxDropReport, Scorer, Search};
+use crate::max_drop::{Budget, Cost, MaxDropReport, Scorer};
 use crate::model::{self, ModelFiles};
 use crate::progress::Progress;
 use crate::quantize::{self, CalibrationOptions};
@@ -129,8 +129,9 @@ pub struct Quantised {
     pub legalisation: Option<trellis_backends::target::LegalisationCost>,
     /// The concatenations `separate-scales` found (separated or only reported).
     pub separations: Vec<Separation>,
-    /// `--eval`: the metrics in FP32 and in the board's numerics, and the drop.
-    pub eval: Option<Value>,
+    /// `--eval`: the label of the board's numerics, and the metrics in FP32 and in them
+    /// with the drop.
+    pub eval: Option<(&'static str, Value)>,
     /// What `--max-drop` did.
     pub max_drop: Option<MaxDropReport>,
     /// Warnings for the report and the terminal (an accuracy drop above a point).
@@ -361,6 +362,18 @@ impl Pipeline {
         } = legal;
         let numerics = self.target.numerics(&self.board, self.precision);
         let budget = Budget::new(job.calibration.max_drop, job.eval.as_deref())?;
+        if budget.is_some() && stats.is_none() {
+            return Err(bad(format!(
+                "--max-drop keeps layers in float to meet a calibrated integer precision's budget; {} on {} {}",
+                self.precision,
+                self.board.name,
+                if self.precision.is_integer() {
+                    "is quantised by the model's own quantisers (nothing is calibrated)"
+                } else {
+                    "keeps float arithmetic (use --eval alone to score it)"
+                }
+            )));
+        }
         let mut separations = Vec::new();
         let (mut eval, mut max_drop, mut warnings) = (None, None, Vec::new());
         let (graph, accuracy, calibration, legalisation) = match stats {
@@ -383,21 +396,20 @@ impl Pipeline {
                     })
                     .transpose()?;
                 let mut metrics = None;
-                if let (Some(b), Some(sc)) = (&budget, &scorer) {
-                    let samples = quantize::sensitivity_samples(&q.calibration, &calib)?;
-                    let search = Search {
-                        graph: &g,
-                        calibration: &q.calibration,
+                if let Some(sc) = &scorer {
+                    let m;
+                    (qgraph, qopts, m, max_drop) = crate::max_drop::score_or_search(
+                        &g,
+                        &q.calibration,
+                        &calib,
                         scheme,
-                        options: &qopts,
-                        samples: &samples,
-                    };
-                    let out = search.run(qgraph, b, sc, progress)?;
-                    (qgraph, qopts) = (out.graph, out.options);
-                    metrics = Some(out.metrics);
-                    max_drop = Some(out.report);
-                } else if let Some(sc) = &scorer {
-                    metrics = Some(sc.score(&qgraph, scheme, &qopts.keep_float, progress)?);
+                        qopts,
+                        qgraph,
+                        budget.as_ref(),
+                        sc,
+                        progress,
+                    )?;
+                    metrics = Some(m);
                 }
                 let in_shape = g.value(g.inputs()[0]).ty.shape.clone();
                 let test = job.calibration.test_source(&in_shape, imp.spec.as_ref())?;
@@ -419,7 +431,7 @@ impl Pipeline {
                     progress,
                 )?;
                 if let (Some(sc), Some(m)) = (&scorer, &metrics) {
-                    let section = sc.section(scheme, m);
+                    let section = sc.section(scheme.name(), m);
                     if let Some(r) = &max_drop
                         && !r.met
                     {
@@ -437,7 +449,7 @@ impl Pipeline {
                     }) {
                         warnings.push(w);
                     }
-                    eval = Some(section);
+                    eval = Some((scheme.name(), section));
                 }
                 (qgraph, acc, Some(q.calibration), legalisation)
             }
@@ -461,6 +473,30 @@ impl Pipeline {
                 (g.clone(), AccuracyEstimate::Float { note }, None, None)
             }
         };
+        if let (None, Some(dir)) = (&eval, &job.eval) {
+            // a float precision, or a model quantised by its own quantisers: scored in the
+            // numerics that predict the board
+            let sc = Scorer::open(
+                imp.files.card.as_ref(),
+                imp.spec.as_ref(),
+                dir,
+                &g,
+                progress,
+            )?;
+            let m = sc.score_in(&graph, numerics, &qopts.keep_float, progress)?;
+            let drop = sc.value(&sc.fp32)? - sc.value(&m)?;
+            if drop > quantize::MAX_QUIET_DROP {
+                warnings.push(format!(
+                    "{} drops {:.1} points on {} in {} (more than {:.0})",
+                    crate::max_drop::headline(&sc.fp32).1,
+                    100.0 * drop,
+                    dir.display(),
+                    numerics.label(),
+                    100.0 * quantize::MAX_QUIET_DROP
+                ));
+            }
+            eval = Some((numerics.label(), sc.section(numerics.label(), &m)));
+        }
         if let AccuracyEstimate::Measured { outputs, .. } = &accuracy {
             for o in outputs {
                 log::info!(
@@ -629,14 +665,14 @@ impl Pipeline {
         let mut report = trellis_backends::target::fields_of(&common);
         report.extend(bundle.report.fields());
         let mut text = bundle.report.render(&common);
-        if let Some(e) = eval {
+        if let Some((label, e)) = eval {
             text.push_str(&format!(
                 "\naccuracy: {}",
                 crate::eval::render(&json!({
                     "model": common.model,
                     "images": e["data"],
                     "threshold": e["threshold"],
-                    "metrics": {"fp32": e["fp32"], scheme.name(): e[scheme.name()]},
+                    "metrics": {"fp32": e["fp32"], label: e[label]},
                     "drop": e["drop"],
                 }))
             ));

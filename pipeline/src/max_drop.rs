@@ -147,14 +147,25 @@ impl<'a> Scorer<'a> {
         keep_float: &BTreeSet<String>,
         progress: &dyn Progress,
     ) -> Result<Value> {
+        self.score_in(qg, Numerics::Quantized(scheme), keep_float, progress)
+    }
+
+    /// The metrics of `graph` in any numerics (a float precision's, a scheme's).
+    pub fn score_in(
+        &self,
+        graph: &Graph,
+        numerics: Numerics,
+        keep_float: &BTreeSet<String>,
+        progress: &dyn Progress,
+    ) -> Result<Value> {
         eval::score(
             self.card,
             self.spec,
             &self.data,
-            qg,
-            Numerics::Quantized(scheme),
+            graph,
+            numerics,
             keep_float,
-            scheme.name(),
+            numerics.label(),
             progress,
         )
     }
@@ -167,15 +178,15 @@ impl<'a> Scorer<'a> {
             .ok_or_else(|| internal(format!("no {key} in the metrics")))
     }
 
-    /// The `eval` section of a report: the data, the threshold, FP32's and the scheme's
-    /// metrics and every metric's drop.
-    pub fn section(&self, scheme: Scheme, metrics: &Value) -> Value {
+    /// The `eval` section of a report: the data, the threshold, FP32's metrics and those
+    /// of the numerics named `label` (a scheme's name, `fp16`), and every metric's drop.
+    pub fn section(&self, label: &str, metrics: &Value) -> Value {
         let detector = self.fp32.get("map50").is_some();
         serde_json::json!({
             "data": self.dir.display().to_string(),
             "threshold": if detector { serde_json::json!(eval::default_threshold(self.card)) } else { Value::Null },
             "fp32": self.fp32,
-            scheme.name(): metrics,
+            label: metrics,
             "drop": eval::drops(&self.fp32, metrics),
         })
     }
@@ -313,6 +324,38 @@ pub struct Outcome {
     pub metrics: Value,
     /// What the search did.
     pub report: MaxDropReport,
+}
+
+/// `--eval` and `--max-drop` on a quantised graph `qg` (quantised from `g` with `cal` and
+/// `opts`): with a budget, the search (sensitivity measured on the held-out calibration
+/// samples, else the first of `calib`), which may keep layers in float; without one, the
+/// score. Returns the graph and options to build, the metrics, and the search's report.
+#[allow(clippy::too_many_arguments)]
+pub fn score_or_search(
+    g: &Graph,
+    cal: &Calibration,
+    calib: &crate::data::Source,
+    scheme: Scheme,
+    opts: QuantizeOptions,
+    qg: Graph,
+    budget: Option<&Budget>,
+    scorer: &Scorer<'_>,
+    progress: &dyn Progress,
+) -> Result<(Graph, QuantizeOptions, Value, Option<MaxDropReport>)> {
+    let Some(b) = budget else {
+        let m = scorer.score(&qg, scheme, &opts.keep_float, progress)?;
+        return Ok((qg, opts, m, None));
+    };
+    let samples = quantize::sensitivity_samples(cal, calib)?;
+    let search = Search {
+        graph: g,
+        calibration: cal,
+        scheme,
+        options: &opts,
+        samples: &samples,
+    };
+    let out = search.run(qg, b, scorer, progress)?;
+    Ok((out.graph, out.options, out.metrics, Some(out.report)))
 }
 
 impl Search<'_> {

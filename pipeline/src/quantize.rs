@@ -659,21 +659,20 @@ pub fn quantize(
         .transpose()?;
     let mut evaluated = None;
     let mut searched = None;
-    if let (Some(b), Some(sc)) = (&budget, &scorer) {
-        let samples = sensitivity_samples(&cal, &calib)?;
-        let search = crate::max_drop::Search {
-            graph: &g,
-            calibration: &cal,
+    if let Some(sc) = &scorer {
+        let m;
+        (qg, qopts, m, searched) = crate::max_drop::score_or_search(
+            &g,
+            &cal,
+            &calib,
             scheme,
-            options: &qopts,
-            samples: &samples,
-        };
-        let out = search.run(qg, b, sc, progress)?;
-        (qg, qopts) = (out.graph, out.options);
-        evaluated = Some(out.metrics);
-        searched = Some(out.report);
-    } else if let Some(sc) = &scorer {
-        evaluated = Some(sc.score(&qg, scheme, &qopts.keep_float, progress)?);
+            qopts,
+            qg,
+            budget.as_ref(),
+            sc,
+            progress,
+        )?;
+        evaluated = Some(m);
     }
     let keep_float = qopts.keep_float.clone();
 
@@ -745,7 +744,7 @@ pub fn quantize(
             serde_json::to_value(&separations).map_err(|e| internal(format!("report: {e}")))?;
     }
     if let (Some(sc), Some(m)) = (&scorer, &evaluated) {
-        report["eval"] = sc.section(scheme, m);
+        report["eval"] = sc.section(scheme.name(), m);
         let mut warnings = Vec::new();
         if let Some(r) = &searched {
             report["max_drop"] =

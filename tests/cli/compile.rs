@@ -699,6 +699,39 @@ fn bad_input_is_refused_with_exit_2() {
         ]),
         "--io int8",
     );
+    // a budget needs a labelled folder, and a calibrated integer precision to meet it with
+    assert_bad_input(
+        &trellis(&[
+            "compile",
+            m,
+            "--board",
+            "cpu-tflite",
+            "--calib",
+            x,
+            "--max-drop",
+            "0.01",
+            "--out",
+            o,
+        ]),
+        "--max-drop needs --eval DIR",
+    );
+    assert_bad_input(
+        &trellis(&[
+            "compile",
+            "models/rg2c_mobilenetv1",
+            "--board",
+            "jetson-tx2",
+            "--precision",
+            "fp16",
+            "--eval",
+            "models/data/rg2c/test32",
+            "--max-drop",
+            "0.01",
+            "--out",
+            o,
+        ]),
+        "fp16 on jetson-tx2 keeps float arithmetic",
+    );
     assert!(!out.exists(), "a failed compile left {}", out.display());
     // Malformed .tflite files.
     let junk = out_dir("junk");

@@ -765,3 +765,43 @@ fn eval_in_float16() {
     );
     eprintln!("tomato SSD mAP@0.5: FP32 {fp32}, float16 {fp16}");
 }
+
+/// `compile --eval` for a float precision scores the numerics that predict the board
+/// (float16 storage for a TensorRT fp16 engine): the report's figures are what `trellis
+/// eval --precision fp16` measures on the same folder.
+#[test]
+fn compile_eval_of_an_fp16_engine_is_what_eval_measures() {
+    let out = out_dir("fp16_eval");
+    let data = "models/data/rg2c/test32";
+    ok(&trellis(&[
+        "compile",
+        "models/rg2c_mobilenetv1",
+        "--board",
+        "jetson-tx2",
+        "--precision",
+        "fp16",
+        "--eval",
+        data,
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let r = json(&out.join("report.json"));
+    let measured: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
+        "eval",
+        "models/rg2c_mobilenetv1",
+        "--images",
+        data,
+        "--precision",
+        "fp16",
+        "--json",
+    ])))
+    .unwrap();
+    for k in ["accuracy", "balanced_accuracy", "macro_f1"] {
+        assert_eq!(r["eval"]["fp16"][k], measured["metrics"]["fp16"][k], "{k}");
+    }
+    assert!(
+        r["eval"]["drop"]["balanced_accuracy"].is_number(),
+        "{}",
+        r["eval"]
+    );
+}
