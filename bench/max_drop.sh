@@ -24,8 +24,8 @@ import json, sys
 m, s, path = sys.argv[1:]
 r = json.load(open(path))["max_drop"]
 kept = ", ".join(f"`{k['node'].rsplit('/', 1)[0]}` ({len(k['nodes'])})" for k in r["kept_float"]) or "none"
-print(f"| {m} | {s} | {100 * r['budget']:.0f} | {r['fp32']:.3f} | {r['before']:.3f} | {100 * r['drop_before']:+.1f} | "
-      f"{r['after']:.3f} | {100 * r['drop_after']:+.1f} | {kept} | {r['evaluations']} | {r['seconds']:.1f} |")
+print(f"| {m} | {s} | {100 * r['budget']:.0f} | {r['fp32']:.3f} | {r['before']:.3f} | {100 * r['drop_before']:+.2f} | "
+      f"{r['after']:.3f} | {100 * r['drop_after']:+.2f} | {kept} | {r['evaluations']} | {r['seconds']:.1f} |")
 PY
         done
     done
@@ -47,7 +47,7 @@ r = json.load(open(path))["max_drop"]
 b = r.get("bundle") or {"before": {}, "after": {}}
 def f(v, fmt):
     return "-" if v is None else format(v, fmt)
-head = f"| {m} | {board} | {100 * r['budget']:.1f} | {100 * r['drop_before']:+.1f} → {100 * r['drop_after']:+.1f} |"
+head = f"| {m} | {board} | {100 * r['budget']:.1f} | {100 * r['drop_before']:+.2f} → {100 * r['drop_after']:+.2f} |"
 for k in r["kept_float"]:
     c = k["cost"]
     print(f"{head} `{k['node']}` | {len(k['nodes'])} | {f(c['model_bytes'], '+d')} | {f(c['latency_ms'], '+.2f')} | {f(c['off_accelerator_ops'], '+d')} |")

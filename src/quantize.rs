@@ -42,9 +42,10 @@ pub(crate) struct CalibrationArgs {
     pub calib_batch: usize,
     /// Keep the fewest layers in float that bring the drop of the headline metric
     /// (mAP@0.5, or balanced accuracy) on --eval within D of FP32, as a fraction (0.01 is
-    /// one point): layers ranked by sensitivity (output SQNR with each alone in float), added
-    /// until the budget holds (at most 8), then pruned. On the Edge TPU a layer takes the ops
-    /// after it along, so the segment stays one. Needs --eval.
+    /// one point): layers ranked by sensitivity (output SQNR with each alone in float); each
+    /// step adds the best of the next four by the metric, until the budget holds (at most 8
+    /// steps), then the set is pruned. On the Edge TPU a layer takes the ops after it along,
+    /// so the segment stays one. Needs --eval.
     #[arg(long, value_name = "D")]
     pub max_drop: Option<f64>,
 }

@@ -13,8 +13,9 @@
 //!    op it cannot run), so a candidate there is a *tail*, and candidates are ranked by gain
 //!    per node moved to the CPU: the cheapest tails first, the segment stays one; tails
 //!    holding more than a quarter of the weighted layers are not tried;
-//! 3. greedy: the layers are added in that order, each addition scored on `DIR`, until the
-//!    drop is within budget (at most [`MAX_LAYERS`] additions);
+//! 3. greedy: each step scores the next [`LOOKAHEAD`] layers of that order on `DIR` and
+//!    adds the one that leaves the smallest drop (the first within budget ends the search),
+//!    until the drop is within budget (at most [`MAX_LAYERS`] additions);
 //! 4. pruning: each layer chosen before the last is removed again where the budget still
 //!    holds without it, so the set is as small as the order allows.
 //!
@@ -45,6 +46,12 @@ pub const MAX_LAYERS: usize = 8;
 /// a longer one would leave most of the model to the CPU, which is not what a board with
 /// an accelerator is for (`--keep-float` still forces one).
 const MAX_TAIL_SHARE: usize = 4;
+
+/// Each greedy step scores this many of the next candidates (in sensitivity order) on the
+/// labelled folder and keeps the one that helps the metric most: the metric on a test
+/// split is noisy, and the layer with the best output SQNR is not always the one the
+/// metric needs.
+const LOOKAHEAD: usize = 4;
 
 /// A candidate whose float version gains less than this (dB of output SQNR) is not tried.
 const MIN_GAIN_DB: f64 = 0.05;
@@ -540,37 +547,59 @@ impl Search<'_> {
             .map(|r| r.0.clone())
             .collect();
 
-        // Greedy, then pruning.
+        // Greedy (each step the best of the next few by the metric itself), then pruning.
+        let pool: Vec<&(Sensitivity, BTreeSet<String>)> = ranked
+            .iter()
+            .filter(|r| r.0.gain_db >= MIN_GAIN_DB)
+            .collect();
+        let mut used = vec![false; pool.len()];
         let mut chosen: Vec<(KeptLayer, BTreeSet<String>)> = Vec::new();
         let mut best: Option<(f64, Graph, QuantizeOptions, Value, usize)> = None;
-        for (s, group) in ranked.iter().filter(|r| r.0.gain_db >= MIN_GAIN_DB) {
-            if chosen.len() == MAX_LAYERS {
+        while chosen.len() < MAX_LAYERS {
+            let kept: BTreeSet<String> = keep0
+                .iter()
+                .cloned()
+                .chain(chosen.iter().flat_map(|c| c.1.clone()))
+                .collect();
+            // the next candidates in sensitivity order that add a node
+            let next: Vec<usize> = (0..pool.len())
+                .filter(|&i| !used[i] && !pool[i].1.is_subset(&kept))
+                .take(LOOKAHEAD)
+                .collect();
+            if next.is_empty() {
                 break;
             }
-            let kept: BTreeSet<String> = chosen.iter().flat_map(|c| c.1.clone()).collect();
-            if group.is_subset(&kept.union(&keep0).cloned().collect()) {
-                continue;
+            let mut step: Option<(f64, usize, Graph, QuantizeOptions, Value)> = None;
+            for &i in &next {
+                let (s, group) = pool[i];
+                let keep: BTreeSet<String> = kept.union(group).cloned().collect();
+                let (qg, opts) = self.requantize(&keep)?;
+                let m = scorer.score(&qg, self.scheme, &keep, progress)?;
+                report.evaluations += 1;
+                let drop = fp32 - scorer.value(&m)?;
+                log::info!(
+                    "--max-drop: {} in float ({} nodes, +{:.2} dB): drop {:.1} points",
+                    s.node,
+                    group.len(),
+                    s.gain_db,
+                    100.0 * drop
+                );
+                if step.as_ref().is_none_or(|b| drop < b.0) {
+                    step = Some((drop, i, qg, opts, m));
+                }
+                if drop <= budget.max_drop {
+                    break;
+                }
             }
-            let keep: BTreeSet<String> = keep0.union(&kept).chain(group).cloned().collect();
-            let (qg, opts) = self.requantize(&keep)?;
-            let m = scorer.score(&qg, self.scheme, &keep, progress)?;
-            report.evaluations += 1;
-            let drop = fp32 - scorer.value(&m)?;
-            log::info!(
-                "--max-drop: {} in float ({} nodes, +{:.2} dB): drop {:.1} points",
-                s.node,
-                group.len(),
-                s.gain_db,
-                100.0 * drop
-            );
+            let Some((drop, i, qg, opts, m)) = step else {
+                break;
+            };
+            used[i] = true;
+            let (s, group) = pool[i];
             chosen.push((
                 KeptLayer {
                     node: s.node.clone(),
-                    nodes: group
-                        .iter()
-                        .filter(|n| !kept.contains(*n))
-                        .cloned()
-                        .collect(),
+                    nodes: group.difference(&kept).cloned().collect(),
                     gain_db: s.gain_db,
                     drop_when_added: drop,
                     float_weight_bytes: float_weight_bytes(self.graph, group, self.scheme),
