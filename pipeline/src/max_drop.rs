@@ -297,7 +297,8 @@ pub struct MaxDropReport {
     /// Mean output SQNR of the default quantisation on the sensitivity samples.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub baseline_output_sqnr_db: Option<f64>,
-    /// The most sensitive layers, best gain per node first.
+    /// The most sensitive layers, in the order the search tries them (by gain; on the Edge
+    /// TPU by gain per node moved to the CPU).
     pub sensitivity: Vec<Sensitivity>,
     /// Layers whose sensitivity was measured.
     pub candidates: usize,

@@ -24,6 +24,7 @@ a JSON line {"ops": N, "types": {...}, "outputs": [...]}.
 
 import json
 import os
+import shutil
 import sys
 import tempfile
 
@@ -40,7 +41,13 @@ def load_schema():
     if rc != 0:
         sys.exit(f"protoc failed on xir_graph_v2.proto ({rc})")
     sys.path.insert(0, out)
-    import xir_graph_v2_pb2  # noqa: E402
+    try:
+        import xir_graph_v2_pb2  # noqa: E402
+    finally:
+        # the module is loaded; its generated file is no longer needed (one run per test
+        # used to leave a folder in /tmp)
+        sys.path.remove(out)
+        shutil.rmtree(out, ignore_errors=True)
 
     return xir_graph_v2_pb2
 
