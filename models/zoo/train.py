@@ -187,7 +187,7 @@ def train_retinanet(a):
         losses = m(list(imgs), list(targets))
         return losses["classification"] + losses["bbox_regression"]
 
-    train_loop(model, loader(Detections(train, augment=True), 8, True), a.epochs or 30, 3e-3, step, print)
+    train_loop(model, loader(Detections(train, augment=True), 8, True), a.epochs or 60, 3e-3, step, print)
     model.eval()
     name = "tomato_retinanet"
     out = os.path.join(ROOT, name)
