@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # `--max-drop` on the zoo, for the book: every model under each 8-bit scheme with the
 # issue's budget (1 point; 2 for the DPU's power-of-two scheme), quantised on the committed
-# calibration tiles and measured on the committed test split; then the two models whose
-# default misses its budget compiled for a board (what the kept layers cost the bundle),
-# the SSD on the Edge TPU (a tail kept in float), and onnxruntime's qdq_loss_debug
-# beside the SSD's sensitivity ranking. Writes book/src/max_drop_results.md.
+# calibration tiles and measured on the committed test split; then the models whose
+# default misses its budget there compiled for a board of that scheme (what the kept layers
+# cost the bundle), and onnxruntime's qdq_loss_debug beside the SSD's sensitivity ranking
+# under TensorRT (the scheme whose default misses for it). Writes book/src/max_drop_results.md.
 # Release build; not a test. Usage: bench/max_drop.sh
 set -euo pipefail
 . "$(dirname "$0")/zoo.sh"
@@ -35,8 +35,8 @@ PY
     echo
     echo '| model | board | budget | drop before → after | layer kept in float | nodes | bundle bytes | predicted ms | ops off the accelerator |'
     echo '|---|---|---|---|---|---|---|---|---|'
-    for c in tomato_ssd_mobilenetv2:tomato:cpu-tflite:0.01 rg2c_mobilenetv1:rg2c:zcu104:0.02 \
-             tomato_ssd_mobilenetv2:tomato:coral-usb:0.01; do
+    for c in tomato_retinanet:tomato:zcu104:0.02 tomato_ssd_mobilenetv2:tomato:h100:0.01 \
+             rg2c_mobilenetv1:rg2c:zcu104:0.02; do
         IFS=: read -r m d board budget <<<"$c"
         "$bin" compile "models/$m" --calib "models/data/$d/calib" --board "$board" \
             --eval "models/data/$d/test32" --max-drop "$budget" --out "$tmp/$m-$board" --json >"$tmp/c.json"
@@ -58,14 +58,14 @@ print(f"| | | | | whole bundle | | {f(bb.get('model_bytes'), 'd')} → {f(ba.get
 PY
     done
     echo
-    echo '**Against onnxruntime'"'"'s `qdq_loss_debug`** (the SSD, TFLite scheme; the Q/DQ model of the'
+    echo '**Against onnxruntime'"'"'s `qdq_loss_debug`** (the SSD, TensorRT scheme; the Q/DQ model of the'
     echo 'default quantisation, 8 test tiles; ranks count from the worst):'
     echo
     m=tomato_ssd_mobilenetv2
-    "$bin" quantize "models/$m" --calib models/data/tomato/calib --scheme tflite --format qdq --out "$tmp/qdq" >/dev/null
+    "$bin" quantize "models/$m" --calib models/data/tomato/calib --scheme tensorrt --format qdq --out "$tmp/qdq" >/dev/null
     "$bin" eval "models/$m" --images models/data/tomato/test32/images --annotations models/data/tomato/test32/annotations \
         --dump-inputs "$tmp/inputs" --json >/dev/null
     "$py" bench/qdq_loss_debug.py "models/$m/model.onnx" "$tmp/qdq/model_qdq.onnx" "$tmp/inputs" \
-        "$tmp/$m-tflite/report.json"
+        "$tmp/$m-tensorrt/report.json"
 } > book/src/max_drop_results.md
 cat book/src/max_drop_results.md

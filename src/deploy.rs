@@ -15,8 +15,9 @@ pub struct DeployArgs {
     /// The ONNX model or model folder, or a deployment file `deploy.toml` (whose keys the
     /// flags below override).
     input: PathBuf,
-    /// `all` (every board whose target writes bundles), or board names and profile files
-    /// separated by commas [default: all].
+    /// `all` (every board whose target writes bundles; one that cannot take the model is
+    /// skipped with the reason, and the status is 0 when another was built), or board
+    /// names and profile files separated by commas (each must build) [default: all].
     #[arg(long, value_name = "all|NAME,…")]
     boards: Option<String>,
     /// Calibration data for the integer boards: a .npy batch already preprocessed, or a
@@ -178,15 +179,20 @@ fn deploy(a: DeployArgs) -> Result<(), Failure> {
         }
     }
     // 0 when every board built; else 1 if any failure is Trellis' own, 2 if all are the
-    // input's
+    // input's. With `all`, which names no board, a board that cannot take the model (a
+    // FINN dataflow and a detector's float resize) is skipped, not failed, as long as one
+    // board was built.
     let failures: Vec<_> = outcome
         .boards
         .iter()
         .filter_map(|b| b.outcome.as_ref().err().map(|e| (b, e)))
         .collect();
+    let every = matches!(&file.boards, Boards::All(s) if s == "all");
+    let built = outcome.boards.len() - failures.len();
     let code = match () {
         _ if failures.is_empty() => 0,
         _ if failures.iter().any(|(_, e)| !e.is_bad_input()) => 1,
+        _ if every && built > 0 => 0,
         _ => 2,
     };
     output::write_all(&out, &outcome.files)
@@ -210,7 +216,11 @@ fn deploy(a: DeployArgs) -> Result<(), Failure> {
         );
     }
     for (b, e) in &failures {
-        eprintln!("error: {}: {e}", b.name);
+        if code == 0 {
+            eprintln!("skipped: {}: {e}", b.name);
+        } else {
+            eprintln!("error: {}: {e}", b.name);
+        }
     }
     match code {
         0 => Ok(()),

@@ -471,16 +471,23 @@ impl CommonReport {
         };
         let mut s = String::new();
         if let Some(a) = auto {
-            let scores: Vec<String> = a
-                .sqnr_db
-                .iter()
-                .map(|(l, d)| format!("{l} {d:.1} dB"))
-                .collect();
+            let list = |v: &[(String, f64)]| {
+                v.iter()
+                    .map(|(l, d)| format!("{l} {d:.1} dB"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            let fidelity = a
+                .detection_fidelity_db
+                .as_deref()
+                .map_or(String::new(), |f| {
+                    format!("; detection fidelity: {}", list(f))
+                });
             s += &format!(
-                "observer auto: {} (output SQNR on {} samples: {})\n",
+                "observer auto: {} (output SQNR on {} samples: {}{fidelity})\n",
                 a.winner,
                 a.selection_samples,
-                scores.join(", ")
+                list(&a.sqnr_db)
             );
         }
         s += &format!("accuracy estimate (int8 vs FP32 on {samples} samples):\n");

@@ -54,7 +54,10 @@ pub struct CompileOutcome {
     pub report: Value,
     /// `report.txt`.
     pub text: String,
-    /// The graph the bundle was written from (annotated for an integer precision).
+    /// The graph the board's numerics are scored on: the quantised graph before the
+    /// target's lowering passes (annotated for an integer precision), what `compile --eval`
+    /// and `eval --board` score. A FINN build's streamlined graph ends in a TopK whose
+    /// index output a metric cannot read.
     pub graph: Graph,
     /// How the interpreter predicts the board.
     pub numerics: Numerics,
@@ -378,7 +381,19 @@ impl Pipeline {
         let (mut eval, mut max_drop, mut warnings) = (None, None, Vec::new());
         let (graph, accuracy, calibration, legalisation) = match stats {
             Some((cal, calib)) => {
-                let q = quantize::quantize_calibrated(&g, cal, scheme, &qopts, observer)?;
+                let fidelity = crate::eval::DetectionFidelity::of(
+                    imp.files.card.as_ref(),
+                    imp.spec.as_ref(),
+                    crate::eval::output_names(&g),
+                )?;
+                let q = quantize::quantize_calibrated(
+                    &g,
+                    cal,
+                    scheme,
+                    &qopts,
+                    fidelity.as_ref(),
+                    observer,
+                )?;
                 passes.extend(q.passes);
                 separations = q.separations;
                 let mut qgraph = q.graph;
@@ -640,6 +655,7 @@ impl Pipeline {
         } else {
             self.precision.name()
         };
+        let scored = graph.clone();
         passes.extend(model::run_passes(&mut graph, self.lower(), observer)?);
         let common = CommonReport {
             board: self.board.name.clone(),
@@ -729,7 +745,7 @@ impl Pipeline {
             files: out,
             report,
             text,
-            graph,
+            graph: scored,
             numerics,
             target_report: bundle.report,
         })

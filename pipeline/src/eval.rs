@@ -524,11 +524,7 @@ pub fn score(
     label: &str,
     progress: &dyn Progress,
 ) -> Result<Value> {
-    let names: Vec<String> = graph
-        .outputs()
-        .iter()
-        .map(|&o| graph.value(o).name.clone())
-        .collect();
+    let names = output_names(graph);
     let runner = match numerics {
         Numerics::Fp32 => Runner::float(label, graph),
         Numerics::Fp16Weights => {
@@ -685,11 +681,7 @@ pub fn eval(
     } else {
         numerics
     };
-    let names: Vec<String> = fp32
-        .outputs()
-        .iter()
-        .map(|&o| fp32.value(o).name.clone())
-        .collect();
+    let names = output_names(&fp32);
     let target = match numerics {
         Numerics::Fp16Storage | Numerics::Fp16Weights => {
             if folder.is_some() {
@@ -742,12 +734,14 @@ pub fn eval(
                 )),
                 dumps,
             )?;
+            let fidelity = DetectionFidelity::of(Some(&card), Some(&spec), output_names(&legal))?;
             let g = crate::quantize::calibrate_and_quantize(
                 &legal,
                 &src,
                 job.max_samples,
                 scheme,
                 &opts,
+                fidelity.as_ref(),
                 progress,
                 dumps,
             )?
@@ -1042,4 +1036,161 @@ pub fn render(doc: &Value) -> String {
         }
     }
     s
+}
+
+/// The names of a graph's outputs, in order.
+pub fn output_names(g: &trellis_ir::Graph) -> Vec<String> {
+    g.outputs()
+        .iter()
+        .map(|&o| g.value(o).name.clone())
+        .collect()
+}
+
+/// How far a quantised detector's detections are from its own FP32 detections on the same
+/// input, without labels: what `--method auto` ranks observer configurations by for a
+/// detector with a card. Output SQNR is dominated by the thousands of background anchors
+/// whose logits nothing reads after the sigmoid, so an observer that clips the few large
+/// activations a confident detection is made of can win on SQNR and lose points of mAP
+/// (YOLOv4-tiny under percentile: +2.8 dB output SQNR, −6.3 mAP points on its test split).
+/// Both outputs are decoded with the card's decoding and NMS; each FP32 detection, in
+/// descending score, takes the unmatched detection of its class that overlaps it most, and
+/// costs `|s − s'| + s·(1 − IoU)` when that IoU is at least 0.5, `s` when none does; every
+/// detection left unmatched costs its score. The error is the total cost over the total
+/// FP32 score, so a detection weighs what it scores.
+pub struct DetectionFidelity {
+    decoding: Decoding,
+    classes: usize,
+    size: (f64, f64),
+    outputs: Vec<String>,
+}
+
+impl DetectionFidelity {
+    /// For a detector's card (its decoding and classes), its preprocessing spec and graph
+    /// output names; `None` without a card, for a classifier, or without a spec.
+    pub fn of(
+        card: Option<&Value>,
+        spec: Option<&PreprocessSpec>,
+        outputs: Vec<String>,
+    ) -> Result<Option<DetectionFidelity>> {
+        let (Some(card), Some(spec)) = (card, spec) else {
+            return Ok(None);
+        };
+        let Some(dec) = card.get("decoding") else {
+            return Ok(None);
+        };
+        if card.get("task").and_then(Value::as_str) != Some("detection") {
+            return Ok(None);
+        }
+        let decoding: Decoding = serde_path_to_error::deserialize(dec.clone())
+            .map_err(|e| bad(format!("card.json decoding: {e}")))?;
+        let [w, h] = spec.size;
+        Ok(Some(DetectionFidelity {
+            decoding,
+            classes: classes(card)?.len(),
+            size: (w as f64, h as f64),
+            outputs,
+        }))
+    }
+
+    fn detections(&self, outs: &[Tensor]) -> Result<Vec<decode::Detection>> {
+        let views: Vec<Output<'_>> = outs
+            .iter()
+            .zip(&self.outputs)
+            .map(|(t, n)| Output {
+                name: n,
+                shape: &t.shape,
+                data: t.as_f32().unwrap_or(&[]),
+            })
+            .collect();
+        let mut d = decode::decode(&self.decoding, &views, self.classes, self.size, self.size)
+            .map_err(|e| bad(e.to_string()))?;
+        // descending score, then position: the same order whatever NMS returned
+        d.sort_by(|a, b| {
+            b.score
+                .total_cmp(&a.score)
+                .then(a.class.cmp(&b.class))
+                .then(a.bbox.map(f64::to_bits).cmp(&b.bbox.map(f64::to_bits)))
+        });
+        Ok(d)
+    }
+
+    /// `(cost, FP32 score)` of one input's quantised outputs `got` against its FP32
+    /// outputs `reference`; sum them over inputs and divide for the error.
+    pub fn cost(&self, reference: &[Tensor], got: &[Tensor]) -> Result<(f64, f64)> {
+        Ok(match_cost(
+            &self.detections(reference)?,
+            &self.detections(got)?,
+        ))
+    }
+}
+
+/// `(cost, total score of want)` of detections `have` against `want`, both in descending
+/// score ([`DetectionFidelity`]'s rule).
+fn match_cost(want: &[decode::Detection], have: &[decode::Detection]) -> (f64, f64) {
+    let mut taken = vec![false; have.len()];
+    let (mut cost, mut weight) = (0.0, 0.0);
+    for d in want {
+        weight += d.score;
+        let best = have
+            .iter()
+            .enumerate()
+            .filter(|(j, q)| !taken[*j] && q.class == d.class)
+            .map(|(j, q)| (j, decode::iou(&d.bbox, &q.bbox)))
+            .fold(None, |b: Option<(usize, f64)>, (j, iou)| match b {
+                Some((_, bi)) if bi >= iou => b,
+                _ => Some((j, iou)),
+            });
+        match best {
+            Some((j, iou)) if iou >= 0.5 => {
+                taken[j] = true;
+                cost += (d.score - have[j].score).abs() + d.score * (1.0 - iou);
+            }
+            _ => cost += d.score,
+        }
+    }
+    cost += have
+        .iter()
+        .zip(&taken)
+        .filter(|(_, t)| !**t)
+        .map(|(q, _)| q.score)
+        .sum::<f64>();
+    (cost, weight)
+}
+
+#[cfg(test)]
+mod fidelity_tests {
+    use super::match_cost;
+    use trellis_perception::decode::Detection;
+
+    fn det(class: usize, score: f64, x0: f64) -> Detection {
+        Detection {
+            class,
+            score,
+            bbox: [x0, 0.0, x0 + 10.0, 10.0],
+        }
+    }
+
+    /// The same detections cost nothing; a score that moves costs the move; a box shifted
+    /// by a fifth of its width (IoU 8/12) costs its score times 1 − IoU; a detection lost,
+    /// of another class, or overlapping less than half costs its score, and so does one
+    /// that appears.
+    #[test]
+    fn each_detection_costs_what_it_scores() {
+        let want = [det(0, 0.9, 0.0), det(1, 0.5, 100.0)];
+        assert_eq!(match_cost(&want, &want), (0.0, 1.4));
+        let (c, w) = match_cost(&want, &[det(0, 0.8, 0.0), det(1, 0.5, 100.0)]);
+        assert!((c - 0.1).abs() < 1e-12 && w == 1.4, "{c}");
+        let (c, _) = match_cost(&want, &[det(0, 0.9, 2.0), det(1, 0.5, 100.0)]);
+        assert!((c - 0.9 * (1.0 - 8.0 / 12.0)).abs() < 1e-12, "{c}");
+        let (c, _) = match_cost(&want, &[det(0, 0.9, 0.0)]);
+        assert!((c - 0.5).abs() < 1e-12, "{c}");
+        let (c, _) = match_cost(&want, &[det(1, 0.9, 0.0), det(1, 0.5, 100.0)]);
+        assert!((c - 1.8).abs() < 1e-12, "lost and appeared: {c}");
+        let (c, _) = match_cost(&want, &[det(0, 0.9, 6.0), det(1, 0.5, 100.0)]);
+        assert!((c - 1.8).abs() < 1e-12, "IoU 4/16 is no match: {c}");
+        // two candidates: the one overlapping most is taken
+        let (c, _) = match_cost(&want[..1], &[det(0, 0.9, 3.0), det(0, 0.9, 1.0)]);
+        let iou = 9.0 / 11.0;
+        assert!((c - (0.9 * (1.0 - iou) + 0.9)).abs() < 1e-12, "{c}");
+    }
 }

@@ -4,6 +4,7 @@
 
 use crate::data::{self, Source};
 use crate::dumps::Dumps;
+use crate::eval::{DetectionFidelity, output_names};
 use crate::model;
 use crate::progress::Progress;
 use crate::{PipelineError, Result, bad, internal, plot};
@@ -268,7 +269,11 @@ pub struct Quantized {
 /// (`trellis_passes::calibrate::auto`), then lets that per-value mix compete with the
 /// scheme's own observer, min-max and percentile used for every value, each quantised by
 /// the scheme's passes and run in the scheme's numerics on the same samples against FP32;
-/// the highest mean output SQNR wins (ties: the earlier, the scheme's own first). Per-value
+/// the highest mean output SQNR wins (ties: the earlier, the scheme's own first). For a
+/// detector with a card (`fidelity`), the configuration whose decoded detections come
+/// closest to FP32's wins instead, the SQNR breaking ties: a detector's output SQNR is
+/// the background's, and clipping the activations its confident detections are made of
+/// can raise it while losing mAP (YOLOv4-tiny: percentile +2.8 dB, −6.3 points). Per-value
 /// scores see one value at a time, and small clips that each look free can add up; the
 /// comparison in the board's own arithmetic keeps `auto` from predicting worse outputs
 /// than a single observer would. Leaves the winner's choices in `cal`.
@@ -277,6 +282,7 @@ fn choose_observers(
     cal: &mut Calibration,
     scheme: Scheme,
     opts: &QuantizeOptions,
+    fidelity: Option<&DetectionFidelity>,
 ) -> Result<AutoReport> {
     use std::collections::BTreeMap;
     let t0 = Instant::now();
@@ -310,34 +316,57 @@ fn choose_observers(
         );
     }
     let mut sqnr_db = Vec::with_capacity(configs.len());
+    let mut fidelity_db = Vec::new();
     for (label, methods) in &configs {
         cal.choices = methods.clone();
         cal.precompute(Method::Auto, opts.percentile);
         let qg = requantize(g, cal, scheme, opts)?;
-        let db = mean_output_sqnr(scheme, &qg, &opts.keep_float, &selection, &reference)?;
-        sqnr_db.push((label.clone(), db));
+        let got = scheme_outputs(scheme, &qg, &opts.keep_float, &selection)?;
+        sqnr_db.push((label.clone(), output_sqnr(&reference, &got)));
+        if let Some(f) = fidelity {
+            let (mut cost, mut weight) = (0.0, 0.0);
+            for (want, have) in reference.iter().zip(&got) {
+                let (c, w) = f.cost(want, have)?;
+                cost += c;
+                weight += w;
+            }
+            fidelity_db.push((label.clone(), ratio_db(cost, weight)));
+        }
     }
-    let best = sqnr_db
-        .iter()
-        .enumerate()
-        .fold(
-            (0, f64::NEG_INFINITY),
-            |b, (i, (_, d))| if *d > b.1 { (i, *d) } else { b },
-        )
-        .0;
+    // a detector: the detections' fidelity first, the output SQNR breaking ties; the
+    // earlier configuration on a tie of both
+    let key = |i: usize| {
+        let f = fidelity_db.get(i).map_or(0.0, |p: &(String, f64)| p.1);
+        (f, sqnr_db[i].1)
+    };
+    let best = (1..configs.len()).fold(0, |b, i| {
+        let (ki, kb) = (key(i), key(b));
+        if ki.0 > kb.0 || ki.0 == kb.0 && ki.1 > kb.1 {
+            i
+        } else {
+            b
+        }
+    });
     let (winner, methods) = configs.swap_remove(best);
     cal.choices = methods;
+    let list = |v: &[(String, f64)]| {
+        v.iter()
+            .map(|(l, d)| format!("{l} {d:.1} dB"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
     log::info!(
-        "auto: {winner} for {} values on {} samples ({} held out) in {:.2} s; SQNR {}",
+        "auto: {winner} for {} values on {} samples ({} held out) in {:.2} s; SQNR {}{}",
         cal.choices.len(),
         selection.len(),
         cal.held_out,
         t0.elapsed().as_secs_f64(),
-        sqnr_db
-            .iter()
-            .map(|(l, d)| format!("{l} {d:.1} dB"))
-            .collect::<Vec<_>>()
-            .join(", ")
+        list(&sqnr_db),
+        if fidelity_db.is_empty() {
+            String::new()
+        } else {
+            format!("; detection fidelity {}", list(&fidelity_db))
+        }
     );
     let mut observers = BTreeMap::new();
     for m in cal.choices.values() {
@@ -348,6 +377,7 @@ fn choose_observers(
         held_out: cal.held_out,
         winner,
         sqnr_db,
+        detection_fidelity_db: (!fidelity_db.is_empty()).then_some(fidelity_db),
         observers,
     })
 }
@@ -374,16 +404,36 @@ pub fn mean_output_sqnr(
     samples: &[Vec<Tensor>],
     reference: &[Vec<Tensor>],
 ) -> Result<f64> {
+    let got = scheme_outputs(scheme, qg, keep_float, samples)?;
+    Ok(output_sqnr(reference, &got))
+}
+
+/// The outputs of `qg` in `scheme`'s numerics on every sample.
+fn scheme_outputs(
+    scheme: Scheme,
+    qg: &Graph,
+    keep_float: &BTreeSet<String>,
+    samples: &[Vec<Tensor>],
+) -> Result<Vec<Vec<Tensor>>> {
     let prepared = scheme.prepare(qg);
+    samples
+        .iter()
+        .map(|inputs| {
+            scheme
+                .execute(&prepared, keep_float, inputs, None)
+                .map_err(|source| PipelineError::Interp {
+                    what: format!("{} execution", scheme.name()),
+                    source,
+                })
+        })
+        .collect()
+}
+
+/// The mean over samples and outputs of each output's noise-to-signal ratio, in dB.
+fn output_sqnr(reference: &[Vec<Tensor>], got: &[Vec<Tensor>]) -> f64 {
     let (mut ratio, mut n) = (0.0, 0usize);
-    for (inputs, want) in samples.iter().zip(reference) {
-        let got = scheme
-            .execute(&prepared, keep_float, inputs, None)
-            .map_err(|source| PipelineError::Interp {
-                what: format!("{} execution", scheme.name()),
-                source,
-            })?;
-        for (a, b) in want.iter().zip(&got) {
+    for (want, have) in reference.iter().zip(got) {
+        for (a, b) in want.iter().zip(have) {
             if let (Some(a), Some(b)) = (a.as_f32(), b.as_f32()) {
                 let mut e = ErrStats::default();
                 e.add(a, b);
@@ -396,12 +446,17 @@ pub fn mean_output_sqnr(
             }
         }
     }
-    let mean = ratio / n.max(1) as f64;
-    Ok(if mean > 0.0 {
+    ratio_db(ratio, n.max(1) as f64)
+}
+
+/// `−10 log10(error / weight)`: infinite for no error.
+fn ratio_db(error: f64, weight: f64) -> f64 {
+    let mean = error / weight;
+    if mean > 0.0 {
         -10.0 * mean.log10()
     } else {
         f64::INFINITY
-    })
+    }
 }
 
 /// What calibration must collect for `opts`' observer under `scheme` (`auto`: what every
@@ -451,10 +506,11 @@ pub fn quantize_calibrated(
     mut cal: Calibration,
     scheme: Scheme,
     opts: &QuantizeOptions,
+    fidelity: Option<&DetectionFidelity>,
     observer: &mut dyn PassObserver,
 ) -> Result<Quantized> {
     let auto = if opts.method == Method::Auto {
-        Some(choose_observers(g, &mut cal, scheme, opts)?)
+        Some(choose_observers(g, &mut cal, scheme, opts, fidelity)?)
     } else {
         None
     };
@@ -492,11 +548,12 @@ pub fn calibrate_and_quantize(
     max: usize,
     scheme: Scheme,
     opts: &QuantizeOptions,
+    fidelity: Option<&DetectionFidelity>,
     progress: &dyn Progress,
     observer: &mut dyn PassObserver,
 ) -> Result<Quantized> {
     let cal = calibrate(g, src, max, &collect_for(opts, scheme), progress)?;
-    quantize_calibrated(g, cal, scheme, opts, observer)
+    quantize_calibrated(g, cal, scheme, opts, fidelity, observer)
 }
 
 /// An SQNR for JSON: a number, null when exact, "-inf" for a zero FP32 signal.
@@ -644,7 +701,17 @@ pub fn quantize(
     // Calibrate and quantise.
     let t0 = Instant::now();
     let max = job.calibration.max_samples;
-    let q = calibrate_and_quantize(&g, &calib, max, scheme, &qopts, progress, dumps)?;
+    let fidelity = DetectionFidelity::of(files.card.as_ref(), spec.as_ref(), output_names(&g))?;
+    let q = calibrate_and_quantize(
+        &g,
+        &calib,
+        max,
+        scheme,
+        &qopts,
+        fidelity.as_ref(),
+        progress,
+        dumps,
+    )?;
     let (mut qg, cal, pass_name, separations, auto) =
         (q.graph, q.calibration, q.passes[0], q.separations, q.auto);
     let calibration_seconds = t0.elapsed().as_secs_f64();
@@ -953,21 +1020,29 @@ pub fn render(r: &Value) -> String {
             .flatten()
             .map(|(k, v)| format!("{k} {v}"))
             .collect();
-        let scores: Vec<String> = a["sqnr_db"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .map(|p| {
-                format!(
-                    "{} {:.1} dB",
-                    p[0].as_str().unwrap_or(""),
-                    p[1].as_f64().unwrap_or(0.0)
-                )
-            })
-            .collect();
+        let list = |key: &str| -> String {
+            a[key]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .map(|p| {
+                    format!(
+                        "{} {:.1} dB",
+                        p[0].as_str().unwrap_or(""),
+                        p[1].as_f64().unwrap_or(0.0)
+                    )
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let fidelity = if a.get("detection_fidelity_db").is_some() {
+            format!("; detection fidelity: {}", list("detection_fidelity_db"))
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             s,
-            "observer auto: {} on {} {} samples (output SQNR: {}); values per observer: {}",
+            "observer auto: {} on {} {} samples (output SQNR: {}{fidelity}); values per observer: {}",
             a["winner"].as_str().unwrap_or(""),
             a["selection_samples"],
             if a["held_out"].as_u64().unwrap_or(0) > 0 {
@@ -975,7 +1050,7 @@ pub fn render(r: &Value) -> String {
             } else {
                 "calibration"
             },
-            scores.join(", "),
+            list("sqnr_db"),
             counts.join(", ")
         );
     }

@@ -264,6 +264,17 @@ fn detector_map_under_litert_equals_the_prediction() {
         );
         let q = base.join("quantized");
         quantize(&model, &calib, "tflite", &q);
+        // `auto` ranks a detector's configurations by how close their decoded detections
+        // come to FP32's (null: identical), not by output SQNR
+        let a = json(&q.join("report.json"))["auto"].clone();
+        let fidelity = a["detection_fidelity_db"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{m}: no detection fidelity in {a}"));
+        let db = |p: &serde_json::Value| p[1].as_f64().unwrap_or(f64::INFINITY);
+        let best = fidelity.iter().map(db).fold(f64::NEG_INFINITY, f64::max);
+        let won = fidelity.iter().find(|p| p[0] == a["winner"]).unwrap();
+        assert_eq!(db(won), best, "{m}: {a}");
+        assert_eq!(fidelity.len(), a["sqnr_db"].as_array().unwrap().len());
         let inputs = base.join("inputs");
         let predicted: serde_json::Value = serde_json::from_str(&ok(&trellis(&[
             "eval",

@@ -329,6 +329,100 @@ fn the_comparison_reports_what_eval_and_the_bundles_say() {
     }
 }
 
+/// A classifier deployed with `--eval` to the FINN board and a TFLite board: each row's
+/// accuracy is what `eval --board` gives for that board. (The FINN bundle's streamlined
+/// graph ends in the TopK the accelerator streams out, an index a metric cannot read:
+/// `deploy` scores the quantised graph before lowering, as `compile --eval` does; it used
+/// to fail with "the model gave no f32 output".)
+#[test]
+fn a_classifier_is_scored_on_every_board_the_finn_board_included() {
+    let out = out_dir("classifier");
+    let (model, calib, test) = (
+        "models/rg2c_mobilenetv1",
+        "models/data/rg2c/calib",
+        "models/data/rg2c/test32",
+    );
+    let mut args = vec![
+        "deploy",
+        model,
+        "--boards",
+        "zcu104-finn,cpu-tflite",
+        "--calib",
+        calib,
+        "--eval",
+        test,
+        "--out",
+    ];
+    args.push(s(&out));
+    ok(&trellis(&args));
+    let summary = json(&out.join("summary.json"));
+    for row in summary["boards"].as_array().unwrap() {
+        let board = row["board"].as_str().unwrap();
+        let metric = row["metric"].as_str().unwrap();
+        let a = [
+            "eval", model, "--board", board, "--calib", calib, "--images", test, "--json",
+        ];
+        let v: serde_json::Value = serde_json::from_str(&ok(&trellis(&a))).unwrap();
+        let metrics = v["metrics"].as_object().unwrap();
+        assert_eq!(metrics.len(), 1, "{v}");
+        let want = metrics.values().next().unwrap()[metric].as_f64();
+        assert!(want.is_some(), "{board}: no {metric} in {v}");
+        assert_eq!(row["value"].as_f64(), want, "{board}: {row}");
+    }
+}
+
+/// `all` means every board that can take the model: the tiny ResNet's float residual adds
+/// keep it off FINN's dataflow board, which is skipped with its reason (row, stderr, no
+/// folder) while the run succeeds; named, the same board fails the run with exit 2.
+#[test]
+fn all_skips_a_board_that_cannot_take_the_model() {
+    let (model, calib) = (
+        "models/fixtures/tiny_resnet.onnx",
+        "models/fixtures/tiny_resnet.input.npy",
+    );
+    let out = out_dir("all_skips");
+    let mut args = vec!["deploy", model, "--calib", calib, "--out"];
+    args.push(s(&out));
+    args.extend(calibration());
+    let o = trellis(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        stderr.contains("skipped: zcu104-finn: ") && stderr.contains("Add"),
+        "{stderr}"
+    );
+    let summary = json(&out.join("summary.json"));
+    let rows = summary["boards"].as_array().unwrap();
+    assert_eq!(rows.len(), listed_boards(), "{summary}");
+    for row in rows {
+        let board = row["board"].as_str().unwrap();
+        let skipped = row.get("error").is_some();
+        assert_eq!(skipped, board == "zcu104-finn", "{row}");
+        assert_eq!(out.join(board).is_dir(), !skipped, "{board}");
+    }
+    let named = out_dir("named_fails");
+    let mut args = vec![
+        "deploy",
+        model,
+        "--boards",
+        "cpu-tflite,zcu104-finn",
+        "--calib",
+        calib,
+        "--out",
+    ];
+    args.push(s(&named));
+    args.extend(calibration());
+    let o = trellis(&args);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("error: zcu104-finn: "));
+}
+
+/// How many boards `trellis boards` lists (every built-in board writes bundles).
+fn listed_boards() -> usize {
+    let listed = ok(&trellis(&["boards"]));
+    listed.lines().filter(|l| !l.trim().is_empty()).count()
+}
+
 /// A board that fails (here: a node to keep in float that the model does not have) is
 /// reported, with nothing written for it, while the others are built; the exit status
 /// is 2 (the input's fault).

@@ -39,6 +39,11 @@ pub struct AutoReport {
     /// Each configuration's mean output SQNR (dB) in the scheme's numerics on the selection
     /// samples, in the order they competed.
     pub sqnr_db: Vec<(String, f64)>,
+    /// For a detector with a card, each configuration's detection fidelity (dB: how close
+    /// its decoded detections come to FP32's, `pipeline::eval::DetectionFidelity`), which
+    /// then ranks them before the SQNR.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub detection_fidelity_db: Option<Vec<(String, f64)>>,
     /// How many values the winner gives each observer, by name.
     pub observers: BTreeMap<String, usize>,
 }
