@@ -655,8 +655,14 @@ impl Pipeline {
         } else {
             self.precision.name()
         };
-        let scored = graph.clone();
-        passes.extend(model::run_passes(&mut graph, self.lower(), observer)?);
+        // the graph scored is the one before lowering; only a target that lowers needs a copy
+        let lower = self.target.lower(&self.board, self.precision);
+        let scored = (!lower.is_empty()).then(|| graph.clone());
+        passes.extend(model::run_passes(
+            &mut graph,
+            PassManager::new(lower),
+            observer,
+        )?);
         let common = CommonReport {
             board: self.board.name.clone(),
             target: self.target.name(),
@@ -745,7 +751,7 @@ impl Pipeline {
             files: out,
             report,
             text,
-            graph: scored,
+            graph: scored.unwrap_or(graph),
             numerics,
             target_report: bundle.report,
         })

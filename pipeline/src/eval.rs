@@ -274,12 +274,10 @@ pub fn evaluate(
         }
         Dataset::Detection(items) => {
             let names = classes(card)?;
-            let dec: Decoding = serde_path_to_error::deserialize(
+            let dec = card_decoding(
                 card.get("decoding")
-                    .cloned()
                     .ok_or_else(|| bad("the model card has no decoding"))?,
-            )
-            .map_err(|e| bad(format!("card.json decoding: {e}")))?;
+            )?;
             let detect = |i: usize| -> Result<(Vec<GroundTruth>, Vec<Detection>)> {
                 let (path, ann) = &items[i];
                 let gts = metrics::read_voc(ann).map_err(|e| bad(e.to_string()))?;
@@ -299,15 +297,7 @@ pub fn evaluate(
                 let mut per_tile = Vec::with_capacity(regions.len());
                 for (x, y, region) in &regions {
                     let outs = infer(vec![Tensor::from_f32(shape.clone(), spec.tensor(region))])?;
-                    let views: Vec<Output<'_>> = outs
-                        .iter()
-                        .zip(output_names)
-                        .map(|(t, n)| Output {
-                            name: n,
-                            shape: &t.shape,
-                            data: t.as_f32().unwrap_or(&[]),
-                        })
-                        .collect();
+                    let views = output_views(&outs, output_names);
                     let d = decode::decode(
                         &dec,
                         &views,
@@ -1038,6 +1028,24 @@ pub fn render(doc: &Value) -> String {
     s
 }
 
+/// A card's `decoding` section.
+fn card_decoding(dec: &Value) -> Result<Decoding> {
+    serde_path_to_error::deserialize(dec.clone())
+        .map_err(|e| bad(format!("card.json decoding: {e}")))
+}
+
+/// Output tensors as the decoder reads them, named in order.
+fn output_views<'a>(outs: &'a [Tensor], names: &'a [String]) -> Vec<Output<'a>> {
+    outs.iter()
+        .zip(names)
+        .map(|(t, n)| Output {
+            name: n,
+            shape: &t.shape,
+            data: t.as_f32().unwrap_or(&[]),
+        })
+        .collect()
+}
+
 /// The names of a graph's outputs, in order.
 pub fn output_names(g: &trellis_ir::Graph) -> Vec<String> {
     g.outputs()
@@ -1081,27 +1089,18 @@ impl DetectionFidelity {
         if card.get("task").and_then(Value::as_str) != Some("detection") {
             return Ok(None);
         }
-        let decoding: Decoding = serde_path_to_error::deserialize(dec.clone())
-            .map_err(|e| bad(format!("card.json decoding: {e}")))?;
         let [w, h] = spec.size;
         Ok(Some(DetectionFidelity {
-            decoding,
+            decoding: card_decoding(dec)?,
             classes: classes(card)?.len(),
             size: (w as f64, h as f64),
             outputs,
         }))
     }
 
-    fn detections(&self, outs: &[Tensor]) -> Result<Vec<decode::Detection>> {
-        let views: Vec<Output<'_>> = outs
-            .iter()
-            .zip(&self.outputs)
-            .map(|(t, n)| Output {
-                name: n,
-                shape: &t.shape,
-                data: t.as_f32().unwrap_or(&[]),
-            })
-            .collect();
+    /// One input's outputs decoded with the card's decoding and NMS, in descending score.
+    pub fn detections(&self, outs: &[Tensor]) -> Result<Vec<decode::Detection>> {
+        let views = output_views(outs, &self.outputs);
         let mut d = decode::decode(&self.decoding, &views, self.classes, self.size, self.size)
             .map_err(|e| bad(e.to_string()))?;
         // descending score, then position: the same order whatever NMS returned
@@ -1115,12 +1114,10 @@ impl DetectionFidelity {
     }
 
     /// `(cost, FP32 score)` of one input's quantised outputs `got` against its FP32
-    /// outputs `reference`; sum them over inputs and divide for the error.
-    pub fn cost(&self, reference: &[Tensor], got: &[Tensor]) -> Result<(f64, f64)> {
-        Ok(match_cost(
-            &self.detections(reference)?,
-            &self.detections(got)?,
-        ))
+    /// detections `want` ([`DetectionFidelity::detections`]); sum them over inputs and
+    /// divide for the error.
+    pub fn cost(&self, want: &[decode::Detection], got: &[Tensor]) -> Result<(f64, f64)> {
+        Ok(match_cost(want, &self.detections(got)?))
     }
 }
 

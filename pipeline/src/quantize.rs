@@ -315,6 +315,14 @@ fn choose_observers(
             })?,
         );
     }
+    // FP32's detections, decoded once for every configuration
+    let wanted = match fidelity {
+        Some(f) => reference
+            .iter()
+            .map(|r| f.detections(r))
+            .collect::<Result<Vec<_>>>()?,
+        None => Vec::new(),
+    };
     let mut sqnr_db = Vec::with_capacity(configs.len());
     let mut fidelity_db = Vec::new();
     for (label, methods) in &configs {
@@ -325,7 +333,7 @@ fn choose_observers(
         sqnr_db.push((label.clone(), output_sqnr(&reference, &got)));
         if let Some(f) = fidelity {
             let (mut cost, mut weight) = (0.0, 0.0);
-            for (want, have) in reference.iter().zip(&got) {
+            for (want, have) in wanted.iter().zip(&got) {
                 let (c, w) = f.cost(want, have)?;
                 cost += c;
                 weight += w;
