@@ -55,11 +55,20 @@ pub fn multi_index(shape: &[usize], coords: &[Vec<usize>], st: &[usize]) -> Vec<
     if n == 0 {
         return out;
     }
-    let r = shape.len();
-    let mut c = vec![0usize; r];
-    for _ in 0..n {
-        out.push((0..r).map(|a| coords[a][c[a]] * st[a]).sum());
-        for a in (0..r).rev() {
+    let Some(last) = shape.len().checked_sub(1) else {
+        out.push(0);
+        return out;
+    };
+    // The innermost axis' offsets once; each outer position adds its base to them.
+    let inner: Vec<usize> = coords[last][..shape[last]]
+        .iter()
+        .map(|&c| c * st[last])
+        .collect();
+    let mut c = vec![0usize; last];
+    for _ in 0..n / shape[last] {
+        let base: usize = (0..last).map(|a| coords[a][c[a]] * st[a]).sum();
+        out.extend(inner.iter().map(|&i| base + i));
+        for a in (0..last).rev() {
             c[a] += 1;
             if c[a] < shape[a] {
                 break;
@@ -68,4 +77,51 @@ pub fn multi_index(shape: &[usize], coords: &[Vec<usize>], st: &[usize]) -> Vec<
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The definition, one element at a time (row-major odometer over every axis).
+    fn naive(shape: &[usize], coords: &[Vec<usize>], st: &[usize]) -> Vec<usize> {
+        let n = numel(shape);
+        let mut c = vec![0usize; shape.len()];
+        let mut out = Vec::new();
+        for _ in 0..n {
+            out.push((0..shape.len()).map(|a| coords[a][c[a]] * st[a]).sum());
+            for a in (0..shape.len()).rev() {
+                c[a] += 1;
+                if c[a] < shape[a] {
+                    break;
+                }
+                c[a] = 0;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn multi_index_is_the_definition() {
+        let cases: [(&[usize], &[usize]); 5] = [
+            (&[], &[]),
+            (&[4], &[1]),
+            (&[2, 3, 5], &[30, 7, 1]),
+            (&[1, 2, 4, 3], &[100, 40, 9, 2]),
+            (&[3, 0, 2], &[6, 2, 1]),
+        ];
+        for (shape, st) in cases {
+            // Each axis reads a scrambled, repeating set of coordinates.
+            let coords: Vec<Vec<usize>> = shape
+                .iter()
+                .enumerate()
+                .map(|(a, &len)| (0..len).map(|o| (o * 7 + a) % (len + 1)).collect())
+                .collect();
+            assert_eq!(
+                multi_index(shape, &coords, st),
+                naive(shape, &coords, st),
+                "{shape:?}"
+            );
+        }
+    }
 }

@@ -19,12 +19,11 @@ pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
         depthwise(c, xd, wd, bias, (ci, h, w), m, (oh, ow), &mut y);
         return Ok(vec![Tensor::from_f32(out.shape.clone(), y)]);
     }
-    let k = cg * kh * kw;
-    let np = oh * ow;
     let pointwise =
         kh == 1 && kw == 1 && c.strides == [1, 1] && c.pads == [0, 0, 0, 0] && oh == h && ow == w;
-    let cols = if pointwise { 0 } else { k * np };
-    crate::gemm::with(&SCRATCH, 0.0, cols, |col| {
+    let sp = StridePhases::new(Window::of_conv(c), (h, w), (oh, ow));
+    let layout = if pointwise { 0 } else { cg * sp.len() };
+    crate::gemm::with(&PHASES, 0.0, layout, |phases| {
         conv_groups(
             c,
             xd,
@@ -33,8 +32,8 @@ pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
             (n, ci, h, w),
             (m, cg, kh, kw),
             (oh, ow),
-            pointwise,
-            col,
+            (!pointwise).then_some(&sp),
+            phases,
             &mut y,
         );
     });
@@ -42,11 +41,29 @@ pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
 }
 
 thread_local! {
-    /// im2col scratch, kept across calls: a fresh buffer per convolution costs page faults
-    /// that outweigh the copy itself.
-    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The stride-phase layout of a convolution's input (the source of its implicit
+    /// im2col), kept across calls: a fresh buffer per convolution costs page faults that
+    /// outweigh the copy itself.
+    static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// A convolution's product at the phase width, before its padding columns are dropped.
+    static WIDE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The written-out im2col matrix of a convolution over small planes.
+    static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
+/// Every group's product `W_g · im2col(x_g)` plus the bias, the im2col matrix never
+/// written out.
+///
+/// With `sp`, each group's input goes into its [`StridePhases`] layout. There, at the
+/// phase width `qw`, output `(oy, ox)` of tap `(ki, kj)` reads element
+/// `tap(ki, kj) + oy·qw + ox`: the row of the im2col matrix for depth `(ch, ki, kj)` is a
+/// contiguous run of the layout, so the GEMM packs its panels straight from there
+/// ([`crate::sgemm_rows`]). The product is computed over `(oh − 1)·qw + ow` columns (the
+/// `qw − ow` past each output row are the padding's, computed and dropped) and the valid
+/// ones are copied out with the bias. On small planes, where those columns would cost
+/// whole register tiles, the im2col matrix is written out instead. Every kept element is
+/// the same sequence of multiply-adds either way. Without `sp` (a pointwise convolution),
+/// `x_g` is `B`.
 fn conv_groups(
     c: &Conv,
     xd: &[f32],
@@ -55,44 +72,122 @@ fn conv_groups(
     (n, ci, h, w): (usize, usize, usize, usize),
     (m, cg, kh, kw): (usize, usize, usize, usize),
     (oh, ow): (usize, usize),
-    pointwise: bool,
-    col: &mut [f32],
+    sp: Option<&StridePhases>,
+    phases: &mut [f32],
     y: &mut [f32],
 ) {
     let g = c.group;
     let mg = m / g;
     let k = cg * kh * kw;
     let np = oh * ow;
+    let offsets: Vec<usize> = sp.map_or_else(Vec::new, |sp| {
+        (0..k)
+            .map(|p| {
+                let (ch, kk) = (p / (kh * kw), p % (kh * kw));
+                ch * sp.len() + sp.tap(kk / kw, kk % kw)
+            })
+            .collect()
+    });
+    let wide = sp.map_or(0, |sp| (oh - 1) * sp.qw + ow);
+    let add_bias = |gi: usize, yg: &mut [f32]| {
+        // The bias joins the finished sum, as onnxruntime's and cuDNN's epilogues add it.
+        if let Some(bias) = bias {
+            for (r, row) in yg.chunks_mut(np).enumerate() {
+                let bv = bias[gi * mg + r];
+                row.iter_mut().for_each(|v| *v += bv);
+            }
+        }
+    };
     for b in 0..n {
         for gi in 0..g {
             let x_off = (b * ci + gi * cg) * h * w;
             let xg = &xd[x_off..x_off + cg * h * w];
-            let bptr = if pointwise {
-                xg.as_ptr()
-            } else {
-                im2col(c, xg, (cg, h, w), (kh, kw), (oh, ow), col);
-                col.as_ptr()
-            };
             let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
-            // SAFETY: W_g is mg×k row-major inside wd, B is k×np row-major (x or col),
-            // yg is mg×np row-major; none alias.
-            unsafe {
-                crate::sgemm(
-                    (mg, k, np),
-                    (wd[gi * mg * k..].as_ptr(), k as isize, 1),
-                    (bptr, np as isize, 1),
-                    (yg.as_mut_ptr(), np as isize, 1),
-                    false,
-                    true,
-                );
+            let a = (wd[gi * mg * k..].as_ptr(), k as isize, 1);
+            let Some(sp) = sp else {
+                // SAFETY: W_g is mg×k row-major inside wd, B is x_g (k×np row-major), yg is
+                // mg×np row-major; none alias.
+                unsafe {
+                    crate::sgemm(
+                        (mg, k, np),
+                        a,
+                        (xg.as_ptr(), np as isize, 1),
+                        (yg.as_mut_ptr(), np as isize, 1),
+                        false,
+                        true,
+                    )
+                };
+                add_bias(gi, yg);
+                continue;
+            };
+            sp.fill(xg, (h, w), 0.0, phases);
+            let nr = crate::gemm::f32_tile_width();
+            if 4 * wide.div_ceil(nr) > 5 * np.div_ceil(nr) {
+                // Small planes (a few pixels a row): the padding columns would cost a
+                // quarter more register tiles or worse, so the im2col matrix is written out
+                // compactly (it is small).
+                crate::gemm::with(&COLS, 0.0, k * np, |col| {
+                    for (row, &off) in col.chunks_mut(np).zip(&offsets) {
+                        for (oy, dst) in row.chunks_mut(ow).enumerate() {
+                            dst.copy_from_slice(&phases[off + oy * sp.qw..][..ow]);
+                        }
+                    }
+                    // SAFETY: W_g is mg×k row-major inside wd, col is k×np row-major, yg
+                    // is mg×np row-major; none alias.
+                    unsafe {
+                        crate::sgemm(
+                            (mg, k, np),
+                            a,
+                            (col.as_ptr(), np as isize, 1),
+                            (yg.as_mut_ptr(), np as isize, 1),
+                            false,
+                            true,
+                        )
+                    };
+                });
+                add_bias(gi, yg);
+                continue;
             }
-            // The bias joins the finished sum, as onnxruntime's and cuDNN's epilogues add it.
-            if let Some(bias) = bias {
-                for (r, row) in yg.chunks_mut(np).enumerate() {
-                    let bv = bias[gi * mg + r];
-                    row.iter_mut().for_each(|v| *v += bv);
+            let rows = (phases.as_ptr(), &offsets[..]);
+            if sp.qw == ow {
+                // No padding columns: the product is the output.
+                // SAFETY: W_g is mg×k row-major inside wd; each row of B is `wide` = np
+                // elements of `phases`; yg is mg×np row-major and aliases neither.
+                unsafe {
+                    crate::sgemm_rows(
+                        (mg, k, np),
+                        a,
+                        rows,
+                        (yg.as_mut_ptr(), np as isize, 1),
+                        false,
+                        true,
+                    )
+                };
+                add_bias(gi, yg);
+                continue;
+            }
+            crate::gemm::with(&WIDE, 0.0, mg * wide, |prod| {
+                // SAFETY: as above, with `prod` mg×wide row-major.
+                unsafe {
+                    crate::sgemm_rows(
+                        (mg, k, wide),
+                        a,
+                        rows,
+                        (prod.as_mut_ptr(), wide as isize, 1),
+                        false,
+                        true,
+                    )
+                };
+                for (r, (out, full)) in yg.chunks_mut(np).zip(prod.chunks(wide)).enumerate() {
+                    let bv = bias.map(|bb| bb[gi * mg + r]);
+                    for (o, s) in out.chunks_mut(ow).zip(full.chunks(sp.qw)) {
+                        match bv {
+                            Some(bv) => o.iter_mut().zip(s).for_each(|(o, &s)| *o = s + bv),
+                            None => o.copy_from_slice(&s[..ow]),
+                        }
+                    }
                 }
-            }
+            });
         }
     }
 }
@@ -101,94 +196,55 @@ fn dims4(s: &[usize]) -> (usize, usize, usize, usize) {
     (s[0], s[1], s[2], s[3])
 }
 
-/// Fills the im2col matrix of one group: row `(ch, ki, kj)` holds, for every output
-/// position, the input tap it multiplies (0 in the padding). Rows are filled in parallel.
-fn im2col(
-    c: &Conv,
-    x: &[f32],
-    (cg, h, w): (usize, usize, usize),
-    (kh, kw): (usize, usize),
-    (oh, ow): (usize, usize),
-    col: &mut [f32],
-) {
-    if c.strides != [1, 1] {
-        return im2col_strided(c, x, (cg, h, w), (kh, kw), (oh, ow), col);
+/// A sliding window's geometry: a convolution's or a pooling's.
+#[derive(Clone, Copy)]
+pub(crate) struct Window {
+    /// Height and width.
+    pub kernel: [usize; 2],
+    /// Strides along H and W.
+    pub strides: [usize; 2],
+    /// Dilations along H and W.
+    pub dilations: [usize; 2],
+    /// Top and left padding (the bottom and right follow from the output size).
+    pub pads: [usize; 2],
+}
+
+impl Window {
+    fn of_conv(c: &Conv) -> Self {
+        Window {
+            kernel: c.kernel,
+            strides: c.strides,
+            dilations: c.dilations,
+            pads: [c.pads[0], c.pads[1]],
+        }
     }
-    let (sh, sw) = (c.strides[0] as isize, c.strides[1] as isize);
-    let (pt, pl) = (c.pads[0] as isize, c.pads[1] as isize);
-    let (dh, dw) = (c.dilations[0] as isize, c.dilations[1] as isize);
-    col[..cg * kh * kw * oh * ow]
-        .par_chunks_mut(oh * ow)
-        .enumerate()
-        .for_each(|(r, row)| {
-            let (ch, kk) = (r / (kh * kw), r % (kh * kw));
-            let (ki, kj) = ((kk / kw) as isize, (kk % kw) as isize);
-            let plane = &x[ch * h * w..(ch + 1) * h * w];
-            // Valid output columns: 0 <= ox*sw - pl + kj*dw < w.
-            let off = kj * dw - pl;
-            let lo = if off >= 0 {
-                0
-            } else {
-                ((-off) as usize).div_ceil(sw as usize)
-            };
-            let hi = if (w as isize) - off <= 0 {
-                0
-            } else {
-                ((w as isize - off) as usize).div_ceil(sw as usize).min(ow)
-            };
-            for oy in 0..oh {
-                let dst = &mut row[oy * ow..(oy + 1) * ow];
-                let iy = oy as isize * sh - pt + ki * dh;
-                if iy < 0 || iy >= h as isize || lo >= hi {
-                    dst.fill(0.0);
-                    continue;
-                }
-                let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                dst[..lo].fill(0.0);
-                dst[hi..].fill(0.0);
-                if sw == 1 {
-                    let start = (lo as isize + off) as usize;
-                    dst[lo..hi].copy_from_slice(&src[start..start + (hi - lo)]);
-                } else {
-                    let start = (lo as isize * sw + off) as usize;
-                    for (d, &v) in dst[lo..hi]
-                        .iter_mut()
-                        .zip(src[start..].iter().step_by(sw as usize))
-                    {
-                        *d = v;
-                    }
-                }
-            }
-        });
 }
 
-thread_local! {
-    /// Stride-phase scratch of strided im2col.
-    static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-}
-
-/// The zero-padded, stride-phase layout of one input plane, shared by strided im2col and
-/// the depthwise kernel.
+/// The zero-padded, stride-phase layout of one input plane, the source of both the
+/// implicit im2col and the depthwise kernel.
 ///
 /// The padded plane (input shifted by the top/left padding, zeros around) is split into
 /// `sh × sw` phases: phase `(p, q)` holds padded rows `p, p + sh, …` and columns
 /// `q, q + sw, …`, each a `qh × qw` block. In phase coordinates a window tap moves by one
 /// element per output element, so reading a tap for a whole output row (or, at phase width,
 /// for all rows) is one contiguous slice.
-struct StridePhases {
+pub(crate) struct StridePhases {
     kernel: [usize; 2],
     strides: [usize; 2],
     dilations: [usize; 2],
-    qh: usize,
-    qw: usize,
+    pub(crate) qh: usize,
+    pub(crate) qw: usize,
     /// Offset of each input row's padded row within the layout, if the windows read it.
     row_off: Vec<Option<usize>>,
-    /// Offset of each input column's padded column within a phase row, if read.
-    col_off: Vec<Option<usize>>,
+    /// Offset of each input column's padded column within a phase row, for the columns
+    /// the windows read (a prefix of the row).
+    col_off: Vec<usize>,
+    /// Input row length.
+    w: usize,
 }
 
 impl StridePhases {
-    fn new(c: &Conv, (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Self {
+    pub(crate) fn new(c: Window, (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Self {
         let (sh, sw) = (c.strides[0], c.strides[1]);
         let (dh, dw) = (c.dilations[0], c.dilations[1]);
         // Padded extent the windows read.
@@ -202,10 +258,9 @@ impl StridePhases {
             })
             .collect();
         let col_off = (0..w)
-            .map(|ix| {
-                let col = ix + c.pads[1];
-                (col < pw).then(|| (col % sw) * qh * qw + col / sw)
-            })
+            .map(|ix| ix + c.pads[1])
+            .take_while(|&col| col < pw)
+            .map(|col| (col % sw) * qh * qw + col / sw)
             .collect();
         StridePhases {
             kernel: c.kernel,
@@ -215,67 +270,50 @@ impl StridePhases {
             qw,
             row_off,
             col_off,
+            w,
         }
     }
 
     /// Elements of one plane's layout.
-    fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         self.strides[0] * self.strides[1] * self.qh * self.qw
     }
 
-    /// Writes `plane` (`h × w`, row-major) into `dst` (`len()` zeros).
-    fn scatter(&self, plane: &[f32], dst: &mut [f32]) {
-        let w = self.col_off.len();
-        for (srow, ro) in plane.chunks_exact(w).zip(&self.row_off) {
+    /// Writes `plane` (`h × w`, row-major) into `dst` (`len()` elements whose padding
+    /// positions are zeros; every other position is overwritten).
+    pub(crate) fn scatter(&self, plane: &[f32], dst: &mut [f32]) {
+        let (sw, valid) = (self.strides[1], self.col_off.len());
+        for (srow, ro) in plane.chunks_exact(self.w).zip(&self.row_off) {
             let Some(ro) = *ro else { continue };
             let d = &mut dst[ro..];
-            for (&v, co) in srow.iter().zip(&self.col_off) {
-                if let Some(co) = *co {
-                    d[co] = v;
-                }
+            if sw == 1 {
+                let start = self.col_off.first().copied().unwrap_or(0);
+                d[start..start + valid].copy_from_slice(&srow[..valid]);
+                continue;
+            }
+            for (&v, &co) in srow.iter().zip(&self.col_off) {
+                d[co] = v;
             }
         }
     }
 
+    /// Writes the `c` planes of `x` (`c × h × w`) into `dst`, one layout per plane, back
+    /// to back (`c · len()` elements), planes in parallel, `pad` in the padding.
+    pub(crate) fn fill(&self, x: &[f32], (h, w): (usize, usize), pad: f32, dst: &mut [f32]) {
+        dst.par_chunks_mut(self.len())
+            .zip(x.par_chunks(h * w))
+            .for_each(|(d, plane)| {
+                d.fill(pad);
+                self.scatter(plane, d);
+            });
+    }
+
     /// Offset of tap `(ki, kj)` for output `(0, 0)`; output `(oy, ox)` is `+ oy·qw + ox`.
-    fn tap(&self, ki: usize, kj: usize) -> usize {
+    pub(crate) fn tap(&self, ki: usize, kj: usize) -> usize {
         let (r, col) = (ki * self.dilations[0], kj * self.dilations[1]);
         let (sh, sw) = (self.strides[0], self.strides[1]);
         ((r % sh) * sw + col % sw) * self.qh * self.qw + (r / sh) * self.qw + col / sw
     }
-}
-
-/// im2col for strides > 1: each channel goes into its [`StridePhases`] layout first, after
-/// which every row of the matrix is a run of contiguous copies, one per output row.
-fn im2col_strided(
-    c: &Conv,
-    x: &[f32],
-    (cg, h, w): (usize, usize, usize),
-    (kh, kw): (usize, usize),
-    (oh, ow): (usize, usize),
-    col: &mut [f32],
-) {
-    let sp = StridePhases::new(c, (h, w), (oh, ow));
-    let per_channel = sp.len();
-    crate::gemm::with(&PHASES, 0.0, cg * per_channel, |phases| {
-        phases.fill(0.0);
-        phases
-            .par_chunks_mut(per_channel)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(dst, plane)| sp.scatter(plane, dst));
-        let phases = &*phases;
-        col[..cg * kh * kw * oh * ow]
-            .par_chunks_mut(oh * ow)
-            .enumerate()
-            .for_each(|(r, row)| {
-                let (ch, kk) = (r / (kh * kw), r % (kh * kw));
-                let base = ch * per_channel + sp.tap(kk / kw, kk % kw);
-                for oy in 0..oh {
-                    let src = base + oy * sp.qw;
-                    row[oy * ow..(oy + 1) * ow].copy_from_slice(&phases[src..src + ow]);
-                }
-            });
-    });
 }
 
 /// Direct depthwise convolution (group == C, one input channel per group), with a depth
@@ -296,14 +334,18 @@ fn depthwise(
     y: &mut [f32],
 ) {
     let mult = m / ci;
-    let sp = StridePhases::new(c, (h, wd), (oh, ow));
+    let sp = StridePhases::new(Window::of_conv(c), (h, wd), (oh, ow));
     y.par_chunks_mut(oh * ow).enumerate().for_each_init(
         || (Vec::new(), Vec::new()),
         |(phases, acc): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
             let (b, mo) = (plane / m, plane % m);
             let cin = mo / mult;
-            phases.clear();
-            phases.resize(sp.len(), 0.0);
+            // Within one call every plane has the same layout: the padding positions a
+            // previous plane left are zeros still, and scatter overwrites the rest.
+            if phases.len() != sp.len() {
+                phases.clear();
+                phases.resize(sp.len(), 0.0);
+            }
             sp.scatter(&x[(b * ci + cin) * h * wd..][..h * wd], phases);
             let kk = c.kernel[0] * c.kernel[1];
             let plane = DepthwisePlane {

@@ -24,7 +24,7 @@ fn map_f32(x: &Tensor, f: impl Fn(f32) -> f32 + Sync + Send) -> KernelResult {
 /// loops over it vectorise); `None` when the op is not element-wise on f32.
 fn with_scalar_fn<R>(op: &Op, k: impl ScalarKernel<R>) -> Option<R> {
     Some(match *op {
-        Op::Unary(u) if u != UnaryOp::Not => k.call(unary_fn(u)),
+        Op::Unary(u) if u != UnaryOp::Not => with_unary(u, k),
         Op::Clip { min, max } => k.call(move |v: f32| v.max(min).min(max)),
         Op::LeakyRelu { alpha } => k.call(move |v: f32| if v >= 0.0 { v } else { alpha * v }),
         Op::HardSigmoid { alpha, beta } => k.call(move |v: f32| (alpha * v + beta).clamp(0.0, 1.0)),
@@ -89,54 +89,80 @@ pub fn binary_inplace(b: BinaryOp, x: &mut Tensor, y: &Tensor) -> bool {
     if out_shape != x.shape {
         return false;
     }
-    let f = binary_fn(b);
     let yd = y.as_f32().expect("f32 checked");
+    let yshape = y.shape.clone();
     let shape = x.shape.clone();
     let xd = x.as_f32_mut().expect("f32 checked");
-    if y.shape == shape {
-        xd.par_chunks_mut(GRAIN)
-            .zip(yd.par_chunks(GRAIN))
-            .for_each(|(a, b)| {
-                a.iter_mut().zip(b).for_each(|(p, &q)| *p = f(*p, q));
-            });
-    } else {
-        let ib = broadcast_index(&y.shape, &shape);
-        xd.iter_mut().zip(ib).for_each(|(p, j)| *p = f(*p, yd[j]));
-    }
+    with_binary(b, InPlaceBinary(xd, &shape, yd, &yshape));
     true
 }
 
-fn binary_fn(b: BinaryOp) -> fn(f32, f32) -> f32 {
-    match b {
-        BinaryOp::Add => |a, b| a + b,
-        BinaryOp::Sub => |a, b| a - b,
-        BinaryOp::Mul => |a, b| a * b,
-        BinaryOp::Div => |a, b| a / b,
-        BinaryOp::Max => f32::max,
-        BinaryOp::Min => f32::min,
-        BinaryOp::Pow => libm::powf,
-        BinaryOp::Equal => |a, b| (a == b) as u8 as f32,
-        BinaryOp::Less => |a, b| (a < b) as u8 as f32,
-        BinaryOp::Greater => |a, b| (a > b) as u8 as f32,
+/// `x = f(x, y)` with `y` broadcast to `x`'s shape.
+struct InPlaceBinary<'a>(&'a mut [f32], &'a [usize], &'a [f32], &'a [usize]);
+impl BinaryKernel<()> for InPlaceBinary<'_> {
+    fn call(self, f: impl Fn(f32, f32) -> f32 + Sync + Send + Copy) {
+        let InPlaceBinary(xd, shape, yd, yshape) = self;
+        if yshape == shape {
+            xd.par_chunks_mut(GRAIN)
+                .zip(yd.par_chunks(GRAIN))
+                .for_each(|(a, b)| {
+                    a.iter_mut().zip(b).for_each(|(p, &q)| *p = f(*p, q));
+                });
+        } else {
+            let ib = broadcast_index(yshape, shape);
+            xd.iter_mut().zip(ib).for_each(|(p, j)| *p = f(*p, yd[j]));
+        }
     }
 }
 
-fn unary_fn(u: UnaryOp) -> fn(f32) -> f32 {
+/// `f(a, b)` broadcast to a shape ([`broadcast_apply`]).
+struct Broadcast<'a>(&'a [f32], &'a [usize], &'a [f32], &'a [usize], &'a [usize]);
+impl BinaryKernel<Vec<f32>> for Broadcast<'_> {
+    fn call(self, f: impl Fn(f32, f32) -> f32 + Sync + Send + Copy) -> Vec<f32> {
+        let Broadcast(a, ashape, b, bshape, shape) = self;
+        broadcast_apply(a, ashape, b, bshape, shape, f)
+    }
+}
+
+/// A computation generic over a binary element function.
+trait BinaryKernel<R> {
+    fn call(self, f: impl Fn(f32, f32) -> f32 + Sync + Send + Copy) -> R;
+}
+
+/// Calls `k` with the function of a binary op, monomorphised per op.
+fn with_binary<R>(b: BinaryOp, k: impl BinaryKernel<R>) -> R {
+    match b {
+        BinaryOp::Add => k.call(|a: f32, b: f32| a + b),
+        BinaryOp::Sub => k.call(|a: f32, b: f32| a - b),
+        BinaryOp::Mul => k.call(|a: f32, b: f32| a * b),
+        BinaryOp::Div => k.call(|a: f32, b: f32| a / b),
+        BinaryOp::Max => k.call(f32::max),
+        BinaryOp::Min => k.call(f32::min),
+        BinaryOp::Pow => k.call(libm::powf),
+        BinaryOp::Equal => k.call(|a: f32, b: f32| (a == b) as u8 as f32),
+        BinaryOp::Less => k.call(|a: f32, b: f32| (a < b) as u8 as f32),
+        BinaryOp::Greater => k.call(|a: f32, b: f32| (a > b) as u8 as f32),
+    }
+}
+
+/// Calls `k` with the function of a unary op, monomorphised per op (a closure, not a
+/// function pointer), so that loops over it vectorise.
+fn with_unary<R>(u: UnaryOp, k: impl ScalarKernel<R>) -> R {
     match u {
-        UnaryOp::Relu => |v| v.max(0.0),
-        UnaryOp::Sigmoid => |v| 1.0 / (1.0 + libm::expf(-v)),
-        UnaryOp::Tanh => libm::tanhf,
-        UnaryOp::HardSwish => |v| v * (v + 3.0).clamp(0.0, 6.0) / 6.0,
-        UnaryOp::Exp => libm::expf,
-        UnaryOp::Log => libm::logf,
-        UnaryOp::Sqrt => f32::sqrt,
-        UnaryOp::Neg => |v| -v,
-        UnaryOp::Abs => f32::abs,
-        UnaryOp::Reciprocal => |v| 1.0 / v,
-        UnaryOp::Floor => f32::floor,
-        UnaryOp::Ceil => f32::ceil,
-        UnaryOp::Round => f32::round_ties_even,
-        UnaryOp::Sign => |v| {
+        UnaryOp::Relu => k.call(|v: f32| v.max(0.0)),
+        UnaryOp::Sigmoid => k.call(|v: f32| 1.0 / (1.0 + libm::expf(-v))),
+        UnaryOp::Tanh => k.call(libm::tanhf),
+        UnaryOp::HardSwish => k.call(|v: f32| v * (v + 3.0).clamp(0.0, 6.0) / 6.0),
+        UnaryOp::Exp => k.call(libm::expf),
+        UnaryOp::Log => k.call(libm::logf),
+        UnaryOp::Sqrt => k.call(f32::sqrt),
+        UnaryOp::Neg => k.call(|v: f32| -v),
+        UnaryOp::Abs => k.call(f32::abs),
+        UnaryOp::Reciprocal => k.call(|v: f32| 1.0 / v),
+        UnaryOp::Floor => k.call(f32::floor),
+        UnaryOp::Ceil => k.call(f32::ceil),
+        UnaryOp::Round => k.call(f32::round_ties_even),
+        UnaryOp::Sign => k.call(|v: f32| {
             if v > 0.0 {
                 1.0
             } else if v < 0.0 {
@@ -144,19 +170,19 @@ fn unary_fn(u: UnaryOp) -> fn(f32) -> f32 {
             } else {
                 0.0
             }
-        },
-        UnaryOp::Softplus => |v| {
+        }),
+        UnaryOp::Softplus => k.call(|v: f32| {
             if v > 20.0 {
                 v
             } else {
                 libm::log1pf(libm::expf(v))
             }
-        },
-        UnaryOp::Softsign => |v| v / (1.0 + v.abs()),
-        UnaryOp::Sin => libm::sinf,
-        UnaryOp::Cos => libm::cosf,
-        UnaryOp::Erf => libm::erff,
-        UnaryOp::Not => |v| v,
+        }),
+        UnaryOp::Softsign => k.call(|v: f32| v / (1.0 + v.abs())),
+        UnaryOp::Sin => k.call(libm::sinf),
+        UnaryOp::Cos => k.call(libm::cosf),
+        UnaryOp::Erf => k.call(libm::erff),
+        UnaryOp::Not => k.call(|v: f32| v),
     }
 }
 
@@ -185,7 +211,7 @@ pub fn unary(u: UnaryOp, x: &Tensor) -> KernelResult {
             v.iter().map(|&a| g(a)).collect(),
         )]);
     }
-    map_f32(x, unary_fn(u))
+    with_unary(u, MapInto(x))
 }
 
 /// Parametric activations: Clip, LeakyRelu, HardSigmoid, Elu, Selu.
@@ -200,8 +226,7 @@ pub fn binary(b: BinaryOp, x: &Tensor, y: &Tensor, out: &TensorType) -> KernelRe
         return binary_int(b, x, y, out);
     }
     let (xd, yd) = (f32s(x)?, f32s(y)?);
-    let f = binary_fn(b);
-    let y_out = broadcast_apply(xd, &x.shape, yd, &y.shape, &out.shape, f);
+    let y_out = with_binary(b, Broadcast(xd, &x.shape, yd, &y.shape, &out.shape));
     if b.is_comparison() {
         Ok(vec![Tensor {
             dtype: DType::Bool,
@@ -221,7 +246,7 @@ pub fn broadcast_apply(
     b: &[f32],
     bshape: &[usize],
     shape: &[usize],
-    f: fn(f32, f32) -> f32,
+    f: impl Fn(f32, f32) -> f32 + Sync + Send + Copy,
 ) -> Vec<f32> {
     let n: usize = shape.iter().product();
     let mut out = vec![0f32; n];

@@ -59,6 +59,47 @@ pub(crate) struct Kernel<T> {
     run: unsafe fn(&Block<T>),
     pack_a: unsafe fn(&PanelSource<T>, *mut T),
     pack_b: unsafe fn(&PanelSource<T>, *mut T),
+    pack_rows: unsafe fn(&RowsSource<T>, *mut T),
+}
+
+/// The part of a [`BSource::Rows`] operand one packing covers: `cols` columns from `col0`
+/// of the rows whose offsets are given.
+pub(crate) struct RowsSource<'a, T> {
+    base: *const T,
+    offsets: &'a [usize],
+    col0: usize,
+    cols: usize,
+}
+
+/// [`pack_b`] for a [`RowsSource`]: the same panels, each row read from its own start.
+///
+/// # Safety
+/// Every row must hold `col0 + cols` elements from its offset; `dst` must hold
+/// `⌈cols / NR⌉ · rows · NR` elements.
+#[inline(always)]
+unsafe fn pack_rows<T: Elem, const NR: usize>(src: &RowsSource<T>, dst: *mut T) {
+    let (kc, panels) = (src.offsets.len(), src.cols.div_ceil(NR));
+    let full = src.cols / NR;
+    for (p, &off) in src.offsets.iter().enumerate() {
+        // SAFETY: the row's first wanted column.
+        let row = unsafe { src.base.add(off + src.col0) };
+        for jp in 0..full {
+            // SAFETY: NR contiguous columns of the row; depth p of panel jp inside dst.
+            unsafe {
+                *(dst.add((jp * kc + p) * NR) as *mut [T; NR]) =
+                    *(row.add(jp * NR) as *const [T; NR])
+            };
+        }
+        if full < panels {
+            let mut v = [T::ZERO; NR];
+            for (j, e) in v.iter_mut().enumerate().take(src.cols - full * NR) {
+                // SAFETY: a column of the row before col0 + cols.
+                *e = unsafe { *row.add(full * NR + j) };
+            }
+            // SAFETY: depth p of the last panel.
+            unsafe { *(dst.add((full * kc + p) * NR) as *mut [T; NR]) = v };
+        }
+    }
 }
 
 /// The part of an operand one panel packs: `rows × cols` of `b` from `(row0, col0)`.
@@ -174,17 +215,35 @@ impl<T: Copy> Shared<T> {
     }
 }
 
+/// Where `B` comes from.
+#[derive(Clone, Copy)]
+pub(crate) enum BSource<'a, T> {
+    /// A strided matrix.
+    Mat(Mat<T>),
+    /// Row `p` starts at `base + offsets[p]` and its columns are contiguous: a
+    /// convolution's implicit im2col, each depth a tap of the padded input shifted by a
+    /// fixed offset.
+    Rows {
+        /// The buffer the rows lie in.
+        base: *const T,
+        /// Each row's first element, from `base`.
+        offsets: &'a [usize],
+    },
+}
+
 /// `C (m×n, row stride ldc, unit column stride) = A (m×k) · B (k×n)`, or `+=` when
 /// `accumulate`. Parallel over the current rayon pool when `parallel` and the product is
-/// large enough to pay for it; the result is the same either way.
+/// large enough to pay for it; the result is the same either way, and the same whichever
+/// form `B` is given in.
 ///
 /// # Safety
-/// `a` and `b` must address matrices of the stated shapes and strides, `c` an `m × n`
+/// `a` and `b` must address matrices of the stated shapes and strides (for
+/// [`BSource::Rows`], `offsets` has `k` entries and each row `n` elements), `c` an `m × n`
 /// matrix with row stride `ldc` that aliases neither.
 pub(crate) unsafe fn gemm<T: Elem>(
     (m, k, n): (usize, usize, usize),
     a: Mat<T>,
-    b: Mat<T>,
+    b: BSource<'_, T>,
     c: *mut T,
     ldc: usize,
     accumulate: bool,
@@ -248,15 +307,30 @@ pub(crate) unsafe fn gemm<T: Elem>(
         T::with_scratch(KC * col_panels * nr, |bpack| {
             for pc in (0..k).step_by(KC) {
                 let kc = (k - pc).min(KC);
-                let src = PanelSource {
-                    b,
-                    row0: pc,
-                    rows: kc,
-                    col0: c0,
-                    cols,
-                };
-                // SAFETY: the source lies inside B; bpack holds col_panels · kc · NR.
-                unsafe { (kern.pack_b)(&src, bpack.as_mut_ptr()) };
+                let dst = bpack.as_mut_ptr();
+                match b {
+                    BSource::Mat(b) => {
+                        let src = PanelSource {
+                            b,
+                            row0: pc,
+                            rows: kc,
+                            col0: c0,
+                            cols,
+                        };
+                        // SAFETY: the source lies inside B; bpack holds col_panels · kc · NR.
+                        unsafe { (kern.pack_b)(&src, dst) };
+                    }
+                    BSource::Rows { base, offsets } => {
+                        let src = RowsSource {
+                            base,
+                            offsets: &offsets[pc..pc + kc],
+                            col0: c0,
+                            cols,
+                        };
+                        // SAFETY: as above.
+                        unsafe { (kern.pack_rows)(&src, dst) };
+                    }
+                }
                 let block = Block {
                     kc,
                     // SAFETY: panel r0 / mr of the packed A, at depth pc.
@@ -410,6 +484,20 @@ macro_rules! level {
             }
             $(#[target_feature(enable = $feature)])?
             /// # Safety
+            /// As [`pack_rows`]; the CPU must have the level's features.
+            pub(super) unsafe fn f32_rows(s: &RowsSource<f32>, d: *mut f32) {
+                // SAFETY: forwarded.
+                unsafe { pack_rows::<f32, $nr32>(s, d) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
+            /// As [`pack_rows`]; the CPU must have the level's features.
+            pub(super) unsafe fn f64_rows(s: &RowsSource<f64>, d: *mut f64) {
+                // SAFETY: forwarded.
+                unsafe { pack_rows::<f64, $nr64>(s, d) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
             /// As [`run_block`]; the CPU must have the level's features.
             pub(super) unsafe fn f64_block(b: &Block<f64>) {
                 // SAFETY: forwarded.
@@ -427,19 +515,18 @@ level!(v3, ["avx2,fma"], Fused, f32: (6, 16), f64: (6, 8));
 #[cfg(target_arch = "x86_64")]
 level!(v4, ["avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma"], Fused, f32: (6, 32), f64: (6, 16));
 
-fn kernel_of<T>(
-    shape: (usize, usize),
-    run: unsafe fn(&Block<T>),
-    pack_a: unsafe fn(&PanelSource<T>, *mut T),
-    pack_b: unsafe fn(&PanelSource<T>, *mut T),
-) -> Kernel<T> {
-    Kernel {
-        mr: shape.0,
-        nr: shape.1,
-        run,
-        pack_a,
-        pack_b,
-    }
+/// The pieces of one level's [`Kernel`] for one element type.
+macro_rules! kernel_of {
+    ($level:ident, $shape:ident, $block:ident, $pack_a:ident, $pack_b:ident, $rows:ident) => {
+        Kernel {
+            mr: $level::$shape.0,
+            nr: $level::$shape.1,
+            run: $level::$block,
+            pack_a: $level::$pack_a,
+            pack_b: $level::$pack_b,
+            pack_rows: $level::$rows,
+        }
+    };
 }
 
 thread_local! {
@@ -474,6 +561,12 @@ pub(crate) fn with<T: Copy, R>(
     r
 }
 
+/// Columns of `C` one register tile of the active level's `f32` kernel covers: products
+/// are computed in panels of this many columns, so a caller may shape `B` to fill them.
+pub(crate) fn f32_tile_width() -> usize {
+    f32::kernel(isa::active()).nr
+}
+
 impl Elem for f32 {
     const ZERO: f32 = 0.0;
     #[inline(always)]
@@ -483,15 +576,10 @@ impl Elem for f32 {
     fn kernel(isa: Isa) -> Kernel<f32> {
         match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => kernel_of(v4::F32, v4::f32_block, v4::f32_pack_a, v4::f32_pack),
+            Isa::Avx512 => kernel_of!(v4, F32, f32_block, f32_pack_a, f32_pack, f32_rows),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => kernel_of(v3::F32, v3::f32_block, v3::f32_pack_a, v3::f32_pack),
-            _ => kernel_of(
-                baseline::F32,
-                baseline::f32_block,
-                baseline::f32_pack_a,
-                baseline::f32_pack,
-            ),
+            Isa::Avx2 => kernel_of!(v3, F32, f32_block, f32_pack_a, f32_pack, f32_rows),
+            _ => kernel_of!(baseline, F32, f32_block, f32_pack_a, f32_pack, f32_rows),
         }
     }
     fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
@@ -510,15 +598,10 @@ impl Elem for f64 {
     fn kernel(isa: Isa) -> Kernel<f64> {
         match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => kernel_of(v4::F64, v4::f64_block, v4::f64_pack_a, v4::f64_pack),
+            Isa::Avx512 => kernel_of!(v4, F64, f64_block, f64_pack_a, f64_pack, f64_rows),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => kernel_of(v3::F64, v3::f64_block, v3::f64_pack_a, v3::f64_pack),
-            _ => kernel_of(
-                baseline::F64,
-                baseline::f64_block,
-                baseline::f64_pack_a,
-                baseline::f64_pack,
-            ),
+            Isa::Avx2 => kernel_of!(v3, F64, f64_block, f64_pack_a, f64_pack, f64_rows),
+            _ => kernel_of!(baseline, F64, f64_block, f64_pack_a, f64_pack, f64_rows),
         }
     }
     fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f64]) -> R) -> R {
@@ -611,11 +694,11 @@ mod tests {
                             rs: sa.0 as isize,
                             cs: sa.1 as isize,
                         },
-                        Mat {
+                        BSource::Mat(Mat {
                             ptr: b.as_ptr(),
                             rs: sb.0 as isize,
                             cs: sb.1 as isize,
-                        },
+                        }),
                         got.as_mut_ptr(),
                         n,
                         accumulate,
@@ -628,6 +711,43 @@ mod tests {
                 .zip(&want)
                 .all(|(g, w)| g.to_bits() == w.to_bits());
             assert!(same, "{level}: {dims:?} {trans:?} acc={accumulate} differs");
+            if trans.1 {
+                continue;
+            }
+            // The same B given row by row: rows stored in reverse order with gaps.
+            let pitch = n + 3;
+            let mut rows = vec![f32::NAN; k * pitch + 5];
+            let offsets: Vec<usize> = (0..k).map(|p| 2 + (k - 1 - p) * pitch).collect();
+            for (p, &o) in offsets.iter().enumerate() {
+                rows[o..o + n].copy_from_slice(&b[p * n..(p + 1) * n]);
+            }
+            let mut got = init.clone();
+            isa::with_cap(level, || {
+                // SAFETY: each row holds n elements from its offset.
+                unsafe {
+                    gemm(
+                        dims,
+                        Mat {
+                            ptr: a.as_ptr(),
+                            rs: sa.0 as isize,
+                            cs: sa.1 as isize,
+                        },
+                        BSource::Rows {
+                            base: rows.as_ptr(),
+                            offsets: &offsets,
+                        },
+                        got.as_mut_ptr(),
+                        n,
+                        accumulate,
+                        par,
+                    )
+                }
+            });
+            let same = got
+                .iter()
+                .zip(&want)
+                .all(|(g, w)| g.to_bits() == w.to_bits());
+            assert!(same, "{level}: {dims:?} rows acc={accumulate} differs");
         }
     }
 
@@ -742,11 +862,11 @@ mod tests {
                     rs: k as isize,
                     cs: 1,
                 },
-                Mat {
+                BSource::Mat(Mat {
                     ptr: b.as_ptr(),
                     rs: n as isize,
                     cs: 1,
-                },
+                }),
                 c.as_mut_ptr(),
                 n,
                 false,

@@ -448,6 +448,32 @@ pub(crate) fn f32s(t: &Tensor) -> Result<&[f32], KernelError> {
         .ok_or_else(|| format!("the interpreter computes in f32, got a {} tensor", t.dtype).into())
 }
 
+/// [`sgemm`] with `B` (`k × n`) given row by row: row `p` is the `n` contiguous elements
+/// from `base + offsets[p]` (a convolution's implicit im2col). The same bits as if `B` had
+/// been written out and passed to [`sgemm`].
+///
+/// # Safety
+/// `a` must address an `m × k` matrix of the stated strides, each row of `B` must hold `n`
+/// elements, and `c` must alias neither.
+pub(crate) unsafe fn sgemm_rows(
+    dims: (usize, usize, usize),
+    a: (*const f32, isize, isize),
+    (base, offsets): (*const f32, &[usize]),
+    c: (*mut f32, isize, isize),
+    accumulate: bool,
+    parallel: bool,
+) {
+    debug_assert_eq!(c.2, 1, "C must have unit column stride");
+    let a = gemm::Mat {
+        ptr: a.0,
+        rs: a.1,
+        cs: a.2,
+    };
+    let b = gemm::BSource::Rows { base, offsets };
+    // SAFETY: forwarded from the caller.
+    unsafe { gemm::gemm(dims, a, b, c.0, c.1 as usize, accumulate, parallel) }
+}
+
 /// `C (m×n) = A (m×k) · B (k×n)`, plus the old `C` when `accumulate`; every operand given
 /// by a pointer and its row and column strides in elements (`C`'s column stride must be 1).
 /// Parallel over the current rayon pool; see [`gemm`] for why the result depends neither on
@@ -471,7 +497,7 @@ pub(crate) unsafe fn sgemm(
         gemm::gemm(
             dims,
             mat(a),
-            mat(b),
+            gemm::BSource::Mat(mat(b)),
             c.0,
             c.1 as usize,
             accumulate,

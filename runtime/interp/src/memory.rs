@@ -8,9 +8,10 @@
 //!   order — graph inputs from the start, each node's outputs from the node on, each value
 //!   freed after its last reader (graph outputs never) — exactly the interpreter's policy;
 //! * **scratch**: the largest kernel working buffer, once per worker thread: a
-//!   convolution's im2col matrix (`C/group · kh · kw · oh · ow` floats), a transposed
-//!   convolution's column matrix, plus one copy of the largest node output for kernels
-//!   that write a fresh tensor while their input is still alive.
+//!   convolution's zero-padded input of one group and its product at the padded width
+//!   (or, on small planes, its written-out im2col matrix, `C/group · kh · kw · oh · ow`
+//!   floats), a transposed convolution's column matrix, plus one copy of the largest node
+//!   output for kernels that write a fresh tensor while their input is still alive.
 //!
 //! Element sizes are the IR's (4 bytes for f32/i32, 8 for i64, 2 for f16, 1 for i8/u8/bool).
 //! The figure is an upper estimate of the tensors; the allocator's own overhead and the
@@ -60,9 +61,26 @@ fn node_scratch(g: &Graph, n: trellis_ir::NodeId) -> u64 {
     let shape = |k: usize| &g.value(node.inputs[k]).ty.shape;
     let out = |k: usize| &g.value(node.outputs[k]).ty.shape;
     let floats = match &node.op {
-        Op::Conv(_) if shape(1).len() == 4 && out(0).len() == 4 => {
-            let w = shape(1);
-            w[1] * w[2] * w[3] * out(0)[2] * out(0)[3]
+        Op::Conv(c) if shape(1).len() == 4 && out(0).len() == 4 => {
+            let (w, (oh, ow)) = (shape(1), (out(0)[2], out(0)[3]));
+            // The zero-padded stride-phase layout of one input plane, at least one output.
+            let (oh1, ow1) = (oh.max(1), ow.max(1));
+            let (ph, pw) = (
+                (oh1 - 1) * c.strides[0] + (c.kernel[0].max(1) - 1) * c.dilations[0] + 1,
+                (ow1 - 1) * c.strides[1] + (c.kernel[1].max(1) - 1) * c.dilations[1] + 1,
+            );
+            let qw = pw.div_ceil(c.strides[1].max(1));
+            let layout = ph.div_ceil(c.strides[0].max(1)) * c.strides[0] * qw * c.strides[1];
+            if w[1] == 1 && c.group > 1 {
+                // depthwise: one plane's layout and its sums
+                2 * layout
+            } else {
+                // every input channel of a group laid out, and the product at the phase
+                // width or the written-out im2col matrix of small planes
+                let mg = w[0] / c.group.max(1);
+                let wide = mg * ((oh1 - 1) * qw + ow1);
+                w[1] * layout + wide.max(w[1] * w[2] * w[3] * oh * ow)
+            }
         }
         Op::ConvTranspose(_) if shape(1).len() == 4 && shape(0).len() == 4 => {
             let (w, x) = (shape(1), shape(0));

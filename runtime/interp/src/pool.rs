@@ -1,5 +1,6 @@
 //! Pooling: windowed max/average and global max/average, one rayon task per plane.
 
+use crate::conv::{StridePhases, Window};
 use crate::{KernelResult, f32s};
 use rayon::prelude::*;
 use trellis_ir::{Pool, Tensor, TensorType};
@@ -91,10 +92,56 @@ impl Taps {
 }
 
 /// 2-D max pooling; padding never wins (it is −∞).
+///
+/// Each plane goes into its stride-phase layout with −∞ in the padding (the convolutions'
+/// [`StridePhases`]); there every tap of every output row is a contiguous run, so the
+/// maximum is taken tap by tap over whole rows, a loop that vectorises. Each output takes
+/// `max(acc, v)` over its taps in row-major kernel order from −∞, as a window-by-window
+/// fold over the in-bounds taps does: a padded tap is −∞ and leaves `acc` unchanged.
 pub fn max_pool(p: &Pool, x: &Tensor, out: &TensorType) -> KernelResult {
-    windows(p, x, out, |src, taps, _| {
-        taps.fold(src, f32::NEG_INFINITY, f32::max)
-    })
+    let xd = f32s(x)?;
+    let (h, w) = (x.shape[2], x.shape[3]);
+    let (oh, ow) = (out.shape[2], out.shape[3]);
+    let mut y = vec![0f32; out.numel()];
+    if y.is_empty() || h * w == 0 {
+        y.fill(f32::NEG_INFINITY);
+        return Ok(vec![Tensor::from_f32(out.shape.clone(), y)]);
+    }
+    let win = Window {
+        kernel: p.kernel,
+        strides: p.strides,
+        dilations: p.dilations,
+        pads: [p.pads[0], p.pads[1]],
+    };
+    let sp = StridePhases::new(win, (h, w), (oh, ow));
+    let span = (oh - 1) * sp.qw + ow;
+    y.par_chunks_mut(oh * ow)
+        .zip(xd.par_chunks(h * w))
+        .for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(phases, acc): &mut (Vec<f32>, Vec<f32>), (o, plane)| {
+                // The padding positions stay −∞ from plane to plane; scatter writes the rest.
+                if phases.len() != sp.len() {
+                    phases.clear();
+                    phases.resize(sp.len(), f32::NEG_INFINITY);
+                }
+                sp.scatter(plane, phases);
+                acc.clear();
+                acc.resize(span, f32::NEG_INFINITY);
+                for ki in 0..p.kernel[0] {
+                    for kj in 0..p.kernel[1] {
+                        let start = sp.tap(ki, kj);
+                        for (a, &v) in acc.iter_mut().zip(&phases[start..start + span]) {
+                            *a = a.max(v);
+                        }
+                    }
+                }
+                for (row, full) in o.chunks_mut(ow).zip(acc.chunks(sp.qw)) {
+                    row.copy_from_slice(&full[..ow]);
+                }
+            },
+        );
+    Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
 }
 
 /// 2-D average pooling. With `count_include_pad` the divisor counts padded taps (but not
