@@ -196,6 +196,9 @@ fn dims4(s: &[usize]) -> (usize, usize, usize, usize) {
     (s[0], s[1], s[2], s[3])
 }
 
+/// Elements of stride-phase layout one task fills at least.
+const PLANES_GRAIN: usize = 1 << 16;
+
 /// A sliding window's geometry: a convolution's or a pooling's.
 #[derive(Clone, Copy)]
 pub(crate) struct Window {
@@ -300,8 +303,11 @@ impl StridePhases {
     /// Writes the `c` planes of `x` (`c × h × w`) into `dst`, one layout per plane, back
     /// to back (`c · len()` elements), planes in parallel, `pad` in the padding.
     pub(crate) fn fill(&self, x: &[f32], (h, w): (usize, usize), pad: f32, dst: &mut [f32]) {
+        // Planes are split over threads only in loads worth waking a thread for.
+        let min_planes = (PLANES_GRAIN / self.len().max(1)).max(1);
         dst.par_chunks_mut(self.len())
             .zip(x.par_chunks(h * w))
+            .with_min_len(min_planes)
             .for_each(|(d, plane)| {
                 d.fill(pad);
                 self.scatter(plane, d);

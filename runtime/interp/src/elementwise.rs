@@ -8,8 +8,9 @@ use crate::{KernelResult, f32s};
 use rayon::prelude::*;
 use trellis_ir::{BinaryOp, DType, Op, Tensor, TensorData, TensorType, UnaryOp};
 
-/// Elements per rayon task for element-wise loops.
-const GRAIN: usize = 1 << 14;
+/// Elements per rayon task for element-wise loops: these are bound by memory, and a
+/// smaller task costs more in waking a thread than it saves.
+const GRAIN: usize = 1 << 16;
 
 fn map_f32(x: &Tensor, f: impl Fn(f32) -> f32 + Sync + Send) -> KernelResult {
     let xd = f32s(x)?;

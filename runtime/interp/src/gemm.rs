@@ -15,11 +15,14 @@
 //! threads: work is divided over blocks of `C`, and a depth block's partial sums are kept in
 //! `C` itself, so continuing from them is the same sequence as never stopping.
 //!
-//! The layout is the classic packed one (Goto & van de Geijn): `A` is packed once into
-//! panels of `MR` rows, each task packs its slice of `B` into panels of `NR` columns per
-//! depth block, and an `MR × NR` register tile accumulates along the depth. The tile is
-//! generic Rust compiled once per instruction-set level ([`crate::isa`]) with that level's
-//! tile shape.
+//! The layout follows Goto & van de Geijn's for `B`: each task packs its slice of `B`
+//! into panels of `NR` columns per depth block (from a matrix, or row by row from a
+//! convolution's padded input: [`BSource`]), and an `MR × NR` register tile accumulates
+//! along the depth, broadcasting one element of each of its `MR` rows of `A` per depth,
+//! read in place (the weights are not packed: the tile's loads are the same either way).
+//! A product of fewer rows than a tile with row-major `B` runs row by row instead
+//! ([`rows_direct`]). The tile is generic Rust compiled once per instruction-set level
+//! ([`crate::isa`]) with that level's tile shape.
 
 use crate::isa::{self, Isa};
 #[cfg(target_arch = "x86_64")]
@@ -57,9 +60,53 @@ pub(crate) struct Kernel<T> {
     mr: usize,
     nr: usize,
     run: unsafe fn(&Block<T>),
-    pack_a: unsafe fn(&PanelSource<T>, *mut T),
     pack_b: unsafe fn(&PanelSource<T>, *mut T),
     pack_rows: unsafe fn(&RowsSource<T>, *mut T),
+    rows_direct: unsafe fn(&Direct<T>),
+}
+
+/// A product of few rows ([`rows_direct`]).
+pub(crate) struct Direct<T> {
+    m: usize,
+    k: usize,
+    n: usize,
+    a: Mat<T>,
+    /// `B`, columns contiguous.
+    b: Mat<T>,
+    c: *mut T,
+    ldc: usize,
+    accumulate: bool,
+}
+
+/// `C = A · B` (or `+=`) for a `C` of fewer rows than a register tile and a `B` with
+/// contiguous rows (a fully connected layer on one sample): for each depth, the row of
+/// `B` times one element of `A` is accumulated into the row of `C`, vectorised along the
+/// row. Each element still takes `c = fma(a[i][p], b[p][j], c)` for `p` in order, and `B`
+/// is read once instead of being packed first (which cost as much as the product).
+///
+/// # Safety
+/// The operands must address what [`Direct`] describes (`b.cs == 1`).
+#[inline(always)]
+unsafe fn rows_direct<T: Elem, M: Mac>(d: &Direct<T>) {
+    for i in 0..d.m {
+        // SAFETY: row i of C, n elements.
+        let c = unsafe { std::slice::from_raw_parts_mut(d.c.add(i * d.ldc), d.n) };
+        if !d.accumulate {
+            c.fill(T::ZERO);
+        }
+        for p in 0..d.k {
+            // SAFETY: (i, p) lies inside A; row p of B holds n contiguous elements.
+            let (av, row) = unsafe {
+                (
+                    *d.a.ptr.offset(i as isize * d.a.rs + p as isize * d.a.cs),
+                    std::slice::from_raw_parts(d.b.ptr.offset(p as isize * d.b.rs), d.n),
+                )
+            };
+            for (o, &bv) in c.iter_mut().zip(row) {
+                *o = T::mac::<M>(*o, av, bv);
+            }
+        }
+    }
 }
 
 /// The part of a [`BSource::Rows`] operand one packing covers: `cols` columns from `col0`
@@ -111,30 +158,6 @@ pub(crate) struct PanelSource<T> {
     cols: usize,
 }
 
-/// Packs up to `MR` rows of `A` (a [`PanelSource`] of `rows ≤ MR` rows, all `k` columns)
-/// into one `k × MR` panel: depth `p` holds column `p` of each row, zeros past the last row.
-///
-/// # Safety
-/// The source must lie inside `A`; `dst` must hold `k · MR` elements.
-#[inline(always)]
-unsafe fn pack_a<T: Elem, const MR: usize>(src: &PanelSource<T>, dst: *mut T) {
-    let a = src.b;
-    let rows: [*const T; MR] = std::array::from_fn(|i| {
-        let r = (src.row0 + i.min(src.rows - 1)) as isize;
-        // SAFETY: row r of A (the last valid row stands in for missing ones).
-        unsafe { a.ptr.offset(r * a.rs) }
-    });
-    for p in 0..src.cols {
-        let mut v = [T::ZERO; MR];
-        for (i, e) in v.iter_mut().enumerate().take(src.rows) {
-            // SAFETY: (row0 + i, p) lies inside A.
-            *e = unsafe { *rows[i].offset(p as isize * a.cs) };
-        }
-        // SAFETY: depth p of the panel.
-        unsafe { *(dst.add(p * MR) as *mut [T; MR]) = v };
-    }
-}
-
 /// Packs a [`PanelSource`] into `NR`-column panels of `rows × NR` (zeros past the last
 /// column), reading `B` a row at a time so a contiguous row is read in one pass.
 ///
@@ -144,6 +167,36 @@ unsafe fn pack_a<T: Elem, const MR: usize>(src: &PanelSource<T>, dst: *mut T) {
 unsafe fn pack_b<T: Elem, const NR: usize>(src: &PanelSource<T>, dst: *mut T) {
     let b = src.b;
     let (kc, panels) = (src.rows, src.cols.div_ceil(NR));
+    if b.rs == 1 && b.cs != 1 {
+        // A transposed B (a fully connected layer's [N, K] weights): its columns are
+        // contiguous, so read each along the depth and write it down its panel, rather
+        // than a row at a time across columns thousands of elements apart (a page per
+        // element).
+        for jp in 0..panels {
+            // SAFETY: panel jp inside dst.
+            let d = unsafe { dst.add(jp * kc * NR) };
+            let width = (src.cols - jp * NR).min(NR);
+            for j in 0..NR {
+                if j >= width {
+                    for p in 0..kc {
+                        // SAFETY: depth p, column j of the panel.
+                        unsafe { *d.add(p * NR + j) = T::ZERO };
+                    }
+                    continue;
+                }
+                // SAFETY: column col0 + jp·NR + j of B from depth row0.
+                let col = unsafe {
+                    b.ptr
+                        .offset((src.col0 + jp * NR + j) as isize * b.cs + src.row0 as isize)
+                };
+                for p in 0..kc {
+                    // SAFETY: depth p of the column; depth p, column j of the panel.
+                    unsafe { *d.add(p * NR + j) = *col.add(p) };
+                }
+            }
+        }
+        return;
+    }
     for p in 0..kc {
         // SAFETY: row row0 + p of B, from column col0.
         let row = unsafe {
@@ -171,13 +224,15 @@ unsafe fn pack_b<T: Elem, const NR: usize>(src: &PanelSource<T>, dst: *mut T) {
     }
 }
 
-/// A block of tiles for one depth slice: `rows × cols` of `C` from packed `A` and `B`.
+/// A block of tiles for one depth slice: `rows × cols` of `C` from `A` (read in place)
+/// and packed `B`.
 pub(crate) struct Block<T> {
     kc: usize,
-    /// First packed `A` panel (already offset to the depth slice).
-    a: *const T,
-    /// Elements between consecutive `A` panels.
-    a_step: usize,
+    /// `A` from the block's first row and depth: its `rows` rows are read in place, a
+    /// register tile broadcasting one element of each of its rows per depth (nothing gains
+    /// from packing them: a tile's loads are the same either way, and packing `A` cost a
+    /// pass over the weights per call — as much as the product on small planes).
+    a: Mat<T>,
     /// Packed `B` panels of this depth slice, `kc × NR` each, back to back.
     b: *const T,
     c: *mut T,
@@ -263,26 +318,25 @@ pub(crate) unsafe fn gemm<T: Elem>(
     }
     let kern = T::kernel(isa::active());
     let (mr, nr) = (kern.mr, kern.nr);
-    let par = parallel && m * n * k >= 1 << 21 && rayon::current_num_threads() > 1;
-    let panels = m.div_ceil(mr);
-    let mut apack = vec![T::ZERO; panels * k * mr];
-    let a = Shared(a);
-    let pack_a = |(ip, dst): (usize, &mut [T])| {
-        let src = PanelSource {
-            b: a.get(),
-            row0: ip * mr,
-            rows: (m - ip * mr).min(mr),
-            col0: 0,
-            cols: k,
+    if let BSource::Mat(bm) = b
+        && m < mr
+        && bm.cs == 1
+    {
+        let direct = Direct {
+            m,
+            k,
+            n,
+            a,
+            b: bm,
+            c,
+            ldc,
+            accumulate,
         };
-        // SAFETY: rows ip·MR .. of A, all k columns; dst holds k · MR.
-        unsafe { (kern.pack_a)(&src, dst.as_mut_ptr()) };
-    };
-    if par {
-        apack.par_chunks_mut(k * mr).enumerate().for_each(pack_a);
-    } else {
-        apack.chunks_mut(k * mr).enumerate().for_each(pack_a);
+        // SAFETY: forwarded from the caller; B's columns are contiguous.
+        unsafe { (kern.rows_direct)(&direct) };
+        return;
     }
+    let par = parallel && m * n * k >= 1 << 21 && rayon::current_num_threads() > 1;
     // Blocks of about MC × NC, balanced so no block is a sliver, in whole tiles.
     let balanced = |len: usize, target: usize, tile: usize| {
         let blocks = len.div_ceil(target);
@@ -297,13 +351,12 @@ pub(crate) unsafe fn gemm<T: Elem>(
     };
     let (mc, nc) = (balanced(m, MC, mr), balanced(n, nc_target, nr));
     let (row_blocks, col_blocks) = (m.div_ceil(mc), n.div_ceil(nc));
-    let ap = Shared(apack.as_ptr());
-    let (b, c) = (Shared(b), Shared(c));
+    let (a, b, c) = (Shared(a), Shared(b), Shared(c));
     let task = |t: usize| {
         let (r0, c0) = ((t / col_blocks) * mc, (t % col_blocks) * nc);
         let (rows, cols) = ((m - r0).min(mc), (n - c0).min(nc));
         let col_panels = cols.div_ceil(nr);
-        let (ap, b, c) = (ap.get(), b.get(), c.get());
+        let (a, b, c) = (a.get(), b.get(), c.get());
         T::with_scratch(KC * col_panels * nr, |bpack| {
             for pc in (0..k).step_by(KC) {
                 let kc = (k - pc).min(KC);
@@ -333,9 +386,11 @@ pub(crate) unsafe fn gemm<T: Elem>(
                 }
                 let block = Block {
                     kc,
-                    // SAFETY: panel r0 / mr of the packed A, at depth pc.
-                    a: unsafe { ap.add((r0 / mr) * k * mr + pc * mr) },
-                    a_step: k * mr,
+                    a: Mat {
+                        // SAFETY: (r0, pc) is inside A.
+                        ptr: unsafe { a.ptr.offset(r0 as isize * a.rs + pc as isize * a.cs) },
+                        ..a
+                    },
                     b: bpack.as_ptr(),
                     // SAFETY: (r0, c0) is inside C.
                     c: unsafe { c.add(r0 * ldc + c0) },
@@ -371,13 +426,20 @@ unsafe fn run_block<T: Elem, M: Mac, const MR: usize, const NR: usize>(blk: &Blo
         let b = unsafe { blk.b.add(jp * blk.kc * NR) };
         let width = (blk.cols - jp * NR).min(NR);
         for ip in 0..row_panels {
-            // SAFETY: panel ip of the packed A; tile (ip, jp) of C.
-            let a = unsafe { blk.a.add(ip * blk.a_step) };
-            let c = unsafe { blk.c.add(ip * MR * blk.ldc + jp * NR) };
             let height = (blk.rows - ip * MR).min(MR);
+            // The tile's rows of A; past the last row, the last stands in (its results
+            // are dropped).
+            let a: [*const T; MR] = std::array::from_fn(|i| {
+                let r = (ip * MR + i.min(height - 1)) as isize;
+                // SAFETY: row r of the block lies inside A.
+                unsafe { blk.a.ptr.offset(r * blk.a.rs) }
+            });
+            let acs = blk.a.cs;
+            // SAFETY: tile (ip, jp) of C.
+            let c = unsafe { blk.c.add(ip * MR * blk.ldc + jp * NR) };
             if height == MR && width == NR {
                 // SAFETY: a full tile inside C.
-                unsafe { tile::<T, M, MR, NR>(blk.kc, a, b, c, blk.ldc, blk.load) };
+                unsafe { tile::<T, M, MR, NR>(blk.kc, (a, acs), b, c, blk.ldc, blk.load) };
             } else {
                 // An edge tile runs on a copy: the same operations on the valid elements.
                 let mut buf = [[T::ZERO; NR]; MR];
@@ -391,7 +453,7 @@ unsafe fn run_block<T: Elem, M: Mac, const MR: usize, const NR: usize>(blk: &Blo
                 }
                 // SAFETY: buf is a full MR × NR tile with row stride NR.
                 unsafe {
-                    tile::<T, M, MR, NR>(blk.kc, a, b, buf.as_mut_ptr().cast(), NR, blk.load)
+                    tile::<T, M, MR, NR>(blk.kc, (a, acs), b, buf.as_mut_ptr().cast(), NR, blk.load)
                 };
                 for i in 0..height {
                     for j in 0..width {
@@ -407,11 +469,12 @@ unsafe fn run_block<T: Elem, M: Mac, const MR: usize, const NR: usize>(blk: &Blo
 /// One `MR × NR` register tile: `c = fma(a, b, c)` along `kc`.
 ///
 /// # Safety
-/// `a` holds `kc × MR` packed values, `b` `kc × NR`, `c` an `MR × NR` tile (row stride `ldc`).
+/// Each of the `MR` rows of `a` holds `kc` values `cs` apart, `b` `kc × NR` packed
+/// values, `c` an `MR × NR` tile (row stride `ldc`).
 #[inline(always)]
 unsafe fn tile<T: Elem, M: Mac, const MR: usize, const NR: usize>(
     kc: usize,
-    a: *const T,
+    (a, cs): ([*const T; MR], isize),
     b: *const T,
     c: *mut T,
     ldc: usize,
@@ -427,7 +490,8 @@ unsafe fn tile<T: Elem, M: Mac, const MR: usize, const NR: usize>(
     for p in 0..kc {
         // SAFETY: depth p of the packed panels.
         let bv = unsafe { *(b.add(p * NR) as *const [T; NR]) };
-        let av = unsafe { *(a.add(p * MR) as *const [T; MR]) };
+        // SAFETY: depth p of each row of A.
+        let av: [T; MR] = std::array::from_fn(|i| unsafe { *a[i].offset(p as isize * cs) });
         for i in 0..MR {
             for j in 0..NR {
                 acc[i][j] = T::mac::<M>(acc[i][j], av[i], bv[j]);
@@ -456,20 +520,6 @@ macro_rules! level {
             }
             $(#[target_feature(enable = $feature)])?
             /// # Safety
-            /// As [`pack_a`]; the CPU must have the level's features.
-            pub(super) unsafe fn f32_pack_a(s: &PanelSource<f32>, d: *mut f32) {
-                // SAFETY: forwarded.
-                unsafe { pack_a::<f32, $mr32>(s, d) }
-            }
-            $(#[target_feature(enable = $feature)])?
-            /// # Safety
-            /// As [`pack_a`]; the CPU must have the level's features.
-            pub(super) unsafe fn f64_pack_a(s: &PanelSource<f64>, d: *mut f64) {
-                // SAFETY: forwarded.
-                unsafe { pack_a::<f64, $mr64>(s, d) }
-            }
-            $(#[target_feature(enable = $feature)])?
-            /// # Safety
             /// As [`pack_b`]; the CPU must have the level's features.
             pub(super) unsafe fn f32_pack(s: &PanelSource<f32>, d: *mut f32) {
                 // SAFETY: forwarded.
@@ -484,10 +534,24 @@ macro_rules! level {
             }
             $(#[target_feature(enable = $feature)])?
             /// # Safety
+            /// As [`rows_direct`]; the CPU must have the level's features.
+            pub(super) unsafe fn f32_direct(d: &Direct<f32>) {
+                // SAFETY: forwarded.
+                unsafe { rows_direct::<f32, $mac>(d) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
             /// As [`pack_rows`]; the CPU must have the level's features.
             pub(super) unsafe fn f32_rows(s: &RowsSource<f32>, d: *mut f32) {
                 // SAFETY: forwarded.
                 unsafe { pack_rows::<f32, $nr32>(s, d) }
+            }
+            $(#[target_feature(enable = $feature)])?
+            /// # Safety
+            /// As [`rows_direct`]; the CPU must have the level's features.
+            pub(super) unsafe fn f64_direct(d: &Direct<f64>) {
+                // SAFETY: forwarded.
+                unsafe { rows_direct::<f64, $mac>(d) }
             }
             $(#[target_feature(enable = $feature)])?
             /// # Safety
@@ -517,14 +581,14 @@ level!(v4, ["avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma"], Fused, f32:
 
 /// The pieces of one level's [`Kernel`] for one element type.
 macro_rules! kernel_of {
-    ($level:ident, $shape:ident, $block:ident, $pack_a:ident, $pack_b:ident, $rows:ident) => {
+    ($level:ident, $shape:ident, $block:ident, $pack_b:ident, $rows:ident, $direct:ident) => {
         Kernel {
             mr: $level::$shape.0,
             nr: $level::$shape.1,
             run: $level::$block,
-            pack_a: $level::$pack_a,
             pack_b: $level::$pack_b,
             pack_rows: $level::$rows,
+            rows_direct: $level::$direct,
         }
     };
 }
@@ -576,10 +640,10 @@ impl Elem for f32 {
     fn kernel(isa: Isa) -> Kernel<f32> {
         match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => kernel_of!(v4, F32, f32_block, f32_pack_a, f32_pack, f32_rows),
+            Isa::Avx512 => kernel_of!(v4, F32, f32_block, f32_pack, f32_rows, f32_direct),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => kernel_of!(v3, F32, f32_block, f32_pack_a, f32_pack, f32_rows),
-            _ => kernel_of!(baseline, F32, f32_block, f32_pack_a, f32_pack, f32_rows),
+            Isa::Avx2 => kernel_of!(v3, F32, f32_block, f32_pack, f32_rows, f32_direct),
+            _ => kernel_of!(baseline, F32, f32_block, f32_pack, f32_rows, f32_direct),
         }
     }
     fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
@@ -598,10 +662,10 @@ impl Elem for f64 {
     fn kernel(isa: Isa) -> Kernel<f64> {
         match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => kernel_of!(v4, F64, f64_block, f64_pack_a, f64_pack, f64_rows),
+            Isa::Avx512 => kernel_of!(v4, F64, f64_block, f64_pack, f64_rows, f64_direct),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => kernel_of!(v3, F64, f64_block, f64_pack_a, f64_pack, f64_rows),
-            _ => kernel_of!(baseline, F64, f64_block, f64_pack_a, f64_pack, f64_rows),
+            Isa::Avx2 => kernel_of!(v3, F64, f64_block, f64_pack, f64_rows, f64_direct),
+            _ => kernel_of!(baseline, F64, f64_block, f64_pack, f64_rows, f64_direct),
         }
     }
     fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f64]) -> R) -> R {
@@ -795,18 +859,7 @@ mod tests {
         ];
         for (mr, nr, run) in shapes {
             let mut got = vec![0f32; m * n];
-            // A one-off driver with this kernel: pack, then one block per depth slice.
-            let panels = m.div_ceil(mr);
-            let mut ap = vec![0f32; panels * k * mr];
-            for ip in 0..panels {
-                for p in 0..k {
-                    for i in 0..mr {
-                        if ip * mr + i < m {
-                            ap[ip * k * mr + p * mr + i] = a[(ip * mr + i) * k + p];
-                        }
-                    }
-                }
-            }
+            // A one-off driver with this kernel: pack B, then one block per depth slice.
             let cp = n.div_ceil(nr);
             for pc in (0..k).step_by(KC) {
                 let kc = (k - pc).min(KC);
@@ -822,8 +875,11 @@ mod tests {
                 }
                 let blk = Block {
                     kc,
-                    a: ap[pc * mr..].as_ptr(),
-                    a_step: k * mr,
+                    a: Mat {
+                        ptr: a[pc..].as_ptr(),
+                        rs: k as isize,
+                        cs: 1,
+                    },
                     b: bp.as_ptr(),
                     c: got.as_mut_ptr(),
                     ldc: n,
