@@ -1,12 +1,20 @@
 //! Convolution kernels: im2col + SGEMM for general convolutions, a direct kernel for
 //! depthwise ones, and GEMM + col2im for transposed convolution.
 
-use crate::{KernelResult, f32s};
+use crate::{KernelError, KernelResult, f32s};
 use rayon::prelude::*;
-use trellis_ir::{Conv, ConvTranspose, Tensor, TensorType};
+use trellis_ir::{Conv, ConvTranspose, Op, Tensor, TensorType};
 
 /// `Conv`: inputs `x` `[N,C,H,W]`, `w` `[M,C/g,kh,kw]`, optional bias `[M]`.
 pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
+    conv_then(c, x, out, None)
+}
+
+/// [`conv`] followed by the element-wise activation `act`, applied with the bias while
+/// each output is still in cache instead of as a pass of its own; the same bits as the
+/// two ops one after the other. `act` must be an op
+/// [`crate::elementwise::apply_inplace`] accepts.
+pub fn conv_then(c: &Conv, x: &[&Tensor], out: &TensorType, act: Option<&Op>) -> KernelResult {
     let xd = f32s(x[0])?;
     let wd = f32s(x[1])?;
     let bias = x.get(2).map(|b| f32s(b)).transpose()?;
@@ -16,7 +24,7 @@ pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
     let g = c.group;
     let mut y = vec![0f32; n * m * oh * ow];
     if cg == 1 && g == ci && g > 1 {
-        depthwise(c, xd, wd, bias, (ci, h, w), m, (oh, ow), &mut y);
+        depthwise(c, xd, wd, bias, (ci, h, w), m, (oh, ow), act, &mut y)?;
         return Ok(vec![Tensor::from_f32(out.shape.clone(), y)]);
     }
     let pointwise =
@@ -34,9 +42,10 @@ pub fn conv(c: &Conv, x: &[&Tensor], out: &TensorType) -> KernelResult {
             (oh, ow),
             (!pointwise).then_some(&sp),
             phases,
+            act,
             &mut y,
-        );
-    });
+        )
+    })?;
     Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
 }
 
@@ -74,8 +83,9 @@ fn conv_groups(
     (oh, ow): (usize, usize),
     sp: Option<&StridePhases>,
     phases: &mut [f32],
+    act: Option<&Op>,
     y: &mut [f32],
-) {
+) -> Result<(), KernelError> {
     let g = c.group;
     let mg = m / g;
     let k = cg * kh * kw;
@@ -89,14 +99,18 @@ fn conv_groups(
             .collect()
     });
     let wide = sp.map_or(0, |sp| (oh - 1) * sp.qw + ow);
-    let add_bias = |gi: usize, yg: &mut [f32]| {
-        // The bias joins the finished sum, as onnxruntime's and cuDNN's epilogues add it.
-        if let Some(bias) = bias {
-            for (r, row) in yg.chunks_mut(np).enumerate() {
-                let bv = bias[gi * mg + r];
-                row.iter_mut().for_each(|v| *v += bv);
-            }
+    let unfusable = || KernelError::from("the activation cannot follow a convolution");
+    // The bias joins the finished sum, as onnxruntime's and cuDNN's epilogues add it; then
+    // the activation, if one was fused.
+    let add_bias = |gi: usize, yg: &mut [f32]| -> Result<(), KernelError> {
+        if bias.is_none() && act.is_none() {
+            return Ok(());
         }
+        for (r, row) in yg.chunks_mut(np).enumerate() {
+            let bv = bias.map(|bb| bb[gi * mg + r]);
+            crate::elementwise::bias_act(act, bv, None, row).ok_or_else(unfusable)?;
+        }
+        Ok(())
     };
     for b in 0..n {
         for gi in 0..g {
@@ -117,7 +131,7 @@ fn conv_groups(
                         true,
                     )
                 };
-                add_bias(gi, yg);
+                add_bias(gi, yg)?;
                 continue;
             };
             sp.fill(xg, (h, w), 0.0, phases);
@@ -145,7 +159,7 @@ fn conv_groups(
                         )
                     };
                 });
-                add_bias(gi, yg);
+                add_bias(gi, yg)?;
                 continue;
             }
             let rows = (phases.as_ptr(), &offsets[..]);
@@ -163,10 +177,10 @@ fn conv_groups(
                         true,
                     )
                 };
-                add_bias(gi, yg);
+                add_bias(gi, yg)?;
                 continue;
             }
-            crate::gemm::with(&WIDE, 0.0, mg * wide, |prod| {
+            crate::gemm::with(&WIDE, 0.0, mg * wide, |prod| -> Result<(), KernelError> {
                 // SAFETY: as above, with `prod` mg×wide row-major.
                 unsafe {
                     crate::sgemm_rows(
@@ -181,15 +195,15 @@ fn conv_groups(
                 for (r, (out, full)) in yg.chunks_mut(np).zip(prod.chunks(wide)).enumerate() {
                     let bv = bias.map(|bb| bb[gi * mg + r]);
                     for (o, s) in out.chunks_mut(ow).zip(full.chunks(sp.qw)) {
-                        match bv {
-                            Some(bv) => o.iter_mut().zip(s).for_each(|(o, &s)| *o = s + bv),
-                            None => o.copy_from_slice(&s[..ow]),
-                        }
+                        crate::elementwise::bias_act(act, bv, Some(&s[..ow]), o)
+                            .ok_or_else(unfusable)?;
                     }
                 }
-            });
+                Ok(())
+            })?;
         }
     }
+    Ok(())
 }
 
 fn dims4(s: &[usize]) -> (usize, usize, usize, usize) {
@@ -294,6 +308,26 @@ impl StridePhases {
                 d[start..start + valid].copy_from_slice(&srow[..valid]);
                 continue;
             }
+            if sw == 2 && valid >= 2 {
+                // Columns 2t and 2t + 1 land at t of their phases' rows.
+                let (lo, hi) = (self.col_off[0], self.col_off[1]);
+                let (d0, d1) = if lo < hi {
+                    let (a, b) = d.split_at_mut(hi);
+                    (&mut a[lo..], b)
+                } else {
+                    let (a, b) = d.split_at_mut(lo);
+                    (b, &mut a[hi..])
+                };
+                let pairs = srow[..valid].chunks_exact(2);
+                if let [last] = pairs.remainder() {
+                    d0[valid / 2] = *last;
+                }
+                for ((e, o), pair) in d0.iter_mut().zip(d1.iter_mut()).zip(pairs) {
+                    *e = pair[0];
+                    *o = pair[1];
+                }
+                continue;
+            }
             for (&v, &co) in srow.iter().zip(&self.col_off) {
                 d[co] = v;
             }
@@ -337,11 +371,12 @@ fn depthwise(
     (ci, h, wd): (usize, usize, usize),
     m: usize,
     (oh, ow): (usize, usize),
+    act: Option<&Op>,
     y: &mut [f32],
-) {
+) -> Result<(), KernelError> {
     let mult = m / ci;
     let sp = StridePhases::new(Window::of_conv(c), (h, wd), (oh, ow));
-    y.par_chunks_mut(oh * ow).enumerate().for_each_init(
+    y.par_chunks_mut(oh * ow).enumerate().try_for_each_init(
         || (Vec::new(), Vec::new()),
         |(phases, acc): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
             let (b, mo) = (plane / m, plane % m);
@@ -362,8 +397,14 @@ fn depthwise(
                 out_size: (oh, ow),
             };
             depthwise_plane(&plane, acc, out);
+            // The bias was added (0 without one); the activation follows, if fused.
+            match act {
+                Some(op) => crate::elementwise::bias_act(Some(op), None, None, out)
+                    .ok_or_else(|| "the activation cannot follow a convolution".into()),
+                None => Ok(()),
+            }
         },
-    );
+    )
 }
 
 /// One output plane of a depthwise convolution, its input already in phase layout.

@@ -69,6 +69,46 @@ impl ScalarKernel<()> for InPlace<'_> {
     }
 }
 
+/// A kernel's epilogue: `dst[i] = act(src[i] + bias)`, or in place on `dst` without
+/// `src`. Each step rounds as the separate ops would (the bias added first, if any, then
+/// the activation, if any), so fusing changes no bit. `act` must be an op
+/// [`apply_inplace`] accepts; `None` otherwise (nothing written).
+pub(crate) fn bias_act(
+    act: Option<&Op>,
+    bias: Option<f32>,
+    src: Option<&[f32]>,
+    dst: &mut [f32],
+) -> Option<()> {
+    let k = BiasAct { bias, src, dst };
+    match act {
+        Some(op) => with_scalar_fn(op, k),
+        None => {
+            k.call(|v: f32| v);
+            Some(())
+        }
+    }
+}
+
+struct BiasAct<'a> {
+    bias: Option<f32>,
+    src: Option<&'a [f32]>,
+    dst: &'a mut [f32],
+}
+impl ScalarKernel<()> for BiasAct<'_> {
+    fn call(self, f: impl Fn(f32) -> f32 + Sync + Send) {
+        match (self.src, self.bias) {
+            (Some(src), Some(b)) => self
+                .dst
+                .iter_mut()
+                .zip(src)
+                .for_each(|(d, &s)| *d = f(s + b)),
+            (Some(src), None) => self.dst.iter_mut().zip(src).for_each(|(d, &s)| *d = f(s)),
+            (None, Some(b)) => self.dst.iter_mut().for_each(|d| *d = f(*d + b)),
+            (None, None) => self.dst.iter_mut().for_each(|d| *d = f(*d)),
+        }
+    }
+}
+
 /// Applies an element-wise op to `x` in place (the caller owns the only reference).
 /// Returns `false`, leaving `x` untouched, when the op has no in-place form for it.
 pub fn apply_inplace(op: &Op, x: &mut Tensor) -> bool {

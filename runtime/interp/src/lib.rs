@@ -337,11 +337,21 @@ fn run_node(
             return Err(err("an intermediate value is still shared".into()));
         }
     }
+    // A float convolution applies a fused activation in its own epilogue.
+    let mut applied = false;
     let outs = match in_place {
         Some(t) => vec![t],
         None => {
             let refs: Vec<&Tensor> = args.iter().map(|a| a.as_ref()).collect();
-            eval(&node.op, &refs, &out_types).map_err(err)?
+            match (&node.op, fused) {
+                (Op::Conv(c), Some(a))
+                    if refs.iter().all(|t| t.dtype == trellis_ir::DType::F32) =>
+                {
+                    applied = true;
+                    conv::conv_then(c, &refs, out_types[0], Some(&g.node(a).op)).map_err(err)?
+                }
+                _ => eval(&node.op, &refs, &out_types).map_err(err)?,
+            }
         }
     };
     drop(args);
@@ -350,7 +360,7 @@ fn run_node(
         Some(a) => {
             let mut outs = outs;
             let act = g.node(a);
-            if !(outs.len() == 1 && elementwise::apply_inplace(&act.op, &mut outs[0])) {
+            if !(applied || outs.len() == 1 && elementwise::apply_inplace(&act.op, &mut outs[0])) {
                 return Err(err(
                     format!("cannot fuse {} into this node", act.op.kind()).into()
                 ));
@@ -503,5 +513,86 @@ pub(crate) unsafe fn sgemm(
             accumulate,
             parallel,
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use trellis_ir::{Conv, DType, UnaryOp};
+
+    /// Values of mixed sign and magnitude, zeros included (where signed zeros would show).
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                if s.is_multiple_of(7) {
+                    0.0
+                } else {
+                    (s % 2001) as f32 / 500.0 - 2.0
+                }
+            })
+            .collect()
+    }
+
+    /// Convolutions of every path (padded 3×3, strided, small planes, pointwise,
+    /// depthwise; with and without bias), each followed by an activation that `run` fuses
+    /// into the convolution's epilogue, give the same bits as running each op on its own
+    /// (`run_observed`, which fuses nothing), at every instruction-set level.
+    #[test]
+    fn fused_activations_change_no_bit() {
+        let mut g = Graph::new("fused");
+        let x = g.add_input("x", TensorType::new(DType::F32, vec![1, 8, 19, 19]));
+        let layers: [(usize, usize, usize, usize, bool, Op); 6] = [
+            // (kernel, stride, pad, group, bias, activation)
+            (3, 1, 1, 1, true, Op::Unary(UnaryOp::Relu)),
+            (3, 2, 1, 1, false, Op::Clip { min: 0.0, max: 6.0 }),
+            (3, 1, 0, 1, true, Op::LeakyRelu { alpha: 0.1 }),
+            (1, 1, 0, 1, false, Op::Unary(UnaryOp::HardSwish)),
+            (3, 2, 1, 8, true, Op::Clip { min: 0.0, max: 6.0 }),
+            (3, 1, 1, 8, false, Op::Unary(UnaryOp::Relu)),
+        ];
+        let mut v = x;
+        for (i, (k, s, p, group, bias, act)) in layers.into_iter().enumerate() {
+            let w = g.add_const(
+                format!("w{i}"),
+                Tensor::from_f32(
+                    vec![8, 8 / group, k, k],
+                    values(64 / group * k * k, i as u32),
+                ),
+            );
+            let mut inputs = vec![v, w];
+            if bias {
+                inputs.push(g.add_const(format!("b{i}"), Tensor::from_f32(vec![8], values(8, 99))));
+            }
+            let conv = Op::Conv(Conv {
+                kernel: [k, k],
+                strides: [s, s],
+                pads: [p; 4],
+                dilations: [1, 1],
+                group,
+            });
+            let y = g.add_node(format!("conv{i}"), conv, inputs, vec![format!("y{i}")]);
+            let y = y.expect("conv").1[0];
+            let a = g.add_node(format!("act{i}"), act, vec![y], vec![format!("a{i}")]);
+            v = a.expect("activation").1[0];
+        }
+        g.add_output(v);
+        let input = Tensor::from_f32(vec![1, 8, 19, 19], values(8 * 19 * 19, 7));
+        for level in isa::available() {
+            isa::with_cap(level, || {
+                let fused = run(&g, std::slice::from_ref(&input)).expect("run");
+                let apart = run_observed(&g, std::slice::from_ref(&input), &mut |_, _| {});
+                let (fused, apart) = (fused[0].as_f32().unwrap(), apart.expect("run")[0].clone());
+                let same = fused
+                    .iter()
+                    .zip(apart.as_f32().unwrap())
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{level}: a fused activation changed the result");
+            });
+        }
     }
 }
