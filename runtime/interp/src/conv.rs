@@ -375,6 +375,43 @@ fn depthwise(
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     let mult = m / ci;
+    if mult == 1 && ow < CHANNELS_LAST_BELOW {
+        let n = y.len() / (m * oh * ow);
+        for b in 0..n {
+            let geometry = ChannelsLast {
+                c,
+                channels: ci,
+                input: (h, wd),
+                output: (oh, ow),
+            };
+            let (xb, yb) = (
+                &x[b * ci * h * wd..][..ci * h * wd],
+                &mut y[b * m * oh * ow..][..m * oh * ow],
+            );
+            depthwise_channels_last(&geometry, xb, w, bias, yb);
+            if let Some(op) = act {
+                crate::elementwise::bias_act(Some(op), None, None, yb)
+                    .ok_or("the activation cannot follow a convolution")?;
+            }
+        }
+        return Ok(());
+    }
+    depthwise_planar(c, x, w, bias, (ci, h, wd), m, (oh, ow), act, y)
+}
+
+/// [`depthwise`] plane by plane, each in its stride-phase layout.
+fn depthwise_planar(
+    c: &Conv,
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    (ci, h, wd): (usize, usize, usize),
+    m: usize,
+    (oh, ow): (usize, usize),
+    act: Option<&Op>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    let mult = m / ci;
     let sp = StridePhases::new(Window::of_conv(c), (h, wd), (oh, ow));
     y.par_chunks_mut(oh * ow).enumerate().try_for_each_init(
         || (Vec::new(), Vec::new()),
@@ -405,6 +442,92 @@ fn depthwise(
             }
         },
     )
+}
+
+/// Output rows shorter than this run channels-last: along a row of a few pixels the
+/// planar kernel's vectors are mostly empty and its per-plane set-up dominates.
+const CHANNELS_LAST_BELOW: usize = 12;
+
+/// The shape of a channels-last depthwise convolution (depth multiplier 1, one sample).
+struct ChannelsLast<'a> {
+    c: &'a Conv,
+    channels: usize,
+    input: (usize, usize),
+    output: (usize, usize),
+}
+
+crate::mac::per_level! {
+    /// [`depthwise_channels_last_with`] at the active instruction-set level.
+    fn depthwise_channels_last(
+        g: &ChannelsLast,
+        x: &[f32],
+        w: &[f32],
+        bias: Option<&[f32]>,
+        y: &mut [f32],
+    ) => depthwise_channels_last_with
+}
+
+/// A depthwise convolution over small planes, vectors across channels: the input is laid
+/// out zero-padded with channels innermost, and each output pixel accumulates its taps
+/// for every channel at once. Each output is the planar kernel's sequence — every tap of
+/// the window in row-major kernel order, padding taps included (multiplying a zero), by
+/// fused multiply-adds from zero, then the bias (0 without one) — so the bits are the same.
+#[inline(always)]
+fn depthwise_channels_last_with<M: crate::mac::Mac>(
+    g: &ChannelsLast,
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    let (c, ch) = (g.c, g.channels);
+    let ((h, wd), (oh, ow)) = (g.input, g.output);
+    let (kh, kw) = (c.kernel[0], c.kernel[1]);
+    let (sh, sw, dh, dw) = (c.strides[0], c.strides[1], c.dilations[0], c.dilations[1]);
+    let ph = (oh - 1) * sh + (kh - 1) * dh + 1;
+    let pw = (ow - 1) * sw + (kw - 1) * dw + 1;
+    let mut padded = vec![0f32; ph * pw * ch];
+    for (k, plane) in x.chunks_exact(h * wd).enumerate() {
+        for (iy, row) in plane.chunks_exact(wd).enumerate() {
+            let py = iy + c.pads[0];
+            if py >= ph {
+                break;
+            }
+            for (ix, &v) in row.iter().enumerate() {
+                let px = ix + c.pads[1];
+                if px >= pw {
+                    break;
+                }
+                padded[(py * pw + px) * ch + k] = v;
+            }
+        }
+    }
+    // Weights tap-major: tap t of every channel contiguous.
+    let kk = kh * kw;
+    let mut taps = vec![0f32; kk * ch];
+    for (k, wk) in w.chunks_exact(kk).enumerate() {
+        for (t, &v) in wk.iter().enumerate() {
+            taps[t * ch + k] = v;
+        }
+    }
+    let mut acc = vec![0f32; ch];
+    for oy in 0..oh {
+        for ox in 0..ow {
+            acc.fill(0.0);
+            for ki in 0..kh {
+                for kj in 0..kw {
+                    let at = ((oy * sh + ki * dh) * pw + ox * sw + kj * dw) * ch;
+                    let (src, wt) = (&padded[at..at + ch], &taps[(ki * kw + kj) * ch..][..ch]);
+                    for ((a, &v), &wv) in acc.iter_mut().zip(src).zip(wt) {
+                        *a = M::mac(*a, wv, v);
+                    }
+                }
+            }
+            for (k, &a) in acc.iter().enumerate() {
+                y[k * oh * ow + oy * ow + ox] = a + bias.map_or(0.0, |bb| bb[k]);
+            }
+        }
+    }
 }
 
 /// One output plane of a depthwise convolution, its input already in phase layout.
@@ -512,4 +635,59 @@ pub fn conv_transpose(c: &ConvTranspose, x: &[&Tensor], out: &TensorType) -> Ker
         }
     }
     Ok(vec![Tensor::from_f32(out.shape.clone(), y)])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Small planes run channels-last; the result must be the planar kernel's, bit for
+    /// bit, at every instruction-set level (strided, dilated, padded, with and without
+    /// bias; inputs with zeros, where a changed order would flip a zero's sign).
+    #[test]
+    fn channels_last_depthwise_is_the_planar_kernel() {
+        let values = |len: usize, seed: usize| -> Vec<f32> {
+            (0..len)
+                .map(|i| match (i * 7 + seed * 13) % 11 {
+                    0 => 0.0,
+                    3 => -0.0,
+                    r => (r as f32 - 5.0) * 0.37,
+                })
+                .collect()
+        };
+        for (k, s, p, d, with_bias) in [
+            (3, 1, 1, 1, true),
+            (3, 2, 1, 1, false),
+            (5, 1, 2, 1, true),
+            (3, 1, 2, 2, false),
+            (3, 2, 0, 1, true),
+        ] {
+            let (ch, h) = (6, 9);
+            let conv = Conv {
+                kernel: [k, k],
+                strides: [s, s],
+                pads: [p; 4],
+                dilations: [d, d],
+                group: ch,
+            };
+            let o = (h + 2 * p - d * (k - 1) - 1) / s + 1;
+            assert!(o < CHANNELS_LAST_BELOW);
+            let (x, w, b) = (values(ch * h * h, 1), values(ch * k * k, 2), values(ch, 3));
+            let bias = with_bias.then_some(&b[..]);
+            for level in crate::isa::available() {
+                crate::isa::with_cap(level, || {
+                    let (mut fast, mut planar) = (vec![0f32; ch * o * o], vec![0f32; ch * o * o]);
+                    let geo = (ch, h, h);
+                    depthwise(&conv, &x, &w, bias, geo, ch, (o, o), None, &mut fast).unwrap();
+                    depthwise_planar(&conv, &x, &w, bias, geo, ch, (o, o), None, &mut planar)
+                        .unwrap();
+                    let same = fast
+                        .iter()
+                        .zip(&planar)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{level}: k{k} s{s} p{p} d{d} differs");
+                });
+            }
+        }
+    }
 }

@@ -827,6 +827,8 @@ mod tests {
             (13, 513, 70),
             (130, 40, 300),
             (2, 1000, 1),
+            (70, 300, 2),
+            (130, 40, 5),
         ] {
             for trans in [(false, false), (true, false), (false, true), (true, true)] {
                 for accumulate in [false, true] {
