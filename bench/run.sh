@@ -1,23 +1,31 @@
 #!/usr/bin/env bash
 # FP32 latency of Trellis' interpreter (`trellis bench`) vs onnxruntime and tract, at 1
-# and 2 threads, on the committed MobileNetV2 and RetinaNet-core fixtures; then int8
-# latency of its exact TFLite integer interpreter vs LiteRT (XNNPACK and the reference
-# kernels) on every zoo model, one thread. Release build; not a test. Each configuration
-# is measured in ROUNDS alternating rounds (each after warm-up runs), and the tables
-# report the median over rounds with ratios taken per round, so a drift in the machine's
-# speed hits every peer alike.
-# Usage: bench/run.sh [ITERS] [ROUNDS]   (needs .venv from .ci/run)
+# and 2 threads, on every zoo model and the committed fixtures; then int8 latency of its
+# exact TFLite integer interpreter vs LiteRT (XNNPACK and the reference kernels) on every
+# zoo model, one thread. Release build; not a test. Each configuration is measured in
+# ROUNDS alternating rounds (each after warm-up runs), and the tables report the median
+# over rounds with ratios taken per round, so a drift in the machine's speed hits every
+# peer alike. PART is `fp32`, `int8` or `all` (the default).
+# Usage: bench/run.sh [ITERS] [ROUNDS] [PART]   (needs .venv from .ci/run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 iters=${1:-30}
 rounds=${2:-3}
+part=${3:-all}
 cargo build --release -p trellis-bench -p trellis --quiet
+if [ "$part" != int8 ]; then
 printf '| model | threads | trellis ms | onnxruntime ms | tract ms (1 thread) | trellis / ort | trellis / tract |\n'
 printf '|---|---|---|---|---|---|---|\n'
-for m in mobilenet_v2_050 retinanet_core; do
-    for t in 1 2; do
+for m in tomato_retinanet tomato_ssd_mobilenetv2 vineyard_yolov4tiny rg2c_cnv rg2c_mobilenetv1 \
+    retinanet_core mobilenet_v2_050 mobilenet_v3_small tiny_resnet; do
+    if [ -f "models/$m/model.onnx" ]; then
+        model=models/$m/model.onnx
+        input=models/$m/sample.input.npy
+    else
         model=models/fixtures/$m.onnx
         input=models/fixtures/$m.input.npy
+    fi
+    for t in 1 2; do
         samples=()
         for _ in $(seq "$rounds"); do
             ours=$(target/release/trellis -q bench "$model" --input "$input" --threads "$t" \
@@ -39,6 +47,9 @@ print(f"| {m} | {t} | {med(tr):.2f} | {med(ort):.2f} | {med(ta):.2f} | "
 PY
     done
 done
+
+fi
+[ "$part" = fp32 ] && exit 0
 
 # int8: `trellis bench` of a `quantize --scheme tflite` folder against LiteRT running the
 # same model compiled for cpu-tflite (the reference kernels, which it reproduces bit for

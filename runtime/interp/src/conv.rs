@@ -210,8 +210,9 @@ fn dims4(s: &[usize]) -> (usize, usize, usize, usize) {
     (s[0], s[1], s[2], s[3])
 }
 
-/// Elements of stride-phase layout one task fills at least.
-const PLANES_GRAIN: usize = 1 << 16;
+/// Work (elements laid out, or taps times elements) one parallel task takes at least:
+/// smaller tasks cost more in waking a thread than they save.
+pub(crate) const PLANES_GRAIN: usize = 1 << 16;
 
 /// A sliding window's geometry: a convolution's or a pooling's.
 #[derive(Clone, Copy)]
@@ -413,35 +414,40 @@ fn depthwise_planar(
 ) -> Result<(), KernelError> {
     let mult = m / ci;
     let sp = StridePhases::new(Window::of_conv(c), (h, wd), (oh, ow));
-    y.par_chunks_mut(oh * ow).enumerate().try_for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(phases, acc): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
-            let (b, mo) = (plane / m, plane % m);
-            let cin = mo / mult;
-            // Within one call every plane has the same layout: the padding positions a
-            // previous plane left are zeros still, and scatter overwrites the rest.
-            if phases.len() != sp.len() {
-                phases.clear();
-                phases.resize(sp.len(), 0.0);
-            }
-            sp.scatter(&x[(b * ci + cin) * h * wd..][..h * wd], phases);
-            let kk = c.kernel[0] * c.kernel[1];
-            let plane = DepthwisePlane {
-                sp: &sp,
-                phases,
-                weights: &w[mo * kk..][..kk],
-                bias: bias.map_or(0.0, |bb| bb[mo]),
-                out_size: (oh, ow),
-            };
-            depthwise_plane(&plane, acc, out);
-            // The bias was added (0 without one); the activation follows, if fused.
-            match act {
-                Some(op) => crate::elementwise::bias_act(Some(op), None, None, out)
-                    .ok_or_else(|| "the activation cannot follow a convolution".into()),
-                None => Ok(()),
-            }
-        },
-    )
+    // Planes go to other threads only in loads worth waking a thread for.
+    let min_planes = (PLANES_GRAIN / (sp.len() * c.kernel[0] * c.kernel[1]).max(1)).max(1);
+    y.par_chunks_mut(oh * ow)
+        .enumerate()
+        .with_min_len(min_planes)
+        .try_for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(phases, acc): &mut (Vec<f32>, Vec<f32>), (plane, out)| {
+                let (b, mo) = (plane / m, plane % m);
+                let cin = mo / mult;
+                // Within one call every plane has the same layout: the padding positions a
+                // previous plane left are zeros still, and scatter overwrites the rest.
+                if phases.len() != sp.len() {
+                    phases.clear();
+                    phases.resize(sp.len(), 0.0);
+                }
+                sp.scatter(&x[(b * ci + cin) * h * wd..][..h * wd], phases);
+                let kk = c.kernel[0] * c.kernel[1];
+                let plane = DepthwisePlane {
+                    sp: &sp,
+                    phases,
+                    weights: &w[mo * kk..][..kk],
+                    bias: bias.map_or(0.0, |bb| bb[mo]),
+                    out_size: (oh, ow),
+                };
+                depthwise_plane(&plane, acc, out);
+                // The bias was added (0 without one); the activation follows, if fused.
+                match act {
+                    Some(op) => crate::elementwise::bias_act(Some(op), None, None, out)
+                        .ok_or_else(|| "the activation cannot follow a convolution".into()),
+                    None => Ok(()),
+                }
+            },
+        )
 }
 
 /// Output rows shorter than this run channels-last: along a row of a few pixels the

@@ -115,8 +115,11 @@ pub fn max_pool(p: &Pool, x: &Tensor, out: &TensorType) -> KernelResult {
     };
     let sp = StridePhases::new(win, (h, w), (oh, ow));
     let span = (oh - 1) * sp.qw + ow;
+    let min_planes =
+        (crate::conv::PLANES_GRAIN / (sp.len() * p.kernel[0] * p.kernel[1]).max(1)).max(1);
     y.par_chunks_mut(oh * ow)
         .zip(xd.par_chunks(h * w))
+        .with_min_len(min_planes)
         .for_each_init(
             || (Vec::new(), Vec::new()),
             |(phases, acc): &mut (Vec<f32>, Vec<f32>), (o, plane)| {
