@@ -118,20 +118,25 @@ fn conv_groups(
             let xg = &xd[x_off..x_off + cg * h * w];
             let yg = &mut y[(b * m + gi * mg) * np..][..mg * np];
             let a = (wd[gi * mg * k..].as_ptr(), k as isize, 1);
-            let Some(sp) = sp else {
-                // SAFETY: W_g is mg×k row-major inside wd, B is x_g (k×np row-major), yg is
+            // W_g · B for a B written out as a k×np row-major matrix, plus the bias.
+            let from_matrix = |b: &[f32], yg: &mut [f32]| {
+                debug_assert_eq!(b.len(), k * np);
+                // SAFETY: W_g is mg×k row-major inside wd, b is k×np row-major, yg is
                 // mg×np row-major; none alias.
                 unsafe {
                     crate::sgemm(
                         (mg, k, np),
                         a,
-                        (xg.as_ptr(), np as isize, 1),
+                        (b.as_ptr(), np as isize, 1),
                         (yg.as_mut_ptr(), np as isize, 1),
                         false,
                         true,
                     )
                 };
-                add_bias(gi, yg)?;
+                add_bias(gi, yg)
+            };
+            let Some(sp) = sp else {
+                from_matrix(xg, yg)?;
                 continue;
             };
             sp.fill(xg, (h, w), 0.0, phases);
@@ -146,20 +151,8 @@ fn conv_groups(
                             dst.copy_from_slice(&phases[off + oy * sp.qw..][..ow]);
                         }
                     }
-                    // SAFETY: W_g is mg×k row-major inside wd, col is k×np row-major, yg
-                    // is mg×np row-major; none alias.
-                    unsafe {
-                        crate::sgemm(
-                            (mg, k, np),
-                            a,
-                            (col.as_ptr(), np as isize, 1),
-                            (yg.as_mut_ptr(), np as isize, 1),
-                            false,
-                            true,
-                        )
-                    };
-                });
-                add_bias(gi, yg)?;
+                    from_matrix(col, yg)
+                })?;
                 continue;
             }
             let rows = (phases.as_ptr(), &offsets[..]);

@@ -723,19 +723,7 @@ mod tests {
         }
     }
 
-    /// Values of mixed magnitude and sign, so a different summation order shows.
-    fn values(len: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                let mant = (s % 2001) as f32 / 1000.0 - 1.0;
-                mant * [1e-3, 1.0, 37.0, 1e3][(s >> 20) as usize % 4]
-            })
-            .collect()
-    }
+    use crate::tests::values;
 
     fn check(dims: (usize, usize, usize), trans: (bool, bool), accumulate: bool, par: bool) {
         let (m, k, n) = dims;

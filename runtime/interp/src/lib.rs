@@ -521,8 +521,9 @@ mod tests {
     use super::*;
     use trellis_ir::{Conv, DType, UnaryOp};
 
-    /// Values of mixed sign and magnitude, zeros included (where signed zeros would show).
-    fn values(len: usize, seed: u32) -> Vec<f32> {
+    /// Values of mixed sign and magnitude (a thousandth to a thousand), a seventh of them
+    /// zeros, so that a different summation order or a lost signed zero shows.
+    pub(crate) fn values(len: usize, seed: u32) -> Vec<f32> {
         let mut s = seed.wrapping_mul(2_654_435_761).max(1);
         (0..len)
             .map(|_| {
@@ -530,10 +531,10 @@ mod tests {
                 s ^= s >> 17;
                 s ^= s << 5;
                 if s.is_multiple_of(7) {
-                    0.0
-                } else {
-                    (s % 2001) as f32 / 500.0 - 2.0
+                    return 0.0;
                 }
+                let mant = (s % 2001) as f32 / 1000.0 - 1.0;
+                mant * [1e-3, 1.0, 37.0, 1e3][(s >> 20) as usize % 4]
             })
             .collect()
     }
