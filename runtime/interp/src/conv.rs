@@ -351,12 +351,11 @@ impl StridePhases {
 }
 
 /// Direct depthwise convolution (group == C, one input channel per group), with a depth
-/// multiplier `m / c`. Each plane goes into its [`StridePhases`] layout; with the output
-/// kept at the phase width, each tap is then one long contiguous multiply-add over all
-/// output rows — a loop the compiler vectorises — and the valid columns are copied out.
-/// Each output accumulates its taps in row-major kernel order with fused multiply-adds
-/// ([`crate::mac`]) from zero, at every instruction-set level; the bias joins the finished
-/// sum, as in the im2col path.
+/// multiplier `m / c`: channels-last on short rows ([`depthwise_channels_last`]), plane by
+/// plane otherwise ([`depthwise_planar`]). Each output accumulates its taps in row-major
+/// kernel order with fused multiply-adds ([`crate::mac`]) from zero, at every
+/// instruction-set level, either way; the bias joins the finished sum, as in the GEMM
+/// path, and a fused activation follows.
 fn depthwise(
     c: &Conv,
     x: &[f32],
@@ -393,7 +392,9 @@ fn depthwise(
     depthwise_planar(c, x, w, bias, (ci, h, wd), m, (oh, ow), act, y)
 }
 
-/// [`depthwise`] plane by plane, each in its stride-phase layout.
+/// [`depthwise`] plane by plane. Each plane goes into its [`StridePhases`] layout; with the
+/// output kept at the phase width, each tap is then one long contiguous multiply-add over
+/// all output rows — a loop the compiler vectorises — and the valid columns are copied out.
 fn depthwise_planar(
     c: &Conv,
     x: &[f32],
