@@ -94,7 +94,7 @@ impl Taps {
 /// 2-D max pooling; padding never wins (it is −∞).
 ///
 /// Each plane goes into its stride-phase layout with −∞ in the padding (the convolutions'
-/// [`StridePhases`]); there every tap of every output row is a contiguous run, so the
+/// `StridePhases`); there every tap of every output row is a contiguous run, so the
 /// maximum is taken tap by tap over whole rows, a loop that vectorises. Each output takes
 /// `max(acc, v)` over its taps in row-major kernel order from −∞, as a window-by-window
 /// fold over the in-bounds taps does: a padded tap is −∞ and leaves `acc` unchanged.

@@ -3,7 +3,7 @@
 //! Integer convolutions and matrix products accumulate `Σ w·(x − zp)` over integer weights
 //! and offset integer inputs, exactly as a target's int32 accumulator holds it. When the
 //! operands fit 16 bits and no partial sum can leave int32 (always, for 8-bit schemes and
-//! depths below 65,000) the sums run on the 16-bit integer kernels ([`crate::igemm`]);
+//! depths below 65,000) the sums run on the 16-bit integer kernels (`igemm.rs`);
 //! otherwise on plain 64-bit sums, which are then checked to fit int32. Integer sums do
 //! not depend on their order, so both give the same integers at every instruction-set
 //! level and thread count.
