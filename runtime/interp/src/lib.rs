@@ -109,8 +109,9 @@ pub type KernelResult = Result<Vec<Tensor>, KernelError>;
 /// Runs the graph on `inputs` (in graph-input order) and returns the graph outputs.
 ///
 /// An element-wise activation that is the only reader of a node's output is applied to
-/// that output in place as soon as it is computed (the intermediate is never observed
-/// here), which saves a pass over memory; the arithmetic is the same.
+/// that output in place as soon as it is computed — by a float convolution in its own
+/// epilogue, with the bias ([`conv::conv_then`]) — since the intermediate is never observed
+/// here; that saves a pass over memory, and the arithmetic is the same.
 pub fn run(g: &Graph, inputs: &[Tensor]) -> Result<Vec<Tensor>, InterpError> {
     execute(g, inputs, None)
 }
