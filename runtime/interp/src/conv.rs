@@ -155,36 +155,31 @@ fn conv_groups(
                 })?;
                 continue;
             }
-            let rows = (phases.as_ptr(), &offsets[..]);
-            if sp.qw == ow {
-                // No padding columns: the product is the output.
-                // SAFETY: W_g is mg×k row-major inside wd; each row of B is `wide` = np
-                // elements of `phases`; yg is mg×np row-major and aliases neither.
+            // W_g · B over `cols` columns, B's rows the runs of `phases` at `offsets`, into
+            // an mg×cols row-major `out`.
+            let from_rows = |cols: usize, out: *mut f32| {
+                // SAFETY: W_g is mg×k row-major inside wd; each row of B is `cols` ≤ `wide`
+                // elements of `phases`; `out` (yg or the WIDE scratch) holds mg×cols and
+                // aliases neither.
                 unsafe {
                     crate::sgemm_rows(
-                        (mg, k, np),
+                        (mg, k, cols),
                         a,
-                        rows,
-                        (yg.as_mut_ptr(), np as isize, 1),
+                        (phases.as_ptr(), &offsets[..]),
+                        (out, cols as isize, 1),
                         false,
                         true,
                     )
-                };
+                }
+            };
+            if sp.qw == ow {
+                // No padding columns: the product is the output.
+                from_rows(np, yg.as_mut_ptr());
                 add_bias(gi, yg)?;
                 continue;
             }
             crate::gemm::with(&WIDE, 0.0, mg * wide, |prod| -> Result<(), KernelError> {
-                // SAFETY: as above, with `prod` mg×wide row-major.
-                unsafe {
-                    crate::sgemm_rows(
-                        (mg, k, wide),
-                        a,
-                        rows,
-                        (prod.as_mut_ptr(), wide as isize, 1),
-                        false,
-                        true,
-                    )
-                };
+                from_rows(wide, prod.as_mut_ptr());
                 for (r, (out, full)) in yg.chunks_mut(np).zip(prod.chunks(wide)).enumerate() {
                     let bv = bias.map(|bb| bb[gi * mg + r]);
                     for (o, s) in out.chunks_mut(ow).zip(full.chunks(sp.qw)) {
