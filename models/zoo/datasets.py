@@ -60,7 +60,9 @@ def tile_origins(size, tile=TILE, overlap=OVERLAP):
 
 
 class Canvas:
-    """An RGB float image with a per-pixel owner map (which object is visible where)."""
+    """An RGB float image with a per-pixel owner map (which object is visible where) and
+    each object's area as painted, before what is painted over it later (`area`; an
+    object's paints come one after another)."""
 
     def __init__(self, w, h):
         self.img = np.zeros((h, w, 3), np.float32)
@@ -80,9 +82,12 @@ class Canvas:
         region = self.img[ya:yb, xa:xb]
         region[:] = region * (1 - m[..., None]) + np.asarray(c, np.float32) * m[..., None]
         solid = m > 0.5
-        self.owner[ya:yb, xa:xb][solid] = owner
+        own = self.owner[ya:yb, xa:xb]
         if owner >= 0:
-            self.area[owner] = self.area.get(owner, 0) + int(solid.sum())
+            # the object's unoccluded extent: pixels it did not own yet (a bunch's berries
+            # overlap each other, and counting each berry's own disc counted those twice)
+            self.area[owner] = self.area.get(owner, 0) + int((solid & (own != owner)).sum())
+        own[solid] = owner
 
 
 def ellipse_mask(rx, ry, angle):

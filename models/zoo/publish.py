@@ -83,8 +83,10 @@ def readme(card):
               f"{card['preprocess']['formula']} (mean {card['preprocess']['mean']}, std {card['preprocess']['std']}) |",
               f"| classes | {', '.join(card['classes'])} |",
               f"| training data | `{card['training']['dataset']}` from `{card['training']['generator']}` (seed {card['training']['data_seed']}) |",
-              f"| training | `{card['training']['script']}`, seed {card['training']['seed']}, {card['training']['epochs']} epochs |",
-              ""]
+              f"| training | `{card['training']['script']}`, seed {card['training']['seed']}, {card['training']['epochs']} epochs |"]
+    if card["training"].get("labels"):
+        lines += [f"| labels | {card['training']['labels']} |"]
+    lines += [""]
     if card["task"] == "detection":
         dec = card["decoding"]
         lines += ["## Decoding", "",

@@ -9,7 +9,7 @@
     <name>tiny_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>62</xmin>
       <ymin>195</ymin>
@@ -21,7 +21,7 @@
     <name>tiny_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>87</xmin>
       <ymin>193</ymin>

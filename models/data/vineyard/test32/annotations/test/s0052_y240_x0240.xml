@@ -21,7 +21,7 @@
     <name>tiny_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>39</xmin>
       <ymin>156</ymin>

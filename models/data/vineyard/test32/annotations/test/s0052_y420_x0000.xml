@@ -21,12 +21,36 @@
     <name>tiny_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>148</xmin>
       <ymin>81</ymin>
       <xmax>181</xmax>
       <ymax>123</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>medium_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>154</xmin>
+      <ymin>0</ymin>
+      <xmax>189</xmax>
+      <ymax>29</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>tiny_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>46</xmin>
+      <ymin>0</ymin>
+      <xmax>63</xmax>
+      <ymax>10</ymax>
     </bndbox>
   </object>
 </annotation>

@@ -17,4 +17,16 @@
       <ymax>300</ymax>
     </bndbox>
   </object>
+  <object>
+    <name>medium_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>190</xmin>
+      <ymin>290</ymin>
+      <xmax>250</xmax>
+      <ymax>300</ymax>
+    </bndbox>
+  </object>
 </annotation>

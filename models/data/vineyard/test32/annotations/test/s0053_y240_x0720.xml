@@ -21,7 +21,7 @@
     <name>tiny_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>262</xmin>
       <ymin>69</ymin>
@@ -33,7 +33,7 @@
     <name>medium_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>13</xmin>
       <ymin>9</ymin>

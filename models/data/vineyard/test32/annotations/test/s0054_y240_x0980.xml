@@ -21,7 +21,7 @@
     <name>tiny_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>90</xmin>
       <ymin>87</ymin>
@@ -33,7 +33,7 @@
     <name>medium_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>0</xmin>
       <ymin>215</ymin>
@@ -45,7 +45,7 @@
     <name>medium_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>129</xmin>
       <ymin>13</ymin>

@@ -21,7 +21,7 @@
     <name>medium_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>0</xmin>
       <ymin>35</ymin>

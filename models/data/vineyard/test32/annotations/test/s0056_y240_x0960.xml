@@ -33,7 +33,7 @@
     <name>medium_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>59</xmin>
       <ymin>195</ymin>

@@ -5,4 +5,16 @@
     <height>300</height>
     <depth>3</depth>
   </size>
+  <object>
+    <name>medium_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>1</difficult>
+    <bndbox>
+      <xmin>0</xmin>
+      <ymin>131</ymin>
+      <xmax>11</xmax>
+      <ymax>177</ymax>
+    </bndbox>
+  </object>
 </annotation>

@@ -18,10 +18,22 @@
     </bndbox>
   </object>
   <object>
-    <name>tiny_grape_bunch</name>
+    <name>medium_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
     <difficult>1</difficult>
+    <bndbox>
+      <xmin>212</xmin>
+      <ymin>0</ymin>
+      <xmax>238</xmax>
+      <ymax>16</ymax>
+    </bndbox>
+  </object>
+  <object>
+    <name>tiny_grape_bunch</name>
+    <pose>Unspecified</pose>
+    <truncated>0</truncated>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>151</xmin>
       <ymin>24</ymin>

@@ -33,7 +33,7 @@
     <name>tiny_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>126</xmin>
       <ymin>262</ymin>
@@ -45,7 +45,7 @@
     <name>tiny_grape_bunch</name>
     <pose>Unspecified</pose>
     <truncated>0</truncated>
-    <difficult>1</difficult>
+    <difficult>0</difficult>
     <bndbox>
       <xmin>282</xmin>
       <ymin>256</ymin>
