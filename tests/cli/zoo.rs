@@ -503,3 +503,59 @@ print(json.dumps({{"size": [img.shape[1], img.shape[0]], "dets": [[c, s, [float(
         }
     }
 }
+
+/// `stretch` preprocessing resizes exactly as Pillow's `Image.resize(size, BILINEAR)`, the
+/// resize of the zoo's training and evaluation scripts: the same bytes on random images,
+/// growing, shrinking (where Pillow widens its filter), each axis alone, and to one pixel.
+#[test]
+fn resize_is_pillows_bilinear_to_the_byte() {
+    use trellis_perception::preprocess::load_image;
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pillow_resize");
+    std::fs::create_dir_all(&dir).unwrap();
+    let cases: [((usize, usize), (usize, usize)); 9] = [
+        ((300, 300), (320, 320)),
+        ((320, 320), (300, 300)),
+        ((300, 300), (64, 48)),
+        ((37, 23), (100, 7)),
+        ((640, 480), (300, 300)),
+        ((120, 80), (90, 80)),
+        ((120, 80), (120, 33)),
+        ((5, 5), (1, 1)),
+        ((1, 1), (3, 2)),
+    ];
+    let spec: Vec<String> = cases
+        .iter()
+        .map(|((w, h), (ow, oh))| format!("{w},{h},{ow},{oh}"))
+        .collect();
+    let code = r#"
+import sys, numpy as np
+from PIL import Image
+out = sys.argv[1]
+rng = np.random.default_rng(7)
+for k, c in enumerate(sys.argv[2:]):
+    w, h, ow, oh = map(int, c.split(","))
+    # smooth gradients and noise, so that both rounding and saturation are exercised
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = (xx * 255 / max(w - 1, 1) + yy * 97 / max(h - 1, 1))[..., None] % 256
+    img = np.clip(base + rng.normal(0, 40, (h, w, 3)), 0, 255).astype(np.uint8)
+    Image.fromarray(img).save(f"{out}/{k}.png")
+    open(f"{out}/{k}.rgb", "wb").write(Image.fromarray(img).resize((ow, oh), Image.BILINEAR).tobytes())
+"#;
+    let o = Command::new(python())
+        .arg("-c")
+        .arg(code)
+        .arg(&dir)
+        .args(&spec)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (k, (_, (ow, oh))) in cases.iter().enumerate() {
+        let img = load_image(&dir.join(format!("{k}.png"))).unwrap();
+        let want = std::fs::read(dir.join(format!("{k}.rgb"))).unwrap();
+        let got = img.resize(*ow, *oh);
+        assert_eq!((got.width, got.height), (*ow, *oh));
+        let wrong = got.data.iter().zip(&want).filter(|(a, b)| a != b).count();
+        assert_eq!(got.data.len(), want.len(), "case {}", spec[k]);
+        assert_eq!(wrong, 0, "case {}: {wrong} bytes differ", spec[k]);
+    }
+}

@@ -4,7 +4,8 @@
 //! same spec is stored with every quantised model and deployment bundle, so all three feed
 //! the network identically. A pixel `p` (0–255) of each channel becomes
 //! `(p · scale − mean[c]) / std[c]`, computed in f32 in that order. `size` is
-//! `[width, height]`. `stretch` resizes to the size bilinearly (half-pixel centres);
+//! `[width, height]`. `stretch` resizes to the size bilinearly, bit for bit as Pillow's
+//! `BILINEAR` resize (the zoo's training scripts' resize; antialiased when shrinking);
 //! `letterbox` scales to fit, keeping the aspect ratio, and pads with `pad_value`
 //! centred. An image already at the size is used as is. With `tile`, an image is cut into
 //! `tile × tile` crops with the thesis' overlap rule (see [`crate::tiling`]), each crop one
@@ -171,30 +172,49 @@ impl RgbImage {
         }
     }
 
-    /// Bilinear resize with half-pixel centres (edge pixels repeated), rounding to u8.
+    /// Bilinear resize exactly as Pillow's `Image.resize(size, Image.BILINEAR)` computes
+    /// it, the resize the zoo's training and evaluation scripts use: see [`resample_axis`].
+    /// The horizontal pass runs first, to u8, over only the rows the vertical pass reads.
     pub fn resize(&self, w: usize, h: usize) -> RgbImage {
         if (w, h) == (self.width, self.height) {
             return self.clone();
         }
-        let sx = self.width as f32 / w as f32;
-        let sy = self.height as f32 / h as f32;
-        let mut data = vec![0u8; w * h * 3];
-        for oy in 0..h {
-            let fy = ((oy as f32 + 0.5) * sy - 0.5).max(0.0);
-            let y0 = (fy as usize).min(self.height - 1);
-            let y1 = (y0 + 1).min(self.height - 1);
-            let dy = fy - y0 as f32;
-            for ox in 0..w {
-                let fx = ((ox as f32 + 0.5) * sx - 0.5).max(0.0);
-                let x0 = (fx as usize).min(self.width - 1);
-                let x1 = (x0 + 1).min(self.width - 1);
-                let dx = fx - x0 as f32;
-                for c in 0..3 {
-                    let p = |x: usize, y: usize| self.data[(y * self.width + x) * 3 + c] as f32;
-                    let top = p(x0, y0) * (1.0 - dx) + p(x1, y0) * dx;
-                    let bot = p(x0, y1) * (1.0 - dx) + p(x1, y1) * dx;
-                    data[(oy * w + ox) * 3 + c] = (top * (1.0 - dy) + bot * dy).round() as u8;
+        let rows = Taps::new(self.height, h);
+        let cols = Taps::new(self.width, w);
+        // the source rows the vertical pass reads, first to last
+        let first = rows.bounds[0].0;
+        let last = rows
+            .bounds
+            .last()
+            .map_or(first, |&(start, len)| start + len);
+        // Pillow's horizontal pass, skipped when the width is unchanged
+        let mut across = vec![0u8; (last - first) * w * 3];
+        if w == self.width {
+            across.copy_from_slice(&self.data[first * w * 3..last * w * 3]);
+        } else {
+            for (r, out) in across.chunks_exact_mut(w * 3).enumerate() {
+                let row = &self.data[(first + r) * self.width * 3..][..self.width * 3];
+                for (ox, px) in out.chunks_exact_mut(3).enumerate() {
+                    let (start, k) = cols.of(ox);
+                    for (c, v) in px.iter_mut().enumerate() {
+                        *v = Taps::apply(k, |i| row[(start + i) * 3 + c]);
+                    }
                 }
+            }
+        }
+        if h == self.height {
+            // Pillow skips the vertical pass of an unchanged height
+            return RgbImage {
+                width: w,
+                height: h,
+                data: across,
+            };
+        }
+        let mut data = vec![0u8; w * h * 3];
+        for (oy, out) in data.chunks_exact_mut(w * 3).enumerate() {
+            let (start, k) = rows.of(oy);
+            for (i, v) in out.iter_mut().enumerate() {
+                *v = Taps::apply(k, |t| across[(start - first + t) * w * 3 + i]);
             }
         }
         RgbImage {
@@ -203,6 +223,90 @@ impl RgbImage {
             data,
         }
     }
+}
+
+/// Fixed-point fraction bits of Pillow's 8-bit resampling coefficients.
+const PRECISION_BITS: u32 = 22;
+
+/// One axis of a Pillow bilinear resample: for each output position, the first source
+/// position it reads and its fixed-point weights.
+struct Taps {
+    /// (first source index, number of taps) per output position.
+    bounds: Vec<(usize, usize)>,
+    /// `ksize` weights per output position, the unused ones zero.
+    weights: Vec<i32>,
+    ksize: usize,
+}
+
+impl Taps {
+    /// See [`resample_axis`].
+    fn new(from: usize, to: usize) -> Taps {
+        let (bounds, weights, ksize) = resample_axis(from, to);
+        Taps {
+            bounds,
+            weights,
+            ksize,
+        }
+    }
+
+    /// Output position `o`'s first source index and weights.
+    fn of(&self, o: usize) -> (usize, &[i32]) {
+        let (start, len) = self.bounds[o];
+        (start, &self.weights[o * self.ksize..][..len])
+    }
+
+    /// The rounded, clamped weighted sum of `src(0..k.len())`.
+    fn apply(k: &[i32], src: impl Fn(usize) -> u8) -> u8 {
+        let sum = k
+            .iter()
+            .enumerate()
+            .fold(1i32 << (PRECISION_BITS - 1), |s, (i, &w)| {
+                s.wrapping_add(i32::from(src(i)).wrapping_mul(w))
+            });
+        (sum >> PRECISION_BITS).clamp(0, 255) as u8
+    }
+}
+
+/// Pillow's bilinear coefficients for resampling an axis of `from` pixels to `to`: output
+/// pixel `o` is centred at `c = (o + ½)·s` in the source, `s = from / to`; a triangle filter
+/// of support `f = max(s, 1)` (widened when shrinking, so that every source pixel counts)
+/// weighs source pixel `i` by `max(0, 1 − |i + ½ − c| / f)` over `i` from `⌊c − f + ½⌋` to
+/// `⌊c + f + ½⌋ − 1` within the image, normalised to sum 1 and rounded to 22 fraction bits
+/// (half away from zero). A pass adds `½` in those bits to the integer sum of pixels × weights,
+/// shifts the bits away and clamps to 0–255.
+fn resample_axis(from: usize, to: usize) -> (Vec<(usize, usize)>, Vec<i32>, usize) {
+    let scale = from as f64 / to as f64;
+    let filterscale = scale.max(1.0);
+    let support = filterscale;
+    let ksize = support.ceil() as usize * 2 + 1;
+    let mut bounds = Vec::with_capacity(to);
+    let mut weights = vec![0i32; to * ksize];
+    let mut k = vec![0f64; ksize];
+    for o in 0..to {
+        let centre = (o as f64 + 0.5) * scale;
+        let ss = 1.0 / filterscale;
+        // C's conversion: truncation toward zero
+        let lo = ((centre - support + 0.5) as i64).max(0) as usize;
+        let hi = ((centre + support + 0.5) as i64).min(from as i64) as usize;
+        let n = hi.saturating_sub(lo).min(ksize);
+        let mut total = 0.0;
+        for (x, kx) in k[..n].iter_mut().enumerate() {
+            let d = ((x + lo) as f64 - centre + 0.5) * ss;
+            *kx = (1.0 - d.abs()).max(0.0);
+            total += *kx;
+        }
+        for (kx, wx) in k[..n].iter().zip(&mut weights[o * ksize..]) {
+            let v = if total != 0.0 { kx / total } else { *kx };
+            let f = v * f64::from(1u32 << PRECISION_BITS);
+            *wx = if v < 0.0 {
+                (f - 0.5) as i32
+            } else {
+                (f + 0.5) as i32
+            };
+        }
+        bounds.push((lo, n));
+    }
+    (bounds, weights, ksize)
 }
 
 impl PreprocessSpec {
