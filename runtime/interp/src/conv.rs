@@ -441,7 +441,7 @@ fn depthwise_planar(
 
 /// Output rows shorter than this run channels-last: along a row of a few pixels the
 /// planar kernel's vectors are mostly empty and its per-plane set-up dominates.
-const CHANNELS_LAST_BELOW: usize = 12;
+pub(crate) const CHANNELS_LAST_BELOW: usize = 12;
 
 /// The shape of a channels-last depthwise convolution (depth multiplier 1, one sample).
 struct ChannelsLast<'a> {

@@ -71,7 +71,13 @@ fn node_scratch(g: &Graph, n: trellis_ir::NodeId) -> u64 {
             );
             let qw = pw.div_ceil(c.strides[1].max(1));
             let layout = ph.div_ceil(c.strides[0].max(1)) * c.strides[0] * qw * c.strides[1];
-            if w[1] == 1 && c.group > 1 {
+            if w[1] == 1 && c.group > 1 && w[0] == c.group && ow < crate::conv::CHANNELS_LAST_BELOW
+            {
+                // depthwise on short rows, channels-last: the whole zero-padded input, the
+                // weights tap-major and one pixel's sums
+                let kk = c.kernel[0] * c.kernel[1];
+                c.group * (ph * pw + kk + 1)
+            } else if w[1] == 1 && c.group > 1 {
                 // depthwise: one plane's layout and its sums
                 2 * layout
             } else {
@@ -202,6 +208,35 @@ mod tests {
         assert_eq!(need.activations, 2 * 4096);
         assert_eq!(need.constants, 0);
         assert_eq!(need.scratch, 4096, "one fresh output");
+    }
+
+    /// A depthwise 3 × 3 convolution on 8 × 8 planes runs channels-last, over the whole
+    /// zero-padded input (10 × 10 pixels of every channel) with its weights tap-major and
+    /// one pixel's sums; on 16 × 16 planes it runs plane by plane (a phase layout and its
+    /// sums). The estimate charges each path what it holds.
+    #[test]
+    fn depthwise_scratch_follows_the_kernel_path() {
+        let scratch = |hw: usize| {
+            let ch = 32;
+            let mut g = Graph::new("dw");
+            let x = g.add_input("x", f32s(&[1, ch, hw, hw]));
+            let w = g.add_const("w", Tensor::from_f32(vec![ch, 1, 3, 3], vec![0.5; ch * 9]));
+            let conv = trellis_ir::Conv {
+                kernel: [3, 3],
+                strides: [1, 1],
+                pads: [1, 1, 1, 1],
+                dilations: [1, 1],
+                group: ch,
+            };
+            let (n, y) = g
+                .add_node("dw", Op::Conv(conv), vec![x, w], vec!["y".into()])
+                .expect("conv");
+            g.add_output(y[0]);
+            node_scratch(&g, n)
+        };
+        assert!(8 < crate::conv::CHANNELS_LAST_BELOW && 16 >= crate::conv::CHANNELS_LAST_BELOW);
+        assert_eq!(scratch(8), 4 * 32 * (10 * 10 + 9 + 1));
+        assert_eq!(scratch(16), 4 * 2 * 18 * 18);
     }
 
     #[test]
