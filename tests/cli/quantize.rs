@@ -1038,7 +1038,9 @@ fn read_f32(path: &Path) -> Vec<f32> {
 /// tensorrt tests. Every output of every case agrees to the bit on at least 95 % of its
 /// elements and within two steps of its grid everywhere: the float sums between the pairs
 /// run in another order in onnxruntime and now and then flip a rounding (YOLOv4-tiny under
-/// tflite: 98.7 % equal, one step at most, measured; every other case is bit-identical).
+/// edgetpu, on the calibration tiles of 2026-12-25: 95.7 and 96.9 % equal, one step at
+/// most, measured — 94.2 % before the preprocessing resized exactly as Pillow does, so the
+/// share moves with the data; every other case is bit-identical).
 /// Each case uses its scheme's own observer: on 4 calibration samples `auto` gives the
 /// SSD percentile-like clips under which one depthwise sum lands 2e-6 from a rounding tie
 /// (x/s = 30.499998), onnxruntime's order rounds it the other way, and the flip spreads
