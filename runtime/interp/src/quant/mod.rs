@@ -412,6 +412,14 @@ fn integer_run(
     cache: Option<&WeightCache>,
 ) -> Result<Vec<Tensor>, InterpError> {
     let (order, mut remaining) = crate::schedule(g, inputs)?;
+    // an observer sees every value as computed apart, so nothing is fused for it
+    let fused = if observe.is_none() {
+        fused_activations(g, &order, numerics, keep_float)
+    } else {
+        HashMap::new()
+    };
+    // activations whose clamp their producer's requantisation applied
+    let mut passed: BTreeSet<NodeId> = BTreeSet::new();
     let mut env: HashMap<ValueId, Slot> = HashMap::new();
     let rounding = numerics.activation_rounding();
     for (&v, t) in g.inputs().iter().zip(inputs) {
@@ -457,7 +465,9 @@ fn integer_run(
             .collect();
         let integer = has_integer_kernel(g, n, numerics, keep_float)
             && slots.iter().all(|s| !matches!(s, Some(Slot::F(_))));
-        let outs: Vec<Slot> = if integer {
+        let outs: Vec<Slot> = if passed.remove(&n) {
+            slots.into_iter().flatten().collect()
+        } else if integer {
             // a weighted node's weights from the cache, packed on first use
             let packed = match (cache, &node.op) {
                 (Some(c), Op::Conv(_) | Op::Gemm(_) | Op::MatMul) if node.inputs.len() > 1 => {
@@ -497,9 +507,16 @@ fn integer_run(
                 })
                 .collect();
             let oq: Vec<&Quant> = out_q.iter().map(|q| q.expect("annotated output")).collect();
-            let res = match numerics {
-                Numerics::Tflite => tflite::kernel(&node.op, &args, &oq, &out_types),
-                Numerics::Dpu => dpu::kernel(&node.op, &args, &oq, &out_types),
+            let res = match (numerics, fused.get(&n)) {
+                (Numerics::Tflite, Some(&(m, bounds))) => {
+                    passed.insert(m);
+                    Some(
+                        tflite::weighted(&node.op, &args, oq[0], out_types[0], bounds)
+                            .map(|q| vec![q]),
+                    )
+                }
+                (Numerics::Tflite, None) => tflite::kernel(&node.op, &args, &oq, &out_types),
+                (Numerics::Dpu, _) => dpu::kernel(&node.op, &args, &oq, &out_types),
             };
             let res = match res {
                 Some(r) => r,
@@ -702,6 +719,16 @@ fn concat_ints(
 }
 
 fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTensor {
+    let (qlo, qhi) = activation_bounds(op, to);
+    // min then max, as ONNX's Clip (a minimum above the maximum gives the maximum)
+    let mut y = requantize(x, to, numerics);
+    clip(&mut y.data, qlo as i32, qhi as i32);
+    y
+}
+
+/// The integer bounds of a ReLU (`op` any other) or Clip on the output mapping `to`, each
+/// within the type's range.
+fn activation_bounds(op: &Op, to: &Quant) -> (i64, i64) {
     let (lo_f, hi_f) = match *op {
         Op::Clip { min, max } => (min, max),
         _ => (0.0, f32::INFINITY),
@@ -718,11 +745,61 @@ fn clamp_activation(op: &Op, x: &QTensor, to: &Quant, numerics: Numerics) -> QTe
     } else {
         hi
     };
-    // min then max, as ONNX's Clip (a minimum above the maximum gives the maximum)
-    let (qlo, qhi) = (qlo as i32, qhi as i32);
-    let mut y = requantize(x, to, numerics);
-    clip(&mut y.data, qlo, qhi);
-    y
+    (qlo, qhi)
+}
+
+/// TFLite's fused activations: for each weighted node (convolution, `Gemm`, `MatMul`)
+/// whose output only a ReLU or Clip reads, on the same mapping, that activation and its
+/// bounds. The node's requantisation then clamps to those bounds and the activation passes
+/// its input on: `clamp(clamp(v, lo, hi), qlo, qhi) = clamp(v, qlo, qhi)` for the type's
+/// range `lo…hi` around the activation's `qlo ≤ qhi`, so the integers are those of the
+/// two nodes run apart. Both nodes must have integer kernels; bounds that cross (a Clip
+/// whose minimum is above its maximum) are left to the Clip.
+fn fused_activations(
+    g: &Graph,
+    order: &[NodeId],
+    numerics: Numerics,
+    keep_float: &BTreeSet<String>,
+) -> HashMap<NodeId, (NodeId, (i64, i64))> {
+    let mut fused = HashMap::new();
+    if numerics != Numerics::Tflite {
+        return fused;
+    }
+    for &n in order {
+        let node = g.node(n);
+        if !matches!(node.op, Op::Conv(_) | Op::Gemm(_) | Op::MatMul) || node.outputs.len() != 1 {
+            continue;
+        }
+        let v = node.outputs[0];
+        let uses = g.uses(v);
+        let &[(m, 0)] = uses.as_slice() else {
+            continue;
+        };
+        let act = g.node(m);
+        if !matches!(
+            act.op,
+            Op::Unary(trellis_ir::UnaryOp::Relu) | Op::Clip { .. }
+        ) || act.inputs.len() != 1
+            || g.outputs().contains(&v)
+            || !has_integer_kernel(g, n, numerics, keep_float)
+            || !has_integer_kernel(g, m, numerics, keep_float)
+        {
+            continue;
+        }
+        let (vq, mq) = (
+            activation_quant(g.value(v).quant.as_ref()),
+            activation_quant(g.value(act.outputs[0]).quant.as_ref()),
+        );
+        if let (Some(vq), Some(mq)) = (vq, mq)
+            && vq == mq
+        {
+            let bounds = activation_bounds(&act.op, mq);
+            if bounds.0 <= bounds.1 {
+                fused.insert(n, (m, bounds));
+            }
+        }
+    }
+    fused
 }
 
 /// A function of one stored integer, tabulated over every integer of its type.
@@ -1003,4 +1080,113 @@ pub fn tflite_bias(b: &[f32], input_scale: f32, weight_scales: &[f64]) -> Vec<i3
                 .clamp(i32::MIN as f64, i32::MAX as f64) as i32
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use trellis_ir::{Conv, QuantParams, UnaryOp};
+
+    fn q(scale: f32, zero_point: i32) -> Quant {
+        Quant::i8(QuantParams::PerTensor { scale, zero_point })
+    }
+
+    /// Convolutions followed by ReLU6, ReLU and a Clip whose bounds lie outside the int8
+    /// grid, one of them with a second reader (not fused), one activation on another
+    /// mapping (not fused): the fused run (no observer) gives the integers of the nodes run
+    /// apart (an observer turns fusion off). Without the clamp in the requantisation the
+    /// outputs differ, so the comparison sees what fusion does.
+    #[test]
+    fn fused_activations_change_no_integer() {
+        let mut g = Graph::new("fused");
+        let x = g.add_input("x", TensorType::f32(vec![1, 3, 9, 9]));
+        g.value_mut(x).quant = Some(q(0.05, -3));
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            (rng >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let mut v = x;
+        let mut channels = 3;
+        let acts = [
+            (Op::Clip { min: 0.0, max: 6.0 }, q(0.04, -20)),
+            (Op::Unary(UnaryOp::Relu), q(0.03, -128)),
+            (
+                Op::Clip {
+                    min: -400.0,
+                    max: 400.0,
+                },
+                q(0.05, 2),
+            ),
+            (Op::Unary(UnaryOp::Relu), q(0.06, -128)),
+        ];
+        let mut outputs = Vec::new();
+        for (k, (act, oq)) in acts.into_iter().enumerate() {
+            let co = 6;
+            let n = co * channels * 9;
+            let w = g.add_const(
+                format!("w{k}"),
+                Tensor::from_f32(vec![co, channels, 3, 3], (0..n).map(|_| next()).collect()),
+            );
+            g.value_mut(w).quant = Some(Quant::i8(QuantParams::PerAxis {
+                axis: 0,
+                scales: (0..co)
+                    .map(|c| 0.5 / 127.0 * (1.0 + c as f32 / 4.0))
+                    .collect(),
+                zero_points: vec![0; co],
+            }));
+            let conv = Op::Conv(Conv {
+                kernel: [3, 3],
+                strides: [1, 1],
+                pads: [1; 4],
+                dilations: [1, 1],
+                group: 1,
+            });
+            let (_, c) = g
+                .add_node(format!("conv{k}"), conv, vec![v, w], vec![format!("c{k}")])
+                .unwrap();
+            g.value_mut(c[0]).quant = Some(oq.clone());
+            let (_, y) = g
+                .add_node(format!("act{k}"), act, vec![c[0]], vec![format!("y{k}")])
+                .unwrap();
+            // the third activation is on another mapping: requantised, not fused
+            g.value_mut(y[0]).quant = Some(if k == 3 { q(0.07, -128) } else { oq });
+            if k == 1 {
+                // a second reader of the convolution's output
+                outputs.push(c[0]);
+            }
+            v = y[0];
+            channels = co;
+        }
+        g.add_output(v);
+        for o in outputs {
+            g.add_output(o);
+        }
+        let keep = BTreeSet::new();
+        let order = g.topo_order().unwrap();
+        let fused = fused_activations(&g, &order, Numerics::Tflite, &keep);
+        let name = |n: &NodeId| g.node(*n).name.clone();
+        let mut names: Vec<String> = fused.keys().map(name).collect();
+        names.sort();
+        assert_eq!(names, ["conv0", "conv2"]);
+        let input = Tensor::from_f32(vec![1, 3, 9, 9], (0..243).map(|_| 8.0 * next()).collect());
+        let quiet = |_: ValueId, _: &Tensor| {};
+        let mut observer = quiet;
+        let apart = run_integer(
+            &g,
+            Numerics::Tflite,
+            &keep,
+            &[input.clone()],
+            Some(&mut observer),
+        )
+        .unwrap();
+        let fast = run_integer(&g, Numerics::Tflite, &keep, &[input], None).unwrap();
+        assert_eq!(apart.len(), fast.len());
+        for (a, b) in apart.iter().zip(&fast) {
+            let (a, b) = (a.as_f32().unwrap(), b.as_f32().unwrap());
+            assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+    }
 }

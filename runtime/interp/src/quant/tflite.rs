@@ -20,7 +20,7 @@ pub(super) fn kernel(
 ) -> Option<Result<Vec<QTensor>, KernelError>> {
     Some(match op {
         Op::Conv(_) | Op::Gemm(_) | Op::MatMul => {
-            weighted(op, args, oq[0], out[0]).map(|q| vec![q])
+            weighted(op, args, oq[0], out[0], oq[0].range()).map(|q| vec![q])
         }
         Op::Binary(b @ (BinaryOp::Add | BinaryOp::Sub)) => {
             add_sub(*b, args, oq[0], out[0]).map(|q| vec![q])
@@ -73,7 +73,15 @@ pub(super) fn kernel(
     })
 }
 
-fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTensor, KernelError> {
+/// CONV_2D / DEPTHWISE_CONV_2D / FULLY_CONNECTED, the requantised sums clamped to `range`
+/// (the output type's range, or within it a fused activation's bounds).
+pub(super) fn weighted(
+    op: &Op,
+    args: &[Arg],
+    oq: &Quant,
+    out: &TensorType,
+    range: (i64, i64),
+) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     require_8bit(&x.q)?;
     let (w, wt, wq) = weights(op, args, Numerics::Tflite)?;
@@ -90,7 +98,6 @@ fn weighted(op: &Op, args: &[Arg], oq: &Quant, out: &TensorType) -> Result<QTens
         .iter()
         .map(|&w| Multiplier::new(s_in * w / s_out))
         .collect();
-    let range = oq.range();
     // each channel's sums requantised in place as they are finished
     let requant = |c: usize, run: &mut [i32]| super::rescale(run, mult[c], bias[c], zp_out, range);
     let data = accumulate(op, x, &w, &wt.shape, out, &requant)?;
