@@ -234,7 +234,7 @@ mod tests {
             g.add_output(y[0]);
             node_scratch(&g, n)
         };
-        assert!(8 < crate::conv::CHANNELS_LAST_BELOW && 16 >= crate::conv::CHANNELS_LAST_BELOW);
+        const { assert!(8 < crate::conv::CHANNELS_LAST_BELOW && 16 >= crate::conv::CHANNELS_LAST_BELOW) };
         assert_eq!(scratch(8), 4 * 32 * (10 * 10 + 9 + 1));
         assert_eq!(scratch(16), 4 * 2 * 18 * 18);
     }

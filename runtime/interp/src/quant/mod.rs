@@ -1178,7 +1178,7 @@ mod tests {
             &g,
             Numerics::Tflite,
             &keep,
-            &[input.clone()],
+            std::slice::from_ref(&input),
             Some(&mut observer),
         )
         .unwrap();
