@@ -194,20 +194,26 @@ pub(crate) fn conv(
         return Ok(y);
     }
     if cg == 1 && g == ci && g > 1 {
-        // Depthwise: one plane per output channel, taps added in whole output rows.
-        y.par_chunks_mut(np).enumerate().for_each(|(bo, out)| {
-            let (b, o) = (bo / m, bo % m);
-            let plane = &xo[(b * ci + o / mg) * h * wd..][..h * wd];
-            depthwise_plane(
-                plane,
-                (h, wd),
-                &w.wide[o * kh * kw..][..kh * kw],
-                c,
-                (oh, ow),
-                out,
-            );
-            finish(o, out);
-        });
+        // Depthwise: one plane per output channel, each tap added over all output rows
+        // at once in the plane's stride-phase layout.
+        let layout = PhaseLayout::new(c, (oh, ow));
+        y.par_chunks_mut(np).enumerate().for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(phases, acc): &mut (Vec<i16>, Vec<i32>), (bo, out)| {
+                let (b, o) = (bo / m, bo % m);
+                let plane = &xo[(b * ci + o / mg) * h * wd..][..h * wd];
+                // every plane of one call has the same layout: the padding a previous
+                // plane left is zeros still, and the scatter overwrites the rest
+                if phases.len() != layout.total() {
+                    phases.clear();
+                    phases.resize(layout.total(), 0);
+                }
+                acc.resize(oh * layout.cols, 0);
+                let taps = &w.wide[o * kh * kw..][..kh * kw];
+                depthwise_plane(&layout, plane, (h, wd), taps, phases, acc, out);
+                finish(o, out);
+            },
+        );
         return Ok(y);
     }
     if let (Some(tw), [1, 1], true) = (&w.tapwise, s, kh * kw > 1) {
@@ -438,54 +444,85 @@ fn depthwise_pixel_body(acc: &mut [i32], x: &[i16], wt: &[i32], offsets: &[usize
     }
 }
 
+/// The zero-padded stride-phase layout of a depthwise input plane: phase `(qy, qx)` holds
+/// the padded rows `qy, qy + sy, …` and columns `qx, qx + sx, …`, `rows × cols` of them, so
+/// that tap `(ky, kx)` reads one contiguous run for every output row at once, at the
+/// phase width `cols`: from row `ky·dy / sy` and column `kx·dx / sx` of phase
+/// `(ky·dy mod sy, kx·dx mod sx)`. Each phase is `len` long, enough for the last tap's run.
+struct PhaseLayout {
+    c: Conv,
+    out: (usize, usize),
+    ph: usize,
+    cols: usize,
+    len: usize,
+}
+
+impl PhaseLayout {
+    fn new(c: &Conv, (oh, ow): (usize, usize)) -> PhaseLayout {
+        let (k, s, d) = (c.kernel, c.strides, c.dilations);
+        let ph = (oh - 1) * s[0] + (k[0] - 1) * d[0] + 1;
+        let pw = (ow - 1) * s[1] + (k[1] - 1) * d[1] + 1;
+        let (rows, cols) = (ph.div_ceil(s[0]), pw.div_ceil(s[1]));
+        let last = ((k[0] - 1) * d[0] / s[0]) * cols + (k[1] - 1) * d[1] / s[1];
+        PhaseLayout {
+            c: c.clone(),
+            out: (oh, ow),
+            ph,
+            cols,
+            len: (rows * cols).max(last + oh * cols),
+        }
+    }
+
+    /// Elements of all the phases.
+    fn total(&self) -> usize {
+        self.c.strides[0] * self.c.strides[1] * self.len
+    }
+}
+
 crate::isa::by_level!(
     /// One depthwise output plane: `out[oy][ox] = Σ_taps w · x[oy·s + ky·d − p][ox·s + kx·d − p]`
-    /// for an input plane of `hw` and an output of `ohw`.
-    ///
-    /// The input plane is first copied into `s` phase planes, zero-padded: phase `q` holds
-    /// the padded columns `q, q + s, q + 2s, …`, so that every tap reads one contiguous run
-    /// of a phase row for a whole output row, with no bounds to test.
+    /// for an input plane of `hw`. The plane is scattered into its [`PhaseLayout`]
+    /// (`phases`, whose padding is zero), the taps are added in order into `acc` at the
+    /// phase width, and the valid columns are copied into `out`.
     fn depthwise_plane(
+        layout: &PhaseLayout,
         plane: &[i16],
         hw: (usize, usize),
         taps: &[i32],
-        c: &Conv,
-        ohw: (usize, usize),
+        phases: &mut [i16],
+        acc: &mut [i32],
         out: &mut [i32],
     ) => depthwise_plane_body
 );
 
 #[inline(always)]
 fn depthwise_plane_body(
+    l: &PhaseLayout,
     plane: &[i16],
     (h, wd): (usize, usize),
     taps: &[i32],
-    c: &Conv,
-    (oh, ow): (usize, usize),
+    phases: &mut [i16],
+    acc: &mut [i32],
     out: &mut [i32],
 ) {
-    let (kh, kw) = (c.kernel[0], c.kernel[1]);
-    let (s, d, p) = (c.strides, c.dilations, c.pads);
-    // Padded extent the taps can reach.
-    let ph = (oh - 1) * s[0] + (kh - 1) * d[0] + 1;
-    let pw = ((ow - 1) * s[1] + (kw - 1) * d[1] + 1).next_multiple_of(s[1]);
-    let cols = pw / s[1];
-    let mut phases = vec![0i16; s[1] * ph * cols];
-    for py in 0..ph {
+    let (k, s, d, p) = (l.c.kernel, l.c.strides, l.c.dilations, l.c.pads);
+    let ((oh, ow), cols) = (l.out, l.cols);
+    for py in 0..l.ph {
         let iy = py as isize - p[0] as isize;
         if iy < 0 || iy >= h as isize {
             continue;
         }
         let src = &plane[iy as usize * wd..][..wd];
-        for q in 0..s[1] {
-            // padded column j·s + q reads input column j·s + q − p
-            let (lo, hi) = tap_range(cols, s[1], q as isize - p[1] as isize, wd);
-            let dst = &mut phases[(q * ph + py) * cols..][..cols];
-            let first = (lo * s[1] + q) as isize - p[1] as isize;
+        let (qy, r) = (py % s[0], py / s[0]);
+        for qx in 0..s[1] {
+            // padded column j·sx + qx reads input column j·sx + qx − px
+            let (lo, hi) = tap_range(cols, s[1], qx as isize - p[1] as isize, wd);
             if lo >= hi {
                 continue;
             }
-            let (dst, src) = (&mut dst[lo..hi], &src[first as usize..]);
+            let first = (lo * s[1] + qx) as isize - p[1] as isize;
+            let at = (qy * s[1] + qx) * l.len + r * cols;
+            let (dst, src) = (&mut phases[at + lo..at + hi], &src[first as usize..]);
             match s[1] {
                 1 => dst.copy_from_slice(&src[..hi - lo]),
                 // a constant stride, so that the gather vectorises
@@ -503,34 +540,21 @@ fn depthwise_plane_body(
             }
         }
     }
-    depthwise_rows(&phases, (ph, cols), taps, c, (oh, ow), out);
-}
-
-/// The taps of a depthwise plane over its phase planes (`ph` rows of `cols`).
-#[inline(always)]
-fn depthwise_rows(
-    phases: &[i16],
-    (ph, cols): (usize, usize),
-    taps: &[i32],
-    c: &Conv,
-    (oh, ow): (usize, usize),
-    out: &mut [i32],
-) {
-    let (kh, kw) = (c.kernel[0], c.kernel[1]);
-    let (s, d) = (c.strides, c.dilations);
-    for (oy, row) in out.chunks_mut(ow).enumerate().take(oh) {
-        row.fill(0);
-        for ky in 0..kh {
-            let py = oy * s[0] + ky * d[0];
-            for kx in 0..kw {
-                let wv = taps[ky * kw + kx];
-                let cx = kx * d[1];
-                let src = &phases[((cx % s[1]) * ph + py) * cols + cx / s[1]..][..ow];
-                for (o, &v) in row.iter_mut().zip(src) {
-                    *o += wv * v as i32;
-                }
+    let wide = &mut acc[..oh * cols];
+    wide.fill(0);
+    for ky in 0..k[0] {
+        let (qy, ry) = ((ky * d[0]) % s[0], (ky * d[0]) / s[0]);
+        for kx in 0..k[1] {
+            let (qx, cx) = ((kx * d[1]) % s[1], (kx * d[1]) / s[1]);
+            let wv = taps[ky * k[1] + kx];
+            let at = (qy * s[1] + qx) * l.len + ry * cols + cx;
+            for (a, &v) in wide.iter_mut().zip(&phases[at..at + oh * cols]) {
+                *a += wv * v as i32;
             }
         }
+    }
+    for (o, w) in out.chunks_exact_mut(ow).zip(wide.chunks_exact(cols)) {
+        o.copy_from_slice(&w[..ow]);
     }
 }
 
@@ -730,6 +754,8 @@ mod tests {
             (conv_op([3, 3], [2, 1], [1, 1, 0, 1], [2, 1], 40), 40, 9, 7, 40),
             (conv_op([3, 3], [1, 1], [1, 1, 1, 1], [1, 1], 3), 3, 5, 6, 6),
             (conv_op([3, 3], [3, 3], [1, 1, 1, 1], [1, 1], 4), 4, 40, 80, 4),
+            (conv_op([5, 5], [2, 2], [2, 1, 3, 2], [2, 2], 3), 3, 41, 47, 3),
+            (conv_op([3, 5], [1, 2], [0, 2, 1, 0], [3, 1], 2), 2, 19, 52, 2),
             // stride 1 on shifted products: groups, odd channel counts, dilation,
             // asymmetric and missing padding
             (conv_op([3, 3], [1, 1], [2, 0, 1, 2], [2, 1], 2), 6, 9, 10, 4),

@@ -861,10 +861,32 @@ crate::isa::by_level!(
     ) => rescale_body
 );
 
+/// [`arith::Multiplier::apply`] written without branches, so that it vectorises: the
+/// left shift, `SaturatingRoundingDoublingHighMul` (its sign-dependent nudge and its
+/// division toward zero are, together, `⌊(ab + 2^30) / 2^31⌋` for either sign), then
+/// `RoundingDivideByPOT`. The saturating case of the high multiply needs a multiplier of
+/// `i32::MIN`, which `Multiplier::new` never makes; such a multiplier takes the scalar
+/// definition.
 #[inline(always)]
 fn rescale_body(data: &mut [i32], m: arith::Multiplier, add: i32, zp: i64, (lo, hi): (i64, i64)) {
+    if m.q == i32::MIN || !(-31..=31).contains(&m.shift) {
+        for v in data {
+            *v = (m.apply(v.wrapping_add(add)) as i64 + zp).clamp(lo, hi) as i32;
+        }
+        return;
+    }
+    let left = m.shift.max(0) as u32;
+    let right = (-m.shift).max(0) as u32;
+    let q = i64::from(m.q);
+    let mask = ((1i64 << right) - 1) as i32;
+    let half = mask >> 1;
     for v in data {
-        *v = (m.apply(v.wrapping_add(add)) as i64 + zp).clamp(lo, hi) as i32;
+        let x = v.wrapping_add(add).wrapping_shl(left);
+        // the nudge of a negative product, one short of a half, then the division toward
+        // zero: together the floor of (ab + 2^30) / 2^31, as for a positive one
+        let high = ((i64::from(x) * q + (1 << 30)) >> 31) as i32;
+        let up = i32::from((high & mask) > half + (high >> 31 & 1));
+        *v = (i64::from((high >> right) + up) + zp).clamp(lo, hi) as i32;
     }
 }
 
@@ -1089,6 +1111,59 @@ mod tests {
 
     fn q(scale: f32, zero_point: i32) -> Quant {
         Quant::i8(QuantParams::PerTensor { scale, zero_point })
+    }
+
+    /// The vectorised requantisation is TFLite's `MultiplyByQuantizedMultiplier`, value
+    /// for value at every level: multipliers with left and right shifts (and the
+    /// largest ones), extreme and random accumulators, offsets that wrap.
+    #[test]
+    fn rescale_is_the_scalar_definition() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let mut values: Vec<i32> = vec![i32::MIN, i32::MIN + 1, -1, 0, 1, i32::MAX - 1, i32::MAX];
+        values.extend((0..3000).map(|k| {
+            let r = next() as i32;
+            // small accumulators too, where the rounding of ties shows
+            if k % 2 == 0 { r >> (k % 31) } else { r }
+        }));
+        let reals = [
+            1e-6,
+            0.0003,
+            0.00712,
+            0.25,
+            0.5,
+            0.999_999_9,
+            1.0,
+            1.7,
+            3.0,
+            1000.5,
+            123456.0,
+        ];
+        for &real in &reals {
+            for (add, zp, range) in [
+                (0, 0, (-128, 127)),
+                (-37, 5, (-128, 127)),
+                (i32::MAX, -3, (i64::from(i32::MIN), i64::from(i32::MAX))),
+            ] {
+                let m = arith::Multiplier::new(real);
+                let want: Vec<i32> = values
+                    .iter()
+                    .map(|&v| {
+                        (m.apply(v.wrapping_add(add)) as i64 + zp).clamp(range.0, range.1) as i32
+                    })
+                    .collect();
+                for level in crate::isa::available() {
+                    let mut got = values.clone();
+                    crate::isa::with_cap(level, || rescale(&mut got, m, add, zp, range));
+                    assert_eq!(got, want, "{level}: {real} {add} {zp}");
+                }
+            }
+        }
     }
 
     /// Convolutions followed by ReLU6, ReLU and a Clip whose bounds lie outside the int8
