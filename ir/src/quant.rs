@@ -257,7 +257,8 @@ impl Quant {
     }
 
     /// The parameter index of element `i` of a row-major tensor of `shape` (0 unless per
-    /// axis).
+    /// axis): the definition the runs of [`Quant::quantize`] follow.
+    #[cfg(test)]
     fn channel_of(&self, shape: &[usize]) -> impl Fn(usize) -> usize {
         let (inner, n) = match &self.params {
             QuantParams::PerAxis { axis, .. } => (
@@ -273,38 +274,130 @@ impl Quant {
     /// done in f32 as TFLite's and onnxruntime's quantisers do (a power-of-two scale is
     /// exact either way).
     pub fn quantize(&self, x: &[f32], shape: &[usize], rounding: Rounding) -> Vec<i32> {
+        if self.dtype == DType::Bipolar {
+            // Bipolar values are ±1; zero maps to +1 (FINN's sign convention).
+            return x.iter().map(|&v| if v >= 0.0 { 1 } else { -1 }).collect();
+        }
         let (lo, hi) = self.range();
-        let channel = self.channel_of(shape);
-        x.iter()
-            .enumerate()
-            .map(|(i, &v)| {
-                let (s, zp) = self.scale_zp(channel(i));
-                if self.dtype == DType::Bipolar {
-                    // Bipolar values are ±1; zero maps to +1 (FINN's sign convention).
-                    return if v >= 0.0 { 1 } else { -1 };
-                }
-                let q = rounding.round_f32(v / s as f32) as i64 + zp;
+        let mut out = Vec::with_capacity(x.len());
+        // each run of one parameter index at once, its scale and zero point looked up once
+        self.for_each_run(x, shape, |run, (s, zp)| {
+            let s = s as f32;
+            out.extend(run.iter().map(|&v| {
+                let q = rounding.round_f32(v / s) as i64 + zp;
                 q.clamp(lo, hi) as i32
-            })
-            .collect()
+            }));
+        });
+        out
+    }
+
+    /// `f(run, (scale, zero point))` over the consecutive runs of `x` (row-major, of
+    /// `shape`) that share one parameter index: the whole tensor unless per axis.
+    fn for_each_run<T>(&self, x: &[T], shape: &[usize], mut f: impl FnMut(&[T], (f64, i64))) {
+        match &self.params {
+            QuantParams::PerAxis { axis, .. } => {
+                let inner = shape[axis + 1..].iter().product::<usize>().max(1);
+                let n = shape[*axis].max(1);
+                for (j, run) in x.chunks(inner).enumerate() {
+                    f(run, self.scale_zp(j % n));
+                }
+            }
+            _ => f(x, self.scale_zp(0)),
+        }
     }
 
     /// Real value of stored integers (`scale * (q - zp)`, in f64 then rounded to f32).
     pub fn dequantize(&self, q: &[i32], shape: &[usize]) -> Vec<f32> {
-        let channel = self.channel_of(shape);
-        q.iter()
-            .enumerate()
-            .map(|(i, &v)| {
-                let (s, zp) = self.scale_zp(channel(i));
-                (s * (v as i64 - zp) as f64) as f32
-            })
-            .collect()
+        let mut out = Vec::with_capacity(q.len());
+        self.for_each_run(q, shape, |run, (s, zp)| {
+            out.extend(run.iter().map(|&v| (s * (v as i64 - zp) as f64) as f32));
+        });
+        out
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Quantising and dequantising by runs of one parameter index gives, element for
+    /// element, the definition that looks each element's parameters up: per tensor, per
+    /// axis on the first, a middle and the last axis, a fix position, int8, uint8 and
+    /// bipolar values, every rounding.
+    #[test]
+    fn runs_of_parameters_are_the_element_wise_definition() {
+        let shape = [2, 3, 4, 5];
+        let n: usize = shape.iter().product();
+        let x: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919) % 601) as f32 * 0.37 - 111.0 + if i % 5 == 0 { 0.5 } else { 0.0 })
+            .collect();
+        let per_axis = |axis: usize| QuantParams::PerAxis {
+            axis,
+            scales: (0..shape[axis]).map(|c| 0.25 + c as f32 * 0.5).collect(),
+            zero_points: (0..shape[axis]).map(|c| c as i32 - 1).collect(),
+        };
+        let annotations = [
+            Quant::i8(QuantParams::PerTensor {
+                scale: 0.5,
+                zero_point: -3,
+            }),
+            Quant::i8(per_axis(0)),
+            Quant::i8(per_axis(2)),
+            Quant::i8(per_axis(3)),
+            Quant::i8(QuantParams::PowerOfTwo { fix_pos: 2 }),
+            Quant {
+                dtype: DType::U8,
+                params: QuantParams::PerTensor {
+                    scale: 0.75,
+                    zero_point: 128,
+                },
+            },
+            Quant {
+                dtype: DType::Bipolar,
+                params: QuantParams::PerTensor {
+                    scale: 1.0,
+                    zero_point: 0,
+                },
+            },
+        ];
+        for q in &annotations {
+            let channel = q.channel_of(&shape);
+            let (lo, hi) = q.range();
+            for rounding in [
+                Rounding::HalfAwayFromZero,
+                Rounding::HalfToEven,
+                Rounding::HalfUp,
+            ] {
+                let want: Vec<i32> = x
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &v)| {
+                        if q.dtype == DType::Bipolar {
+                            return if v >= 0.0 { 1 } else { -1 };
+                        }
+                        let (s, zp) = q.scale_zp(channel(i));
+                        (rounding.round_f32(v / s as f32) as i64 + zp).clamp(lo, hi) as i32
+                    })
+                    .collect();
+                let got = q.quantize(&x, &shape, rounding);
+                assert_eq!(got, want, "{q:?} {rounding:?}");
+                let back: Vec<u32> = want
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &v)| {
+                        let (s, zp) = q.scale_zp(channel(i));
+                        ((s * (v as i64 - zp) as f64) as f32).to_bits()
+                    })
+                    .collect();
+                let got: Vec<u32> = q
+                    .dequantize(&want, &shape)
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect();
+                assert_eq!(got, back, "{q:?}");
+            }
+        }
+    }
 
     #[test]
     fn powers_of_two_and_their_logarithms_are_exact() {

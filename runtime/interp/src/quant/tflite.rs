@@ -151,12 +151,17 @@ fn add_sub(
         let t1 = super::tabulate(&x1.q, |a| p.ms.0.apply((a - p.zps.0) << AddSub::LEFT_SHIFT));
         let t2 = super::tabulate(&x2.q, |c| p.ms.1.apply((c - p.zps.1) << AddSub::LEFT_SHIFT));
         match (t1, t2) {
-            (Some(t1), Some(t2)) => x1
-                .data
-                .iter()
-                .zip(&x2.data)
-                .map(|(&a, &c)| p.finish(t1.get(a), t2.get(c)))
-                .collect(),
+            (Some(t1), Some(t2)) => {
+                // the rescaled sums, then the output's rescale over all of them at once
+                let mut raw: Vec<i32> = x1
+                    .data
+                    .iter()
+                    .zip(&x2.data)
+                    .map(|(&a, &c)| p.raw(t1.get(a), t2.get(c)))
+                    .collect();
+                super::rescale(&mut raw, p.mo, 0, p.zo, p.range);
+                raw
+            }
             _ => {
                 let mut data = vec![0; x1.data.len()];
                 add_sub_same(&mut data, &x1.data, &x2.data, &p);
@@ -197,10 +202,16 @@ impl AddSub {
         self.finish(v1, v2)
     }
 
+    /// The sum (or difference) of the two rescaled inputs, before the output's rescale.
+    #[inline(always)]
+    fn raw(&self, v1: i32, v2: i32) -> i32 {
+        if self.sub { v1 - v2 } else { v1 + v2 }
+    }
+
     /// The output from the two rescaled inputs.
     #[inline(always)]
     fn finish(&self, v1: i32, v2: i32) -> i32 {
-        let raw = if self.sub { v1 - v2 } else { v1 + v2 };
+        let raw = self.raw(v1, v2);
         (self.mo.apply(raw) as i64 + self.zo).clamp(self.range.0, self.range.1) as i32
     }
 }
