@@ -216,7 +216,7 @@ pub(crate) struct Window {
 }
 
 impl Window {
-    fn of_conv(c: &Conv) -> Self {
+    pub(crate) fn of_conv(c: &Conv) -> Self {
         Window {
             kernel: c.kernel,
             strides: c.strides,
@@ -226,8 +226,8 @@ impl Window {
     }
 }
 
-/// The zero-padded, stride-phase layout of one input plane, the source of both the
-/// implicit im2col and the depthwise kernel.
+/// The zero-padded, stride-phase layout of one input plane, the source of the implicit
+/// im2col and of the float and integer depthwise kernels.
 ///
 /// The padded plane (input shifted by the top/left padding, zeros around) is split into
 /// `sh × sw` phases: phase `(p, q)` holds padded rows `p, p + sh, …` and columns
@@ -287,7 +287,7 @@ impl StridePhases {
 
     /// Writes `plane` (`h × w`, row-major) into `dst` (`len()` elements whose padding
     /// positions are zeros; every other position is overwritten).
-    pub(crate) fn scatter(&self, plane: &[f32], dst: &mut [f32]) {
+    pub(crate) fn scatter<T: Copy>(&self, plane: &[T], dst: &mut [T]) {
         let (sw, valid) = (self.strides[1], self.col_off.len());
         for (srow, ro) in plane.chunks_exact(self.w).zip(&self.row_off) {
             let Some(ro) = *ro else { continue };

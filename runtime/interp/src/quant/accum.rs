@@ -9,6 +9,7 @@
 //! level and thread count.
 
 use crate::KernelError;
+use crate::conv::{StridePhases, Window};
 use crate::igemm::{self, Finish, PairRows, ROW_ALIGN};
 use rayon::prelude::*;
 use trellis_ir::{Conv, Op};
@@ -196,21 +197,20 @@ pub(crate) fn conv(
     if cg == 1 && g == ci && g > 1 {
         // Depthwise: one plane per output channel, each tap added over all output rows
         // at once in the plane's stride-phase layout.
-        let layout = PhaseLayout::new(c, (oh, ow));
+        let sp = StridePhases::new(Window::of_conv(c), (h, wd), (oh, ow));
         y.par_chunks_mut(np).enumerate().for_each_init(
             || (Vec::new(), Vec::new()),
             |(phases, acc): &mut (Vec<i16>, Vec<i32>), (bo, out)| {
                 let (b, o) = (bo / m, bo % m);
-                let plane = &xo[(b * ci + o / mg) * h * wd..][..h * wd];
                 // every plane of one call has the same layout: the padding a previous
                 // plane left is zeros still, and the scatter overwrites the rest
-                if phases.len() != layout.total() {
+                if phases.len() != sp.len() {
                     phases.clear();
-                    phases.resize(layout.total(), 0);
+                    phases.resize(sp.len(), 0);
                 }
-                acc.resize(oh * layout.cols, 0);
+                sp.scatter(&xo[(b * ci + o / mg) * h * wd..][..h * wd], phases);
                 let taps = &w.wide[o * kh * kw..][..kh * kw];
-                depthwise_plane(&layout, plane, (h, wd), taps, phases, acc, out);
+                depthwise_plane(&sp, [kh, kw], taps, phases, acc, (oh, ow), out);
                 finish(o, out);
             },
         );
@@ -444,117 +444,46 @@ fn depthwise_pixel_body(acc: &mut [i32], x: &[i16], wt: &[i32], offsets: &[usize
     }
 }
 
-/// The zero-padded stride-phase layout of a depthwise input plane: phase `(qy, qx)` holds
-/// the padded rows `qy, qy + sy, …` and columns `qx, qx + sx, …`, `rows × cols` of them, so
-/// that tap `(ky, kx)` reads one contiguous run for every output row at once, at the
-/// phase width `cols`: from row `ky·dy / sy` and column `kx·dx / sx` of phase
-/// `(ky·dy mod sy, kx·dx mod sx)`. Each phase is `len` long, enough for the last tap's run.
-struct PhaseLayout {
-    c: Conv,
-    out: (usize, usize),
-    ph: usize,
-    cols: usize,
-    len: usize,
-}
-
-impl PhaseLayout {
-    fn new(c: &Conv, (oh, ow): (usize, usize)) -> PhaseLayout {
-        let (k, s, d) = (c.kernel, c.strides, c.dilations);
-        let ph = (oh - 1) * s[0] + (k[0] - 1) * d[0] + 1;
-        let pw = (ow - 1) * s[1] + (k[1] - 1) * d[1] + 1;
-        let (rows, cols) = (ph.div_ceil(s[0]), pw.div_ceil(s[1]));
-        let last = ((k[0] - 1) * d[0] / s[0]) * cols + (k[1] - 1) * d[1] / s[1];
-        PhaseLayout {
-            c: c.clone(),
-            out: (oh, ow),
-            ph,
-            cols,
-            len: (rows * cols).max(last + oh * cols),
-        }
-    }
-
-    /// Elements of all the phases.
-    fn total(&self) -> usize {
-        self.c.strides[0] * self.c.strides[1] * self.len
-    }
-}
-
 crate::isa::by_level!(
-    /// One depthwise output plane: `out[oy][ox] = Σ_taps w · x[oy·s + ky·d − p][ox·s + kx·d − p]`
-    /// for an input plane of `hw`. The plane is scattered into its [`PhaseLayout`]
-    /// (`phases`, whose padding is zero), the taps are added in order into `acc` at the
-    /// phase width, and the valid columns are copied into `out`.
+    /// One depthwise output plane, its input already in [`StridePhases`] layout: the taps,
+    /// in row-major kernel order, each added over all output rows at once at the phase
+    /// width into `acc`, then the valid columns copied into `out` (`oh × ow`).
     fn depthwise_plane(
-        layout: &PhaseLayout,
-        plane: &[i16],
-        hw: (usize, usize),
+        sp: &StridePhases,
+        kernel: [usize; 2],
         taps: &[i32],
-        phases: &mut [i16],
-        acc: &mut [i32],
+        phases: &[i16],
+        acc: &mut Vec<i32>,
+        ohw: (usize, usize),
         out: &mut [i32],
     ) => depthwise_plane_body
 );
 
 #[inline(always)]
 fn depthwise_plane_body(
-    l: &PhaseLayout,
-    plane: &[i16],
-    (h, wd): (usize, usize),
+    sp: &StridePhases,
+    [kh, kw]: [usize; 2],
     taps: &[i32],
-    phases: &mut [i16],
-    acc: &mut [i32],
+    phases: &[i16],
+    acc: &mut Vec<i32>,
+    (oh, ow): (usize, usize),
     out: &mut [i32],
 ) {
-    let (k, s, d, p) = (l.c.kernel, l.c.strides, l.c.dilations, l.c.pads);
-    let ((oh, ow), cols) = (l.out, l.cols);
-    for py in 0..l.ph {
-        let iy = py as isize - p[0] as isize;
-        if iy < 0 || iy >= h as isize {
-            continue;
-        }
-        let src = &plane[iy as usize * wd..][..wd];
-        let (qy, r) = (py % s[0], py / s[0]);
-        for qx in 0..s[1] {
-            // padded column j·sx + qx reads input column j·sx + qx − px
-            let (lo, hi) = tap_range(cols, s[1], qx as isize - p[1] as isize, wd);
-            if lo >= hi {
-                continue;
-            }
-            let first = (lo * s[1] + qx) as isize - p[1] as isize;
-            let at = (qy * s[1] + qx) * l.len + r * cols;
-            let (dst, src) = (&mut phases[at + lo..at + hi], &src[first as usize..]);
-            match s[1] {
-                1 => dst.copy_from_slice(&src[..hi - lo]),
-                // a constant stride, so that the gather vectorises
-                2 => {
-                    let src = &src[..2 * dst.len() - 1];
-                    for (j, o) in dst.iter_mut().enumerate() {
-                        *o = src[2 * j];
-                    }
-                }
-                st => {
-                    for (o, &v) in dst.iter_mut().zip(src.iter().step_by(st)) {
-                        *o = v;
-                    }
-                }
-            }
-        }
-    }
-    let wide = &mut acc[..oh * cols];
-    wide.fill(0);
-    for ky in 0..k[0] {
-        let (qy, ry) = ((ky * d[0]) % s[0], (ky * d[0]) / s[0]);
-        for kx in 0..k[1] {
-            let (qx, cx) = ((kx * d[1]) % s[1], (kx * d[1]) / s[1]);
-            let wv = taps[ky * k[1] + kx];
-            let at = (qy * s[1] + qx) * l.len + ry * cols + cx;
-            for (a, &v) in wide.iter_mut().zip(&phases[at..at + oh * cols]) {
+    let qw = sp.qw;
+    let span = (oh - 1) * qw + ow; // output elements touched at phase width
+    acc.clear();
+    acc.resize(span, 0);
+    for ki in 0..kh {
+        for kj in 0..kw {
+            let start = sp.tap(ki, kj);
+            let wv = taps[ki * kw + kj];
+            for (a, &v) in acc.iter_mut().zip(&phases[start..start + span]) {
                 *a += wv * v as i32;
             }
         }
     }
-    for (o, w) in out.chunks_exact_mut(ow).zip(wide.chunks_exact(cols)) {
-        o.copy_from_slice(&w[..ow]);
+    for (oy, o) in out.chunks_exact_mut(ow).enumerate() {
+        o.copy_from_slice(&acc[oy * qw..][..ow]);
     }
 }
 
