@@ -173,7 +173,7 @@ impl RgbImage {
     }
 
     /// Bilinear resize exactly as Pillow's `Image.resize(size, Image.BILINEAR)` computes
-    /// it, the resize the zoo's training and evaluation scripts use: see [`resample_axis`].
+    /// it, the resize the zoo's training and evaluation scripts use: see `Taps::new`.
     /// The horizontal pass runs first, to u8, over only the rows the vertical pass reads.
     pub fn resize(&self, w: usize, h: usize) -> RgbImage {
         if (w, h) == (self.width, self.height) {
@@ -239,9 +239,46 @@ struct Taps {
 }
 
 impl Taps {
-    /// See [`resample_axis`].
+    /// Pillow's bilinear coefficients for resampling an axis of `from` pixels to `to`:
+    /// output pixel `o` is centred at `c = (o + ½)·s` in the source, `s = from / to`; a
+    /// triangle filter of support `f = max(s, 1)` (widened when shrinking, so that every
+    /// source pixel counts) weighs source pixel `i` by `max(0, 1 − |i + ½ − c| / f)` over
+    /// `i` from `⌊c − f + ½⌋` to `⌊c + f + ½⌋ − 1` within the image, normalised to sum 1
+    /// and rounded to 22 fraction bits (half away from zero). [`Taps::apply`] adds `½` in
+    /// those bits to the integer sum of pixels × weights, shifts the bits away and clamps
+    /// to 0–255.
     fn new(from: usize, to: usize) -> Taps {
-        let (bounds, weights, ksize) = resample_axis(from, to);
+        let scale = from as f64 / to as f64;
+        let filterscale = scale.max(1.0);
+        let support = filterscale;
+        let ksize = support.ceil() as usize * 2 + 1;
+        let mut bounds = Vec::with_capacity(to);
+        let mut weights = vec![0i32; to * ksize];
+        let mut k = vec![0f64; ksize];
+        let ss = 1.0 / filterscale;
+        for o in 0..to {
+            let centre = (o as f64 + 0.5) * scale;
+            // C's conversion: truncation toward zero
+            let lo = ((centre - support + 0.5) as i64).max(0) as usize;
+            let hi = ((centre + support + 0.5) as i64).min(from as i64) as usize;
+            let n = hi.saturating_sub(lo).min(ksize);
+            let mut total = 0.0;
+            for (x, kx) in k[..n].iter_mut().enumerate() {
+                let d = ((x + lo) as f64 - centre + 0.5) * ss;
+                *kx = (1.0 - d.abs()).max(0.0);
+                total += *kx;
+            }
+            for (kx, wx) in k[..n].iter().zip(&mut weights[o * ksize..]) {
+                let v = if total != 0.0 { kx / total } else { *kx };
+                let f = v * f64::from(1u32 << PRECISION_BITS);
+                *wx = if v < 0.0 {
+                    (f - 0.5) as i32
+                } else {
+                    (f + 0.5) as i32
+                };
+            }
+            bounds.push((lo, n));
+        }
         Taps {
             bounds,
             weights,
@@ -265,48 +302,6 @@ impl Taps {
             });
         (sum >> PRECISION_BITS).clamp(0, 255) as u8
     }
-}
-
-/// Pillow's bilinear coefficients for resampling an axis of `from` pixels to `to`: output
-/// pixel `o` is centred at `c = (o + ½)·s` in the source, `s = from / to`; a triangle filter
-/// of support `f = max(s, 1)` (widened when shrinking, so that every source pixel counts)
-/// weighs source pixel `i` by `max(0, 1 − |i + ½ − c| / f)` over `i` from `⌊c − f + ½⌋` to
-/// `⌊c + f + ½⌋ − 1` within the image, normalised to sum 1 and rounded to 22 fraction bits
-/// (half away from zero). A pass adds `½` in those bits to the integer sum of pixels × weights,
-/// shifts the bits away and clamps to 0–255.
-fn resample_axis(from: usize, to: usize) -> (Vec<(usize, usize)>, Vec<i32>, usize) {
-    let scale = from as f64 / to as f64;
-    let filterscale = scale.max(1.0);
-    let support = filterscale;
-    let ksize = support.ceil() as usize * 2 + 1;
-    let mut bounds = Vec::with_capacity(to);
-    let mut weights = vec![0i32; to * ksize];
-    let mut k = vec![0f64; ksize];
-    for o in 0..to {
-        let centre = (o as f64 + 0.5) * scale;
-        let ss = 1.0 / filterscale;
-        // C's conversion: truncation toward zero
-        let lo = ((centre - support + 0.5) as i64).max(0) as usize;
-        let hi = ((centre + support + 0.5) as i64).min(from as i64) as usize;
-        let n = hi.saturating_sub(lo).min(ksize);
-        let mut total = 0.0;
-        for (x, kx) in k[..n].iter_mut().enumerate() {
-            let d = ((x + lo) as f64 - centre + 0.5) * ss;
-            *kx = (1.0 - d.abs()).max(0.0);
-            total += *kx;
-        }
-        for (kx, wx) in k[..n].iter().zip(&mut weights[o * ksize..]) {
-            let v = if total != 0.0 { kx / total } else { *kx };
-            let f = v * f64::from(1u32 << PRECISION_BITS);
-            *wx = if v < 0.0 {
-                (f - 0.5) as i32
-            } else {
-                (f + 0.5) as i32
-            };
-        }
-        bounds.push((lo, n));
-    }
-    (bounds, weights, ksize)
 }
 
 impl PreprocessSpec {
