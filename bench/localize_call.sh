@@ -34,7 +34,7 @@ name, rs_path, np_path = sys.argv[1:]
 rs = [json.loads(l) for l in open(rs_path) if l.strip()]
 nps = [json.loads(l) for l in open(np_path) if l.strip()]
 med = lambda xs: float(np.median(xs))
-ghost = ("hypotheses", "cover", "centres")
+ghost = ("hypotheses", "cover", "verify", "centres")
 def stage(runs, names):
     return med([sum(r["stages_ms"].get(n, 0.0) for n in names) for r in runs])
 tr, nr = med([r["elapsed_ms"] for r in rs]), med([r["elapsed_ms"] for r in nps])

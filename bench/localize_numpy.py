@@ -63,6 +63,7 @@ class View:
         n = len(dets)
         self.open = np.zeros((n, 4), dtype=bool)
         self.soft = np.zeros((n, 4), dtype=bool)
+        self.met = np.zeros((n, 4), dtype=bool)
         self.allowed = self.boxes.copy()
         self.trunc = np.zeros(n, dtype=bool)
         for i, b in enumerate(self.boxes):
@@ -80,6 +81,7 @@ class View:
                     for j, other in enumerate(self.boxes):
                         if j != i and inter(strip, other) > 0:
                             o[s] = met = True
+                            self.met[i, s] = True
                             if not border[s]:
                                 a[s] = min(a[s], other[s]) if s < 2 else max(a[s], other[s])
                 if not met and not any(border):
@@ -485,6 +487,178 @@ def refit_behind(views, hyps, chosen, prior):
     return out
 
 
+# render and compare (the book: "Render and compare"): every view rendered with the set's
+# mutual occlusion, boxes assigned one to one to the visible parts, cheapest pairs first
+C_BOX, C_MISS, C_FRUIT, C_FEW = 16.0, 6.0, 2.0, 4.0
+C_MET_EDGE, C_LEAF_EDGE, SIGMA_PX, PROBLEM, REGROW = 8.0, 1.0, 3.0, 4.0, 1.0
+
+
+class Seen:
+    """Every hypothesis as one view sees it: optical-frame sphere, analytic and clipped box."""
+
+    def __init__(self, v, hyps):
+        c = np.array([h["c"] for h in hyps]).reshape(-1, 3)
+        r = np.array([h["r"] for h in hyps])
+        self.q = c @ v.m.T + v.t
+        self.r = r
+        self.a = v.predict(c, r)
+        self.c = v.clip(self.a)
+
+    def ok(self, h):
+        return not np.isnan(self.c[h][0])
+
+    def hides(self, x, h):
+        if x == h or not self.ok(x) or not self.ok(h):
+            return False
+        a, b = self.c[x], self.c[h]
+        overl = a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+        return overl and self.q[x][2] - self.r[x] <= self.q[h][2] + self.r[h]
+
+
+def render(v, sn, h, members):
+    """The box a detector would draw of hypothesis h hidden by the members: (bbox, visible
+    fraction) or None."""
+    if not sn.ok(h):
+        return None
+    a, c = sn.a[h], sn.c[h]
+    cut = bool(np.any(a != c))
+    occ = [x for x in members if sn.hides(x, h)]
+    if not occ and not cut:
+        return (c.copy(), 1.0)
+    us = np.arange(int(np.floor(c[0])), int(np.ceil(c[2])))
+    vs = np.arange(int(np.floor(c[1])), int(np.ceil(c[3])))
+    uu, vv = np.meshgrid(us, vs)
+    dx, dy = (uu + 0.5 - v.cx) / v.fx, (vv + 0.5 - v.cy) / v.fy
+
+    def hit(q, r):
+        b = dx * q[0] + dy * q[1] + q[2]
+        dd = dx * dx + dy * dy + 1.0
+        disc = b * b - dd * (q @ q - r * r)
+        with np.errstate(invalid="ignore"):
+            t = (b - np.sqrt(disc)) / dd
+        return np.where(disc >= 0, t, np.nan)
+
+    ts = hit(sn.q[h], sn.r[h])
+    mine = ~np.isnan(ts)
+    hidden = np.zeros_like(mine)
+    for x in occ:
+        tx = hit(sn.q[x], sn.r[x])
+        hidden |= ~np.isnan(tx) & (tx > 0) & (tx < ts)
+    seen = mine & ~hidden
+    total, nseen = int(mine.sum()), int(seen.sum())
+    if total == 0 or (nseen == total and not cut):
+        return (c.copy(), 1.0)
+    if nseen == 0:
+        return None
+    b = np.array([max(uu[seen].min(), c[0]), max(vv[seen].min(), c[1]),
+                  min(uu[seen].max() + 1.0, c[2]), min(vv[seen].max() + 1.0, c[3])], dtype=float)
+    for s_ in range(4):
+        if abs(b[s_] - c[s_]) <= 1.5:
+            b[s_] = c[s_]
+    return (b, nseen / total)
+
+
+def miss(vis):
+    return C_MISS * min(vis / 0.5, 1.0)
+
+
+def pair_cost(v, p, bi, box_noise):
+    o = v.boxes[bi]
+    sigma = max(box_noise * 0.5 * ((o[2] - o[0]) + (o[3] - o[1])), SIGMA_PX)
+    c = 0.0
+    for s_ in range(4):
+        out = ((p[s_] - o[s_]) if s_ < 2 else (o[s_] - p[s_])) / sigma
+        if out >= 0 or not v.trunc[bi]:
+            c += out * out
+        else:
+            c += min(out * out, C_MET_EDGE if v.met[bi, s_] else C_LEAF_EDGE)
+    return c
+
+
+def view_cost(v, preds, box_noise):
+    """preds: [(hypothesis, (bbox, visible))]; the cost and, per box, (holder, pair cost)."""
+    pairs = []
+    for pi, (h, (p, vis)) in enumerate(preds):
+        for bi, o in enumerate(v.boxes):
+            if p[0] < o[2] and o[0] < p[2] and p[1] < o[3] and o[1] < p[3]:
+                c = pair_cost(v, p, bi, box_noise)
+                if c < C_BOX + miss(vis):
+                    pairs.append((c, pi, bi))
+    pairs.sort()
+    done, holder, cost = [False] * len(preds), [None] * len(v.boxes), 0.0
+    for c, pi, bi in pairs:
+        if not done[pi] and holder[bi] is None:
+            done[pi], holder[bi] = True, (preds[pi][0], c)
+            cost += c
+    cost += C_BOX * sum(x is None for x in holder)
+    cost += sum(miss(vis) for d, (_, (_, vis)) in zip(done, preds) if not d)
+    return cost, holder
+
+
+def set_cost(views, seens, dets, members, min_views, box_noise):
+    total, holders, matched = C_FRUIT * len(members), [], {}
+    for vi, v in enumerate(views):
+        preds = [(h, dets[vi][h]) for h in members if dets[vi][h] is not None]
+        c, hd = view_cost(v, preds, box_noise)
+        total += c
+        holders.append(hd)
+        for x in hd:
+            if x is not None:
+                matched[x[0]] = matched.get(x[0], 0) + 1
+    total += sum(C_FEW * max(min_views - matched.get(h, 0), 0) for h in members)
+    return total, holders, matched
+
+
+def improve(views, hyps, chosen, min_views, box_noise):
+    """Single removals, additions and swaps while the cost falls; re-renders only the fruits
+    a moved one can hide."""
+    seens = [Seen(v, hyps) for v in views]
+    members = list(chosen)
+    dets = [{h: render(v, sn, h, members) for h in members} for v, sn in zip(views, seens)]
+    cost, holders, matched = set_cost(views, seens, dets, members, min_views, box_noise)
+    nv = lambda h: sum(m is not None for m in h["matches"])  # noqa: E731
+
+    def trial(add, rem):
+        new = [x for x in members if x != rem] + ([add] if add is not None else [])
+        nd = []
+        for vi, (v, sn) in enumerate(zip(views, seens)):
+            d = {h: dets[vi][h] for h in new if h != add}
+            for h in new:
+                if h == add or any(x is not None and sn.hides(x, h) for x in (add, rem)):
+                    d[h] = render(v, sn, h, new)
+            nd.append(d)
+        c, hd, mt = set_cost(views, seens, nd, new, min_views, box_noise)
+        return c, new, nd, hd, mt
+
+    for _ in range(200):
+        problem = [[x is None or x[1] > PROBLEM for x in hd] for hd in holders]
+        moves = [(None, g) for g in members]
+        for h, f in enumerate(hyps):
+            if nv(f) + 1 < min_views or h in members:
+                continue
+            if not any(m is not None and problem[vi][m[0]] for vi, m in enumerate(f["matches"])):
+                continue
+            moves.append((h, None))
+            for g in members:
+                near = np.linalg.norm(f["c"] - hyps[g]["c"]) < 0.5 * (f["r"] + hyps[g]["r"])
+                holds = any(m is not None and holders[vi][m[0]] is not None and holders[vi][m[0]][0] == g
+                            for vi, m in enumerate(f["matches"]))
+                if near or holds:
+                    moves.append((h, g))
+        if not moves:
+            break
+        best = None
+        for i, (a, r) in enumerate(moves):
+            out = trial(a, r)
+            if best is None or out[0] < best[0][0]:
+                best = (out, i)
+        if best[0][0] - cost >= -1e-9:
+            break
+        cost, members, dets, holders, matched = best[0]
+    regrow = [np.array([x is None or x[1] > REGROW for x in hd], dtype=bool) for hd in holders]
+    return members, matched, regrow
+
+
 def localize(obs):
     t = [time.perf_counter()]
     lap = lambda: t.append(time.perf_counter())  # noqa: E731
@@ -576,10 +750,22 @@ def localize(obs):
             break
         chosen, best, fitted = select(hyps, views, min_views)
     lap()
+    # render and compare, then one more round of hypotheses for what it leaves unexplained
+    box_noise = BOX_NOISE
+    members, matched, regrow = improve(views, hyps, chosen, min_views, box_noise)
+    free = [(vi, bi) for vi, u in enumerate(regrow) for bi in range(len(u)) if u[bi]]
+    if len(free) >= min_views:
+        n0 = len(hyps)
+        grow(views, ray_crossings(views, free), prior, hyps, regrow)
+        if len(hyps) > n0:
+            members, matched, regrow = improve(views, hyps, members, min_views, box_noise)
+    nv = lambda h: sum(m is not None for m in h["matches"])  # noqa: E731
+    chosen = [h for h in members if max(matched.get(h, 0), nv(hyps[h])) >= min_views]
+    lap()
     if obs.get("objects") is not None:
         chosen = chosen[: obs["objects"]]
     objects = sorted([[*hyps[k]["c"], hyps[k]["r"]] for k in chosen])
-    names = ["filter", "clustering", "hypotheses", "cover"]
+    names = ["filter", "clustering", "hypotheses", "cover", "verify"]
     stages = {n: (t[i + 1] - t[i]) * 1e3 for i, n in enumerate(names)}
     return {"objects": [[float(x) for x in o] for o in objects], "stages_ms": stages,
             "elapsed_ms": (t[-1] - t[0]) * 1e3}

@@ -636,7 +636,8 @@ fn localize_json_is_the_documented_contract() {
             "cover",
             "filter",
             "hypotheses",
-            "parse"
+            "parse",
+            "verify"
         ]
     );
     let sum: f64 = stages.values().map(|x| x.as_f64().unwrap()).sum();

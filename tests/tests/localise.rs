@@ -515,13 +515,13 @@ fn mixed_sizes_and_tight_groups_keep_every_fruit() {
 #[test]
 fn presets_find_the_fruits_of_generated_scenes() {
     // regression floors at the measured figures (book: localisation, generated scenes);
-    // the thesis' k-means on the same scenes for contrast. Spurious fruits per scene: the
-    // bunch trades some (pair seeds and the coverage pass find more real berries, and a few
-    // ghosts) for recall
+    // the thesis' k-means on the same scenes for contrast. The cover alone loses two berries
+    // of the third bunch and keeps four ghosts; render and compare finds them and drops the
+    // ghosts
     for (name, floor, spurious_per_run) in [
         ("truss.json", 1.0, 0.5),
         ("wall.json", 1.0, 0.5),
-        ("bunch.json", 0.98, 2.5),
+        ("bunch.json", 1.0, 0.5),
     ] {
         let w = world(name);
         let runs = if name == "bunch.json" { 6 } else { 15 };

@@ -77,6 +77,9 @@ pub struct FitView<'a> {
     /// edge, the far side of the detections that meet it (what can hide the rest), or
     /// without limit at the image border or when nothing detected meets the box (a leaf).
     pub allowed: Vec<BBox>,
+    /// Per box and edge: another detection meets the edge of this truncated box (the fruit
+    /// behind which it is hidden, or the one it hides).
+    pub met: Vec<[bool; 4]>,
     /// Per box and edge: an edge of a truncated box that no detection meets. It looks exact,
     /// but something undetected (a leaf) may have cut it too, so the silhouette may reach
     /// beyond it at a reduced cost ([`SOFT_BEYOND`]); it must still reach it.
@@ -93,6 +96,7 @@ impl<'a> FitView<'a> {
         let mut truncated = vec![false; n];
         let mut open = vec![[false; 4]; n];
         let mut soft = vec![[false; 4]; n];
+        let mut met = vec![[false; 4]; n];
         let mut allowed: Vec<BBox> = v.boxes.to_vec();
         for (i, b) in v.boxes.iter().enumerate() {
             let border = [b[0] <= 0.5, b[1] <= 0.5, b[2] >= w - 0.5, b[3] >= h - 0.5];
@@ -119,6 +123,7 @@ impl<'a> FitView<'a> {
                             continue;
                         }
                         o[s] = true;
+                        met[i][s] = true;
                         any = true;
                         if !border[s] {
                             a[s] = if s < 2 {
@@ -147,6 +152,7 @@ impl<'a> FitView<'a> {
             truncated,
             open,
             allowed,
+            met,
             soft,
         }
     }

@@ -25,6 +25,7 @@ pub mod observation;
 pub mod optim;
 pub mod scene;
 pub mod sim;
+mod verify;
 
 use thiserror::Error;
 

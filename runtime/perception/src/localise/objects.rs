@@ -60,6 +60,7 @@
 use super::camera::{Intrinsics, Pose};
 use super::fit::{self, FitOptions, FitView, SphereFit};
 use super::histogram::{BBox, HistogramFilter};
+use super::verify;
 use super::{Mat3, Vec3};
 use rayon::prelude::*;
 
@@ -176,7 +177,8 @@ pub struct Extraction {
     /// Every distinct hypothesis with its verdict (empty with ghosts kept).
     pub hypotheses: Vec<Hypothesis>,
     /// Milliseconds per stage: `clustering` (support and blobs), `hypotheses` (seeds and
-    /// fits), `cover` (ghost handling, with the second round), `centres`.
+    /// fits), `cover` (ghost handling, with the later rounds), `verify` (render and compare,
+    /// with its round of hypotheses), `centres`.
     pub stages: Vec<(&'static str, f64)>,
 }
 
@@ -391,6 +393,64 @@ pub fn extract(
     }
 
     clock.lap("cover");
+    // render and compare: the set of fruits the views explain best, then one more round of
+    // hypotheses for the boxes it leaves unexplained
+    let mut verdict = verify::improve(
+        views,
+        &fviews,
+        &hyps,
+        &cover.chosen,
+        opts.box_noise,
+        min_views,
+    );
+    let open: Vec<(usize, usize)> = verdict
+        .regrow
+        .iter()
+        .enumerate()
+        .flat_map(|(v, bs)| (0..bs.len()).filter(move |&b| bs[b]).map(move |b| (v, b)))
+        .collect();
+    if open.len() >= min_views {
+        let before = hyps.len();
+        let starts = ray_crossings(&fviews, &open);
+        grow(
+            &fviews,
+            &starts,
+            &fopts,
+            Some(&verdict.regrow[..]),
+            &mut hyps,
+        );
+        if hyps.len() > before {
+            verdict = verify::improve(
+                views,
+                &fviews,
+                &hyps,
+                &verdict.set,
+                opts.box_noise,
+                min_views,
+            );
+        }
+    }
+    cover.reason.resize(hyps.len(), None);
+    cover.chosen.clear();
+    for &h in &verdict.set {
+        if verdict.matched[h].max(hyps[h].views()) >= min_views {
+            cover.chosen.push(h);
+            cover.reason[h] = None;
+        } else {
+            cover.reason[h] = Some(Rejection::TooFewViews {
+                views: verdict.matched[h].max(hyps[h].views()),
+                need: min_views,
+            });
+        }
+    }
+    for (h, r) in cover.reason.iter_mut().enumerate() {
+        if r.is_none() && !cover.chosen.contains(&h)
+            || matches!(r, Some(Rejection::ExplainedBy(_))) && verdict.set.contains(&h)
+        {
+            *r = Some(Rejection::Rendered);
+        }
+    }
+    clock.lap("verify");
     // fruits, capped at the number the caller gave, in the order they were chosen
     let mut chosen = cover.chosen.clone();
     if let Some(k) = opts.objects {
@@ -761,8 +821,13 @@ fn ray_crossings(
 /// Why a hypothesis is not a fruit.
 #[derive(Debug, Clone)]
 enum Rejection {
-    TooFewViews { views: usize, need: usize },
+    TooFewViews {
+        views: usize,
+        need: usize,
+    },
     ExplainedBy(Vec<usize>),
+    /// dropped (or never taken) by the render-and-compare search
+    Rendered,
 }
 
 impl Rejection {
@@ -781,6 +846,9 @@ impl Rejection {
                     .collect::<Vec<_>>()
                     .join(", ");
                 format!("a ghost: every box it explains is explained by fruit(s) {list}")
+            }
+            Rejection::Rendered => {
+                "the views explain their boxes better without it (render and compare)".to_string()
             }
         }
     }

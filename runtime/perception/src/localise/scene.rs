@@ -418,68 +418,83 @@ pub fn render(
         .map(|l| (m * l.centre + t, m * l.normal, l.radius))
         .filter(|(c, _, r)| c.z + r > 1e-6)
         .collect();
-    let mut out = Vec::new();
-    for (i, b) in boxes.iter().enumerate() {
-        let Some((analytic, clipped)) = *b else {
-            continue;
-        };
-        let cut = clipped != analytic;
-        if !opts.occlusion && !cut {
-            out.push(Detection {
-                bbox: clipped,
-                fruit: i,
-                truncated: cut,
-                visible: 1.0,
-            });
-            continue;
-        }
-        let overlaps = |o: &BBox| {
-            o[0] < clipped[2] && o[2] > clipped[0] && o[1] < clipped[3] && o[3] > clipped[1]
-        };
-        let others: Vec<(Vec3, f64)> = boxes
-            .iter()
-            .enumerate()
-            .filter(|&(j, o)| j != i && o.is_some_and(|(_, c)| overlaps(&c)))
-            .map(|(j, _)| spheres[j])
-            .collect();
-        let (others, discs) = if opts.occlusion {
-            (others, &discs[..])
-        } else {
-            (Vec::new(), &[][..])
-        };
-        // a silhouette cut by the border is narrower than its clipped tangent box: rasterise
-        match visible_box(k, spheres[i], &clipped, &others, discs, cut) {
-            Visibility::Whole => out.push(Detection {
-                bbox: clipped,
-                fruit: i,
-                truncated: cut,
-                visible: 1.0,
-            }),
-            Visibility::Hidden => {}
-            Visibility::Part { bbox, fraction } => {
-                if fraction < opts.min_visible {
-                    continue;
-                }
-                // sides the occlusion did not move keep the exact edge
-                let mut b = bbox;
-                let mut moved = false;
-                for s in 0..4 {
-                    if (b[s] - clipped[s]).abs() <= 1.5 {
-                        b[s] = clipped[s];
-                    } else {
-                        moved = true;
-                    }
-                }
-                out.push(Detection {
-                    bbox: b,
-                    fruit: i,
-                    truncated: cut || moved,
-                    visible: fraction,
-                });
+    (0..fruits.len())
+        .filter_map(|i| detect_one(k, i, &spheres, &boxes, 0..fruits.len(), &discs, opts))
+        .collect()
+}
+
+/// The detection of fruit `i` (optical-frame spheres, per fruit its analytic and clipped
+/// box), hidden only by the fruits of `others` (any order; `i` itself is skipped) and the
+/// leaf discs; `None` when it gives no box.
+pub(crate) fn detect_one(
+    k: &Intrinsics,
+    i: usize,
+    spheres: &[(Vec3, f64)],
+    boxes: &[Option<(BBox, BBox)>],
+    others: impl Iterator<Item = usize>,
+    discs: &[(Vec3, Vec3, f64)],
+    opts: &RenderOptions,
+) -> Option<Detection> {
+    let (analytic, clipped) = boxes[i]?;
+    let cut = clipped != analytic;
+    if !opts.occlusion && !cut {
+        return Some(Detection {
+            bbox: clipped,
+            fruit: i,
+            truncated: cut,
+            visible: 1.0,
+        });
+    }
+    let overlaps =
+        |o: &BBox| o[0] < clipped[2] && o[2] > clipped[0] && o[1] < clipped[3] && o[3] > clipped[1];
+    // a sphere wholly farther than this one hides none of it
+    let far = spheres[i].0.z + spheres[i].1;
+    let (occluders, discs): (Vec<(Vec3, f64, BBox)>, _) = if opts.occlusion {
+        (
+            others
+                .filter(|&j| {
+                    j != i
+                        && spheres[j].0.z - spheres[j].1 <= far
+                        && boxes[j].is_some_and(|(_, c)| overlaps(&c))
+                })
+                .filter_map(|j| boxes[j].map(|(a, _)| (spheres[j].0, spheres[j].1, a)))
+                .collect(),
+            discs,
+        )
+    } else {
+        (Vec::new(), &[][..])
+    };
+    // a silhouette cut by the border is narrower than its clipped tangent box: rasterise
+    match visible_box(k, spheres[i], &clipped, &occluders, discs, cut) {
+        Visibility::Whole => Some(Detection {
+            bbox: clipped,
+            fruit: i,
+            truncated: cut,
+            visible: 1.0,
+        }),
+        Visibility::Hidden => None,
+        Visibility::Part { bbox, fraction } => {
+            if fraction < opts.min_visible {
+                return None;
             }
+            // sides the occlusion did not move keep the exact edge
+            let mut b = bbox;
+            let mut moved = false;
+            for s in 0..4 {
+                if (b[s] - clipped[s]).abs() <= 1.5 {
+                    b[s] = clipped[s];
+                } else {
+                    moved = true;
+                }
+            }
+            Some(Detection {
+                bbox: b,
+                fruit: i,
+                truncated: cut || moved,
+                visible: fraction,
+            })
         }
     }
-    out
 }
 
 enum Visibility {
@@ -494,7 +509,7 @@ fn visible_box(
     k: &Intrinsics,
     (q, r): (Vec3, f64),
     clipped: &BBox,
-    others: &[(Vec3, f64)],
+    others: &[(Vec3, f64, BBox)],
     discs: &[(Vec3, Vec3, f64)],
     cut: bool,
 ) -> Visibility {
@@ -515,20 +530,29 @@ fn visible_box(
         f64::NEG_INFINITY,
         f64::NEG_INFINITY,
     ];
+    // a ray meets a sphere only inside its tangent box (widened against rounding)
+    const EPS: f64 = 1e-3;
+    let mut row: Vec<&(Vec3, f64, BBox)> = Vec::with_capacity(others.len());
     for v in v0..v1 {
+        let pv = v as f64 + 0.5;
+        row.clear();
+        row.extend(
+            others
+                .iter()
+                .filter(|o| pv >= o.2[1] - EPS && pv <= o.2[3] + EPS),
+        );
         for u in u0..u1 {
-            let d = Vec3::new(
-                (u as f64 + 0.5 - k.cx) / k.fx,
-                (v as f64 + 0.5 - k.cy) / k.fy,
-                1.0,
-            );
+            let pu = u as f64 + 0.5;
+            let d = Vec3::new((pu - k.cx) / k.fx, (pv - k.cy) / k.fy, 1.0);
             let Some(t_self) = hit(&d, &q, r) else {
                 continue;
             };
             total += 1;
-            let behind_fruit = others
-                .iter()
-                .any(|(c, rr)| hit(&d, c, *rr).is_some_and(|t| t > 0.0 && t < t_self));
+            let behind_fruit = row.iter().any(|(c, rr, b)| {
+                pu >= b[0] - EPS
+                    && pu <= b[2] + EPS
+                    && hit(&d, c, *rr).is_some_and(|t| t > 0.0 && t < t_self)
+            });
             let behind_leaf = || {
                 discs.iter().any(|(c, n, rr)| {
                     let den = n.dot(&d);
