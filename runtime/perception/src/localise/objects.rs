@@ -42,9 +42,16 @@
 //! fits none of its boxes well and loses them to ghosts. So two more rounds fit fruits only
 //! to boxes that are free for them: the third among the boxes no chosen fruit fits (seeded
 //! by the rejected hypotheses that claim two of them and by the ray crossings of such
-//! boxes); then, up to [`REFIT_ROUNDS`] times, every rejected hypothesis that claims a box a
+//! boxes); then, up to `REFIT_ROUNDS` (4) times, every rejected hypothesis that claims a box a
 //! chosen fruit *in front of it* fits is refitted without the boxes of the chosen fruits in
 //! front of it, and the cover is chosen again.
+//!
+//! **Render and compare.** Last, the chosen fruits are judged as a set by
+//! the `verify` module: every view rendered with their mutual occlusion, the observed boxes
+//! assigned one to one to the visible parts, and single removals, additions and swaps made
+//! while they lower the cost; the boxes the search leaves unexplained seed one more round of
+//! ray crossings fitted among them. A fruit of the final set is reported when boxes are
+//! matched to it in `min_views` views.
 //!
 //! **Centres.** [`Centre::Fit`] reports the fitted sphere's centre. [`Centre::Weighted`] and
 //! [`Centre::Geometric`] follow the thesis: k-means (eq. 4.9) over the support cells of the

@@ -184,6 +184,16 @@ pub fn check_box(b: &[f64; 4], field: &str) -> Result<()> {
 }
 
 impl Observation {
+    /// Every view as the extractor reads it.
+    pub fn view_refs(&self) -> impl Iterator<Item = ViewRef<'_>> {
+        self.views.iter().map(|v| ViewRef {
+            intrinsics: &self.intrinsics,
+            pose: &v.pose,
+            boxes: &v.boxes,
+            truncated: &v.truncated,
+        })
+    }
+
     /// Parses and validates an observation file.
     pub fn parse(text: &str) -> Result<Self> {
         let f: ObservationFile = parse_json(text)?;
@@ -339,17 +349,7 @@ pub fn run_histogram_on(
         filter.update(&obs.intrinsics, &v.pose, &v.boxes);
     }
     let filter_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let refs: Vec<ViewRef<'_>> = obs
-        .views
-        .iter()
-        .filter(|v| !v.boxes.is_empty())
-        .map(|v| ViewRef {
-            intrinsics: &obs.intrinsics,
-            pose: &v.pose,
-            boxes: &v.boxes,
-            truncated: &v.truncated,
-        })
-        .collect();
+    let refs: Vec<ViewRef<'_>> = obs.view_refs().filter(|v| !v.boxes.is_empty()).collect();
     let ex = objects::extract(
         &mut filter,
         &refs,

@@ -578,16 +578,7 @@ mod tests {
         let scene = draw_scene(&world, &spec, &mut rng);
         let (dets, seen) = observe_scene(&world, &scene, &mut rng);
         let obs = scene_observation(&world, &dets);
-        let views: Vec<ViewRef<'_>> = obs
-            .views
-            .iter()
-            .map(|v| ViewRef {
-                intrinsics: &obs.intrinsics,
-                pose: &v.pose,
-                boxes: &v.boxes,
-                truncated: &v.truncated,
-            })
-            .collect();
+        let views: Vec<ViewRef<'_>> = obs.view_refs().collect();
         let fviews: Vec<FitView<'_>> = views.iter().map(FitView::new).collect();
         let boxes_of = |i: usize| -> Vec<Option<(usize, f64)>> {
             dets.iter()
