@@ -450,10 +450,9 @@ pub fn extract(
             });
         }
     }
+    // a fruit of the cover the search dropped, or a hypothesis of its last round it left out
     for (h, r) in cover.reason.iter_mut().enumerate() {
-        if r.is_none() && !cover.chosen.contains(&h)
-            || matches!(r, Some(Rejection::ExplainedBy(_))) && verdict.set.contains(&h)
-        {
+        if r.is_none() && !cover.chosen.contains(&h) {
             *r = Some(Rejection::Rendered);
         }
     }
