@@ -4,7 +4,7 @@
 # one scene of each preset (seed 0) and the thesis' six spheres, in alternating rounds of the
 # same run. Trellis: a fresh process per call (cold, as a user runs it), the median of five
 # calls per round; NumPy: in-process, one call per round. Release build; not a test; the
-# bunch's NumPy call takes about two minutes.
+# bunch's NumPy call takes four to five minutes (render and compare in Python).
 # Usage: bench/localize_call.sh [ROUNDS]   (needs .venv from .ci/run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
