@@ -359,11 +359,7 @@ pub fn extract(
         .iter()
         .map(|v| v.iter().map(|&f| !f).collect())
         .collect();
-    let open: Vec<(usize, usize)> = unfitted
-        .iter()
-        .enumerate()
-        .flat_map(|(v, bs)| (0..bs.len()).filter(move |&b| bs[b]).map(move |b| (v, b)))
-        .collect();
+    let open = flagged(&unfitted);
     if open.len() >= min_views {
         let mut starts: Vec<(Vec3, Option<f64>)> = hyps
             .iter()
@@ -410,12 +406,7 @@ pub fn extract(
         opts.box_noise,
         min_views,
     );
-    let open: Vec<(usize, usize)> = verdict
-        .regrow
-        .iter()
-        .enumerate()
-        .flat_map(|(v, bs)| (0..bs.len()).filter(move |&b| bs[b]).map(move |b| (v, b)))
-        .collect();
+    let open = flagged(&verdict.regrow);
     if open.len() >= min_views {
         let before = hyps.len();
         let starts = ray_crossings(&fviews, &open);
@@ -532,6 +523,14 @@ pub fn extract(
         hypotheses,
         stages: clock.stages,
     }
+}
+
+/// The (view, box) pairs a per-view mask flags.
+fn flagged(mask: &[Vec<bool>]) -> Vec<(usize, usize)> {
+    mask.iter()
+        .enumerate()
+        .flat_map(|(v, bs)| (0..bs.len()).filter(move |&b| bs[b]).map(move |b| (v, b)))
+        .collect()
 }
 
 /// Stage timings.

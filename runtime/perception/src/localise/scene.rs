@@ -402,40 +402,68 @@ pub fn render(
     opts: &RenderOptions,
 ) -> Vec<Detection> {
     let (m, t) = pose.world_to_optical();
-    let boxes: Vec<Option<(BBox, BBox)>> = fruits
-        .iter()
-        .map(|f| {
-            let a = sphere_box_unclipped(k, pose, &f.centre, f.radius)?;
-            Some((a, clip_to_image(k, &a)?))
-        })
-        .collect();
-    let spheres: Vec<(Vec3, f64)> = fruits
-        .iter()
-        .map(|f| (m * f.centre + t, f.radius))
-        .collect();
+    let seen = Projected::new(k, pose, fruits.iter().map(|f| (f.centre, f.radius)));
     let discs: Vec<(Vec3, Vec3, f64)> = leaves
         .iter()
         .map(|l| (m * l.centre + t, m * l.normal, l.radius))
         .filter(|(c, _, r)| c.z + r > 1e-6)
         .collect();
     (0..fruits.len())
-        .filter_map(|i| detect_one(k, i, &spheres, &boxes, 0..fruits.len(), &discs, opts))
+        .filter_map(|i| detect_one(k, i, &seen, 0..fruits.len(), &discs, opts))
         .collect()
 }
 
-/// The detection of fruit `i` (optical-frame spheres, per fruit its analytic and clipped
-/// box), hidden only by the fruits of `others` (any order; `i` itself is skipped) and the
-/// leaf discs; `None` when it gives no box.
+/// Spheres as one camera sees them: each in the optical frame, with its analytic and its
+/// clipped silhouette box (`None` when behind the camera or outside the image).
+pub(crate) struct Projected {
+    /// Centre (optical frame) and radius.
+    pub spheres: Vec<(Vec3, f64)>,
+    /// Analytic and clipped box.
+    pub boxes: Vec<Option<(BBox, BBox)>>,
+}
+
+impl Projected {
+    /// Projects the spheres (centre, base frame; radius).
+    pub fn new(k: &Intrinsics, pose: &Pose, spheres: impl Iterator<Item = (Vec3, f64)>) -> Self {
+        let (m, t) = pose.world_to_optical();
+        let (spheres, boxes) = spheres
+            .map(|(c, r)| {
+                let b = sphere_box_unclipped(k, pose, &c, r)
+                    .and_then(|a| Some((a, clip_to_image(k, &a)?)));
+                ((m * c + t, r), b)
+            })
+            .unzip();
+        Projected { spheres, boxes }
+    }
+
+    /// Whether sphere `x` can hide part of sphere `h`: their clipped boxes share some area and
+    /// `x` is not wholly behind `h`.
+    pub fn can_hide(&self, x: usize, h: usize) -> bool {
+        let (Some((_, bx)), Some((_, bh))) = (self.boxes[x], self.boxes[h]) else {
+            return false;
+        };
+        let (cx, rx) = self.spheres[x];
+        let (ch, rh) = self.spheres[h];
+        x != h
+            && cx.z - rx <= ch.z + rh
+            && bx[0] < bh[2]
+            && bx[2] > bh[0]
+            && bx[1] < bh[3]
+            && bx[3] > bh[1]
+    }
+}
+
+/// The detection of sphere `i` of `seen`, hidden only by the spheres of `others` (any order;
+/// `i` itself is skipped) and the leaf discs; `None` when it gives no box.
 pub(crate) fn detect_one(
     k: &Intrinsics,
     i: usize,
-    spheres: &[(Vec3, f64)],
-    boxes: &[Option<(BBox, BBox)>],
+    seen: &Projected,
     others: impl Iterator<Item = usize>,
     discs: &[(Vec3, Vec3, f64)],
     opts: &RenderOptions,
 ) -> Option<Detection> {
-    let (analytic, clipped) = boxes[i]?;
+    let (analytic, clipped) = seen.boxes[i]?;
     let cut = clipped != analytic;
     if !opts.occlusion && !cut {
         return Some(Detection {
@@ -445,19 +473,13 @@ pub(crate) fn detect_one(
             visible: 1.0,
         });
     }
-    let overlaps =
-        |o: &BBox| o[0] < clipped[2] && o[2] > clipped[0] && o[1] < clipped[3] && o[3] > clipped[1];
-    // a sphere wholly farther than this one hides none of it
-    let far = spheres[i].0.z + spheres[i].1;
     let (occluders, discs): (Vec<(Vec3, f64, BBox)>, _) = if opts.occlusion {
         (
             others
-                .filter(|&j| {
-                    j != i
-                        && spheres[j].0.z - spheres[j].1 <= far
-                        && boxes[j].is_some_and(|(_, c)| overlaps(&c))
+                .filter(|&j| seen.can_hide(j, i))
+                .filter_map(|j| {
+                    seen.boxes[j].map(|(a, _)| (seen.spheres[j].0, seen.spheres[j].1, a))
                 })
-                .filter_map(|j| boxes[j].map(|(a, _)| (spheres[j].0, spheres[j].1, a)))
                 .collect(),
             discs,
         )
@@ -465,7 +487,7 @@ pub(crate) fn detect_one(
         (Vec::new(), &[][..])
     };
     // a silhouette cut by the border is narrower than its clipped tangent box: rasterise
-    match visible_box(k, spheres[i], &clipped, &occluders, discs, cut) {
+    match visible_box(k, seen.spheres[i], &clipped, &occluders, discs, cut) {
         Visibility::Whole => Some(Detection {
             bbox: clipped,
             fruit: i,

@@ -31,11 +31,10 @@
 //! search is deterministic: candidates are scored in parallel, the best is taken with ties
 //! broken by move order.
 
-use super::Vec3;
 use super::fit::{FitView, SphereFit};
 use super::histogram::BBox;
 use super::objects::ViewRef;
-use super::scene::{Detection, RenderOptions, clip_to_image, detect_one, sphere_box_unclipped};
+use super::scene::{Detection, Projected, RenderOptions, detect_one};
 use rayon::prelude::*;
 use std::collections::HashMap;
 
@@ -140,24 +139,6 @@ fn view_cost(v: &FitView<'_>, preds: &[Detection], box_noise: f64) -> (f64, Hold
     (cost, holder)
 }
 
-/// Every hypothesis as one view sees it.
-struct Frame {
-    spheres: Vec<(Vec3, f64)>,
-    boxes: Vec<Option<(BBox, BBox)>>,
-}
-
-impl Frame {
-    /// Whether `x` can hide part of `h`: its box meets `h`'s and it is not wholly behind.
-    fn hides(&self, x: usize, h: usize) -> bool {
-        let (Some((_, bx)), Some((_, bh))) = (self.boxes[x], self.boxes[h]) else {
-            return false;
-        };
-        let (cx, rx) = self.spheres[x];
-        let (ch, rh) = self.spheres[h];
-        cx.z - rx <= ch.z + rh && overlap(&bx, &bh)
-    }
-}
-
 /// A render of hypothesis `h` in view `v`, at its version, with `add` added and `rem`
 /// removed when they can hide it (else [`NONE`]).
 type Key = (u32, u32, u32, u32, u32);
@@ -166,7 +147,7 @@ type Key = (u32, u32, u32, u32, u32);
 struct Verifier<'a> {
     views: &'a [ViewRef<'a>],
     fviews: &'a [FitView<'a>],
-    frames: Vec<Frame>,
+    frames: Vec<Projected>,
     box_noise: f64,
     min_views: usize,
 }
@@ -203,18 +184,11 @@ impl<'a> Verifier<'a> {
         let frames = views
             .iter()
             .map(|v| {
-                let (m, t) = v.pose.world_to_optical();
-                Frame {
-                    spheres: hyps.iter().map(|f| (m * f.centre + t, f.radius)).collect(),
-                    boxes: hyps
-                        .iter()
-                        .map(|f| {
-                            let a =
-                                sphere_box_unclipped(v.intrinsics, v.pose, &f.centre, f.radius)?;
-                            Some((a, clip_to_image(v.intrinsics, &a)?))
-                        })
-                        .collect(),
-                }
+                Projected::new(
+                    v.intrinsics,
+                    v.pose,
+                    hyps.iter().map(|f| (f.centre, f.radius)),
+                )
             })
             .collect();
         Verifier {
@@ -229,15 +203,7 @@ impl<'a> Verifier<'a> {
     /// The detection of `h` in view `v`, hidden by the fruits of `set`.
     fn render(&self, v: usize, h: usize, set: impl Iterator<Item = usize>) -> Option<Detection> {
         let f = &self.frames[v];
-        detect_one(
-            self.views[v].intrinsics,
-            h,
-            &f.spheres,
-            &f.boxes,
-            set,
-            &[],
-            &RENDER,
-        )
+        detect_one(self.views[v].intrinsics, h, f, set, &[], &RENDER)
     }
 
     /// The cost of a fruit matched in `matched` views.
@@ -297,7 +263,7 @@ impl<'a> Verifier<'a> {
     ) -> Vec<(usize, Key)> {
         let f = &self.frames[v];
         let rel = |x: Option<usize>, h: usize| match x {
-            Some(x) if x != h && f.hides(x, h) => x as u32,
+            Some(x) if f.can_hide(x, h) => x as u32,
             _ => NONE,
         };
         let mut out = Vec::new();
@@ -431,9 +397,7 @@ impl<'a> Verifier<'a> {
         // what can hide each hypothesis changed where the moved fruits can hide it
         for (v, f) in self.frames.iter().enumerate() {
             for h in 0..f.boxes.len() {
-                if add.is_some_and(|x| x != h && f.hides(x, h))
-                    || rem.is_some_and(|x| x != h && f.hides(x, h))
-                {
+                if add.is_some_and(|x| f.can_hide(x, h)) || rem.is_some_and(|x| f.can_hide(x, h)) {
                     st.version[v][h] += 1;
                 }
             }
@@ -553,6 +517,7 @@ pub(crate) fn improve(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::localise::Vec3;
     use crate::localise::sim::{World, draw_scene, observe_scene, run_rng, scene_observation};
 
     fn sphere(centre: Vec3, radius: f64, matches: Vec<Option<(usize, f64)>>) -> SphereFit {
