@@ -284,7 +284,8 @@ impl Quant {
         self.for_each_run(x, shape, |run, (s, zp)| {
             let s = s as f32;
             out.extend(run.iter().map(|&v| {
-                let q = rounding.round_f32(v / s) as i64 + zp;
+                // saturating: a value past i64 (an infinity) clamps, it does not wrap
+                let q = (rounding.round_f32(v / s) as i64).saturating_add(zp);
                 q.clamp(lo, hi) as i32
             }));
         });

@@ -41,6 +41,7 @@ const PANEL: usize = 32;
 /// its high half, stored in panels of 32 columns: panel `jp` holds its columns' words of
 /// every pair row, one row of 32 words after another, so that a tile walking down the
 /// depth reads memory in sequence. Columns past `n` are zero words.
+#[derive(Clone, Debug)]
 pub(crate) struct PairRows {
     /// Pair rows (`⌈k/2⌉`).
     pub pairs: usize,

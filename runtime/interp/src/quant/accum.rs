@@ -34,6 +34,11 @@ pub struct IntWeights {
     tapwise: Option<Vec<i16>>,
     /// The largest weight magnitude.
     max_abs: i64,
+    /// The int16 weights transposed, as the right operand of a product (`k × rows` pair
+    /// rows), made on first use: a pointwise convolution over few pixels runs as
+    /// `pixels × k` times this, so that the pixels fill the tiles' rows instead of a
+    /// panel's columns.
+    columns: std::sync::OnceLock<PairRows>,
 }
 
 impl IntWeights {
@@ -92,7 +97,27 @@ impl IntWeights {
             narrow,
             tapwise,
             max_abs,
+            columns: std::sync::OnceLock::new(),
         }
+    }
+
+    /// [`IntWeights::columns`] (the caller has checked that the narrow weights exist).
+    fn columns(&self, parallel: bool) -> &PairRows {
+        self.columns.get_or_init(|| {
+            let (k, rows) = (self.k, self.rows);
+            PairRows::build(k, rows, parallel, |pr, line| {
+                let at = |o: usize, r: usize| {
+                    if r < k {
+                        self.wide[o * k + r] as i16
+                    } else {
+                        0
+                    }
+                };
+                for (o, word) in line.iter_mut().enumerate() {
+                    *word = igemm::pair(at(o, 2 * pr), at(o, 2 * pr + 1));
+                }
+            })
+        })
     }
 
     /// The 16-bit rows, when a product of this depth with inputs of at most `max_x` in
@@ -274,6 +299,30 @@ pub(crate) fn conv(
     let k2 = k.div_ceil(2) * 2;
     let geo = Geometry { h, wd, ow, s, d, p };
     let pointwise = kh == 1 && kw == 1 && s == [1, 1] && p == [0; 4] && (oh, ow) == (h, wd);
+    if pointwise && g == 1 && pixels_as_rows(np, m) {
+        // Few pixels: `yᵀ = xᵀ · wᵀ`, the pixels as the tiles' rows.
+        let cols = w.columns(true);
+        let rows = np.div_ceil(ROW_ALIGN) * ROW_ALIGN;
+        let mut xt = vec![0i16; rows * k2];
+        let mut yt = vec![0i32; np * m];
+        for b in 0..n {
+            let xb = &xo[b * ci * np..][..ci * np];
+            for (ch, plane) in xb.chunks(np).enumerate() {
+                for (j, &v) in plane.iter().enumerate() {
+                    xt[j * k2 + ch] = v;
+                }
+            }
+            igemm::gemm(np, &xt, cols, &mut yt, true, None);
+            let yb = &mut y[b * m * np..][..m * np];
+            for (o, plane) in yb.chunks_mut(np).enumerate() {
+                for (j, v) in plane.iter_mut().enumerate() {
+                    *v = yt[j * m + o];
+                }
+                finish(o, plane);
+            }
+        }
+        return Ok(y);
+    }
     for b in 0..n {
         for gi in 0..g {
             let xg = &xo[(b * ci + gi * cg) * h * wd..][..cg * h * wd];
@@ -301,6 +350,15 @@ pub(crate) fn conv(
         }
     }
     Ok(y)
+}
+
+/// Whether a product over `np` pixels and `m` output channels wastes less of the tiles with
+/// the pixels as rows (padded to [`ROW_ALIGN`]) than as columns (padded to a panel of 32),
+/// by a margin that pays for the transpositions.
+fn pixels_as_rows(np: usize, m: usize) -> bool {
+    let as_columns = np.div_ceil(32) * 32 * m.div_ceil(ROW_ALIGN) * ROW_ALIGN;
+    let as_rows = np.div_ceil(ROW_ALIGN) * ROW_ALIGN * m.div_ceil(32) * 32;
+    4 * as_rows < 3 * as_columns
 }
 
 /// The spatial shape of a convolution: input `h × wd`, output rows of `ow`, strides,
@@ -391,12 +449,12 @@ fn depthwise_hwc(
         if iy < 0 || iy >= h as isize {
             continue;
         }
-        let row = iy as usize * wd;
-        for px in px0..px1 {
-            let dst = &mut xp[(py * pw + px) * m..][..m];
-            let at = row + px - p[1];
-            for (o, v) in dst.iter_mut().enumerate() {
-                *v = x[(o / mg) * h * wd + at];
+        // one padded row (in cache) filled channel by channel from the contiguous input rows
+        let dst = &mut xp[(py * pw + px0) * m..(py * pw + px1) * m];
+        let at = iy as usize * wd + px0 - p[1];
+        for (o, src) in (0..m).map(|o| (o, &x[(o / mg) * h * wd + at..][..px1 - px0])) {
+            for (d, &v) in dst[o..].iter_mut().step_by(m).zip(src) {
+                *d = v;
             }
         }
     }
@@ -690,6 +748,10 @@ mod tests {
             (conv_op([3, 3], [1, 1], [2, 0, 1, 2], [2, 1], 2), 6, 9, 10, 4),
             (conv_op([5, 5], [1, 1], [2, 2, 2, 2], [1, 1], 1), 3, 7, 40, 17),
             (conv_op([2, 3], [1, 1], [0, 0, 0, 0], [1, 1], 1), 16, 6, 5, 9),
+            // pointwise over few pixels, the pixels as the tiles' rows: an odd depth, and
+            // pixels that fill two tiles
+            (conv_op([1, 1], [1, 1], [0; 4], [1, 1], 1), 37, 2, 3, 40),
+            (conv_op([1, 1], [1, 1], [0; 4], [1, 1], 1), 64, 4, 4, 70),
         ];
         for (c, ci, h, wd, m) in cases {
             let cg = ci / c.group;

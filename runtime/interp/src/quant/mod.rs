@@ -131,12 +131,16 @@ pub(crate) enum Arg<'a> {
 }
 
 /// The integer weights of a graph's weighted nodes (convolutions, `Gemm`, `MatMul`) in
-/// the layout of their products ([`IntWeights`]), made once and shared by every run of that
-/// graph in one numerics (a quantised model evaluated over many images) instead of
-/// quantised again on each run. The integers are the same, so the results are too.
+/// the layout of their products ([`IntWeights`]), and for TFLite their per-channel bias
+/// and multipliers, made once and shared by every run of that graph in one numerics (a
+/// quantised model evaluated over many images) instead of made again on each run. The
+/// integers are the same, so the results are too. One cache serves one graph: its
+/// entries are keyed by the graph's values and assume its annotations do not change.
 #[derive(Debug, Default)]
 pub struct WeightCache {
     packed: std::sync::Mutex<PackedWeights>,
+    /// TFLite's bias and multipliers of each weighted node, by its output value.
+    requant: std::sync::Mutex<HashMap<ValueId, Arc<tflite::Requant>>>,
 }
 
 /// Packed weights by weight value and numerics.
@@ -148,18 +152,32 @@ impl WeightCache {
         key: (ValueId, Numerics),
         make: impl FnOnce() -> Result<IntWeights, KernelError>,
     ) -> Result<Arc<IntWeights>, KernelError> {
-        if let Some(p) = self.lock().get(&key) {
-            return Ok(p.clone());
-        }
-        let p = Arc::new(make()?);
-        self.lock().insert(key, p.clone());
-        Ok(p)
+        entry(&self.packed, key, make)
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, PackedWeights> {
-        // a panic elsewhere cannot leave a half-written entry: entries are whole Arcs
-        self.packed.lock().unwrap_or_else(|e| e.into_inner())
+    fn requant(
+        &self,
+        key: ValueId,
+        make: impl FnOnce() -> Result<tflite::Requant, KernelError>,
+    ) -> Result<Arc<tflite::Requant>, KernelError> {
+        entry(&self.requant, key, make)
     }
+}
+
+/// The entry `key` of `map`, made on first use.
+fn entry<K: std::hash::Hash + Eq, T>(
+    map: &std::sync::Mutex<HashMap<K, Arc<T>>>,
+    key: K,
+    make: impl FnOnce() -> Result<T, KernelError>,
+) -> Result<Arc<T>, KernelError> {
+    // a panic elsewhere cannot leave a half-written entry: entries are whole Arcs
+    let lock = || map.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(p) = lock().get(&key) {
+        return Ok(p.clone());
+    }
+    let p = Arc::new(make()?);
+    lock().insert(key, p.clone());
+    Ok(p)
 }
 
 impl<'a> Arg<'a> {
@@ -190,11 +208,47 @@ pub fn quantize_activation(
     let x = t
         .as_f32()
         .ok_or_else(|| format!("cannot quantise a {} tensor", t.dtype))?;
+    let data = match (&q.params, rounding) {
+        // TFLite's QUANTIZE of a whole tensor: vectors at every level, the same integers
+        (QuantParams::PerTensor { .. }, Rounding::HalfAwayFromZero)
+            if q.dtype != trellis_ir::DType::Bipolar =>
+        {
+            let (s, zp) = q.scale_zp(0);
+            let (lo, hi) = q.range();
+            let mut out = vec![0i32; x.len()];
+            let bounds = ((lo - zp) as f32, (hi - zp) as f32);
+            quantize_half_away(&mut out, x, s as f32, bounds, zp as i32);
+            out
+        }
+        _ => q.quantize(x, &t.shape, rounding),
+    };
     Ok(QTensor {
         shape: t.shape.clone(),
-        data: q.quantize(x, &t.shape, rounding),
+        data,
         q: q.clone(),
     })
+}
+
+crate::isa::by_level!(
+    /// `out[i] = clamp(round(x[i] / s), lo, hi) + zp`, rounding half away from zero in
+    /// f32 (NaN to 0): [`trellis_ir::Quant::quantize`]'s integers, with a rounding that
+    /// vectorises (the truncation, and the exact remainder against one half).
+    fn quantize_half_away(out: &mut [i32], x: &[f32], s: f32, bounds: (f32, f32), zp: i32) => quantize_half_away_body
+);
+
+#[inline(always)]
+fn quantize_half_away_body(out: &mut [i32], x: &[f32], s: f32, (lo, hi): (f32, f32), zp: i32) {
+    for (o, &v) in out.iter_mut().zip(x) {
+        let y = v / s;
+        let t = y.trunc();
+        // y − t is exact; past 2^23 it is 0 (and NaN for infinities, which stay as they are)
+        let r = if (y - t).abs() >= 0.5 {
+            t + 1f32.copysign(y)
+        } else {
+            t
+        };
+        *o = r.clamp(lo, hi) as i32 + zp;
+    }
 }
 
 /// Requantises integers onto another mapping as the target does (TFLite: a QUANTIZE
@@ -507,14 +561,40 @@ fn integer_run(
                 })
                 .collect();
             let oq: Vec<&Quant> = out_q.iter().map(|q| q.expect("annotated output")).collect();
+            // a weighted node's requantisation from the cache, made on first use
+            let rq = match (numerics, cache, &packed, &args[0]) {
+                (Numerics::Tflite, Some(c), Some(p), Arg::Q(_)) => Some(
+                    c.requant(node.outputs[0], || tflite::requant(&args, oq[0], p.rows))
+                        .map_err(err)?,
+                ),
+                _ => None,
+            };
             let res = match (numerics, fused.get(&n)) {
                 (Numerics::Tflite, Some(&(m, bounds))) => {
                     passed.insert(m);
                     Some(
-                        tflite::weighted(&node.op, &args, oq[0], out_types[0], bounds)
-                            .map(|q| vec![q]),
+                        tflite::weighted(
+                            &node.op,
+                            &args,
+                            oq[0],
+                            out_types[0],
+                            bounds,
+                            rq.as_deref(),
+                        )
+                        .map(|q| vec![q]),
                     )
                 }
+                (Numerics::Tflite, None) if rq.is_some() => Some(
+                    tflite::weighted(
+                        &node.op,
+                        &args,
+                        oq[0],
+                        out_types[0],
+                        oq[0].range(),
+                        rq.as_deref(),
+                    )
+                    .map(|q| vec![q]),
+                ),
                 (Numerics::Tflite, None) => tflite::kernel(&node.op, &args, &oq, &out_types),
                 (Numerics::Dpu, _) => dpu::kernel(&node.op, &args, &oq, &out_types),
             };
@@ -865,11 +945,11 @@ crate::isa::by_level!(
 /// left shift, `SaturatingRoundingDoublingHighMul` (its sign-dependent nudge and its
 /// division toward zero are, together, `⌊(ab + 2^30) / 2^31⌋` for either sign), then
 /// `RoundingDivideByPOT`. The saturating case of the high multiply needs a multiplier of
-/// `i32::MIN`, which `Multiplier::new` never makes; such a multiplier takes the scalar
-/// definition.
+/// `i32::MIN`, which `Multiplier::new` never makes; such a multiplier (or a zero point
+/// beyond ±2^30) takes the scalar definition. Past the product the lanes are 32-bit.
 #[inline(always)]
 fn rescale_body(data: &mut [i32], m: arith::Multiplier, add: i32, zp: i64, (lo, hi): (i64, i64)) {
-    if m.q == i32::MIN || !(-31..=31).contains(&m.shift) {
+    if m.q == i32::MIN || !(-31..=31).contains(&m.shift) || zp.abs() > 1 << 30 {
         for v in data {
             *v = (m.apply(v.wrapping_add(add)) as i64 + zp).clamp(lo, hi) as i32;
         }
@@ -880,13 +960,20 @@ fn rescale_body(data: &mut [i32], m: arith::Multiplier, add: i32, zp: i64, (lo, 
     let q = i64::from(m.q);
     let mask = ((1i64 << right) - 1) as i32;
     let half = mask >> 1;
+    // past the product everything fits 32-bit lanes: the clamp range lies inside int32,
+    // so a saturating add of the zero point clamps to the same value as in int64
+    let zp = zp as i32;
+    let (lo, hi) = (
+        lo.max(i32::MIN.into()) as i32,
+        hi.min(i32::MAX.into()) as i32,
+    );
     for v in data {
         let x = v.wrapping_add(add).wrapping_shl(left);
         // the nudge of a negative product, one short of a half, then the division toward
         // zero: together the floor of (ab + 2^30) / 2^31, as for a positive one
         let high = ((i64::from(x) * q + (1 << 30)) >> 31) as i32;
         let up = i32::from((high & mask) > half + (high >> 31 & 1));
-        *v = (i64::from((high >> right) + up) + zp).clamp(lo, hi) as i32;
+        *v = ((high >> right) + up).saturating_add(zp).clamp(lo, hi);
     }
 }
 
@@ -1109,6 +1196,42 @@ mod tests {
     use super::*;
     use trellis_ir::{Conv, QuantParams, UnaryOp};
 
+    /// The vectorised QUANTIZE of a whole tensor gives [`Quant::quantize`]'s integers at
+    /// every level: ties of both signs, values past 2^23, just under a half, the clamps,
+    /// negative zero, infinities and NaN, on int8 and uint8.
+    #[test]
+    fn vector_quantise_is_the_definition() {
+        let mut x: Vec<f32> = (-400..400).map(|i| i as f32 * 0.125).collect();
+        x.extend([
+            0.49999997,
+            -0.49999997,
+            2.5,
+            -2.5,
+            1.5e7,
+            -9.0e6 - 0.5,
+            -0.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            1e30,
+            -1e30,
+        ]);
+        let t = Tensor::from_f32(vec![x.len()], x.clone());
+        for (dtype, scale, zero_point) in [(DType::I8, 0.25f32, -3), (DType::U8, 0.1, 128)] {
+            let q = Quant {
+                dtype,
+                params: QuantParams::PerTensor { scale, zero_point },
+            };
+            let want = q.quantize(&x, &t.shape, Rounding::HalfAwayFromZero);
+            for level in crate::isa::available() {
+                let got = crate::isa::with_cap(level, || {
+                    quantize_activation(&t, &q, Rounding::HalfAwayFromZero).unwrap()
+                });
+                assert_eq!(got.data, want, "{level}: {dtype}");
+            }
+        }
+    }
+
     fn q(scale: f32, zero_point: i32) -> Quant {
         Quant::i8(QuantParams::PerTensor { scale, zero_point })
     }
@@ -1149,6 +1272,10 @@ mod tests {
                 (0, 0, (-128, 127)),
                 (-37, 5, (-128, 127)),
                 (i32::MAX, -3, (i64::from(i32::MIN), i64::from(i32::MAX))),
+                // uint8, and sums past int32 once the zero point is added
+                (11, 128, (0, 255)),
+                (0, 1 << 20, (i64::from(i32::MIN), i64::from(i32::MAX))),
+                (0, -(1 << 20), (i64::from(i32::MIN), i64::from(i32::MAX))),
             ] {
                 let m = arith::Multiplier::new(real);
                 let want: Vec<i32> = values

@@ -20,7 +20,7 @@ pub(super) fn kernel(
 ) -> Option<Result<Vec<QTensor>, KernelError>> {
     Some(match op {
         Op::Conv(_) | Op::Gemm(_) | Op::MatMul => {
-            weighted(op, args, oq[0], out[0], oq[0].range()).map(|q| vec![q])
+            weighted(op, args, oq[0], out[0], oq[0].range(), None).map(|q| vec![q])
         }
         Op::Binary(b @ (BinaryOp::Add | BinaryOp::Sub)) => {
             add_sub(*b, args, oq[0], out[0]).map(|q| vec![q])
@@ -81,31 +81,60 @@ pub(super) fn weighted(
     oq: &Quant,
     out: &TensorType,
     range: (i64, i64),
+    cached: Option<&Requant>,
 ) -> Result<QTensor, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
     require_8bit(&x.q)?;
-    let (w, wt, wq) = weights(op, args, Numerics::Tflite)?;
-    let channels = w.rows;
-    let (s_in, _) = x.scale_zp();
-    let (s_out, zp_out) = oq.scale_zp(0);
-    let ws = channel_scales(wq, channels);
-    let bias = match bias_values(args, channels)? {
-        Some((b, _)) => tflite_bias(b, s_in as f32, &ws),
-        None => vec![0; channels],
+    let (w, wt, _) = weights(op, args, Numerics::Tflite)?;
+    let made;
+    let rq = match cached {
+        Some(r) => r,
+        None => {
+            made = requant(args, oq, w.rows)?;
+            &made
+        }
     };
-    // eff[c] = input_scale * filter_scale[c] / output_scale, from the f32 scales in f64.
-    let mult: Vec<Multiplier> = ws
-        .iter()
-        .map(|&w| Multiplier::new(s_in * w / s_out))
-        .collect();
+    let zp_out = oq.scale_zp(0).1;
     // each channel's sums requantised in place as they are finished
-    let requant = |c: usize, run: &mut [i32]| super::rescale(run, mult[c], bias[c], zp_out, range);
+    let requant =
+        |c: usize, run: &mut [i32]| super::rescale(run, rq.mult[c], rq.bias[c], zp_out, range);
     let data = accumulate(op, x, &w, &wt.shape, out, &requant)?;
     Ok(QTensor {
         shape: out.shape.clone(),
         data,
         q: oq.clone(),
     })
+}
+
+/// How a weighted node's sums become its output, per output channel: TFLite's int32 bias
+/// and the multiplier `input_scale · filter_scale[c] / output_scale` (from the f32 scales,
+/// in f64). They depend on the annotations alone, so a [`super::WeightCache`] keeps them.
+#[derive(Debug)]
+pub(crate) struct Requant {
+    mult: Vec<Multiplier>,
+    bias: Vec<i32>,
+}
+
+/// The [`Requant`] of a weighted node with `channels` outputs, from its arguments and its
+/// output annotation `oq`.
+pub(super) fn requant(args: &[Arg], oq: &Quant, channels: usize) -> Result<Requant, KernelError> {
+    let x = args[0].q().ok_or("the input must be an activation")?;
+    let wq = match args.get(1) {
+        Some(Arg::Packed(_, q, _) | Arg::Const(_, Some(q))) => *q,
+        _ => return Err("the weights must be an annotated constant".into()),
+    };
+    let (s_in, _) = x.scale_zp();
+    let (s_out, _) = oq.scale_zp(0);
+    let ws = channel_scales(wq, channels);
+    let bias = match bias_values(args, channels)? {
+        Some((b, _)) => tflite_bias(b, s_in as f32, &ws),
+        None => vec![0; channels],
+    };
+    let mult = ws
+        .iter()
+        .map(|&w| Multiplier::new(s_in * w / s_out))
+        .collect();
+    Ok(Requant { mult, bias })
 }
 
 /// An operand of a binary op: a computed activation or a constant quantised on its own
