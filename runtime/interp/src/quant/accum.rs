@@ -102,10 +102,10 @@ impl IntWeights {
     }
 
     /// [`IntWeights::columns`] (the caller has checked that the narrow weights exist).
-    fn columns(&self, parallel: bool) -> &PairRows {
+    fn columns(&self) -> &PairRows {
         self.columns.get_or_init(|| {
             let (k, rows) = (self.k, self.rows);
-            PairRows::build(k, rows, parallel, |pr, line| {
+            PairRows::build(k, rows, true, |pr, line| {
                 let at = |o: usize, r: usize| {
                     if r < k {
                         self.wide[o * k + r] as i16
@@ -301,7 +301,7 @@ pub(crate) fn conv(
     let pointwise = kh == 1 && kw == 1 && s == [1, 1] && p == [0; 4] && (oh, ow) == (h, wd);
     if pointwise && g == 1 && pixels_as_rows(np, m) {
         // Few pixels: `yᵀ = xᵀ · wᵀ`, the pixels as the tiles' rows.
-        let cols = w.columns(true);
+        let cols = w.columns();
         let rows = np.div_ceil(ROW_ALIGN) * ROW_ALIGN;
         let mut xt = vec![0i16; rows * k2];
         let mut yt = vec![0i32; np * m];
@@ -452,7 +452,8 @@ fn depthwise_hwc(
         // one padded row (in cache) filled channel by channel from the contiguous input rows
         let dst = &mut xp[(py * pw + px0) * m..(py * pw + px1) * m];
         let at = iy as usize * wd + px0 - p[1];
-        for (o, src) in (0..m).map(|o| (o, &x[(o / mg) * h * wd + at..][..px1 - px0])) {
+        for o in 0..m {
+            let src = &x[(o / mg) * h * wd + at..][..px1 - px0];
             for (d, &v) in dst[o..].iter_mut().step_by(m).zip(src) {
                 *d = v;
             }

@@ -570,8 +570,15 @@ fn integer_run(
                 _ => None,
             };
             let res = match (numerics, fused.get(&n)) {
-                (Numerics::Tflite, Some(&(m, bounds))) => {
-                    passed.insert(m);
+                // a weighted node with a fused activation's clamp, or its cached requantisation
+                (Numerics::Tflite, f) if f.is_some() || rq.is_some() => {
+                    let bounds = match f {
+                        Some(&(m, bounds)) => {
+                            passed.insert(m);
+                            bounds
+                        }
+                        None => oq[0].range(),
+                    };
                     Some(
                         tflite::weighted(
                             &node.op,
@@ -584,18 +591,7 @@ fn integer_run(
                         .map(|q| vec![q]),
                     )
                 }
-                (Numerics::Tflite, None) if rq.is_some() => Some(
-                    tflite::weighted(
-                        &node.op,
-                        &args,
-                        oq[0],
-                        out_types[0],
-                        oq[0].range(),
-                        rq.as_deref(),
-                    )
-                    .map(|q| vec![q]),
-                ),
-                (Numerics::Tflite, None) => tflite::kernel(&node.op, &args, &oq, &out_types),
+                (Numerics::Tflite, _) => tflite::kernel(&node.op, &args, &oq, &out_types),
                 (Numerics::Dpu, _) => dpu::kernel(&node.op, &args, &oq, &out_types),
             };
             let res = match res {
@@ -1144,13 +1140,23 @@ pub(crate) fn weights<'a>(
     args: &'a [Arg],
     numerics: Numerics,
 ) -> Result<(std::borrow::Cow<'a, IntWeights>, &'a Tensor, &'a Quant), KernelError> {
-    match args.get(1) {
-        Some(Arg::Packed(t, q, w)) => Ok((std::borrow::Cow::Borrowed(*w), t, q)),
-        Some(Arg::Const(t, Some(q))) => Ok((
+    let (t, q) = weight_annotation(args)?;
+    Ok(match args.get(1) {
+        Some(Arg::Packed(_, _, w)) => (std::borrow::Cow::Borrowed(*w), t, q),
+        _ => (
             std::borrow::Cow::Owned(IntWeights::new(op, &weight_ints(t, q, numerics)?, &t.shape)),
             t,
             q,
-        )),
+        ),
+    })
+}
+
+/// A weighted op's weight tensor and its annotation.
+pub(crate) fn weight_annotation<'a>(
+    args: &'a [Arg],
+) -> Result<(&'a Tensor, &'a Quant), KernelError> {
+    match args.get(1) {
+        Some(Arg::Packed(t, q, _) | Arg::Const(t, Some(q))) => Ok((t, q)),
         _ => Err("the weights must be an annotated constant".into()),
     }
 }

@@ -6,7 +6,7 @@
 use super::arith::{Multiplier, rounded_average};
 use super::{
     Arg, Numerics, QTensor, accumulate, bias_values, broadcast_pairs, channel_scales, requantize,
-    require_8bit, tflite_bias, weights, window_sums,
+    require_8bit, tflite_bias, weight_annotation, weights, window_sums,
 };
 use crate::KernelError;
 use trellis_ir::{BinaryOp, CoordTransform, Op, Quant, ResizeMode, TensorType, UnaryOp};
@@ -119,10 +119,7 @@ pub(crate) struct Requant {
 /// output annotation `oq`.
 pub(super) fn requant(args: &[Arg], oq: &Quant, channels: usize) -> Result<Requant, KernelError> {
     let x = args[0].q().ok_or("the input must be an activation")?;
-    let wq = match args.get(1) {
-        Some(Arg::Packed(_, q, _) | Arg::Const(_, Some(q))) => *q,
-        _ => return Err("the weights must be an annotated constant".into()),
-    };
+    let (_, wq) = weight_annotation(args)?;
     let (s_in, _) = x.scale_zp();
     let (s_out, _) = oq.scale_zp(0);
     let ws = channel_scales(wq, channels);
